@@ -1,0 +1,29 @@
+"""python -m ctdg_train {collect,train,export,validate} [flags]; flags come from each Args dataclass."""
+
+import argparse
+
+from . import collect, export, s_ctdg, validate
+from .cli import add_dataclass_arguments, parse_into
+
+COMMANDS = {
+    "collect": (collect, "record transitions and ground-truth counterfactuals from a simulator"),
+    "train": (s_ctdg, "train S-CTDG (thesis §4.3.2, §5.3.2) on a collected dataset"),
+    "export": (export, "export a trained run to ONNX per contract §2.1, §2.3"),
+    "validate": (validate, "score an ONNX counterfactual model on a dataset's ground truth"),
+}
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m ctdg_train", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    for name, (module, help) in COMMANDS.items():
+        add_dataclass_arguments(sub.add_parser(name, help=help, description=module.__doc__,
+                                               formatter_class=argparse.RawDescriptionHelpFormatter),
+                                module.Args)
+    ns = parser.parse_args(argv)
+    module = COMMANDS[ns.command][0]
+    module.main(parse_into(module.Args, ns))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,41 @@
+"""Command-line flags from the hyperparameter dataclasses: one field, one flag."""
+
+import argparse
+import dataclasses
+import types
+import typing
+
+
+def arg(default=dataclasses.MISSING, help: str = "", positional: bool = False, choices=None):
+    """A dataclass field that carries its own --help text."""
+    meta = {"help": help, "positional": positional, "choices": choices}
+    return dataclasses.field(default=default, metadata=meta)
+
+
+def add_dataclass_arguments(parser: argparse.ArgumentParser, cls) -> None:
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        kind = hints[f.name]
+        if typing.get_origin(kind) in (typing.Union, types.UnionType):  # `str | None`
+            kind = next(t for t in typing.get_args(kind) if t is not type(None))
+        kw = {"help": f.metadata.get("help", "")}
+        required = f.default is dataclasses.MISSING
+        if not required:
+            kw["default"] = f.default
+            kw["help"] += f" (default: {f.default})"
+        if kind is bool:
+            kw["action"] = argparse.BooleanOptionalAction
+        elif typing.get_origin(kind) is tuple:  # tuple[float, float] or tuple[int, ...]
+            inner = typing.get_args(kind)
+            kw.update(nargs="+" if inner[-1] is Ellipsis else len(inner), type=inner[0])
+        else:
+            kw.update(type=kind, choices=f.metadata.get("choices"))
+        if f.metadata.get("positional"):
+            parser.add_argument(f.name, **kw)
+        else:
+            parser.add_argument("--" + f.name.replace("_", "-"), dest=f.name, required=required, **kw)
+
+
+def parse_into(cls, namespace: argparse.Namespace):
+    values = {f.name: getattr(namespace, f.name) for f in dataclasses.fields(cls)}
+    return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in values.items()})

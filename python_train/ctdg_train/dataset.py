@@ -1,0 +1,210 @@
+"""The contract's dataset (CONTRACT.md §1): one MCAP file of protobuf `ctdg.Transition` messages.
+
+The writer makes exactly the layout of §1.1-§1.2. The reader accepts any file made by that
+page: it walks every record in one pass (so it needs neither a summary section nor indexes,
+and any chunking or compression that the mcap library decodes, i.e. none, zstd, lz4), keeps
+the `ctdg.dataset` metadata and the `/ctdg/transitions` messages and ignores everything else.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import numpy as np
+from google.protobuf import descriptor_pb2
+from mcap.records import Channel, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, Writer
+
+from . import FORMAT_VERSION
+from . import ctdg_pb2
+
+METADATA_NAME = "ctdg.dataset"
+TRANSITIONS_TOPIC = "/ctdg/transitions"
+SCHEMA_NAME = "ctdg.Transition"
+REQUIRED_KEYS = ("format_version", "env", "state_kind", "stack_len", "action_space", "noise", "dt")
+
+
+def schema_data() -> bytes:
+    """A serialized FileDescriptorSet holding ctdg.proto alone (it imports nothing)."""
+    file = descriptor_pb2.FileDescriptorProto()
+    ctdg_pb2.DESCRIPTOR.CopyToProto(file)
+    return descriptor_pb2.FileDescriptorSet(file=[file]).SerializeToString()
+
+
+def parse_action_space(spec: str) -> tuple[str, int]:
+    """`discrete:3` -> ("discrete", 3); `box:6:-1:1` -> ("box", 6). The width of one action vector."""
+    parts = spec.split(":")
+    if parts[0] == "discrete" and len(parts) == 2:
+        return "discrete", int(parts[1])
+    if parts[0] == "box" and len(parts) == 4:
+        return "box", int(parts[1])
+    raise ValueError(f"action_space {spec!r} is neither `discrete:N` nor `box:DIM:LOW:HIGH`")
+
+
+class DatasetWriter:
+    """Writes observed transitions in time order; `log_time` is derived from `index` and `dt`."""
+
+    def __init__(self, path: str | os.PathLike, metadata: dict[str, str],
+                 compression: CompressionType = CompressionType.ZSTD):
+        metadata = {"format_version": FORMAT_VERSION, **metadata}
+        missing = [k for k in REQUIRED_KEYS if k not in metadata]
+        if missing:
+            raise ValueError(f"dataset metadata lacks {missing}")
+        self._dt_ns = round(float(metadata["dt"]) * 1e9)
+        self._next_index = 0
+        self._file = open(path, "wb")
+        self._mcap = Writer(self._file, compression=compression)
+        self._mcap.start(profile="", library="ctdg_train")
+        self._mcap.add_metadata(METADATA_NAME, {k: str(v) for k, v in metadata.items()})
+        schema_id = self._mcap.register_schema(SCHEMA_NAME, "protobuf", schema_data())
+        self._channel = self._mcap.register_channel(TRANSITIONS_TOPIC, "protobuf", schema_id)
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        self._mcap.add_metadata(name, data)
+
+    def write(self, transition: ctdg_pb2.Transition) -> None:
+        if transition.index != self._next_index:
+            raise ValueError(f"transition index {transition.index}, expected {self._next_index} (dense from 0)")
+        self._next_index += 1
+        # The contract's log_time is the time of s_{t+1}. Simulations have no clock, so we count
+        # environment steps over the whole recording: s_0 is at 0, and transition i ends at
+        # (i + 1) * dt. This stays increasing across episode resets, as time order requires.
+        t = (transition.index + 1) * self._dt_ns
+        self._mcap.add_message(self._channel, log_time=t, publish_time=t,
+                               data=transition.SerializeToString(), sequence=transition.index)
+
+    def close(self) -> None:
+        self._mcap.finish()
+        self._file.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+@dataclass
+class Dataset:
+    """Observed transitions (N rows) and their ground-truth counterfactuals (M rows), as arrays.
+
+    Numeric states fill `state`/`next_frame`; image states fill `state_frames`/`next_frame_id`
+    (frame ids; the frames themselves live on `/ctdg/frames`, which this reader does not load).
+    Actions are always given both ways: `discrete_action` (index) and `action` (float vector:
+    one-hot for discrete spaces, the raw vector for box spaces), which is what the models take.
+    """
+
+    metadata: dict[str, str]
+    index: np.ndarray            # [N] uint64
+    episode: np.ndarray          # [N] uint64
+    step: np.ndarray             # [N] uint32
+    state: np.ndarray            # [N, N_S, D] float32
+    next_frame: np.ndarray       # [N, D] float32
+    state_frames: np.ndarray     # [N, N_S] uint64
+    next_frame_id: np.ndarray    # [N] uint64
+    discrete_action: np.ndarray  # [N] int64
+    action: np.ndarray           # [N, A] float32
+    reward: np.ndarray           # [N] float32
+    terminated: np.ndarray       # [N] bool
+    truncated: np.ndarray        # [N] bool
+    noise: np.ndarray            # [N, U] float32, U = 0 when the collector did not know it
+    cf_source: np.ndarray        # [M] int64: row of the observed transition
+    cf_discrete_action: np.ndarray  # [M] int64
+    cf_action: np.ndarray        # [M, A] float32
+    cf_next_frame: np.ndarray    # [M, D] float32
+    cf_next_frame_id: np.ndarray  # [M] uint64
+    cf_reward: np.ndarray        # [M] float32
+    cf_terminated: np.ndarray    # [M] bool
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    @property
+    def stack_len(self) -> int:
+        return int(self.metadata["stack_len"])
+
+    @property
+    def state_dim(self) -> int:
+        return int(self.metadata["state_dim"])
+
+
+def _rows(values: list, width: int, dtype, what: str) -> np.ndarray:
+    lengths = {len(v) for v in values}
+    if len(lengths) > 1:
+        raise ValueError(f"`{what}` has differing lengths {sorted(lengths)} across messages")
+    if lengths and lengths != {width}:
+        raise ValueError(f"`{what}` has {lengths.pop()} values per message, metadata says {width}")
+    return np.asarray(values, dtype=dtype).reshape(len(values), width)
+
+
+def _action_vectors(kind: str, width: int, index: list[int], box: list) -> np.ndarray:
+    if kind == "discrete":
+        index = np.asarray(index, dtype=np.int64)
+        if len(index) and index.max() >= width:
+            raise ValueError(f"discrete action {index.max()} outside action_space discrete:{width}")
+        return np.eye(width, dtype=np.float32)[index]
+    return _rows(box, width, np.float32, "action")
+
+
+def read_dataset(path: str | os.PathLike) -> Dataset:
+    metadata = None
+    schemas: dict[int, Schema] = {}
+    channel_id = None
+    messages: list[ctdg_pb2.Transition] = []
+    with open(path, "rb") as f:
+        for record in StreamReader(f).records:
+            if isinstance(record, Metadata) and record.name == METADATA_NAME and metadata is None:
+                metadata = dict(record.metadata)
+            elif isinstance(record, Schema):
+                schemas[record.id] = record
+            elif isinstance(record, Channel) and record.topic == TRANSITIONS_TOPIC:
+                schema = schemas.get(record.schema_id)
+                if record.message_encoding != "protobuf" or schema is None or schema.name != SCHEMA_NAME:
+                    raise ValueError(f"{TRANSITIONS_TOPIC} must carry protobuf {SCHEMA_NAME}, found "
+                                     f"{record.message_encoding} {schema.name if schema else 'no schema'}")
+                channel_id = record.id
+            elif isinstance(record, Message) and record.channel_id == channel_id:
+                messages.append(ctdg_pb2.Transition.FromString(record.data))
+    if metadata is None:
+        raise ValueError(f"{path}: no `{METADATA_NAME}` metadata record")
+    if metadata.get("format_version") != FORMAT_VERSION:
+        raise ValueError(f"{path}: dataset format_version {metadata.get('format_version')!r}, "
+                         f"this tool reads version {FORMAT_VERSION}")
+    missing = [k for k in REQUIRED_KEYS if k not in metadata]
+    if missing:
+        raise ValueError(f"{path}: `{METADATA_NAME}` lacks {missing}")
+
+    messages.sort(key=lambda m: m.index)
+    if [m.index for m in messages] != list(range(len(messages))):
+        raise ValueError(f"{path}: transition indices are not dense from 0")
+    n_s = int(metadata["stack_len"])
+    numeric = metadata["state_kind"] == "numeric"
+    d = int(metadata["state_dim"]) if numeric else 0
+    kind, a = parse_action_space(metadata["action_space"])
+    outcomes = [(row, o) for row, m in enumerate(messages) for o in m.counterfactuals]
+    noise = [list(m.noise) for m in messages]
+    return Dataset(
+        metadata=metadata,
+        index=np.array([m.index for m in messages], dtype=np.uint64),
+        episode=np.array([m.episode for m in messages], dtype=np.uint64),
+        step=np.array([m.step for m in messages], dtype=np.uint32),
+        state=_rows([m.state for m in messages], n_s * d, np.float32, "state").reshape(-1, n_s, d),
+        next_frame=_rows([m.next_frame for m in messages], d, np.float32, "next_frame"),
+        state_frames=_rows([m.state_frames for m in messages], 0 if numeric else n_s, np.uint64, "state_frames"),
+        next_frame_id=np.array([m.next_frame_id for m in messages], dtype=np.uint64),
+        discrete_action=np.array([m.discrete_action for m in messages], dtype=np.int64),
+        action=_action_vectors(kind, a, [m.discrete_action for m in messages], [m.action for m in messages]),
+        reward=np.array([m.reward for m in messages], dtype=np.float32),
+        terminated=np.array([m.terminated for m in messages], dtype=bool),
+        truncated=np.array([m.truncated for m in messages], dtype=bool),
+        noise=_rows(noise, len(noise[0]) if noise else 0, np.float32, "noise"),
+        cf_source=np.array([row for row, _ in outcomes], dtype=np.int64),
+        cf_discrete_action=np.array([o.discrete_action for _, o in outcomes], dtype=np.int64),
+        cf_action=_action_vectors(kind, a, [o.discrete_action for _, o in outcomes], [o.action for _, o in outcomes]),
+        cf_next_frame=_rows([o.next_frame for _, o in outcomes], d, np.float32, "counterfactual next_frame"),
+        cf_next_frame_id=np.array([o.next_frame_id for _, o in outcomes], dtype=np.uint64),
+        cf_reward=np.array([o.reward for _, o in outcomes], dtype=np.float32),
+        cf_terminated=np.array([o.terminated for _, o in outcomes], dtype=bool),
+    )

@@ -1,0 +1,232 @@
+"""S-CTDG: Supervised Counterfactual Data Generation for numeric states (thesis §4.3.2, §5.3.2).
+
+The noise u_{t+1} is known while collecting, so every observed transition comes with the true
+outcome of the other actions under the same u_{t+1} (see collect.py). A generator
+G_sup(s_t, s_{t+1}, a_t, a'_t) -> (s'_{t+1}, r'_{t+1}) is then plain supervised regression on
+pairs (observed transition, one of its ground-truth counterfactuals), loss Eq. 4.10. Abduction is
+implicit: the network reads u_{t+1} off (s_t, s_{t+1}, a_t); action and prediction are the
+change of a_t to a'_t and the output.
+
+    python -m ctdg_train train --data data.mcap --out run_dir
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+from tqdm import tqdm
+
+from .cli import arg
+from .dataset import Dataset, read_dataset
+
+CHECKPOINT = "s_ctdg.pt"
+
+
+@dataclass
+class Args:
+    data: str = arg(help="MCAP dataset with ground-truth counterfactuals (python -m ctdg_train collect)")
+    out: str = arg(help="run directory: checkpoint and CSV log")
+    iterations: int = arg(100_000, "optimiser steps (thesis §5.4.3: 100 000 for S-CTDG)")
+    batch_size: int = arg(32, "pairs per step (thesis §5.4.3: 32)")
+    lr: float = arg(1e-4, "Adam learning rate (thesis §5.4.3: 1e-4)")
+    betas: tuple[float, float] = arg((0.5, 0.9), "Adam betas (thesis §5.4.3: 0.5, 0.9)")
+    hidden: tuple[int, ...] = arg((512, 512, 512, 256), "hidden layer widths (thesis §5.3.2)")
+    val_fraction: float = arg(0.1, "share of transitions held back for validation, whole episodes")
+    eval_every: int = arg(1_000, "iterations between validation passes")
+    patience: int = arg(0, "stop after this many validation passes without a better state MAE (0: never)")
+    seed: int = arg(0, "seeds the split, the initialisation and the batches")
+    threads: int = arg(1, "torch CPU threads")
+
+
+class SCTDG(nn.Module):
+    """G_sup over raw values; the normalisation lives here as buffers, so exported graphs take raw inputs.
+
+    The thesis gives the input as 2 x state dim + 2 x action dim (one frame each of s_t and
+    s_{t+1}); with a stack of N_S frames we feed all of s_t, as the contract's `state` input has
+    them, plus the new frame S_{t+1}: N_S * D + D + 2 * A inputs. The thesis lists "7 fully
+    connected layers with 512, 512, 512 and 256 units"; we read the four widths it names.
+
+    Design choice: the state head predicts the standardised offset of the counterfactual next
+    frame from the factual one, s'_{t+1} = S_{t+1} + mean + std * head, added back in the graph.
+    It is the same function class as predicting s'_{t+1} outright (the input contains S_{t+1}),
+    but far better conditioned: both frames carry the same noise u_{t+1} (std 1 on Acrobot,
+    larger than most of the signal), so the offset is small and nearly noise-free while the
+    frame itself is not.
+    """
+
+    def __init__(self, stack_len: int, state_dim: int, action_dim: int, hidden=(512, 512, 512, 256)):
+        super().__init__()
+        self.config = {"stack_len": stack_len, "state_dim": state_dim, "action_dim": action_dim,
+                       "hidden": list(hidden)}
+        layers, width = [], stack_len * state_dim + state_dim + 2 * action_dim
+        for h in hidden:
+            layers += [nn.Linear(width, h), nn.ReLU()]
+            width = h
+        self.trunk = nn.Sequential(*layers)
+        self.state_head = nn.Linear(width, state_dim)  # linear activation (§5.3.2)
+        self.reward_head = nn.Linear(width, 1)  # identity activation (§5.3.2)
+        for name, shape in [("state_mean", (stack_len, state_dim)), ("state_std", (stack_len, state_dim)),
+                            ("next_mean", (state_dim,)), ("next_std", (state_dim,)),
+                            ("offset_mean", (state_dim,)), ("offset_std", (state_dim,)),
+                            ("reward_mean", (1,)), ("reward_std", (1,))]:
+            self.register_buffer(name, torch.zeros(shape) if "mean" in name else torch.ones(shape))
+
+    def fit_normalisation(self, state, next_state, cf_next_state, cf_reward) -> None:
+        """Input and target statistics from the training split; a constant column keeps std 1."""
+        def stats(x):
+            std = x.std(0)
+            return x.mean(0), torch.where(std > 1e-6, std, torch.ones_like(std))
+        for prefix, x in [("state", state), ("next", next_state),
+                          ("offset", cf_next_state - next_state), ("reward", cf_reward)]:
+            mean, std = stats(x)
+            getattr(self, f"{prefix}_mean").copy_(mean)
+            getattr(self, f"{prefix}_std").copy_(std)
+
+    def heads(self, state, next_state, action, cf_action):
+        """Standardised outputs: (offset of s'_{t+1} from S_{t+1}, r'_{t+1})."""
+        x = torch.cat([((state - self.state_mean) / self.state_std).flatten(1),
+                       (next_state - self.next_mean) / self.next_std, action, cf_action], dim=1)
+        h = self.trunk(x)
+        return self.state_head(h), self.reward_head(h)
+
+    def forward(self, state, next_state, action, cf_action):
+        z_state, z_reward = self.heads(state, next_state, action, cf_action)
+        cf_next_state = next_state + self.offset_mean + self.offset_std * z_state
+        cf_reward = self.reward_mean + self.reward_std * z_reward
+        return cf_next_state, cf_reward
+
+    def loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Eq. 4.10, MSE(state) + MSE(reward), taken in the standardised units of the targets so
+        that neither term swamps the other whatever the scales of the environment."""
+        z_state, z_reward = self.heads(batch["state"], batch["next_state"], batch["action"], batch["cf_action"])
+        target_state = (batch["cf_next_state"] - batch["next_state"] - self.offset_mean) / self.offset_std
+        target_reward = (batch["cf_reward"] - self.reward_mean) / self.reward_std
+        return ((z_state - target_state) ** 2).mean() + ((z_reward - target_reward) ** 2).mean()
+
+
+def counterfactual_pairs(ds: Dataset, rows: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """One entry per ground-truth counterfactual: its observed transition's inputs and its outcome.
+    `rows` (observed-transition rows) restricts the pairs to those transitions."""
+    keep = np.ones(len(ds.cf_source), bool) if rows is None else np.isin(ds.cf_source, rows)
+    src = ds.cf_source[keep]
+    return {
+        "state": ds.state[src], "next_state": ds.next_frame[src], "action": ds.action[src],
+        "cf_action": ds.cf_action[keep], "cf_next_state": ds.cf_next_frame[keep],
+        "cf_reward": ds.cf_reward[keep][:, None], "reward": ds.reward[src][:, None],
+    }
+
+
+def split_by_episode(ds: Dataset, val_fraction: float, rng: np.random.Generator):
+    """Whole episodes go to validation until they hold `val_fraction` of the transitions, so no
+    validation frame has a training neighbour that shares its noise draws."""
+    episodes = rng.permutation(np.unique(ds.episode))
+    sizes = np.array([(ds.episode == e).sum() for e in episodes])
+    n_val = int(np.searchsorted(np.cumsum(sizes), val_fraction * len(ds)) + 1) if val_fraction > 0 else 0
+    val = np.isin(ds.episode, episodes[:n_val])
+    if val.all():
+        raise ValueError(f"validation would take all {len(episodes)} episodes; lower --val-fraction")
+    return np.flatnonzero(~val), np.flatnonzero(val)
+
+
+@torch.no_grad()
+def evaluate(model: SCTDG, pairs: dict[str, torch.Tensor], chunk: int = 4096) -> dict[str, float]:
+    """MAE of the counterfactual next frame and reward, and of the copy-the-factual baseline
+    (s'_{t+1} = S_{t+1}, r'_{t+1} = r_{t+1}) on the same pairs."""
+    model.eval()
+    err_s = err_r = 0.0
+    for i in range(0, len(pairs["state"]), chunk):
+        b = {k: v[i:i + chunk] for k, v in pairs.items()}
+        s, r = model(b["state"], b["next_state"], b["action"], b["cf_action"])
+        err_s += (s - b["cf_next_state"]).abs().sum().item()
+        err_r += (r - b["cf_reward"]).abs().sum().item()
+    model.train()
+    n = len(pairs["state"])
+    return {
+        "mae_state": err_s / pairs["cf_next_state"].numel(), "mae_reward": err_r / n,
+        "copy_mae_state": (pairs["next_state"] - pairs["cf_next_state"]).abs().mean().item(),
+        "copy_mae_reward": (pairs["reward"] - pairs["cf_reward"]).abs().mean().item(),
+    }
+
+
+def main(args: Args) -> None:
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)
+    rng = np.random.default_rng(args.seed)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+
+    ds = read_dataset(args.data)
+    if ds.metadata["state_kind"] != "numeric":
+        raise ValueError(f"this S-CTDG is for numeric states, the dataset has state_kind {ds.metadata['state_kind']}")
+    if len(ds.cf_source) == 0:
+        raise ValueError(f"{args.data} has no ground-truth counterfactuals; S-CTDG needs them (collect.py)")
+    train_rows, val_rows = split_by_episode(ds, args.val_fraction, rng)
+    train = {k: torch.from_numpy(v) for k, v in counterfactual_pairs(ds, train_rows).items()}
+    val = {k: torch.from_numpy(v) for k, v in counterfactual_pairs(ds, val_rows).items()}
+    print(f"{len(train['state'])} training pairs, {len(val['state'])} validation pairs "
+          f"({len(train_rows)} / {len(val_rows)} transitions)")
+
+    model = SCTDG(ds.stack_len, ds.state_dim, ds.action.shape[1], args.hidden)
+    model.fit_normalisation(train["state"], train["next_state"], train["cf_next_state"], train["cf_reward"])
+    optimiser = torch.optim.Adam(model.parameters(), lr=args.lr, betas=args.betas)
+
+    # A fixed slice of real validation inputs travels with the checkpoint: export checks ONNX
+    # parity and writes its golden file on them without needing the dataset again.
+    sample = {k: val[k][:64].clone() for k in ("state", "next_state", "action", "cf_action")}
+    best, stale, running, start = None, 0, [], time.time()
+    log_path = out / "log.csv"
+    with open(log_path, "w", newline="") as log_file:
+        log = csv.writer(log_file)
+        log.writerow(["iteration", "train_loss", "val_mae_state", "val_mae_reward",
+                      "copy_mae_state", "copy_mae_reward", "seconds"])
+        bar = tqdm(range(1, args.iterations + 1), desc="train S-CTDG", unit="it")
+        for it in bar:
+            idx = torch.randint(len(train["state"]), (args.batch_size,))
+            loss = model.loss({k: v[idx] for k, v in train.items()})
+            optimiser.zero_grad(set_to_none=True)
+            loss.backward()
+            optimiser.step()
+            running.append(loss.item())
+            if it % args.eval_every and it != args.iterations:
+                continue
+            m, train_loss, running = evaluate(model, val), np.mean(running), []
+            log.writerow([it, f"{train_loss:.6g}", f"{m['mae_state']:.6g}", f"{m['mae_reward']:.6g}",
+                          f"{m['copy_mae_state']:.6g}", f"{m['copy_mae_reward']:.6g}",
+                          f"{time.time() - start:.1f}"])
+            log_file.flush()
+            bar.set_postfix(loss=f"{train_loss:.4f}", mae_s=f"{m['mae_state']:.5f}",
+                            mae_r=f"{m['mae_reward']:.5f}", copy_s=f"{m['copy_mae_state']:.4f}")
+            if best is None or m["mae_state"] < best["mae_state"]:
+                best, stale = {**m, "iteration": it}, 0
+                save_checkpoint(out / CHECKPOINT, model, ds.metadata, best, args, sample)
+            else:
+                stale += 1
+                if args.patience and stale >= args.patience:
+                    print(f"validation state MAE has not improved for {stale} passes: stopping at {it}")
+                    break
+    print(f"best at iteration {best['iteration']}: val MAE state {best['mae_state']:.5f} "
+          f"reward {best['mae_reward']:.5f}; copy-the-factual MAE state {best['copy_mae_state']:.5f} "
+          f"reward {best['copy_mae_reward']:.5f}; checkpoint {out / CHECKPOINT}, log {log_path}")
+
+
+def save_checkpoint(path: Path, model: SCTDG, metadata, val, args: Args, sample) -> None:
+    tmp = path.with_suffix(".tmp")
+    torch.save({"model": model.state_dict(), "config": model.config, "dataset_metadata": metadata,
+                "val": val, "args": dataclasses.asdict(args), "val_sample": sample}, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(run_dir: str | os.PathLike) -> tuple[SCTDG, dict]:
+    ckpt = torch.load(Path(run_dir) / CHECKPOINT, weights_only=True)
+    c = ckpt["config"]
+    model = SCTDG(c["stack_len"], c["state_dim"], c["action_dim"], tuple(c["hidden"]))
+    model.load_state_dict(ckpt["model"])
+    return model.eval(), ckpt

@@ -1,0 +1,71 @@
+"""Score an ONNX counterfactual model on a dataset's ground-truth counterfactuals.
+
+Runs the model with ONNX Runtime on every (observed transition, ground-truth counterfactual)
+pair of the dataset and prints the MAE of the counterfactual next frame and reward, beside the
+copy-the-factual baseline (s'_{t+1} = S_{t+1}, r'_{t+1} = r_{t+1}). Use a dataset collected with
+a seed the model was not trained on.
+
+    python -m ctdg_train validate MODEL.onnx DATA.mcap
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import onnxruntime as ort
+
+from .cli import arg
+from .dataset import read_dataset
+from .export import INPUTS
+from .s_ctdg import counterfactual_pairs
+
+CHECKED_KEYS = ("state_kind", "state_dim", "image_shape", "stack_len", "action_space")
+
+
+@dataclass
+class Args:
+    model: str = arg(help="ONNX counterfactual model (contract §2.1)", positional=True)
+    data: str = arg(help="MCAP dataset with ground-truth counterfactuals", positional=True)
+    batch_size: int = arg(4096, "rows per onnxruntime call")
+
+
+def check_compatible(model_meta: dict[str, str], data_meta: dict[str, str]) -> None:
+    """Contract §2.3: refuse a model whose shape-defining metadata disagrees with the dataset."""
+    if model_meta.get("ctdg.kind") != "counterfactual":
+        raise ValueError(f"model ctdg.kind is {model_meta.get('ctdg.kind')!r}, expected 'counterfactual'")
+    for key in CHECKED_KEYS:
+        m, d = model_meta.get(f"ctdg.{key}"), data_meta.get(key)
+        if m != d:
+            raise ValueError(f"model ctdg.{key} is {m!r} but the dataset's {key} is {d!r}")
+
+
+def score(model_path: str, data_path: str, batch_size: int = 4096) -> dict[str, float]:
+    session = ort.InferenceSession(model_path, providers=["CPUExecutionProvider"])
+    ds = read_dataset(data_path)
+    check_compatible(session.get_modelmeta().custom_metadata_map, ds.metadata)
+    pairs = counterfactual_pairs(ds)
+    n = len(pairs["state"])
+    if n == 0:
+        raise ValueError(f"{data_path} has no ground-truth counterfactuals to score against")
+    cf_next, cf_reward = [], []
+    for i in range(0, n, batch_size):
+        s, r = session.run(["cf_next_state", "cf_reward"], {k: pairs[k][i:i + batch_size] for k in INPUTS})
+        cf_next.append(s)
+        cf_reward.append(r)
+    cf_next, cf_reward = np.concatenate(cf_next), np.concatenate(cf_reward)
+    return {
+        "pairs": n,
+        "mae_state": float(np.abs(cf_next - pairs["cf_next_state"]).mean()),
+        "mae_reward": float(np.abs(cf_reward - pairs["cf_reward"]).mean()),
+        "copy_mae_state": float(np.abs(pairs["next_state"] - pairs["cf_next_state"]).mean()),
+        "copy_mae_reward": float(np.abs(pairs["reward"] - pairs["cf_reward"]).mean()),
+    }
+
+
+def main(args: Args) -> None:
+    m = score(args.model, args.data, args.batch_size)
+    print(f"{m['pairs']} counterfactual pairs")
+    print(f"model           MAE state {m['mae_state']:.6f}  reward {m['mae_reward']:.6f}")
+    print(f"copy-the-factual MAE state {m['copy_mae_state']:.6f}  reward {m['copy_mae_reward']:.6f}")
+    print(f"state MAE ratio model / copy: {m['mae_state'] / m['copy_mae_state']:.4f}")

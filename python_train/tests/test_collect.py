@@ -1,0 +1,67 @@
+"""Collected ground truth, checked against Gymnasium replaying the run on its own.
+
+The replay re-seeds a fresh Acrobot-v1 exactly as the collector does, steps the recorded
+actions, and for each transition copies the simulator state into a second, separate environment
+to step every other action there: an implementation independent of the collector's
+save-step-restore loop. Frames must equal Gymnasium's observation plus the recorded noise u_{t+1}.
+"""
+
+import gymnasium as gym
+import numpy as np
+
+from ctdg_train.dataset import read_dataset
+from conftest import SEED, TRANSITIONS
+
+
+def test_metadata(dataset_path):
+    ds = read_dataset(dataset_path)
+    assert ds.metadata == {"format_version": "1", "env": "Acrobot-v1", "state_kind": "numeric",
+                           "state_dim": "6", "stack_len": "2", "action_space": "discrete:3",
+                           "noise": "observation:normal:0.01:1.0", "dt": "0.2"}
+    assert len(ds) == TRANSITIONS and list(ds.index) == list(range(TRANSITIONS))
+    assert ds.state.shape == (TRANSITIONS, 2, 6) and ds.noise.shape == (TRANSITIONS, 6)
+    assert len(ds.cf_source) == 2 * TRANSITIONS  # both other actions, every transition
+
+
+def test_noise_is_the_configured_gaussian(dataset_path):
+    u = read_dataset(dataset_path).noise
+    # 7200 draws of Normal(0.01, 1): the sample mean is within 4 standard errors of 0.01
+    assert abs(u.mean() - 0.01) < 4 / np.sqrt(u.size)
+    assert abs(u.std() - 1.0) < 0.05
+
+
+def test_ground_truth_matches_independent_replay(dataset_path):
+    ds = read_dataset(dataset_path)
+    env, other = gym.make("Acrobot-v1"), gym.make("Acrobot-v1")
+    env.reset(seed=SEED)
+    other.reset(seed=SEED + 1)
+    for row in range(len(ds)):
+        if row > 0 and ds.step[row] == 0:
+            assert ds.terminated[row - 1] or ds.truncated[row - 1]
+            env.reset()
+        u = ds.noise[row]
+        if ds.step[row] == 0:  # padded by repeating the first frame
+            np.testing.assert_array_equal(ds.state[row][0], ds.state[row][1])
+        else:  # the stack shifts by one frame
+            np.testing.assert_array_equal(ds.state[row][-1], ds.next_frame[row - 1])
+            np.testing.assert_array_equal(ds.state[row][:-1], ds.state[row - 1][1:])
+        a = ds.discrete_action[row]
+        cf_rows = np.flatnonzero(ds.cf_source == row)
+        assert sorted(ds.cf_discrete_action[cf_rows]) == sorted(set(range(3)) - {a})
+        for j in cf_rows:
+            other.unwrapped.state = np.array(env.unwrapped.state, copy=True)
+            obs, reward, terminated, _, _ = other.step(int(ds.cf_discrete_action[j]))
+            np.testing.assert_array_equal(ds.cf_next_frame[j], obs + u)
+            assert ds.cf_reward[j] == reward and ds.cf_terminated[j] == terminated
+        obs, reward, terminated, truncated, _ = env.step(int(a))
+        np.testing.assert_array_equal(ds.next_frame[row], obs + u)
+        assert ds.reward[row] == reward
+        assert (ds.terminated[row], ds.truncated[row]) == (terminated, truncated)
+    assert ds.truncated.sum() == 2  # two 500-step episodes ended by the time limit
+
+
+def test_counterfactuals_differ_from_the_factual_outcome(dataset_path):
+    """Guards against the ground truth collapsing onto the factual step (e.g. a missed restore)."""
+    ds = read_dataset(dataset_path)
+    offset = np.abs(ds.cf_next_frame - ds.next_frame[ds.cf_source])
+    assert (offset[:, 5].mean() > 0.1) and (offset.max(axis=1) > 0).mean() > 0.99

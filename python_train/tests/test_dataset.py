@@ -1,0 +1,106 @@
+"""Dataset layout (contract §1): writer and reader round trip, and files made by other writers."""
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap.writer import CompressionType, Writer
+
+from ctdg_train import ctdg_pb2
+from ctdg_train.dataset import DatasetWriter, read_dataset, schema_data
+
+META = {"env": "Test-v0", "state_kind": "numeric", "state_dim": "3", "stack_len": "2",
+        "action_space": "discrete:4", "noise": "observation:normal:0.01:1.0", "dt": "0.05"}
+
+
+def transitions(n=7, seed=0):
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(n):
+        a = int(rng.integers(4))
+        cfs = [ctdg_pb2.Outcome(discrete_action=b, next_frame=rng.normal(size=3).astype(np.float32),
+                                reward=float(rng.normal()), terminated=bool(b == 3))
+               for b in range(4) if b != a and (i % 3 or b < 2)]  # varying counts, some rows fewer
+        out.append(ctdg_pb2.Transition(
+            index=i, episode=i // 4, step=i % 4, state=rng.normal(size=6).astype(np.float32),
+            next_frame=rng.normal(size=3).astype(np.float32), discrete_action=a, reward=float(rng.normal()),
+            terminated=i == 3, truncated=i == 6, noise=rng.normal(size=3).astype(np.float32),
+            counterfactuals=cfs))
+    return out
+
+
+def check_matches(ds, msgs):
+    assert len(ds) == len(msgs)
+    for row, m in enumerate(msgs):
+        assert ds.index[row] == m.index and ds.episode[row] == m.episode and ds.step[row] == m.step
+        np.testing.assert_array_equal(ds.state[row], np.reshape(m.state, (2, 3)))
+        np.testing.assert_array_equal(ds.next_frame[row], m.next_frame)
+        np.testing.assert_array_equal(ds.noise[row], m.noise)
+        assert ds.discrete_action[row] == m.discrete_action
+        np.testing.assert_array_equal(ds.action[row], np.eye(4)[m.discrete_action])
+        assert ds.reward[row] == np.float32(m.reward)
+        assert ds.terminated[row] == m.terminated and ds.truncated[row] == m.truncated
+        mine = np.flatnonzero(ds.cf_source == row)
+        assert len(mine) == len(m.counterfactuals)
+        for j, o in zip(mine, m.counterfactuals):
+            assert ds.cf_discrete_action[j] == o.discrete_action
+            np.testing.assert_array_equal(ds.cf_action[j], np.eye(4)[o.discrete_action])
+            np.testing.assert_array_equal(ds.cf_next_frame[j], o.next_frame)
+            assert ds.cf_reward[j] == np.float32(o.reward) and ds.cf_terminated[j] == o.terminated
+
+
+@pytest.mark.parametrize("compression", [CompressionType.ZSTD, CompressionType.LZ4, CompressionType.NONE])
+def test_round_trip(tmp_path, compression):
+    msgs = transitions()
+    with DatasetWriter(tmp_path / "d.mcap", META, compression=compression) as w:
+        for m in msgs:
+            w.write(m)
+    ds = read_dataset(tmp_path / "d.mcap")
+    assert ds.metadata == {"format_version": "1", **META}
+    check_matches(ds, msgs)
+
+
+def test_layout_seen_by_a_generic_reader(tmp_path):
+    msgs = transitions()
+    with DatasetWriter(tmp_path / "d.mcap", META) as w:
+        for m in msgs:
+            w.write(m)
+    with open(tmp_path / "d.mcap", "rb") as f:
+        reader = make_reader(f)
+        assert {m.name: dict(m.metadata) for m in reader.iter_metadata()}["ctdg.dataset"]["dt"] == "0.05"
+        seen = list(reader.iter_messages())
+    assert all(ch.topic == "/ctdg/transitions" and ch.message_encoding == "protobuf" for _, ch, _ in seen)
+    assert all(s.name == "ctdg.Transition" and s.encoding == "protobuf" and s.data == schema_data()
+               for s, _, _ in seen)
+    # log_time is the time of s_{t+1}: (index + 1) steps of dt = 0.05 s
+    assert [m.log_time for _, _, m in seen] == [(i + 1) * 50_000_000 for i in range(len(msgs))]
+
+
+def test_foreign_file_other_channels_unchunked_shuffled(tmp_path):
+    """A third-party file: no chunks, extra channels and metadata, messages out of index order."""
+    msgs = transitions(9, seed=1)
+    with open(tmp_path / "f.mcap", "wb") as f:
+        w = Writer(f, use_chunking=False, compression=CompressionType.NONE)
+        w.start()
+        w.add_metadata("something.else", {"a": "b"})
+        other = w.register_channel("/other", "json", w.register_schema("x", "jsonschema", b"{}"))
+        w.add_message(other, log_time=0, publish_time=0, data=b"{}")
+        w.add_metadata("ctdg.dataset", {"format_version": "1", **META})
+        ch = w.register_channel("/ctdg/transitions", "protobuf",
+                                w.register_schema("ctdg.Transition", "protobuf", schema_data()))
+        for m in [*msgs[4:], *msgs[:4]]:
+            w.add_message(ch, log_time=m.index, publish_time=m.index, data=m.SerializeToString())
+            w.add_message(other, log_time=m.index, publish_time=m.index, data=b"{}")
+        w.finish()
+    check_matches(read_dataset(tmp_path / "f.mcap"), msgs)
+
+
+def test_rejects_bad_files(tmp_path):
+    with DatasetWriter(tmp_path / "v2.mcap", {**META, "format_version": "2"}) as w:
+        w.write(transitions(1)[0])
+    with pytest.raises(ValueError, match="format_version '2'"):
+        read_dataset(tmp_path / "v2.mcap")
+    with pytest.raises(ValueError, match="dense"):
+        with DatasetWriter(tmp_path / "gap.mcap", META) as w:
+            w.write(transitions(2)[1])
+    with pytest.raises(ValueError, match="lacks"):
+        DatasetWriter(tmp_path / "x.mcap", {k: v for k, v in META.items() if k != "dt"})

@@ -1,0 +1,10 @@
+#!/usr/bin/env bash
+# The main job on the shipped demo: build ctdg-infer, then augment the Acrobot demo dataset
+# (2 000 transitions) fourfold with the shipped S-CTDG model.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+source scripts/setup.sh runtime
+cargo build --release --locked
+bin="${CARGO_TARGET_DIR:-target}/release/ctdg-infer"
+"$bin" augment models/acrobot/s-ctdg.onnx models/acrobot/demo.mcap -o demo.augmented.mcap "$@"
+"$bin" inspect demo.augmented.mcap

@@ -1,0 +1,172 @@
+//! The backend layer: one narrow trait, [`Engine`], between a loaded model and whoever feeds
+//! it, with two implementations: [`tract`] (pure Rust, always built, CPU) and `ort` (ONNX
+//! Runtime loaded from a shared library at run time, CPU or CUDA; feature `ort`). It knows
+//! nothing of MCAP or of the contract's meaning: named float32 tensors in, named tensors out.
+//!
+//! [`open`] resolves a [`BackendChoice`] into an engine and says why it chose it.
+//!
+//! ```no_run
+//! use ctdg_infer::backend::{self, BackendChoice, BackendOptions, Input, Output};
+//! use ctdg_infer::model::ModelInfo;
+//!
+//! let info = ModelInfo::read("model.onnx".as_ref())?;
+//! let mut selection = backend::open(BackendChoice::Auto, &info, &BackendOptions::default())?;
+//! eprintln!("{}", selection.reason); // e.g. "tract (CPU): no CUDA provider in ..."
+//! let x = vec![0.0f32; 4 * 6];
+//! let mut outputs = [Output::named("y")];
+//! selection.engine.run(&[Input { name: "x", shape: &[4, 6], data: &x }], &mut outputs)?;
+//! # Ok::<(), ctdg_infer::Error>(())
+//! ```
+use std::{fmt, path::PathBuf, str::FromStr};
+
+use crate::{error::Result, model::ModelInfo};
+
+#[cfg(feature = "ort")]
+pub mod ort;
+pub mod tract;
+
+/// A named, row-major float32 input.
+#[derive(Debug, Clone, Copy)]
+pub struct Input<'a> {
+    pub name: &'a str,
+    pub shape: &'a [usize],
+    pub data: &'a [f32],
+}
+
+/// A named output whose buffers are reused from one run to the next.
+#[derive(Debug, Clone, Default)]
+pub struct Output {
+    pub name: String,
+    pub shape: Vec<usize>,
+    pub data: Vec<f32>,
+}
+
+impl Output {
+    pub fn named(name: &str) -> Output {
+        Output { name: name.to_string(), ..Output::default() }
+    }
+
+    pub(crate) fn fill(&mut self, shape: impl IntoIterator<Item = usize>, data: &[f32]) {
+        self.shape.clear();
+        self.shape.extend(shape);
+        self.data.clear();
+        self.data.extend_from_slice(data);
+    }
+}
+
+/// A model ready to run.
+pub trait Engine: Send {
+    /// `tract`, `ort-cpu` or `ort-cuda`: the backend actually running the graph.
+    fn name(&self) -> &'static str;
+
+    /// Runs the graph on `inputs`, filling each of `outputs` by name.
+    fn run(&mut self, inputs: &[Input<'_>], outputs: &mut [Output]) -> Result<()>;
+}
+
+/// What the user asked for with `--backend`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum BackendChoice {
+    /// ONNX Runtime on CUDA if its provider really registers, otherwise tract on the CPU.
+    Auto,
+    /// ONNX Runtime, on CUDA if it registers, otherwise on its CPU provider.
+    Ort,
+    /// ONNX Runtime on CUDA, or an error.
+    OrtCuda,
+    /// ONNX Runtime on its CPU provider.
+    OrtCpu,
+    /// tract on the CPU.
+    Tract,
+}
+
+impl FromStr for BackendChoice {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        Ok(match s {
+            "auto" => BackendChoice::Auto,
+            "ort" => BackendChoice::Ort,
+            "ort-cuda" => BackendChoice::OrtCuda,
+            "ort-cpu" => BackendChoice::OrtCpu,
+            "tract" => BackendChoice::Tract,
+            other => return Err(format!("unknown backend `{other}` (auto, ort, ort-cuda, ort-cpu, tract)")),
+        })
+    }
+}
+
+impl fmt::Display for BackendChoice {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            BackendChoice::Auto => "auto",
+            BackendChoice::Ort => "ort",
+            BackendChoice::OrtCuda => "ort-cuda",
+            BackendChoice::OrtCpu => "ort-cpu",
+            BackendChoice::Tract => "tract",
+        })
+    }
+}
+
+/// How to build an engine.
+#[derive(Debug, Clone, Default)]
+pub struct BackendOptions {
+    /// ONNX Runtime shared library; otherwise `ORT_DYLIB_PATH`, the Python wheel, the system.
+    pub ort_lib: Option<PathBuf>,
+    /// Intra-op threads for ONNX Runtime; `None` lets it choose.
+    pub threads: Option<usize>,
+}
+
+/// The engine [`open`] built, and one line saying what it is and why.
+pub struct Selection {
+    pub engine: Box<dyn Engine>,
+    pub reason: String,
+}
+
+/// An engine failure as a reason, without the `backend ...:` prefix of its display.
+#[cfg(feature = "ort")]
+fn reason(e: crate::Error) -> String {
+    match e {
+        crate::Error::Backend { why, .. } => why,
+        other => other.to_string(),
+    }
+}
+
+/// Builds the engine for `choice`. `Auto` never fails for want of ONNX Runtime or a GPU: it
+/// falls back to tract and says why in [`Selection::reason`].
+pub fn open(choice: BackendChoice, model: &ModelInfo, options: &BackendOptions) -> Result<Selection> {
+    let tract = |why: String| -> Result<Selection> {
+        Ok(Selection { engine: Box::new(tract::TractEngine::load(model)?), reason: why })
+    };
+    match choice {
+        BackendChoice::Tract => tract("tract (CPU): asked for with --backend tract".into()),
+        #[cfg(feature = "ort")]
+        BackendChoice::Auto => match ort::OrtEngine::load(model, ort::Device::Cuda, options) {
+            Ok(engine) => {
+                let reason = format!("ort-cuda: {}", engine.library());
+                Ok(Selection { engine: Box::new(engine), reason })
+            }
+            Err(e) => tract(format!("tract (CPU): ort-cuda unavailable: {}", reason(e))),
+        },
+        #[cfg(not(feature = "ort"))]
+        BackendChoice::Auto => tract("tract (CPU): this build has no ONNX Runtime support (feature `ort`)".into()),
+        #[cfg(feature = "ort")]
+        BackendChoice::Ort | BackendChoice::OrtCuda | BackendChoice::OrtCpu => {
+            let engine = match choice {
+                BackendChoice::OrtCpu => ort::OrtEngine::load(model, ort::Device::Cpu, options)?,
+                BackendChoice::OrtCuda => ort::OrtEngine::load(model, ort::Device::Cuda, options)?,
+                _ => match ort::OrtEngine::load(model, ort::Device::Cuda, options) {
+                    Ok(engine) => engine,
+                    Err(cuda) => {
+                        let engine = ort::OrtEngine::load(model, ort::Device::Cpu, options)?;
+                        let reason = format!("ort-cpu: {} (CUDA unavailable: {})", engine.library(), reason(cuda));
+                        return Ok(Selection { engine: Box::new(engine), reason });
+                    }
+                },
+            };
+            let reason = format!("{}: {}", engine.name(), engine.library());
+            Ok(Selection { engine: Box::new(engine), reason })
+        }
+        #[cfg(not(feature = "ort"))]
+        BackendChoice::Ort | BackendChoice::OrtCuda | BackendChoice::OrtCpu => Err(crate::Error::Backend {
+            backend: "ort",
+            why: "this ctdg-infer was built without the `ort` feature".into(),
+        }),
+    }
+}

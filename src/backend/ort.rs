@@ -1,0 +1,206 @@
+//! The ONNX Runtime engine, through `ort` with the library loaded at run time
+//! (`load-dynamic`: nothing is downloaded or linked at build time).
+//!
+//! The library is looked for in this order: `--ort-lib`, `ORT_DYLIB_PATH`, the `onnxruntime`
+//! or `onnxruntime-gpu` wheel of the active Python (`$VIRTUAL_ENV`, then `python3` on `PATH`),
+//! then the system's `libonnxruntime.so`. One library per process: the first that loads stays.
+//! CUDA is registered with `error_on_failure`, so a session exists on CUDA or not at all:
+//! ONNX Runtime's silent fallback to its CPU provider is never taken for CUDA.
+use std::{
+    borrow::Cow,
+    path::{Path, PathBuf},
+    process::Command,
+    sync::OnceLock,
+};
+
+use ort::{
+    environment::Environment,
+    ep::{self, ExecutionProvider},
+    session::{Session, SessionInputValue},
+    value::TensorRef,
+};
+
+use super::{BackendOptions, Engine, Input, Output};
+use crate::{
+    error::{Error, Result},
+    model::ModelInfo,
+};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Device {
+    Cpu,
+    Cuda,
+}
+
+/// The process' one ONNX Runtime: where it came from, and its environment.
+struct Runtime {
+    library: PathBuf,
+    version: String,
+    environment: Environment,
+}
+
+static RUNTIME: OnceLock<std::result::Result<Runtime, String>> = OnceLock::new();
+
+fn failed(why: impl std::fmt::Display) -> Error {
+    Error::Backend { backend: "ort", why: why.to_string() }
+}
+
+/// Candidate library paths, most specific first, each with where it came from.
+fn candidates(options: &BackendOptions) -> Vec<(PathBuf, String)> {
+    if let Some(path) = &options.ort_lib {
+        return vec![(path.clone(), "--ort-lib".into())];
+    }
+    if let Some(path) = std::env::var_os("ORT_DYLIB_PATH").filter(|p| !p.is_empty()) {
+        return vec![(PathBuf::from(path), "ORT_DYLIB_PATH".into())];
+    }
+    let mut found = Vec::new();
+    // `onnxruntime` and `onnxruntime-gpu` both install the package folder `onnxruntime`.
+    for packages in python_packages() {
+        if let Some(lib) = newest_library(&packages.join("onnxruntime/capi")) {
+            found.push((lib, format!("the Python package in {}", packages.display())));
+        }
+    }
+    found.push((PathBuf::from("libonnxruntime.so"), "the system library path".into()));
+    found
+}
+
+/// `site-packages` folders of the active Python: the virtual environment's, then the one
+/// `python3` on `PATH` reports (without importing onnxruntime, which is slow).
+fn python_packages() -> Vec<PathBuf> {
+    let mut folders = Vec::new();
+    if let Some(venv) = std::env::var_os("VIRTUAL_ENV") {
+        if let Ok(entries) = std::fs::read_dir(Path::new(&venv).join("lib")) {
+            folders.extend(entries.flatten().map(|e| e.path().join("site-packages")));
+        }
+    }
+    let probe = "import importlib.util as u; s = u.find_spec('onnxruntime'); \
+                 print(s.submodule_search_locations[0] if s else '')";
+    if let Ok(out) = Command::new("python3").args(["-c", probe]).output() {
+        let text = String::from_utf8_lossy(&out.stdout);
+        if let Some(parent) = Path::new(text.trim()).parent().filter(|_| !text.trim().is_empty()) {
+            folders.push(parent.to_path_buf());
+        }
+    }
+    folders.dedup();
+    folders
+}
+
+/// The wheel ships `libonnxruntime.so.<version>`; take the highest version present.
+fn newest_library(capi: &Path) -> Option<PathBuf> {
+    let mut libraries: Vec<PathBuf> = std::fs::read_dir(capi)
+        .ok()?
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with("libonnxruntime.so")))
+        .collect();
+    libraries.sort();
+    libraries.pop()
+}
+
+fn runtime(options: &BackendOptions) -> Result<&'static Runtime> {
+    let loaded = RUNTIME.get_or_init(|| {
+        let mut tried = Vec::new();
+        for (path, source) in candidates(options) {
+            match ort::init_from(&path) {
+                Ok(builder) => {
+                    let version = library_version(&path);
+                    return match builder.with_name("ctdg-infer").build() {
+                        Ok(environment) => Ok(Runtime { library: path, version, environment }),
+                        Err(e) => Err(format!("ONNX Runtime from {} failed to start: {e}", path.display())),
+                    };
+                }
+                // A library of an API too old names both versions in its message.
+                Err(e) => tried.push(format!("{} ({source}): {e}", path.display())),
+            }
+        }
+        Err(format!("no usable ONNX Runtime library: {}", tried.join("; ")))
+    });
+    loaded.as_ref().map_err(failed)
+}
+
+/// The release, from the versioned file name the wheels ship (`libonnxruntime.so.1.32.0`).
+fn library_version(library: &Path) -> String {
+    let name = library.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    name.split_once(".so.").map_or_else(|| "(version not in the file name)".into(), |(_, v)| v.to_string())
+}
+
+/// CUDA and cuDNN of the `onnxruntime-gpu` wheel's pip dependencies, if installed beside it.
+fn preload_cuda(library: &Path) {
+    let Some(site) = library.ancestors().nth(3) else { return };
+    let cuda = ["cu13", "cu12"].iter().map(|v| site.join("nvidia").join(v).join("lib")).find(|p| p.is_dir());
+    let cudnn = Some(site.join("nvidia/cudnn/lib")).filter(|p| p.is_dir());
+    if cuda.is_some() || cudnn.is_some() {
+        // A missing piece shows up as a failed CUDA registration, which is reported.
+        let _ = ep::cuda::preload_dylibs(cuda.as_deref(), cudnn.as_deref());
+    }
+}
+
+pub struct OrtEngine {
+    session: Session,
+    name: &'static str,
+    library: String,
+}
+
+impl OrtEngine {
+    pub fn load(model: &ModelInfo, device: Device, options: &BackendOptions) -> Result<OrtEngine> {
+        let runtime = runtime(options)?;
+        let library = format!("ONNX Runtime {} from {}", runtime.version, runtime.library.display());
+        if device == Device::Cuda {
+            if !ep::CUDA::is_available().unwrap_or(false) {
+                return Err(failed(format!(
+                    "no CUDA execution provider in {library} (a CPU-only build, such as the \
+                     `onnxruntime` wheel; `onnxruntime-gpu` has it)"
+                )));
+            }
+            preload_cuda(&runtime.library);
+        }
+        let build = || -> ort::Result<Session> {
+            let mut builder = Session::builder(&runtime.environment)?;
+            if let Some(threads) = options.threads {
+                builder = builder.with_intra_threads(threads)?;
+            }
+            if device == Device::Cuda {
+                builder = builder
+                    .with_execution_providers([ep::CUDA::default().with_device_id(0).build().error_on_failure()])?;
+            }
+            builder.commit_from_file(&model.path)
+        };
+        let session = build().map_err(|e| match device {
+            Device::Cuda => failed(format!("the CUDA execution provider is present but did not start (no GPU or driver?): {e}")),
+            Device::Cpu => Error::Model { path: model.path.clone(), why: format!("ONNX Runtime cannot load it: {e}") },
+        })?;
+        Ok(OrtEngine {
+            session,
+            name: if device == Device::Cuda { "ort-cuda" } else { "ort-cpu" },
+            library,
+        })
+    }
+
+    /// Which library runs the graph, and its version.
+    pub fn library(&self) -> &str {
+        &self.library
+    }
+}
+
+impl Engine for OrtEngine {
+    fn name(&self) -> &'static str {
+        self.name
+    }
+
+    fn run(&mut self, inputs: &[Input<'_>], outputs: &mut [Output]) -> Result<()> {
+        let mut values: Vec<(Cow<'_, str>, SessionInputValue<'_>)> = Vec::with_capacity(inputs.len());
+        for input in inputs {
+            let tensor = TensorRef::from_array_view((input.shape, input.data)).map_err(failed)?;
+            values.push((Cow::Borrowed(input.name), tensor.into()));
+        }
+        let results = self.session.run(values).map_err(failed)?;
+        for output in outputs.iter_mut() {
+            let value = results
+                .get(output.name.as_str())
+                .ok_or_else(|| failed(format!("the graph has no output `{}`", output.name)))?;
+            let (shape, data) = value.try_extract_tensor::<f32>().map_err(failed)?;
+            output.fill(shape.iter().map(|&d| d as usize), data);
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,50 @@
+//! The library's one error type. Every variant says what was wrong and where, so the binary
+//! can print it as is; none of them is ever raised after output was made visible.
+use std::{io, path::PathBuf};
+
+pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    #[error("{}: {error}", path.display())]
+    Io { path: PathBuf, error: io::Error },
+
+    /// The file is not MCAP, is truncated, or its records are damaged.
+    #[error("{}: {why}", path.display())]
+    Mcap { path: PathBuf, why: String },
+
+    /// A dataset or model breaks the contract (missing record, bad key, wrong version).
+    #[error("{0}")]
+    Contract(String),
+
+    /// Model metadata disagrees with the dataset's record (§2.3).
+    #[error("model and dataset disagree: {0}")]
+    Mismatch(String),
+
+    /// The model file is not an ONNX model of the contract's interface.
+    #[error("{}: {why}", path.display())]
+    Model { path: PathBuf, why: String },
+
+    /// An inference backend could not be loaded or failed to run.
+    #[error("backend {backend}: {why}")]
+    Backend { backend: &'static str, why: String },
+
+    /// A transition whose content is unusable (wrong lengths, non-finite values).
+    #[error("{0}")]
+    Data(String),
+
+    /// The model produced NaN or infinite values; nothing was written.
+    #[error("the model produced {count} non-finite output values (first at observed transition {first_index}); no output was written")]
+    NonFinite { count: u64, first_index: u64 },
+
+    /// Arguments that cannot work together.
+    #[error("{0}")]
+    Usage(String),
+}
+
+impl Error {
+    pub(crate) fn io(path: impl Into<PathBuf>) -> impl FnOnce(io::Error) -> Error {
+        let path = path.into();
+        move |error| Error::Io { path, error }
+    }
+}

@@ -1,0 +1,132 @@
+//! `ctdg-infer inspect`: what a model or a dataset declares, for people and for scripts.
+//!
+//! [`inspect`] tells the two apart by their first bytes (MCAP magic or not), then builds a
+//! [`Report`] that prints as text or serialises to JSON.
+//!
+//! ```no_run
+//! let report = ctdg_infer::inspect::inspect("models/acrobot/demo.mcap".as_ref())?;
+//! println!("{report}");
+//! # Ok::<(), ctdg_infer::Error>(())
+//! ```
+use std::{collections::BTreeMap, fmt, io::Read, path::Path};
+
+use serde::Serialize;
+
+use crate::{
+    dataset::{ChannelSummary, Dataset},
+    error::{Error, Result},
+    model::{ModelInfo, TensorInfo},
+};
+
+#[derive(Debug, Serialize)]
+#[serde(tag = "kind", rename_all = "lowercase")]
+pub enum Report {
+    Model {
+        path: String,
+        opset: Option<i64>,
+        producer: String,
+        /// The `ctdg.*` keys.
+        contract: BTreeMap<String, String>,
+        /// Any other metadata.
+        other_metadata: BTreeMap<String, String>,
+        inputs: Vec<TensorInfo>,
+        outputs: Vec<TensorInfo>,
+    },
+    Dataset {
+        path: String,
+        profile: String,
+        /// The `ctdg.dataset` record.
+        dataset: BTreeMap<String, String>,
+        transitions: u64,
+        channels: Vec<ChannelSummary>,
+        /// First and last message log times, nanoseconds.
+        start_ns: Option<u64>,
+        end_ns: Option<u64>,
+        metadata: Vec<String>,
+        attachments: u64,
+    },
+}
+
+pub fn inspect(path: &Path) -> Result<Report> {
+    let mut head = [0u8; 8];
+    let mut file = std::fs::File::open(path).map_err(Error::io(path))?;
+    let n = file.read(&mut head).map_err(Error::io(path))?;
+    if n == head.len() && head == mcap::MAGIC {
+        let d = Dataset::open(path)?;
+        return Ok(Report::Dataset {
+            path: path.display().to_string(),
+            profile: d.profile,
+            dataset: d.record,
+            transitions: d.transitions,
+            channels: d.channels,
+            start_ns: d.time_span.map(|s| s.0),
+            end_ns: d.time_span.map(|s| s.1),
+            metadata: d.metadata_names,
+            attachments: d.attachments,
+        });
+    }
+    let info = ModelInfo::read(path).map_err(|e| match e {
+        Error::Model { path, why } => Error::Model { path, why: format!("neither an MCAP dataset nor an ONNX model: {why}") },
+        other => other,
+    })?;
+    let (contract, other_metadata) = info.metadata.into_iter().partition(|(k, _)| k.starts_with("ctdg."));
+    Ok(Report::Model {
+        path: path.display().to_string(),
+        opset: info.opset,
+        producer: info.producer,
+        contract,
+        other_metadata,
+        inputs: info.inputs,
+        outputs: info.outputs,
+    })
+}
+
+impl fmt::Display for Report {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let map = |f: &mut fmt::Formatter<'_>, m: &BTreeMap<String, String>| -> fmt::Result {
+            let width = m.keys().map(|k| k.len()).max().unwrap_or(0);
+            m.iter().try_for_each(|(k, v)| writeln!(f, "  {k:width$}  {v}"))
+        };
+        let tensors = |f: &mut fmt::Formatter<'_>, ts: &[TensorInfo]| -> fmt::Result {
+            ts.iter().try_for_each(|t| writeln!(f, "  {:14} {:7} {}", t.name, t.dtype, t.shape_text()))
+        };
+        match self {
+            Report::Model { path, opset, producer, contract, other_metadata, inputs, outputs } => {
+                writeln!(f, "model {path}")?;
+                writeln!(f, "opset {}, producer {producer}", opset.map_or("?".into(), |o| o.to_string()))?;
+                writeln!(f, "contract metadata:")?;
+                map(f, contract)?;
+                if !other_metadata.is_empty() {
+                    writeln!(f, "other metadata:")?;
+                    map(f, other_metadata)?;
+                }
+                writeln!(f, "inputs:")?;
+                tensors(f, inputs)?;
+                writeln!(f, "outputs:")?;
+                tensors(f, outputs)
+            }
+            Report::Dataset { path, profile, dataset, transitions, channels, start_ns, end_ns, metadata, attachments } => {
+                writeln!(f, "dataset {path} (profile `{profile}`)")?;
+                writeln!(f, "ctdg.dataset:")?;
+                map(f, dataset)?;
+                writeln!(f, "observed transitions: {transitions}")?;
+                writeln!(f, "channels:")?;
+                for c in channels {
+                    writeln!(f, "  {:4} {:28} {:22} {:9} {} messages", c.id, c.topic, c.schema, c.message_encoding, c.messages)?;
+                }
+                match (start_ns, end_ns) {
+                    (Some(a), Some(b)) => writeln!(
+                        f,
+                        "time span: {:.3} s to {:.3} s ({:.3} s)",
+                        *a as f64 * 1e-9,
+                        *b as f64 * 1e-9,
+                        (*b - *a) as f64 * 1e-9
+                    )?,
+                    _ => writeln!(f, "time span: no messages")?,
+                }
+                writeln!(f, "metadata records: {}", metadata.join(", "))?;
+                write!(f, "attachments: {attachments}")
+            }
+        }
+    }
+}

@@ -1,0 +1,24 @@
+//! ctdg-infer: run counterfactual data generators (WRe-CTDG, S-CTDG) exported from
+//! `python_train` on offline-RL datasets stored in MCAP, and write the augmented datasets.
+//!
+//! The layers, each knowing only what it must:
+//! - [`contract`]: the shared vocabulary of `CONTRACT.md` (state and action specs).
+//! - [`dataset`]: MCAP reading and safe rewriting; nothing of models.
+//! - [`model`] and [`backend`]: ONNX files and the engines (tract, ONNX Runtime) that run
+//!   them; nothing of MCAP.
+//! - [`augment`]: where datasets and models meet (Algorithms 1 and 2 of the thesis).
+//! - [`inspect`]: reports on a model or a dataset.
+pub mod augment;
+pub mod backend;
+pub mod contract;
+pub mod dataset;
+pub mod error;
+pub mod inspect;
+pub mod model;
+
+/// The contract's protobuf messages, generated from `proto/ctdg.proto` at build time.
+pub mod proto {
+    include!(concat!(env!("OUT_DIR"), "/ctdg.rs"));
+}
+
+pub use error::{Error, Result};

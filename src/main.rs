@@ -1,0 +1,121 @@
+//! The `ctdg-infer` command line: a thin layer over the library. Flags are parsed here and
+//! resolved into built objects (dataset, model, engine, options) in one place, `main`.
+use std::{
+    io::IsTerminal,
+    path::{Path, PathBuf},
+    process::ExitCode,
+};
+
+use anyhow::{Context, Result};
+use clap::{Parser, Subcommand};
+use ctdg_infer::{
+    augment::{augment, AugmentOptions},
+    backend::{self, BackendChoice, BackendOptions},
+    dataset::Dataset,
+    inspect::inspect,
+    model::{CounterfactualModel, ModelInfo},
+};
+
+#[derive(Parser)]
+#[command(name = "ctdg-infer", version, about = "Counterfactual data generation for offline RL: run CTDG models on MCAP datasets")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(clap::Args)]
+struct BackendFlags {
+    /// auto (ONNX Runtime on CUDA if it registers, else tract), ort, ort-cuda, ort-cpu, tract.
+    #[arg(long, default_value = "auto")]
+    backend: BackendChoice,
+    /// ONNX Runtime shared library (otherwise ORT_DYLIB_PATH, the Python wheel, the system).
+    #[arg(long, value_name = "PATH")]
+    ort_lib: Option<PathBuf>,
+    /// Intra-op threads for ONNX Runtime.
+    #[arg(long)]
+    threads: Option<usize>,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Augment a dataset with counterfactual transitions (thesis Algorithm 2).
+    Augment {
+        model: PathBuf,
+        data: PathBuf,
+        /// Output file [default: DATA with `.augmented.mcap` in place of `.mcap`].
+        #[arg(short, long)]
+        output: Option<PathBuf>,
+        /// The dataset grows by this factor: FACTOR - 1 counterfactuals per transition.
+        #[arg(long, default_value_t = 4)]
+        factor: u32,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Model rows per batch.
+        #[arg(long, default_value_t = 4096)]
+        batch: usize,
+        #[command(flatten)]
+        backend: BackendFlags,
+    },
+    /// Show what a model (.onnx) or a dataset (.mcap) declares.
+    Inspect {
+        file: PathBuf,
+        /// Print JSON instead of text.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+fn default_output(data: &Path) -> PathBuf {
+    let stem = data.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+    data.with_file_name(format!("{stem}.augmented.mcap"))
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Augment { model, data, output, factor, seed, batch, backend: flags } => {
+            let output = output.unwrap_or_else(|| default_output(&data));
+            let options = AugmentOptions { output, factor, seed, batch, progress: std::io::stderr().is_terminal() };
+            let dataset = Dataset::open(&data)?;
+            let info = ModelInfo::read(&model)?;
+            let spec = info.spec()?;
+            // Refuse a mismatched model before spending time on loading an engine.
+            dataset.spec.check_model(&spec)?;
+            let backend_options = BackendOptions { ort_lib: flags.ort_lib, threads: flags.threads };
+            let selection = backend::open(flags.backend, &info, &backend_options)?;
+            eprintln!("backend: {}", selection.reason);
+            let mut model = CounterfactualModel::new(info, spec, selection.engine)?;
+            let report = augment(&dataset, &mut model, &options)?;
+            println!(
+                "augmented {} -> {}: {} observed + {} counterfactual transitions ({} records copied) in {:.2} s, \
+                 {:.0} transitions/s, backend {}",
+                data.display(),
+                report.output.display(),
+                report.observed,
+                report.counterfactuals,
+                report.records_copied,
+                report.seconds,
+                (report.observed + report.counterfactuals) as f64 / report.seconds.max(1e-9),
+                report.backend
+            );
+        }
+        Command::Inspect { file, json } => {
+            let report = inspect(&file)?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&report).context("serialising the report")?);
+            } else {
+                println!("{report}");
+            }
+        }
+    }
+    Ok(())
+}
+
+fn main() -> ExitCode {
+    match run(Cli::parse()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

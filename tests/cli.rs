@@ -1,0 +1,448 @@
+//! The integration tests: the real `ctdg-infer` binary on real files (the shipped Acrobot
+//! model and demo dataset, datasets written here straight from the contract with the mcap
+//! crate, and deliberately broken files).
+use std::{
+    collections::BTreeMap,
+    fs,
+    path::{Path, PathBuf},
+    process::{Command, Output},
+};
+
+use ctdg_infer::proto;
+use prost::Message as _;
+
+const MODEL: &str = "models/acrobot/s-ctdg.onnx";
+const DEMO: &str = "models/acrobot/demo.mcap";
+const GOLDEN: &str = "models/acrobot/golden.json";
+
+fn repo(path: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join(path)
+}
+
+/// Runs the binary with `args`.
+fn ctdg(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_ctdg-infer")).args(args).output().expect("the binary runs")
+}
+
+fn text(bytes: &[u8]) -> String {
+    String::from_utf8_lossy(bytes).into_owned()
+}
+
+/// Runs `augment` and asserts success; returns stdout.
+fn augment_ok(args: &[&str]) -> String {
+    let out = ctdg(&[&["augment"], args].concat());
+    assert!(out.status.success(), "augment {args:?} failed:\n{}", text(&out.stderr));
+    text(&out.stdout)
+}
+
+/// Runs a command that must fail: non-zero exit, `needle` in stderr, and no file of any kind
+/// (output or partial) left in `dir`.
+fn refused(args: &[&str], needle: &str, dir: &Path) {
+    let before: Vec<_> = listing(dir);
+    let out = ctdg(args);
+    let stderr = text(&out.stderr);
+    assert!(!out.status.success(), "{args:?} succeeded; stderr:\n{stderr}");
+    assert!(stderr.contains(needle), "{args:?}: expected `{needle}` in:\n{stderr}");
+    assert_eq!(listing(dir), before, "{args:?} left files behind");
+}
+
+fn listing(dir: &Path) -> Vec<PathBuf> {
+    let mut names: Vec<_> = fs::read_dir(dir).unwrap().map(|e| e.unwrap().path()).collect();
+    names.sort();
+    names
+}
+
+/// One message as read back by the mcap crate's own reader.
+#[derive(Debug, Clone, PartialEq)]
+struct Msg {
+    topic: String,
+    sequence: u32,
+    log_time: u64,
+    publish_time: u64,
+    data: Vec<u8>,
+}
+
+fn messages(path: &Path) -> Vec<Msg> {
+    let bytes = fs::read(path).unwrap();
+    mcap::MessageStream::new(&bytes)
+        .unwrap()
+        .map(|m| {
+            let m = m.unwrap();
+            Msg {
+                topic: m.channel.topic.clone(),
+                sequence: m.sequence,
+                log_time: m.log_time,
+                publish_time: m.publish_time,
+                data: m.data.into_owned(),
+            }
+        })
+        .collect()
+}
+
+fn metadata(path: &Path, name: &str) -> Option<BTreeMap<String, String>> {
+    let bytes = fs::read(path).unwrap();
+    let summary = mcap::Summary::read(&bytes).unwrap().expect("a summary");
+    summary
+        .metadata_indexes
+        .iter()
+        .find(|i| i.name == name)
+        .map(|i| mcap::read::metadata(&bytes, i).unwrap().metadata)
+}
+
+fn transitions(msgs: &[Msg], topic: &str) -> Vec<proto::Transition> {
+    msgs.iter().filter(|m| m.topic == topic).map(|m| proto::Transition::decode(m.data.as_slice()).unwrap()).collect()
+}
+
+/// Where ONNX Runtime tests stand: they run wherever the library is found, and the test
+/// command sets CTDG_REQUIRE_ORT=1 so that CI cannot skip them silently.
+fn ort_or_skip(out: &Output) -> bool {
+    let stderr = text(&out.stderr);
+    if !out.status.success() && stderr.contains("no usable ONNX Runtime library") {
+        assert!(std::env::var_os("CTDG_REQUIRE_ORT").is_none(), "ONNX Runtime required but not found:\n{stderr}");
+        eprintln!("skipped: no ONNX Runtime library here");
+        return false;
+    }
+    assert!(out.status.success(), "{stderr}");
+    true
+}
+
+/// The invariants of any augmented file: every input message kept byte for byte, the right
+/// number of counterfactuals, each from another action, carrying its source's fields.
+fn check_augmented(input: &Path, output: &Path, factor: u64) -> Vec<proto::Transition> {
+    let (before, after) = (messages(input), messages(output));
+    let kept: Vec<&Msg> = after.iter().filter(|m| m.topic != "/ctdg/counterfactuals").collect();
+    assert_eq!(kept.len(), before.len(), "input messages lost or added");
+    for (a, b) in before.iter().zip(&kept) {
+        assert_eq!(a, *b, "an input message changed");
+    }
+    let observed = transitions(&before, "/ctdg/transitions");
+    let generated = transitions(&after, "/ctdg/counterfactuals");
+    assert_eq!(generated.len() as u64, observed.len() as u64 * (factor - 1));
+    let by_index: BTreeMap<u64, &proto::Transition> = observed.iter().map(|t| (t.index, t)).collect();
+    for (i, cf) in generated.iter().enumerate() {
+        assert_eq!(cf.index, i as u64, "counterfactual indices are dense from 0");
+        assert_eq!(cf.origin, proto::Origin::Counterfactual as i32);
+        let source = by_index[&cf.source_index];
+        assert_ne!(cf.discrete_action, source.discrete_action, "a counterfactual repeats the observed action");
+        assert!(cf.discrete_action < 3);
+        assert_eq!((cf.episode, cf.step, &cf.state), (source.episode, source.step, &source.state));
+        assert_eq!(cf.next_frame.len(), 6);
+        assert!(cf.next_frame.iter().chain([&cf.reward]).all(|v| v.is_finite()));
+        assert!(!cf.generator.is_empty());
+    }
+    assert_eq!(metadata(output, "ctdg.dataset"), metadata(input, "ctdg.dataset"));
+    let record = metadata(output, "ctdg.augmentation").expect("ctdg.augmentation written");
+    assert_eq!(record["factor"], factor.to_string());
+    assert_eq!(record["counterfactuals"], generated.len().to_string());
+    generated
+}
+
+#[test]
+fn augments_the_demo_with_tract() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("aug.mcap");
+    let stdout = augment_ok(&[MODEL, DEMO, "-o", out.to_str().unwrap(), "--backend", "tract"]);
+    assert!(stdout.contains("backend tract") && stdout.contains("transitions/s"), "{stdout}");
+    let generated = check_augmented(&repo(DEMO), &out, 4);
+    // Actions are spread over both other actions.
+    let switched = generated.iter().filter(|t| t.discrete_action == 2).count();
+    assert!(switched > generated.len() / 5 && switched < generated.len() * 3 / 5, "{switched}");
+    assert_eq!(listing(dir.path()), vec![out], "a temporary file was left");
+}
+
+#[test]
+fn ort_and_tract_agree() {
+    let dir = tempfile::tempdir().unwrap();
+    let (a, b) = (dir.path().join("tract.mcap"), dir.path().join("ort.mcap"));
+    augment_ok(&[MODEL, DEMO, "-o", a.to_str().unwrap(), "--backend", "tract", "--factor", "3"]);
+    let out = ctdg(&["augment", MODEL, DEMO, "-o", b.to_str().unwrap(), "--backend", "ort-cpu", "--factor", "3"]);
+    if !ort_or_skip(&out) {
+        return;
+    }
+    assert!(text(&out.stdout).contains("backend ort-cpu"), "{}", text(&out.stdout));
+    let generated = check_augmented(&repo(DEMO), &b, 3);
+    let reference = transitions(&messages(&a), "/ctdg/counterfactuals");
+    for (x, y) in generated.iter().zip(&reference) {
+        assert_eq!((x.source_index, x.discrete_action), (y.source_index, y.discrete_action));
+        for (p, q) in x.next_frame.iter().chain([&x.reward]).zip(y.next_frame.iter().chain([&y.reward])) {
+            assert!((p - q).abs() <= 1e-4 * (1.0 + q.abs()), "ort {p} vs tract {q}");
+        }
+    }
+}
+
+#[test]
+fn output_does_not_depend_on_batch_size_or_but_does_on_seed() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = |name: &str, batch: &str, seed: &str| {
+        let path = dir.path().join(name);
+        augment_ok(&[MODEL, DEMO, "-o", path.to_str().unwrap(), "--backend", "tract", "--batch", batch, "--seed", seed]);
+        transitions(&messages(&path), "/ctdg/counterfactuals")
+    };
+    let (big, small, odd) = (run("a.mcap", "4096", "5"), run("b.mcap", "7", "5"), run("c.mcap", "1000", "5"));
+    let actions = |ts: &[proto::Transition]| ts.iter().map(|t| t.discrete_action).collect::<Vec<_>>();
+    assert_eq!(actions(&big), actions(&small));
+    assert_eq!(actions(&big), actions(&odd));
+    for (x, y) in big.iter().zip(&small).chain(big.iter().zip(&odd)) {
+        for (p, q) in x.next_frame.iter().chain([&x.reward]).zip(y.next_frame.iter().chain([&y.reward])) {
+            assert!((p - q).abs() <= 1e-5 * (1.0 + q.abs()), "{p} vs {q} across batch sizes");
+        }
+    }
+    assert_ne!(actions(&big), actions(&run("d.mcap", "4096", "6")), "the seed changes the draws");
+}
+
+/// A golden file from `python -m ctdg_train export --golden`: inputs and torch's outputs.
+#[derive(serde::Deserialize)]
+struct Golden {
+    inputs: BTreeMap<String, GoldenTensor>,
+    outputs: BTreeMap<String, GoldenTensor>,
+}
+
+#[derive(serde::Deserialize)]
+struct GoldenTensor {
+    shape: Vec<usize>,
+    data: Vec<f32>,
+}
+
+#[test]
+fn every_backend_matches_torch_on_the_golden_file() {
+    use ctdg_infer::backend::{self, BackendChoice, BackendOptions, Input};
+    let golden: Golden = serde_json::from_str(&fs::read_to_string(repo(GOLDEN)).unwrap()).unwrap();
+    let info = ctdg_infer::model::ModelInfo::read(&repo(MODEL)).unwrap();
+    let mut choices = vec![BackendChoice::Tract];
+    let ort_missing = backend::open(BackendChoice::OrtCpu, &info, &BackendOptions::default()).is_err();
+    if ort_missing {
+        assert!(std::env::var_os("CTDG_REQUIRE_ORT").is_none(), "ONNX Runtime required but not found");
+    } else {
+        choices.push(BackendChoice::OrtCpu);
+    }
+    for choice in choices {
+        let mut engine = backend::open(choice, &info, &BackendOptions::default()).unwrap().engine;
+        let inputs: Vec<Input> = golden
+            .inputs
+            .iter()
+            .map(|(name, t)| Input { name, shape: &t.shape, data: &t.data })
+            .collect();
+        let mut outputs: Vec<_> = golden.outputs.keys().map(|n| backend::Output::named(n)).collect();
+        engine.run(&inputs, &mut outputs).unwrap();
+        for output in &outputs {
+            let want = &golden.outputs[&output.name];
+            assert_eq!(output.shape, want.shape, "{choice}: {}", output.name);
+            for (got, want) in output.data.iter().zip(&want.data) {
+                assert!((got - want).abs() <= 1e-4 * (1.0 + want.abs()), "{choice} {}: {got} vs torch {want}", output.name);
+            }
+        }
+    }
+}
+
+/// A dataset written from the contract alone with the mcap crate: lz4 chunks of a few KiB,
+/// the `ctdg.dataset` record after the messages, a foreign channel, an attachment.
+fn write_contract_dataset(path: &Path, n: u64, value: impl Fn(u64) -> f32, with_record: bool) {
+    let file = std::io::BufWriter::new(fs::File::create(path).unwrap());
+    let mut w = mcap::WriteOptions::new()
+        .compression(Some(mcap::Compression::Lz4))
+        .chunk_size(Some(4096))
+        .profile("ros2")
+        .create(file)
+        .unwrap();
+    let schema = w.add_schema("ctdg.Transition", "protobuf", ctdg_infer::dataset::TRANSITION_DESCRIPTORS).unwrap();
+    let channel = w.add_channel(schema, "/ctdg/transitions", "protobuf", &BTreeMap::new()).unwrap();
+    let json = w.add_schema("Note", "jsonschema", br#"{"type":"object"}"#).unwrap();
+    let notes = w.add_channel(json, "/notes", "json", &BTreeMap::new()).unwrap();
+    for i in 0..n {
+        let t = proto::Transition {
+            index: i,
+            episode: i / 50,
+            step: (i % 50) as u32,
+            state: (0..12).map(|k| value(i) * (k as f32 + 1.0) / 12.0).collect(),
+            next_frame: (0..6).map(|k| value(i + 1) * (k as f32 + 1.0) / 6.0).collect(),
+            discrete_action: (i % 3) as u32,
+            reward: -1.0,
+            ..Default::default()
+        };
+        let header = mcap::records::MessageHeader {
+            channel_id: channel,
+            sequence: i as u32,
+            log_time: i * 200_000_000,
+            publish_time: i * 200_000_000 + 1,
+        };
+        w.write_to_known_channel(&header, &t.encode_to_vec()).unwrap();
+        if i % 10 == 0 {
+            let note = mcap::records::MessageHeader { channel_id: notes, sequence: i as u32, log_time: i * 200_000_000, publish_time: 0 };
+            w.write_to_known_channel(&note, format!("{{\"i\":{i}}}").as_bytes()).unwrap();
+        }
+    }
+    w.attach(&mcap::Attachment {
+        log_time: 1,
+        create_time: 2,
+        name: "calibration.yaml".into(),
+        media_type: "text/yaml".into(),
+        data: b"k: 1\n".as_slice().into(),
+    })
+    .unwrap();
+    if with_record {
+        let record = [
+            ("format_version", "1"),
+            ("env", "Acrobot-v1"),
+            ("state_kind", "numeric"),
+            ("state_dim", "6"),
+            ("stack_len", "2"),
+            ("action_space", "discrete:3"),
+            ("noise", "observation:normal:0.01:1.0"),
+            ("dt", "0.2"),
+        ];
+        let metadata = record.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect();
+        w.write_metadata(&mcap::records::Metadata { name: "ctdg.dataset".into(), metadata }).unwrap();
+    }
+    w.write_metadata(&mcap::records::Metadata { name: "operator".into(), metadata: [("name".into(), "x".into())].into() })
+        .unwrap();
+    w.finish().unwrap();
+}
+
+#[test]
+fn augments_a_file_written_from_the_contract_alone() {
+    let dir = tempfile::tempdir().unwrap();
+    let (input, output) = (dir.path().join("third.mcap"), dir.path().join("third.aug.mcap"));
+    write_contract_dataset(&input, 300, |i| (i as f32 * 0.1).sin(), true);
+    augment_ok(&[MODEL, input.to_str().unwrap(), "-o", output.to_str().unwrap(), "--backend", "tract", "--factor", "2"]);
+    check_augmented(&input, &output, 2);
+    let bytes = fs::read(&output).unwrap();
+    let summary = mcap::Summary::read(&bytes).unwrap().unwrap();
+    assert_eq!(summary.attachment_indexes.len(), 1, "the attachment was not copied");
+    assert!(summary.metadata_indexes.iter().any(|m| m.name == "operator"), "foreign metadata dropped");
+    let header = mcap::read::LinearReader::new(&bytes).unwrap().next().unwrap().unwrap();
+    assert!(matches!(header, mcap::records::Record::Header(h) if h.profile == "ros2"));
+}
+
+#[test]
+fn default_output_sits_beside_the_input() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("run7.mcap");
+    fs::copy(repo(DEMO), &input).unwrap();
+    augment_ok(&[MODEL, input.to_str().unwrap(), "--backend", "tract", "--factor", "1"]);
+    let generated = check_augmented(&input, &dir.path().join("run7.augmented.mcap"), 1);
+    assert!(generated.is_empty());
+}
+
+/// A copy of the shipped model with a contract key overridden. Appending a field to a
+/// protobuf message adds an entry: the later `metadata_props` entry wins.
+fn model_with(dir: &Path, key: &str, value: &str) -> PathBuf {
+    fn field(tag: u8, bytes: &[u8]) -> Vec<u8> {
+        let mut out = vec![tag];
+        let mut n = bytes.len();
+        while n >= 0x80 {
+            out.push((n as u8 & 0x7f) | 0x80);
+            n >>= 7;
+        }
+        out.push(n as u8);
+        out.extend_from_slice(bytes);
+        out
+    }
+    let entry = [field(0x0a, key.as_bytes()), field(0x12, value.as_bytes())].concat();
+    let mut bytes = fs::read(repo(MODEL)).unwrap();
+    bytes.extend(field(0x72, &entry)); // ModelProto.metadata_props = 14, length-delimited
+    let path = dir.join(format!("{}.onnx", key.replace('.', "_")));
+    fs::write(&path, bytes).unwrap();
+    path
+}
+
+#[test]
+fn refuses_bad_input_before_writing_anything() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let out = d.join("out.mcap");
+    let o = out.to_str().unwrap();
+    let stack = model_with(d, "ctdg.stack_len", "4");
+    let actions = model_with(d, "ctdg.action_space", "box:6:-1:1");
+    let kind = model_with(d, "ctdg.kind", "policy");
+    let version = model_with(d, "ctdg.format_version", "2");
+    let truncated = d.join("truncated.mcap");
+    let demo = fs::read(repo(DEMO)).unwrap();
+    fs::write(&truncated, &demo[..demo.len() / 2]).unwrap();
+    let cut_footer = d.join("cut_footer.mcap");
+    fs::write(&cut_footer, &demo[..demo.len() - 12]).unwrap();
+    let text_file = d.join("notes.mcap");
+    fs::write(&text_file, "just some text, not MCAP\n").unwrap();
+    let no_record = d.join("no_record.mcap");
+    write_contract_dataset(&no_record, 20, |_| 0.5, false);
+    let cases: Vec<(Vec<&str>, &str)> = vec![
+        (vec![stack.to_str().unwrap(), DEMO], "stack_len: model `4`, dataset `2`"),
+        (vec![actions.to_str().unwrap(), DEMO], "action_space: model `box:6:-1:1`, dataset `discrete:3`"),
+        (vec![kind.to_str().unwrap(), DEMO], "not a counterfactual model"),
+        (vec![version.to_str().unwrap(), DEMO], "contract version `2`"),
+        (vec![MODEL, truncated.to_str().unwrap()], "truncated MCAP"),
+        (vec![MODEL, cut_footer.to_str().unwrap()], "truncated MCAP"),
+        (vec![MODEL, text_file.to_str().unwrap()], "not an MCAP file"),
+        (vec![MODEL, MODEL], "not an MCAP file"),
+        (vec![DEMO, DEMO], "not an ONNX model"),
+        (vec![MODEL, no_record.to_str().unwrap()], "no `ctdg.dataset` metadata record"),
+        (vec![MODEL, DEMO, "--factor", "0"], "--factor 0 is below 1"),
+        (vec![MODEL, d.join("missing.mcap").to_str().unwrap()], "No such file"),
+    ];
+    for (args, needle) in cases {
+        let args = [&["augment"][..], &args, &["-o", o, "--backend", "tract"]].concat();
+        refused(&args, needle, d);
+    }
+}
+
+#[test]
+fn refuses_an_already_augmented_file_and_the_input_as_output() {
+    let dir = tempfile::tempdir().unwrap();
+    let once = dir.path().join("once.mcap");
+    augment_ok(&[MODEL, DEMO, "-o", once.to_str().unwrap(), "--backend", "tract"]);
+    let twice = dir.path().join("twice.mcap");
+    refused(&["augment", MODEL, once.to_str().unwrap(), "-o", twice.to_str().unwrap()], "already has a `/ctdg/counterfactuals`", dir.path());
+    refused(&["augment", MODEL, once.to_str().unwrap(), "-o", once.to_str().unwrap()], "is the input file", dir.path());
+}
+
+#[test]
+fn non_finite_outputs_are_counted_and_nothing_is_written() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("huge.mcap");
+    // Finite inputs near f32::MAX overflow the first layer of the network.
+    write_contract_dataset(&input, 40, |i| if i >= 10 { 3.0e38 } else { 0.1 }, true);
+    let out = dir.path().join("out.mcap");
+    refused(
+        &["augment", MODEL, input.to_str().unwrap(), "-o", out.to_str().unwrap(), "--backend", "tract"],
+        "non-finite output values (first at observed transition",
+        dir.path(),
+    );
+}
+
+#[test]
+fn non_finite_inputs_are_refused_with_their_index() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("nan.mcap");
+    write_contract_dataset(&input, 30, |i| if i == 17 { f32::NAN } else { 0.1 }, true);
+    let out = dir.path().join("out.mcap");
+    refused(
+        &["augment", MODEL, input.to_str().unwrap(), "-o", out.to_str().unwrap(), "--backend", "tract"],
+        "observed transition 17: its state holds the non-finite value NaN",
+        dir.path(),
+    );
+}
+
+#[test]
+fn inspect_reports_models_and_datasets() {
+    let out = ctdg(&["inspect", MODEL]);
+    let stdout = text(&out.stdout);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    for needle in ["ctdg.framework", "s-ctdg", "cf_next_state", "[batch, 2, 6]"] {
+        assert!(stdout.contains(needle), "`{needle}` missing from:\n{stdout}");
+    }
+    let out = ctdg(&["inspect", DEMO, "--json"]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(report["kind"], "dataset");
+    assert_eq!(report["dataset"]["env"], "Acrobot-v1");
+    let observed = messages(&repo(DEMO)).iter().filter(|m| m.topic == "/ctdg/transitions").count();
+    assert_eq!(report["transitions"], observed as u64);
+    assert!(report["end_ns"].as_u64() > report["start_ns"].as_u64());
+    let out = ctdg(&["inspect", MODEL, "--json"]);
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(report["contract"]["ctdg.kind"], "counterfactual");
+    assert_eq!(report["inputs"][0]["shape"][0], "batch");
+    let dir = tempfile::tempdir().unwrap();
+    let junk = dir.path().join("junk.bin");
+    fs::write(&junk, [0xffu8; 64]).unwrap();
+    refused(&["inspect", junk.to_str().unwrap()], "neither an MCAP dataset nor an ONNX model", dir.path());
+}
