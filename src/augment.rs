@@ -23,14 +23,19 @@
 //! assert_eq!(report.counterfactuals, report.observed * 3); // factor 4
 //! # Ok::<(), ctdg_infer::Error>(())
 //! ```
-use std::{collections::BTreeMap, path::PathBuf, time::Instant};
+use std::{
+    collections::BTreeMap,
+    path::PathBuf,
+    sync::mpsc::{sync_channel, Receiver, SyncSender},
+    time::Instant,
+};
 
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use mcap::records::MessageHeader;
 
 use crate::{
     contract::{ActionSpace, Spec, AUGMENTATION_RECORD, COUNTERFACTUALS_TOPIC, FORMAT_VERSION},
-    dataset::{decode_transition, encode_into, Dataset, Output, Record},
+    dataset::{decode_transition_into, encode_into, Dataset, Output, Record, Records},
     error::{Error, Result},
     model::{Batch, CounterfactualModel},
     proto,
@@ -99,37 +104,38 @@ fn mix(mut z: u64) -> u64 {
     z ^ (z >> 31)
 }
 
-/// A counterfactual action, as it is recorded.
-#[derive(Debug, Clone, PartialEq)]
-enum CfAction {
-    Discrete(u32),
-    Box(Vec<f32>),
-}
-
 /// Draws `count` counterfactual actions for observed transition `index` whose action was
 /// `observed` (discrete): uniformly among the *other* actions; (box): uniformly in the box.
-fn draw_actions(space: ActionSpace, seed: u64, index: u64, observed: u32, count: u32, out: &mut Vec<CfAction>) {
+/// Appends each as the model sees it to `model_input` (one-hot, or the box values) and, for
+/// discrete spaces, its index to `indices`.
+fn draw_actions(
+    space: ActionSpace,
+    (seed, index): (u64, u64),
+    observed: u32,
+    count: u32,
+    model_input: &mut Vec<f32>,
+    indices: &mut Vec<u32>,
+) {
     let mut draws = Draws::new(seed, index);
     for _ in 0..count {
-        out.push(match space {
+        match space {
             ActionSpace::Discrete(n) => {
                 let k = draws.below(n - 1);
-                CfAction::Discrete(if k >= observed { k + 1 } else { k })
+                let k = if k >= observed { k + 1 } else { k };
+                indices.push(k);
+                let at = model_input.len();
+                model_input.resize(at + n as usize, 0.0);
+                model_input[at + k as usize] = 1.0;
             }
             ActionSpace::Box { dim, low, high } => {
-                CfAction::Box((0..dim).map(|_| low + (high - low) * draws.unit()).collect())
+                model_input.extend((0..dim).map(|_| low + (high - low) * draws.unit()));
             }
-        });
+        }
     }
 }
 
-/// An observed transition waiting for its batch to run.
-struct Pending {
-    header: MessageHeader,
-    transition: proto::Transition,
-}
-
-/// Checks one observed transition against the dataset's spec; returns its model action.
+/// Checks one observed transition against the dataset's spec and appends its action as the
+/// model sees it (one-hot, or the box values) to `action`.
 fn check_transition(t: &proto::Transition, spec: &Spec, action: &mut Vec<f32>) -> Result<()> {
     let d = spec.state_dim.unwrap_or(0);
     let bad = |why: String| Error::Data(format!("observed transition {}: {why}", t.index));
@@ -147,14 +153,14 @@ fn check_transition(t: &proto::Transition, spec: &Spec, action: &mut Vec<f32>) -
     if let Some(v) = t.state.iter().chain(&t.next_frame).find(|v| !v.is_finite()) {
         return Err(bad(format!("its state holds the non-finite value {v}")));
     }
-    action.clear();
     match spec.action_space {
         ActionSpace::Discrete(n) => {
             if t.discrete_action >= n {
                 return Err(bad(format!("`discrete_action` {} is outside discrete:{n}", t.discrete_action)));
             }
-            action.resize(n as usize, 0.0);
-            action[t.discrete_action as usize] = 1.0;
+            let at = action.len();
+            action.resize(at + n as usize, 0.0);
+            action[at + t.discrete_action as usize] = 1.0;
         }
         ActionSpace::Box { dim, .. } => {
             if t.action.len() != dim || t.action.iter().any(|v| !v.is_finite()) {
@@ -166,111 +172,255 @@ fn check_transition(t: &proto::Transition, spec: &Spec, action: &mut Vec<f32>) -
     Ok(())
 }
 
-fn one_hot(action: &CfAction, width: usize, out: &mut Vec<f32>) {
-    out.clear();
-    match action {
-        CfAction::Discrete(k) => {
-            out.resize(width, 0.0);
-            out[*k as usize] = 1.0;
+/// An observed transition of a slot.
+struct Observed {
+    header: MessageHeader,
+    transition: proto::Transition,
+}
+
+/// One batch in flight through the pipeline: the records read since the previous slot, in
+/// file order, and the model rows and results of the observed transitions among them. Slots
+/// circulate (reader, then model, then writer, then back), so their buffers are reused.
+struct Slot {
+    records: Vec<Record>,
+    observed: Vec<Observed>,
+    /// How many of `observed` are in use (the rest are kept for their buffers).
+    used: usize,
+    /// Model inputs; its `action` and `cf_action` are filled row by row.
+    batch: Batch,
+    /// Discrete counterfactual action per row (empty for box spaces).
+    cf_indices: Vec<u32>,
+    cf_next_state: Vec<f32>,
+    cf_reward: Vec<f32>,
+    cf_terminated: Option<Vec<f32>>,
+    /// Message buffers the writer is done with, for the reader to reuse.
+    spare: Vec<Vec<u8>>,
+}
+
+impl Slot {
+    fn new(spec: &Spec) -> Slot {
+        Slot {
+            records: Vec::new(),
+            observed: Vec::new(),
+            used: 0,
+            batch: Batch::new(spec),
+            cf_indices: Vec::new(),
+            cf_next_state: Vec::new(),
+            cf_reward: Vec::new(),
+            cf_terminated: None,
+            spare: Vec::new(),
         }
-        CfAction::Box(values) => out.extend_from_slice(values),
+    }
+
+    fn clear(&mut self) {
+        for record in self.records.drain(..) {
+            if let Record::Message { data, .. } = record {
+                self.spare.push(data);
+            }
+        }
+        self.used = 0;
+        self.batch.clear();
+        self.cf_indices.clear();
     }
 }
 
-/// The batch being gathered and everything needed to write its results.
-struct Augmenter<'m> {
-    model: &'m mut CounterfactualModel,
+/// Stage 1: reads records into slots; decodes, checks and expands observed transitions.
+struct Reader<'a> {
+    dataset: &'a Dataset,
     spec: Spec,
     factor: u32,
     seed: u64,
-    channel: u16,
-    generator: String,
-    batch: Batch,
-    pending: Vec<Pending>,
-    actions: Vec<CfAction>,
-    scratch_action: Vec<f32>,
-    scratch_cf_action: Vec<f32>,
-    message: proto::Transition,
-    buffer: Vec<u8>,
-    written: u64,
-    non_finite: u64,
-    first_non_finite: Option<u64>,
+    rows_per_batch: usize,
+    progress: ProgressBar,
+    observed: u64,
+    copied: u64,
 }
 
-impl Augmenter<'_> {
-    fn push(&mut self, header: MessageHeader, transition: proto::Transition) -> Result<()> {
-        check_transition(&transition, &self.spec, &mut self.scratch_action)?;
-        let first = self.actions.len();
-        let observed = transition.discrete_action;
-        draw_actions(self.spec.action_space, self.seed, transition.index, observed, self.factor - 1, &mut self.actions);
-        let width = self.spec.action_width();
-        for j in first..self.actions.len() {
-            one_hot(&self.actions[j], width, &mut self.scratch_cf_action);
-            self.batch.push(&transition.state, &transition.next_frame, &self.scratch_action, &self.scratch_cf_action);
+impl Reader<'_> {
+    fn run(&mut self, free: Receiver<Slot>, full: SyncSender<Result<Slot>>) {
+        if let Err(e) = self.fill_all(&free, &full) {
+            // The receiver may be gone already, if a later stage failed first.
+            let _ = full.send(Err(e));
         }
-        self.pending.push(Pending { header, transition });
+    }
+
+    fn fill_all(&mut self, free: &Receiver<Slot>, full: &SyncSender<Result<Slot>>) -> Result<()> {
+        let mut records = self.dataset.records()?;
+        let Ok(mut slot) = free.recv() else { return Ok(()) };
+        while let Some(record) = records.next() {
+            let record = record?;
+            self.copied += 1;
+            if let Record::Message { channel_id, header, data } = &record {
+                if *channel_id == self.dataset.transitions_channel {
+                    self.expand(&mut slot, *header, data)?;
+                }
+            }
+            slot.records.push(record);
+            if slot.batch.rows() >= self.rows_per_batch {
+                match self.hand_over(slot, &mut records, free, full)? {
+                    Some(next) => slot = next,
+                    None => return Ok(()), // a later stage stopped; it reports why
+                }
+            }
+        }
+        self.hand_over(slot, &mut records, free, full)?;
         Ok(())
     }
 
-    /// Runs the gathered batch and writes its counterfactuals, in source order.
-    fn flush(&mut self, output: &mut Output) -> Result<()> {
-        if self.batch.rows() == 0 {
-            self.pending.clear();
-            return Ok(());
+    /// Sends `slot` on and takes the next free one; `None` once the later stages are gone.
+    fn hand_over(
+        &self,
+        slot: Slot,
+        records: &mut Records,
+        free: &Receiver<Slot>,
+        full: &SyncSender<Result<Slot>>,
+    ) -> Result<Option<Slot>> {
+        if full.send(Ok(slot)).is_err() {
+            return Err(Error::Usage("augmentation stopped".into()));
         }
-        let prediction = self.model.predict(&self.batch)?;
-        let d = self.spec.state_dim.unwrap_or(0);
-        let per = (self.factor - 1) as usize;
-        for (i, pending) in self.pending.iter().enumerate() {
-            for j in 0..per {
-                let row = i * per + j;
-                let next = &prediction.cf_next_state[row * d..(row + 1) * d];
-                let reward = prediction.cf_reward[row];
-                let terminated = prediction.cf_terminated.map(|t| t[row]);
-                let bad = next.iter().chain([&reward]).chain(terminated.as_ref()).filter(|v| !v.is_finite()).count();
-                if bad > 0 {
-                    self.non_finite += bad as u64;
-                    self.first_non_finite.get_or_insert(pending.transition.index);
-                }
-                if self.non_finite > 0 {
-                    // Nothing of this run will be kept; keep counting for the report.
-                    continue;
-                }
-                let source = &pending.transition;
+        Ok(free.recv().ok().map(|mut next| {
+            next.spare.drain(..).for_each(|buffer| records.recycle(buffer));
+            next
+        }))
+    }
+
+    fn expand(&mut self, slot: &mut Slot, header: MessageHeader, data: &[u8]) -> Result<()> {
+        if slot.used == slot.observed.len() {
+            slot.observed.push(Observed { header, transition: proto::Transition::default() });
+        }
+        let entry = &mut slot.observed[slot.used];
+        entry.header = header;
+        decode_transition_into(data, &mut entry.transition)?;
+        let t = &entry.transition;
+        let rows = (self.factor - 1) as usize;
+        let batch = &mut slot.batch;
+        let before = batch.action.len();
+        check_transition(t, &self.spec, &mut batch.action)?;
+        let action_width = batch.action.len() - before;
+        for _ in 1..rows {
+            batch.action.extend_from_within(before..before + action_width);
+        }
+        if rows == 0 {
+            batch.action.truncate(before);
+        }
+        draw_actions(
+            self.spec.action_space,
+            (self.seed, t.index),
+            t.discrete_action,
+            self.factor - 1,
+            &mut batch.cf_action,
+            &mut slot.cf_indices,
+        );
+        for _ in 0..rows {
+            batch.state.extend_from_slice(&t.state);
+            batch.next_state.extend_from_slice(&t.next_frame);
+        }
+        slot.used += 1;
+        self.observed += 1;
+        self.progress.inc(1);
+        Ok(())
+    }
+}
+
+/// Stage 3: copies each slot's records through, then writes its counterfactuals.
+struct Writer {
+    output: Output,
+    channel: u16,
+    factor: u32,
+    state_dim: usize,
+    action_space: ActionSpace,
+    message: proto::Transition,
+    buffer: Vec<u8>,
+    written: u64,
+}
+
+impl Writer {
+    fn run(mut self, done: Receiver<Slot>, free: SyncSender<Slot>) -> Result<(Output, u64)> {
+        for mut slot in done {
+            self.write(&slot)?;
+            slot.clear();
+            // The reader may have finished; its slots are no longer needed then.
+            let _ = free.send(slot);
+        }
+        Ok((self.output, self.written))
+    }
+
+    fn write(&mut self, slot: &Slot) -> Result<()> {
+        for record in &slot.records {
+            self.output.copy(record)?;
+        }
+        let (d, per) = (self.state_dim, (self.factor - 1) as usize);
+        let width = slot.batch.cf_action.len() / slot.batch.rows().max(1);
+        for (i, source) in slot.observed[..slot.used].iter().enumerate() {
+            for row in i * per..(i + 1) * per {
+                let t = &source.transition;
                 let m = &mut self.message;
                 m.index = self.written;
-                m.episode = source.episode;
-                m.step = source.step;
+                m.episode = t.episode;
+                m.step = t.step;
                 m.state.clear();
-                m.state.extend_from_slice(&source.state);
+                m.state.extend_from_slice(&t.state);
                 m.next_frame.clear();
-                m.next_frame.extend_from_slice(next);
+                m.next_frame.extend_from_slice(&slot.cf_next_state[row * d..(row + 1) * d]);
                 m.action.clear();
-                match &self.actions[row] {
-                    CfAction::Discrete(k) => m.discrete_action = *k,
-                    CfAction::Box(values) => m.action.extend_from_slice(values),
+                match self.action_space {
+                    ActionSpace::Discrete(_) => m.discrete_action = slot.cf_indices[row],
+                    ActionSpace::Box { .. } => m.action.extend_from_slice(&slot.batch.cf_action[row * width..(row + 1) * width]),
                 }
-                m.reward = reward;
-                m.terminated = terminated.map_or(source.terminated, |p| p > 0.5);
-                m.truncated = source.truncated;
-                m.source_index = source.index;
+                m.reward = slot.cf_reward[row];
+                m.terminated = slot.cf_terminated.as_ref().map_or(t.terminated, |p| p[row] > 0.5);
+                m.truncated = t.truncated;
+                m.source_index = t.index;
                 encode_into(&*m, &mut self.buffer);
                 let header = MessageHeader {
                     channel_id: self.channel,
                     sequence: self.written as u32,
-                    log_time: pending.header.log_time,
-                    publish_time: pending.header.publish_time,
+                    log_time: source.header.log_time,
+                    publish_time: source.header.publish_time,
                 };
-                output.write_message(&header, &self.buffer)?;
+                self.output.write_message(&header, &self.buffer)?;
                 self.written += 1;
             }
         }
-        self.batch.clear();
-        self.pending.clear();
-        self.actions.clear();
         Ok(())
     }
 }
+
+/// Stage 2, on the calling thread: runs the model on a slot and keeps its results there.
+/// Returns how many output values were not finite.
+fn predict(model: &mut CounterfactualModel, slot: &mut Slot) -> Result<u64> {
+    if slot.batch.rows() == 0 {
+        return Ok(0);
+    }
+    let prediction = model.predict(&slot.batch)?;
+    let copy = |from: &[f32], to: &mut Vec<f32>| {
+        to.clear();
+        to.extend_from_slice(from);
+    };
+    copy(prediction.cf_next_state, &mut slot.cf_next_state);
+    copy(prediction.cf_reward, &mut slot.cf_reward);
+    match prediction.cf_terminated {
+        Some(p) => copy(p, slot.cf_terminated.get_or_insert_with(Vec::new)),
+        None => slot.cf_terminated = None,
+    }
+    let values = slot.cf_next_state.iter().chain(&slot.cf_reward).chain(slot.cf_terminated.iter().flatten());
+    Ok(values.filter(|v| !v.is_finite()).count() as u64)
+}
+
+/// The observed transition of the first non-finite output of a slot.
+fn first_non_finite(slot: &Slot, state_dim: usize, per: usize) -> u64 {
+    let bad_row = (0..slot.batch.rows())
+        .find(|&r| {
+            slot.cf_next_state[r * state_dim..(r + 1) * state_dim].iter().chain([&slot.cf_reward[r]]).chain(
+                slot.cf_terminated.as_ref().map(|p| &p[r])
+            ).any(|v| !v.is_finite())
+        })
+        .unwrap_or(0);
+    slot.observed[bad_row / per.max(1)].transition.index
+}
+
+/// Slots in circulation: one being read, one at the model, one being written.
+const SLOTS: usize = 3;
 
 /// Augments `dataset` with `model` into `options.output` (see the module documentation).
 /// Checks everything it can before writing; on any failure the output does not appear.
@@ -297,32 +447,23 @@ pub fn augment(dataset: &Dataset, model: &mut CounterfactualModel, options: &Aug
     let model_id = model.info.get("ctdg.model_id").unwrap_or("").to_string();
     let framework = model.info.get("ctdg.framework").unwrap_or("").to_string();
     let backend = model.engine().name();
+    let spec = model.spec.clone();
 
     let mut output = Output::create(&options.output, &dataset.path, &dataset.profile)?;
     let ids = dataset.free_ids();
     output.add_transition_channel(COUNTERFACTUALS_TOPIC, ids)?;
-    let channel = ids.1;
-    let mut augmenter = Augmenter {
-        spec: model.spec.clone(),
-        model,
+    let mut message = proto::Transition { origin: proto::Origin::Counterfactual as i32, ..Default::default() };
+    message.generator = model_id.clone();
+    let writer = Writer {
+        output,
+        channel: ids.1,
         factor: options.factor,
-        seed: options.seed,
-        channel,
-        generator: model_id.clone(),
-        batch: Batch::new(&dataset.spec),
-        pending: Vec::new(),
-        actions: Vec::new(),
-        scratch_action: Vec::new(),
-        scratch_cf_action: Vec::new(),
-        message: proto::Transition::default(),
+        state_dim: spec.state_dim.unwrap_or(0),
+        action_space: spec.action_space,
+        message,
         buffer: Vec::new(),
         written: 0,
-        non_finite: 0,
-        first_non_finite: None,
     };
-    augmenter.message.origin = proto::Origin::Counterfactual as i32;
-    augmenter.message.generator = augmenter.generator.clone();
-
     let progress = if options.progress {
         let bar = ProgressBar::with_draw_target(Some(dataset.transitions), ProgressDrawTarget::stderr());
         bar.set_style(
@@ -334,29 +475,73 @@ pub fn augment(dataset: &Dataset, model: &mut CounterfactualModel, options: &Aug
     } else {
         ProgressBar::hidden()
     };
+    let mut reader = Reader {
+        dataset,
+        spec: spec.clone(),
+        factor: options.factor,
+        seed: options.seed,
+        rows_per_batch: options.batch,
+        progress: progress.clone(),
+        observed: 0,
+        copied: 0,
+    };
 
-    let (mut observed, mut copied) = (0u64, 0u64);
-    for record in dataset.records()? {
-        let record = record?;
-        output.copy(&record)?;
-        copied += 1;
-        if let Record::Message { channel_id, header, data } = record {
-            if channel_id == dataset.transitions_channel {
-                augmenter.push(header, decode_transition(&data)?)?;
-                observed += 1;
-                progress.inc(1);
-                if augmenter.batch.rows() >= options.batch {
-                    augmenter.flush(&mut output)?;
+    // Three stages over bounded channels: reading and decoding, the model, encoding and
+    // writing. Each slot passes through them in order, so the output is the sequential one.
+    let (free_tx, free_rx) = sync_channel::<Slot>(SLOTS);
+    let (full_tx, full_rx) = sync_channel::<Result<Slot>>(1);
+    let (done_tx, done_rx) = sync_channel::<Slot>(1);
+    for _ in 0..SLOTS {
+        free_tx.send(Slot::new(&spec)).expect("the channel holds every slot");
+    }
+    let per = (options.factor - 1) as usize;
+    let (mut non_finite, mut first_bad) = (0u64, None);
+    let (model_result, written) = std::thread::scope(|scope| {
+        let reader_thread = scope.spawn(|| reader.run(free_rx, full_tx));
+        let writer_free = free_tx.clone();
+        let writer_thread = scope.spawn(move || writer.run(done_rx, writer_free));
+        let mut model_result = Ok(());
+        for slot in &full_rx {
+            let mut slot = match slot {
+                Ok(slot) => slot,
+                Err(e) => {
+                    model_result = Err(e);
+                    break;
+                }
+            };
+            match predict(model, &mut slot) {
+                Ok(0) if non_finite == 0 => {
+                    if done_tx.send(slot).is_err() {
+                        break; // the writer failed; its error is reported below
+                    }
+                }
+                Ok(bad) => {
+                    // Nothing of this run will be kept: keep counting, stop writing.
+                    if bad > 0 {
+                        non_finite += bad;
+                        first_bad.get_or_insert_with(|| first_non_finite(&slot, spec.state_dim.unwrap_or(0), per));
+                    }
+                    slot.clear();
+                    let _ = free_tx.send(slot);
+                }
+                Err(e) => {
+                    model_result = Err(e);
+                    break;
                 }
             }
         }
-    }
-    augmenter.flush(&mut output)?;
+        drop(full_rx);
+        drop(done_tx);
+        drop(free_tx);
+        reader_thread.join().expect("the reader panicked");
+        (model_result, writer_thread.join().expect("the writer panicked"))
+    });
     progress.finish_and_clear();
-    if let Some(first_index) = augmenter.first_non_finite {
-        return Err(Error::NonFinite { count: augmenter.non_finite, first_index });
+    model_result?;
+    let (mut output, counterfactuals) = written?;
+    if let Some(first_index) = first_bad {
+        return Err(Error::NonFinite { count: non_finite, first_index });
     }
-    let counterfactuals = augmenter.written;
     let record: BTreeMap<String, String> = [
         ("format_version", FORMAT_VERSION.to_string()),
         ("model_id", model_id),
@@ -364,7 +549,7 @@ pub fn augment(dataset: &Dataset, model: &mut CounterfactualModel, options: &Aug
         ("factor", options.factor.to_string()),
         ("seed", options.seed.to_string()),
         ("backend", backend.to_string()),
-        ("observed", observed.to_string()),
+        ("observed", reader.observed.to_string()),
         ("counterfactuals", counterfactuals.to_string()),
         ("tool", concat!("ctdg-infer ", env!("CARGO_PKG_VERSION")).to_string()),
     ]
@@ -375,9 +560,9 @@ pub fn augment(dataset: &Dataset, model: &mut CounterfactualModel, options: &Aug
     output.commit()?;
     Ok(AugmentReport {
         output: options.output.clone(),
-        observed,
+        observed: reader.observed,
         counterfactuals,
-        records_copied: copied,
+        records_copied: reader.copied,
         seconds: started.elapsed().as_secs_f64(),
         backend,
     })
@@ -392,11 +577,13 @@ mod tests {
         let mut seen = [0u32; 5];
         for index in 0..2000 {
             let observed = (index % 5) as u32;
-            let mut out = Vec::new();
-            draw_actions(ActionSpace::Discrete(5), 7, index, observed, 3, &mut out);
-            for a in out {
-                let CfAction::Discrete(k) = a else { panic!("box action for a discrete space") };
+            let (mut one_hot, mut indices) = (Vec::new(), Vec::new());
+            draw_actions(ActionSpace::Discrete(5), (7, index), observed, 3, &mut one_hot, &mut indices);
+            assert_eq!(one_hot.len(), 15);
+            for (row, &k) in indices.iter().enumerate() {
                 assert_ne!(k, observed);
+                assert_eq!(one_hot[row * 5 + k as usize], 1.0);
+                assert_eq!(one_hot[row * 5..row * 5 + 5].iter().sum::<f32>(), 1.0);
                 seen[k as usize] += 1;
             }
         }
@@ -407,16 +594,16 @@ mod tests {
     #[test]
     fn box_draws_stay_in_the_box_and_depend_only_on_the_key() {
         let space = ActionSpace::Box { dim: 6, low: -1.0, high: 1.0 };
-        let (mut a, mut b, mut c) = (Vec::new(), Vec::new(), Vec::new());
-        draw_actions(space, 3, 42, 0, 4, &mut a);
-        draw_actions(space, 3, 42, 0, 4, &mut b);
-        draw_actions(space, 3, 43, 0, 4, &mut c);
+        let draw = |index| {
+            let (mut values, mut indices) = (Vec::new(), Vec::new());
+            draw_actions(space, (3, index), 0, 4, &mut values, &mut indices);
+            assert!(indices.is_empty());
+            values
+        };
+        let (a, b, c) = (draw(42), draw(42), draw(43));
         assert_eq!(a, b);
         assert_ne!(a, c);
-        for action in a {
-            let CfAction::Box(v) = action else { panic!("discrete action for a box") };
-            assert_eq!(v.len(), 6);
-            assert!(v.iter().all(|x| (-1.0..1.0).contains(x)));
-        }
+        assert_eq!(a.len(), 24);
+        assert!(a.iter().all(|x| (-1.0..1.0).contains(x)));
     }
 }

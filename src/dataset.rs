@@ -200,7 +200,16 @@ fn channel_schema_encoding(
 
 /// Decodes one `ctdg.Transition` message.
 pub fn decode_transition(data: &[u8]) -> Result<proto::Transition> {
-    proto::Transition::decode(data)
+    let mut transition = proto::Transition::default();
+    decode_transition_into(data, &mut transition)?;
+    Ok(transition)
+}
+
+/// Decodes one `ctdg.Transition` message into `transition`, reusing its buffers.
+pub fn decode_transition_into(data: &[u8], transition: &mut proto::Transition) -> Result<()> {
+    transition.clear();
+    transition
+        .merge(data)
         .map_err(|e| Error::Data(format!("a `{TRANSITIONS_TOPIC}` message is not a ctdg.Transition: {e}")))
 }
 
@@ -225,6 +234,8 @@ pub struct Records {
     channels: Vec<u16>,
     /// The profile of the file's header record, once read.
     pub profile: String,
+    /// Message buffers handed back for reuse, so that streaming does not allocate per message.
+    spare: Vec<Vec<u8>>,
     done: bool,
 }
 
@@ -248,6 +259,7 @@ impl Records {
             schemas: Vec::new(),
             channels: Vec::new(),
             profile: String::new(),
+            spare: Vec::new(),
             done: false,
         })
     }
@@ -357,7 +369,10 @@ impl Iterator for Records {
                             header.sequence, header.channel_id
                         ))));
                     }
-                    Record::Message { channel_id: header.channel_id, header, data: data.into_owned() }
+                    let mut buffer = self.spare.pop().unwrap_or_default();
+                    buffer.clear();
+                    buffer.extend_from_slice(&data);
+                    Record::Message { channel_id: header.channel_id, header, data: buffer }
                 }
                 records::Record::Attachment { header, data, .. } => {
                     Record::Attachment { header, data: data.into_owned() }
@@ -376,6 +391,11 @@ impl Iterator for Records {
 }
 
 impl Records {
+    /// Gives a message buffer back; a later message is read into it.
+    pub fn recycle(&mut self, buffer: Vec<u8>) {
+        self.spare.push(buffer);
+    }
+
     fn drain_summary(&mut self) -> Result<()> {
         loop {
             match self.reader.next_event() {

@@ -144,6 +144,7 @@ fn augments_the_demo_with_tract() {
     let stdout = augment_ok(&[MODEL, DEMO, "-o", out.to_str().unwrap(), "--backend", "tract"]);
     assert!(stdout.contains("backend tract") && stdout.contains("transitions/s"), "{stdout}");
     let generated = check_augmented(&repo(DEMO), &out, 4);
+    assert_eq!(generated.len(), 6000);
     // Actions are spread over both other actions.
     let switched = generated.iter().filter(|t| t.discrete_action == 2).count();
     assert!(switched > generated.len() / 5 && switched < generated.len() * 3 / 5, "{switched}");
@@ -253,8 +254,8 @@ fn write_contract_dataset(path: &Path, n: u64, value: impl Fn(u64) -> f32, with_
             index: i,
             episode: i / 50,
             step: (i % 50) as u32,
-            state: (0..12).map(|k| value(i) * (k as f32 + 1.0) / 12.0).collect(),
-            next_frame: (0..6).map(|k| value(i + 1) * (k as f32 + 1.0) / 6.0).collect(),
+            state: (0..12).map(|k| value(i) * ((k as f32 + 1.0) / 12.0)).collect(),
+            next_frame: (0..6).map(|k| value(i + 1) * ((k as f32 + 1.0) / 6.0)).collect(),
             discrete_action: (i % 3) as u32,
             reward: -1.0,
             ..Default::default()
@@ -364,6 +365,7 @@ fn refuses_bad_input_before_writing_anything() {
     fs::write(&text_file, "just some text, not MCAP\n").unwrap();
     let no_record = d.join("no_record.mcap");
     write_contract_dataset(&no_record, 20, |_| 0.5, false);
+    let missing = d.join("missing.mcap");
     let cases: Vec<(Vec<&str>, &str)> = vec![
         (vec![stack.to_str().unwrap(), DEMO], "stack_len: model `4`, dataset `2`"),
         (vec![actions.to_str().unwrap(), DEMO], "action_space: model `box:6:-1:1`, dataset `discrete:3`"),
@@ -376,7 +378,7 @@ fn refuses_bad_input_before_writing_anything() {
         (vec![DEMO, DEMO], "not an ONNX model"),
         (vec![MODEL, no_record.to_str().unwrap()], "no `ctdg.dataset` metadata record"),
         (vec![MODEL, DEMO, "--factor", "0"], "--factor 0 is below 1"),
-        (vec![MODEL, d.join("missing.mcap").to_str().unwrap()], "No such file"),
+        (vec![MODEL, missing.to_str().unwrap()], "No such file"),
     ];
     for (args, needle) in cases {
         let args = [&["augment"][..], &args, &["-o", o, "--backend", "tract"]].concat();
@@ -391,19 +393,19 @@ fn refuses_an_already_augmented_file_and_the_input_as_output() {
     augment_ok(&[MODEL, DEMO, "-o", once.to_str().unwrap(), "--backend", "tract"]);
     let twice = dir.path().join("twice.mcap");
     refused(&["augment", MODEL, once.to_str().unwrap(), "-o", twice.to_str().unwrap()], "already has a `/ctdg/counterfactuals`", dir.path());
-    refused(&["augment", MODEL, once.to_str().unwrap(), "-o", once.to_str().unwrap()], "is the input file", dir.path());
+    let original = dir.path().join("original.mcap");
+    fs::copy(repo(DEMO), &original).unwrap();
+    refused(&["augment", MODEL, original.to_str().unwrap(), "-o", original.to_str().unwrap()], "is the input file", dir.path());
 }
 
 #[test]
 fn non_finite_outputs_are_counted_and_nothing_is_written() {
+    // tests/data/make_nan_model.py: one NaN per predicted row, in the last state dimension.
     let dir = tempfile::tempdir().unwrap();
-    let input = dir.path().join("huge.mcap");
-    // Finite inputs near f32::MAX overflow the first layer of the network.
-    write_contract_dataset(&input, 40, |i| if i >= 10 { 3.0e38 } else { 0.1 }, true);
     let out = dir.path().join("out.mcap");
     refused(
-        &["augment", MODEL, input.to_str().unwrap(), "-o", out.to_str().unwrap(), "--backend", "tract"],
-        "non-finite output values (first at observed transition",
+        &["augment", "tests/data/nan-model.onnx", DEMO, "-o", out.to_str().unwrap(), "--backend", "tract"],
+        "the model produced 6000 non-finite output values (first at observed transition 0)",
         dir.path(),
     );
 }
@@ -416,7 +418,8 @@ fn non_finite_inputs_are_refused_with_their_index() {
     let out = dir.path().join("out.mcap");
     refused(
         &["augment", MODEL, input.to_str().unwrap(), "-o", out.to_str().unwrap(), "--backend", "tract"],
-        "observed transition 17: its state holds the non-finite value NaN",
+        // Transition 16's next frame is transition 17's frame.
+        "observed transition 16: its state holds the non-finite value NaN",
         dir.path(),
     );
 }

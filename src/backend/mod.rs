@@ -109,7 +109,8 @@ impl fmt::Display for BackendChoice {
 pub struct BackendOptions {
     /// ONNX Runtime shared library; otherwise `ORT_DYLIB_PATH`, the Python wheel, the system.
     pub ort_lib: Option<PathBuf>,
-    /// Intra-op threads for ONNX Runtime; `None` lets it choose.
+    /// Threads for inference: tract's workers, ONNX Runtime's intra-op pool. `None`: one per
+    /// core for both.
     pub threads: Option<usize>,
 }
 
@@ -117,6 +118,11 @@ pub struct BackendOptions {
 pub struct Selection {
     pub engine: Box<dyn Engine>,
     pub reason: String,
+}
+
+/// Cores available to this process.
+pub fn cores() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
 }
 
 /// An engine failure as a reason, without the `backend ...:` prefix of its display.
@@ -132,7 +138,9 @@ fn reason(e: crate::Error) -> String {
 /// falls back to tract and says why in [`Selection::reason`].
 pub fn open(choice: BackendChoice, model: &ModelInfo, options: &BackendOptions) -> Result<Selection> {
     let tract = |why: String| -> Result<Selection> {
-        Ok(Selection { engine: Box::new(tract::TractEngine::load(model)?), reason: why })
+        let engine = tract::TractEngine::load(model, options.threads.unwrap_or_else(cores))?;
+        let why = format!("{why} [{} thread(s)]", engine.threads());
+        Ok(Selection { engine: Box::new(engine), reason: why })
     };
     match choice {
         BackendChoice::Tract => tract("tract (CPU): asked for with --backend tract".into()),

@@ -156,9 +156,7 @@ impl OrtEngine {
         }
         let build = || -> ort::Result<Session> {
             let mut builder = Session::builder(&runtime.environment)?;
-            if let Some(threads) = options.threads {
-                builder = builder.with_intra_threads(threads)?;
-            }
+            builder = builder.with_intra_threads(options.threads.unwrap_or_else(super::cores))?;
             if device == Device::Cuda {
                 builder = builder
                     .with_execution_providers([ep::CUDA::default().with_device_id(0).build().error_on_failure()])?;

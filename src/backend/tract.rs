@@ -1,5 +1,8 @@
 //! The tract engine: pure Rust, CPU, no shared library. The model is optimised once for a
-//! symbolic batch, so one plan serves every batch size.
+//! symbolic batch, so one plan serves every batch size. With several threads, a batch is cut
+//! into contiguous row ranges run side by side, each on its own state of the shared plan:
+//! tract's kernels are single-threaded, and independent batches scale better than threads
+//! inside one matrix product.
 use std::sync::Arc;
 
 use tract_onnx::prelude::*;
@@ -11,20 +14,24 @@ use crate::{
 };
 
 pub struct TractEngine {
-    state: TypedSimpleState,
+    /// One state of the plan per thread.
+    states: Vec<TypedSimpleState>,
     /// Graph input names, in the plan's order.
     inputs: Vec<String>,
     /// Graph output names, in the plan's order.
     outputs: Vec<String>,
-    tensors: TVec<TValue>,
 }
+
+/// Fewer rows than this per thread are run on one thread: splitting would cost more than it saves.
+const MIN_ROWS_PER_THREAD: usize = 64;
 
 fn failed(why: impl std::fmt::Display) -> Error {
     Error::Backend { backend: "tract", why: why.to_string() }
 }
 
 impl TractEngine {
-    pub fn load(info: &ModelInfo) -> Result<TractEngine> {
+    /// Loads and optimises the model, with `threads` (at least 1) states of its plan.
+    pub fn load(info: &ModelInfo, threads: usize) -> Result<TractEngine> {
         let load = || -> TractResult<(Arc<TypedSimplePlan>, Vec<String>, Vec<String>)> {
             let mut model = tract_onnx::onnx().model_for_path(&info.path)?;
             let batch = model.symbols.sym("batch");
@@ -58,9 +65,28 @@ impl TractEngine {
         let (plan, inputs, outputs) = load().map_err(|e| {
             Error::Model { path: info.path.clone(), why: format!("tract cannot load it: {e:#}") }
         })?;
-        let state = plan.spawn().map_err(failed)?;
-        Ok(TractEngine { state, inputs, outputs, tensors: TVec::new() })
+        let states = (0..threads.max(1)).map(|_| plan.spawn().map_err(failed)).collect::<Result<_>>()?;
+        Ok(TractEngine { states, inputs, outputs })
     }
+
+    pub fn threads(&self) -> usize {
+        self.states.len()
+    }
+}
+
+/// Runs rows `rows` of every input through one state; inputs come in the plan's order.
+fn run_rows(state: &mut TypedSimpleState, inputs: &[Input<'_>], rows: std::ops::Range<usize>) -> Result<TVec<TValue>> {
+    let tensors = inputs
+        .iter()
+        .map(|input| {
+            let row: usize = input.shape[1..].iter().product();
+            let mut shape = input.shape.to_vec();
+            shape[0] = rows.len();
+            let data = &input.data[rows.start * row..rows.end * row];
+            Tensor::from_shape(&shape, data).map(|t| t.into_tvalue()).map_err(failed)
+        })
+        .collect::<Result<TVec<_>>>()?;
+    state.run(tensors).map_err(failed)
 }
 
 impl Engine for TractEngine {
@@ -69,26 +95,55 @@ impl Engine for TractEngine {
     }
 
     fn run(&mut self, inputs: &[Input<'_>], outputs: &mut [Output]) -> Result<()> {
-        self.tensors.clear();
-        for name in &self.inputs {
-            let input = inputs
-                .iter()
-                .find(|i| i.name == name)
-                .ok_or_else(|| failed(format!("no value given for graph input `{name}`")))?;
-            let tensor = Tensor::from_shape(input.shape, input.data).map_err(failed)?;
-            self.tensors.push(tensor.into_tvalue());
-        }
-        let results = self.state.run(std::mem::take(&mut self.tensors)).map_err(failed)?;
+        let ordered = self
+            .inputs
+            .iter()
+            .map(|name| {
+                inputs
+                    .iter()
+                    .find(|i| i.name == name)
+                    .copied()
+                    .ok_or_else(|| failed(format!("no value given for graph input `{name}`")))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let rows = ordered.first().map_or(0, |i| i.shape[0]);
+        let threads = self.states.len().min(rows / MIN_ROWS_PER_THREAD).max(1);
+        let per = rows.div_ceil(threads);
+        let ordered = &ordered;
+        let parts: Vec<Result<TVec<TValue>>> = if threads == 1 {
+            vec![run_rows(&mut self.states[0], ordered, 0..rows)]
+        } else {
+            std::thread::scope(|scope| {
+                let handles: Vec<_> = self.states[..threads]
+                    .iter_mut()
+                    .enumerate()
+                    .map(|(t, state)| {
+                        let range = t * per..((t + 1) * per).min(rows);
+                        scope.spawn(move || run_rows(state, ordered, range))
+                    })
+                    .collect();
+                handles.into_iter().map(|h| h.join().expect("a tract worker panicked")).collect()
+            })
+        };
+        let parts = parts.into_iter().collect::<Result<Vec<_>>>()?;
         for output in outputs.iter_mut() {
             let at = self
                 .outputs
                 .iter()
                 .position(|n| *n == output.name)
                 .ok_or_else(|| failed(format!("the graph has no output `{}`", output.name)))?;
-            let value = &results[at];
-            let plain = value.try_as_plain_ram().map_err(failed)?;
-            let data = plain.as_slice::<f32>().map_err(failed)?;
-            output.fill(value.shape().iter().copied(), data);
+            output.shape.clear();
+            output.data.clear();
+            for part in &parts {
+                let value = &part[at];
+                let plain = value.try_as_plain_ram().map_err(failed)?;
+                output.data.extend_from_slice(plain.as_slice::<f32>().map_err(failed)?);
+                if output.shape.is_empty() {
+                    output.shape.extend_from_slice(value.shape());
+                } else {
+                    output.shape[0] += value.shape()[0];
+                }
+            }
         }
         Ok(())
     }

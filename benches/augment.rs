@@ -1,0 +1,42 @@
+//! End to end: `augment` of the shipped demo (`models/acrobot/demo.mcap`, or
+//! `$CTDG_BENCH_DATA`) with the shipped S-CTDG model (`models/acrobot/s-ctdg.onnx`, or
+//! `$CTDG_BENCH_MODEL`) on tract, factor 4, into a temporary directory: read, batch, infer,
+//! encode, write and commit. Throughput is in transitions written (observed + counterfactual),
+//! as in the `augment` summary line.
+//!
+//! ```sh
+//! cargo bench --bench augment
+//! ```
+use criterion::{criterion_group, criterion_main, Criterion, SamplingMode, Throughput};
+use ctdg_infer::{
+    augment::{augment, AugmentOptions},
+    backend::{self, BackendChoice, BackendOptions},
+    dataset::Dataset,
+    model::{CounterfactualModel, ModelInfo},
+};
+
+mod common;
+
+const FACTOR: u32 = 4;
+
+fn end_to_end(c: &mut Criterion) {
+    let dataset = Dataset::open(&common::data_path()).expect("the dataset is valid");
+    let info = ModelInfo::read(&common::model_path()).expect("the model loads");
+    let spec = info.spec().expect("the model declares its contract");
+    let selection = backend::open(BackendChoice::Tract, &info, &BackendOptions::default()).expect("tract loads the model");
+    let mut model = CounterfactualModel::new(info, spec, selection.engine).expect("a counterfactual model");
+    let dir = tempfile::tempdir().expect("a temporary directory");
+    let options = AugmentOptions { factor: FACTOR, ..AugmentOptions::new(dir.path().join("augmented.mcap")) };
+
+    let mut group = c.benchmark_group("augment");
+    // One run takes a large fraction of a second: one run per sample.
+    group.sampling_mode(SamplingMode::Flat);
+    group.throughput(Throughput::Elements(dataset.transitions * FACTOR as u64));
+    group.bench_function(format!("tract/factor-{FACTOR}"), |b| {
+        b.iter(|| augment(&dataset, &mut model, &options).expect("augment succeeds"))
+    });
+    group.finish();
+}
+
+criterion_group! { name = benches; config = common::criterion(); targets = end_to_end }
+criterion_main!(benches);

@@ -1,0 +1,501 @@
+"""Side-by-side: `ctdg-infer augment` against the same job done the Python way, on one machine.
+
+The Python pipelines are what a user of the usual tools would write: read the MCAP with the
+`mcap` library and decode `ctdg.Transition` with protobuf, draw `factor - 1` counterfactual
+actions per observed transition with numpy (uniformly among the other discrete actions,
+one-hot), run the model in batches of `--batch` rows, and write the augmented MCAP (every
+input record copied, then the counterfactuals on `/ctdg/counterfactuals`). The model runs on
+onnxruntime-python, or on PyTorch as a module that replays the ONNX graph's nodes with torch
+ops on the file's own weights (checked against onnxruntime before anything is timed).
+
+Every pipeline is timed from start to finished file (model loading included, Python imports
+and process start-up excluded for Python; the whole process for `ctdg-infer`), `--repeats`
+times, median taken. Throughput is (observed + counterfactual) transitions written per second,
+the definition of the `augment` summary line. torch, onnxruntime and ctdg-infer all get as many
+threads as there are cores.
+
+    .venv/bin/python benches/compare.py                       # 20 000 transitions, 3 repeats
+    .venv/bin/python benches/compare.py --write benches/RESULTS.md
+    .venv/bin/python benches/compare.py --smoke               # 300 transitions, 1 repeat
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import math
+import os
+import platform
+import re
+import shlex
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import onnx
+import onnxruntime
+import torch
+from mcap.reader import make_reader
+from mcap.writer import Writer
+from onnx import numpy_helper
+
+from ctdg_train import ctdg_pb2
+from ctdg_train.dataset import schema_data
+
+ROOT = Path(__file__).resolve().parent.parent
+TRANSITIONS_TOPIC = "/ctdg/transitions"
+COUNTERFACTUALS_TOPIC = "/ctdg/counterfactuals"
+TARGETS = {"onnxruntime-python": 5.0, "PyTorch": 10.0}
+CORES = len(os.sched_getaffinity(0))
+
+
+# --- The model, two ways --------------------------------------------------------------------
+
+class OrtModel:
+    """onnxruntime-python on its CPU provider."""
+
+    name = "onnxruntime-python"
+
+    def __init__(self, path: Path):
+        options = onnxruntime.SessionOptions()
+        options.intra_op_num_threads = CORES
+        self.session = onnxruntime.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+        self.model_id = self.session.get_modelmeta().custom_metadata_map["ctdg.model_id"]
+
+    def __call__(self, state, next_state, action, cf_action):
+        feeds = {"state": state, "next_state": next_state, "action": action, "cf_action": cf_action}
+        cf_next_state, cf_reward = self.session.run(["cf_next_state", "cf_reward"], feeds)
+        return cf_next_state, cf_reward
+
+
+def _gemm(node, a, b, c=None):
+    attrs = {attr.name: onnx.helper.get_attribute_value(attr) for attr in node.attribute}
+    a = a.T if attrs.get("transA", 0) else a
+    b = b.T if attrs.get("transB", 0) else b
+    alpha, beta = attrs.get("alpha", 1.0), attrs.get("beta", 1.0)
+    return alpha * (a @ b) if c is None else torch.addmm(c, a, b, beta=beta, alpha=alpha)
+
+
+def _reshape(node, x, shape):
+    allowzero = any(a.name == "allowzero" and a.i for a in node.attribute)
+    dims = [x.shape[i] if d == 0 and not allowzero else d for i, d in enumerate(shape.tolist())]
+    return x.reshape(dims)
+
+
+def _axis(node, default):
+    return next((a.i for a in node.attribute if a.name == "axis"), default)
+
+
+# The ONNX operators of the shipped graphs, as torch ops.
+TORCH_OPS = {
+    "Gemm": _gemm,
+    "MatMul": lambda node, a, b: a @ b,
+    "Add": lambda node, a, b: a + b,
+    "Sub": lambda node, a, b: a - b,
+    "Mul": lambda node, a, b: a * b,
+    "Div": lambda node, a, b: a / b,
+    "Relu": lambda node, x: torch.relu(x),
+    "Concat": lambda node, *xs: torch.cat(xs, dim=_axis(node, 0)),
+    "Reshape": _reshape,
+    "Flatten": lambda node, x: x.reshape(math.prod(x.shape[:_axis(node, 1)]), -1),
+}
+
+
+class OnnxReplay(torch.nn.Module):
+    """The ONNX graph's nodes replayed in order as torch ops, on the file's initializers."""
+
+    def __init__(self, path: Path):
+        super().__init__()
+        model = onnx.load(str(path))
+        self.model_id = {p.key: p.value for p in model.metadata_props}["ctdg.model_id"]
+        graph = model.graph
+        unknown = sorted({n.op_type for n in graph.node} - TORCH_OPS.keys())
+        if unknown:
+            raise SystemExit(f"{path}: the torch replay has no translation for ONNX operators {unknown}")
+        for i, init in enumerate(graph.initializer):
+            self.register_buffer(f"w{i}", torch.from_numpy(numpy_helper.to_array(init).copy()))
+        self.initializer_names = [init.name for init in graph.initializer]
+        self.nodes = list(graph.node)
+        self.outputs = [o.name for o in graph.output]
+
+    def forward(self, **inputs):
+        values = dict(zip(self.initializer_names, self.buffers()))
+        values.update(inputs)
+        for node in self.nodes:
+            values[node.output[0]] = TORCH_OPS[node.op_type](node, *(values[i] for i in node.input))
+        return [values[name] for name in self.outputs]
+
+
+class TorchModel:
+    """PyTorch on the CPU, in inference mode."""
+
+    name = "PyTorch"
+
+    def __init__(self, path: Path):
+        torch.set_num_threads(CORES)
+        self.module = OnnxReplay(path).eval()
+        self.model_id = self.module.model_id
+        self.output_names = self.module.outputs
+
+    def __call__(self, state, next_state, action, cf_action):
+        with torch.inference_mode():
+            outputs = self.module(state=torch.from_numpy(state), next_state=torch.from_numpy(next_state),
+                                  action=torch.from_numpy(action), cf_action=torch.from_numpy(cf_action))
+        named = dict(zip(self.output_names, outputs))
+        return named["cf_next_state"].numpy(), named["cf_reward"].numpy()
+
+
+# --- The Python augment pipeline ------------------------------------------------------------
+
+def python_augment(model_class, model_path: Path, data: Path, out: Path, factor: int, batch: int, seed: int):
+    """Augments `data` into `out` the way a Python user would; returns (observed, counterfactual)."""
+    model = model_class(model_path)
+    model_id = model.model_id
+    rng = np.random.default_rng(seed)
+    per = factor - 1
+    with open(data, "rb") as source, open(out, "wb") as sink:
+        reader = make_reader(source)
+        summary = reader.get_summary()
+        writer = Writer(sink)
+        writer.start(profile=reader.get_header().profile, library="benches/compare.py")
+        # Copy the schemas, channels and metadata, then add the counterfactual channel.
+        schema_ids = {sid: writer.register_schema(s.name, s.encoding, s.data) for sid, s in summary.schemas.items()}
+        channel_ids = {cid: writer.register_channel(c.topic, c.message_encoding, schema_ids.get(c.schema_id, 0), c.metadata)
+                       for cid, c in summary.channels.items()}
+        spec = None
+        for record in reader.iter_metadata():
+            writer.add_metadata(record.name, record.metadata)
+            if record.name == "ctdg.dataset":
+                spec = record.metadata
+        if spec is None:
+            raise SystemExit(f"{data}: no ctdg.dataset metadata record")
+        n_actions = int(spec["action_space"].split(":")[1])
+        stack_len, state_dim = int(spec["stack_len"]), int(spec["state_dim"])
+        one_hot = np.eye(n_actions, dtype=np.float32)
+        cf_channel = writer.register_channel(COUNTERFACTUALS_TOPIC, "protobuf",
+                                             writer.register_schema("ctdg.Transition", "protobuf", schema_data()))
+        pending = []
+        written = 0
+
+        def flush():
+            nonlocal written
+            if not pending:
+                return
+            # Build the batch: each observed row repeated once per counterfactual action.
+            state = np.array([t.state for _, t in pending], dtype=np.float32).reshape(-1, stack_len, state_dim)
+            next_frame = np.array([t.next_frame for _, t in pending], dtype=np.float32)
+            observed = np.array([t.discrete_action for _, t in pending])
+            draws = rng.integers(0, n_actions - 1, size=(len(pending), per))
+            cf = draws + (draws >= observed[:, None])
+            cf_next, cf_reward = model(np.repeat(state, per, axis=0), np.repeat(next_frame, per, axis=0),
+                                       one_hot[np.repeat(observed, per)], one_hot[cf.ravel()])
+            if not (np.isfinite(cf_next).all() and np.isfinite(cf_reward).all()):
+                raise SystemExit("the model returned non-finite values")
+            # Write one counterfactual message per row, in source order.
+            for i, (message, t) in enumerate(pending):
+                for j in range(per):
+                    row = i * per + j
+                    generated = ctdg_pb2.Transition(
+                        index=written, episode=t.episode, step=t.step, state=t.state,
+                        next_frame=cf_next[row].tolist(), discrete_action=int(cf[i, j]),
+                        reward=float(cf_reward[row, 0]), terminated=t.terminated, truncated=t.truncated,
+                        origin=ctdg_pb2.COUNTERFACTUAL, source_index=t.index, generator=model_id)
+                    writer.add_message(cf_channel, log_time=message.log_time, publish_time=message.publish_time,
+                                       data=generated.SerializeToString(), sequence=written)
+                    written += 1
+            pending.clear()
+
+        # Copy every message; gather observed transitions into batches of `batch` rows.
+        observed_count = 0
+        for _, channel, message in reader.iter_messages():
+            writer.add_message(channel_ids[channel.id], log_time=message.log_time, publish_time=message.publish_time,
+                               data=message.data, sequence=message.sequence)
+            if channel.topic == TRANSITIONS_TOPIC:
+                pending.append((message, ctdg_pb2.Transition.FromString(message.data)))
+                observed_count += 1
+                if len(pending) * per >= batch:
+                    flush()
+        flush()
+        for attachment in reader.iter_attachments():
+            writer.add_attachment(attachment.create_time, attachment.log_time, attachment.name,
+                                  attachment.media_type, attachment.data)
+        writer.add_metadata("ctdg.augmentation", {"model_id": model_id, "factor": str(factor), "seed": str(seed),
+                                                  "backend": model.name, "observed": str(observed_count),
+                                                  "counterfactuals": str(written), "tool": "benches/compare.py"})
+        writer.finish()
+    return observed_count, written
+
+
+def count_messages(path: Path) -> dict[str, int]:
+    """Messages per topic, from the file's summary."""
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    return {summary.channels[cid].topic: n for cid, n in summary.statistics.channel_message_counts.items()}
+
+
+# --- Timing ---------------------------------------------------------------------------------
+
+@dataclass
+class Row:
+    pipeline: str
+    seconds: list[float]
+    transitions: int
+    note: str = ""
+
+    @property
+    def median(self) -> float:
+        return statistics.median(self.seconds)
+
+    @property
+    def rate(self) -> float:
+        return self.transitions / self.median
+
+
+def time_python(model_class, args, data: Path, work: Path, expected: int) -> Row:
+    seconds = []
+    for _ in range(args.repeats):
+        out = work / "python.augmented.mcap"
+        started = time.perf_counter()
+        observed, generated = python_augment(model_class, args.model, data, out, args.factor, args.batch, args.seed)
+        seconds.append(time.perf_counter() - started)
+        check_output(out, observed, expected, args.factor)
+        out.unlink()
+    return Row(f"Python + {model_class.name}", seconds, observed + generated)
+
+
+def time_ctdg_infer(backend: str, args, data: Path, work: Path, expected: int, commands: list[str]) -> Row | str:
+    """One `ctdg-infer augment` pipeline, or the reason it cannot run here."""
+    out = work / "ctdg-infer.augmented.mcap"
+    command = [str(args.ctdg_infer), "augment", str(args.model), str(data), "-o", str(out),
+               "--factor", str(args.factor), "--seed", str(args.seed), "--batch", str(args.batch),
+               "--backend", backend, "--threads", str(CORES)]
+    commands.append(shlex.join(command))
+    seconds, reported = [], []
+    for _ in range(args.repeats):
+        started = time.perf_counter()
+        result = subprocess.run(command, capture_output=True, text=True, env=child_env())
+        seconds.append(time.perf_counter() - started)
+        if result.returncode != 0:
+            return result.stderr.strip().splitlines()[-1] if result.stderr.strip() else f"exit status {result.returncode}"
+        match = re.search(r"(\d+) observed \+ (\d+) counterfactual .* in ([\d.]+) s", result.stdout)
+        observed, generated, inside = int(match[1]), int(match[2]), float(match[3])
+        reported.append((observed + generated) / inside)
+        check_output(out, observed, expected, args.factor)
+        out.unlink()
+    note = f"{statistics.median(reported):,.0f}/s by its own summary line (excludes start-up and the validation pass)"
+    return Row(f"ctdg-infer augment --backend {backend}", seconds, observed + generated, note)
+
+
+def check_output(out: Path, observed: int, expected: int, factor: int) -> None:
+    counts = count_messages(out)
+    want = {TRANSITIONS_TOPIC: expected, COUNTERFACTUALS_TOPIC: expected * (factor - 1)}
+    got = {topic: counts.get(topic, 0) for topic in want}
+    if observed != expected or got != want:
+        raise SystemExit(f"{out}: wrote {got}, expected {want}")
+
+
+def time_inference(model, batch_inputs, repeats: int) -> float:
+    """Rows per second of one model call on a full batch: median over calls after a warm-up."""
+    rows = len(batch_inputs[0])
+    for _ in range(2):
+        model(*batch_inputs)
+    calls = []
+    # At least 5 calls per repeat, and at least a second of them.
+    for _ in range(repeats):
+        started = time.perf_counter()
+        while len(calls) < 5 or time.perf_counter() - started < 1.0:
+            t = time.perf_counter()
+            model(*batch_inputs)
+            calls.append(time.perf_counter() - t)
+    return rows / statistics.median(calls)
+
+
+def inference_batch(data: Path, rows: int, factor: int, seed: int):
+    """A batch of `rows` model rows built from the dataset's first transitions, as the pipeline builds it."""
+    with open(data, "rb") as f:
+        reader = make_reader(f)
+        spec = next(m.metadata for m in reader.iter_metadata() if m.name == "ctdg.dataset")
+        transitions = []
+        for _, _, message in reader.iter_messages(topics=[TRANSITIONS_TOPIC]):
+            transitions.append(ctdg_pb2.Transition.FromString(message.data))
+            if len(transitions) * (factor - 1) >= rows:
+                break
+    n_actions, per = int(spec["action_space"].split(":")[1]), factor - 1
+    one_hot = np.eye(n_actions, dtype=np.float32)
+    state = np.array([t.state for t in transitions], dtype=np.float32).reshape(len(transitions), int(spec["stack_len"]), -1)
+    next_frame = np.array([t.next_frame for t in transitions], dtype=np.float32)
+    observed = np.array([t.discrete_action for t in transitions])
+    draws = np.random.default_rng(seed).integers(0, n_actions - 1, size=(len(transitions), per))
+    cf = draws + (draws >= observed[:, None])
+    inputs = (np.repeat(state, per, axis=0), np.repeat(next_frame, per, axis=0),
+              one_hot[np.repeat(observed, per)], one_hot[cf.ravel()])
+    return tuple(np.ascontiguousarray(x[:rows]) for x in inputs)
+
+
+# --- Inputs and environment -----------------------------------------------------------------
+
+def child_env() -> dict[str, str]:
+    """The environment for ctdg-infer: this Python's prefix as VIRTUAL_ENV, where it finds ONNX Runtime."""
+    return {**os.environ, "VIRTUAL_ENV": os.environ.get("VIRTUAL_ENV", sys.prefix)}
+
+
+def dataset(args, commands: list[str]) -> Path:
+    """`--data`, or a collected Acrobot dataset cached in the temporary directory."""
+    if args.data:
+        return args.data
+    cache = Path(tempfile.gettempdir()) / "ctdg-compare"
+    cache.mkdir(exist_ok=True)
+    path = cache / f"acrobot-{args.transitions}-seed3.mcap"
+    command = [sys.executable, "-m", "ctdg_train", "collect", "--env", "acrobot",
+               "--transitions", str(args.transitions), "--seed", "3", "--out", str(path)]
+    commands.append(shlex.join(command) + "   # once, then cached")
+    if not path.exists():
+        partial = path.with_suffix(".partial")
+        print(f"collecting {args.transitions} transitions into {path}", file=sys.stderr)
+        subprocess.run([*command[:-1], str(partial)], check=True, stderr=subprocess.DEVNULL)
+        os.replace(partial, path)
+    return path
+
+
+def cpu_model() -> str:
+    try:
+        lscpu = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
+    except FileNotFoundError:
+        return platform.processor() or "unknown"
+    return next((line.split(":", 1)[1].strip() for line in lscpu.splitlines() if line.startswith("Model name")), "unknown")
+
+
+def ctdg_infer_bench(args) -> str:
+    """The lead's `ctdg-infer bench` command, if this build has it."""
+    result = subprocess.run([str(args.ctdg_infer), "bench", "--help"], capture_output=True, text=True)
+    if result.returncode != 0:
+        return f"not measured: `{args.ctdg_infer.name} bench --help` fails in this build (no `bench` command yet)"
+    return "measured by `ctdg-infer bench`: see the section \"ctdg-infer bench\""
+
+
+# --- Report ---------------------------------------------------------------------------------
+
+def report(args, data: Path, observed: int, rows: list[Row], unavailable: dict[str, str],
+           inference: list[tuple[str, float]], bench_note: str, commands: list[str]) -> str:
+    lines = [
+        "## Side-by-side comparison",
+        "",
+        f"Generated by `benches/compare.py`{' (smoke mode: numbers not meaningful)' if args.smoke else ''}.",
+        "",
+        f"- Machine: {cpu_model()}, {CORES} cores ({os.cpu_count()} logical CPUs online), {platform.system()} {platform.release()}",
+        f"- Date: {datetime.datetime.now().astimezone().isoformat(timespec='seconds')}",
+        f"- Versions: Python {platform.python_version()}, onnxruntime {onnxruntime.__version__}, "
+        f"torch {torch.__version__}, numpy {np.__version__}",
+        f"- Threads: torch.set_num_threads({CORES}), onnxruntime intra_op_num_threads={CORES}, "
+        f"ctdg-infer --threads {CORES}",
+        f"- Model: `{args.model}`; data: `{data}` ({observed} observed transitions); factor {args.factor}, "
+        f"batch {args.batch} rows, median of {args.repeats} run(s)",
+        "",
+        "### End-to-end augment",
+        "",
+        "Wall-clock seconds from start to finished file (Python: model loading included, imports excluded; "
+        "ctdg-infer: the whole process), and (observed + counterfactual) transitions written per second.",
+        "",
+        "| pipeline | seconds (median) | transitions/s | note |",
+        "|---|---:|---:|---|",
+    ]
+    for row in rows:
+        lines.append(f"| {row.pipeline} | {row.median:.2f} | {row.rate:,.0f} | {row.note} |")
+    for pipeline, why in unavailable.items():
+        lines.append(f"| {pipeline} | | | not available: {why} |")
+    lines += ["", "| ratio | measured | target | |", "|---|---:|---:|---|"]
+    python_rows = {r.pipeline.removeprefix("Python + "): r for r in rows if r.pipeline.startswith("Python")}
+    for ours in (r for r in rows if r.pipeline.startswith("ctdg-infer")):
+        backend = ours.pipeline.split()[-1]
+        for name, target in TARGETS.items():
+            ratio = ours.rate / python_rows[name].rate
+            verdict = "met" if ratio >= target else "**not met**"
+            lines.append(f"| ctdg-infer ({backend}) / Python + {name} | {ratio:.1f}x | >= {target:.0f}x | {verdict} |")
+    lines += ["", f"### Pure inference, batch {args.batch} rows", "", "| engine | rows/s |", "|---|---:|"]
+    for name, rate in inference:
+        lines.append(f"| {name} | {rate:,.0f} |")
+    lines += [f"| ctdg-infer | {bench_note} |", "", "### Commands", "", "```sh"]
+    lines += commands
+    lines += ["```", ""]
+    return "\n".join(lines)
+
+
+def write_results(path: Path, section: str) -> None:
+    """Writes the comparison into `path`, keeping its "ctdg-infer bench" section if it has one."""
+    kept = "## ctdg-infer bench\n\n<!-- The lead fills this in with `ctdg-infer bench` figures. -->\n\n(to be filled)\n"
+    if path.exists():
+        old = path.read_text()
+        at = old.find("## ctdg-infer bench")
+        if at >= 0:
+            kept = old[at:]
+    header = ("# Benchmarks\n\n"
+              "Criterion benchmarks (`cargo bench`, see each `benches/*.rs`) measure the library's parts; "
+              "`benches/compare.py` compares the whole job with the Python way of doing it.\n\n")
+    path.write_text(header + section + "\n" + kept)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--model", type=Path, default=ROOT / "models/acrobot/s-ctdg.onnx")
+    parser.add_argument("--data", type=Path, help="input MCAP (default: collect --transitions of Acrobot, seed 3, cached)")
+    parser.add_argument("--transitions", type=int, default=20000, help="transitions to collect without --data")
+    parser.add_argument("--ctdg-infer", type=Path,
+                        default=Path(os.environ.get("CARGO_TARGET_DIR", ROOT / "target")) / "release/ctdg-infer")
+    parser.add_argument("--factor", type=int, default=4)
+    parser.add_argument("--batch", type=int, default=4096, help="model rows per batch")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--repeats", type=int, default=3, help="runs of each pipeline; the median is reported")
+    parser.add_argument("--smoke", action="store_true", help="a quick check that everything runs: 300 transitions, 1 repeat")
+    parser.add_argument("--write", type=Path, metavar="RESULTS.md", help="also write the report into this file")
+    args = parser.parse_args()
+    if args.smoke:
+        args.transitions, args.repeats = 300, 1
+    if not args.ctdg_infer.exists():
+        raise SystemExit(f"{args.ctdg_infer} does not exist: build it with `cargo build --release`, or pass --ctdg-infer")
+    commands = [shlex.join([sys.executable, *sys.argv])]
+    data = dataset(args, commands)
+    observed = count_messages(data)[TRANSITIONS_TOPIC]
+
+    # Check the torch replay against onnxruntime before timing anything.
+    batch_inputs = inference_batch(data, args.batch, args.factor, args.seed)
+    ort_model, torch_model = OrtModel(args.model), TorchModel(args.model)
+    difference = max(float(np.abs(a - b).max()) for a, b in zip(ort_model(*batch_inputs), torch_model(*batch_inputs)))
+    if difference > 1e-4:
+        raise SystemExit(f"the torch replay differs from onnxruntime by {difference:.2e} (> 1e-4)")
+    print(f"torch replay matches onnxruntime: max |difference| {difference:.1e}", file=sys.stderr)
+
+    # Pure inference at the pipeline's batch size.
+    inference = [("onnxruntime-python (CPUExecutionProvider)", time_inference(ort_model, batch_inputs, args.repeats)),
+                 ("PyTorch (CPU, inference mode)", time_inference(torch_model, batch_inputs, args.repeats))]
+
+    # The end-to-end pipelines, each --repeats times.
+    rows, unavailable = [], {}
+    with tempfile.TemporaryDirectory(prefix="ctdg-compare-") as work:
+        work = Path(work)
+        for model_class in (OrtModel, TorchModel):
+            print(f"timing Python + {model_class.name}", file=sys.stderr)
+            rows.append(time_python(model_class, args, data, work, observed))
+        for backend in ("tract", "ort-cpu"):
+            print(f"timing ctdg-infer --backend {backend}", file=sys.stderr)
+            result = time_ctdg_infer(backend, args, data, work, observed, commands)
+            if isinstance(result, Row):
+                rows.append(result)
+            elif backend == "tract":
+                raise SystemExit(f"ctdg-infer --backend tract failed: {result}")
+            else:
+                unavailable[f"ctdg-infer augment --backend {backend}"] = result
+
+    section = report(args, data, observed, rows, unavailable, inference, ctdg_infer_bench(args), commands)
+    print(section)
+    if args.write:
+        write_results(args.write, section)
+        print(f"wrote {args.write}", file=sys.stderr)
+
+
+if __name__ == "__main__":
+    main()
