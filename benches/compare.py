@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import json
 import math
 import os
 import platform
@@ -370,18 +371,28 @@ def cpu_model() -> str:
     return next((line.split(":", 1)[1].strip() for line in lscpu.splitlines() if line.startswith("Model name")), "unknown")
 
 
-def ctdg_infer_bench(args) -> str:
-    """The lead's `ctdg-infer bench` command, if this build has it."""
-    result = subprocess.run([str(args.ctdg_infer), "bench", "--help"], capture_output=True, text=True)
+def ctdg_infer_bench(args, rows: int, commands: list[str]) -> list[tuple[str, str]]:
+    """`ctdg-infer bench` at the same batch size, every backend that opens here; or why not."""
+    name = "ctdg-infer bench"
+    if subprocess.run([str(args.ctdg_infer), "bench", "--help"], capture_output=True).returncode != 0:
+        return [(name, f"not measured: `{args.ctdg_infer.name} bench --help` fails (this build has no `bench` command)")]
+    command = [str(args.ctdg_infer), "bench", str(args.model), "--batch", str(rows), "--backend", "all",
+               "--threads", str(CORES), "--seconds", str(1.0 if args.smoke else 3.0), "--json"]
+    commands.append(shlex.join(command))
+    result = subprocess.run(command, capture_output=True, text=True, env=child_env())
     if result.returncode != 0:
-        return f"not measured: `{args.ctdg_infer.name} bench --help` fails in this build (no `bench` command yet)"
-    return "measured by `ctdg-infer bench`: see the section \"ctdg-infer bench\""
+        return [(name, f"failed: {result.stderr.strip()}")]
+    report = json.loads(result.stdout)
+    measured = [(f"ctdg-infer bench --backend {r['measurement']['backend']}", f"{r['measurement']['rows_per_second']:,.0f}")
+                for r in report["results"]]
+    return measured + [(name, f"skipped {why}") for why in report["skipped"]]
 
 
 # --- Report ---------------------------------------------------------------------------------
 
 def report(args, data: Path, observed: int, rows: list[Row], unavailable: dict[str, str],
-           inference: list[tuple[str, float]], bench_note: str, commands: list[str]) -> str:
+           inference: list[tuple[str, str]], batch_rows: int, load: tuple[float, float, float],
+           commands: list[str]) -> str:
     lines = [
         "## Side-by-side comparison",
         "",
@@ -395,6 +406,8 @@ def report(args, data: Path, observed: int, rows: list[Row], unavailable: dict[s
         f"ctdg-infer --threads {CORES}",
         f"- Model: `{args.model}`; data: `{data}` ({observed} observed transitions); factor {args.factor}, "
         f"batch {args.batch} rows, median of {args.repeats} run(s)",
+        f"- Load average before the run: {load[0]:.2f}, {load[1]:.2f}, {load[2]:.2f} (1, 5, 15 min; "
+        f"anything well above 0 means other work shared the cores)",
         "",
         "### End-to-end augment",
         "",
@@ -416,10 +429,10 @@ def report(args, data: Path, observed: int, rows: list[Row], unavailable: dict[s
             ratio = ours.rate / python_rows[name].rate
             verdict = "met" if ratio >= target else "**not met**"
             lines.append(f"| ctdg-infer ({backend}) / Python + {name} | {ratio:.1f}x | >= {target:.0f}x | {verdict} |")
-    lines += ["", f"### Pure inference, batch {args.batch} rows", "", "| engine | rows/s |", "|---|---:|"]
+    lines += ["", f"### Pure inference, batch {batch_rows} rows", "", "| engine | rows/s |", "|---|---:|"]
     for name, rate in inference:
-        lines.append(f"| {name} | {rate:,.0f} |")
-    lines += [f"| ctdg-infer | {bench_note} |", "", "### Commands", "", "```sh"]
+        lines.append(f"| {name} | {rate} |")
+    lines += ["", "### Commands", "", "```sh"]
     lines += commands
     lines += ["```", ""]
     return "\n".join(lines)
@@ -457,6 +470,7 @@ def main() -> None:
         args.transitions, args.repeats = 300, 1
     if not args.ctdg_infer.exists():
         raise SystemExit(f"{args.ctdg_infer} does not exist: build it with `cargo build --release`, or pass --ctdg-infer")
+    load = os.getloadavg()
     commands = [shlex.join([sys.executable, *sys.argv])]
     data = dataset(args, commands)
     observed = count_messages(data)[TRANSITIONS_TOPIC]
@@ -469,9 +483,11 @@ def main() -> None:
         raise SystemExit(f"the torch replay differs from onnxruntime by {difference:.2e} (> 1e-4)")
     print(f"torch replay matches onnxruntime: max |difference| {difference:.1e}", file=sys.stderr)
 
-    # Pure inference at the pipeline's batch size.
-    inference = [("onnxruntime-python (CPUExecutionProvider)", time_inference(ort_model, batch_inputs, args.repeats)),
-                 ("PyTorch (CPU, inference mode)", time_inference(torch_model, batch_inputs, args.repeats))]
+    # Pure inference at the pipeline's batch size (smaller if the dataset is).
+    batch_rows = len(batch_inputs[0])
+    inference = [(name, f"{time_inference(model, batch_inputs, args.repeats):,.0f}") for name, model in
+                 (("onnxruntime-python (CPUExecutionProvider)", ort_model), ("PyTorch (CPU, inference mode)", torch_model))]
+    inference += ctdg_infer_bench(args, batch_rows, commands)
 
     # The end-to-end pipelines, each --repeats times.
     rows, unavailable = [], {}
@@ -490,7 +506,7 @@ def main() -> None:
             else:
                 unavailable[f"ctdg-infer augment --backend {backend}"] = result
 
-    section = report(args, data, observed, rows, unavailable, inference, ctdg_infer_bench(args), commands)
+    section = report(args, data, observed, rows, unavailable, inference, batch_rows, load, commands)
     print(section)
     if args.write:
         write_results(args.write, section)

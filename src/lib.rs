@@ -7,9 +7,10 @@
 //! - [`model`] and [`backend`]: ONNX files and the engines (tract, ONNX Runtime) that run
 //!   them; nothing of MCAP.
 //! - [`augment`]: where datasets and models meet (Algorithms 1 and 2 of the thesis).
-//! - [`inspect`]: reports on a model or a dataset.
+//! - [`inspect`]: reports on a model or a dataset; [`bench`]: inference throughput.
 pub mod augment;
 pub mod backend;
+pub mod bench;
 pub mod contract;
 pub mod dataset;
 pub mod error;

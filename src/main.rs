@@ -11,6 +11,7 @@ use clap::{Parser, Subcommand};
 use ctdg_infer::{
     augment::{augment, AugmentOptions},
     backend::{self, BackendChoice, BackendOptions},
+    bench,
     dataset::Dataset,
     inspect::inspect,
     model::{CounterfactualModel, ModelInfo},
@@ -56,6 +57,26 @@ enum Command {
         #[command(flatten)]
         backend: BackendFlags,
     },
+    /// Inference throughput per backend and batch size, against the measured GEMM ceiling.
+    Bench {
+        model: PathBuf,
+        /// Batch sizes, comma-separated.
+        #[arg(long, value_delimiter = ',', default_value = "1,8,64,512,4096")]
+        batch: Vec<usize>,
+        /// `all` (every backend that opens here) or a comma-separated list.
+        #[arg(long, default_value = "all")]
+        backend: String,
+        /// Seconds of timed runs per backend and batch size, after a warm-up.
+        #[arg(long, default_value_t = 5.0)]
+        seconds: f64,
+        /// Print JSON instead of a table.
+        #[arg(long)]
+        json: bool,
+        #[arg(long, value_name = "PATH")]
+        ort_lib: Option<PathBuf>,
+        #[arg(long)]
+        threads: Option<usize>,
+    },
     /// Show what a model (.onnx) or a dataset (.mcap) declares.
     Inspect {
         file: PathBuf,
@@ -97,6 +118,59 @@ fn run(cli: Cli) -> Result<()> {
                 (report.observed + report.counterfactuals) as f64 / report.seconds.max(1e-9),
                 report.backend
             );
+        }
+        Command::Bench { model, batch, backend, seconds, json, ort_lib, threads } => {
+            let options = BackendOptions { ort_lib, threads };
+            let info = ModelInfo::read(&model)?;
+            let all = backend == "all";
+            let choices: Vec<BackendChoice> = if all {
+                vec![BackendChoice::Tract, BackendChoice::OrtCpu, BackendChoice::OrtCuda]
+            } else {
+                backend.split(',').map(|b| b.parse().map_err(anyhow::Error::msg)).collect::<Result<_>>()?
+            };
+            let cpu: Vec<BackendChoice> =
+                choices.iter().copied().filter(|c| matches!(c, BackendChoice::Tract | BackendChoice::OrtCpu)).collect();
+            let ceiling = bench::ceiling(if cpu.is_empty() { &[BackendChoice::Tract] } else { &cpu }, &options)?;
+            let mut rows = Vec::new();
+            let mut skipped = Vec::new();
+            for choice in choices {
+                for &b in &batch {
+                    match bench::measure(&info, choice, &options, b, seconds) {
+                        Ok(m) => rows.push(m),
+                        // With `all`, a backend that cannot open here is reported, not fatal.
+                        Err(e) if all => {
+                            skipped.push(format!("{choice}: {e}"));
+                            break;
+                        }
+                        Err(e) => return Err(e.into()),
+                    }
+                }
+            }
+            if json {
+                let report = serde_json::json!({
+                    "model": model, "flops_per_row": info.flops_per_row, "ceiling": ceiling,
+                    "results": rows.iter().map(|m| {
+                        let gflops = m.gflops(info.flops_per_row);
+                        serde_json::json!({"measurement": m, "gflops": gflops, "share_of_ceiling": gflops / ceiling.gflops})
+                    }).collect::<Vec<_>>(),
+                    "skipped": skipped,
+                });
+                println!("{}", serde_json::to_string_pretty(&report)?);
+            } else {
+                println!("GEMM ceiling: {:.1} GFLOP/s ({})", ceiling.gflops, ceiling.how);
+                println!("model: {} ({:.3} MFLOP per row)", model.display(), info.flops_per_row as f64 * 1e-6);
+                println!("{:9} {:>6} {:>12} {:>12} {:>12} {:>9} {:>7}", "backend", "batch", "median", "p99", "rows/s", "GFLOP/s", "share");
+                for m in &rows {
+                    let gflops = m.gflops(info.flops_per_row);
+                    println!(
+                        "{:9} {:>6} {:>9.1} µs {:>9.1} µs {:>12.0} {:>9.2} {:>6.1}%",
+                        m.backend, m.batch, m.median_us, m.p99_us, m.rows_per_second, gflops, 100.0 * gflops / ceiling.gflops
+                    );
+                }
+                for s in skipped {
+                    println!("skipped {s}");
+                }
+            }
         }
         Command::Inspect { file, json } => {
             let report = inspect(&file)?;

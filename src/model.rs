@@ -32,8 +32,9 @@ use crate::{
     error::{Error, Result},
 };
 
-/// The subset of `onnx.proto` read here; prost skips every other field (initializers too).
-mod onnx {
+/// The subset of `onnx.proto` read here (prost skips every other field); `bench` also writes
+/// its one-node graph with it.
+pub(crate) mod onnx {
     #[derive(Clone, PartialEq, prost::Message)]
     pub struct ModelProto {
         #[prost(int64, tag = "1")]
@@ -63,10 +64,36 @@ mod onnx {
     }
     #[derive(Clone, PartialEq, prost::Message)]
     pub struct GraphProto {
+        #[prost(message, repeated, tag = "1")]
+        pub node: Vec<NodeProto>,
+        #[prost(string, tag = "2")]
+        pub name: String,
+        #[prost(message, repeated, tag = "5")]
+        pub initializer: Vec<TensorProto>,
         #[prost(message, repeated, tag = "11")]
         pub input: Vec<ValueInfoProto>,
         #[prost(message, repeated, tag = "12")]
         pub output: Vec<ValueInfoProto>,
+    }
+    #[derive(Clone, PartialEq, prost::Message)]
+    pub struct NodeProto {
+        #[prost(string, repeated, tag = "1")]
+        pub input: Vec<String>,
+        #[prost(string, repeated, tag = "2")]
+        pub output: Vec<String>,
+        #[prost(string, tag = "4")]
+        pub op_type: String,
+    }
+    #[derive(Clone, PartialEq, prost::Message)]
+    pub struct TensorProto {
+        #[prost(int64, repeated, tag = "1")]
+        pub dims: Vec<i64>,
+        #[prost(int32, tag = "2")]
+        pub data_type: i32,
+        #[prost(string, tag = "8")]
+        pub name: String,
+        #[prost(bytes = "vec", tag = "9")]
+        pub raw_data: Vec<u8>,
     }
     #[derive(Clone, PartialEq, prost::Message)]
     pub struct ValueInfoProto {
@@ -165,6 +192,9 @@ pub struct ModelInfo {
     /// Version of the default (`ai.onnx`) opset.
     pub opset: Option<i64>,
     pub producer: String,
+    /// Multiply-adds times two per batch row in the graph's `MatMul` and `Gemm` nodes with a
+    /// constant weight matrix: what the throughput figures of `bench` are measured against.
+    pub flops_per_row: u64,
 }
 
 impl ModelInfo {
@@ -198,8 +228,20 @@ impl ModelInfo {
                 })
                 .collect()
         };
+        let weights: BTreeMap<&str, &[i64]> =
+            graph.initializer.iter().map(|t| (t.name.as_str(), t.dims.as_slice())).collect();
+        let flops_per_row = graph
+            .node
+            .iter()
+            .filter(|n| n.op_type == "MatMul" || n.op_type == "Gemm")
+            .filter_map(|n| match n.input.get(1).and_then(|w| weights.get(w.as_str())) {
+                Some([k, n]) => Some(2 * (*k as u64) * (*n as u64)),
+                _ => None,
+            })
+            .sum();
         Ok(ModelInfo {
             path: path.to_path_buf(),
+            flops_per_row,
             metadata: model.metadata_props.into_iter().map(|e| (e.key, e.value)).collect(),
             inputs: tensors(graph.input),
             outputs: tensors(graph.output),

@@ -209,14 +209,18 @@ fn every_backend_matches_torch_on_the_golden_file() {
     use ctdg_infer::backend::{self, BackendChoice, BackendOptions, Input};
     let golden: Golden = serde_json::from_str(&fs::read_to_string(repo(GOLDEN)).unwrap()).unwrap();
     let info = ctdg_infer::model::ModelInfo::read(&repo(MODEL)).unwrap();
-    let mut choices = vec![BackendChoice::Tract];
+    // Relative tolerances: 1e-4 on the CPU; 1e-3 on CUDA, whose matrix products may use TF32.
+    let mut choices = vec![(BackendChoice::Tract, 1e-4)];
     let ort_missing = backend::open(BackendChoice::OrtCpu, &info, &BackendOptions::default()).is_err();
     if ort_missing {
         assert!(std::env::var_os("CTDG_REQUIRE_ORT").is_none(), "ONNX Runtime required but not found");
     } else {
-        choices.push(BackendChoice::OrtCpu);
+        choices.push((BackendChoice::OrtCpu, 1e-4));
     }
-    for choice in choices {
+    if backend::open(BackendChoice::OrtCuda, &info, &BackendOptions::default()).is_ok() {
+        choices.push((BackendChoice::OrtCuda, 1e-3));
+    }
+    for (choice, tolerance) in choices {
         let mut engine = backend::open(choice, &info, &BackendOptions::default()).unwrap().engine;
         let inputs: Vec<Input> = golden
             .inputs
@@ -229,7 +233,7 @@ fn every_backend_matches_torch_on_the_golden_file() {
             let want = &golden.outputs[&output.name];
             assert_eq!(output.shape, want.shape, "{choice}: {}", output.name);
             for (got, want) in output.data.iter().zip(&want.data) {
-                assert!((got - want).abs() <= 1e-4 * (1.0 + want.abs()), "{choice} {}: {got} vs torch {want}", output.name);
+                assert!((got - want).abs() <= tolerance * (1.0 + want.abs()), "{choice} {}: {got} vs torch {want}", output.name);
             }
         }
     }
@@ -448,4 +452,74 @@ fn inspect_reports_models_and_datasets() {
     let junk = dir.path().join("junk.bin");
     fs::write(&junk, [0xffu8; 64]).unwrap();
     refused(&["inspect", junk.to_str().unwrap()], "neither an MCAP dataset nor an ONNX model", dir.path());
+}
+
+#[test]
+fn auto_falls_back_to_tract_and_says_why() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("out.mcap");
+    let o = out.to_str().unwrap();
+    // No library at all.
+    let run = ctdg(&["augment", MODEL, DEMO, "-o", o, "--ort-lib", "/nonexistent/libonnxruntime.so"]);
+    assert!(run.status.success(), "{}", text(&run.stderr));
+    let stderr = text(&run.stderr);
+    assert!(stderr.contains("tract (CPU): ort-cuda unavailable: no usable ONNX Runtime library"), "{stderr}");
+    assert!(text(&run.stdout).contains("backend tract"));
+    // A CPU-only library (the `onnxruntime` wheel the test command installs).
+    let run = ctdg(&["augment", MODEL, DEMO, "-o", o]);
+    if ort_or_skip(&run) {
+        let stderr = text(&run.stderr);
+        let cuda_here = stderr.contains("backend: ort-cuda");
+        assert!(cuda_here || stderr.contains("no CUDA execution provider in ONNX Runtime"), "{stderr}");
+    }
+    // Asked for explicitly, CUDA is never replaced by the CPU.
+    let before = listing(dir.path());
+    let cuda_out = dir.path().join("cuda.mcap");
+    let missing = "/nonexistent/libonnxruntime.so";
+    let run = ctdg(&["augment", MODEL, DEMO, "-o", cuda_out.to_str().unwrap(), "--backend", "ort-cuda", "--ort-lib", missing]);
+    assert!(!run.status.success());
+    assert!(text(&run.stderr).contains("no usable ONNX Runtime library"), "{}", text(&run.stderr));
+    assert_eq!(listing(dir.path()), before);
+}
+
+#[test]
+fn a_too_old_onnx_runtime_is_refused_naming_both_versions() {
+    let dir = tempfile::tempdir().unwrap();
+    let lib = dir.path().join("libonnxruntime.so.1.20.0");
+    let cc = Command::new("cc")
+        .args(["-shared", "-fPIC", "-o", lib.to_str().unwrap(), "tests/data/old_ort.c"])
+        .status()
+        .expect("a C compiler (it also builds the mcap crate's zstd)");
+    assert!(cc.success());
+    let out = dir.path().join("out.mcap");
+    refused(
+        &["augment", MODEL, DEMO, "-o", out.to_str().unwrap(), "--backend", "ort-cpu", "--ort-lib", lib.to_str().unwrap()],
+        "expected version >= '1.31.x', but got '1.20.0'",
+        dir.path(),
+    );
+}
+
+#[test]
+fn bench_reports_throughput_against_the_measured_ceiling() {
+    let out = ctdg(&["bench", MODEL, "--backend", "tract", "--batch", "1,64", "--seconds", "0.2", "--json"]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let ceiling = report["ceiling"]["gflops"].as_f64().unwrap();
+    assert!(ceiling > 0.1, "{report}");
+    // The shipped MLP: 24 -> 512 -> 512 -> 512 -> 256 -> (6, 1), two FLOPs per multiply-add.
+    let flops = 2 * (24 * 512 + 512 * 512 * 2 + 512 * 256 + 256 * 6 + 256);
+    assert_eq!(report["flops_per_row"], flops);
+    let results = report["results"].as_array().unwrap();
+    assert_eq!(results.len(), 2);
+    for (r, batch) in results.iter().zip([1, 64]) {
+        let m = &r["measurement"];
+        assert_eq!(m["backend"], "tract");
+        assert_eq!(m["batch"], batch);
+        assert!(m["median_us"].as_f64().unwrap() <= m["p99_us"].as_f64().unwrap());
+        let share = r["share_of_ceiling"].as_f64().unwrap();
+        assert!(share > 0.0 && share < 1.5, "{r}");
+    }
+    let table = ctdg(&["bench", MODEL, "--backend", "tract", "--batch", "8", "--seconds", "0.1"]);
+    let stdout = text(&table.stdout);
+    assert!(stdout.contains("GEMM ceiling:") && stdout.contains("share"), "{stdout}");
 }

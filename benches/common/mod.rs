@@ -1,4 +1,6 @@
 //! What every benchmark shares: the files it runs on and criterion's short budget.
+// Each bench includes this module and uses only part of it.
+#![allow(dead_code)]
 use std::{path::PathBuf, time::Duration};
 
 use criterion::Criterion;
