@@ -1,0 +1,94 @@
+"""The two halves together: a dataset written by python_train is augmented by the Rust
+`ctdg-infer`, and its output is read back by a generic MCAP protobuf decoder (mcap_protobuf,
+from the schema embedded in the file), checked message by message, and compared with
+onnxruntime-python run on the same inputs.
+
+The binary comes from $CTDG_INFER (scripts/test.sh sets it) or the default cargo target.
+"""
+
+import os
+import pathlib
+import subprocess
+
+import numpy as np
+import onnxruntime as ort
+import pytest
+from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory
+
+REPO = pathlib.Path(__file__).resolve().parents[2]
+MODEL = REPO / "models/acrobot/s-ctdg.onnx"
+
+
+def ctdg_infer() -> pathlib.Path:
+    path = os.environ.get("CTDG_INFER")
+    if path:
+        return pathlib.Path(path)
+    default = pathlib.Path(os.environ.get("CARGO_TARGET_DIR", REPO / "target")) / "release/ctdg-infer"
+    if not default.exists():
+        pytest.skip("ctdg-infer is not built (cargo build --release, or set CTDG_INFER)")
+    return default
+
+
+def decoded(path):
+    """Every message as (topic, log_time, publish_time, raw bytes, decoded message)."""
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        return [(c.topic, m.log_time, m.publish_time, m.data, d) for _, c, m, d in reader.iter_decoded_messages(log_time_order=False)]
+
+
+@pytest.mark.parametrize("backend", ["tract", "ort-cpu"])
+def test_rust_augments_a_python_dataset_and_matches_onnxruntime(dataset_path, tmp_path, backend):
+    out = tmp_path / "augmented.mcap"
+    run = subprocess.run(
+        [str(ctdg_infer()), "augment", str(MODEL), str(dataset_path), "-o", str(out),
+         "--factor", "3", "--seed", "11", "--backend", backend],
+        capture_output=True, text=True,
+    )
+    assert run.returncode == 0, run.stderr
+    assert f"backend {backend}" in run.stdout
+
+    before, after = decoded(dataset_path), decoded(out)
+    kept = [m[:4] for m in after if m[0] != "/ctdg/counterfactuals"]
+    assert kept == [m[:4] for m in before], "an input message was lost or changed"
+    observed = {d.index: (t, d) for topic, t, _, _, d in before if topic == "/ctdg/transitions"}
+    generated = [(t, d) for topic, t, _, _, d in after if topic == "/ctdg/counterfactuals"]
+    assert len(generated) == 2 * len(observed)
+
+    # The model's inputs, rebuilt from the decoded messages alone.
+    sources = [observed[d.source_index][1] for _, d in generated]
+    one_hot = np.eye(3, dtype=np.float32)
+    inputs = {
+        "state": np.array([s.state for s in sources], np.float32).reshape(-1, 2, 6),
+        "next_state": np.array([s.next_frame for s in sources], np.float32),
+        "action": one_hot[[s.discrete_action for s in sources]],
+        "cf_action": one_hot[[d.discrete_action for _, d in generated]],
+    }
+    session = ort.InferenceSession(str(MODEL), providers=["CPUExecutionProvider"])
+    cf_next_state, cf_reward = session.run(["cf_next_state", "cf_reward"], inputs)
+
+    for i, ((log_time, cf), source) in enumerate(zip(generated, sources)):
+        assert cf.index == i and cf.origin == 1  # COUNTERFACTUAL
+        assert cf.discrete_action != source.discrete_action
+        assert (cf.episode, cf.step, list(cf.state)) == (source.episode, source.step, list(source.state))
+        assert log_time == observed[cf.source_index][0]
+        assert cf.generator == session.get_modelmeta().custom_metadata_map["ctdg.model_id"]
+    np.testing.assert_allclose([cf.next_frame for _, cf in generated], cf_next_state, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose([cf.reward for _, cf in generated], cf_reward[:, 0], rtol=1e-4, atol=1e-4)
+
+
+def test_rust_refuses_a_model_of_another_stack_length(dataset_path, tmp_path, exported):
+    """A model claiming stack_len 4 meets a dataset of stack_len 2: refused, nothing written."""
+    import onnx
+    model = onnx.load(str(exported[0]))
+    for prop in model.metadata_props:
+        if prop.key == "ctdg.stack_len":
+            prop.value = "4"
+    bad = tmp_path / "stack4.onnx"
+    onnx.save(model, str(bad))
+    out = tmp_path / "out.mcap"
+    run = subprocess.run([str(ctdg_infer()), "augment", str(bad), str(dataset_path), "-o", str(out)],
+                         capture_output=True, text=True)
+    assert run.returncode != 0
+    assert "stack_len: model `4`, dataset `2`" in run.stderr
+    assert not out.exists() and list(tmp_path.iterdir()) == [bad]
