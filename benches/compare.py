@@ -153,6 +153,21 @@ class TorchModel:
 
 # --- The Python augment pipeline ------------------------------------------------------------
 
+def model_inputs(transitions, spec: dict[str, str], rng, per: int):
+    """The model's inputs for `transitions`, each repeated once per counterfactual action drawn
+    uniformly among the other discrete actions; returns (inputs, drawn actions [N, per])."""
+    n_actions = int(spec["action_space"].split(":")[1])
+    one_hot = np.eye(n_actions, dtype=np.float32)
+    state = np.array([t.state for t in transitions], dtype=np.float32).reshape(len(transitions), int(spec["stack_len"]), -1)
+    next_frame = np.array([t.next_frame for t in transitions], dtype=np.float32)
+    observed = np.array([t.discrete_action for t in transitions])
+    draws = rng.integers(0, n_actions - 1, size=(len(transitions), per))
+    cf = draws + (draws >= observed[:, None])
+    inputs = (np.repeat(state, per, axis=0), np.repeat(next_frame, per, axis=0),
+              one_hot[np.repeat(observed, per)], one_hot[cf.ravel()])
+    return inputs, cf
+
+
 def python_augment(model_class, model_path: Path, data: Path, out: Path, factor: int, batch: int, seed: int):
     """Augments `data` into `out` the way a Python user would; returns (observed, counterfactual)."""
     model = model_class(model_path)
@@ -175,9 +190,6 @@ def python_augment(model_class, model_path: Path, data: Path, out: Path, factor:
                 spec = record.metadata
         if spec is None:
             raise SystemExit(f"{data}: no ctdg.dataset metadata record")
-        n_actions = int(spec["action_space"].split(":")[1])
-        stack_len, state_dim = int(spec["stack_len"]), int(spec["state_dim"])
-        one_hot = np.eye(n_actions, dtype=np.float32)
         cf_channel = writer.register_channel(COUNTERFACTUALS_TOPIC, "protobuf",
                                              writer.register_schema("ctdg.Transition", "protobuf", schema_data()))
         pending = []
@@ -187,14 +199,9 @@ def python_augment(model_class, model_path: Path, data: Path, out: Path, factor:
             nonlocal written
             if not pending:
                 return
-            # Build the batch: each observed row repeated once per counterfactual action.
-            state = np.array([t.state for _, t in pending], dtype=np.float32).reshape(-1, stack_len, state_dim)
-            next_frame = np.array([t.next_frame for _, t in pending], dtype=np.float32)
-            observed = np.array([t.discrete_action for _, t in pending])
-            draws = rng.integers(0, n_actions - 1, size=(len(pending), per))
-            cf = draws + (draws >= observed[:, None])
-            cf_next, cf_reward = model(np.repeat(state, per, axis=0), np.repeat(next_frame, per, axis=0),
-                                       one_hot[np.repeat(observed, per)], one_hot[cf.ravel()])
+            # Run the batch: each observed transition once per counterfactual action.
+            inputs, cf = model_inputs([t for _, t in pending], spec, rng, per)
+            cf_next, cf_reward = model(*inputs)
             if not (np.isfinite(cf_next).all() and np.isfinite(cf_reward).all()):
                 raise SystemExit("the model returned non-finite values")
             # Write one counterfactual message per row, in source order.
@@ -306,13 +313,14 @@ def time_inference(model, batch_inputs, repeats: int) -> float:
     for _ in range(2):
         model(*batch_inputs)
     calls = []
-    # At least 5 calls per repeat, and at least a second of them.
+    # Each repeat: at least 5 calls and at least a second of them.
     for _ in range(repeats):
-        started = time.perf_counter()
-        while len(calls) < 5 or time.perf_counter() - started < 1.0:
+        started, count = time.perf_counter(), 0
+        while count < 5 or time.perf_counter() - started < 1.0:
             t = time.perf_counter()
             model(*batch_inputs)
             calls.append(time.perf_counter() - t)
+            count += 1
     return rows / statistics.median(calls)
 
 
@@ -326,15 +334,7 @@ def inference_batch(data: Path, rows: int, factor: int, seed: int):
             transitions.append(ctdg_pb2.Transition.FromString(message.data))
             if len(transitions) * (factor - 1) >= rows:
                 break
-    n_actions, per = int(spec["action_space"].split(":")[1]), factor - 1
-    one_hot = np.eye(n_actions, dtype=np.float32)
-    state = np.array([t.state for t in transitions], dtype=np.float32).reshape(len(transitions), int(spec["stack_len"]), -1)
-    next_frame = np.array([t.next_frame for t in transitions], dtype=np.float32)
-    observed = np.array([t.discrete_action for t in transitions])
-    draws = np.random.default_rng(seed).integers(0, n_actions - 1, size=(len(transitions), per))
-    cf = draws + (draws >= observed[:, None])
-    inputs = (np.repeat(state, per, axis=0), np.repeat(next_frame, per, axis=0),
-              one_hot[np.repeat(observed, per)], one_hot[cf.ravel()])
+    inputs, _ = model_inputs(transitions, spec, np.random.default_rng(seed), factor - 1)
     return tuple(np.ascontiguousarray(x[:rows]) for x in inputs)
 
 
@@ -371,27 +371,28 @@ def cpu_model() -> str:
     return next((line.split(":", 1)[1].strip() for line in lscpu.splitlines() if line.startswith("Model name")), "unknown")
 
 
-def ctdg_infer_bench(args, rows: int, commands: list[str]) -> list[tuple[str, str]]:
+def ctdg_infer_bench(args, rows: int, commands: list[str]) -> list[tuple[str, float | None, str]]:
     """`ctdg-infer bench` at the same batch size, every backend that opens here; or why not."""
     name = "ctdg-infer bench"
     if subprocess.run([str(args.ctdg_infer), "bench", "--help"], capture_output=True).returncode != 0:
-        return [(name, f"not measured: `{args.ctdg_infer.name} bench --help` fails (this build has no `bench` command)")]
+        return [(name, None, f"not measured: `{args.ctdg_infer.name} bench --help` fails (this build has no `bench` command)")]
     command = [str(args.ctdg_infer), "bench", str(args.model), "--batch", str(rows), "--backend", "all",
                "--threads", str(CORES), "--seconds", str(1.0 if args.smoke else 3.0), "--json"]
     commands.append(shlex.join(command))
     result = subprocess.run(command, capture_output=True, text=True, env=child_env())
     if result.returncode != 0:
-        return [(name, f"failed: {result.stderr.strip()}")]
+        return [(name, None, f"failed: {result.stderr.strip()}")]
     report = json.loads(result.stdout)
-    measured = [(f"ctdg-infer bench --backend {r['measurement']['backend']}", f"{r['measurement']['rows_per_second']:,.0f}")
+    measured = [(f"ctdg-infer bench --backend {r['measurement']['backend']}", r["measurement"]["rows_per_second"],
+                 f"{100 * r['share_of_ceiling']:.0f}% of the {report['ceiling']['gflops']:.1f} GFLOP/s GEMM ceiling it measured")
                 for r in report["results"]]
-    return measured + [(name, f"skipped {why}") for why in report["skipped"]]
+    return measured + [(name, None, f"skipped {why}") for why in report["skipped"]]
 
 
 # --- Report ---------------------------------------------------------------------------------
 
 def report(args, data: Path, observed: int, rows: list[Row], unavailable: dict[str, str],
-           inference: list[tuple[str, str]], batch_rows: int, load: tuple[float, float, float],
+           inference: list[tuple[str, float | None, str]], batch_rows: int, load: tuple[float, float, float],
            commands: list[str]) -> str:
     lines = [
         "## Side-by-side comparison",
@@ -429,10 +430,16 @@ def report(args, data: Path, observed: int, rows: list[Row], unavailable: dict[s
             ratio = ours.rate / python_rows[name].rate
             verdict = "met" if ratio >= target else "**not met**"
             lines.append(f"| ctdg-infer ({backend}) / Python + {name} | {ratio:.1f}x | >= {target:.0f}x | {verdict} |")
-    lines += ["", f"### Pure inference, batch {batch_rows} rows", "", "| engine | rows/s |", "|---|---:|"]
-    for name, rate in inference:
-        lines.append(f"| {name} | {rate} |")
-    lines += ["", "### Commands", "", "```sh"]
+    lines += ["", f"### Pure inference, batch {batch_rows} rows", "", "| engine | rows/s | note |", "|---|---:|---|"]
+    for name, rate, note in inference:
+        lines.append(f"| {name} | {'' if rate is None else f'{rate:,.0f}'} | {note} |")
+    # What no pipeline can beat: the model's rows at the fastest inference measured here.
+    fastest = max(rate for _, rate, _ in inference if rate is not None)
+    floor = observed * (args.factor - 1) / fastest
+    bounds = ", ".join(f"{row.median / floor:.1f}x {row.pipeline}" for row in rows if row.pipeline.startswith("Python"))
+    lines += ["", f"Inference floor: the {observed * (args.factor - 1):,} model rows of one augment take {floor:.2f} s "
+              f"at the fastest rate above ({fastest:,.0f} rows/s). A pipeline spending no time outside the model "
+              f"would reach at most {bounds}.", "", "### Commands", "", "```sh"]
     lines += commands
     lines += ["```", ""]
     return "\n".join(lines)
@@ -485,7 +492,7 @@ def main() -> None:
 
     # Pure inference at the pipeline's batch size (smaller if the dataset is).
     batch_rows = len(batch_inputs[0])
-    inference = [(name, f"{time_inference(model, batch_inputs, args.repeats):,.0f}") for name, model in
+    inference = [(name, time_inference(model, batch_inputs, args.repeats), "") for name, model in
                  (("onnxruntime-python (CPUExecutionProvider)", ort_model), ("PyTorch (CPU, inference mode)", torch_model))]
     inference += ctdg_infer_bench(args, batch_rows, commands)
 

@@ -523,3 +523,16 @@ fn bench_reports_throughput_against_the_measured_ceiling() {
     let stdout = text(&table.stdout);
     assert!(stdout.contains("GEMM ceiling:") && stdout.contains("share"), "{stdout}");
 }
+
+#[test]
+fn output_is_byte_identical_across_thread_counts_and_runs() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = |name: &str, threads: &str| {
+        let path = dir.path().join(name);
+        augment_ok(&[MODEL, DEMO, "-o", path.to_str().unwrap(), "--backend", "tract", "--threads", threads, "--batch", "512"]);
+        fs::read(path).unwrap()
+    };
+    let one = run("one.mcap", "1");
+    assert!(one == run("two.mcap", "2"), "the output depends on the thread count");
+    assert!(one == run("again.mcap", "1"), "the output differs between two runs");
+}

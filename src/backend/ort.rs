@@ -154,17 +154,27 @@ impl OrtEngine {
             }
             preload_cuda(&runtime.library);
         }
-        let build = || -> ort::Result<Session> {
-            let mut builder = Session::builder(&runtime.environment)?;
-            builder = builder.with_intra_threads(options.threads.unwrap_or_else(super::cores))?;
-            if device == Device::Cuda {
-                builder = builder
-                    .with_execution_providers([ep::CUDA::default().with_device_id(0).build().error_on_failure()])?;
+        // Each step fails on its own, so the reason names what is missing.
+        let builder = Session::builder(&runtime.environment)
+            .and_then(|b| Ok(b.with_intra_threads(options.threads.unwrap_or_else(super::cores))?))
+            .map_err(failed)?;
+        let builder = match device {
+            Device::Cpu => builder,
+            Device::Cuda => {
+                let cuda = ep::CUDA::default().with_device_id(0).build().error_on_failure();
+                let registered = builder
+                    .with_execution_providers([cuda])
+                    .map_err(|e| failed(format!("the CUDA execution provider did not register: {e}")))?;
+                // Refuse a graph any of whose nodes would run on ONNX Runtime's CPU provider
+                // instead: an `ort-cuda` session runs the whole graph on CUDA or does not exist.
+                registered.with_disable_cpu_fallback().map_err(failed)?
             }
-            builder.commit_from_file(&model.path)
         };
-        let session = build().map_err(|e| match device {
-            Device::Cuda => failed(format!("the CUDA execution provider is present but did not start (no GPU or driver?): {e}")),
+        let mut builder = builder;
+        let session = builder.commit_from_file(&model.path).map_err(|e| match device {
+            Device::Cuda => failed(format!(
+                "no CUDA session (no usable GPU or driver, or a node the CUDA provider cannot run): {e}"
+            )),
             Device::Cpu => Error::Model { path: model.path.clone(), why: format!("ONNX Runtime cannot load it: {e}") },
         })?;
         Ok(OrtEngine {
