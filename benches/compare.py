@@ -290,9 +290,9 @@ def time_ctdg_infer(backend: str, args, data: Path, work: Path, expected: int, c
         seconds.append(time.perf_counter() - started)
         if result.returncode != 0:
             return result.stderr.strip().splitlines()[-1] if result.stderr.strip() else f"exit status {result.returncode}"
-        match = re.search(r"(\d+) observed \+ (\d+) counterfactual .* in ([\d.]+) s", result.stdout)
-        observed, generated, inside = int(match[1]), int(match[2]), float(match[3])
-        reported.append((observed + generated) / inside)
+        match = re.search(r"(\d+) observed \+ (\d+) counterfactual .* (\d+) transitions/s", result.stdout)
+        observed, generated = int(match[1]), int(match[2])
+        reported.append(int(match[3]))
         check_output(out, observed, expected, args.factor)
         out.unlink()
     note = f"{statistics.median(reported):,.0f}/s by its own summary line (excludes start-up and the validation pass)"

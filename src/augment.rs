@@ -39,6 +39,7 @@ use crate::{
     error::{Error, Result},
     model::{Batch, CounterfactualModel},
     proto,
+    rng::Rng,
 };
 
 /// How to augment.
@@ -73,37 +74,6 @@ pub struct AugmentReport {
     pub backend: &'static str,
 }
 
-/// The counter-based generator behind every draw: SplitMix64 (Steele et al., 2014) over a
-/// key mixed from the seed and the transition index, so each transition's draws are fixed.
-struct Draws(u64);
-
-impl Draws {
-    fn new(seed: u64, index: u64) -> Draws {
-        Draws(mix(seed ^ mix(index.wrapping_add(0x9E37_79B9_7F4A_7C15))))
-    }
-
-    fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        mix(self.0)
-    }
-
-    /// Uniform in [0, 1), 24 bits: every value is an exact f32.
-    fn unit(&mut self) -> f32 {
-        (self.next_u64() >> 40) as f32 / (1u64 << 24) as f32
-    }
-
-    /// Uniform in 0..n without modulo bias (Lemire's multiply-shift).
-    fn below(&mut self, n: u32) -> u32 {
-        ((self.next_u64() >> 32) * n as u64 >> 32) as u32
-    }
-}
-
-fn mix(mut z: u64) -> u64 {
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
-}
-
 /// Draws `count` counterfactual actions for observed transition `index` whose action was
 /// `observed` (discrete): uniformly among the *other* actions; (box): uniformly in the box.
 /// Appends each as the model sees it to `model_input` (one-hot, or the box values) and, for
@@ -116,7 +86,7 @@ fn draw_actions(
     model_input: &mut Vec<f32>,
     indices: &mut Vec<u32>,
 ) {
-    let mut draws = Draws::new(seed, index);
+    let mut draws = Rng::keyed(seed, index);
     for _ in 0..count {
         match space {
             ActionSpace::Discrete(n) => {
@@ -128,7 +98,7 @@ fn draw_actions(
                 model_input[at + k as usize] = 1.0;
             }
             ActionSpace::Box { dim, low, high } => {
-                model_input.extend((0..dim).map(|_| low + (high - low) * draws.unit()));
+                model_input.extend((0..dim).map(|_| low + (high - low) * draws.uniform_f32()));
             }
         }
     }

@@ -1,5 +1,6 @@
 //! ctdg-infer: run counterfactual data generators (WRe-CTDG, S-CTDG) exported from
-//! `python_train` on offline-RL datasets stored in MCAP, and write the augmented datasets.
+//! `python_train` on offline-RL datasets stored in MCAP, write the augmented datasets, and
+//! run the resulting policies in controllers and evaluations.
 //!
 //! The layers, each knowing only what it must:
 //! - [`contract`]: the shared vocabulary of `CONTRACT.md` (state and action specs).
@@ -8,14 +9,22 @@
 //!   them; nothing of MCAP.
 //! - [`augment`]: where datasets and models meet (Algorithms 1 and 2 of the thesis).
 //! - [`inspect`]: reports on a model or a dataset; [`bench`]: inference throughput.
+//! - [`policy`]: exported policies inside controllers, with their frame stack.
+//! - [`envs`]: native ports of the simulators (Acrobot-v1, the diabetes study), batched;
+//!   [`eval`]: policies rolled out in them, or scored on a dataset.
+//! - [`rng`]: the keyed generator behind every random draw.
 pub mod augment;
 pub mod backend;
 pub mod bench;
 pub mod contract;
 pub mod dataset;
+pub mod envs;
 pub mod error;
+pub mod eval;
 pub mod inspect;
 pub mod model;
+pub mod policy;
+pub mod rng;
 
 /// The contract's protobuf messages, generated from `proto/ctdg.proto` at build time.
 pub mod proto {

@@ -11,10 +11,11 @@ use clap::{Parser, Subcommand};
 use ctdg_infer::{
     augment::{augment, AugmentOptions},
     backend::{self, BackendChoice, BackendOptions},
-    bench,
+    bench, envs, eval,
     dataset::Dataset,
     inspect::inspect,
     model::{CounterfactualModel, ModelInfo},
+    policy::Policy,
 };
 
 #[derive(Parser)]
@@ -72,6 +73,35 @@ enum Command {
         /// Print JSON instead of a table.
         #[arg(long)]
         json: bool,
+        #[arg(long, value_name = "PATH")]
+        ort_lib: Option<PathBuf>,
+        #[arg(long)]
+        threads: Option<usize>,
+    },
+    /// Evaluate a policy: rollouts in a native environment, or offline on a dataset.
+    Eval {
+        policy: PathBuf,
+        /// Evaluate offline on this dataset's logged transitions instead of by rollouts.
+        data: Option<PathBuf>,
+        /// Native environment: acrobot or diabetes [default: the policy's `ctdg.env`].
+        #[arg(long)]
+        env: Option<String>,
+        #[arg(long, default_value_t = 1000)]
+        episodes: u64,
+        /// Environments stepped together, the policy batched across them.
+        #[arg(long, default_value_t = 256)]
+        parallel: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Observation noise, `none` or `observation:normal:MEAN:STD` [default: the policy's `ctdg.noise`].
+        #[arg(long)]
+        noise: Option<String>,
+        /// Print JSON instead of text.
+        #[arg(long)]
+        json: bool,
+        /// tract (default for policies), ort-cpu, ort-cuda, ort, auto.
+        #[arg(long, default_value = "tract")]
+        backend: BackendChoice,
         #[arg(long, value_name = "PATH")]
         ort_lib: Option<PathBuf>,
         #[arg(long)]
@@ -170,6 +200,53 @@ fn run(cli: Cli) -> Result<()> {
                 for s in skipped {
                     println!("skipped {s}");
                 }
+            }
+        }
+        Command::Eval { policy, data, env, episodes, parallel, seed, noise, json, backend, ort_lib, threads } => {
+            let options = BackendOptions { ort_lib, threads: threads.or(Some(1)) };
+            let mut policy = Policy::load_with(&policy, backend, &options)?;
+            if let Some(data) = data {
+                let dataset = Dataset::open(&data)?;
+                let report = eval::offline(&mut policy, &dataset, 4096)?;
+                if json {
+                    println!("{}", serde_json::to_string_pretty(&report)?);
+                } else {
+                    let f = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.4}"));
+                    println!(
+                        "{}: {} transitions, agreement with logged actions {}, mean max Q {}, mean Q of logged actions {}",
+                        data.display(),
+                        report.transitions,
+                        f(report.agreement),
+                        f(report.mean_max_q),
+                        f(report.mean_logged_q)
+                    );
+                    println!("policy action mean {:.4?}, std {:.4?}", report.policy_action_mean, report.policy_action_std);
+                    println!("logged action mean {:.4?}", report.logged_action_mean);
+                }
+                return Ok(());
+            }
+            let env_name = env.unwrap_or_else(|| policy.spec().env.clone());
+            let noise = eval::Noise::parse(noise.as_deref().unwrap_or(&policy.spec().noise))?;
+            let mut envs = envs::make(&env_name, parallel)?;
+            let report = eval::rollouts(&mut policy, envs.as_mut(), &eval::RolloutOptions { episodes, seed, noise })?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&report)?);
+            } else {
+                println!(
+                    "{}: {} episodes ({} in parallel), return mean {:.3} std {:.3} min {:.3} max {:.3}; \
+                     {} environment steps in {:.2} s ({:.0} steps/s), noise {:?}",
+                    report.env,
+                    report.episodes,
+                    report.parallel,
+                    report.mean,
+                    report.std,
+                    report.min,
+                    report.max,
+                    report.env_steps,
+                    report.seconds,
+                    report.steps_per_second,
+                    report.noise
+                );
             }
         }
         Command::Inspect { file, json } => {

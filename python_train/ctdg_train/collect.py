@@ -1,12 +1,18 @@
 """Collect observed transitions and their ground-truth counterfactuals (S-CTDG training data).
 
 Thesis §4.2: a Gaussian noise Normal(0.01, 1) is applied on the state at each time step; §5.4.1:
-a uniformly random behaviour policy, 20 000 transitions and a stack of N_S = 2 frames for
-Acrobot. S-CTDG (§4.3.2) assumes the noise is known while collecting, so for each step we also
-record what every OTHER action would have produced under the same noise draw u_{t+1}: we save
-the simulator's internal state, step each other action from it, and restore it before stepping
-the real action. The noise is observation noise: the agent sees frame = obs + u, the simulator
-state itself is untouched, so the shared u is exactly the exogenous variable of the SCM.
+a uniformly random behaviour policy, and per environment the dataset size and the stack of N_S
+frames (Acrobot 20 000 and 2, Half Cheetah and Ant 50 000 and 4, Diabetes 100 and 1). S-CTDG
+(§4.3.2) assumes the noise is known while collecting, so for each step we also record what
+OTHER actions would have produced under the same noise draw u_{t+1}: we save the simulator's
+internal state, step each other action from it, and restore it before stepping the real action.
+The noise is observation noise: the agent sees frame = obs + u, the simulator state itself is
+untouched, so the shared u is exactly the exogenous variable of the SCM.
+
+Discrete spaces get every other action; box spaces get --counterfactuals actions drawn
+uniformly in the box. Diabetes (diabetes.py) is different: its observations are exact (noise
+`none`), its exogenous terms are the subject's [U0, u_L, eps], recorded in `noise`, and its
+behaviour policy is the study's prescription rule rather than a uniform one.
 """
 
 from __future__ import annotations
@@ -18,80 +24,167 @@ import gymnasium as gym
 import numpy as np
 from tqdm import tqdm
 
-from . import ctdg_pb2
+from . import ctdg_pb2, diabetes
 from .cli import arg
 from .dataset import DatasetWriter
 
-# Environments whose whole simulator state is `env.unwrapped.state` (classic control), so that
-# saving and restoring it replays a step exactly. Acrobot draws no randomness inside `step`
-# (torque_noise_max = 0), so the restored step is the counterfactual step.
-ENVS = {"acrobot": "Acrobot-v1"}
+
+@dataclass(frozen=True)
+class EnvSetting:
+    id: str
+    transitions: int  # thesis §5.4.1
+    stack_len: int    # thesis §5.4.1
+
+
+ENVS = {
+    "acrobot": EnvSetting("Acrobot-v1", 20_000, 2),
+    "halfcheetah": EnvSetting("HalfCheetah-v5", 50_000, 4),
+    "ant": EnvSetting("Ant-v5", 50_000, 4),
+    "diabetes": EnvSetting(diabetes.ENV_ID, 100, 1),
+}
 
 
 @dataclass
 class Args:
     out: str = arg(help="MCAP file to write")
     env: str = arg("acrobot", "environment", choices=sorted(ENVS))
-    transitions: int = arg(20_000, "observed transitions to record (thesis §5.4.1: 20 000 for Acrobot)")
+    transitions: int | None = arg(None, "observed transitions to record; unset: the thesis' count for "
+                                        "the env (§5.4.1: acrobot 20 000, halfcheetah and ant 50 000, diabetes 100)")
     seed: int = arg(0, "seeds the environment, the behaviour policy and the noise")
-    stack_len: int = arg(2, "N_S, frames in a state (thesis §5.4.1: 2 for Acrobot)")
-    noise_mean: float = arg(0.01, "mean of the Gaussian observation noise (thesis §4.2)")
-    noise_std: float = arg(1.0, "std of the Gaussian observation noise (thesis §4.2)")
+    stack_len: int | None = arg(None, "N_S, frames in a state; unset: the thesis' value for the env "
+                                      "(§5.4.1: acrobot 2, halfcheetah and ant 4, diabetes 1)")
+    counterfactuals: int = arg(3, "K, counterfactual actions per transition for box action spaces, "
+                                  "drawn uniformly in the box (discrete spaces take every other action)")
+    noise_mean: float = arg(0.01, "mean of the Gaussian observation noise (thesis §4.2; not diabetes)")
+    noise_std: float = arg(1.0, "std of the Gaussian observation noise (thesis §4.2; not diabetes)")
+
+
+def make_env(env_id: str) -> gym.Env:
+    """A Gymnasium environment by id, the Diabetes simulator included (used for evaluation too)."""
+    return diabetes.DiabetesEnv() if env_id == diabetes.ENV_ID else gym.make(env_id)
 
 
 def noise_spec(args: Args) -> str:
+    if args.env == "diabetes":
+        return "none"
     return f"observation:normal:{args.noise_mean}:{args.noise_std}"
 
 
+def action_space_spec(space: gym.Space) -> str:
+    if isinstance(space, gym.spaces.Discrete):
+        return f"discrete:{int(space.n)}"
+    low, high = float(space.low.min()), float(space.high.max())
+    if not (np.all(space.low == low) and np.all(space.high == high)):
+        raise ValueError(f"the contract's box has one low and one high for every dimension, got {space}")
+    return f"box:{space.shape[0]}:{low:g}:{high:g}"
+
+
+class Snapshot:
+    """Saves and restores everything the simulator's next step reads.
+
+    Classic control and Diabetes keep it in `state`. MuJoCo keeps qpos and qvel, which
+    `set_state` restores, but a step also reads more of its MjData: the constraint solver's warm
+    start (without it the factual step would depend on which counterfactual was stepped last; on
+    HalfCheetah the trajectories part by several units within 300 steps) and, on Ant, body
+    positions that a plain step leaves from its last substep while `set_state` refreshes them
+    (the reward changes in the 4th digit). So we copy the whole MjData, which restores qpos and
+    qvel with all of it, and the factual run stays exactly the one Gymnasium makes without us.
+    """
+
+    def __init__(self, sim):
+        self.sim = sim
+        self.mujoco = hasattr(sim, "model")
+        if self.mujoco:
+            import mujoco  # only the MuJoCo envs need it
+            self._copy = mujoco.mj_copyData
+            self._saved = mujoco.MjData(sim.model)
+
+    def save(self) -> None:
+        if self.mujoco:
+            self._copy(self._saved, self.sim.model, self.sim.data)
+        else:
+            self._saved = np.array(self.sim.state, copy=True)
+
+    def restore(self) -> None:
+        if self.mujoco:
+            self._copy(self.sim.data, self.sim.model, self._saved)
+        else:
+            self.sim.state = self._saved.copy()
+
+
 def main(args: Args) -> None:
-    env = gym.make(ENVS[args.env])
+    setting = ENVS[args.env]
+    transitions = setting.transitions if args.transitions is None else args.transitions
+    stack_len = setting.stack_len if args.stack_len is None else args.stack_len
+    env = make_env(setting.id)
     sim = env.unwrapped
-    n_actions = int(env.action_space.n)
+    space = env.action_space
+    discrete = isinstance(space, gym.spaces.Discrete)
     state_dim = int(env.observation_space.shape[0])
+    exact = args.env == "diabetes"
+    snapshot = Snapshot(sim)
     rng = np.random.default_rng(args.seed)
 
     def draw_noise() -> np.ndarray:
+        if exact:
+            return np.zeros(state_dim, dtype=np.float32)
         return rng.normal(args.noise_mean, args.noise_std, size=state_dim).astype(np.float32)
 
+    def behaviour(obs) -> int | np.ndarray:
+        if exact:
+            return diabetes.behaviour_action(obs, rng)
+        if discrete:
+            return int(rng.integers(int(space.n)))
+        return rng.uniform(space.low, space.high).astype(np.float32)
+
+    def other_actions(action) -> list:
+        if discrete:
+            return [a for a in range(int(space.n)) if a != action]
+        return [rng.uniform(space.low, space.high).astype(np.float32) for _ in range(args.counterfactuals)]
+
+    def outcome_message(action, next_frame, reward, terminated) -> ctdg_pb2.Outcome:
+        if discrete:
+            return ctdg_pb2.Outcome(discrete_action=action, next_frame=next_frame, reward=reward, terminated=terminated)
+        return ctdg_pb2.Outcome(action=action, next_frame=next_frame, reward=reward, terminated=terminated)
+
     metadata = {
-        "env": env.spec.id, "state_kind": "numeric", "state_dim": str(state_dim),
-        "stack_len": str(args.stack_len), "action_space": f"discrete:{n_actions}",
-        "noise": noise_spec(args), "dt": str(sim.dt),
+        "env": setting.id, "state_kind": "numeric", "state_dim": str(state_dim),
+        "stack_len": str(stack_len), "action_space": action_space_spec(space),
+        "noise": noise_spec(args), "dt": f"{sim.dt:g}",
     }
     with DatasetWriter(args.out, metadata) as writer:
         writer.add_metadata("ctdg.collection", {
-            "tool": "ctdg_train.collect", "seed": str(args.seed), "behaviour_policy": "uniform random",
-            "transitions": str(args.transitions),
+            "tool": "ctdg_train.collect", "seed": str(args.seed),
+            "behaviour_policy": "Daniel et al. (2013) prescriptions" if exact else "uniform random",
+            "transitions": str(transitions),
+            **({} if discrete else {"counterfactuals_per_transition": str(args.counterfactuals)}),
         })
         obs, _ = env.reset(seed=args.seed)
         # Episode start: the stack is padded by repeating the first (noisy) frame.
-        stack = deque([obs + draw_noise()] * args.stack_len, maxlen=args.stack_len)
+        stack = deque([obs + draw_noise()] * stack_len, maxlen=stack_len)
         episode, step = 0, 0
-        for index in tqdm(range(args.transitions), desc="collect", unit="transition"):
-            action = int(rng.integers(n_actions))
+        for index in tqdm(range(transitions), desc="collect", unit="transition"):
+            action = behaviour(obs)
             u = draw_noise()  # u_{t+1}, shared by the factual step and every counterfactual one
-            saved = np.array(sim.state, copy=True)
+            snapshot.save()
             outcomes = []
-            for cf_action in range(n_actions):
-                if cf_action == action:
-                    continue
-                sim.state = saved.copy()
+            for cf_action in other_actions(action):
+                snapshot.restore()
                 # Step the bare simulator: the TimeLimit wrapper must count only the real step.
                 cf_obs, cf_reward, cf_terminated, _, _ = sim.step(cf_action)
-                outcomes.append(ctdg_pb2.Outcome(discrete_action=cf_action, next_frame=cf_obs + u,
-                                                 reward=cf_reward, terminated=cf_terminated))
-            sim.state = saved
+                outcomes.append(outcome_message(cf_action, cf_obs + u, cf_reward, cf_terminated))
+            snapshot.restore()
             obs, reward, terminated, truncated, _ = env.step(action)
             next_frame = obs + u
             writer.write(ctdg_pb2.Transition(
                 index=index, episode=episode, step=step, state=np.concatenate(stack),
-                next_frame=next_frame, discrete_action=action, reward=reward,
-                terminated=terminated, truncated=truncated, noise=u, counterfactuals=outcomes,
-                origin=ctdg_pb2.OBSERVED,
+                next_frame=next_frame, reward=reward, terminated=terminated, truncated=truncated,
+                noise=sim.exogenous if exact else u, counterfactuals=outcomes, origin=ctdg_pb2.OBSERVED,
+                **({"discrete_action": action} if discrete else {"action": action}),
             ))
             if terminated or truncated:
                 obs, _ = env.reset()
-                stack = deque([obs + draw_noise()] * args.stack_len, maxlen=args.stack_len)
+                stack = deque([obs + draw_noise()] * stack_len, maxlen=stack_len)
                 episode, step = episode + 1, 0
             else:
                 stack.append(next_frame)

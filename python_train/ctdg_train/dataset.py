@@ -3,7 +3,8 @@
 The writer makes exactly the layout of §1.1-§1.2. The reader accepts any file made by that
 page: it walks every record in one pass (so it needs neither a summary section nor indexes,
 and any chunking or compression that the mcap library decodes, i.e. none, zstd, lz4), keeps
-the `ctdg.dataset` metadata and the `/ctdg/transitions` messages and ignores everything else.
+the `ctdg.dataset` metadata, the `/ctdg/transitions` messages and the generated ones of
+`/ctdg/counterfactuals` (§1.4, written by `ctdg-infer augment`) and ignores everything else.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from . import ctdg_pb2
 
 METADATA_NAME = "ctdg.dataset"
 TRANSITIONS_TOPIC = "/ctdg/transitions"
+COUNTERFACTUALS_TOPIC = "/ctdg/counterfactuals"
 SCHEMA_NAME = "ctdg.Transition"
 REQUIRED_KEYS = ("format_version", "env", "state_kind", "stack_len", "action_space", "noise", "dt")
 
@@ -87,8 +89,37 @@ class DatasetWriter:
 
 
 @dataclass
+class Generated:
+    """Generated experience from `/ctdg/counterfactuals` (contract §1.4), K rows in `index` order.
+
+    A row carries its source's episode, step and s_t, and its own action, next frame, reward and
+    termination; its s_{t+1} is `state` shifted by one frame plus `next_frame`, as for observed
+    transitions. Array layouts are those of `Dataset`.
+    """
+
+    index: np.ndarray            # [K] uint64
+    source_index: np.ndarray     # [K] uint64: `index` of the observed transition it was made from
+    generator: list[str]         # [K] the generating model's ctdg.model_id
+    episode: np.ndarray          # [K] uint64
+    step: np.ndarray             # [K] uint32
+    state: np.ndarray            # [K, N_S, D] float32
+    next_frame: np.ndarray       # [K, D] float32
+    state_frames: np.ndarray     # [K, N_S] uint64
+    next_frame_id: np.ndarray    # [K] uint64
+    discrete_action: np.ndarray  # [K] int64
+    action: np.ndarray           # [K, A] float32
+    reward: np.ndarray           # [K] float32
+    terminated: np.ndarray       # [K] bool
+    truncated: np.ndarray        # [K] bool
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+
+@dataclass
 class Dataset:
-    """Observed transitions (N rows) and their ground-truth counterfactuals (M rows), as arrays.
+    """Observed transitions (N rows), their ground-truth counterfactuals (M rows), as arrays, and
+    the generated transitions of an augmented file (`generated`, K rows, empty when absent).
 
     Numeric states fill `state`/`next_frame`; image states fill `state_frames`/`next_frame_id`
     (frame ids; the frames themselves live on `/ctdg/frames`, which this reader does not load).
@@ -117,6 +148,7 @@ class Dataset:
     cf_next_frame_id: np.ndarray  # [M] uint64
     cf_reward: np.ndarray        # [M] float32
     cf_terminated: np.ndarray    # [M] bool
+    generated: Generated
 
     def __len__(self) -> int:
         return len(self.index)
@@ -148,45 +180,20 @@ def _action_vectors(kind: str, width: int, index: list[int], box: list) -> np.nd
     return _rows(box, width, np.float32, "action")
 
 
-def read_dataset(path: str | os.PathLike) -> Dataset:
-    metadata = None
-    schemas: dict[int, Schema] = {}
-    channel_id = None
-    messages: list[ctdg_pb2.Transition] = []
-    with open(path, "rb") as f:
-        for record in StreamReader(f).records:
-            if isinstance(record, Metadata) and record.name == METADATA_NAME and metadata is None:
-                metadata = dict(record.metadata)
-            elif isinstance(record, Schema):
-                schemas[record.id] = record
-            elif isinstance(record, Channel) and record.topic == TRANSITIONS_TOPIC:
-                schema = schemas.get(record.schema_id)
-                if record.message_encoding != "protobuf" or schema is None or schema.name != SCHEMA_NAME:
-                    raise ValueError(f"{TRANSITIONS_TOPIC} must carry protobuf {SCHEMA_NAME}, found "
-                                     f"{record.message_encoding} {schema.name if schema else 'no schema'}")
-                channel_id = record.id
-            elif isinstance(record, Message) and record.channel_id == channel_id:
-                messages.append(ctdg_pb2.Transition.FromString(record.data))
-    if metadata is None:
-        raise ValueError(f"{path}: no `{METADATA_NAME}` metadata record")
-    if metadata.get("format_version") != FORMAT_VERSION:
-        raise ValueError(f"{path}: dataset format_version {metadata.get('format_version')!r}, "
-                         f"this tool reads version {FORMAT_VERSION}")
-    missing = [k for k in REQUIRED_KEYS if k not in metadata]
-    if missing:
-        raise ValueError(f"{path}: `{METADATA_NAME}` lacks {missing}")
-
-    messages.sort(key=lambda m: m.index)
+def _dense(messages: list[ctdg_pb2.Transition], path, what: str) -> list[ctdg_pb2.Transition]:
+    messages = sorted(messages, key=lambda m: m.index)
     if [m.index for m in messages] != list(range(len(messages))):
-        raise ValueError(f"{path}: transition indices are not dense from 0")
+        raise ValueError(f"{path}: {what} indices are not dense from 0")
+    return messages
+
+
+def _transition_fields(messages: list[ctdg_pb2.Transition], metadata: dict[str, str]) -> dict[str, np.ndarray]:
+    """The per-transition arrays that observed and generated transitions share."""
     n_s = int(metadata["stack_len"])
     numeric = metadata["state_kind"] == "numeric"
     d = int(metadata["state_dim"]) if numeric else 0
     kind, a = parse_action_space(metadata["action_space"])
-    outcomes = [(row, o) for row, m in enumerate(messages) for o in m.counterfactuals]
-    noise = [list(m.noise) for m in messages]
-    return Dataset(
-        metadata=metadata,
+    return dict(
         index=np.array([m.index for m in messages], dtype=np.uint64),
         episode=np.array([m.episode for m in messages], dtype=np.uint64),
         step=np.array([m.step for m in messages], dtype=np.uint32),
@@ -199,6 +206,51 @@ def read_dataset(path: str | os.PathLike) -> Dataset:
         reward=np.array([m.reward for m in messages], dtype=np.float32),
         terminated=np.array([m.terminated for m in messages], dtype=bool),
         truncated=np.array([m.truncated for m in messages], dtype=bool),
+    )
+
+
+def read_dataset(path: str | os.PathLike) -> Dataset:
+    metadata = None
+    schemas: dict[int, Schema] = {}
+    topics: dict[int, str] = {}  # channel id -> one of our two topics
+    messages: dict[str, list[ctdg_pb2.Transition]] = {TRANSITIONS_TOPIC: [], COUNTERFACTUALS_TOPIC: []}
+    with open(path, "rb") as f:
+        for record in StreamReader(f).records:
+            if isinstance(record, Metadata) and record.name == METADATA_NAME and metadata is None:
+                metadata = dict(record.metadata)
+            elif isinstance(record, Schema):
+                schemas[record.id] = record
+            elif isinstance(record, Channel) and record.topic in messages:
+                schema = schemas.get(record.schema_id)
+                if record.message_encoding != "protobuf" or schema is None or schema.name != SCHEMA_NAME:
+                    raise ValueError(f"{record.topic} must carry protobuf {SCHEMA_NAME}, found "
+                                     f"{record.message_encoding} {schema.name if schema else 'no schema'}")
+                topics[record.id] = record.topic
+            elif isinstance(record, Message) and record.channel_id in topics:
+                messages[topics[record.channel_id]].append(ctdg_pb2.Transition.FromString(record.data))
+    if metadata is None:
+        raise ValueError(f"{path}: no `{METADATA_NAME}` metadata record")
+    if metadata.get("format_version") != FORMAT_VERSION:
+        raise ValueError(f"{path}: dataset format_version {metadata.get('format_version')!r}, "
+                         f"this tool reads version {FORMAT_VERSION}")
+    missing = [k for k in REQUIRED_KEYS if k not in metadata]
+    if missing:
+        raise ValueError(f"{path}: `{METADATA_NAME}` lacks {missing}")
+
+    observed = _dense(messages[TRANSITIONS_TOPIC], path, "transition")
+    generated = _dense(messages[COUNTERFACTUALS_TOPIC], path, "counterfactual")
+    numeric = metadata["state_kind"] == "numeric"
+    d = int(metadata["state_dim"]) if numeric else 0
+    kind, a = parse_action_space(metadata["action_space"])
+    source_index = np.array([m.source_index for m in generated], dtype=np.uint64)
+    if len(source_index) and source_index.max() >= len(observed):
+        raise ValueError(f"{path}: a counterfactual names source_index {source_index.max()}, "
+                         f"but there are {len(observed)} observed transitions")
+    outcomes = [(row, o) for row, m in enumerate(observed) for o in m.counterfactuals]
+    noise = [list(m.noise) for m in observed]
+    return Dataset(
+        metadata=metadata,
+        **_transition_fields(observed, metadata),
         noise=_rows(noise, len(noise[0]) if noise else 0, np.float32, "noise"),
         cf_source=np.array([row for row, _ in outcomes], dtype=np.int64),
         cf_discrete_action=np.array([o.discrete_action for _, o in outcomes], dtype=np.int64),
@@ -207,4 +259,6 @@ def read_dataset(path: str | os.PathLike) -> Dataset:
         cf_next_frame_id=np.array([o.next_frame_id for _, o in outcomes], dtype=np.uint64),
         cf_reward=np.array([o.reward for _, o in outcomes], dtype=np.float32),
         cf_terminated=np.array([o.terminated for _, o in outcomes], dtype=bool),
+        generated=Generated(source_index=source_index, generator=[m.generator for m in generated],
+                            **_transition_fields(generated, metadata)),
     )

@@ -1,4 +1,5 @@
-"""Export a trained S-CTDG run to ONNX, contract §2.1 (inputs/outputs) and §2.3 (metadata).
+"""Export a trained run to ONNX: S-CTDG per contract §2.1, D3QN and TD3 policies per §2.2, with
+the metadata of §2.3. The run directory's checkpoint (s_ctdg.pt, d3qn.pt or td3.pt) says which.
 
 The file is written only after ONNX Runtime reproduces torch on random and real inputs at two
 batch sizes, and it is written to a temporary name first, so a failed export leaves nothing.
@@ -13,28 +14,57 @@ import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import onnx
 import onnxruntime as ort
 import torch
+from torch import nn
 
-from . import FORMAT_VERSION
+from . import FORMAT_VERSION, d3qn, s_ctdg, td3
 from .cli import arg
-from .s_ctdg import SCTDG, load_checkpoint
+from .s_ctdg import SCTDG
 
-INPUTS = ("state", "next_state", "action", "cf_action")
+INPUTS = ("state", "next_state", "action", "cf_action")  # S-CTDG's, contract §2.1
 OUTPUTS = ("cf_next_state", "cf_reward")
 BATCH = "batch"
-ATOL = 1e-4
+ATOL = 1e-4         # largest |onnxruntime - torch| allowed, S-CTDG
+POLICY_ATOL = 1e-5  # and policies
+CHECKPOINTS = {"s-ctdg": s_ctdg.CHECKPOINT, "d3qn": d3qn.CHECKPOINT, "td3": td3.CHECKPOINT}
 
 
 @dataclass
 class Args:
-    run: str = arg(help="run directory written by `train`")
+    run: str = arg(help="run directory written by `train`, `d3qn` or `td3`")
     out: str = arg(help="ONNX file to write")
     golden: str | None = arg(None, "also write a JSON golden file: 8 real rows and torch's outputs")
     opset: int = arg(18, "ONNX opset (contract: 17 or later)")
+
+
+@dataclass
+class Graph:
+    """One run, ready to export: a torch module over raw values and how to name and test it."""
+
+    module: nn.Module
+    inputs: tuple[str, ...]
+    outputs: tuple[str, ...]
+    real: dict[str, np.ndarray]  # real inputs from the run's data, at least 64 rows
+    random_inputs: Callable[[int, np.random.Generator], dict[str, np.ndarray]]
+    props: dict[str, str]        # metadata_props (contract §2.3)
+    atol: float
+
+
+class Greedy(nn.Module):
+    """D3QN's graph (contract §2.2): the Q-values and their argmax, an int64 action index."""
+
+    def __init__(self, q: d3qn.QNetwork):
+        super().__init__()
+        self.q = q
+
+    def forward(self, state):
+        q_values = self.q(state)
+        return q_values, q_values.argmax(dim=1)
 
 
 def model_id(model: torch.nn.Module) -> str:
@@ -57,6 +87,13 @@ def name_batch_dim(proto: onnx.ModelProto) -> None:
                 d.dim_param = BATCH
 
 
+def shape_props(meta: dict[str, str]) -> dict[str, str]:
+    """The dataset's description that a model carries (contract §2.3)."""
+    return {"ctdg.env": meta["env"], "ctdg.state_kind": meta["state_kind"], "ctdg.state_dim": meta["state_dim"],
+            "ctdg.stack_len": meta["stack_len"], "ctdg.action_space": meta["action_space"],
+            "ctdg.noise": meta["noise"]}
+
+
 def random_inputs(model: SCTDG, batch: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
     c = model.config
     eye = np.eye(c["action_dim"], dtype=np.float32)
@@ -69,27 +106,65 @@ def random_inputs(model: SCTDG, batch: int, rng: np.random.Generator) -> dict[st
     }
 
 
+def s_ctdg_graph(run: str) -> Graph:
+    model, ckpt = s_ctdg.load_checkpoint(run)
+    props = {"ctdg.format_version": FORMAT_VERSION, "ctdg.kind": "counterfactual", "ctdg.framework": "s-ctdg",
+             "ctdg.model_id": model_id(model), **shape_props(ckpt["dataset_metadata"]),
+             "ctdg.val_mae_state": repr(ckpt["val"]["mae_state"]),
+             "ctdg.val_mae_reward": repr(ckpt["val"]["mae_reward"])}
+    return Graph(model, INPUTS, OUTPUTS, {k: v.numpy() for k, v in ckpt["val_sample"].items()},
+                 lambda batch, rng: random_inputs(model, batch, rng), props, ATOL)
+
+
+def policy_graph(run: str, algo: str) -> Graph:
+    if algo == "d3qn":
+        q, ckpt = d3qn.load_checkpoint(run)
+        module, net, outputs = Greedy(q), q, ("q_values", "action")
+    else:
+        module, ckpt = td3.load_checkpoint(run)
+        net, outputs = module, ("action",)
+    evaluation = ckpt["eval"]
+    props = {"ctdg.format_version": FORMAT_VERSION, "ctdg.kind": "policy", "ctdg.algo": algo,
+             "ctdg.model_id": model_id(net), **shape_props(ckpt["dataset_metadata"]),
+             "ctdg.eval_return_mean": repr(evaluation["mean"]), "ctdg.eval_return_std": repr(evaluation["std"]),
+             "ctdg.eval_episodes": str(evaluation["episodes"])}
+    mean, std = net.state_mean.numpy(), net.state_std.numpy()
+
+    def random_states(batch: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+        return {"state": (mean + std * rng.standard_normal((batch, *mean.shape))).astype(np.float32)}
+
+    return Graph(module, ("state",), outputs, {"state": ckpt["sample"].numpy()}, random_states, props, POLICY_ATOL)
+
+
 @torch.no_grad()
-def torch_outputs(model: SCTDG, inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    outs = model(*(torch.from_numpy(inputs[k]) for k in INPUTS))
-    return {k: o.numpy() for k, o in zip(OUTPUTS, outs)}
+def torch_outputs(graph: Graph, inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    outs = graph.module(*(torch.from_numpy(inputs[k]) for k in graph.inputs))
+    outs = outs if isinstance(outs, tuple) else (outs,)
+    return {k: o.numpy() for k, o in zip(graph.outputs, outs)}
 
 
-def check_parity(model: SCTDG, proto: onnx.ModelProto, real: dict[str, np.ndarray]) -> float:
-    """Largest |onnxruntime - torch| over random and real inputs at batch sizes 1 and 64."""
+def check_parity(graph: Graph, proto: onnx.ModelProto) -> float:
+    """Largest |onnxruntime - torch| over random and real inputs at batch sizes 1 and 64.
+    Integer outputs (D3QN's argmax) must agree exactly: a flip would need two Q-values within
+    rounding of each other, which random and real states do not produce."""
     session = ort.InferenceSession(proto.SerializeToString(), providers=["CPUExecutionProvider"])
     rng = np.random.default_rng(0)
     worst = 0.0
     for batch in (1, 64):
-        for inputs in (random_inputs(model, batch, rng), {k: v[:batch] for k, v in real.items()}):
-            expected = torch_outputs(model, inputs)
-            got = dict(zip(OUTPUTS, session.run(list(OUTPUTS), inputs)))
-            for k in OUTPUTS:
-                if got[k].shape != expected[k].shape:
-                    raise RuntimeError(f"{k}: onnxruntime shape {got[k].shape}, torch {expected[k].shape}")
-                worst = max(worst, float(np.abs(got[k] - expected[k]).max()))
-    if worst > ATOL:
-        raise RuntimeError(f"onnxruntime differs from torch by {worst:.3g} > {ATOL}: not writing the model")
+        for inputs in (graph.random_inputs(batch, rng), {k: v[:batch] for k, v in graph.real.items()}):
+            expected = torch_outputs(graph, inputs)
+            got = dict(zip(graph.outputs, session.run(list(graph.outputs), inputs)))
+            for k in graph.outputs:
+                if got[k].shape != expected[k].shape or got[k].dtype != expected[k].dtype:
+                    raise RuntimeError(f"{k}: onnxruntime {got[k].dtype} {got[k].shape}, "
+                                       f"torch {expected[k].dtype} {expected[k].shape}")
+                if np.issubdtype(expected[k].dtype, np.integer):
+                    if not np.array_equal(got[k], expected[k]):
+                        raise RuntimeError(f"{k}: onnxruntime and torch disagree: not writing the model")
+                else:
+                    worst = max(worst, float(np.abs(got[k] - expected[k]).max()))
+    if worst > graph.atol:
+        raise RuntimeError(f"onnxruntime differs from torch by {worst:.3g} > {graph.atol}: not writing the model")
     return worst
 
 
@@ -102,39 +177,34 @@ def write_atomically(path: Path, data: bytes) -> None:
 def main(args: Args) -> None:
     if args.opset < 17:
         raise ValueError(f"the contract requires opset 17 or later, got {args.opset}")
-    model, ckpt = load_checkpoint(args.run)
-    real = {k: v.numpy() for k, v in ckpt["val_sample"].items()}
-    meta = ckpt["dataset_metadata"]
+    found = [kind for kind, name in CHECKPOINTS.items() if (Path(args.run) / name).exists()]
+    if len(found) != 1:
+        raise ValueError(f"{args.run} must hold exactly one of {sorted(CHECKPOINTS.values())}, found {found}")
+    graph = s_ctdg_graph(args.run) if found[0] == "s-ctdg" else policy_graph(args.run, found[0])
 
-    example = tuple(torch.from_numpy(real[k][:4]) for k in INPUTS)
+    example = tuple(torch.from_numpy(graph.real[k][:4]) for k in graph.inputs)
     batch = torch.export.Dim(BATCH)
-    program = torch.onnx.export(model, example, dynamo=True, opset_version=args.opset,
-                                input_names=list(INPUTS), output_names=list(OUTPUTS),
-                                dynamic_shapes={k: {0: batch} for k in INPUTS})
+    program = torch.onnx.export(graph.module, example, dynamo=True, opset_version=args.opset,
+                                input_names=list(graph.inputs), output_names=list(graph.outputs),
+                                dynamic_shapes={k: {0: batch} for k in graph.inputs})
     proto = program.model_proto
     name_batch_dim(proto)
-    props = {
-        "ctdg.format_version": FORMAT_VERSION, "ctdg.kind": "counterfactual", "ctdg.framework": "s-ctdg",
-        "ctdg.model_id": model_id(model), "ctdg.env": meta["env"], "ctdg.state_kind": meta["state_kind"],
-        "ctdg.state_dim": meta["state_dim"], "ctdg.stack_len": meta["stack_len"],
-        "ctdg.action_space": meta["action_space"], "ctdg.noise": meta["noise"],
-        "ctdg.val_mae_state": repr(ckpt["val"]["mae_state"]), "ctdg.val_mae_reward": repr(ckpt["val"]["mae_reward"]),
-    }
     del proto.metadata_props[:]
-    for k, v in props.items():
+    for k, v in graph.props.items():
         proto.metadata_props.add(key=k, value=v)
     onnx.checker.check_model(proto, full_check=True)
-    worst = check_parity(model, proto, real)
+    worst = check_parity(graph, proto)
 
     out = Path(args.out)
     write_atomically(out, proto.SerializeToString())
-    print(f"wrote {out} (opset {args.opset}, model_id {props['ctdg.model_id']}, "
+    print(f"wrote {out} ({found[0]}, opset {args.opset}, model_id {graph.props['ctdg.model_id']}, "
           f"max |onnxruntime - torch| {worst:.2g})")
     if args.golden:
-        rows = {k: v[:8] for k, v in real.items()}
-        expected = torch_outputs(model, rows)
-        as_json = lambda a: {"shape": list(a.shape), "data": [float(x) for x in a.ravel()]}
-        golden = {"model": out.name, "inputs": {k: as_json(rows[k]) for k in INPUTS},
-                  "outputs": {k: as_json(expected[k]) for k in OUTPUTS}}
+        rows = {k: v[:8] for k, v in graph.real.items()}
+        expected = torch_outputs(graph, rows)
+        # tolist(): float32 values become the same doubles as before, int64 actions JSON integers
+        as_json = lambda a: {"shape": list(a.shape), "data": a.ravel().tolist()}
+        golden = {"model": out.name, "inputs": {k: as_json(rows[k]) for k in graph.inputs},
+                  "outputs": {k: as_json(expected[k]) for k in graph.outputs}}
         write_atomically(Path(args.golden), json.dumps(golden).encode())
         print(f"wrote {args.golden}")

@@ -37,3 +37,58 @@ def exported(tmp_path_factory, run_dir):
     out = tmp_path_factory.mktemp("model")
     cli(["export", "--run", str(run_dir), "--out", str(out / "s-ctdg.onnx"), "--golden", str(out / "golden.json")])
     return out / "s-ctdg.onnx", out / "golden.json"
+
+
+# Offline RL: a few dozen MuJoCo transitions, many Diabetes subjects (the counterfactual means
+# are checked on them), and runs of a few steps with evaluations of a few episodes.
+MUJOCO_TRANSITIONS = 40
+DIABETES_SUBJECTS = 8_000
+
+
+@pytest.fixture(scope="session")
+def mujoco_path(tmp_path_factory):
+    """One short recording per MuJoCo env, by the collector's env name."""
+    out = tmp_path_factory.mktemp("mujoco")
+
+    def collect(env: str):
+        path = out / f"{env}.mcap"
+        if not path.exists():
+            cli(["collect", "--env", env, "--transitions", str(MUJOCO_TRANSITIONS), "--seed", str(SEED),
+                 "--out", str(path)])
+        return path
+    return collect
+
+
+@pytest.fixture(scope="session")
+def diabetes_path(tmp_path_factory):
+    path = tmp_path_factory.mktemp("diabetes") / "diabetes.mcap"
+    cli(["collect", "--env", "diabetes", "--transitions", str(2 * DIABETES_SUBJECTS), "--seed", str(SEED),
+         "--out", str(path)])
+    return path
+
+
+def train_and_export(tmp_path_factory, algo: str, data, *flags: str):
+    """A short `algo` run on `data` and its export: (run dir, model, golden file)."""
+    run = tmp_path_factory.mktemp(f"run-{algo}")
+    cli([algo, "--data", str(data), "--out", str(run), *flags])
+    model = run / f"{algo}.onnx"
+    cli(["export", "--run", str(run), "--out", str(model), "--golden", str(run / f"{algo}.golden.json")])
+    return run, model, run / f"{algo}.golden.json"
+
+
+@pytest.fixture(scope="session")
+def acrobot_d3qn(tmp_path_factory, dataset_path):
+    return train_and_export(tmp_path_factory, "d3qn", dataset_path, "--steps", "30", "--eval-every", "15",
+                            "--eval-episodes", "2")
+
+
+@pytest.fixture(scope="session")
+def halfcheetah_td3(tmp_path_factory, mujoco_path):
+    return train_and_export(tmp_path_factory, "td3", mujoco_path("halfcheetah"), "--steps", "20",
+                            "--eval-every", "10", "--eval-episodes", "1")
+
+
+@pytest.fixture(scope="session")
+def diabetes_d3qn(tmp_path_factory, diabetes_path):
+    return train_and_export(tmp_path_factory, "d3qn", diabetes_path, "--steps", "600", "--eval-every", "300",
+                            "--eval-episodes", "400")

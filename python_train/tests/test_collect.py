@@ -1,4 +1,5 @@
-"""Collected ground truth, checked against Gymnasium replaying the run on its own.
+"""Collected ground truth, checked against Gymnasium replaying the run on its own (Acrobot,
+HalfCheetah, Ant; Diabetes has test_diabetes.py).
 
 The replay re-seeds a fresh Acrobot-v1 exactly as the collector does, steps the recorded
 actions, and for each transition copies the simulator state into a second, separate environment
@@ -7,10 +8,12 @@ save-step-restore loop. Frames must equal Gymnasium's observation plus the recor
 """
 
 import gymnasium as gym
+import mujoco
 import numpy as np
+import pytest
 
 from ctdg_train.dataset import read_dataset
-from conftest import SEED, TRANSITIONS
+from conftest import MUJOCO_TRANSITIONS, SEED, TRANSITIONS
 
 
 def test_metadata(dataset_path):
@@ -65,3 +68,42 @@ def test_counterfactuals_differ_from_the_factual_outcome(dataset_path):
     ds = read_dataset(dataset_path)
     offset = np.abs(ds.cf_next_frame - ds.next_frame[ds.cf_source])
     assert (offset[:, 5].mean() > 0.1) and (offset.max(axis=1) > 0).mean() > 0.99
+
+
+@pytest.mark.parametrize("env_name, env_id, state_dim, action_dim", [
+    ("halfcheetah", "HalfCheetah-v5", 17, 6), ("ant", "Ant-v5", 105, 8)])
+def test_mujoco_ground_truth_matches_restored_simulator(mujoco_path, env_name, env_id, state_dim, action_dim):
+    """A replay steps the recorded actions in a fresh env seeded like the collector's, so its
+    trajectory must be the recorded one exactly (the counterfactual steps must not disturb the
+    factual run). Each counterfactual is checked in a second env: the replay's simulator state
+    copied into it, then the counterfactual action stepped."""
+    ds = read_dataset(mujoco_path(env_name))
+    assert ds.metadata == {"format_version": "1", "env": env_id, "state_kind": "numeric",
+                           "state_dim": str(state_dim), "stack_len": "4", "action_space": f"box:{action_dim}:-1:1",
+                           "noise": "observation:normal:0.01:1.0", "dt": "0.05"}
+    assert ds.state.shape == (MUJOCO_TRANSITIONS, 4, state_dim) and ds.action.shape == (MUJOCO_TRANSITIONS, action_dim)
+    assert len(ds.cf_source) == 3 * MUJOCO_TRANSITIONS  # K = 3 by default
+    assert np.abs(ds.action).max() <= 1 and np.abs(ds.cf_action).max() <= 1
+    env, other = gym.make(env_id), gym.make(env_id)
+    env.reset(seed=SEED)
+    other.reset(seed=SEED + 1)
+    sim, cf_sim = env.unwrapped, other.unwrapped
+    for row in range(len(ds)):
+        if row > 0 and ds.step[row] == 0:
+            assert ds.terminated[row - 1] or ds.truncated[row - 1]
+            env.reset()
+        u = ds.noise[row]
+        if ds.step[row] > 0:
+            np.testing.assert_array_equal(ds.state[row][-1], ds.next_frame[row - 1])
+        cf_rows = np.flatnonzero(ds.cf_source == row)
+        for j in cf_rows:
+            mujoco.mj_copyData(cf_sim.data, cf_sim.model, sim.data)
+            obs, reward, terminated, _, _ = cf_sim.step(ds.cf_action[j])
+            np.testing.assert_array_equal(ds.cf_next_frame[j], (obs + u).astype(np.float32))
+            assert ds.cf_reward[j] == np.float32(reward) and ds.cf_terminated[j] == terminated
+        obs, reward, terminated, truncated, _ = env.step(ds.action[row])
+        np.testing.assert_array_equal(ds.next_frame[row], (obs + u).astype(np.float32))
+        assert ds.reward[row] == np.float32(reward)
+        assert (ds.terminated[row], ds.truncated[row]) == (terminated, truncated)
+    # the counterfactual actions are other actions, with other outcomes
+    assert (np.abs(ds.cf_next_frame - ds.next_frame[ds.cf_source]).max(axis=1) > 0).all()

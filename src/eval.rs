@@ -1,0 +1,359 @@
+//! `ctdg-infer eval`: how good a policy is, online in native environments or offline on a
+//! dataset. This is where policies meet environments and datasets.
+//!
+//! [`rollouts`] runs episodes in a [`VecEnv`] of `parallel` slots: every step it stacks each
+//! live slot's observation (with the observation noise the policy's metadata declares, as its
+//! training data had), asks the policy for all live slots in one batch, steps them, and resets
+//! finished slots with the next episode until the requested number is done. Episode k's
+//! initial state and noise depend only on (seed, k), so results do not depend on `parallel`.
+//! [`offline`] compares a policy with the actions logged in a dataset.
+//!
+//! ```no_run
+//! use ctdg_infer::{envs, eval, policy::Policy};
+//!
+//! let mut policy = Policy::load("models/acrobot/d3qn.onnx".as_ref())?;
+//! let noise = eval::Noise::parse(&policy.spec().noise)?;
+//! let mut env = envs::make("acrobot", 256)?;
+//! let report = eval::rollouts(&mut policy, env.as_mut(), &eval::RolloutOptions { episodes: 1000, seed: 0, noise })?;
+//! println!("return {:.1} ± {:.1}", report.mean, report.std);
+//! # Ok::<(), ctdg_infer::Error>(())
+//! ```
+use std::time::Instant;
+
+use serde::Serialize;
+
+use crate::{
+    contract::TRANSITIONS_TOPIC,
+    dataset::{decode_transition_into, Dataset, Record},
+    envs::{Rng, VecEnv},
+    error::{Error, Result},
+    policy::{Algo, FrameStack, Policy},
+    proto,
+};
+
+/// Observation noise added to every frame before the policy sees it (CONTRACT.md §1.1).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub enum Noise {
+    None,
+    Normal { mean: f32, std: f32 },
+}
+
+impl Noise {
+    /// `none`, or `observation:normal:MEAN:STD`. Process noise acts inside the simulator
+    /// and cannot be replayed by adding values to observations, so it is refused.
+    pub fn parse(spec: &str) -> Result<Noise> {
+        let parts: Vec<&str> = spec.split(':').collect();
+        match parts.as_slice() {
+            ["none"] | [""] => Ok(Noise::None),
+            ["observation", "normal", mean, std] => match (mean.parse(), std.parse()) {
+                (Ok(mean), Ok(std)) if f32::is_finite(mean) && f32::is_finite(std) && std >= 0.0 => {
+                    Ok(Noise::Normal { mean, std })
+                }
+                _ => Err(Error::Usage(format!("noise `{spec}`: MEAN and STD must be numbers, STD >= 0"))),
+            },
+            _ => Err(Error::Usage(format!(
+                "noise `{spec}`: this evaluator adds `none` or `observation:normal:MEAN:STD`"
+            ))),
+        }
+    }
+
+    fn apply(&self, rng: &mut Rng, frame: &mut [f32]) {
+        if let Noise::Normal { mean, std } = *self {
+            for x in frame {
+                *x += mean + std * rng.normal() as f32;
+            }
+        }
+    }
+}
+
+/// How to evaluate online.
+#[derive(Debug, Clone)]
+pub struct RolloutOptions {
+    pub episodes: u64,
+    pub seed: u64,
+    pub noise: Noise,
+}
+
+/// Returns over the episodes, and the speed of the whole loop.
+#[derive(Debug, Clone, Serialize)]
+pub struct RolloutReport {
+    pub env: &'static str,
+    pub episodes: u64,
+    pub parallel: usize,
+    pub mean: f64,
+    pub std: f64,
+    pub min: f64,
+    pub max: f64,
+    pub env_steps: u64,
+    pub seconds: f64,
+    pub steps_per_second: f64,
+    pub noise: Noise,
+}
+
+/// Noise draws are keyed like the episode's own, with this salt, so they are a separate stream.
+const NOISE_SALT: u64 = 0x6E6F_6973_6521;
+
+/// One slot of the rollout loop.
+struct Slot {
+    live: bool,
+    stack: FrameStack,
+    noise: Rng,
+    ret: f64,
+}
+
+/// Runs `options.episodes` episodes of `policy` in `env` (see the module documentation).
+pub fn rollouts(policy: &mut Policy, env: &mut dyn VecEnv, options: &RolloutOptions) -> Result<RolloutReport> {
+    let spec = policy.spec().clone();
+    let fits = policy.algo() == Algo::D3qn
+        && spec.state_dim == Some(env.obs_dim())
+        && spec.action_space == crate::contract::ActionSpace::Discrete(env.n_actions());
+    if !fits {
+        return Err(Error::Usage(format!(
+            "the {} environment observes {} floats and takes {} discrete actions; the policy ({:?}) declares state_dim {:?} and `{}`",
+            env.id(),
+            env.obs_dim(),
+            env.n_actions(),
+            policy.algo(),
+            spec.state_dim,
+            spec.action_space
+        )));
+    }
+    if options.episodes == 0 {
+        return Err(Error::Usage("--episodes 0: nothing to evaluate".into()));
+    }
+    let started = Instant::now();
+    let parallel = env.len().min(options.episodes as usize);
+    let mut frame = vec![0.0f32; env.obs_dim()];
+    let start = |env: &mut dyn VecEnv, i: usize, episode: u64, frame: &mut Vec<f32>| {
+        env.reset_one(i, options.seed, episode);
+        let mut noise = Rng::keyed(options.seed ^ NOISE_SALT, episode);
+        env.observe(i, frame);
+        options.noise.apply(&mut noise, frame);
+        let mut stack = FrameStack::new(&spec);
+        stack.reset(frame);
+        Slot { live: true, stack, noise, ret: 0.0 }
+    };
+    let mut slots: Vec<Slot> = (0..parallel).map(|i| start(env, i, i as u64, &mut frame)).collect();
+    let mut next_episode = parallel as u64;
+    let (mut returns, mut env_steps) = (Vec::with_capacity(options.episodes as usize), 0u64);
+    let (mut states, mut live, mut actions, mut unused) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    while !live_slots(&slots, &mut live).is_empty() {
+        states.clear();
+        for &i in &live {
+            states.extend_from_slice(slots[i].stack.state());
+        }
+        policy.act_batch(&states, &mut actions, &mut unused)?;
+        for (&i, &action) in live.iter().zip(&actions) {
+            let step = env.step(i, action);
+            env_steps += 1;
+            let slot = &mut slots[i];
+            slot.ret += step.reward;
+            if !step.done() {
+                env.observe(i, &mut frame);
+                options.noise.apply(&mut slot.noise, &mut frame);
+                slot.stack.push(&frame);
+                continue;
+            }
+            returns.push(slot.ret);
+            if next_episode < options.episodes {
+                *slot = start(env, i, next_episode, &mut frame);
+                next_episode += 1;
+            } else {
+                slot.live = false;
+            }
+        }
+    }
+    let seconds = started.elapsed().as_secs_f64();
+    let n = returns.len() as f64;
+    let mean = returns.iter().sum::<f64>() / n;
+    let variance = returns.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / n;
+    Ok(RolloutReport {
+        env: env.id(),
+        episodes: returns.len() as u64,
+        parallel,
+        mean,
+        std: variance.sqrt(),
+        min: returns.iter().copied().fold(f64::INFINITY, f64::min),
+        max: returns.iter().copied().fold(f64::NEG_INFINITY, f64::max),
+        env_steps,
+        seconds,
+        steps_per_second: env_steps as f64 / seconds.max(1e-9),
+        noise: options.noise,
+    })
+}
+
+fn live_slots<'a>(slots: &[Slot], live: &'a mut Vec<usize>) -> &'a [usize] {
+    live.clear();
+    live.extend(slots.iter().enumerate().filter(|(_, s)| s.live).map(|(i, _)| i));
+    live
+}
+
+/// A policy against a dataset's logged actions.
+#[derive(Debug, Clone, Serialize)]
+pub struct OfflineReport {
+    pub transitions: u64,
+    /// Discrete: share of transitions where the policy picks the logged action.
+    pub agreement: Option<f64>,
+    /// D3QN: mean of max_a Q(s, a), and of Q(s, a_logged).
+    pub mean_max_q: Option<f64>,
+    pub mean_logged_q: Option<f64>,
+    /// Per action dimension (box) or per action (discrete, as frequencies): the policy's.
+    pub policy_action_mean: Vec<f64>,
+    /// The same for the logged actions.
+    pub logged_action_mean: Vec<f64>,
+    /// Box: per dimension, the standard deviation of the policy's actions.
+    pub policy_action_std: Vec<f64>,
+}
+
+/// Evaluates `policy` on every observed transition of `dataset`, in batches of `batch`.
+pub fn offline(policy: &mut Policy, dataset: &Dataset, batch: usize) -> Result<OfflineReport> {
+    dataset.spec.check_model(policy.spec())?;
+    let algo = policy.algo();
+    let width = policy.spec().action_width();
+    let mut states = Vec::new();
+    let mut logged_discrete: Vec<u32> = Vec::new();
+    let mut logged_box: Vec<f32> = Vec::new();
+    let mut transition = proto::Transition::default();
+    let mut acc = Accumulator::new(width);
+    let mut flush = |policy: &mut Policy, states: &mut Vec<f32>, logged_d: &mut Vec<u32>, logged_b: &mut Vec<f32>| -> Result<()> {
+        if states.is_empty() {
+            return Ok(());
+        }
+        let (mut discrete, mut boxed) = (Vec::new(), Vec::new());
+        policy.act_batch(states, &mut discrete, &mut boxed)?;
+        match algo {
+            Algo::D3qn => acc.discrete(&discrete, logged_d, policy.q_values().unwrap_or_default()),
+            Algo::Td3 => acc.boxed(&boxed, logged_b),
+        }
+        states.clear();
+        logged_d.clear();
+        logged_b.clear();
+        Ok(())
+    };
+    for record in dataset.records()? {
+        if let Record::Message { channel_id, data, .. } = record? {
+            if channel_id != dataset.transitions_channel {
+                continue;
+            }
+            decode_transition_into(&data, &mut transition)?;
+            if transition.state.len() != policy.state_len() {
+                return Err(Error::Data(format!(
+                    "observed transition {}: `state` has {} floats, the policy takes {}",
+                    transition.index,
+                    transition.state.len(),
+                    policy.state_len()
+                )));
+            }
+            states.extend_from_slice(&transition.state);
+            match algo {
+                Algo::D3qn => logged_discrete.push(transition.discrete_action),
+                Algo::Td3 => logged_box.extend_from_slice(&transition.action),
+            }
+            if states.len() >= batch * policy.state_len() {
+                flush(policy, &mut states, &mut logged_discrete, &mut logged_box)?;
+            }
+        }
+    }
+    flush(policy, &mut states, &mut logged_discrete, &mut logged_box)?;
+    if acc.n == 0 {
+        return Err(Error::Data(format!("{}: no `{TRANSITIONS_TOPIC}` messages to evaluate on", dataset.path.display())));
+    }
+    Ok(acc.report(algo))
+}
+
+/// Running sums for [`offline`].
+struct Accumulator {
+    n: u64,
+    width: usize,
+    agree: u64,
+    max_q: f64,
+    logged_q: f64,
+    policy_sum: Vec<f64>,
+    policy_sq: Vec<f64>,
+    logged_sum: Vec<f64>,
+}
+
+impl Accumulator {
+    fn new(width: usize) -> Accumulator {
+        Accumulator {
+            n: 0,
+            width,
+            agree: 0,
+            max_q: 0.0,
+            logged_q: 0.0,
+            policy_sum: vec![0.0; width],
+            policy_sq: vec![0.0; width],
+            logged_sum: vec![0.0; width],
+        }
+    }
+
+    fn discrete(&mut self, chosen: &[u32], logged: &[u32], q: &[f32]) {
+        for (row, (&a, &l)) in chosen.iter().zip(logged).enumerate() {
+            let q = &q[row * self.width..(row + 1) * self.width];
+            self.n += 1;
+            self.agree += (a == l) as u64;
+            self.max_q += q[a as usize] as f64;
+            self.logged_q += q.get(l as usize).copied().unwrap_or(f32::NAN) as f64;
+            self.policy_sum[a as usize] += 1.0;
+            if let Some(s) = self.logged_sum.get_mut(l as usize) {
+                *s += 1.0;
+            }
+        }
+    }
+
+    fn boxed(&mut self, chosen: &[f32], logged: &[f32]) {
+        for (a, l) in chosen.chunks_exact(self.width).zip(logged.chunks_exact(self.width)) {
+            self.n += 1;
+            for k in 0..self.width {
+                self.policy_sum[k] += a[k] as f64;
+                self.policy_sq[k] += (a[k] as f64).powi(2);
+                self.logged_sum[k] += l[k] as f64;
+            }
+        }
+    }
+
+    fn report(self, algo: Algo) -> OfflineReport {
+        let n = self.n as f64;
+        let mean = |v: &[f64]| v.iter().map(|s| s / n).collect::<Vec<_>>();
+        let policy_action_mean = mean(&self.policy_sum);
+        let discrete = algo == Algo::D3qn;
+        OfflineReport {
+            transitions: self.n,
+            agreement: discrete.then(|| self.agree as f64 / n),
+            mean_max_q: discrete.then(|| self.max_q / n),
+            mean_logged_q: discrete.then(|| self.logged_q / n),
+            policy_action_std: if discrete {
+                Vec::new()
+            } else {
+                self.policy_sq.iter().zip(&policy_action_mean).map(|(sq, m)| (sq / n - m * m).max(0.0).sqrt()).collect()
+            },
+            logged_action_mean: mean(&self.logged_sum),
+            policy_action_mean,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn noise_specs_parse_or_are_refused() {
+        assert_eq!(Noise::parse("none").unwrap(), Noise::None);
+        assert_eq!(Noise::parse("observation:normal:0.01:1.0").unwrap(), Noise::Normal { mean: 0.01, std: 1.0 });
+        for bad in ["process:normal:0:1", "observation:normal:x:1", "observation:normal:0:-1", "observation:uniform:0:1"] {
+            assert!(Noise::parse(bad).is_err(), "{bad} accepted");
+        }
+    }
+
+    #[test]
+    fn normal_noise_has_its_mean_and_std() {
+        let noise = Noise::Normal { mean: 0.5, std: 2.0 };
+        let mut rng = Rng::keyed(1, 2);
+        let mut values = vec![0.0f32; 100_000];
+        noise.apply(&mut rng, &mut values);
+        let mean = values.iter().map(|&v| v as f64).sum::<f64>() / values.len() as f64;
+        let std = (values.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / values.len() as f64).sqrt();
+        assert!((mean - 0.5).abs() < 0.03 && (std - 2.0).abs() < 0.03, "{mean} {std}");
+    }
+}

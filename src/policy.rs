@@ -1,0 +1,239 @@
+//! Policies inside controllers: a contract §2.2 policy model (offline D3QN or TD3 exported by
+//! `python_train`), loaded once and asked for an action at every control step.
+//!
+//! [`Policy::act`] takes one state and reuses its buffers, so after the first call it makes no
+//! allocation of its own; [`Policy::act_batch`] serves vectorised evaluation. [`FrameStack`]
+//! keeps the last N_S frames the policy's state is made of: a controller pushes each raw frame
+//! into it. Policies run on tract by default (no shared library to ship with a controller),
+//! or on ONNX Runtime with [`Policy::load_with`].
+//!
+//! ```no_run
+//! use ctdg_infer::policy::{Action, FrameStack, Policy};
+//!
+//! let mut policy = Policy::load("models/acrobot/d3qn.onnx".as_ref())?;
+//! let mut frames = FrameStack::new(policy.spec());
+//! frames.reset(&[1.0, 0.0, 1.0, 0.0, 0.0, 0.0]); // first frame, repeated N_S times
+//! match policy.act(frames.state())? {
+//!     Action::Discrete(a) => println!("torque index {a}"),
+//!     Action::Box(values) => println!("{values:?}"),
+//! }
+//! # Ok::<(), ctdg_infer::Error>(())
+//! ```
+use std::path::Path;
+
+use crate::{
+    backend::{self, BackendChoice, BackendOptions, Engine, Input, Output},
+    contract::{ActionSpace, Spec, StateKind},
+    error::{Error, Result},
+    model::ModelInfo,
+};
+
+/// What a policy decided for one state.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Action<'a> {
+    Discrete(u32),
+    /// Within the action box.
+    Box(&'a [f32]),
+}
+
+/// The two algorithms of the thesis (§3.2.1).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Algo {
+    /// Dueling double DQN: `q_values` [B, n] and the argmax `action` [B] (int64).
+    D3qn,
+    /// TD3's actor: `action` [B, A] within the box.
+    Td3,
+}
+
+/// A loaded policy model.
+pub struct Policy {
+    pub info: ModelInfo,
+    spec: Spec,
+    algo: Algo,
+    engine: Box<dyn Engine>,
+    /// `q_values` for D3QN, `action` for TD3: both are float32, so one engine call path serves.
+    outputs: [Output; 1],
+    shape: [usize; 3],
+}
+
+impl Policy {
+    /// Loads a policy on tract.
+    pub fn load(path: &Path) -> Result<Policy> {
+        Policy::load_with(path, BackendChoice::Tract, &BackendOptions { threads: Some(1), ..Default::default() })
+    }
+
+    /// Loads a policy on the backend `choice`.
+    pub fn load_with(path: &Path, choice: BackendChoice, options: &BackendOptions) -> Result<Policy> {
+        let info = ModelInfo::read(path)?;
+        let bad = |why: String| Error::Model { path: path.to_path_buf(), why };
+        if info.get("ctdg.kind") != Some("policy") {
+            return Err(bad(format!(
+                "`ctdg.kind` is {}, not `policy`",
+                info.get("ctdg.kind").map_or("absent".to_string(), |k| format!("`{k}`"))
+            )));
+        }
+        let spec = info.spec()?;
+        if spec.state_kind != StateKind::Numeric {
+            return Err(bad("image-state policies are not supported by this version of ctdg-infer".into()));
+        }
+        // D3QN's float output is `q_values`; its int64 `action` is the same argmax, taken here.
+        let (algo, output) = match (info.get("ctdg.algo"), spec.action_space) {
+            (Some("d3qn"), ActionSpace::Discrete(_)) => (Algo::D3qn, "q_values"),
+            (Some("td3"), ActionSpace::Box { .. }) => (Algo::Td3, "action"),
+            (algo, space) => {
+                return Err(bad(format!(
+                    "`ctdg.algo` {} with action space `{space}`: expected d3qn with a discrete space or td3 with a box",
+                    algo.map_or("absent".to_string(), |a| format!("`{a}`"))
+                )))
+            }
+        };
+        if info.input("state").is_none() || info.output(output).is_none() {
+            return Err(bad(format!("a {algo:?} policy needs input `state` and output `{output}` (contract §2.2)")));
+        }
+        let engine = backend::open(choice, &info, options)?.engine;
+        let shape = [1, spec.stack_len, spec.state_dim.unwrap_or(0)];
+        Ok(Policy { info, spec, algo, engine, outputs: [Output::named(output)], shape })
+    }
+
+    pub fn spec(&self) -> &Spec {
+        &self.spec
+    }
+
+    pub fn algo(&self) -> Algo {
+        self.algo
+    }
+
+    /// Width of one state: N_S × D floats.
+    pub fn state_len(&self) -> usize {
+        self.shape[1] * self.shape[2]
+    }
+
+    fn run(&mut self, states: &[f32]) -> Result<usize> {
+        let n = self.state_len();
+        if n == 0 || states.len() % n != 0 || states.is_empty() {
+            return Err(Error::Data(format!(
+                "a state of this policy is {n} floats (stack_len {} x state_dim {}); got {}",
+                self.shape[1],
+                self.shape[2],
+                states.len()
+            )));
+        }
+        self.shape[0] = states.len() / n;
+        self.engine.run(&[Input { name: "state", shape: &self.shape, data: states }], &mut self.outputs)?;
+        Ok(self.shape[0])
+    }
+
+    /// The action for one state (`state_len` floats, oldest frame first).
+    pub fn act(&mut self, state: &[f32]) -> Result<Action<'_>> {
+        self.run(state)?;
+        let out = &self.outputs[0].data;
+        Ok(match self.algo {
+            Algo::D3qn => Action::Discrete(argmax(out)),
+            Algo::Td3 => Action::Box(out),
+        })
+    }
+
+    /// Actions for a batch of states laid end to end. Discrete actions go to `discrete`, box
+    /// actions (A floats each) to `boxed`; both are cleared first.
+    pub fn act_batch(&mut self, states: &[f32], discrete: &mut Vec<u32>, boxed: &mut Vec<f32>) -> Result<()> {
+        let rows = self.run(states)?;
+        discrete.clear();
+        boxed.clear();
+        let out = &self.outputs[0].data;
+        match self.algo {
+            Algo::D3qn => {
+                let width = out.len() / rows;
+                discrete.extend(out.chunks_exact(width).map(argmax));
+            }
+            Algo::Td3 => boxed.extend_from_slice(out),
+        }
+        Ok(())
+    }
+
+    /// Q-values of the last call, [rows, n] (D3QN only).
+    pub fn q_values(&self) -> Option<&[f32]> {
+        (self.algo == Algo::D3qn).then_some(self.outputs[0].data.as_slice())
+    }
+}
+
+/// The first index of the largest value (as `argmax` in numpy and torch).
+fn argmax(values: &[f32]) -> u32 {
+    let mut best = 0;
+    for (i, v) in values.iter().enumerate() {
+        if *v > values[best] {
+            best = i;
+        }
+    }
+    best as u32
+}
+
+/// The last N_S frames, oldest first: the state a policy takes (contract §1.2: an episode
+/// starts with its first frame repeated).
+#[derive(Debug, Clone)]
+pub struct FrameStack {
+    frames: Vec<f32>,
+    dim: usize,
+}
+
+impl FrameStack {
+    pub fn new(spec: &Spec) -> FrameStack {
+        let dim = spec.state_dim.unwrap_or(0);
+        FrameStack { frames: vec![0.0; spec.stack_len * dim], dim }
+    }
+
+    /// Starts an episode: every slot holds `first`.
+    pub fn reset(&mut self, first: &[f32]) {
+        assert_eq!(first.len(), self.dim, "a frame has state_dim floats");
+        for slot in self.frames.chunks_exact_mut(self.dim) {
+            slot.copy_from_slice(first);
+        }
+    }
+
+    /// Drops the oldest frame and appends `frame`.
+    pub fn push(&mut self, frame: &[f32]) {
+        assert_eq!(frame.len(), self.dim, "a frame has state_dim floats");
+        self.frames.copy_within(self.dim.., 0);
+        let at = self.frames.len() - self.dim;
+        self.frames[at..].copy_from_slice(frame);
+    }
+
+    pub fn state(&self) -> &[f32] {
+        &self.frames
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::contract::StateKind;
+
+    fn spec(stack_len: usize, dim: usize) -> Spec {
+        Spec {
+            env: String::new(),
+            state_kind: StateKind::Numeric,
+            state_dim: Some(dim),
+            image_shape: None,
+            stack_len,
+            action_space: ActionSpace::Discrete(3),
+            noise: String::new(),
+        }
+    }
+
+    #[test]
+    fn frame_stack_pads_then_shifts() {
+        let mut stack = FrameStack::new(&spec(3, 2));
+        stack.reset(&[1.0, 2.0]);
+        assert_eq!(stack.state(), &[1.0, 2.0, 1.0, 2.0, 1.0, 2.0]);
+        stack.push(&[3.0, 4.0]);
+        stack.push(&[5.0, 6.0]);
+        assert_eq!(stack.state(), &[1.0, 2.0, 3.0, 4.0, 5.0, 6.0]);
+        stack.push(&[7.0, 8.0]);
+        assert_eq!(stack.state(), &[3.0, 4.0, 5.0, 6.0, 7.0, 8.0]);
+    }
+
+    #[test]
+    fn argmax_takes_the_first_of_ties() {
+        assert_eq!(argmax(&[0.0, 2.0, 2.0, -1.0]), 1);
+        assert_eq!(argmax(&[5.0]), 0);
+    }
+}
