@@ -143,7 +143,9 @@ pub fn ceiling(backends: &[BackendChoice], options: &BackendOptions) -> Result<C
 /// Runs `info`'s model on `choice` at batch size `batch` for about `seconds` after a warm-up,
 /// with inputs of pseudo-random values in [-1, 1).
 pub fn measure(info: &ModelInfo, choice: BackendChoice, options: &BackendOptions, batch: usize, seconds: f64) -> Result<Measurement> {
-    let mut engine = backend::open(choice, info, options)?.engine;
+    // Batch 1 is served the way a controller is: a plan built for exactly one row.
+    let options = BackendOptions { fixed_batch: (batch == 1).then_some(1), ..options.clone() };
+    let mut engine = backend::open(choice, info, &options)?.engine;
     let shapes: Vec<Vec<usize>> = info
         .inputs
         .iter()
@@ -167,7 +169,8 @@ pub fn measure(info: &ModelInfo, choice: BackendChoice, options: &BackendOptions
         .zip(shapes.iter().zip(&data))
         .map(|(t, (shape, data))| Input { name: &t.name, shape, data })
         .collect();
-    let mut outputs: Vec<Output> = info.outputs.iter().map(|t| Output::named(&t.name)).collect();
+    // Every float output (a D3QN's int64 `action` is its `q_values`' argmax: nothing more to time).
+    let mut outputs: Vec<Output> = info.outputs.iter().filter(|t| t.dtype == "float").map(|t| Output::named(&t.name)).collect();
 
     // Warm-up: the first runs pay for allocation, and CUDA's for kernel selection.
     let warm = Instant::now();

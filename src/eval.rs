@@ -32,10 +32,26 @@ use crate::{
 };
 
 /// Observation noise added to every frame before the policy sees it (CONTRACT.md §1.1).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Noise {
     None,
     Normal { mean: f32, std: f32 },
+}
+
+impl std::fmt::Display for Noise {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Noise::None => f.write_str("none"),
+            Noise::Normal { mean, std } => write!(f, "observation:normal:{mean}:{std}"),
+        }
+    }
+}
+
+/// Reports carry the contract's spelling, `none` or `observation:normal:MEAN:STD`.
+impl Serialize for Noise {
+    fn serialize<S: serde::Serializer>(&self, serializer: S) -> std::result::Result<S::Ok, S::Error> {
+        serializer.collect_str(self)
+    }
 }
 
 impl Noise {

@@ -50,7 +50,12 @@ pub struct Policy {
     pub info: ModelInfo,
     spec: Spec,
     algo: Algo,
-    engine: Box<dyn Engine>,
+    /// Built for one state exactly: the controller's path.
+    single: Box<dyn Engine>,
+    /// Built on the first batch call, with a symbolic batch.
+    batched: Option<Box<dyn Engine>>,
+    choice: BackendChoice,
+    options: BackendOptions,
     /// `q_values` for D3QN, `action` for TD3: both are float32, so one engine call path serves.
     outputs: [Output; 1],
     shape: [usize; 3],
@@ -90,9 +95,11 @@ impl Policy {
         if info.input("state").is_none() || info.output(output).is_none() {
             return Err(bad(format!("a {algo:?} policy needs input `state` and output `{output}` (contract §2.2)")));
         }
-        let engine = backend::open(choice, &info, options)?.engine;
+        let one = BackendOptions { fixed_batch: Some(1), ..options.clone() };
+        let single = backend::open(choice, &info, &one)?.engine;
         let shape = [1, spec.stack_len, spec.state_dim.unwrap_or(0)];
-        Ok(Policy { info, spec, algo, engine, outputs: [Output::named(output)], shape })
+        let options = BackendOptions { fixed_batch: None, ..options.clone() };
+        Ok(Policy { info, spec, algo, single, batched: None, choice, options, outputs: [Output::named(output)], shape })
     }
 
     pub fn spec(&self) -> &Spec {
@@ -119,7 +126,15 @@ impl Policy {
             )));
         }
         self.shape[0] = states.len() / n;
-        self.engine.run(&[Input { name: "state", shape: &self.shape, data: states }], &mut self.outputs)?;
+        let engine = if self.shape[0] == 1 {
+            &mut self.single
+        } else {
+            match &mut self.batched {
+                Some(engine) => engine,
+                slot => slot.insert(backend::open(self.choice, &self.info, &self.options)?.engine),
+            }
+        };
+        engine.run(&[Input { name: "state", shape: &self.shape, data: states }], &mut self.outputs)?;
         Ok(self.shape[0])
     }
 

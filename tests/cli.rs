@@ -536,3 +536,92 @@ fn output_is_byte_identical_across_thread_counts_and_runs() {
     assert!(one == run("two.mcap", "2"), "the output depends on the thread count");
     assert!(one == run("again.mcap", "1"), "the output differs between two runs");
 }
+
+const D3QN: &str = "models/acrobot/d3qn.onnx";
+
+#[derive(serde::Deserialize)]
+struct PolicyGolden {
+    inputs: BTreeMap<String, GoldenTensor>,
+    outputs: BTreeMap<String, serde_json::Value>,
+}
+
+#[test]
+fn the_policy_api_matches_torch_and_keeps_its_frame_stack() {
+    use ctdg_infer::policy::{Action, FrameStack, Policy};
+    let golden: PolicyGolden = serde_json::from_str(&fs::read_to_string(repo("models/acrobot/d3qn.golden.json")).unwrap()).unwrap();
+    let states = &golden.inputs["state"];
+    let q: Vec<f32> = serde_json::from_value(golden.outputs["q_values"]["data"].clone()).unwrap();
+    let actions: Vec<u32> = serde_json::from_value(golden.outputs["action"]["data"].clone()).unwrap();
+    let mut policy = Policy::load(&repo(D3QN)).unwrap();
+    let n = policy.state_len();
+    // One state at a time, as a controller calls it.
+    for (row, state) in states.data.chunks_exact(n).enumerate() {
+        assert_eq!(policy.act(state).unwrap(), Action::Discrete(actions[row]));
+        for (got, want) in policy.q_values().unwrap().iter().zip(&q[row * 3..row * 3 + 3]) {
+            assert!((got - want).abs() <= 1e-4 * (1.0 + want.abs()), "{got} vs torch {want}");
+        }
+    }
+    // The batch form agrees.
+    let (mut discrete, mut boxed) = (Vec::new(), Vec::new());
+    policy.act_batch(&states.data, &mut discrete, &mut boxed).unwrap();
+    assert_eq!(discrete, actions);
+    assert!(boxed.is_empty());
+    // A frame stack fed the golden rows' frames gives the same states.
+    let mut stack = FrameStack::new(policy.spec());
+    stack.reset(&states.data[..6]);
+    stack.push(&states.data[6..12]);
+    assert_eq!(stack.state(), &states.data[..12]);
+    // Wrong inputs are refused, not run.
+    assert!(policy.act(&[0.0; 5]).unwrap_err().to_string().contains("a state of this policy is 12 floats"));
+    let err = Policy::load(&repo(MODEL)).err().expect("a counterfactual model is not a policy").to_string();
+    assert!(err.contains("not `policy`"), "{err}");
+}
+
+#[test]
+fn eval_rolls_out_in_parallel_without_changing_the_result() {
+    let run = |parallel: &str| {
+        let out = ctdg(&["eval", D3QN, "--env", "acrobot", "--episodes", "24", "--parallel", parallel, "--seed", "3", "--json"]);
+        assert!(out.status.success(), "{}", text(&out.stderr));
+        serde_json::from_slice::<serde_json::Value>(&out.stdout).unwrap()
+    };
+    let (one, many) = (run("1"), run("10"));
+    assert_eq!(one["episodes"], 24);
+    assert_eq!(many["parallel"], 10);
+    for key in ["mean", "std", "min", "max", "env_steps"] {
+        assert_eq!(one[key], many[key], "{key} depends on --parallel");
+    }
+    // Acrobot's returns: -1 per step, at most 500 steps.
+    let (min, max) = (one["min"].as_f64().unwrap(), one["max"].as_f64().unwrap());
+    assert!(-500.0 <= min && min <= max && max <= 0.0, "{one}");
+    assert!(one["steps_per_second"].as_f64().unwrap() > 0.0);
+    // The noise the policy's metadata declares is the default; --noise overrides it.
+    assert_eq!(one["noise"], "observation:normal:0.01:1");
+    let clean = ctdg(&["eval", D3QN, "--episodes", "4", "--noise", "none", "--json"]);
+    assert_eq!(serde_json::from_slice::<serde_json::Value>(&clean.stdout).unwrap()["noise"], "none");
+}
+
+#[test]
+fn eval_offline_scores_a_policy_on_logged_actions() {
+    let out = ctdg(&["eval", D3QN, DEMO, "--json"]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(report["transitions"], 2000);
+    let agreement = report["agreement"].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&agreement));
+    // Logged actions of a uniform behaviour policy: each near a third.
+    let logged: Vec<f64> = serde_json::from_value(report["logged_action_mean"].clone()).unwrap();
+    assert!(logged.iter().all(|p| (0.25..0.42).contains(p)), "{logged:?}");
+    let policy: Vec<f64> = serde_json::from_value(report["policy_action_mean"].clone()).unwrap();
+    assert!((policy.iter().sum::<f64>() - 1.0).abs() < 1e-9);
+    assert!(report["mean_max_q"].as_f64().unwrap() >= report["mean_logged_q"].as_f64().unwrap());
+}
+
+#[test]
+fn eval_refuses_what_it_cannot_run() {
+    let dir = tempfile::tempdir().unwrap();
+    refused(&["eval", MODEL, "--env", "acrobot"], "not `policy`", dir.path());
+    refused(&["eval", D3QN, "--env", "cartpole"], "unknown environment `cartpole`", dir.path());
+    refused(&["eval", D3QN, "--env", "diabetes"], "the Diabetes-Daniel2013 environment observes 3 floats", dir.path());
+    refused(&["eval", D3QN, "--noise", "process:normal:0:1"], "this evaluator adds `none` or `observation:normal:MEAN:STD`", dir.path());
+    refused(&["eval", D3QN, "--episodes", "0"], "nothing to evaluate", dir.path());
+}

@@ -181,6 +181,7 @@ def main(args: Args) -> None:
     if len(found) != 1:
         raise ValueError(f"{args.run} must hold exactly one of {sorted(CHECKPOINTS.values())}, found {found}")
     graph = s_ctdg_graph(args.run) if found[0] == "s-ctdg" else policy_graph(args.run, found[0])
+    graph.module.eval()
 
     example = tuple(torch.from_numpy(graph.real[k][:4]) for k in graph.inputs)
     batch = torch.export.Dim(BATCH)

@@ -3,10 +3,13 @@
 They go through the real command line (python -m ctdg_train ...), so the flags are tested too.
 """
 
+import functools
+
 import pytest
 import torch
 
 from ctdg_train.__main__ import main as cli
+from ctdg_train.dataset import read_dataset
 
 SEED = 3
 TRANSITIONS = 1_200  # Acrobot episodes under a random policy run to the 500-step limit: 3 episodes
@@ -15,6 +18,12 @@ TRANSITIONS = 1_200  # Acrobot episodes under a random policy run to the 500-ste
 @pytest.fixture(scope="session", autouse=True)
 def one_thread():
     torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="session")
+def read():
+    """read_dataset, once per file: the tests only read the arrays."""
+    return functools.cache(read_dataset)
 
 
 @pytest.fixture(scope="session")

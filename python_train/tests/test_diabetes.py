@@ -8,7 +8,6 @@ average over the subjects with A0 = a0 estimates E[Y(a0, a1)] without confoundin
 import numpy as np
 import pytest
 
-from ctdg_train.dataset import read_dataset
 from ctdg_train.diabetes import DiabetesEnv, anaemia, hba1c
 from conftest import DIABETES_SUBJECTS
 
@@ -34,8 +33,8 @@ def subjects(ds):
     return out
 
 
-def test_metadata(diabetes_path):
-    ds = read_dataset(diabetes_path)
+def test_metadata(read, diabetes_path):
+    ds = read(diabetes_path)
     assert ds.metadata == {"format_version": "1", "env": "Diabetes-Daniel2013", "state_kind": "numeric",
                            "state_dim": "3", "stack_len": "1", "action_space": "discrete:2", "noise": "none",
                            "dt": "1"}
@@ -64,9 +63,9 @@ def test_equations_step_by_step():
     assert hba1c(1, 1, 0.0, 0.0) == pytest.approx(1.45)
 
 
-def test_ground_truth_is_exact(diabetes_path):
+def test_ground_truth_is_exact(read, diabetes_path):
     """Every outcome, factual or not, is the SCM evaluated on the subject's recorded [U0, u_L, eps]."""
-    for a0, _, noise, s1, visits in subjects(read_dataset(diabetes_path)):
+    for a0, _, noise, s1, visits in subjects(read(diabetes_path)):
         u0, u_l, eps = map(float, noise)  # the simulator computes in float64 from the float32 terms
         assert u0 in (0.0, 1.0)
         np.testing.assert_array_equal(s1, [1, a0, anaemia(a0, u0, u_l)])
@@ -79,16 +78,16 @@ def test_ground_truth_is_exact(diabetes_path):
             assert reward == np.float32(1 / y) and terminated
 
 
-def test_exogenous_laws(diabetes_path):
-    u = read_dataset(diabetes_path).noise[0::2]
+def test_exogenous_laws(read, diabetes_path):
+    u = read(diabetes_path).noise[0::2]
     n = len(u)
     assert abs(u[:, 0].mean() - 0.4) < 4 * np.sqrt(0.24 / n)
     assert abs(u[:, 1].mean() - 0.5) < 4 * np.sqrt(1 / 12 / n) and u[:, 1].min() >= 0 and u[:, 1].max() < 1
     assert abs(u[:, 2].mean()) < 4 * 0.2 / np.sqrt(n) and abs(u[:, 2].std() - 0.2) < 0.01
 
 
-def test_counterfactual_means(diabetes_path):
-    subs = subjects(read_dataset(diabetes_path))
+def test_counterfactual_means(read, diabetes_path):
+    subs = subjects(read(diabetes_path))
     for a0 in (0, 1):
         mine = [visits for first, _, _, _, visits in subs if first == a0]
         # P(L1(a0) = 1) = 0.25 + 0.3 a0 - 0.2 E[U0] - 0.05 a0 E[U0]
@@ -100,8 +99,8 @@ def test_counterfactual_means(diabetes_path):
             assert abs(y.mean() - expected_y(a0, a1)) < 4 * y.std() / np.sqrt(len(y)), (a0, a1)
 
 
-def test_behaviour_policy(diabetes_path):
-    subs = subjects(read_dataset(diabetes_path))
+def test_behaviour_policy(read, diabetes_path):
+    subs = subjects(read(diabetes_path))
     a0 = np.array([s[0] for s in subs])
     assert abs(a0.mean() - 0.5) < 4 * np.sqrt(0.25 / len(a0))
     for first in (0, 1):

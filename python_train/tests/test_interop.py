@@ -92,3 +92,30 @@ def test_rust_refuses_a_model_of_another_stack_length(dataset_path, tmp_path, ex
     assert run.returncode != 0
     assert "stack_len: model `4`, dataset `2`" in run.stderr
     assert not out.exists() and list(tmp_path.iterdir()) == [bad]
+
+
+def test_policy_trains_on_a_rust_augmented_dataset(dataset_path, tmp_path):
+    """ctdg-infer's `/ctdg/counterfactuals` as python_train reads it: every generated message,
+    its s_{t+1} built from its source's state, and a D3QN run that takes them in."""
+    from ctdg_train.__main__ import main as cli
+    from ctdg_train.dataset import read_dataset
+    from ctdg_train.offline import load_experience
+
+    out = tmp_path / "augmented.mcap"
+    run = subprocess.run([str(ctdg_infer()), "augment", str(MODEL), str(dataset_path), "-o", str(out),
+                          "--factor", "2", "--seed", "5", "--backend", "tract"], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    ds = read_dataset(out)
+    generated = [d for topic, _, _, _, d in decoded(out) if topic == "/ctdg/counterfactuals"]
+    g = ds.generated
+    assert len(g) == len(generated) == len(ds)
+    assert [m.source_index for m in generated] == g.source_index.tolist()
+    np.testing.assert_array_equal(g.state, ds.state[g.source_index.astype(int)])
+    np.testing.assert_array_equal(g.next_frame, np.array([m.next_frame for m in generated], np.float32))
+    assert g.discrete_action.tolist() == [m.discrete_action for m in generated]
+    assert (g.discrete_action != ds.discrete_action[g.source_index.astype(int)]).all()
+    _, data, counts = load_experience([str(out)])
+    assert counts == {"observed": len(ds), "generated": len(g)}
+    np.testing.assert_array_equal(data["next_state"][len(ds):, -1].numpy(), g.next_frame)
+    cli(["d3qn", "--data", str(out), "--out", str(tmp_path / "run"), "--steps", "5", "--eval-episodes", "1"])
+    assert (tmp_path / "run" / "d3qn.pt").exists()

@@ -132,11 +132,11 @@ def test_metadata(run):
 
 
 @pytest.mark.parametrize("batch", [1, 7, 40])
-def test_onnxruntime_matches_torch_on_dataset_rows(run, dataset_path, mujoco_path, diabetes_path, batch):
+def test_onnxruntime_matches_torch_on_dataset_rows(run, read, dataset_path, mujoco_path, diabetes_path, batch):
     algo, env, _, _, run_dir, model_path, _ = run
     data = {"Acrobot-v1": dataset_path, "HalfCheetah-v5": mujoco_path("halfcheetah"),
             "Diabetes-Daniel2013": diabetes_path}[env]
-    ds = read_dataset(data)
+    ds = read(data)
     state = ds.state[np.random.default_rng(batch).choice(len(ds), size=batch, replace=False)]
     session = ort.InferenceSession(str(model_path))
     net, _ = load(algo, run_dir)
@@ -170,12 +170,15 @@ def test_golden_file(run):
             np.testing.assert_allclose(got.ravel(), expected, atol=1e-5, rtol=0)
 
 
-def test_exported_policy_reproduces_the_logged_return(acrobot_d3qn, halfcheetah_td3):
-    """`evaluate` runs the ONNX file on the training run's evaluation episodes: same return."""
-    for algo, (run_dir, model_path, _) in (("d3qn", acrobot_d3qn), ("td3", halfcheetah_td3)):
-        _, ckpt = load(algo, run_dir)
+def test_exported_policy_reproduces_the_logged_return(acrobot_d3qn, diabetes_d3qn):
+    """`evaluate` runs the ONNX file on the training run's evaluation episodes: same return.
+    D3QN only: its discrete actions are the same in torch and ONNX Runtime, while TD3's differ
+    in the last bits (the parity tests bound them), which MuJoCo's contacts can amplify over a
+    1000-step episode."""
+    for run_dir, model_path, _ in (acrobot_d3qn, diabetes_d3qn):
+        _, ckpt = d3qn.load_checkpoint(run_dir)
         r = returns(str(model_path), ckpt["eval"]["episodes"])
-        assert r.mean() == pytest.approx(ckpt["eval"]["mean"], rel=1e-4), algo
+        assert (r.mean(), r.std()) == pytest.approx((ckpt["eval"]["mean"], ckpt["eval"]["std"]), rel=1e-9)
 
 
 def test_evaluation_sees_the_datasets_noise_and_stack():
@@ -183,22 +186,24 @@ def test_evaluation_sees_the_datasets_noise_and_stack():
     frame the observation plus Normal(0.01, 1) noise; the same episodes at every call."""
     seen = []
 
-    def record(states):
+    def no_torque(states):
         seen.append(states.copy())
-        return np.zeros(len(states), dtype=np.int64)
+        return np.ones(len(states), dtype=np.int64)  # Acrobot's action 1: torque 0
 
     meta = {"env": "Acrobot-v1", "noise": "observation:normal:0.01:1.0", "stack_len": "3"}
-    r = episode_returns(record, meta, 2, seed=5)
+    r = episode_returns(no_torque, meta, 2, seed=5)
     assert r.tolist() == [-500.0, -500.0] and len(seen) == 500 and seen[0].shape == (2, 3, 6)
     np.testing.assert_array_equal(seen[0][:, 0], seen[0][:, 2])
     for before, after in zip(seen, seen[1:]):
         np.testing.assert_array_equal(after[:, :2], before[:, 1:])
-    # noise: cos/sin features are within [-1, 1]; frames are not, by about the noise
+    # Without torque the links hang within 0.1 rad of rest: cos ~ 1, sin ~ 0; the frames add
+    # the noise. 1000 frames per feature: standard error 0.03.
     frames = np.concatenate([s[:, -1, :4] for s in seen])
-    assert abs(np.abs(frames).mean() - np.abs(np.random.default_rng(0).normal(0.01, 1, 10**5)).mean()) < 0.5
+    np.testing.assert_allclose(frames.mean(0), [1.01, 0.01, 1.01, 0.01], atol=0.15)
+    np.testing.assert_allclose(frames.std(0), 1.0, atol=0.1)
     first = seen[0].copy()
     seen.clear()
-    episode_returns(record, meta, 2, seed=5)
+    episode_returns(no_torque, meta, 2, seed=5)
     np.testing.assert_array_equal(seen[0], first)
 
 
@@ -214,3 +219,23 @@ def test_diabetes_policy_beats_random_and_never_treating(diabetes_d3qn):
     policy, random = returns(str(model_path), 400), returns(str(model_path), 400, random=True)
     # the median: 1/Y has a heavy tail (Y can come close to 0) that makes means noisy
     assert np.median(policy) > np.median(random)
+
+
+def test_td3_actor_climbs_its_critic(read, mujoco_path, tmp_path):
+    """HalfCheetah states with the reward relabelled r = w . a, w = (1, -1, 1, -1, 1, -1), and
+    gamma 0: the critic learns the slope, and the actor must follow it to the corner w of the
+    box (a sign error in the actor's loss or in the action scaling sends it elsewhere)."""
+    ds = read(mujoco_path("halfcheetah"))
+    w = np.array([1, -1, 1, -1, 1, -1], np.float32)
+    path = tmp_path / "linear.mcap"
+    with DatasetWriter(path, {k: v for k, v in ds.metadata.items() if k != "format_version"}) as writer:
+        for row in range(len(ds)):
+            writer.write(ctdg_pb2.Transition(
+                index=row, episode=int(ds.episode[row]), step=int(ds.step[row]), state=ds.state[row].ravel(),
+                next_frame=ds.next_frame[row], action=ds.action[row], reward=float(ds.action[row] @ w)))
+    cli(["td3", "--data", str(path), "--out", str(tmp_path / "run"), "--gamma", "0", "--lr", "1e-3",
+         "--steps", "200", "--eval-every", "200", "--eval-episodes", "1"])
+    actor, _ = td3.load_checkpoint(tmp_path / "run")
+    with torch.no_grad():
+        actions = actor(torch.from_numpy(ds.state)).numpy()
+    assert (actions.mean(0) * w > 0.5).all(), actions.mean(0)

@@ -112,6 +112,9 @@ pub struct BackendOptions {
     /// Threads for inference: tract's workers, ONNX Runtime's intra-op pool. `None`: one per
     /// core for both.
     pub threads: Option<usize>,
+    /// Build for this batch size only (every run then has exactly that many rows); `None`
+    /// keeps the batch symbolic.
+    pub fixed_batch: Option<usize>,
 }
 
 /// The engine [`open`] built, and one line saying what it is and why.
@@ -138,7 +141,7 @@ fn reason(e: crate::Error) -> String {
 /// falls back to tract and says why in [`Selection::reason`].
 pub fn open(choice: BackendChoice, model: &ModelInfo, options: &BackendOptions) -> Result<Selection> {
     let tract = |why: String| -> Result<Selection> {
-        let engine = tract::TractEngine::load(model, options.threads.unwrap_or_else(cores))?;
+        let engine = tract::TractEngine::load(model, options.threads.unwrap_or_else(cores), options.fixed_batch)?;
         let why = format!("{why} [{} thread(s)]", engine.threads());
         Ok(Selection { engine: Box::new(engine), reason: why })
     };

@@ -30,8 +30,11 @@ fn failed(why: impl std::fmt::Display) -> Error {
 }
 
 impl TractEngine {
-    /// Loads and optimises the model, with `threads` (at least 1) states of its plan.
-    pub fn load(info: &ModelInfo, threads: usize) -> Result<TractEngine> {
+    /// Loads and optimises the model, with `threads` (at least 1) states of its plan. With
+    /// `fixed_batch`, the batch dimension is that number, not a symbol: tract then resolves
+    /// every shape once, at optimisation, instead of at each run (what a one-observation
+    /// controller wants).
+    pub fn load(info: &ModelInfo, threads: usize, fixed_batch: Option<usize>) -> Result<TractEngine> {
         let load = || -> TractResult<(Arc<TypedSimplePlan>, Vec<String>, Vec<String>)> {
             let mut model = tract_onnx::onnx().model_for_path(&info.path)?;
             let batch = model.symbols.sym("batch");
@@ -53,6 +56,10 @@ impl TractEngine {
                     })
                     .collect();
                 model.set_input_fact(i, f32::fact(dims).into())?;
+            }
+            let mut model = model.into_typed()?.into_decluttered()?;
+            if let Some(b) = fixed_batch {
+                model = model.set_symbols(&[(batch, b.to_dim())].into_iter().collect())?;
             }
             let model = model.into_optimized()?;
             let outputs = model
