@@ -444,6 +444,7 @@ impl Output {
         let file = File::create(&temporary).map_err(Error::io(&temporary))?;
         let mut output = Output { destination: destination.to_path_buf(), temporary, writer: None };
         let writer = mcap::WriteOptions::new()
+            .compression(Some(mcap::Compression::Lz4))
             .profile(profile)
             .library(concat!("ctdg-infer/", env!("CARGO_PKG_VERSION")))
             .create(BufWriter::with_capacity(1 << 20, file))
