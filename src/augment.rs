@@ -201,6 +201,8 @@ struct Reader<'a> {
     factor: u32,
     seed: u64,
     rows_per_batch: usize,
+    /// The observed action as the model sees it, reused.
+    action: Vec<f32>,
     progress: ProgressBar,
     observed: u64,
     copied: u64,
@@ -262,16 +264,14 @@ impl Reader<'_> {
         entry.header = header;
         decode_transition_into(data, &mut entry.transition)?;
         let t = &entry.transition;
-        let rows = (self.factor - 1) as usize;
+        self.action.clear();
+        check_transition(t, &self.spec, &mut self.action)?;
+        // One model row per counterfactual: the observed inputs repeated, a drawn a' each.
         let batch = &mut slot.batch;
-        let before = batch.action.len();
-        check_transition(t, &self.spec, &mut batch.action)?;
-        let action_width = batch.action.len() - before;
-        for _ in 1..rows {
-            batch.action.extend_from_within(before..before + action_width);
-        }
-        if rows == 0 {
-            batch.action.truncate(before);
+        for _ in 1..self.factor {
+            batch.state.extend_from_slice(&t.state);
+            batch.next_state.extend_from_slice(&t.next_frame);
+            batch.action.extend_from_slice(&self.action);
         }
         draw_actions(
             self.spec.action_space,
@@ -281,10 +281,6 @@ impl Reader<'_> {
             &mut batch.cf_action,
             &mut slot.cf_indices,
         );
-        for _ in 0..rows {
-            batch.state.extend_from_slice(&t.state);
-            batch.next_state.extend_from_slice(&t.next_frame);
-        }
         slot.used += 1;
         self.observed += 1;
         self.progress.inc(1);
@@ -451,6 +447,7 @@ pub fn augment(dataset: &Dataset, model: &mut CounterfactualModel, options: &Aug
         factor: options.factor,
         seed: options.seed,
         rows_per_batch: options.batch,
+        action: Vec::new(),
         progress: progress.clone(),
         observed: 0,
         copied: 0,
