@@ -392,7 +392,7 @@ def ctdg_infer_bench(args, rows: int, commands: list[str]) -> list[tuple[str, fl
 # --- Report ---------------------------------------------------------------------------------
 
 def report(args, data: Path, observed: int, rows: list[Row], unavailable: dict[str, str],
-           inference: list[tuple[str, float | None, str]], batch_rows: int, load: tuple[float, float, float],
+           inference: list[tuple[str, float | None, str]], batch_rows: int, load: list[tuple[float, float, float]],
            commands: list[str]) -> str:
     lines = [
         "## Side-by-side comparison",
@@ -407,8 +407,9 @@ def report(args, data: Path, observed: int, rows: list[Row], unavailable: dict[s
         f"ctdg-infer --threads {CORES}",
         f"- Model: `{args.model}`; data: `{data}` ({observed} observed transitions); factor {args.factor}, "
         f"batch {args.batch} rows, median of {args.repeats} run(s)",
-        f"- Load average before the run: {load[0]:.2f}, {load[1]:.2f}, {load[2]:.2f} (1, 5, 15 min; "
-        f"anything well above 0 means other work shared the cores)",
+        f"- Load average (1, 5, 15 min) before the run: {', '.join(f'{x:.2f}' for x in load[0])}; after: "
+        f"{', '.join(f'{x:.2f}' for x in load[1])} (0 before on an idle machine, about {CORES} after from this script alone; "
+        f"more means other work shared the cores)",
         "",
         "### End-to-end augment",
         "",
@@ -446,17 +447,20 @@ def report(args, data: Path, observed: int, rows: list[Row], unavailable: dict[s
 
 
 def write_results(path: Path, section: str) -> None:
-    """Writes the comparison into `path`, keeping its "ctdg-infer bench" section if it has one."""
-    kept = "## ctdg-infer bench\n\n<!-- The lead fills this in with `ctdg-infer bench` figures. -->\n\n(to be filled)\n"
-    if path.exists():
-        old = path.read_text()
-        at = old.find("## ctdg-infer bench")
-        if at >= 0:
-            kept = old[at:]
-    header = ("# Benchmarks\n\n"
-              "Criterion benchmarks (`cargo bench`, see each `benches/*.rs`) measure the library's parts; "
-              "`benches/compare.py` compares the whole job with the Python way of doing it.\n\n")
-    path.write_text(header + section + "\n" + kept)
+    """Puts the comparison into `path` in place of its "Side-by-side comparison" section, leaving
+    every other section as it is; a new file gets a title and a section for `ctdg-infer bench`."""
+    heading = "## Side-by-side comparison"
+    if not path.exists():
+        path.write_text("# Benchmarks\n\n" + section + "\n## ctdg-infer bench\n\n(to be filled from `ctdg-infer bench`)\n")
+        return
+    text = path.read_text()
+    at = text.find(heading)
+    if at < 0:
+        path.write_text(text.rstrip("\n") + "\n\n" + section)
+        return
+    # The section runs to the next level-2 heading, or to the end.
+    after = text.find("\n## ", at + len(heading))
+    path.write_text(text[:at] + section + ("\n" + text[after + 1:] if after >= 0 else ""))
 
 
 def main() -> None:
@@ -477,7 +481,7 @@ def main() -> None:
         args.transitions, args.repeats = 300, 1
     if not args.ctdg_infer.exists():
         raise SystemExit(f"{args.ctdg_infer} does not exist: build it with `cargo build --release`, or pass --ctdg-infer")
-    load = os.getloadavg()
+    load = [os.getloadavg()]
     commands = [shlex.join([sys.executable, *sys.argv])]
     data = dataset(args, commands)
     observed = count_messages(data)[TRANSITIONS_TOPIC]
@@ -513,6 +517,7 @@ def main() -> None:
             else:
                 unavailable[f"ctdg-infer augment --backend {backend}"] = result
 
+    load.append(os.getloadavg())
     section = report(args, data, observed, rows, unavailable, inference, batch_rows, load, commands)
     print(section)
     if args.write:

@@ -117,7 +117,7 @@ impl Policy {
 
     fn run(&mut self, states: &[f32]) -> Result<usize> {
         let n = self.state_len();
-        if n == 0 || states.len() % n != 0 || states.is_empty() {
+        if n == 0 || states.is_empty() || !states.len().is_multiple_of(n) {
             return Err(Error::Data(format!(
                 "a state of this policy is {n} floats (stack_len {} x state_dim {}); got {}",
                 self.shape[1],

@@ -1,13 +1,14 @@
-"""python -m ctdg_train {collect,train,d3qn,td3,export,validate,evaluate} [flags]; flags come from each Args dataclass."""
+"""python -m ctdg_train {collect,train,wre-ctdg,d3qn,td3,export,validate,evaluate} [flags]; flags come from each Args dataclass."""
 
 import argparse
 
-from . import collect, d3qn, evaluate, export, s_ctdg, td3, validate
+from . import collect, d3qn, evaluate, export, s_ctdg, td3, validate, wre_ctdg
 from .cli import add_dataclass_arguments, parse_into
 
 COMMANDS = {
     "collect": (collect, "record transitions and ground-truth counterfactuals from a simulator"),
     "train": (s_ctdg, "train S-CTDG (thesis §4.3.2, §5.3.2) on a collected dataset"),
+    "wre-ctdg": (wre_ctdg, "train WRe-CTDG (thesis §4.3.1, §5.3.1) on a dataset's observed transitions"),
     "d3qn": (d3qn, "train an offline D3QN policy (thesis §5.3.3, §5.4.4) on discrete-action datasets"),
     "td3": (td3, "train an offline TD3 policy (thesis §5.3.3, §5.4.4) on box-action datasets"),
     "export": (export, "export a trained run to ONNX per contract §2.1-§2.3"),

@@ -1,5 +1,6 @@
-"""Export a trained run to ONNX: S-CTDG per contract §2.1, D3QN and TD3 policies per §2.2, with
-the metadata of §2.3. The run directory's checkpoint (s_ctdg.pt, d3qn.pt or td3.pt) says which.
+"""Export a trained run to ONNX: S-CTDG and WRe-CTDG per contract §2.1, D3QN and TD3 policies per
+§2.2, with the metadata of §2.3. The run directory's checkpoint (s_ctdg.pt, wre_ctdg.pt, d3qn.pt
+or td3.pt) says which.
 
 The file is written only after ONNX Runtime reproduces torch on random and real inputs at two
 batch sizes, and it is written to a temporary name first, so a failed export leaves nothing.
@@ -22,21 +23,22 @@ import onnxruntime as ort
 import torch
 from torch import nn
 
-from . import FORMAT_VERSION, d3qn, s_ctdg, td3
+from . import FORMAT_VERSION, d3qn, s_ctdg, td3, wre_ctdg
 from .cli import arg
-from .s_ctdg import SCTDG
+from .dataset import parse_action_space
 
 INPUTS = ("state", "next_state", "action", "cf_action")  # S-CTDG's, contract §2.1
 OUTPUTS = ("cf_next_state", "cf_reward")
+WRE_OUTPUTS = (*OUTPUTS, "noise")  # WRe-CTDG also returns its abduced u_{t+1} (contract §2.1, optional)
 BATCH = "batch"
 ATOL = 1e-4         # largest |onnxruntime - torch| allowed, S-CTDG
 POLICY_ATOL = 1e-5  # and policies
-CHECKPOINTS = {"s-ctdg": s_ctdg.CHECKPOINT, "d3qn": d3qn.CHECKPOINT, "td3": td3.CHECKPOINT}
+CHECKPOINTS = {"s-ctdg": s_ctdg.CHECKPOINT, "wre-ctdg": wre_ctdg.CHECKPOINT, "d3qn": d3qn.CHECKPOINT, "td3": td3.CHECKPOINT}
 
 
 @dataclass
 class Args:
-    run: str = arg(help="run directory written by `train`, `d3qn` or `td3`")
+    run: str = arg(help="run directory written by `train`, `wre-ctdg`, `d3qn` or `td3`")
     out: str = arg(help="ONNX file to write")
     golden: str | None = arg(None, "also write a JSON golden file: 8 real rows and torch's outputs")
     opset: int = arg(18, "ONNX opset (contract: 17 or later)")
@@ -94,26 +96,38 @@ def shape_props(meta: dict[str, str]) -> dict[str, str]:
             "ctdg.noise": meta["noise"]}
 
 
-def random_inputs(model: SCTDG, batch: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+def random_actions(action_space: str, batch: int, rng: np.random.Generator) -> np.ndarray:
+    """One-hot rows for `discrete:N`, uniform draws in the box for `box:DIM:LOW:HIGH`."""
+    kind, width = parse_action_space(action_space)
+    if kind == "discrete":
+        return np.eye(width, dtype=np.float32)[rng.integers(width, size=batch)]
+    low, high = (float(v) for v in action_space.split(":")[2:])
+    return rng.uniform(low, high, (batch, width)).astype(np.float32)
+
+
+def random_inputs(model: nn.Module, action_space: str, batch: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    """Counterfactual-model inputs around the training data's statistics (the model's buffers)."""
     c = model.config
-    eye = np.eye(c["action_dim"], dtype=np.float32)
     mean, std = model.state_mean.numpy(), model.state_std.numpy()
     return {
         "state": (mean + std * rng.standard_normal((batch, c["stack_len"], c["state_dim"]))).astype(np.float32),
         "next_state": (mean[-1] + std[-1] * rng.standard_normal((batch, c["state_dim"]))).astype(np.float32),
-        "action": eye[rng.integers(c["action_dim"], size=batch)],
-        "cf_action": eye[rng.integers(c["action_dim"], size=batch)],
+        "action": random_actions(action_space, batch, rng),
+        "cf_action": random_actions(action_space, batch, rng),
     }
 
 
-def s_ctdg_graph(run: str) -> Graph:
-    model, ckpt = s_ctdg.load_checkpoint(run)
-    props = {"ctdg.format_version": FORMAT_VERSION, "ctdg.kind": "counterfactual", "ctdg.framework": "s-ctdg",
-             "ctdg.model_id": model_id(model), **shape_props(ckpt["dataset_metadata"]),
+def counterfactual_graph(run: str, framework: str) -> Graph:
+    """S-CTDG's G_sup, or WRe-CTDG's Algorithm 1 whole (abduction, prediction, reward) as one graph."""
+    module, ckpt = (s_ctdg if framework == "s-ctdg" else wre_ctdg).load_checkpoint(run)
+    meta = ckpt["dataset_metadata"]
+    props = {"ctdg.format_version": FORMAT_VERSION, "ctdg.kind": "counterfactual", "ctdg.framework": framework,
+             "ctdg.model_id": model_id(module), **shape_props(meta),
              "ctdg.val_mae_state": repr(ckpt["val"]["mae_state"]),
              "ctdg.val_mae_reward": repr(ckpt["val"]["mae_reward"])}
-    return Graph(model, INPUTS, OUTPUTS, {k: v.numpy() for k, v in ckpt["val_sample"].items()},
-                 lambda batch, rng: random_inputs(model, batch, rng), props, ATOL)
+    return Graph(module, INPUTS, OUTPUTS if framework == "s-ctdg" else WRE_OUTPUTS,
+                 {k: v.numpy() for k, v in ckpt["val_sample"].items()},
+                 lambda batch, rng: random_inputs(module, meta["action_space"], batch, rng), props, ATOL)
 
 
 def policy_graph(run: str, algo: str) -> Graph:
@@ -180,7 +194,8 @@ def main(args: Args) -> None:
     found = [kind for kind, name in CHECKPOINTS.items() if (Path(args.run) / name).exists()]
     if len(found) != 1:
         raise ValueError(f"{args.run} must hold exactly one of {sorted(CHECKPOINTS.values())}, found {found}")
-    graph = s_ctdg_graph(args.run) if found[0] == "s-ctdg" else policy_graph(args.run, found[0])
+    graph = (counterfactual_graph(args.run, found[0]) if found[0] in ("s-ctdg", "wre-ctdg")
+             else policy_graph(args.run, found[0]))
     graph.module.eval()
 
     example = tuple(torch.from_numpy(graph.real[k][:4]) for k in graph.inputs)

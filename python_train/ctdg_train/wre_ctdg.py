@@ -1,0 +1,297 @@
+"""WRe-CTDG: Wasserstein Reward-enhanced Counterfactual Data Generation, numeric states
+(thesis §4.3.1, §5.3.1, Algorithm 1, Eq. 4.7-4.9).
+
+A BiCoGAN (Lu et al., 2020) trained with WGAN-GP (Gulrajani et al., 2017) on observed
+transitions only: the encoder E_u infers the exogenous noise u_{t+1} of a transition and its
+reward, the generator G_s is the causal mechanism s_{t+1} = f_s(u_{t+1}, s_t, a_t), and the
+critic C scores (frame, noise, s_t, a_t) tuples. Unlike S-CTDG it never sees a ground-truth
+counterfactual while training; the held-back validation episodes use them only to report MAE.
+
+Sign convention, Eq. 4.7-4.9 as written (the WGAN-GP one, critic = E[C(fake)] - E[C(real)]):
+    W     = E[C(G_s(u, x), u, x)] - E[C(s_{t+1}, E_u(s_{t+1}, x), x)],  u ~ N(0, I), x = (s_t, a_t)
+    L_C   = W + lambda_G * GP        (the critic scores encoded tuples high, generated ones low)
+    L_G,E = -W + lambda_R * MSE(r)   (generator and encoder pull the two scores together)
+so -W, the critic's estimate of the Wasserstein distance between the two joint distributions,
+is what the critic drives up and the generator-encoder pair drives back down.
+
+    python -m ctdg_train wre-ctdg --data data.mcap --out run_dir
+    python -m ctdg_train export --run run_dir --out model.onnx --golden golden.json
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+from tqdm import tqdm
+
+from .cli import arg
+from .dataset import Dataset, read_dataset
+from .s_ctdg import counterfactual_pairs, split_by_episode
+
+CHECKPOINT = "wre_ctdg.pt"
+REWARD_ACTIVATIONS = ("identity", "tanh", "sigmoid")
+
+
+@dataclass
+class Args:
+    data: str = arg(help="MCAP dataset (python -m ctdg_train collect); training reads the observed "
+                         "transitions only, the ground-truth counterfactuals score the validation episodes")
+    out: str = arg(help="run directory: checkpoint and CSV log")
+    iterations: int = arg(10_000, "generator-encoder steps (thesis §5.4.3: 10 000 for WRe-CTDG)")
+    critic_steps: int = arg(5, "critic steps per generator-encoder step (thesis silent: WGAN-GP's 5)")
+    batch_size: int = arg(32, "transitions per step (thesis §5.4.3: 32)")
+    lr: float = arg(1e-4, "Adam learning rate, all three networks (thesis §5.4.3: 1e-4)")
+    betas: tuple[float, float] = arg((0.5, 0.9), "Adam betas (thesis §5.4.3: 0.5, 0.9)")
+    lambda_gp: float = arg(10.0, "lambda_G, gradient-penalty weight, Eq. 4.9 (thesis silent: WGAN-GP's 10)")
+    lambda_reward: float = arg(1.0, "lambda_R, reward-MSE weight, Eq. 4.8, on standardised rewards "
+                                    "(thesis silent: 1, so the reward term weighs like one unit of W)")
+    noise_dim: int | None = arg(None, "U, dimension of u_{t+1}; unset: the state dimension D (the "
+                                      "collectors add one noise value per state component)")
+    reward_activation: str = arg("identity", "E_u's reward output (§5.3.1: Tanh/Sigmoid/Identity). identity "
+                                             "on standardised rewards suits every env here: HalfCheetah, Ant "
+                                             "and Diabetes rewards are unbounded; tanh and sigmoid give raw "
+                                             "rewards in (-1, 1) and (0, 1)", choices=REWARD_ACTIVATIONS)
+    encoder_hidden: tuple[int, ...] = arg((256, 512, 512, 256), "E_u hidden widths (thesis §5.3.1)")
+    generator_hidden: tuple[int, ...] = arg((256, 512, 256, 128), "G_s hidden widths (thesis §5.3.1)")
+    critic_hidden: tuple[int, ...] = arg((256, 512, 256, 128), "C hidden widths (thesis §5.3.1)")
+    val_fraction: float = arg(0.1, "share of transitions held back for validation, whole episodes")
+    eval_every: int = arg(500, "generator-encoder steps between validation passes")
+    seed: int = arg(0, "seeds the split, the initialisation, the batches and the noise draws")
+    threads: int = arg(1, "torch CPU threads")
+
+
+def mlp(width: int, hidden: tuple[int, ...], out: int) -> nn.Sequential:
+    """Fully connected, ReLU hidden layers, linear output (thesis §5.3.1)."""
+    layers = []
+    for h in hidden:
+        layers += [nn.Linear(width, h), nn.ReLU()]
+        width = h
+    return nn.Sequential(*layers, nn.Linear(width, out))
+
+
+class WReCTDG(nn.Module):
+    """E_u, G_s and C over raw values, normalisation inside as buffers (as in s_ctdg.SCTDG).
+
+    A state s_t is a stack of N_S frames; s_{t+1} is s_t shifted by one with the new frame
+    S_{t+1} appended. E_u reads both stacks and a_t (§5.3.1: "2 x state dimensions + action");
+    G_s outputs only the new frame, the rest of s_{t+1} being known; the critic's tuple is
+    (S_{t+1}, u, s_t, a_t), S_{t+1} the only generated part. Discrete actions are one-hot.
+    """
+
+    def __init__(self, stack_len: int, state_dim: int, action_dim: int, noise_dim: int,
+                 reward_activation: str = "identity", encoder_hidden=(256, 512, 512, 256),
+                 generator_hidden=(256, 512, 256, 128), critic_hidden=(256, 512, 256, 128)):
+        super().__init__()
+        self.config = {"stack_len": stack_len, "state_dim": state_dim, "action_dim": action_dim,
+                       "noise_dim": noise_dim, "reward_activation": reward_activation,
+                       "encoder_hidden": list(encoder_hidden), "generator_hidden": list(generator_hidden),
+                       "critic_hidden": list(critic_hidden)}
+        n, d = stack_len * state_dim, state_dim
+        self.encoder = mlp(2 * n + action_dim, encoder_hidden, noise_dim + 1)
+        self.generator = mlp(noise_dim + n + action_dim, generator_hidden, d)
+        self.critic = mlp(d + noise_dim + n + action_dim, critic_hidden, 1)
+        for name, shape in [("state_mean", (stack_len, state_dim)), ("state_std", (stack_len, state_dim)),
+                            ("next_mean", (state_dim,)), ("next_std", (state_dim,)),
+                            ("reward_mean", (1,)), ("reward_std", (1,))]:
+            self.register_buffer(name, torch.zeros(shape) if "mean" in name else torch.ones(shape))
+
+    def fit_normalisation(self, state, next_state, reward) -> None:
+        """Statistics of the observed training transitions; a constant column keeps std 1."""
+        for prefix, x in [("state", state), ("next", next_state), ("reward", reward)]:
+            std = x.std(0)
+            getattr(self, f"{prefix}_mean").copy_(x.mean(0))
+            getattr(self, f"{prefix}_std").copy_(torch.where(std > 1e-6, std, torch.ones_like(std)))
+
+    def x(self, state, action):
+        """X_t = (s_t, a_t), standardised and flattened."""
+        return torch.cat([((state - self.state_mean) / self.state_std).flatten(1), action], dim=1)
+
+    def z_next(self, next_state):
+        return (next_state - self.next_mean) / self.next_std
+
+    def encode(self, z_next, state, action):
+        """E_u(s_{t+1}, s_t, a_t) -> (u_hat, standardised reward head). The s_{t+1} stack is s_t
+        shifted with the new frame, both in the per-position units of the state stack."""
+        z_state = (state - self.state_mean) / self.state_std
+        last = (z_next * self.next_std + self.next_mean - self.state_mean[-1]) / self.state_std[-1]
+        z_following = torch.cat([z_state[:, 1:], last[:, None]], dim=1)
+        out = self.encoder(torch.cat([z_following.flatten(1), z_state.flatten(1), action], dim=1))
+        return out[:, :-1], out[:, -1:]
+
+    def reward(self, head):
+        if self.config["reward_activation"] == "tanh":
+            return torch.tanh(head)
+        if self.config["reward_activation"] == "sigmoid":
+            return torch.sigmoid(head)
+        return self.reward_mean + self.reward_std * head
+
+    def generate(self, u, state, action):
+        """G_s(u, s_t, a_t): the standardised new frame."""
+        return self.generator(torch.cat([u, self.x(state, action)], dim=1))
+
+    def score(self, z_next, u, state, action):
+        return self.critic(torch.cat([z_next, u, self.x(state, action)], dim=1))
+
+    def forward(self, state, next_state, action, cf_action):
+        """Algorithm 1, numeric, one counterfactual per row: abduction, action, prediction."""
+        u, _ = self.encode(self.z_next(next_state), state, action)
+        z_cf = self.generate(u, state, cf_action)
+        _, head = self.encode(z_cf, state, cf_action)
+        return self.next_mean + self.next_std * z_cf, self.reward(head), u
+
+
+def reward_error(model: WReCTDG, head, reward):
+    """The reward term of Eq. 4.8: MSE in standardised units for the identity head, raw otherwise."""
+    if model.config["reward_activation"] == "identity":
+        return ((head - (reward - model.reward_mean) / model.reward_std) ** 2).mean()
+    return ((model.reward(head) - reward) ** 2).mean()
+
+
+def critic_loss(model: WReCTDG, b, u, lambda_gp: float):
+    """Eq. 4.9: L_C = W + lambda_G GP, generator and encoder held fixed. The penalty is on the
+    gradient with respect to frame and noise together, at points on the lines between each
+    encoded tuple (S_{t+1}, u_hat) and its generated one (S_hat_{t+1}, u) (WGAN-GP's pairing of
+    the two samples the critic compares)."""
+    with torch.no_grad():
+        z_fake = model.generate(u, b["state"], b["action"])
+        z_real = model.z_next(b["next_state"])
+        u_hat, _ = model.encode(z_real, b["state"], b["action"])
+    w = model.score(z_fake, u, b["state"], b["action"]).mean() - model.score(z_real, u_hat, b["state"], b["action"]).mean()
+    alpha = torch.rand(len(u), 1)
+    z_mix = (alpha * z_real + (1 - alpha) * z_fake).requires_grad_(True)
+    u_mix = (alpha * u_hat + (1 - alpha) * u).requires_grad_(True)
+    grads = torch.autograd.grad(model.score(z_mix, u_mix, b["state"], b["action"]).sum(), [z_mix, u_mix],
+                                create_graph=True)
+    penalty = ((torch.cat(grads, dim=1).norm(dim=1) - 1) ** 2).mean()
+    return w + lambda_gp * penalty, w, penalty
+
+
+def generator_loss(model: WReCTDG, b, u, lambda_reward: float):
+    """Eq. 4.8: L_G,E = -W + lambda_R MSE(reward); only G_s and E_u step on it."""
+    z_fake = model.generate(u, b["state"], b["action"])
+    z_real = model.z_next(b["next_state"])
+    u_hat, head = model.encode(z_real, b["state"], b["action"])
+    w = model.score(z_fake, u, b["state"], b["action"]).mean() - model.score(z_real, u_hat, b["state"], b["action"]).mean()
+    mse = reward_error(model, head, b["reward"])
+    return -w + lambda_reward * mse, w, mse
+
+
+def observed(ds: Dataset, rows: np.ndarray) -> dict[str, torch.Tensor]:
+    return {"state": torch.from_numpy(ds.state[rows]), "next_state": torch.from_numpy(ds.next_frame[rows]),
+            "action": torch.from_numpy(ds.action[rows]), "reward": torch.from_numpy(ds.reward[rows][:, None])}
+
+
+@torch.no_grad()
+def evaluate(model: WReCTDG, pairs: dict[str, torch.Tensor], chunk: int = 4096) -> dict[str, float]:
+    """MAE of Algorithm 1's counterfactual frame and reward against the ground truth, beside the
+    copy-the-factual baseline (s'_{t+1} = S_{t+1}, r'_{t+1} = r_{t+1})."""
+    err_s = err_r = 0.0
+    for i in range(0, len(pairs["state"]), chunk):
+        b = {k: v[i:i + chunk] for k, v in pairs.items()}
+        s, r, _ = model(b["state"], b["next_state"], b["action"], b["cf_action"])
+        err_s += (s - b["cf_next_state"]).abs().sum().item()
+        err_r += (r - b["cf_reward"]).abs().sum().item()
+    return {
+        "mae_state": err_s / pairs["cf_next_state"].numel(), "mae_reward": err_r / len(pairs["state"]),
+        "copy_mae_state": (pairs["next_state"] - pairs["cf_next_state"]).abs().mean().item(),
+        "copy_mae_reward": (pairs["reward"] - pairs["cf_reward"]).abs().mean().item(),
+    }
+
+
+def main(args: Args) -> None:
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)
+    rng = np.random.default_rng(args.seed)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+
+    ds = read_dataset(args.data)
+    if ds.metadata["state_kind"] != "numeric":
+        raise ValueError(f"this WRe-CTDG is for numeric states, the dataset has state_kind {ds.metadata['state_kind']}")
+    train_rows, val_rows = split_by_episode(ds, args.val_fraction, rng)
+    train = observed(ds, train_rows)
+    val = {k: torch.from_numpy(v) for k, v in counterfactual_pairs(ds, val_rows).items()}
+    if len(val["state"]) == 0:
+        raise ValueError(f"{args.data} has no ground-truth counterfactuals in the validation episodes; "
+                         "WRe-CTDG does not train on them but validation scores against them")
+    print(f"{len(train_rows)} training transitions, {len(val['state'])} validation pairs "
+          f"({len(val_rows)} transitions)")
+
+    model = WReCTDG(ds.stack_len, ds.state_dim, ds.action.shape[1], args.noise_dim or ds.state_dim,
+                    args.reward_activation, args.encoder_hidden, args.generator_hidden, args.critic_hidden)
+    model.fit_normalisation(train["state"], train["next_state"], train["reward"])
+    critic_opt = torch.optim.Adam(model.critic.parameters(), lr=args.lr, betas=args.betas)
+    gen_opt = torch.optim.Adam([*model.generator.parameters(), *model.encoder.parameters()],
+                               lr=args.lr, betas=args.betas)
+    noise_dim = model.config["noise_dim"]
+
+    def batch():
+        idx = torch.randint(len(train["state"]), (args.batch_size,))
+        return {k: v[idx] for k, v in train.items()}, torch.randn(args.batch_size, noise_dim)  # u ~ p_u = N(0, I)
+
+    # Real validation inputs travel with the checkpoint for export's parity check and golden file.
+    sample = {k: val[k][:64].clone() for k in ("state", "next_state", "action", "cf_action")}
+    running, start = {"w": [], "critic_loss": [], "gp": [], "gen_loss": [], "reward_mse": []}, time.time()
+    log_path = out / "log.csv"
+    with open(log_path, "w", newline="") as log_file:
+        log = csv.writer(log_file)
+        log.writerow(["iteration", "w", "critic_loss", "gradient_penalty", "gen_loss", "reward_mse",
+                      "val_mae_state", "val_mae_reward", "copy_mae_state", "copy_mae_reward", "seconds"])
+        bar = tqdm(range(1, args.iterations + 1), desc="train WRe-CTDG", unit="it")
+        for it in bar:
+            for _ in range(args.critic_steps):
+                loss, w, gp = critic_loss(model, *batch(), args.lambda_gp)
+                critic_opt.zero_grad(set_to_none=True)
+                loss.backward()
+                critic_opt.step()
+                for k, v in (("w", w), ("critic_loss", loss), ("gp", gp)):
+                    running[k].append(v.item())
+            loss, w, mse = generator_loss(model, *batch(), args.lambda_reward)
+            gen_opt.zero_grad(set_to_none=True)
+            loss.backward()  # also reaches the critic's .grad, cleared before its next step
+            gen_opt.step()
+            running["gen_loss"].append(loss.item())
+            running["reward_mse"].append(mse.item())
+            if it % args.eval_every and it != args.iterations:
+                continue
+            means = {k: float(np.mean(v)) for k, v in running.items()}
+            running = {k: [] for k in running}
+            model.eval()
+            m = evaluate(model, val)
+            model.train()
+            log.writerow([it, *(f"{means[k]:.6g}" for k in ("w", "critic_loss", "gp", "gen_loss", "reward_mse")),
+                          *(f"{m[k]:.6g}" for k in ("mae_state", "mae_reward", "copy_mae_state", "copy_mae_reward")),
+                          f"{time.time() - start:.1f}"])
+            log_file.flush()
+            bar.set_postfix(w=f"{means['w']:.3f}", r_mse=f"{means['reward_mse']:.4f}",
+                            mae_s=f"{m['mae_state']:.4f}", copy_s=f"{m['copy_mae_state']:.4f}")
+            # The latest model is kept, not the best on validation: choosing by ground truth
+            # would hand WRe-CTDG the supervision it is meant to do without.
+            save_checkpoint(out / CHECKPOINT, model, ds.metadata, {**m, "iteration": it}, args, sample)
+    print(f"iteration {it}: val MAE state {m['mae_state']:.5f} reward {m['mae_reward']:.5f}; copy-the-factual "
+          f"MAE state {m['copy_mae_state']:.5f} reward {m['copy_mae_reward']:.5f}; checkpoint "
+          f"{out / CHECKPOINT}, log {log_path}")
+
+
+def save_checkpoint(path: Path, model: WReCTDG, metadata, val, args: Args, sample) -> None:
+    tmp = path.with_suffix(".tmp")
+    torch.save({"model": model.state_dict(), "config": model.config, "dataset_metadata": metadata,
+                "val": val, "args": dataclasses.asdict(args), "val_sample": sample}, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(run_dir: str | os.PathLike) -> tuple[WReCTDG, dict]:
+    ckpt = torch.load(Path(run_dir) / CHECKPOINT, weights_only=True)
+    c = ckpt["config"]
+    model = WReCTDG(c["stack_len"], c["state_dim"], c["action_dim"], c["noise_dim"], c["reward_activation"],
+                    tuple(c["encoder_hidden"]), tuple(c["generator_hidden"]), tuple(c["critic_hidden"]))
+    model.load_state_dict(ckpt["model"])
+    return model.eval(), ckpt
