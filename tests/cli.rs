@@ -625,3 +625,22 @@ fn eval_refuses_what_it_cannot_run() {
     refused(&["eval", D3QN, "--noise", "process:normal:0:1"], "this evaluator adds `none` or `observation:normal:MEAN:STD`", dir.path());
     refused(&["eval", D3QN, "--episodes", "0"], "nothing to evaluate", dir.path());
 }
+
+#[test]
+fn a_full_disk_is_reported_and_leaves_nothing() {
+    // A 200 KiB tmpfs: the demo's output (about 0.7 MB) cannot fit. Mounting needs root, as
+    // CI and the development machines have; elsewhere the test says so and stops.
+    let dir = tempfile::tempdir().unwrap();
+    let mount = Command::new("mount").args(["-t", "tmpfs", "-o", "size=200k", "tmpfs", dir.path().to_str().unwrap()]).output();
+    if !mount.as_ref().is_ok_and(|m| m.status.success()) {
+        eprintln!("skipped: cannot mount a small tmpfs here ({mount:?})");
+        return;
+    }
+    let out = dir.path().join("out.mcap");
+    let run = ctdg(&["augment", MODEL, DEMO, "-o", out.to_str().unwrap(), "--backend", "tract"]);
+    let left = listing(dir.path());
+    Command::new("umount").arg(dir.path()).status().unwrap();
+    assert!(!run.status.success());
+    assert!(text(&run.stderr).contains("No space left on device"), "{}", text(&run.stderr));
+    assert!(left.is_empty(), "left behind: {left:?}");
+}
