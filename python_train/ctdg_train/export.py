@@ -27,13 +27,14 @@ from . import FORMAT_VERSION, d3qn, s_ctdg, td3, wre_ctdg
 from .cli import arg
 from .dataset import parse_action_space
 
-INPUTS = ("state", "next_state", "action", "cf_action")  # S-CTDG's, contract §2.1
+INPUTS = ("state", "next_state", "action", "cf_action")  # counterfactual models', contract §2.1
 OUTPUTS = ("cf_next_state", "cf_reward")
 WRE_OUTPUTS = (*OUTPUTS, "noise")  # WRe-CTDG also returns its abduced u_{t+1} (contract §2.1, optional)
 BATCH = "batch"
-ATOL = 1e-4         # largest |onnxruntime - torch| allowed, S-CTDG
+ATOL = 1e-4         # largest |onnxruntime - torch| allowed, counterfactual models
 POLICY_ATOL = 1e-5  # and policies
-CHECKPOINTS = {"s-ctdg": s_ctdg.CHECKPOINT, "wre-ctdg": wre_ctdg.CHECKPOINT, "d3qn": d3qn.CHECKPOINT, "td3": td3.CHECKPOINT}
+CHECKPOINTS = {"s-ctdg": s_ctdg.CHECKPOINT, "wre-ctdg": wre_ctdg.CHECKPOINT, "d3qn": d3qn.CHECKPOINT,
+               "td3": td3.CHECKPOINT}
 
 
 @dataclass

@@ -12,7 +12,9 @@ Sign convention, Eq. 4.7-4.9 as written (the WGAN-GP one, critic = E[C(fake)] - 
     L_C   = W + lambda_G * GP        (the critic scores encoded tuples high, generated ones low)
     L_G,E = -W + lambda_R * MSE(r)   (generator and encoder pull the two scores together)
 so -W, the critic's estimate of the Wasserstein distance between the two joint distributions,
-is what the critic drives up and the generator-encoder pair drives back down.
+is what the critic drives up and the generator-encoder pair drives back down. (The prose of
+§4.3.1 says it the other way round, the pair "minimizes W" and the critic "maximizes" it; the
+equations, which match WGAN-GP's objective in §3.3.3, are what is implemented.)
 
     python -m ctdg_train wre-ctdg --data data.mcap --out run_dir
     python -m ctdg_train export --run run_dir --out model.onnx --golden golden.json
@@ -118,7 +120,7 @@ class WReCTDG(nn.Module):
         return (next_state - self.next_mean) / self.next_std
 
     def encode(self, z_next, state, action):
-        """E_u(s_{t+1}, s_t, a_t) -> (u_hat, standardised reward head). The s_{t+1} stack is s_t
+        """E_u(s_{t+1}, s_t, a_t) -> (u_hat, reward pre-activation). The s_{t+1} stack is s_t
         shifted with the new frame, both in the per-position units of the state stack."""
         z_state = (state - self.state_mean) / self.state_std
         last = (z_next * self.next_std + self.next_mean - self.state_mean[-1]) / self.state_std[-1]
@@ -155,16 +157,24 @@ def reward_error(model: WReCTDG, head, reward):
     return ((model.reward(head) - reward) ** 2).mean()
 
 
+def wasserstein(model: WReCTDG, b, z_fake, u, z_real, u_hat):
+    """Eq. 4.7: W = E[C(generated tuple)] - E[C(encoded tuple)]."""
+    return (model.score(z_fake, u, b["state"], b["action"]).mean()
+            - model.score(z_real, u_hat, b["state"], b["action"]).mean())
+
+
 def critic_loss(model: WReCTDG, b, u, lambda_gp: float):
     """Eq. 4.9: L_C = W + lambda_G GP, generator and encoder held fixed. The penalty is on the
-    gradient with respect to frame and noise together, at points on the lines between each
-    encoded tuple (S_{t+1}, u_hat) and its generated one (S_hat_{t+1}, u) (WGAN-GP's pairing of
-    the two samples the critic compares)."""
+    gradient with respect to frame and noise together, at random points on the line between each
+    encoded tuple (S_{t+1}, u_hat) and its generated one (S_hat_{t+1}, u). The thesis writes
+    U~ = alpha U + (1 - alpha) U_hat beside Phi~ = alpha Phi + (1 - alpha) Phi_hat, which would pair
+    the real frame with the prior's noise; we give alpha to the encoded tuple in both, WGAN-GP's
+    interpolation between the two samples the critic compares."""
     with torch.no_grad():
         z_fake = model.generate(u, b["state"], b["action"])
         z_real = model.z_next(b["next_state"])
         u_hat, _ = model.encode(z_real, b["state"], b["action"])
-    w = model.score(z_fake, u, b["state"], b["action"]).mean() - model.score(z_real, u_hat, b["state"], b["action"]).mean()
+    w = wasserstein(model, b, z_fake, u, z_real, u_hat)
     alpha = torch.rand(len(u), 1)
     z_mix = (alpha * z_real + (1 - alpha) * z_fake).requires_grad_(True)
     u_mix = (alpha * u_hat + (1 - alpha) * u).requires_grad_(True)
@@ -179,7 +189,7 @@ def generator_loss(model: WReCTDG, b, u, lambda_reward: float):
     z_fake = model.generate(u, b["state"], b["action"])
     z_real = model.z_next(b["next_state"])
     u_hat, head = model.encode(z_real, b["state"], b["action"])
-    w = model.score(z_fake, u, b["state"], b["action"]).mean() - model.score(z_real, u_hat, b["state"], b["action"]).mean()
+    w = wasserstein(model, b, z_fake, u, z_real, u_hat)
     mse = reward_error(model, head, b["reward"])
     return -w + lambda_reward * mse, w, mse
 
@@ -190,9 +200,12 @@ def observed(ds: Dataset, rows: np.ndarray) -> dict[str, torch.Tensor]:
 
 
 @torch.no_grad()
-def evaluate(model: WReCTDG, pairs: dict[str, torch.Tensor], chunk: int = 4096) -> dict[str, float]:
+def evaluate(model: WReCTDG, pairs: dict[str, torch.Tensor], factual: dict[str, torch.Tensor],
+             chunk: int = 4096) -> dict[str, float]:
     """MAE of Algorithm 1's counterfactual frame and reward against the ground truth, beside the
-    copy-the-factual baseline (s'_{t+1} = S_{t+1}, r'_{t+1} = r_{t+1})."""
+    copy-the-factual baseline (s'_{t+1} = S_{t+1}, r'_{t+1} = r_{t+1}); and the MAE of E_u's
+    reward on the observed validation transitions, the reward model f_r on its own."""
+    _, head = model.encode(model.z_next(factual["next_state"]), factual["state"], factual["action"])
     err_s = err_r = 0.0
     for i in range(0, len(pairs["state"]), chunk):
         b = {k: v[i:i + chunk] for k, v in pairs.items()}
@@ -203,6 +216,7 @@ def evaluate(model: WReCTDG, pairs: dict[str, torch.Tensor], chunk: int = 4096) 
         "mae_state": err_s / pairs["cf_next_state"].numel(), "mae_reward": err_r / len(pairs["state"]),
         "copy_mae_state": (pairs["next_state"] - pairs["cf_next_state"]).abs().mean().item(),
         "copy_mae_reward": (pairs["reward"] - pairs["cf_reward"]).abs().mean().item(),
+        "factual_mae_reward": (model.reward(head) - factual["reward"]).abs().mean().item(),
     }
 
 
@@ -219,6 +233,7 @@ def main(args: Args) -> None:
     train_rows, val_rows = split_by_episode(ds, args.val_fraction, rng)
     train = observed(ds, train_rows)
     val = {k: torch.from_numpy(v) for k, v in counterfactual_pairs(ds, val_rows).items()}
+    val_factual = observed(ds, val_rows)
     if len(val["state"]) == 0:
         raise ValueError(f"{args.data} has no ground-truth counterfactuals in the validation episodes; "
                          "WRe-CTDG does not train on them but validation scores against them")
@@ -244,7 +259,8 @@ def main(args: Args) -> None:
     with open(log_path, "w", newline="") as log_file:
         log = csv.writer(log_file)
         log.writerow(["iteration", "w", "critic_loss", "gradient_penalty", "gen_loss", "reward_mse",
-                      "val_mae_state", "val_mae_reward", "copy_mae_state", "copy_mae_reward", "seconds"])
+                      "val_mae_state", "val_mae_reward", "copy_mae_state", "copy_mae_reward",
+                      "val_factual_mae_reward", "seconds"])
         bar = tqdm(range(1, args.iterations + 1), desc="train WRe-CTDG", unit="it")
         for it in bar:
             for _ in range(args.critic_steps):
@@ -265,10 +281,11 @@ def main(args: Args) -> None:
             means = {k: float(np.mean(v)) for k, v in running.items()}
             running = {k: [] for k in running}
             model.eval()
-            m = evaluate(model, val)
+            m = evaluate(model, val, val_factual)
             model.train()
             log.writerow([it, *(f"{means[k]:.6g}" for k in ("w", "critic_loss", "gp", "gen_loss", "reward_mse")),
-                          *(f"{m[k]:.6g}" for k in ("mae_state", "mae_reward", "copy_mae_state", "copy_mae_reward")),
+                          *(f"{m[k]:.6g}" for k in ("mae_state", "mae_reward", "copy_mae_state", "copy_mae_reward",
+                                                       "factual_mae_reward")),
                           f"{time.time() - start:.1f}"])
             log_file.flush()
             bar.set_postfix(w=f"{means['w']:.3f}", r_mse=f"{means['reward_mse']:.4f}",
