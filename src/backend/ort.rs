@@ -53,36 +53,40 @@ fn candidates(options: &BackendOptions) -> Vec<(PathBuf, String)> {
     if let Some(path) = std::env::var_os("ORT_DYLIB_PATH").filter(|p| !p.is_empty()) {
         return vec![(PathBuf::from(path), "ORT_DYLIB_PATH".into())];
     }
-    let mut found = Vec::new();
     // `onnxruntime` and `onnxruntime-gpu` both install the package folder `onnxruntime`.
-    for packages in python_packages() {
-        if let Some(lib) = newest_library(&packages.join("onnxruntime/capi")) {
-            found.push((lib, format!("the Python package in {}", packages.display())));
-        }
-    }
+    let mut found = wheel_libraries();
     found.push((PathBuf::from("libonnxruntime.so"), "the system library path".into()));
     found
 }
 
-/// `site-packages` folders of the active Python: the virtual environment's, then the one
-/// `python3` on `PATH` reports (without importing onnxruntime, which is slow).
-fn python_packages() -> Vec<PathBuf> {
-    let mut folders = Vec::new();
+/// Libraries in the `onnxruntime` wheels of the active Python: the virtual environment's,
+/// else the one `python3` on `PATH` reports (asked only then: starting Python costs a
+/// fraction of a second; it does not import onnxruntime, which costs more).
+fn wheel_libraries() -> Vec<(PathBuf, String)> {
+    let found = |packages: &Path| {
+        newest_library(&packages.join("onnxruntime/capi"))
+            .map(|lib| (lib, format!("the Python package in {}", packages.display())))
+    };
     if let Some(venv) = std::env::var_os("VIRTUAL_ENV") {
-        if let Ok(entries) = std::fs::read_dir(Path::new(&venv).join("lib")) {
-            folders.extend(entries.flatten().map(|e| e.path().join("site-packages")));
+        let in_venv: Vec<_> = std::fs::read_dir(Path::new(&venv).join("lib"))
+            .into_iter()
+            .flatten()
+            .flatten()
+            .filter_map(|e| found(&e.path().join("site-packages")))
+            .collect();
+        if !in_venv.is_empty() {
+            return in_venv;
         }
     }
     let probe = "import importlib.util as u; s = u.find_spec('onnxruntime'); \
                  print(s.submodule_search_locations[0] if s else '')";
-    if let Ok(out) = Command::new("python3").args(["-c", probe]).output() {
-        let text = String::from_utf8_lossy(&out.stdout);
-        if let Some(parent) = Path::new(text.trim()).parent().filter(|_| !text.trim().is_empty()) {
-            folders.push(parent.to_path_buf());
-        }
+    let Ok(out) = Command::new("python3").args(["-c", probe]).output() else { return Vec::new() };
+    let text = String::from_utf8_lossy(&out.stdout);
+    let package = Path::new(text.trim());
+    match package.parent() {
+        Some(packages) if !text.trim().is_empty() => found(packages).into_iter().collect(),
+        _ => Vec::new(),
     }
-    folders.dedup();
-    folders
 }
 
 /// The wheel ships `libonnxruntime.so.<version>`; take the highest version present.
