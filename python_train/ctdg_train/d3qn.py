@@ -25,6 +25,7 @@ import torch.nn.functional as F
 from torch import nn
 from tqdm import tqdm
 
+from . import checkpoint
 from .cli import arg
 from .dataset import parse_action_space
 from .offline import EvalLog, default_steps, episode_returns, eval_episodes_for, load_experience
@@ -154,11 +155,8 @@ def main(args: Args) -> None:
 
 
 def save_checkpoint(path: Path, q: QNetwork, metadata, evaluation, counts, args: Args, sample) -> None:
-    tmp = path.with_suffix(".tmp")
-    torch.save({"model": q.state_dict(), "config": q.config, "dataset_metadata": metadata,
-                "eval": evaluation, "counts": counts, "args": dataclasses.asdict(args),
-                "sample": sample}, tmp)
-    os.replace(tmp, path)
+    checkpoint.save(path, model=q.state_dict(), config=q.config, dataset_metadata=metadata,
+                    eval=evaluation, counts=counts, args=dataclasses.asdict(args), sample=sample)
 
 
 def load_checkpoint(run_dir: str | os.PathLike) -> tuple[QNetwork, dict]:

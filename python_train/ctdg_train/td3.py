@@ -25,6 +25,7 @@ import torch.nn.functional as F
 from torch import nn
 from tqdm import tqdm
 
+from . import checkpoint
 from .cli import arg
 from .offline import EvalLog, default_steps, episode_returns, eval_episodes_for, load_experience
 
@@ -200,11 +201,8 @@ def main(args: Args) -> None:
 
 def save_checkpoint(path: Path, actor: Actor, metadata, evaluation, counts, args: Args, sample) -> None:
     """The actor alone: it is the policy that export writes (contract §2.2)."""
-    tmp = path.with_suffix(".tmp")
-    torch.save({"model": actor.state_dict(), "config": actor.config, "dataset_metadata": metadata,
-                "eval": evaluation, "counts": counts, "args": dataclasses.asdict(args),
-                "sample": sample}, tmp)
-    os.replace(tmp, path)
+    checkpoint.save(path, model=actor.state_dict(), config=actor.config, dataset_metadata=metadata,
+                    eval=evaluation, counts=counts, args=dataclasses.asdict(args), sample=sample)
 
 
 def load_checkpoint(run_dir: str | os.PathLike) -> tuple[Actor, dict]:

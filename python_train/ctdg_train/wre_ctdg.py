@@ -34,6 +34,7 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
+from . import checkpoint
 from .cli import arg
 from .dataset import Dataset, read_dataset
 from .s_ctdg import counterfactual_pairs, split_by_episode
@@ -299,10 +300,8 @@ def main(args: Args) -> None:
 
 
 def save_checkpoint(path: Path, model: WReCTDG, metadata, val, args: Args, sample) -> None:
-    tmp = path.with_suffix(".tmp")
-    torch.save({"model": model.state_dict(), "config": model.config, "dataset_metadata": metadata,
-                "val": val, "args": dataclasses.asdict(args), "val_sample": sample}, tmp)
-    os.replace(tmp, path)
+    checkpoint.save(path, model=model.state_dict(), config=model.config, dataset_metadata=metadata,
+                    val=val, args=dataclasses.asdict(args), val_sample=sample)
 
 
 def load_checkpoint(run_dir: str | os.PathLike) -> tuple[WReCTDG, dict]:
