@@ -352,11 +352,19 @@ impl Writer {
     }
 }
 
-/// Stage 2, on the calling thread: runs the model on a slot and keeps its results there.
-/// Returns how many output values were not finite.
-fn predict(model: &mut CounterfactualModel, slot: &mut Slot) -> Result<u64> {
-    if slot.batch.rows() == 0 {
-        return Ok(0);
+/// Non-finite values among a slot's outputs: how many, and the first row holding one.
+#[derive(Debug, Default, Clone, Copy)]
+struct NonFinite {
+    count: u64,
+    first_row: Option<usize>,
+}
+
+/// Stage 2, on the calling thread: runs the model on a slot, keeps its results there, and
+/// counts the non-finite values among them in the same pass over the rows.
+fn predict(model: &mut CounterfactualModel, slot: &mut Slot) -> Result<NonFinite> {
+    let rows = slot.batch.rows();
+    if rows == 0 {
+        return Ok(NonFinite::default());
     }
     let prediction = model.predict(&slot.batch)?;
     let copy = |from: &[f32], to: &mut Vec<f32>| {
@@ -369,20 +377,18 @@ fn predict(model: &mut CounterfactualModel, slot: &mut Slot) -> Result<u64> {
         Some(p) => copy(p, slot.cf_terminated.get_or_insert_with(Vec::new)),
         None => slot.cf_terminated = None,
     }
-    let values = slot.cf_next_state.iter().chain(&slot.cf_reward).chain(slot.cf_terminated.iter().flatten());
-    Ok(values.filter(|v| !v.is_finite()).count() as u64)
-}
-
-/// The observed transition of the first non-finite output of a slot.
-fn first_non_finite(slot: &Slot, state_dim: usize, per: usize) -> u64 {
-    let bad_row = (0..slot.batch.rows())
-        .find(|&r| {
-            slot.cf_next_state[r * state_dim..(r + 1) * state_dim].iter().chain([&slot.cf_reward[r]]).chain(
-                slot.cf_terminated.as_ref().map(|p| &p[r])
-            ).any(|v| !v.is_finite())
-        })
-        .unwrap_or(0);
-    slot.observed[bad_row / per.max(1)].transition.index
+    let d = slot.cf_next_state.len() / rows;
+    let mut found = NonFinite::default();
+    for r in 0..rows {
+        let terminated = slot.cf_terminated.as_ref().map(|p| &p[r]);
+        let row = slot.cf_next_state[r * d..(r + 1) * d].iter().chain([&slot.cf_reward[r]]).chain(terminated);
+        let bad = row.filter(|v| !v.is_finite()).count() as u64;
+        if bad > 0 {
+            found.count += bad;
+            found.first_row.get_or_insert(r);
+        }
+    }
+    Ok(found)
 }
 
 /// Slots in circulation: one being read, one at the model, one being written.
@@ -477,16 +483,16 @@ pub fn augment(dataset: &Dataset, model: &mut CounterfactualModel, options: &Aug
                 }
             };
             match predict(model, &mut slot) {
-                Ok(0) if non_finite == 0 => {
+                Ok(found) if found.count == 0 && non_finite == 0 => {
                     if done_tx.send(slot).is_err() {
                         break; // the writer failed; its error is reported below
                     }
                 }
-                Ok(bad) => {
+                Ok(found) => {
                     // Nothing of this run will be kept: keep counting, stop writing.
-                    if bad > 0 {
-                        non_finite += bad;
-                        first_bad.get_or_insert_with(|| first_non_finite(&slot, spec.state_dim.unwrap_or(0), per));
+                    non_finite += found.count;
+                    if let (None, Some(row)) = (first_bad, found.first_row) {
+                        first_bad = Some(slot.observed[row / per].transition.index);
                     }
                     slot.clear();
                     let _ = free_tx.send(slot);

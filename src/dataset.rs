@@ -313,17 +313,10 @@ impl Iterator for Records {
             };
             let (opcode, body) = match event {
                 LinearReadEvent::ReadRequest(need) => {
-                    let read = loop {
-                        match self.file.read(self.reader.insert(need)) {
-                            Ok(n) => break n,
-                            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
-                            Err(e) => {
-                                self.done = true;
-                                return Some(Err(Error::Io { path: self.path.clone(), error: e }));
-                            }
-                        }
-                    };
-                    self.reader.notify_read(read);
+                    if let Err(e) = self.feed(need) {
+                        self.done = true;
+                        return Some(Err(e));
+                    }
                     continue;
                 }
                 LinearReadEvent::Record { opcode, data } => (opcode, data),
@@ -391,6 +384,20 @@ impl Iterator for Records {
 }
 
 impl Records {
+    /// Hands the reader up to `need` more bytes of the file (0 at its end).
+    fn feed(&mut self, need: usize) -> Result<()> {
+        let read = loop {
+            match self.file.read(self.reader.insert(need)) {
+                Ok(n) => break n,
+                // `Read` asks for a retry; notifying zero bytes would signal the end instead.
+                Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
+                Err(e) => return Err(Error::Io { path: self.path.clone(), error: e }),
+            }
+        };
+        self.reader.notify_read(read);
+        Ok(())
+    }
+
     /// Gives a message buffer back; a later message is read into it.
     pub fn recycle(&mut self, buffer: Vec<u8>) {
         self.spare.push(buffer);
@@ -401,13 +408,7 @@ impl Records {
             match self.reader.next_event() {
                 None => return Ok(()),
                 Some(Err(e)) => return Err(self.explain(e)),
-                Some(Ok(LinearReadEvent::ReadRequest(need))) => {
-                    let read = self
-                        .file
-                        .read(self.reader.insert(need))
-                        .map_err(|e| Error::Io { path: self.path.clone(), error: e })?;
-                    self.reader.notify_read(read);
-                }
+                Some(Ok(LinearReadEvent::ReadRequest(need))) => self.feed(need)?,
                 Some(Ok(LinearReadEvent::Record { .. })) => {}
             }
         }
