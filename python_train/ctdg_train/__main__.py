@@ -1,8 +1,8 @@
-"""python -m ctdg_train {collect,train,wre-ctdg,d3qn,td3,export,validate,evaluate} [flags]; flags come from each Args dataclass."""
+"""python -m ctdg_train {collect,train,wre-ctdg,d3qn,td3,export,validate,evaluate,suite} [flags]; flags come from each Args dataclass."""
 
 import argparse
 
-from . import collect, d3qn, evaluate, export, s_ctdg, td3, validate, wre_ctdg
+from . import collect, d3qn, evaluate, export, s_ctdg, suite, td3, validate, wre_ctdg
 from .cli import add_dataclass_arguments, parse_into
 
 COMMANDS = {
@@ -14,6 +14,7 @@ COMMANDS = {
     "export": (export, "export a trained run to ONNX per contract §2.1-§2.3"),
     "validate": (validate, "score an ONNX counterfactual model on a dataset's ground truth"),
     "evaluate": (evaluate, "run an ONNX policy in its real environment and print its return"),
+    "suite": (suite, "collect, train, export and score both frameworks on every environment, resumably"),
 }
 
 

@@ -27,7 +27,8 @@ def add_dataclass_arguments(parser: argparse.ArgumentParser, cls) -> None:
             kw["action"] = argparse.BooleanOptionalAction
         elif typing.get_origin(kind) is tuple:  # tuple[float, float] or tuple[int, ...]
             inner = typing.get_args(kind)
-            kw.update(nargs="+" if inner[-1] is Ellipsis else len(inner), type=inner[0])
+            kw.update(nargs="+" if inner[-1] is Ellipsis else len(inner), type=inner[0],
+                      choices=f.metadata.get("choices"))
         else:
             kw.update(type=kind, choices=f.metadata.get("choices"))
         if f.metadata.get("positional"):

@@ -116,6 +116,8 @@ def main(args: Args) -> None:
     setting = ENVS[args.env]
     transitions = setting.transitions if args.transitions is None else args.transitions
     stack_len = setting.stack_len if args.stack_len is None else args.stack_len
+    if transitions < 1 or stack_len < 1:
+        raise ValueError(f"--transitions is {transitions} and --stack-len {stack_len}: both must be at least 1")
     env = make_env(setting.id)
     sim = env.unwrapped
     space = env.action_space

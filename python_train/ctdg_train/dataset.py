@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 from google.protobuf import descriptor_pb2
@@ -46,7 +47,11 @@ def parse_action_space(spec: str) -> tuple[str, int]:
 
 
 class DatasetWriter:
-    """Writes observed transitions in time order; `log_time` is derived from `index` and `dt`."""
+    """Writes observed transitions in time order; `log_time` is derived from `index` and `dt`.
+
+    The file is built under a temporary name beside `path` and renamed over it only when the
+    writer closes cleanly: an interrupted collection (an exception, Ctrl-C, a full disk) leaves
+    no dataset that looks complete but is not, and never replaces a previous one."""
 
     def __init__(self, path: str | os.PathLike, metadata: dict[str, str],
                  compression: CompressionType = CompressionType.ZSTD):
@@ -56,7 +61,9 @@ class DatasetWriter:
             raise ValueError(f"dataset metadata lacks {missing}")
         self._dt_ns = round(float(metadata["dt"]) * 1e9)
         self._next_index = 0
-        self._file = open(path, "wb")
+        self._path = Path(path)
+        self._tmp = self._path.with_name(f".{self._path.name}.{os.getpid()}.partial")
+        self._file = open(self._tmp, "wb")
         self._mcap = Writer(self._file, compression=compression)
         self._mcap.start(profile="", library="ctdg_train")
         self._mcap.add_metadata(METADATA_NAME, {k: str(v) for k, v in metadata.items()})
@@ -78,14 +85,30 @@ class DatasetWriter:
                                data=transition.SerializeToString(), sequence=transition.index)
 
     def close(self) -> None:
-        self._mcap.finish()
+        """Finishes the file and moves it to its name."""
+        try:
+            self._mcap.finish()
+            self._file.flush()
+            os.fsync(self._file.fileno())
+            self._file.close()
+            os.replace(self._tmp, self._path)
+        except BaseException:
+            self.abort()
+            raise
+
+    def abort(self) -> None:
+        """Drops the file being written; `path` is left as it was."""
         self._file.close()
+        self._tmp.unlink(missing_ok=True)
 
     def __enter__(self):
         return self
 
-    def __exit__(self, *exc):
-        self.close()
+    def __exit__(self, kind, value, traceback):
+        if kind is None:
+            self.close()
+        else:
+            self.abort()
 
 
 @dataclass

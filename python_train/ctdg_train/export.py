@@ -10,6 +10,7 @@ batch sizes, and it is written to a temporary name first, so a failed export lea
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import json
 import os
@@ -49,7 +50,8 @@ class Args:
 class Graph:
     """One run, ready to export: a torch module over raw values and how to name and test it."""
 
-    module: nn.Module
+    module: nn.Module            # what is exported
+    reference: nn.Module         # what it must reproduce: the trained module (often `module` itself)
     inputs: tuple[str, ...]
     outputs: tuple[str, ...]
     real: dict[str, np.ndarray]  # real inputs from the run's data, at least 64 rows
@@ -68,6 +70,58 @@ class Greedy(nn.Module):
     def forward(self, state):
         q_values = self.q(state)
         return q_values, q_values.argmax(dim=1)
+
+
+# A controller calls a policy on one state at a time, where each graph node costs an
+# interpreter step (about 1 µs) and the arithmetic almost nothing. The policies are therefore
+# exported with their affine steps folded into the neighbouring linear layers: the same
+# function, fewer nodes. The torch modules they come from stay the reference of the parity check.
+
+@torch.no_grad()
+def fold_standardisation(trunk: nn.Sequential, mean: torch.Tensor, std: torch.Tensor) -> nn.Sequential:
+    """W((x - m) / s) + b = (W / s) x + (b - (W / s) m): the first layer takes raw flattened states."""
+    trunk = copy.deepcopy(trunk)
+    first = trunk[0]
+    first.weight.div_(std.flatten())
+    first.bias.sub_(first.weight @ mean.flatten())
+    return trunk
+
+
+@torch.no_grad()
+def dueling_head(value: nn.Linear, advantage: nn.Linear) -> nn.Linear:
+    """Wang et al. (2016) Eq. 9, V + A_i - mean_j A_j, is linear in the last hidden layer: one layer
+    with weights W_V + W_A,i - mean_j W_A,j and the same combination of biases."""
+    head = nn.Linear(advantage.in_features, advantage.out_features)
+    head.weight.copy_(value.weight + advantage.weight - advantage.weight.mean(0, keepdim=True))
+    head.bias.copy_(value.bias + advantage.bias - advantage.bias.mean())
+    return head
+
+
+class FoldedGreedy(nn.Module):
+    """Greedy(q) as exported: standardisation and the dueling aggregation folded."""
+
+    def __init__(self, q: d3qn.QNetwork):
+        super().__init__()
+        self.trunk = fold_standardisation(q.trunk, q.state_mean, q.state_std)
+        self.head = dueling_head(q.value, q.advantage)
+
+    def forward(self, state):
+        q_values = self.head(self.trunk(state.flatten(1)))
+        return q_values, q_values.argmax(dim=1)
+
+
+class FoldedActor(nn.Module):
+    """td3.Actor as exported: standardisation folded; the box scaling stays after the Tanh."""
+
+    def __init__(self, actor: td3.Actor):
+        super().__init__()
+        self.trunk = fold_standardisation(actor.trunk, actor.state_mean, actor.state_std)
+        self.head = copy.deepcopy(actor.head)
+        self.register_buffer("action_scale", actor.action_scale.clone())
+        self.register_buffer("action_bias", actor.action_bias.clone())
+
+    def forward(self, state):
+        return self.action_bias + self.action_scale * torch.tanh(self.head(self.trunk(state.flatten(1))))
 
 
 def model_id(model: torch.nn.Module) -> str:
@@ -126,7 +180,7 @@ def counterfactual_graph(run: str, framework: str) -> Graph:
              "ctdg.model_id": model_id(module), **shape_props(meta),
              "ctdg.val_mae_state": repr(ckpt["val"]["mae_state"]),
              "ctdg.val_mae_reward": repr(ckpt["val"]["mae_reward"])}
-    return Graph(module, INPUTS, OUTPUTS if framework == "s-ctdg" else WRE_OUTPUTS,
+    return Graph(module, module, INPUTS, OUTPUTS if framework == "s-ctdg" else WRE_OUTPUTS,
                  {k: v.numpy() for k, v in ckpt["val_sample"].items()},
                  lambda batch, rng: random_inputs(module, meta["action_space"], batch, rng), props, ATOL)
 
@@ -134,10 +188,10 @@ def counterfactual_graph(run: str, framework: str) -> Graph:
 def policy_graph(run: str, algo: str) -> Graph:
     if algo == "d3qn":
         q, ckpt = d3qn.load_checkpoint(run)
-        module, net, outputs = Greedy(q), q, ("q_values", "action")
+        module, reference, net, outputs = FoldedGreedy(q), Greedy(q), q, ("q_values", "action")
     else:
-        module, ckpt = td3.load_checkpoint(run)
-        net, outputs = module, ("action",)
+        net, ckpt = td3.load_checkpoint(run)
+        module, reference, outputs = FoldedActor(net), net, ("action",)
     evaluation = ckpt["eval"]
     props = {"ctdg.format_version": FORMAT_VERSION, "ctdg.kind": "policy", "ctdg.algo": algo,
              "ctdg.model_id": model_id(net), **shape_props(ckpt["dataset_metadata"]),
@@ -148,12 +202,12 @@ def policy_graph(run: str, algo: str) -> Graph:
     def random_states(batch: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
         return {"state": (mean + std * rng.standard_normal((batch, *mean.shape))).astype(np.float32)}
 
-    return Graph(module, ("state",), outputs, {"state": ckpt["sample"].numpy()}, random_states, props, POLICY_ATOL)
+    return Graph(module, reference, ("state",), outputs, {"state": ckpt["sample"].numpy()}, random_states, props, POLICY_ATOL)
 
 
 @torch.no_grad()
 def torch_outputs(graph: Graph, inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    outs = graph.module(*(torch.from_numpy(inputs[k]) for k in graph.inputs))
+    outs = graph.reference(*(torch.from_numpy(inputs[k]) for k in graph.inputs))
     outs = outs if isinstance(outs, tuple) else (outs,)
     return {k: o.numpy() for k, o in zip(graph.outputs, outs)}
 
@@ -198,6 +252,7 @@ def main(args: Args) -> None:
     graph = (counterfactual_graph(args.run, found[0]) if found[0] in ("s-ctdg", "wre-ctdg")
              else policy_graph(args.run, found[0]))
     graph.module.eval()
+    graph.reference.eval()
 
     example = tuple(torch.from_numpy(graph.real[k][:4]) for k in graph.inputs)
     batch = torch.export.Dim(BATCH)

@@ -10,7 +10,9 @@ a seed the model was not trained on.
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import onnxruntime as ort
@@ -28,6 +30,7 @@ class Args:
     model: str = arg(help="ONNX counterfactual model (contract §2.1)", positional=True)
     data: str = arg(help="MCAP dataset with ground-truth counterfactuals", positional=True)
     batch_size: int = arg(4096, "rows per onnxruntime call")
+    json: str | None = arg(None, "also write the figures to this JSON file")
 
 
 def check_compatible(model_meta: dict[str, str], data_meta: dict[str, str]) -> None:
@@ -69,3 +72,7 @@ def main(args: Args) -> None:
     print(f"model           MAE state {m['mae_state']:.6f}  reward {m['mae_reward']:.6f}")
     print(f"copy-the-factual MAE state {m['copy_mae_state']:.6f}  reward {m['copy_mae_reward']:.6f}")
     print(f"state MAE ratio model / copy: {m['mae_state'] / m['copy_mae_state']:.4f}")
+    if args.json:
+        tmp = Path(args.json).with_suffix(".tmp")
+        tmp.write_text(json.dumps({"model": args.model, "data": args.data, **m}, indent=2) + "\n")
+        tmp.replace(args.json)

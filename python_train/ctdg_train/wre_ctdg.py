@@ -56,6 +56,11 @@ class Args:
     lambda_gp: float = arg(10.0, "lambda_G, gradient-penalty weight, Eq. 4.9 (thesis silent: WGAN-GP's 10)")
     lambda_reward: float = arg(1.0, "lambda_R, reward-MSE weight, Eq. 4.8, on standardised rewards "
                                     "(thesis silent: 1, so the reward term weighs like one unit of W)")
+    lambda_consistency: float = arg(100.0, "lambda_K, weight of the consistency term added to Eq. 4.8: "
+                                           "abduction then prediction under the factual action must give "
+                                           "back the observed frame (not in the thesis; 0 with --no-residual "
+                                           "gives its objective exactly). 100 was chosen among 1, 10 and 100 "
+                                           "on Acrobot's validation episodes (training seed)")
     noise_dim: int | None = arg(None, "U, dimension of u_{t+1}; unset: the state dimension D (the "
                                       "collectors add one noise value per state component)")
     reward_activation: str = arg("identity", "E_u's reward output (§5.3.1: Tanh/Sigmoid/Identity). identity "
@@ -65,6 +70,8 @@ class Args:
     encoder_hidden: tuple[int, ...] = arg((256, 512, 512, 256), "E_u hidden widths (thesis §5.3.1)")
     generator_hidden: tuple[int, ...] = arg((256, 512, 256, 128), "G_s hidden widths (thesis §5.3.1)")
     critic_hidden: tuple[int, ...] = arg((256, 512, 256, 128), "C hidden widths (thesis §5.3.1)")
+    residual: bool = arg(True, "linear skips from z_{t+1} to u_hat in E_u and from u to the frame in G_s, "
+                               "identity at the start (see WReCTDG; --no-residual: the thesis' plain MLPs)")
     val_fraction: float = arg(0.1, "share of transitions held back for validation, whole episodes")
     eval_every: int = arg(500, "generator-encoder steps between validation passes")
     seed: int = arg(0, "seeds the split, the initialisation, the batches and the noise draws")
@@ -87,20 +94,36 @@ class WReCTDG(nn.Module):
     S_{t+1} appended. E_u reads both stacks and a_t (§5.3.1: "2 x state dimensions + action");
     G_s outputs only the new frame, the rest of s_{t+1} being known; the critic's tuple is
     (S_{t+1}, u, s_t, a_t), S_{t+1} the only generated part. Discrete actions are one-hot.
+
+    Design choice (`residual`): E_u's noise output and G_s's frame each add a bias-free linear
+    map of the one input they must carry through, u_hat = MLP(...) + V z_{t+1} and
+    S_hat_{t+1} = MLP(...) + W u, with V and W starting at the identity when U = D. The
+    function class is the same as the plain MLPs' (the MLP can cancel the map), but the
+    starting point is the right kind of map: abduction in the collectors' SCMs is subtracting
+    the part of the frame that (s_t, a_t) explain, and through an 8-layer ReLU network alone
+    the identity is learnt slowly (at lr 1e-4, 10 000 iterations do not bring the
+    reconstruction of Acrobot's frames below a copy of the factual frame's error).
     """
 
     def __init__(self, stack_len: int, state_dim: int, action_dim: int, noise_dim: int,
                  reward_activation: str = "identity", encoder_hidden=(256, 512, 512, 256),
-                 generator_hidden=(256, 512, 256, 128), critic_hidden=(256, 512, 256, 128)):
+                 generator_hidden=(256, 512, 256, 128), critic_hidden=(256, 512, 256, 128),
+                 residual: bool = True):
         super().__init__()
         self.config = {"stack_len": stack_len, "state_dim": state_dim, "action_dim": action_dim,
                        "noise_dim": noise_dim, "reward_activation": reward_activation,
                        "encoder_hidden": list(encoder_hidden), "generator_hidden": list(generator_hidden),
-                       "critic_hidden": list(critic_hidden)}
+                       "critic_hidden": list(critic_hidden), "residual": residual}
         n, d = stack_len * state_dim, state_dim
         self.encoder = mlp(2 * n + action_dim, encoder_hidden, noise_dim + 1)
         self.generator = mlp(noise_dim + n + action_dim, generator_hidden, d)
         self.critic = mlp(d + noise_dim + n + action_dim, critic_hidden, 1)
+        if residual:
+            self.encoder_skip = nn.Linear(d, noise_dim, bias=False)
+            self.generator_skip = nn.Linear(noise_dim, d, bias=False)
+            if noise_dim == d:
+                for skip in (self.encoder_skip, self.generator_skip):
+                    nn.init.eye_(skip.weight)
         for name, shape in [("state_mean", (stack_len, state_dim)), ("state_std", (stack_len, state_dim)),
                             ("next_mean", (state_dim,)), ("next_std", (state_dim,)),
                             ("reward_mean", (1,)), ("reward_std", (1,))]:
@@ -127,7 +150,8 @@ class WReCTDG(nn.Module):
         last = (z_next * self.next_std + self.next_mean - self.state_mean[-1]) / self.state_std[-1]
         z_following = torch.cat([z_state[:, 1:], last[:, None]], dim=1)
         out = self.encoder(torch.cat([z_following.flatten(1), z_state.flatten(1), action], dim=1))
-        return out[:, :-1], out[:, -1:]
+        u_hat = out[:, :-1] + self.encoder_skip(z_next) if self.config["residual"] else out[:, :-1]
+        return u_hat, out[:, -1:]
 
     def reward(self, head):
         if self.config["reward_activation"] == "tanh":
@@ -138,7 +162,8 @@ class WReCTDG(nn.Module):
 
     def generate(self, u, state, action):
         """G_s(u, s_t, a_t): the standardised new frame."""
-        return self.generator(torch.cat([u, self.x(state, action)], dim=1))
+        z = self.generator(torch.cat([u, self.x(state, action)], dim=1))
+        return z + self.generator_skip(u) if self.config["residual"] else z
 
     def score(self, z_next, u, state, action):
         return self.critic(torch.cat([z_next, u, self.x(state, action)], dim=1))
@@ -185,14 +210,25 @@ def critic_loss(model: WReCTDG, b, u, lambda_gp: float):
     return w + lambda_gp * penalty, w, penalty
 
 
-def generator_loss(model: WReCTDG, b, u, lambda_reward: float):
-    """Eq. 4.8: L_G,E = -W + lambda_R MSE(reward); only G_s and E_u step on it."""
+def generator_loss(model: WReCTDG, b, u, lambda_reward: float, lambda_consistency: float):
+    """Eq. 4.8, L_G,E = -W + lambda_R MSE(reward), plus lambda_K MSE(G_s(E_u(s_{t+1}, x), x), S_{t+1});
+    only G_s and E_u step on it.
+
+    The added term is the consistency property of counterfactuals: with a'_t = a_t, Algorithm 1
+    must return the observed frame. A BiGAN's encoder inverts its generator only at the optimum
+    of the adversarial game (Donahue et al., 2017), and Algorithm 1 needs the inversion to be
+    exact, since every abduction error reappears in the counterfactual frame; ALICE (Li et al.,
+    2017) adds the same reconstruction term for this reason. It cannot replace W: an encoder
+    that copies the frame into u reconstructs perfectly, and it is the critic's tuples that make
+    u independent of (s_t, a_t), so that the new action, not u, explains the change of outcome.
+    """
     z_fake = model.generate(u, b["state"], b["action"])
     z_real = model.z_next(b["next_state"])
     u_hat, head = model.encode(z_real, b["state"], b["action"])
     w = wasserstein(model, b, z_fake, u, z_real, u_hat)
     mse = reward_error(model, head, b["reward"])
-    return -w + lambda_reward * mse, w, mse
+    consistency = ((model.generate(u_hat, b["state"], b["action"]) - z_real) ** 2).mean()
+    return -w + lambda_reward * mse + lambda_consistency * consistency, w, mse, consistency
 
 
 def observed(ds: Dataset, rows: np.ndarray) -> dict[str, torch.Tensor]:
@@ -242,7 +278,8 @@ def main(args: Args) -> None:
           f"({len(val_rows)} transitions)")
 
     model = WReCTDG(ds.stack_len, ds.state_dim, ds.action.shape[1], args.noise_dim or ds.state_dim,
-                    args.reward_activation, args.encoder_hidden, args.generator_hidden, args.critic_hidden)
+                    args.reward_activation, args.encoder_hidden, args.generator_hidden, args.critic_hidden,
+                    args.residual)
     model.fit_normalisation(train["state"], train["next_state"], train["reward"])
     critic_opt = torch.optim.Adam(model.critic.parameters(), lr=args.lr, betas=args.betas)
     gen_opt = torch.optim.Adam([*model.generator.parameters(), *model.encoder.parameters()],
@@ -255,12 +292,13 @@ def main(args: Args) -> None:
 
     # Real validation inputs travel with the checkpoint for export's parity check and golden file.
     sample = {k: val[k][:64].clone() for k in ("state", "next_state", "action", "cf_action")}
-    running, start = {"w": [], "critic_loss": [], "gp": [], "gen_loss": [], "reward_mse": []}, time.time()
+    running, start = {"w": [], "critic_loss": [], "gp": [], "gen_loss": [], "reward_mse": [],
+                        "consistency": []}, time.time()
     log_path = out / "log.csv"
     with open(log_path, "w", newline="") as log_file:
         log = csv.writer(log_file)
         log.writerow(["iteration", "w", "critic_loss", "gradient_penalty", "gen_loss", "reward_mse",
-                      "val_mae_state", "val_mae_reward", "copy_mae_state", "copy_mae_reward",
+                      "consistency_mse", "val_mae_state", "val_mae_reward", "copy_mae_state", "copy_mae_reward",
                       "val_factual_mae_reward", "seconds"])
         bar = tqdm(range(1, args.iterations + 1), desc="train WRe-CTDG", unit="it")
         for it in bar:
@@ -271,12 +309,14 @@ def main(args: Args) -> None:
                 critic_opt.step()
                 for k, v in (("w", w), ("critic_loss", loss), ("gp", gp)):
                     running[k].append(v.item())
-            loss, w, mse = generator_loss(model, *batch(), args.lambda_reward)
+            loss, w, mse, consistency = generator_loss(model, *batch(), args.lambda_reward,
+                                                       args.lambda_consistency)
             gen_opt.zero_grad(set_to_none=True)
             loss.backward()  # also reaches the critic's .grad, cleared before its next step
             gen_opt.step()
             running["gen_loss"].append(loss.item())
             running["reward_mse"].append(mse.item())
+            running["consistency"].append(consistency.item())
             if it % args.eval_every and it != args.iterations:
                 continue
             means = {k: float(np.mean(v)) for k, v in running.items()}
@@ -284,7 +324,8 @@ def main(args: Args) -> None:
             model.eval()
             m = evaluate(model, val, val_factual)
             model.train()
-            log.writerow([it, *(f"{means[k]:.6g}" for k in ("w", "critic_loss", "gp", "gen_loss", "reward_mse")),
+            log.writerow([it, *(f"{means[k]:.6g}" for k in ("w", "critic_loss", "gp", "gen_loss", "reward_mse",
+                                                        "consistency")),
                           *(f"{m[k]:.6g}" for k in ("mae_state", "mae_reward", "copy_mae_state", "copy_mae_reward",
                                                        "factual_mae_reward")),
                           f"{time.time() - start:.1f}"])
@@ -308,6 +349,7 @@ def load_checkpoint(run_dir: str | os.PathLike) -> tuple[WReCTDG, dict]:
     ckpt = torch.load(Path(run_dir) / CHECKPOINT, weights_only=True)
     c = ckpt["config"]
     model = WReCTDG(c["stack_len"], c["state_dim"], c["action_dim"], c["noise_dim"], c["reward_activation"],
-                    tuple(c["encoder_hidden"]), tuple(c["generator_hidden"]), tuple(c["critic_hidden"]))
+                    tuple(c["encoder_hidden"]), tuple(c["generator_hidden"]), tuple(c["critic_hidden"]),
+                    c["residual"])
     model.load_state_dict(ckpt["model"])
     return model.eval(), ckpt

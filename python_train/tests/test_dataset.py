@@ -104,3 +104,18 @@ def test_rejects_bad_files(tmp_path):
             w.write(transitions(2)[1])
     with pytest.raises(ValueError, match="lacks"):
         DatasetWriter(tmp_path / "x.mcap", {k: v for k, v in META.items() if k != "dt"})
+
+
+def test_interrupted_writer_leaves_the_previous_file(tmp_path):
+    path = tmp_path / "d.mcap"
+    with DatasetWriter(path, META) as w:
+        for t in transitions(3):
+            w.write(t)
+    before = path.read_bytes()
+    with pytest.raises(KeyboardInterrupt):
+        with DatasetWriter(path, META) as w:
+            w.write(transitions(1)[0])
+            raise KeyboardInterrupt
+    assert path.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["d.mcap"]  # no partial file either
+    assert len(read_dataset(path)) == 3

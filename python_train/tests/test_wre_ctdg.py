@@ -20,8 +20,7 @@ from test_interop import ctdg_infer
 
 INPUTS = ["state", "next_state", "action", "cf_action"]
 OUTPUTS = ["cf_next_state", "cf_reward", "noise"]
-# Fewer critic steps than the default 5 keep the runs to seconds; the loop is the same.
-SHORT = ["--iterations", "200", "--eval-every", "50", "--critic-steps", "1"]
+SHORT = ["--iterations", "200", "--eval-every", "50"]
 
 
 @pytest.fixture(scope="module")
@@ -32,24 +31,34 @@ def acrobot(tmp_path_factory, dataset_path):
     return run
 
 
+@pytest.fixture(scope="module")
+def diabetes(tmp_path_factory, diabetes_path):
+    """Diabetes' reward varies (1/Y at the end, 0 before); Acrobot's is -1 at every step."""
+    run = tmp_path_factory.mktemp("wre-diabetes")
+    cli(["wre-ctdg", "--data", str(diabetes_path), "--out", str(run), *SHORT])
+    return run
+
+
 def log(run):
     return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(open(run / "log.csv"))]
 
 
-def test_training_moves_the_right_way(acrobot):
+def test_training_moves_the_right_way(acrobot, diabetes):
     rows = log(acrobot)
     assert [int(r["iteration"]) for r in rows] == [50, 100, 150, 200]
     # The critic's loss W + lambda_G GP falls as it learns to tell encoded tuples from generated
-    # ones, and its W estimate leaves the 0 of an untrained critic.
+    # ones, and -W, its Wasserstein estimate, leaves the 0 of an untrained critic upwards.
     assert rows[-1]["critic_loss"] < 0.5 * rows[0]["critic_loss"]
-    assert abs(rows[-1]["w"]) > 0.1
-    # E_u's reward (the Eq. 4.8 term) improves on held-back observed transitions, to within 2 %
-    # of Acrobot's -1 (with lambda_R = 0 the head drifts to about 0.1 off on this run).
-    assert rows[-1]["val_factual_mae_reward"] < 0.6 * rows[0]["val_factual_mae_reward"]
-    assert rows[-1]["val_factual_mae_reward"] < 0.02
+    assert max(-r["w"] for r in rows) > 0.1
+    # Abduction then prediction under the factual action gives back the observed frame.
+    assert rows[-1]["consistency_mse"] < 0.01
     _, ckpt = load_checkpoint(acrobot)
     assert ckpt["val"]["iteration"] == 200  # the latest model, not one chosen on ground truth
     assert ckpt["val"]["mae_state"] == pytest.approx(rows[-1]["val_mae_state"], rel=1e-5)
+    # E_u's reward (the Eq. 4.8 term) improves, in training and on held-back observed transitions.
+    rows = log(diabetes)
+    assert rows[-1]["reward_mse"] < 0.5 * rows[0]["reward_mse"]
+    assert rows[-1]["val_factual_mae_reward"] < rows[0]["val_factual_mae_reward"]
 
 
 def test_graph_interface_and_metadata(acrobot):

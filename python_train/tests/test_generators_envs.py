@@ -1,6 +1,7 @@
-"""S-CTDG beyond Acrobot: HalfCheetah and Ant (box actions, K counterfactual actions per
-transition) and Diabetes (discrete:2, N_S = 1) train, export with onnxruntime parity, and
-validate, with box counterfactual actions entering the graph as their values."""
+"""Both generators beyond Acrobot: S-CTDG and WRe-CTDG on HalfCheetah and Ant (box actions, K
+counterfactual actions per transition) and Diabetes (discrete:2, N_S = 1) train, export with
+onnxruntime parity, and validate, with box counterfactual actions entering the graph as their
+values."""
 
 import json
 
@@ -11,7 +12,8 @@ import pytest
 import torch
 
 from ctdg_train.__main__ import main as cli
-from ctdg_train.s_ctdg import counterfactual_pairs, load_checkpoint
+from ctdg_train import s_ctdg, wre_ctdg
+from ctdg_train.s_ctdg import counterfactual_pairs
 from ctdg_train.validate import score
 
 INPUTS = ["state", "next_state", "action", "cf_action"]
@@ -22,25 +24,42 @@ ENVS = {"halfcheetah": (True, "box:6:-1:1", 4, 17),
         "diabetes": (False, "discrete:2", 1, 3)}
 
 
+FRAMEWORKS = {"s-ctdg": ("train", s_ctdg.load_checkpoint, []),
+              "wre-ctdg": ("wre-ctdg", wre_ctdg.load_checkpoint, ["--critic-steps", "1"])}
+
+
 @pytest.fixture(scope="module")
-def run(request, tmp_path_factory, diabetes_path):
-    env = request.param
-    out = tmp_path_factory.mktemp(f"s-ctdg-{env}")
-    if env == "diabetes":
-        data = diabetes_path
-    else:
+def collected(tmp_path_factory, diabetes_path):
+    """One small dataset per env, shared by both frameworks."""
+    out = tmp_path_factory.mktemp("envs")
+
+    def get(env):
+        if env == "diabetes":
+            return diabetes_path
         data = out / f"{env}.mcap"
-        cli(["collect", "--env", env, "--transitions", "1001", "--counterfactuals", "2", "--seed", "5",
-             "--out", str(data)])
-    cli(["train", "--data", str(data), "--out", str(out), "--iterations", "20", "--eval-every", "10",
-         "--val-fraction", "0.05"])
+        if not data.exists():
+            cli(["collect", "--env", env, "--transitions", "1001", "--counterfactuals", "2", "--seed", "5",
+                 "--out", str(data)])
+        return data
+    return get
+
+
+@pytest.fixture(scope="module")
+def run(request, tmp_path_factory, collected):
+    env, framework = request.param
+    out = tmp_path_factory.mktemp(f"{framework}-{env}")
+    data = collected(env)
+    command, _, extra = FRAMEWORKS[framework]
+    cli([command, "--data", str(data), "--out", str(out), "--iterations", "20", "--eval-every", "10",
+         "--val-fraction", "0.05", *extra])
     cli(["export", "--run", str(out), "--out", str(out / "model.onnx"), "--golden", str(out / "golden.json")])
-    return env, data, out
+    return env, framework, data, out
 
 
-@pytest.mark.parametrize("run", list(ENVS), indirect=True)
+@pytest.mark.parametrize("run", [(e, f) for f in FRAMEWORKS for e in ENVS], indirect=True,
+                         ids=lambda p: "-".join(p))
 def test_train_export_validate(run, read):
-    env, data, out = run
+    env, framework, data, out = run
     box, action_space, stack_len, state_dim = ENVS[env]
     ds = read(data)
     assert (ds.metadata["action_space"], ds.stack_len, ds.state_dim) == (action_space, stack_len, state_dim)
@@ -49,7 +68,7 @@ def test_train_export_validate(run, read):
     model = onnx.load(out / "model.onnx")
     props = {p.key: p.value for p in model.metadata_props}
     assert (props["ctdg.framework"], props["ctdg.action_space"], props["ctdg.stack_len"]) == \
-        ("s-ctdg", action_space, str(stack_len))
+        (framework, action_space, str(stack_len))
     shapes = {v.name: [d.dim_param or d.dim_value for d in v.type.tensor_type.shape.dim] for v in model.graph.input}
     assert shapes == {"state": ["batch", stack_len, state_dim], "next_state": ["batch", state_dim],
                       "action": ["batch", a], "cf_action": ["batch", a]}
@@ -70,8 +89,8 @@ def test_train_export_validate(run, read):
     if box:
         assert m["pairs"] == 2 * len(ds)
         np.testing.assert_array_equal(pairs["cf_action"], ds.cf_action)
-    torch_model, _ = load_checkpoint(out)
+    torch_model, _ = FRAMEWORKS[framework][1](out)
     with torch.no_grad():
-        s, r = torch_model(*(torch.from_numpy(pairs[k]) for k in INPUTS))
+        s, r = torch_model(*(torch.from_numpy(pairs[k]) for k in INPUTS))[:2]  # WRe-CTDG: and u
     assert m["mae_state"] == pytest.approx(np.abs(s.numpy() - pairs["cf_next_state"]).mean(), rel=1e-4)
     assert m["mae_reward"] == pytest.approx(np.abs(r.numpy() - pairs["cf_reward"]).mean(), rel=1e-4, abs=1e-6)

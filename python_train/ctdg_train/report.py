@@ -1,0 +1,95 @@
+"""The suite's report: RESULTS.md with the MAE table beside thesis Table 5.2, and one PNG of
+training curves per (env, framework), drawn from each run's log.csv. Imported lazily by
+suite.py: matplotlib is needed only here."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")  # files only, no display
+import matplotlib.pyplot as plt  # noqa: E402
+
+# log.csv columns drawn per framework: (panel title, columns)
+PANELS = {
+    "s-ctdg": [("loss (Eq. 4.10)", ["train_loss"]),
+               ("validation MAE, state", ["val_mae_state", "copy_mae_state"]),
+               ("validation MAE, reward", ["val_mae_reward", "copy_mae_reward"])],
+    "wre-ctdg": [("critic: W estimate and L_C (Eq. 4.7, 4.9)", ["w", "critic_loss", "gradient_penalty"]),
+                 ("generator-encoder: L_G,E (Eq. 4.8) and its terms", ["gen_loss", "reward_mse", "consistency_mse"]),
+                 ("validation MAE, state", ["val_mae_state", "copy_mae_state"]),
+                 ("validation MAE, reward", ["val_mae_reward", "copy_mae_reward", "val_factual_mae_reward"])],
+}
+
+
+def read_log(path: Path) -> dict[str, list[float]]:
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    return {k: [float(r[k]) for r in rows] for k in rows[0]} if rows else {}
+
+
+def plot_run(log: dict[str, list[float]], framework: str, title: str, path: Path) -> None:
+    panels = PANELS[framework]
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.4), constrained_layout=True)
+    for ax, (name, columns) in zip(axes, panels):
+        for c in columns:
+            ax.plot(log["iteration"], log[c], label=c, linestyle="--" if c.startswith("copy") else "-")
+        if "MAE" in name and all(v > 0 for c in columns for v in log[c]):
+            ax.set_yscale("log")  # a zero (Acrobot's copied reward is exact) keeps it linear
+        ax.set_title(name, fontsize=9)
+        ax.set_xlabel("iteration")
+        ax.legend(fontsize=7)
+        ax.grid(alpha=0.3)
+    fig.suptitle(title, fontsize=10)
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp, dpi=90)
+    plt.close(fig)
+    tmp.replace(path)
+
+
+def write_report(args, out: Path, results: list[dict], report: Path) -> None:
+    figures = report / "figures"
+    figures.mkdir(parents=True, exist_ok=True)
+    lines = [
+        "# Training suite results",
+        "",
+        "Written by `python -m ctdg_train suite` (`python_train/ctdg_train/suite.py`); every figure",
+        "below comes from that run. MAE is scored by `python -m ctdg_train validate` on a test dataset",
+        f"from seed {args.test_seed} ({args.test_transitions} transitions per env), which no model saw while",
+        "training; copy-the-factual predicts s'_{t+1} = S_{t+1} and r'_{t+1} = r_{t+1}.",
+        "",
+        "Settings of this run, beside the thesis' (§5.4.1, §5.4.3):",
+        "",
+        f"- training transitions: {args.transitions or 'the thesis’ per env (20 000, 50 000, 50 000, 100)'}",
+        f"- S-CTDG: {args.s_ctdg_iterations} iterations (thesis 100 000), validation every "
+        f"{args.s_ctdg_eval_every}, early stop after {args.s_ctdg_patience or 'no'} passes without improvement; "
+        "the checkpoint kept is the best on the validation episodes of the training seed",
+        f"- WRe-CTDG: {args.wre_iterations} iterations (thesis 10 000), the last checkpoint kept "
+        "(choosing on ground truth would hand it the supervision it does without)",
+        "- batch 32, Adam lr 1e-4, betas (0.5, 0.9) for both, as the thesis",
+        "",
+        "Thesis Table 5.2 is beside ours for reference, not as a like-for-like comparison: its S-CTDG",
+        "robotic rows compare rendered images and its WRe-CTDG rows autoencoder codes, while ours compare",
+        "numeric states; only its Diabetes row measures what ours does.",
+        "",
+        "| env | framework | pairs | MAE state | copy | model / copy | MAE reward | copy | thesis state | thesis reward | iteration kept / run | train s |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in results:
+        t_state, t_reward = r["thesis_mae"]
+        secs = "" if r["train_seconds"] is None else f"{r['train_seconds']:.0f}"
+        lines.append(
+            f"| {r['env']} | {r['framework']} | {r['pairs']} | {r['mae_state']:.5f} | {r['copy_mae_state']:.5f} | "
+            f"{r['mae_state'] / r['copy_mae_state']:.3f} | {r['mae_reward']:.5f} | {r['copy_mae_reward']:.5f} | "
+            f"{t_state:.5f} | {t_reward:.5f} | {r['iteration']} / {r['iterations']} | {secs} |")
+    lines += ["", "## Training curves", ""]
+    for r in results:
+        name = f"{r['env']}-{r['framework']}.png"
+        plot_run(read_log(out / r["env"] / r["framework"] / "log.csv"), r["framework"],
+                 f"{r['framework']} on {r['env']}", figures / name)
+        lines += [f"![{r['framework']} on {r['env']}](figures/{name})", ""]
+    tmp = report / ".RESULTS.md.tmp"
+    tmp.write_text("\n".join(lines))
+    tmp.replace(report / "RESULTS.md")

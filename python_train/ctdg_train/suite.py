@@ -1,0 +1,231 @@
+"""The training suite: every environment, both frameworks, from nothing to shipped and scored models.
+
+For each environment (thesis §5.4.1): collect a training dataset (seed 0, the thesis' size) and
+a test dataset from another seed, which no model sees while training; train S-CTDG and WRe-CTDG
+on the first; export each to ONNX (contract §2.1); score it on the second against the
+copy-the-factual baseline (`validate`). Then, optionally, copy the models to `models/<env>/` and
+write the results table and training curves (`docs/RESULTS.md`).
+
+Every stage is a `python -m ctdg_train` command run in a subprocess, its output in
+`OUT/logs/`. A stage leaves a stamp with its command once it succeeds; re-running the suite
+skips every stage whose outputs exist, whose stamp has the same command and whose inputs are
+not newer, so an interrupted suite resumes at the stage it was in (that stage starts over),
+and changing a flag redoes exactly the stages it reaches. Each output is written under a
+temporary name and renamed, so a killed stage never leaves a file that looks finished.
+
+    python -m ctdg_train suite --out runs/suite --models models --report docs
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+
+from .cli import arg
+from .collect import ENVS
+
+FRAMEWORKS = ("s-ctdg", "wre-ctdg")
+CHECKPOINTS = {"s-ctdg": "s_ctdg.pt", "wre-ctdg": "wre_ctdg.pt"}
+TRAIN_COMMANDS = {"s-ctdg": "train", "wre-ctdg": "wre-ctdg"}
+# Thesis Table 5.2, MAE of the counterfactual state and reward on validation sets. Its robotic
+# S-CTDG rows compare images and its WRe-CTDG rows autoencoder codes, ours compare numeric states;
+# only Diabetes measures the same quantity. The table's first row has no label; by the order of
+# every other table it is Acrobot.
+THESIS_MAE = {
+    ("acrobot", "wre-ctdg"): (0.25189, 0.04523), ("acrobot", "s-ctdg"): (0.00147, 0.04821),
+    ("halfcheetah", "wre-ctdg"): (0.22064, 0.06564), ("halfcheetah", "s-ctdg"): (0.03946, 0.05912),
+    ("ant", "wre-ctdg"): (0.27296, 0.06289), ("ant", "s-ctdg"): (0.09391, 0.07071),
+    ("diabetes", "wre-ctdg"): (0.24343, 0.07265), ("diabetes", "s-ctdg"): (0.12710, 0.07582),
+}
+
+
+@dataclass
+class Args:
+    out: str = arg("runs/suite", "work directory: datasets, runs, logs and stamps")
+    envs: tuple[str, ...] = arg(tuple(ENVS), "environments", choices=sorted(ENVS))
+    frameworks: tuple[str, ...] = arg(FRAMEWORKS, "frameworks", choices=FRAMEWORKS)
+    transitions: int | None = arg(None, "training transitions per env; unset: the thesis' (§5.4.1)")
+    test_transitions: int = arg(10_000, "transitions of each held-back test dataset")
+    seed: int = arg(0, "seed of the training datasets and of training")
+    test_seed: int = arg(1, "seed of the test datasets")
+    s_ctdg_iterations: int = arg(100_000, "S-CTDG optimiser steps (thesis §5.4.3: 100 000)")
+    s_ctdg_patience: int = arg(0, "S-CTDG early stop after this many validation passes without "
+                                  "improvement (0: never)")
+    s_ctdg_eval_every: int = arg(1_000, "S-CTDG steps between validation passes")
+    wre_iterations: int = arg(10_000, "WRe-CTDG generator-encoder steps (thesis §5.4.3: 10 000)")
+    wre_eval_every: int = arg(500, "WRe-CTDG steps between validation passes")
+    jobs: int = arg(2, "stages run side by side (each uses --threads torch threads)")
+    threads: int = arg(1, "torch CPU threads per stage")
+    models: str | None = arg(None, "copy each exported model and golden file to MODELS/<env>/")
+    report: str | None = arg(None, "write RESULTS.md and the training curves (PNG) to this directory")
+
+
+@dataclass
+class Stage:
+    """One `python -m ctdg_train` command, the files it reads and the files it writes."""
+
+    name: str
+    argv: list[str]
+    inputs: list[Path] = field(default_factory=list)
+    outputs: list[Path] = field(default_factory=list)
+
+
+class Runner:
+    def __init__(self, out: Path, threads: int):
+        self.out, self.threads = out, threads
+        self._print_lock = threading.Lock()
+        (out / "logs").mkdir(parents=True, exist_ok=True)
+        (out / "stamps").mkdir(exist_ok=True)
+
+    def stamp(self, stage: Stage) -> Path:
+        return self.out / "stamps" / f"{stage.name}.json"
+
+    def fresh(self, stage: Stage) -> bool:
+        """Make's rule, plus the command: the stage's stamp must be newer than its inputs."""
+        stamp = self.stamp(stage)
+        if not stamp.exists() or not all(p.exists() for p in stage.outputs):
+            return False
+        if json.loads(stamp.read_text())["argv"] != stage.argv:
+            return False
+        return all(p.stat().st_mtime <= stamp.stat().st_mtime for p in stage.inputs)
+
+    def run(self, stage: Stage) -> None:
+        if self.fresh(stage):
+            self.say(f"{stage.name}: up to date")
+            return
+        self.stamp(stage).unlink(missing_ok=True)
+        log = self.out / "logs" / f"{stage.name}.log"
+        self.say(f"{stage.name}: running, log {log}")
+        env = {**os.environ, "TQDM_DISABLE": "1", "OMP_NUM_THREADS": str(self.threads)}
+        start = time.time()
+        with open(log, "w") as f:
+            done = subprocess.run([sys.executable, "-m", "ctdg_train", *stage.argv], stdout=f,
+                                  stderr=subprocess.STDOUT, env=env)
+        if done.returncode != 0:
+            tail = log.read_text().strip().splitlines()[-5:]
+            raise RuntimeError(f"stage {stage.name} failed (exit {done.returncode}), log {log}:\n"
+                               + "\n".join(tail))
+        seconds = time.time() - start
+        write_text(self.stamp(stage), json.dumps({"argv": stage.argv, "seconds": round(seconds, 1)}))
+        self.say(f"{stage.name}: done in {seconds:.0f} s")
+
+    def say(self, line: str) -> None:
+        with self._print_lock:  # stages finish on several threads
+            print(f"[suite] {line}", flush=True)
+
+    def seconds(self, name: str) -> float | None:
+        stamp = self.out / "stamps" / f"{name}.json"
+        return json.loads(stamp.read_text())["seconds"] if stamp.exists() else None
+
+
+def write_text(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
+
+
+def copy_file(src: Path, dst: Path) -> None:
+    tmp = dst.with_name(f".{dst.name}.tmp")
+    shutil.copyfile(src, tmp)
+    tmp.replace(dst)
+
+
+def dataset_stages(args: Args, env: str, out: Path) -> list[Stage]:
+    train = ["--transitions", str(args.transitions)] if args.transitions else []
+    return [
+        Stage(f"{env}-collect-train", ["collect", "--env", env, "--seed", str(args.seed),
+                                       "--out", str(out / env / "train.mcap"), *train],
+              outputs=[out / env / "train.mcap"]),
+        Stage(f"{env}-collect-test", ["collect", "--env", env, "--seed", str(args.test_seed),
+                                      "--transitions", str(args.test_transitions),
+                                      "--out", str(out / env / "test.mcap")],
+              outputs=[out / env / "test.mcap"]),
+    ]
+
+
+def model_stages(args: Args, env: str, framework: str, out: Path) -> list[Stage]:
+    """Train, export and score one framework on one environment."""
+    run, data, test = out / env / framework, out / env / "train.mcap", out / env / "test.mcap"
+    if framework == "s-ctdg":
+        budget = ["--iterations", str(args.s_ctdg_iterations), "--patience", str(args.s_ctdg_patience),
+                  "--eval-every", str(args.s_ctdg_eval_every)]
+    else:
+        budget = ["--iterations", str(args.wre_iterations), "--eval-every", str(args.wre_eval_every)]
+    # Named as shipped: a golden file records its model's file name.
+    checkpoint, onnx, golden = run / CHECKPOINTS[framework], run / f"{framework}.onnx", run / f"{framework}.golden.json"
+    return [
+        Stage(f"{env}-{framework}-train", [TRAIN_COMMANDS[framework], "--data", str(data), "--out", str(run),
+                                           "--seed", str(args.seed), "--threads", str(args.threads), *budget],
+              inputs=[data], outputs=[checkpoint, run / "log.csv"]),
+        Stage(f"{env}-{framework}-export", ["export", "--run", str(run), "--out", str(onnx), "--golden", str(golden)],
+              inputs=[checkpoint], outputs=[onnx, golden]),
+        Stage(f"{env}-{framework}-validate", ["validate", str(onnx), str(test), "--json", str(run / "test.json")],
+              inputs=[onnx, test], outputs=[run / "test.json"]),
+    ]
+
+
+def main(args: Args) -> None:
+    out = Path(args.out)
+    runner = Runner(out, args.threads)
+    for env in args.envs:
+        (out / env).mkdir(parents=True, exist_ok=True)
+
+    def chain(stages: list[Stage]) -> None:
+        for stage in stages:
+            runner.run(stage)
+
+    with ThreadPoolExecutor(max(1, args.jobs)) as pool:
+        # Datasets first, then one chain per (env, framework), WRe-CTDG's (the longest) first.
+        for f in [pool.submit(runner.run, s) for env in args.envs for s in dataset_stages(args, env, out)]:
+            f.result()
+        pairs = [(env, fw) for fw in sorted(args.frameworks, reverse=True) for env in args.envs]
+        for f in [pool.submit(chain, model_stages(args, env, fw, out)) for env, fw in pairs]:
+            f.result()
+
+    results = collect_results(args, out, runner)
+    print_table(results)
+    if args.models:
+        for r in results:
+            dst = Path(args.models) / r["env"]
+            dst.mkdir(parents=True, exist_ok=True)
+            for name in (f"{r['framework']}.onnx", f"{r['framework']}.golden.json"):
+                copy_file(out / r["env"] / r["framework"] / name, dst / name)
+        print(f"[suite] models copied to {args.models}/<env>/")
+    if args.report:
+        from .report import write_report  # matplotlib only here
+
+        write_report(args, out, results, Path(args.report))
+        print(f"[suite] report written to {args.report}/RESULTS.md")
+
+
+def collect_results(args: Args, out: Path, runner: Runner) -> list[dict]:
+    results = []
+    for env in args.envs:
+        for fw in args.frameworks:
+            run = out / env / fw
+            test = json.loads((run / "test.json").read_text())
+            ckpt = torch.load(run / CHECKPOINTS[fw], weights_only=True, map_location="cpu")
+            results.append({"env": env, "framework": fw, **{k: test[k] for k in (
+                "pairs", "mae_state", "mae_reward", "copy_mae_state", "copy_mae_reward")},
+                "iteration": int(ckpt["val"]["iteration"]), "iterations": int(ckpt["args"]["iterations"]),
+                "train_seconds": runner.seconds(f"{env}-{fw}-train"),
+                "thesis_mae": THESIS_MAE[(env, fw)]})
+    write_text(out / "results.json", json.dumps(results, indent=2) + "\n")
+    return results
+
+
+def print_table(results: list[dict]) -> None:
+    print(f"{'env':12} {'framework':9} {'MAE state':>10} {'copy':>10} {'ratio':>7} {'MAE reward':>11} {'copy':>10}")
+    for r in results:
+        print(f"{r['env']:12} {r['framework']:9} {r['mae_state']:10.5f} {r['copy_mae_state']:10.5f} "
+              f"{r['mae_state'] / r['copy_mae_state']:7.3f} {r['mae_reward']:11.5f} {r['copy_mae_reward']:10.5f}")

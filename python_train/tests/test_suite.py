@@ -1,0 +1,69 @@
+"""`python -m ctdg_train suite` at a tiny budget: every stage runs, the results, models and report
+come out, a second run does nothing, and a changed flag redoes exactly the stages it reaches."""
+
+import json
+
+import onnxruntime as ort
+import pytest
+
+from ctdg_train.__main__ import main as cli
+
+ENVS = ["acrobot", "diabetes"]  # one discrete robotic env, one exact-noise study; the others' collectors have their own tests
+TINY = ["--envs", *ENVS, "--transitions", "1100", "--test-transitions", "200", "--s-ctdg-iterations", "40",
+        "--s-ctdg-eval-every", "20", "--wre-iterations", "20", "--wre-eval-every", "10", "--jobs", "2"]
+
+
+@pytest.fixture(scope="module")
+def suite(tmp_path_factory):
+    root = tmp_path_factory.mktemp("suite")
+    argv = ["suite", "--out", str(root / "runs"), "--models", str(root / "models"), "--report", str(root / "docs"), *TINY]
+    cli(argv)
+    return root, argv
+
+
+def stamps(root):
+    return {p.name: p.stat().st_mtime_ns for p in (root / "runs" / "stamps").iterdir()}
+
+
+def test_every_stage_produces_its_outputs(suite):
+    root, _ = suite
+    results = json.loads((root / "runs" / "results.json").read_text())
+    assert [(r["env"], r["framework"]) for r in results] == [(e, f) for e in ENVS for f in ("s-ctdg", "wre-ctdg")]
+    for r in results:
+        assert r["pairs"] > 0 and r["copy_mae_state"] > 0 and r["mae_state"] > 0
+        assert r["iterations"] == (40 if r["framework"] == "s-ctdg" else 20)
+        model = root / "models" / r["env"] / f"{r['framework']}.onnx"
+        meta = ort.InferenceSession(str(model)).get_modelmeta().custom_metadata_map
+        assert meta["ctdg.framework"] == r["framework"]
+        golden = json.loads((root / "models" / r["env"] / f"{r['framework']}.golden.json").read_text())
+        assert golden["model"] == model.name
+    report = (root / "docs" / "RESULTS.md").read_text()
+    assert report.count("| acrobot |") == 2 and report.count("| diabetes |") == 2
+    for r in results:
+        png = root / "docs" / "figures" / f"{r['env']}-{r['framework']}.png"
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        assert f"figures/{png.name}" in report
+
+
+def test_second_run_is_a_no_op_and_a_flag_redoes_only_what_it_reaches(suite, capsys):
+    root, argv = suite
+    before = stamps(root)
+    capsys.readouterr()
+    cli(argv)
+    out = capsys.readouterr().out
+    assert "running" not in out and out.count("up to date") == len(before) == 2 * 2 + 2 * 2 * 3
+    assert stamps(root) == before
+
+    cli([a if a != "20" or argv[i - 1] != "--wre-iterations" else "30" for i, a in enumerate(argv)])
+    after = stamps(root)
+    redone = sorted(k for k in before if after[k] != before[k])
+    assert redone == sorted(f"{e}-wre-ctdg-{s}.json" for e in ENVS for s in ("train", "export", "validate"))
+    results = json.loads((root / "runs" / "results.json").read_text())
+    assert {r["framework"]: r["iterations"] for r in results} == {"s-ctdg": 40, "wre-ctdg": 30}
+
+
+def test_a_failed_stage_names_itself_and_leaves_no_stamp(tmp_path):
+    with pytest.raises(RuntimeError, match=r"(?s)stage acrobot-collect-train failed .*--transitions is -1"):
+        cli(["suite", "--out", str(tmp_path), "--envs", "acrobot", "--transitions", "-1"])
+    assert not (tmp_path / "stamps" / "acrobot-collect-train.json").exists()
+    assert not (tmp_path / "acrobot" / "train.mcap").exists()
