@@ -131,7 +131,7 @@ fn run(cli: Cli) -> Result<()> {
             let spec = info.spec()?;
             // Refuse a mismatched model before spending time on loading an engine.
             dataset.spec.check_model(&spec)?;
-            let backend_options = BackendOptions { ort_lib: flags.ort_lib, threads: flags.threads, fixed_batch: None };
+            let backend_options = BackendOptions { ort_lib: flags.ort_lib, threads: flags.threads, fixed_batch: None, outputs: Vec::new() };
             let selection = backend::open(flags.backend, &info, &backend_options)?;
             eprintln!("backend: {}", selection.reason);
             let mut model = CounterfactualModel::new(info, spec, selection.engine)?;
@@ -150,7 +150,7 @@ fn run(cli: Cli) -> Result<()> {
             );
         }
         Command::Bench { model, batch, backend, seconds, json, ort_lib, threads } => {
-            let options = BackendOptions { ort_lib, threads, fixed_batch: None };
+            let options = BackendOptions { ort_lib, threads, fixed_batch: None, outputs: Vec::new() };
             let info = ModelInfo::read(&model)?;
             let all = backend == "all";
             let choices: Vec<BackendChoice> = if all {
@@ -203,7 +203,7 @@ fn run(cli: Cli) -> Result<()> {
             }
         }
         Command::Eval { policy, data, env, episodes, parallel, seed, noise, json, backend, ort_lib, threads } => {
-            let options = BackendOptions { ort_lib, threads: threads.or(Some(1)), fixed_batch: None };
+            let options = BackendOptions { ort_lib, threads: threads.or(Some(1)), fixed_batch: None, outputs: Vec::new() };
             let mut policy = Policy::load_with(&policy, backend, &options)?;
             if let Some(data) = data {
                 let dataset = Dataset::open(&data)?;

@@ -95,10 +95,12 @@ impl Policy {
         if info.input("state").is_none() || info.output(output).is_none() {
             return Err(bad(format!("a {algo:?} policy needs input `state` and output `{output}` (contract §2.2)")));
         }
-        let one = BackendOptions { fixed_batch: Some(1), ..options.clone() };
+        // Both engines compute the one output the policy reads (D3QN's argmax is taken here).
+        let outputs = vec![output.to_string()];
+        let one = BackendOptions { fixed_batch: Some(1), outputs: outputs.clone(), ..options.clone() };
         let single = backend::open(choice, &info, &one)?.engine;
         let shape = [1, spec.stack_len, spec.state_dim.unwrap_or(0)];
-        let options = BackendOptions { fixed_batch: None, ..options.clone() };
+        let options = BackendOptions { fixed_batch: None, outputs, ..options.clone() };
         Ok(Policy { info, spec, algo, single, batched: None, choice, options, outputs: [Output::named(output)], shape })
     }
 

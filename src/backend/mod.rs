@@ -115,6 +115,10 @@ pub struct BackendOptions {
     /// Build for this batch size only (every run then has exactly that many rows); `None`
     /// keeps the batch symbolic.
     pub fixed_batch: Option<usize>,
+    /// Compute only these graph outputs (empty: all of them). tract then drops the nodes that
+    /// feed nothing else from its plan, such as D3QN's argmax when the caller takes the
+    /// Q-values; ONNX Runtime computes only the outputs a run asks for in any case.
+    pub outputs: Vec<String>,
 }
 
 /// The engine [`open`] built, and one line saying what it is and why.
@@ -141,7 +145,7 @@ fn reason(e: crate::Error) -> String {
 /// falls back to tract and says why in [`Selection::reason`].
 pub fn open(choice: BackendChoice, model: &ModelInfo, options: &BackendOptions) -> Result<Selection> {
     let tract = |why: String| -> Result<Selection> {
-        let engine = tract::TractEngine::load(model, options.threads.unwrap_or_else(cores), options.fixed_batch)?;
+        let engine = tract::TractEngine::load(model, options.threads.unwrap_or_else(cores), options)?;
         let why = format!("{why} [{} thread(s)]", engine.threads());
         Ok(Selection { engine: Box::new(engine), reason: why })
     };

@@ -7,7 +7,7 @@ use std::sync::Arc;
 
 use tract_onnx::prelude::*;
 
-use super::{Engine, Input, Output};
+use super::{BackendOptions, Engine, Input, Output};
 use crate::{
     error::{Error, Result},
     model::{Dim, ModelInfo},
@@ -33,8 +33,8 @@ impl TractEngine {
     /// Loads and optimises the model, with `threads` (at least 1) states of its plan. With
     /// `fixed_batch`, the batch dimension is that number, not a symbol: tract then resolves
     /// every shape once, at optimisation, instead of at each run (what a one-observation
-    /// controller wants).
-    pub fn load(info: &ModelInfo, threads: usize, fixed_batch: Option<usize>) -> Result<TractEngine> {
+    /// controller wants). With `outputs`, the plan computes those outputs only.
+    pub fn load(info: &ModelInfo, threads: usize, options: &BackendOptions) -> Result<TractEngine> {
         let load = || -> TractResult<(Arc<TypedSimplePlan>, Vec<String>, Vec<String>)> {
             let mut model = tract_onnx::onnx().model_for_path(&info.path)?;
             let batch = model.symbols.sym("batch");
@@ -57,16 +57,27 @@ impl TractEngine {
                     .collect();
                 model.set_input_fact(i, f32::fact(dims).into())?;
             }
-            let mut model = model.into_typed()?.into_decluttered()?;
-            if let Some(b) = fixed_batch {
+            let mut model = model.into_typed()?;
+            if !options.outputs.is_empty() {
+                let all = output_labels(&model)?;
+                let chosen = options
+                    .outputs
+                    .iter()
+                    .map(|name| {
+                        all.iter().find(|(_, label)| label == name).map(|(o, _)| *o).ok_or_else(|| {
+                            let labels: Vec<&str> = all.iter().map(|(_, l)| l.as_str()).collect();
+                            anyhow::anyhow!("the graph has no output `{name}` (it has {})", labels.join(", "))
+                        })
+                    })
+                    .collect::<TractResult<Vec<_>>>()?;
+                model.select_output_outlets(&chosen)?;
+            }
+            let mut model = model.into_decluttered()?;
+            if let Some(b) = options.fixed_batch {
                 model = model.set_symbols(&[(batch, b.to_dim())].into_iter().collect())?;
             }
             let model = model.into_optimized()?;
-            let outputs = model
-                .output_outlets()?
-                .iter()
-                .map(|o| model.outlet_label(*o).unwrap_or(&model.node(o.node).name).to_string())
-                .collect();
+            let outputs = output_labels(&model)?.into_iter().map(|(_, label)| label).collect();
             Ok((model.into_runnable()?, names, outputs))
         };
         let (plan, inputs, outputs) = load().map_err(|e| {
@@ -79,6 +90,15 @@ impl TractEngine {
     pub fn threads(&self) -> usize {
         self.states.len()
     }
+}
+
+/// The graph's outputs with their names (the ONNX output name, or the node's).
+fn output_labels(model: &TypedModel) -> TractResult<Vec<(OutletId, String)>> {
+    Ok(model
+        .output_outlets()?
+        .iter()
+        .map(|o| (*o, model.outlet_label(*o).unwrap_or(&model.node(o.node).name).to_string()))
+        .collect())
 }
 
 /// Runs rows `rows` of every input through one state; inputs come in the plan's order.
@@ -118,7 +138,8 @@ impl Engine for TractEngine {
         let per = rows.div_ceil(threads);
         let ordered = &ordered;
         let parts: Vec<Result<TVec<TValue>>> = if threads == 1 {
-            vec![run_rows(&mut self.states[0], ordered, 0..rows)]
+            let values = run_rows(&mut self.states[0], ordered, 0..rows)?;
+            return self.collect(std::slice::from_ref(&values), outputs);
         } else {
             std::thread::scope(|scope| {
                 let handles: Vec<_> = self.states[..threads]
@@ -133,6 +154,13 @@ impl Engine for TractEngine {
             })
         };
         let parts = parts.into_iter().collect::<Result<Vec<_>>>()?;
+        self.collect(&parts, outputs)
+    }
+}
+
+impl TractEngine {
+    /// Copies the named outputs of each part's values, end to end, into `outputs`.
+    fn collect(&self, parts: &[TVec<TValue>], outputs: &mut [Output]) -> Result<()> {
         for output in outputs.iter_mut() {
             let at = self
                 .outputs
@@ -141,7 +169,7 @@ impl Engine for TractEngine {
                 .ok_or_else(|| failed(format!("the graph has no output `{}`", output.name)))?;
             output.shape.clear();
             output.data.clear();
-            for part in &parts {
+            for part in parts {
                 let value = &part[at];
                 let plain = value.try_as_plain_ram().map_err(failed)?;
                 output.data.extend_from_slice(plain.as_slice::<f32>().map_err(failed)?);
