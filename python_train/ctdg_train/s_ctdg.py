@@ -55,8 +55,9 @@ class SCTDG(nn.Module):
     them, plus the new frame S_{t+1}: N_S * D + D + 2 * A inputs. The thesis lists "7 fully
     connected layers with 512, 512, 512 and 256 units"; we read the four widths it names.
 
-    Design choice: the state head predicts the standardised offset of the counterfactual next
-    frame from the factual one, s'_{t+1} = S_{t+1} + mean + std * head, added back in the graph.
+    Design choice: the state head predicts the scaled offset of the counterfactual next frame
+    from the factual one, s'_{t+1} = S_{t+1} + mean + scale * head, added back in the graph
+    (one scale for every dimension, see fit_normalisation).
     It is the same function class as predicting s'_{t+1} outright (the input contains S_{t+1}),
     but far better conditioned: both frames carry the same noise u_{t+1} (std 1 on Acrobot,
     larger than most of the signal), so the offset is small and nearly noise-free while the
@@ -90,6 +91,12 @@ class SCTDG(nn.Module):
             mean, std = stats(x)
             getattr(self, f"{prefix}_mean").copy_(mean)
             getattr(self, f"{prefix}_std").copy_(std)
+        # The offset is scaled by one number for all its dimensions, so the state term of Eq. 4.10
+        # weighs each dimension in its own units, as MAE does. Per-dimension scales would blow up
+        # the rare offsets of dimensions that are almost always unchanged (Ant's contact forces:
+        # std 0.05, tails 40 times that) until they swamp the joint velocities that the action moves.
+        offset = cf_next_state - next_state
+        self.offset_std.fill_(max(float((offset - self.offset_mean).std()), 1e-6))
 
     def heads(self, state, next_state, action, cf_action):
         """Standardised outputs: (offset of s'_{t+1} from S_{t+1}, r'_{t+1})."""
