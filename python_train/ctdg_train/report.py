@@ -64,8 +64,10 @@ def write_report(args, out: Path, results: list[dict], report: Path) -> None:
         "",
         f"- training transitions: {args.transitions or 'the thesis’ per env (20 000, 50 000, 50 000, 100)'}",
         f"- S-CTDG: {args.s_ctdg_iterations} iterations (thesis 100 000), validation every "
-        f"{args.s_ctdg_eval_every}, early stop after {args.s_ctdg_patience or 'no'} passes without improvement; "
-        "the checkpoint kept is the best on the validation episodes of the training seed",
+        f"{args.s_ctdg_eval_every}, "
+        + (f"early stop after {args.s_ctdg_patience} passes without improvement; " if args.s_ctdg_patience
+           else "no early stop; ")
+        + "the checkpoint kept is the best on the validation episodes of the training seed",
         f"- WRe-CTDG: {args.wre_iterations} iterations (thesis 10 000), the last checkpoint kept "
         "(choosing on ground truth would hand it the supervision it does without)",
         "- batch 32, Adam lr 1e-4, betas (0.5, 0.9) for both, as the thesis",
@@ -74,7 +76,7 @@ def write_report(args, out: Path, results: list[dict], report: Path) -> None:
         "robotic rows compare rendered images and its WRe-CTDG rows autoencoder codes, while ours compare",
         "numeric states; only its Diabetes row measures what ours does.",
         "",
-        "| env | framework | pairs | MAE state | copy | model / copy | MAE reward | copy | thesis state | thesis reward | iteration kept / run | train s |",
+        "| env | framework | pairs | MAE state | copy | copy / model | MAE reward | copy | thesis state | thesis reward | iteration kept / run | train s |",
         "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in results:
@@ -82,9 +84,18 @@ def write_report(args, out: Path, results: list[dict], report: Path) -> None:
         secs = "" if r["train_seconds"] is None else f"{r['train_seconds']:.0f}"
         lines.append(
             f"| {r['env']} | {r['framework']} | {r['pairs']} | {r['mae_state']:.5f} | {r['copy_mae_state']:.5f} | "
-            f"{r['mae_state'] / r['copy_mae_state']:.3f} | {r['mae_reward']:.5f} | {r['copy_mae_reward']:.5f} | "
+            f"{r['copy_mae_state'] / r['mae_state']:.2f}x | {r['mae_reward']:.5f} | {r['copy_mae_reward']:.5f} | "
             f"{t_state:.5f} | {t_reward:.5f} | {r['iteration']} / {r['iterations']} | {secs} |")
-    lines += ["", "## Training curves", ""]
+    lines += ["", "Against the bars of the training-suite issue (state MAE on the test set):", ""]
+    for r in results:
+        ratio = r["copy_mae_state"] / r["mae_state"]
+        bar = 3.0 if r["framework"] == "s-ctdg" and r["env"] != "diabetes" else 1.0
+        verdict = "meets" if ratio > bar else "misses"
+        lines.append(f"- {r['env']} {r['framework']}: {ratio:.2f}x better than copy-the-factual, "
+                     f"{verdict} the bar of {'at least 3x' if bar > 1 else 'beating it'}")
+    lines += ["", "Reward MAE is not comparable with copy's in the same way: the model is not given the factual",
+              "reward (contract §2.1 inputs), while copying it is exact wherever the action does not change",
+              "the reward.", "", "## Training curves", ""]
     for r in results:
         name = f"{r['env']}-{r['framework']}.png"
         plot_run(read_log(out / r["env"] / r["framework"] / "log.csv"), r["framework"],
