@@ -132,7 +132,7 @@ impl Engine for TractEngine {
                     .copied()
                     .ok_or_else(|| failed(format!("no value given for graph input `{name}`")))
             })
-            .collect::<Result<Vec<_>>>()?;
+            .collect::<Result<TVec<_>>>()?; // inline for up to 4 inputs: no allocation
         let rows = ordered.first().map_or(0, |i| i.shape[0]);
         let threads = self.states.len().min(rows / MIN_ROWS_PER_THREAD).max(1);
         let per = rows.div_ceil(threads);
