@@ -13,7 +13,6 @@ use prost::Message as _;
 
 const MODEL: &str = "models/acrobot/s-ctdg.onnx";
 const DEMO: &str = "models/acrobot/demo.mcap";
-const GOLDEN: &str = "models/acrobot/golden.json";
 
 fn repo(path: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join(path)
@@ -204,36 +203,55 @@ struct GoldenTensor {
     data: Vec<f32>,
 }
 
+/// Every shipped counterfactual model: (model, golden file), S-CTDG and WRe-CTDG per env.
+fn shipped_counterfactual_models() -> Vec<(PathBuf, PathBuf)> {
+    let mut found = Vec::new();
+    for env in ["acrobot", "halfcheetah", "ant", "diabetes"] {
+        for framework in ["s-ctdg", "wre-ctdg"] {
+            let dir = repo("models").join(env);
+            found.push((dir.join(format!("{framework}.onnx")), dir.join(format!("{framework}.golden.json"))));
+        }
+    }
+    found
+}
+
 #[test]
-fn every_backend_matches_torch_on_the_golden_file() {
+fn every_backend_matches_torch_on_every_shipped_model() {
     use ctdg_infer::backend::{self, BackendChoice, BackendOptions, Input};
-    let golden: Golden = serde_json::from_str(&fs::read_to_string(repo(GOLDEN)).unwrap()).unwrap();
-    let info = ctdg_infer::model::ModelInfo::read(&repo(MODEL)).unwrap();
-    // Relative tolerances: 1e-4 on the CPU; 1e-3 on CUDA, whose matrix products may use TF32.
-    let mut choices = vec![(BackendChoice::Tract, 1e-4)];
-    let ort_missing = backend::open(BackendChoice::OrtCpu, &info, &BackendOptions::default()).is_err();
-    if ort_missing {
-        assert!(std::env::var_os("CTDG_REQUIRE_ORT").is_none(), "ONNX Runtime required but not found");
-    } else {
-        choices.push((BackendChoice::OrtCpu, 1e-4));
-    }
-    if backend::open(BackendChoice::OrtCuda, &info, &BackendOptions::default()).is_ok() {
-        choices.push((BackendChoice::OrtCuda, 1e-3));
-    }
-    for (choice, tolerance) in choices {
-        let mut engine = backend::open(choice, &info, &BackendOptions::default()).unwrap().engine;
-        let inputs: Vec<Input> = golden
-            .inputs
-            .iter()
-            .map(|(name, t)| Input { name, shape: &t.shape, data: &t.data })
-            .collect();
-        let mut outputs: Vec<_> = golden.outputs.keys().map(|n| backend::Output::named(n)).collect();
-        engine.run(&inputs, &mut outputs).unwrap();
-        for output in &outputs {
-            let want = &golden.outputs[&output.name];
-            assert_eq!(output.shape, want.shape, "{choice}: {}", output.name);
-            for (got, want) in output.data.iter().zip(&want.data) {
-                assert!((got - want).abs() <= tolerance * (1.0 + want.abs()), "{choice} {}: {got} vs torch {want}", output.name);
+    for (model, golden) in shipped_counterfactual_models() {
+        let golden: Golden = serde_json::from_str(&fs::read_to_string(&golden).unwrap()).unwrap();
+        let info = ctdg_infer::model::ModelInfo::read(&model).unwrap();
+        let name = model.strip_prefix(repo("models")).unwrap().display().to_string();
+        // Relative tolerances: 1e-4 on the CPU; 1e-3 on CUDA, whose matrix products may use TF32.
+        let mut choices = vec![(BackendChoice::Tract, 1e-4)];
+        let ort_missing = backend::open(BackendChoice::OrtCpu, &info, &BackendOptions::default()).is_err();
+        if ort_missing {
+            assert!(std::env::var_os("CTDG_REQUIRE_ORT").is_none(), "ONNX Runtime required but not found");
+        } else {
+            choices.push((BackendChoice::OrtCpu, 1e-4));
+        }
+        if backend::open(BackendChoice::OrtCuda, &info, &BackendOptions::default()).is_ok() {
+            choices.push((BackendChoice::OrtCuda, 1e-3));
+        }
+        for (choice, tolerance) in choices {
+            let mut engine = backend::open(choice, &info, &BackendOptions::default()).unwrap().engine;
+            let inputs: Vec<Input> = golden
+                .inputs
+                .iter()
+                .map(|(name, t)| Input { name, shape: &t.shape, data: &t.data })
+                .collect();
+            let mut outputs: Vec<_> = golden.outputs.keys().map(|n| backend::Output::named(n)).collect();
+            engine.run(&inputs, &mut outputs).unwrap();
+            for output in &outputs {
+                let want = &golden.outputs[&output.name];
+                assert_eq!(output.shape, want.shape, "{name} {choice}: {}", output.name);
+                for (got, want) in output.data.iter().zip(&want.data) {
+                    assert!(
+                        (got - want).abs() <= tolerance * (1.0 + want.abs()),
+                        "{name} {choice} {}: {got} vs torch {want}",
+                        output.name
+                    );
+                }
             }
         }
     }
