@@ -5,9 +5,10 @@
 //! ```sh
 //! cargo run --release --example controller [-- POLICY.onnx]
 //! ```
-//! Expected output (latencies vary by machine; a few µs per decision on tract):
+//! Expected output (2-core AMD EPYC; latencies vary by machine: each decision starts on a thread
+//! woken from sleep, with cold caches, so it takes about twice `cargo bench --bench policy`):
 //! ```text
-//! 2000 ticks at 200 Hz, 4 episodes; act() latency p50 6.2 µs, p99 9.9 µs, max 30.1 µs; 0 deadlines missed
+//! 2000 ticks at 200 Hz, 5 episodes; act() latency p50 30.3 µs, p99 60.0 µs, max 96.8 µs; 0 deadlines missed
 //! ```
 use std::time::{Duration, Instant};
 

@@ -1,8 +1,10 @@
 //! Policies inside controllers: a contract §2.2 policy model (offline D3QN or TD3 exported by
 //! `python_train`), loaded once and asked for an action at every control step.
 //!
-//! [`Policy::act`] takes one state and reuses its buffers, so after the first call it makes no
-//! allocation of its own; [`Policy::act_batch`] serves vectorised evaluation. [`FrameStack`]
+//! [`Policy::act`] takes one state on a plan built for exactly one row that computes only the
+//! output the policy reads, and reuses its own buffers. The engine under it still allocates on
+//! each call (tract: the input tensor and each planned node's output; a few small blocks).
+//! [`Policy::act_batch`] serves vectorised evaluation. [`FrameStack`]
 //! keeps the last N_S frames the policy's state is made of: a controller pushes each raw frame
 //! into it. Policies run on tract by default (no shared library to ship with a controller),
 //! or on ONNX Runtime with [`Policy::load_with`].
