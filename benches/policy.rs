@@ -41,7 +41,7 @@ fn act(c: &mut Criterion) {
 }
 
 /// Criterion reports means; the target is on the tail. Times 200 000 single calls one by one
-/// (`Instant` costs about 20 ns of each) and prints their p50, p99 and p99.9.
+/// (`Instant` costs about 20 ns of each) and prints their p50, p90, p99 and p99.9.
 fn percentiles(name: &str, policy: &mut Policy, state: &[f32]) {
     const CALLS: usize = 200_000;
     let mut took: Vec<Duration> = Vec::with_capacity(CALLS);
@@ -52,7 +52,13 @@ fn percentiles(name: &str, policy: &mut Policy, state: &[f32]) {
     }
     took.sort_unstable();
     let at = |q: f64| took[((CALLS as f64 * q) as usize).min(CALLS - 1)].as_secs_f64() * 1e6;
-    println!("{name}: {CALLS} calls, p50 {:.1} µs, p99 {:.1} µs, p99.9 {:.1} µs", at(0.5), at(0.99), at(0.999));
+    println!(
+        "{name}: {CALLS} calls, p50 {:.1} µs, p90 {:.1} µs, p99 {:.1} µs, p99.9 {:.1} µs",
+        at(0.5),
+        at(0.9),
+        at(0.99),
+        at(0.999)
+    );
 }
 
 criterion_group! { name = benches; config = common::criterion(); targets = act }
