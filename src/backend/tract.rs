@@ -90,6 +90,30 @@ impl TractEngine {
     pub fn threads(&self) -> usize {
         self.states.len()
     }
+
+    /// Copies the named outputs of each part's values, end to end, into `outputs`.
+    fn collect(&self, parts: &[TVec<TValue>], outputs: &mut [Output]) -> Result<()> {
+        for output in outputs.iter_mut() {
+            let at = self
+                .outputs
+                .iter()
+                .position(|n| *n == output.name)
+                .ok_or_else(|| failed(format!("the graph has no output `{}`", output.name)))?;
+            output.shape.clear();
+            output.data.clear();
+            for part in parts {
+                let value = &part[at];
+                let plain = value.try_as_plain_ram().map_err(failed)?;
+                output.data.extend_from_slice(plain.as_slice::<f32>().map_err(failed)?);
+                if output.shape.is_empty() {
+                    output.shape.extend_from_slice(value.shape());
+                } else {
+                    output.shape[0] += value.shape()[0];
+                }
+            }
+        }
+        Ok(())
+    }
 }
 
 /// The graph's outputs with their names (the ONNX output name, or the node's).
@@ -107,7 +131,7 @@ fn run_rows(state: &mut TypedSimpleState, inputs: &[Input<'_>], rows: std::ops::
         .iter()
         .map(|input| {
             let row: usize = input.shape[1..].iter().product();
-            let mut shape = input.shape.to_vec();
+            let mut shape: TVec<usize> = input.shape.iter().copied().collect(); // inline: no allocation
             shape[0] = rows.len();
             let data = &input.data[rows.start * row..rows.end * row];
             Tensor::from_shape(&shape, data).map(|t| t.into_tvalue()).map_err(failed)
@@ -136,50 +160,24 @@ impl Engine for TractEngine {
         let rows = ordered.first().map_or(0, |i| i.shape[0]);
         let threads = self.states.len().min(rows / MIN_ROWS_PER_THREAD).max(1);
         let per = rows.div_ceil(threads);
-        let ordered = &ordered;
-        let parts: Vec<Result<TVec<TValue>>> = if threads == 1 {
-            let values = run_rows(&mut self.states[0], ordered, 0..rows)?;
+        if threads == 1 {
+            let values = run_rows(&mut self.states[0], &ordered, 0..rows)?;
             return self.collect(std::slice::from_ref(&values), outputs);
-        } else {
-            std::thread::scope(|scope| {
-                let handles: Vec<_> = self.states[..threads]
-                    .iter_mut()
-                    .enumerate()
-                    .map(|(t, state)| {
-                        let range = t * per..((t + 1) * per).min(rows);
-                        scope.spawn(move || run_rows(state, ordered, range))
-                    })
-                    .collect();
-                handles.into_iter().map(|h| h.join().expect("a tract worker panicked")).collect()
-            })
-        };
+        }
+        let ordered = &ordered;
+        let parts: Vec<Result<TVec<TValue>>> = std::thread::scope(|scope| {
+            let handles: Vec<_> = self.states[..threads]
+                .iter_mut()
+                .enumerate()
+                .map(|(t, state)| {
+                    let range = t * per..((t + 1) * per).min(rows);
+                    scope.spawn(move || run_rows(state, ordered, range))
+                })
+                .collect();
+            handles.into_iter().map(|h| h.join().expect("a tract worker panicked")).collect()
+        });
         let parts = parts.into_iter().collect::<Result<Vec<_>>>()?;
         self.collect(&parts, outputs)
     }
 }
 
-impl TractEngine {
-    /// Copies the named outputs of each part's values, end to end, into `outputs`.
-    fn collect(&self, parts: &[TVec<TValue>], outputs: &mut [Output]) -> Result<()> {
-        for output in outputs.iter_mut() {
-            let at = self
-                .outputs
-                .iter()
-                .position(|n| *n == output.name)
-                .ok_or_else(|| failed(format!("the graph has no output `{}`", output.name)))?;
-            output.shape.clear();
-            output.data.clear();
-            for part in parts {
-                let value = &part[at];
-                let plain = value.try_as_plain_ram().map_err(failed)?;
-                output.data.extend_from_slice(plain.as_slice::<f32>().map_err(failed)?);
-                if output.shape.is_empty() {
-                    output.shape.extend_from_slice(value.shape());
-                } else {
-                    output.shape[0] += value.shape()[0];
-                }
-            }
-        }
-        Ok(())
-    }
-}
