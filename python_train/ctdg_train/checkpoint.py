@@ -1,16 +1,33 @@
-"""A run's checkpoint, written the same way by every training script."""
+"""Run files, written atomically: every output (checkpoint, model, golden file, log summary)
+goes to a hidden temporary name beside its destination and is renamed over it, so a run
+killed mid-write keeps the previous file and never leaves half a new one. Also the checkpoint
+layout every training script shares: the model's weights and config, the run's flags, and
+whatever else the script adds."""
 
 from __future__ import annotations
 
+import dataclasses
+import io
 import os
 from pathlib import Path
 
 import torch
 
 
-def save(path: Path, **fields) -> None:
-    """torch.save of `fields` to a temporary file renamed over `path`: a run killed mid-write
-    keeps its previous checkpoint."""
-    tmp = path.with_suffix(".tmp")
-    torch.save(fields, tmp)
+def write_atomically(path: str | os.PathLike, data: bytes | str) -> None:
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_bytes(data.encode() if isinstance(data, str) else data)
     os.replace(tmp, path)
+
+
+def save(path: Path, model: torch.nn.Module, args, **fields) -> None:
+    """A run's checkpoint: `model`'s weights and `config`, the `args` dataclass, and `fields`."""
+    buffer = io.BytesIO()
+    torch.save({"model": model.state_dict(), "config": model.config, "args": dataclasses.asdict(args), **fields},
+               buffer)
+    write_atomically(path, buffer.getvalue())
+
+
+def load(path: str | os.PathLike) -> dict:
+    return torch.load(path, weights_only=True, map_location="cpu")

@@ -13,7 +13,6 @@ environment is only used for periodic evaluation episodes.
 from __future__ import annotations
 
 import copy
-import dataclasses
 import os
 import time
 from dataclasses import dataclass
@@ -148,19 +147,15 @@ def main(args: Args) -> None:
         tqdm.write(f"step {step}: return {returns.mean():.4g} ± {returns.std():.3g} over {eval_episodes} "
                    f"episodes, loss {np.mean(losses):.4g}")
         losses, q_means = [], []
-        save_checkpoint(out / CHECKPOINT, q, metadata, evaluation, counts, args, sample)
+        checkpoint.save(out / CHECKPOINT, q, args, dataset_metadata=metadata, eval=evaluation, counts=counts,
+                        sample=sample)
     log.close(f"D3QN on {metadata['env']}")
     print(f"final return {evaluation['mean']:.4g} ± {evaluation['std']:.3g} over {eval_episodes} episodes; "
           f"checkpoint {out / CHECKPOINT}, log {log.csv_path}, plot {log.png_path}")
 
 
-def save_checkpoint(path: Path, q: QNetwork, metadata, evaluation, counts, args: Args, sample) -> None:
-    checkpoint.save(path, model=q.state_dict(), config=q.config, dataset_metadata=metadata,
-                    eval=evaluation, counts=counts, args=dataclasses.asdict(args), sample=sample)
-
-
 def load_checkpoint(run_dir: str | os.PathLike) -> tuple[QNetwork, dict]:
-    ckpt = torch.load(Path(run_dir) / CHECKPOINT, weights_only=True)
+    ckpt = checkpoint.load(Path(run_dir) / CHECKPOINT)
     c = ckpt["config"]
     q = QNetwork(c["stack_len"], c["state_dim"], c["n_actions"], tuple(c["hidden"]))
     q.load_state_dict(ckpt["model"])

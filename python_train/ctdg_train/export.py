@@ -13,7 +13,6 @@ from __future__ import annotations
 import copy
 import hashlib
 import json
-import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -25,6 +24,7 @@ import torch
 from torch import nn
 
 from . import FORMAT_VERSION, d3qn, s_ctdg, td3, wre_ctdg
+from .checkpoint import write_atomically
 from .cli import arg
 from .dataset import parse_action_space
 
@@ -235,12 +235,6 @@ def check_parity(graph: Graph, proto: onnx.ModelProto) -> float:
     if worst > graph.atol:
         raise RuntimeError(f"onnxruntime differs from torch by {worst:.3g} > {graph.atol}: not writing the model")
     return worst
-
-
-def write_atomically(path: Path, data: bytes) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
 
 
 def main(args: Args) -> None:

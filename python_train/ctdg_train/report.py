@@ -5,12 +5,15 @@ suite.py: matplotlib is needed only here."""
 from __future__ import annotations
 
 import csv
+import io
 from pathlib import Path
 
 import matplotlib
 
 matplotlib.use("Agg")  # files only, no display
 import matplotlib.pyplot as plt  # noqa: E402
+
+from .checkpoint import write_atomically  # noqa: E402
 
 # log.csv columns drawn per framework: (panel title, columns)
 PANELS = {
@@ -43,10 +46,10 @@ def plot_run(log: dict[str, list[float]], framework: str, title: str, path: Path
         ax.legend(fontsize=7)
         ax.grid(alpha=0.3)
     fig.suptitle(title, fontsize=10)
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=90)
+    png = io.BytesIO()
+    fig.savefig(png, format="png", dpi=90)
     plt.close(fig)
-    tmp.replace(path)
+    write_atomically(path, png.getvalue())
 
 
 def write_report(args, out: Path, results: list[dict], report: Path) -> None:
@@ -101,6 +104,4 @@ def write_report(args, out: Path, results: list[dict], report: Path) -> None:
         plot_run(read_log(out / r["env"] / r["framework"] / "log.csv"), r["framework"],
                  f"{r['framework']} on {r['env']}", figures / name)
         lines += [f"![{r['framework']} on {r['env']}](figures/{name})", ""]
-    tmp = report / ".RESULTS.md.tmp"
-    tmp.write_text("\n".join(lines))
-    tmp.replace(report / "RESULTS.md")
+    write_atomically(report / "RESULTS.md", "\n".join(lines))

@@ -13,7 +13,6 @@ change of a_t to a'_t and the output.
 from __future__ import annotations
 
 import csv
-import dataclasses
 import os
 import time
 from dataclasses import dataclass
@@ -86,8 +85,7 @@ class SCTDG(nn.Module):
         def stats(x):
             std = x.std(0)
             return x.mean(0), torch.where(std > 1e-6, std, torch.ones_like(std))
-        for prefix, x in [("state", state), ("next", next_state),
-                          ("offset", cf_next_state - next_state), ("reward", cf_reward)]:
+        for prefix, x in [("state", state), ("next", next_state), ("reward", cf_reward)]:
             mean, std = stats(x)
             getattr(self, f"{prefix}_mean").copy_(mean)
             getattr(self, f"{prefix}_std").copy_(std)
@@ -96,6 +94,7 @@ class SCTDG(nn.Module):
         # the rare offsets of dimensions that are almost always unchanged (Ant's contact forces:
         # std 0.05, tails 40 times that) until they swamp the joint velocities that the action moves.
         offset = cf_next_state - next_state
+        self.offset_mean.copy_(offset.mean(0))
         self.offset_std.fill_(max(float((offset - self.offset_mean).std()), 1e-6))
 
     def heads(self, state, next_state, action, cf_action):
@@ -214,7 +213,8 @@ def main(args: Args) -> None:
                             mae_r=f"{m['mae_reward']:.5f}", copy_s=f"{m['copy_mae_state']:.4f}")
             if best is None or m["mae_state"] < best["mae_state"]:
                 best, stale = {**m, "iteration": it}, 0
-                save_checkpoint(out / CHECKPOINT, model, ds.metadata, best, args, sample)
+                checkpoint.save(out / CHECKPOINT, model, args, dataset_metadata=ds.metadata, val=best,
+                                val_sample=sample)
             else:
                 stale += 1
                 if args.patience and stale >= args.patience:
@@ -225,13 +225,8 @@ def main(args: Args) -> None:
           f"reward {best['copy_mae_reward']:.5f}; checkpoint {out / CHECKPOINT}, log {log_path}")
 
 
-def save_checkpoint(path: Path, model: SCTDG, metadata, val, args: Args, sample) -> None:
-    checkpoint.save(path, model=model.state_dict(), config=model.config, dataset_metadata=metadata,
-                    val=val, args=dataclasses.asdict(args), val_sample=sample)
-
-
 def load_checkpoint(run_dir: str | os.PathLike) -> tuple[SCTDG, dict]:
-    ckpt = torch.load(Path(run_dir) / CHECKPOINT, weights_only=True)
+    ckpt = checkpoint.load(Path(run_dir) / CHECKPOINT)
     c = ckpt["config"]
     model = SCTDG(c["stack_len"], c["state_dim"], c["action_dim"], tuple(c["hidden"]))
     model.load_state_dict(ckpt["model"])

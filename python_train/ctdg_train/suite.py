@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import subprocess
 import sys
 import threading
@@ -29,8 +28,8 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import torch
-
+from . import checkpoint
+from .checkpoint import write_atomically
 from .cli import arg
 from .collect import ENVS
 
@@ -116,7 +115,7 @@ class Runner:
             raise RuntimeError(f"stage {stage.name} failed (exit {done.returncode}), log {log}:\n"
                                + "\n".join(tail))
         seconds = time.time() - start
-        write_text(self.stamp(stage), json.dumps({"argv": stage.argv, "seconds": round(seconds, 1)}))
+        write_atomically(self.stamp(stage), json.dumps({"argv": stage.argv, "seconds": round(seconds, 1)}))
         self.say(f"{stage.name}: done in {seconds:.0f} s")
 
     def say(self, line: str) -> None:
@@ -126,18 +125,6 @@ class Runner:
     def seconds(self, name: str) -> float | None:
         stamp = self.out / "stamps" / f"{name}.json"
         return json.loads(stamp.read_text())["seconds"] if stamp.exists() else None
-
-
-def write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
-
-
-def copy_file(src: Path, dst: Path) -> None:
-    tmp = dst.with_name(f".{dst.name}.tmp")
-    shutil.copyfile(src, tmp)
-    tmp.replace(dst)
 
 
 def dataset_stages(args: Args, env: str, out: Path) -> list[Stage]:
@@ -199,7 +186,7 @@ def main(args: Args) -> None:
             dst = Path(args.models) / r["env"]
             dst.mkdir(parents=True, exist_ok=True)
             for name in (f"{r['framework']}.onnx", f"{r['framework']}.golden.json"):
-                copy_file(out / r["env"] / r["framework"] / name, dst / name)
+                write_atomically(dst / name, (out / r["env"] / r["framework"] / name).read_bytes())
         print(f"[suite] models copied to {args.models}/<env>/")
     if args.report:
         from .report import write_report  # matplotlib only here
@@ -214,13 +201,13 @@ def collect_results(args: Args, out: Path, runner: Runner) -> list[dict]:
         for fw in args.frameworks:
             run = out / env / fw
             test = json.loads((run / "test.json").read_text())
-            ckpt = torch.load(run / CHECKPOINTS[fw], weights_only=True, map_location="cpu")
+            ckpt = checkpoint.load(run / CHECKPOINTS[fw])
             results.append({"env": env, "framework": fw, **{k: test[k] for k in (
                 "pairs", "mae_state", "mae_reward", "copy_mae_state", "copy_mae_reward")},
                 "iteration": int(ckpt["val"]["iteration"]), "iterations": int(ckpt["args"]["iterations"]),
                 "train_seconds": runner.seconds(f"{env}-{fw}-train"),
                 "thesis_mae": THESIS_MAE[(env, fw)]})
-    write_text(out / "results.json", json.dumps(results, indent=2) + "\n")
+    write_atomically(out / "results.json", json.dumps(results, indent=2) + "\n")
     return results
 
 

@@ -13,7 +13,6 @@ transitions; the environment is only used for periodic evaluation episodes.
 from __future__ import annotations
 
 import copy
-import dataclasses
 import os
 import time
 from dataclasses import dataclass
@@ -193,20 +192,16 @@ def main(args: Args) -> None:
         tqdm.write(f"step {step}: return {returns.mean():.4g} ± {returns.std():.3g} over {eval_episodes} "
                    f"episodes, critic loss {np.mean(losses):.4g}")
         losses, q_means = [], []
-        save_checkpoint(out / CHECKPOINT, actor, metadata, evaluation, counts, args, sample)
+        # The actor alone: it is the policy that export writes (contract §2.2).
+        checkpoint.save(out / CHECKPOINT, actor, args, dataset_metadata=metadata, eval=evaluation, counts=counts,
+                        sample=sample)
     log.close(f"TD3 on {metadata['env']}")
     print(f"final return {evaluation['mean']:.4g} ± {evaluation['std']:.3g} over {eval_episodes} episodes; "
           f"checkpoint {out / CHECKPOINT}, log {log.csv_path}, plot {log.png_path}")
 
 
-def save_checkpoint(path: Path, actor: Actor, metadata, evaluation, counts, args: Args, sample) -> None:
-    """The actor alone: it is the policy that export writes (contract §2.2)."""
-    checkpoint.save(path, model=actor.state_dict(), config=actor.config, dataset_metadata=metadata,
-                    eval=evaluation, counts=counts, args=dataclasses.asdict(args), sample=sample)
-
-
 def load_checkpoint(run_dir: str | os.PathLike) -> tuple[Actor, dict]:
-    ckpt = torch.load(Path(run_dir) / CHECKPOINT, weights_only=True)
+    ckpt = checkpoint.load(Path(run_dir) / CHECKPOINT)
     c = ckpt["config"]
     actor = Actor(c["stack_len"], c["state_dim"], c["action_dim"], c["low"], c["high"], tuple(c["hidden"]))
     actor.load_state_dict(ckpt["model"])

@@ -12,11 +12,11 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import onnxruntime as ort
 
+from .checkpoint import write_atomically
 from .cli import arg
 from .dataset import read_dataset
 from .export import INPUTS
@@ -73,6 +73,4 @@ def main(args: Args) -> None:
     print(f"copy-the-factual MAE state {m['copy_mae_state']:.6f}  reward {m['copy_mae_reward']:.6f}")
     print(f"state MAE ratio model / copy: {m['mae_state'] / m['copy_mae_state']:.4f}")
     if args.json:
-        tmp = Path(args.json).with_suffix(".tmp")
-        tmp.write_text(json.dumps({"model": args.model, "data": args.data, **m}, indent=2) + "\n")
-        tmp.replace(args.json)
+        write_atomically(args.json, json.dumps({"model": args.model, "data": args.data, **m}, indent=2) + "\n")

@@ -23,7 +23,6 @@ equations, which match WGAN-GP's objective in §3.3.3, are what is implemented.)
 from __future__ import annotations
 
 import csv
-import dataclasses
 import os
 import time
 from dataclasses import dataclass
@@ -334,19 +333,15 @@ def main(args: Args) -> None:
                             mae_s=f"{m['mae_state']:.4f}", copy_s=f"{m['copy_mae_state']:.4f}")
             # The latest model is kept, not the best on validation: choosing by ground truth
             # would hand WRe-CTDG the supervision it is meant to do without.
-            save_checkpoint(out / CHECKPOINT, model, ds.metadata, {**m, "iteration": it}, args, sample)
+            checkpoint.save(out / CHECKPOINT, model, args, dataset_metadata=ds.metadata,
+                            val={**m, "iteration": it}, val_sample=sample)
     print(f"iteration {it}: val MAE state {m['mae_state']:.5f} reward {m['mae_reward']:.5f}; copy-the-factual "
           f"MAE state {m['copy_mae_state']:.5f} reward {m['copy_mae_reward']:.5f}; checkpoint "
           f"{out / CHECKPOINT}, log {log_path}")
 
 
-def save_checkpoint(path: Path, model: WReCTDG, metadata, val, args: Args, sample) -> None:
-    checkpoint.save(path, model=model.state_dict(), config=model.config, dataset_metadata=metadata,
-                    val=val, args=dataclasses.asdict(args), val_sample=sample)
-
-
 def load_checkpoint(run_dir: str | os.PathLike) -> tuple[WReCTDG, dict]:
-    ckpt = torch.load(Path(run_dir) / CHECKPOINT, weights_only=True)
+    ckpt = checkpoint.load(Path(run_dir) / CHECKPOINT)
     c = ckpt["config"]
     model = WReCTDG(c["stack_len"], c["state_dim"], c["action_dim"], c["noise_dim"], c["reward_activation"],
                     tuple(c["encoder_hidden"]), tuple(c["generator_hidden"]), tuple(c["critic_hidden"]),
