@@ -1,5 +1,6 @@
 //! One-observation latency of the shipped policies inside a controller: `Policy::act` on one
-//! stacked state, on tract, for the D3QN (Acrobot) and the TD3 actor (HalfCheetah). The target
+//! stacked state (the golden file's dataset states in turn), for the D3QN (Acrobot) and the TD3 actor (HalfCheetah), as `Policy::load`
+//! runs it (the dense engine) and on tract's plan (`Policy::load_with`). The target
 //! (issue "Policies"): p99 at most 20 µs, and at least 10x faster than onnxruntime-python's
 //! per-call latency (`benches/eval_compare.py` measures that one). After criterion's mean, each
 //! policy prints the percentiles of 200 000 timed calls.
@@ -13,39 +14,60 @@ use std::{
 };
 
 use criterion::{criterion_group, criterion_main, Criterion};
-use ctdg_infer::policy::Policy;
+use ctdg_infer::{
+    backend::{BackendChoice, BackendOptions},
+    policy::Policy,
+};
 
 mod common;
 
 fn act(c: &mut Criterion) {
     let mut group = c.benchmark_group("policy_act");
-    for (name, relative) in [("d3qn-acrobot", "models/acrobot/d3qn.onnx"), ("td3-halfcheetah", "models/halfcheetah/td3.onnx")] {
+    let models = [("d3qn-acrobot", "models/acrobot/d3qn.onnx"), ("td3-halfcheetah", "models/halfcheetah/td3.onnx")];
+    let tract = BackendOptions { threads: Some(1), ..Default::default() };
+    for ((model, relative), engine) in models.iter().flat_map(|m| [(m, "dense"), (m, "tract")]) {
+        let name = format!("{model}/{engine}");
         let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(relative);
-        let mut policy = match Policy::load(&path) {
+        let loaded = match engine {
+            "dense" => Policy::load(&path),
+            _ => Policy::load_with(&path, BackendChoice::Tract, &tract),
+        };
+        let mut policy = match loaded {
             Ok(policy) => policy,
             Err(e) => {
                 eprintln!("skipping {name}: {e}");
                 continue;
             }
         };
-        // A fixed, varied state [N_S * D].
-        let state: Vec<f32> = (0..policy.state_len()).map(|k| (k as f32 * 0.37).sin()).collect();
-        group.bench_function(name, |b| {
+        // Real states [N_S * D]: the golden file's rows, taken from the policy's dataset. Which
+        // inputs a ReLU zeroes, and so how many weight rows the dense engine reads, depends on them.
+        // Each call takes the next row.
+        let states = golden_states(&path.with_extension("golden.json"));
+        let mut rows = states.chunks_exact(policy.state_len()).cycle();
+        assert_eq!(policy.engine().0, engine, "{}", policy.engine().1);
+        group.bench_function(&name, |b| {
             b.iter(|| {
-                policy.act(black_box(&state)).expect("the policy runs");
+                policy.act(black_box(rows.next().expect("cycled"))).expect("the policy runs");
             })
         });
-        percentiles(name, &mut policy, &state);
+        percentiles(&name, &mut policy, &mut rows);
     }
     group.finish();
 }
 
+/// The `state` rows of a golden file, end to end.
+fn golden_states(path: &std::path::Path) -> Vec<f32> {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let golden: serde_json::Value = serde_json::from_str(&text).expect("a golden file is JSON");
+    serde_json::from_value(golden["inputs"]["state"]["data"].clone()).expect("golden states are floats")
+}
+
 /// Criterion reports means; the target is on the tail. Times 200 000 single calls one by one
 /// (`Instant` costs about 20 ns of each) and prints their p50, p90, p99 and p99.9.
-fn percentiles(name: &str, policy: &mut Policy, state: &[f32]) {
+fn percentiles<'a>(name: &str, policy: &mut Policy, states: &mut impl Iterator<Item = &'a [f32]>) {
     const CALLS: usize = 200_000;
     let mut took: Vec<Duration> = Vec::with_capacity(CALLS);
-    for _ in 0..CALLS {
+    for state in states.take(CALLS) {
         let started = Instant::now();
         policy.act(black_box(state)).expect("the policy runs");
         took.push(started.elapsed());

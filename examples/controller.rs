@@ -6,9 +6,9 @@
 //! cargo run --release --example controller [-- POLICY.onnx]
 //! ```
 //! Expected output (2-core AMD EPYC; latencies vary by machine: each decision starts on a thread
-//! woken from sleep, with cold caches, so it takes about twice `cargo bench --bench policy`):
+//! woken from sleep, with cold caches, so it takes about three times `cargo bench --bench policy`):
 //! ```text
-//! 2000 ticks at 200 Hz, 5 episodes; act() latency p50 30.3 µs, p99 60.0 µs, max 96.8 µs; 0 deadlines missed
+//! 2000 ticks at 200 Hz, 5 episodes; act() latency p50 9.7 µs, p99 21.5 µs, max 46.2 µs; 0 deadlines missed
 //! ```
 use std::time::{Duration, Instant};
 
@@ -19,7 +19,7 @@ use ctdg_infer::{
 
 fn main() -> Result<(), ctdg_infer::Error> {
     let path = std::env::args().nth(1).unwrap_or_else(|| "models/acrobot/d3qn.onnx".into());
-    // Load once, on tract: no shared library to ship with the controller.
+    // Load once: a dense chain, run by the crate's own allocation-free engine (pure Rust).
     let mut policy = Policy::load(path.as_ref())?;
     let mut frames = FrameStack::new(policy.spec()); // state [N_S, D] = [2, 6]
     let (mut robot, mut rng) = (Acrobot::default(), Rng::keyed(0, 0));

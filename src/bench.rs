@@ -92,13 +92,14 @@ fn matmul_model() -> Vec<u8> {
         ir_version: 8,
         producer_name: "ctdg-infer bench".into(),
         graph: Some(onnx::GraphProto {
-            node: vec![onnx::NodeProto { input: vec!["x".into(), "w".into()], output: vec!["y".into()], op_type: "MatMul".into() }],
+            node: vec![onnx::NodeProto { input: vec!["x".into(), "w".into()], output: vec!["y".into()], op_type: "MatMul".into(), ..Default::default() }],
             name: "gemm-ceiling".into(),
             initializer: vec![onnx::TensorProto {
                 dims: vec![CEILING_K as i64, CEILING_K as i64],
                 data_type: 1,
                 name: "w".into(),
                 raw_data: raw,
+                ..Default::default()
             }],
             input: vec![value("x")],
             output: vec![value("y")],

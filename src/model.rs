@@ -83,6 +83,23 @@ pub(crate) mod onnx {
         pub output: Vec<String>,
         #[prost(string, tag = "4")]
         pub op_type: String,
+        #[prost(message, repeated, tag = "5")]
+        pub attribute: Vec<AttributeProto>,
+    }
+    /// onnx.proto is proto2: `f` and `i` are optional, and absent is not zero (Gemm's alpha).
+    #[derive(Clone, PartialEq, prost::Message)]
+    pub struct AttributeProto {
+        #[prost(string, tag = "1")]
+        pub name: String,
+        #[prost(float, optional, tag = "2")]
+        pub f: Option<f32>,
+        #[prost(int64, optional, tag = "3")]
+        pub i: Option<i64>,
+        #[prost(message, optional, tag = "5")]
+        pub t: Option<TensorProto>,
+        /// `AttributeType`: 1 float, 2 int, 4 tensor.
+        #[prost(int32, optional, tag = "20")]
+        pub r#type: Option<i32>,
     }
     #[derive(Clone, PartialEq, prost::Message)]
     pub struct TensorProto {
@@ -90,6 +107,10 @@ pub(crate) mod onnx {
         pub dims: Vec<i64>,
         #[prost(int32, tag = "2")]
         pub data_type: i32,
+        #[prost(float, repeated, tag = "4")]
+        pub float_data: Vec<f32>,
+        #[prost(int64, repeated, tag = "7")]
+        pub int64_data: Vec<i64>,
         #[prost(string, tag = "8")]
         pub name: String,
         #[prost(bytes = "vec", tag = "9")]

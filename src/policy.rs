@@ -1,13 +1,13 @@
 //! Policies inside controllers: a contract §2.2 policy model (offline D3QN or TD3 exported by
 //! `python_train`), loaded once and asked for an action at every control step.
 //!
-//! [`Policy::act`] takes one state on a plan built for exactly one row that computes only the
-//! output the policy reads, and reuses its own buffers. The engine under it still allocates on
-//! each call (tract: the input tensor and each planned node's output; a few small blocks).
-//! [`Policy::act_batch`] serves vectorised evaluation. [`FrameStack`]
-//! keeps the last N_S frames the policy's state is made of: a controller pushes each raw frame
-//! into it. Policies run on tract by default (no shared library to ship with a controller),
-//! or on ONNX Runtime with [`Policy::load_with`].
+//! [`Policy::load`] runs one state at a time on the [dense engine](crate::backend::dense) when the
+//! graph is a chain of fully connected layers, as the thesis' policies are: its buffers are
+//! sized at load, so [`Policy::act`] makes no allocation. Other graphs, and every batch, run on
+//! tract (pure Rust, no shared library to ship with a controller); [`Policy::load_with`] picks
+//! tract or ONNX Runtime for both. [`Policy::act_batch`] serves vectorised evaluation.
+//! [`FrameStack`] keeps the last N_S frames the policy's state is made of: a controller pushes
+//! each raw frame into it.
 //!
 //! ```no_run
 //! use ctdg_infer::policy::{Action, FrameStack, Policy};
@@ -24,7 +24,7 @@
 use std::path::Path;
 
 use crate::{
-    backend::{self, BackendChoice, BackendOptions, Engine, Input, Output},
+    backend::{self, dense::DenseEngine, BackendChoice, BackendOptions, Engine, Input, Output},
     contract::{ActionSpace, Spec, StateKind},
     error::{Error, Result},
     model::ModelInfo,
@@ -54,6 +54,8 @@ pub struct Policy {
     algo: Algo,
     /// Built for one state exactly: the controller's path.
     single: Box<dyn Engine>,
+    /// Which engine `single` is, and why.
+    reason: String,
     /// Built on the first batch call, with a symbolic batch.
     batched: Option<Box<dyn Engine>>,
     choice: BackendChoice,
@@ -64,13 +66,18 @@ pub struct Policy {
 }
 
 impl Policy {
-    /// Loads a policy on tract.
+    /// Loads a policy for a controller: single states on the dense engine if the graph is a
+    /// dense chain, on tract otherwise ([`Policy::engine`] says which and why); batches on tract.
     pub fn load(path: &Path) -> Result<Policy> {
-        Policy::load_with(path, BackendChoice::Tract, &BackendOptions { threads: Some(1), ..Default::default() })
+        Policy::build(path, BackendChoice::Tract, &BackendOptions { threads: Some(1), ..Default::default() }, true)
     }
 
-    /// Loads a policy on the backend `choice`.
+    /// Loads a policy on the backend `choice`, for single states and batches alike.
     pub fn load_with(path: &Path, choice: BackendChoice, options: &BackendOptions) -> Result<Policy> {
+        Policy::build(path, choice, options, false)
+    }
+
+    fn build(path: &Path, choice: BackendChoice, options: &BackendOptions, dense: bool) -> Result<Policy> {
         let info = ModelInfo::read(path)?;
         let bad = |why: String| Error::Model { path: path.to_path_buf(), why };
         if info.get("ctdg.kind") != Some("policy") {
@@ -100,10 +107,20 @@ impl Policy {
         // Both engines compute the one output the policy reads (D3QN's argmax is taken here).
         let outputs = vec![output.to_string()];
         let one = BackendOptions { fixed_batch: Some(1), outputs: outputs.clone(), ..options.clone() };
-        let single = backend::open(choice, &info, &one)?.engine;
+        let (single, reason) = match dense.then(|| DenseEngine::lower(&info, output)) {
+            Some(Ok(engine)) => (Box::new(engine) as Box<dyn Engine>, "dense: the graph is a chain of dense layers".to_string()),
+            refused => {
+                let engine = backend::open(choice, &info, &one)?.engine;
+                let why = match refused {
+                    Some(Err(why)) => format!("{}: not a dense chain ({why})", engine.name()),
+                    _ => format!("{}: asked for", engine.name()),
+                };
+                (engine, why)
+            }
+        };
         let shape = [1, spec.stack_len, spec.state_dim.unwrap_or(0)];
         let options = BackendOptions { fixed_batch: None, outputs, ..options.clone() };
-        Ok(Policy { info, spec, algo, single, batched: None, choice, options, outputs: [Output::named(output)], shape })
+        Ok(Policy { info, spec, algo, single, reason, batched: None, choice, options, outputs: [Output::named(output)], shape })
     }
 
     pub fn spec(&self) -> &Spec {
@@ -112,6 +129,11 @@ impl Policy {
 
     pub fn algo(&self) -> Algo {
         self.algo
+    }
+
+    /// The engine behind [`Policy::act`] (`dense`, `tract`, `ort-cpu`, ...) and why it was chosen.
+    pub fn engine(&self) -> (&'static str, &str) {
+        (self.single.name(), &self.reason)
     }
 
     /// Width of one state: N_S × D floats.

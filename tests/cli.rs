@@ -571,6 +571,7 @@ fn the_policy_api_matches_torch_and_keeps_its_frame_stack() {
     let q: Vec<f32> = serde_json::from_value(golden.outputs["q_values"]["data"].clone()).unwrap();
     let actions: Vec<u32> = serde_json::from_value(golden.outputs["action"]["data"].clone()).unwrap();
     let mut policy = Policy::load(&repo(D3QN)).unwrap();
+    assert_eq!(policy.engine().0, "dense", "{}", policy.engine().1);
     let n = policy.state_len();
     // One state at a time, as a controller calls it.
     for (row, state) in states.data.chunks_exact(n).enumerate() {
@@ -593,6 +594,77 @@ fn the_policy_api_matches_torch_and_keeps_its_frame_stack() {
     assert!(policy.act(&[0.0; 5]).unwrap_err().to_string().contains("a state of this policy is 12 floats"));
     let err = Policy::load(&repo(MODEL)).err().expect("a counterfactual model is not a policy").to_string();
     assert!(err.contains("not `policy`"), "{err}");
+}
+
+/// Counts the allocations each thread makes, so a test can see that a call made none.
+struct CountingAllocator;
+
+thread_local! {
+    static ALLOCATIONS: std::cell::Cell<u64> = const { std::cell::Cell::new(0) };
+}
+
+// SAFETY: every call is passed to the system allocator unchanged; the count is a plain
+// thread-local that needs no allocation of its own.
+unsafe impl std::alloc::GlobalAlloc for CountingAllocator {
+    unsafe fn alloc(&self, layout: std::alloc::Layout) -> *mut u8 {
+        let _ = ALLOCATIONS.try_with(|n| n.set(n.get() + 1));
+        unsafe { std::alloc::System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: std::alloc::Layout) {
+        unsafe { std::alloc::System.dealloc(ptr, layout) }
+    }
+}
+
+#[global_allocator]
+static ALLOCATOR: CountingAllocator = CountingAllocator;
+
+/// Both shipped policies: `act` runs on the dense engine, allocates nothing after its first
+/// call, and agrees with tract's plan and with torch's golden outputs.
+#[test]
+fn act_makes_no_allocation_and_agrees_with_tract_and_torch() {
+    use ctdg_infer::{
+        backend::{BackendChoice, BackendOptions},
+        policy::{Action, Policy},
+    };
+    let tract = BackendOptions { threads: Some(1), ..Default::default() };
+    for (model, golden, output) in [
+        (D3QN, "models/acrobot/d3qn.golden.json", "q_values"),
+        ("models/halfcheetah/td3.onnx", "models/halfcheetah/td3.golden.json", "action"),
+    ] {
+        let golden: PolicyGolden = serde_json::from_str(&fs::read_to_string(repo(golden)).unwrap()).unwrap();
+        let want: Vec<f32> = serde_json::from_value(golden.outputs[output]["data"].clone()).unwrap();
+        let mut dense = Policy::load(&repo(model)).unwrap();
+        let mut planned = Policy::load_with(&repo(model), BackendChoice::Tract, &tract).unwrap();
+        assert_eq!(dense.engine().0, "dense", "{model}: {}", dense.engine().1);
+        assert_eq!(planned.engine().0, "tract");
+        let n = dense.state_len();
+        let width = want.len() / (golden.inputs["state"].data.len() / n);
+        // TD3's action, or D3QN's Q-values.
+        let raw = |policy: &mut Policy, state: &[f32]| -> Vec<f32> {
+            if let Action::Box(values) = policy.act(state).unwrap() {
+                return values.to_vec();
+            }
+            policy.q_values().unwrap().to_vec()
+        };
+        for (row, state) in golden.inputs["state"].data.chunks_exact(n).enumerate() {
+            let (got, plan) = (raw(&mut dense, state), raw(&mut planned, state));
+            for ((g, p), w) in got.iter().zip(&plan).zip(&want[row * width..(row + 1) * width]) {
+                assert!((g - w).abs() <= 1e-4 * (1.0 + w.abs()), "{model}: dense {g} vs torch {w}");
+                assert!((g - p).abs() <= 1e-5 * (1.0 + p.abs()), "{model}: dense {g} vs tract {p}");
+            }
+        }
+        let state = golden.inputs["state"].data[..n].to_vec();
+        dense.act(&state).unwrap();
+        let before = ALLOCATIONS.with(|a| a.get());
+        for _ in 0..100 {
+            std::hint::black_box(dense.act(std::hint::black_box(&state)).unwrap());
+        }
+        assert_eq!(ALLOCATIONS.with(|a| a.get()) - before, 0, "{model}: act allocated");
+        // The check can see an allocation: tract's plan makes some on every call.
+        let before = ALLOCATIONS.with(|a| a.get());
+        planned.act(&state).unwrap();
+        assert!(ALLOCATIONS.with(|a| a.get()) > before, "the counter saw nothing");
+    }
 }
 
 #[test]

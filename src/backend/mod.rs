@@ -1,7 +1,9 @@
 //! The backend layer: one narrow trait, [`Engine`], between a loaded model and whoever feeds
-//! it, with two implementations: [`tract`] (pure Rust, always built, CPU) and `ort` (ONNX
-//! Runtime loaded from a shared library at run time, CPU or CUDA; feature `ort`). It knows
-//! nothing of MCAP or of the contract's meaning: named float32 tensors in, named tensors out.
+//! it, with two general implementations: [`tract`] (pure Rust, always built, CPU) and `ort`
+//! (ONNX Runtime loaded from a shared library at run time, CPU or CUDA; feature `ort`), and one
+//! narrow one, [`dense`], for graphs that are a chain of fully connected layers (policies in
+//! controllers). It knows nothing of MCAP or of the contract's meaning: named float32 tensors
+//! in, named tensors out.
 //!
 //! [`open`] resolves a [`BackendChoice`] into an engine and says why it chose it.
 //!
@@ -21,6 +23,7 @@ use std::{fmt, path::PathBuf, str::FromStr};
 
 use crate::{error::Result, model::ModelInfo};
 
+pub mod dense;
 #[cfg(feature = "ort")]
 pub mod ort;
 pub mod tract;

@@ -1,0 +1,605 @@
+//! The dense engine: graphs that are one chain of fully connected layers (the thesis' D3QN and
+//! TD3 actor, §5.3.3), run with buffers sized once at load, so a call makes no allocation.
+//!
+//! An interpreter such as tract pays a fixed cost per node and per call (tensors allocated and
+//! reference-counted, shapes checked) that dwarfs the arithmetic of a 30 000 multiply-add policy.
+//! [`DenseEngine::lower`] walks the ONNX graph back from the wanted output to its one input and
+//! accepts only nodes whose meaning it can state exactly: `Gemm`, `MatMul` with a constant
+//! weight, `Relu`, `Tanh`, `Sigmoid`, `Add`/`Sub`/`Mul`/`Div` with a constant, and the
+//! `Reshape`/`Flatten`/`Identity` that only relabel a row. Anything else is refused with the
+//! reason, and the caller runs tract instead ([`crate::policy::Policy::load`] does).
+//!
+//! ```no_run
+//! use ctdg_infer::backend::{dense::DenseEngine, Engine, Input, Output};
+//! use ctdg_infer::model::ModelInfo;
+//!
+//! let info = ModelInfo::read("models/acrobot/d3qn.onnx".as_ref())?;
+//! let mut engine = DenseEngine::lower(&info, "q_values").map_err(ctdg_infer::Error::Usage)?;
+//! let state = [0.0f32; 12]; // [1, N_S = 2, D = 6]
+//! let mut q = [Output::named("q_values")];
+//! engine.run(&[Input { name: "state", shape: &[1, 2, 6], data: &state }], &mut q)?;
+//! assert_eq!(q[0].shape, [1, 3]); // one Q-value per torque
+//! # Ok::<(), ctdg_infer::Error>(())
+//! ```
+use std::collections::HashMap;
+
+use prost::Message;
+
+use super::{Engine, Input, Output};
+use crate::{
+    error::{Error, Result},
+    model::{onnx, Dim, ModelInfo},
+};
+
+/// One step of the chain, on a row of `width` floats.
+#[derive(Debug, Clone)]
+enum Step {
+    /// `y = x W + b`, W packed into panels of outputs (see [`pack`]), each [in][block], so that
+    /// the inner loop runs along contiguous outputs, which the compiler vectorises.
+    Dense { weight: Vec<f32>, bias: Vec<f32> },
+    Relu,
+    Tanh,
+    Sigmoid,
+    /// `x * scale + shift` per element: `Add`, `Sub`, `Mul`, `Div` by a constant, broadcast at load.
+    Affine { scale: Vec<f32>, shift: Vec<f32> },
+}
+
+pub struct DenseEngine {
+    input: String,
+    output: String,
+    /// Floats in one input row (N_S × D for a policy).
+    in_width: usize,
+    /// Dims of one output row.
+    out_dims: Vec<usize>,
+    steps: Vec<Step>,
+    /// The current row and the next layer's, swapped after each dense step.
+    row: Vec<f32>,
+    next: Vec<f32>,
+    /// Scratch for [`dense`]: the indices of a row's nonzero inputs.
+    active: Vec<u32>,
+}
+
+/// The graph's constants by name: initializers and `Constant` nodes, as declared.
+struct Constants<'a>(HashMap<&'a str, &'a onnx::TensorProto>);
+
+impl Constants<'_> {
+    /// The constant's dims and float values (float32 only).
+    fn floats(&self, name: &str) -> Option<(Vec<usize>, Vec<f32>)> {
+        let t = self.0.get(name)?;
+        let dims = t.dims.iter().map(|d| usize::try_from(*d).ok()).collect::<Option<Vec<_>>>()?;
+        let values: Vec<f32> = match t.data_type {
+            1 if !t.raw_data.is_empty() => {
+                t.raw_data.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect()
+            }
+            1 => t.float_data.clone(),
+            _ => return None,
+        };
+        (values.len() == dims.iter().product::<usize>()).then_some((dims, values))
+    }
+
+    fn ints(&self, name: &str) -> Option<Vec<i64>> {
+        let t = self.0.get(name)?;
+        match t.data_type {
+            7 if !t.raw_data.is_empty() => Some(
+                t.raw_data.chunks_exact(8).map(|b| i64::from_le_bytes(b.try_into().expect("8 bytes"))).collect(),
+            ),
+            7 => Some(t.int64_data.clone()),
+            _ => None,
+        }
+    }
+}
+
+fn attribute<'a>(node: &'a onnx::NodeProto, name: &str) -> Option<&'a onnx::AttributeProto> {
+    node.attribute.iter().find(|a| a.name == name)
+}
+
+impl DenseEngine {
+    /// Lowers the part of `info`'s graph that computes `output` into a dense chain, or says in
+    /// one sentence why it is not one.
+    pub fn lower(info: &ModelInfo, output: &str) -> std::result::Result<DenseEngine, String> {
+        let bytes = std::fs::read(&info.path).map_err(|e| format!("cannot read the model: {e}"))?;
+        let model = onnx::ModelProto::decode(bytes.as_slice()).map_err(|e| format!("not an ONNX model: {e}"))?;
+        let graph = model.graph.ok_or("the model has no graph")?;
+        let mut constants: HashMap<&str, &onnx::TensorProto> =
+            graph.initializer.iter().map(|t| (t.name.as_str(), t)).collect();
+        for node in graph.node.iter().filter(|n| n.op_type == "Constant") {
+            if let (Some(out), Some(t)) = (node.output.first(), attribute(node, "value").and_then(|a| a.t.as_ref())) {
+                constants.insert(out, t);
+            }
+        }
+        let constants = Constants(constants);
+        let producer: HashMap<&str, &onnx::NodeProto> =
+            graph.node.iter().flat_map(|n| n.output.iter().map(move |o| (o.as_str(), n))).collect();
+        let inputs: Vec<&onnx::ValueInfoProto> =
+            graph.input.iter().filter(|i| !constants.0.contains_key(i.name.as_str())).collect();
+        let [input] = inputs.as_slice() else {
+            return Err(format!("the graph has {} inputs, a dense chain has one", inputs.len()));
+        };
+
+        // Back from the output to the input: each node must have exactly one non-constant input.
+        let mut chain = Vec::new();
+        let mut at = output;
+        while at != input.name {
+            let node = producer.get(at).ok_or_else(|| format!("nothing in the graph computes `{at}`"))?;
+            let mut variable = node.input.iter().filter(|i| !i.is_empty() && !constants.0.contains_key(i.as_str()));
+            let (Some(from), None) = (variable.next(), variable.next()) else {
+                return Err(format!("node `{}` ({}) does not take exactly one computed input", at, node.op_type));
+            };
+            chain.push(*node);
+            at = from;
+        }
+        chain.reverse();
+
+        // Forward: the row's dims after the batch, and the steps.
+        let declared = info.input(&input.name).and_then(|t| t.shape.as_ref());
+        let mut dims: Vec<usize> = match declared {
+            Some(shape) if shape.len() >= 2 => shape[1..]
+                .iter()
+                .map(|d| match d {
+                    Dim::Fixed(n) => usize::try_from(*n).ok(),
+                    Dim::Symbol(_) => None,
+                })
+                .collect::<Option<_>>()
+                .ok_or("the input's dims after the batch are not all fixed")?,
+            _ => return Err("the input is not declared as [batch, ...]".into()),
+        };
+        let in_width = dims.iter().product();
+        let mut steps = Vec::new();
+        for node in chain {
+            let op = node.op_type.as_str();
+            let width: usize = dims.iter().product();
+            let constant = |i: usize| node.input.get(i).filter(|n| constants.0.contains_key(n.as_str()));
+            match op {
+                "Identity" => {}
+                "Relu" => steps.push(Step::Relu),
+                "Tanh" => steps.push(Step::Tanh),
+                "Sigmoid" => steps.push(Step::Sigmoid),
+                "Flatten" if attribute(node, "axis").and_then(|a| a.i).unwrap_or(1) == 1 => dims = vec![width],
+                "Reshape" => {
+                    let shape = constant(1).and_then(|n| constants.ints(n)).ok_or("a Reshape without a constant shape")?;
+                    // The batch stays -1 (or 0, "copy", unless allowzero), the row becomes one axis.
+                    let copy = attribute(node, "allowzero").and_then(|a| a.i).unwrap_or(0) == 0;
+                    let keeps_row = match shape.as_slice() {
+                        [b, last] => (*b == -1 || (copy && *b == 0)) && (*last == -1 || *last == width as i64),
+                        _ => false,
+                    };
+                    if !keeps_row {
+                        return Err(format!("Reshape to {shape:?} does not flatten the row"));
+                    }
+                    dims = vec![width];
+                }
+                "Gemm" | "MatMul" => {
+                    if dims.len() != 1 {
+                        return Err(format!("{op} on a row of dims {dims:?}; a dense chain flattens first"));
+                    }
+                    if node.input.first().is_some_and(|a| constants.0.contains_key(a.as_str())) {
+                        return Err(format!("{op} with a constant first operand"));
+                    }
+                    let get = |name: &str| attribute(node, name);
+                    if get("transA").and_then(|a| a.i).unwrap_or(0) != 0 {
+                        return Err("Gemm with transA".into());
+                    }
+                    let (w_dims, w) = constant(1).and_then(|n| constants.floats(n)).ok_or(format!("{op} without a constant float weight"))?;
+                    let trans_b = op == "Gemm" && get("transB").and_then(|a| a.i).unwrap_or(0) != 0;
+                    let (k, n) = match (w_dims.as_slice(), trans_b) {
+                        ([k, n], false) => (*k, *n),
+                        ([n, k], true) => (*k, *n),
+                        _ => return Err(format!("{op} weight of dims {w_dims:?}")),
+                    };
+                    if k != width {
+                        return Err(format!("{op} weight of dims {w_dims:?} on a row of {width}"));
+                    }
+                    let alpha = if op == "Gemm" { get("alpha").and_then(|a| a.f).unwrap_or(1.0) } else { 1.0 };
+                    let beta = get("beta").and_then(|a| a.f).unwrap_or(1.0);
+                    let weight: Vec<f32> = (0..k)
+                        .flat_map(|i| (0..n).map(move |j| (i, j)))
+                        .map(|(i, j)| alpha * if trans_b { w[j * k + i] } else { w[i * n + j] })
+                        .collect();
+                    let bias = match (op, node.input.get(2).filter(|c| !c.is_empty())) {
+                        ("Gemm", Some(c)) => {
+                            let (_, c) = constants.floats(c).ok_or("Gemm with a bias that is not a float constant")?;
+                            broadcast(&c, n).ok_or(format!("Gemm bias of {} values for {n} outputs", c.len()))?
+                                .into_iter()
+                                .map(|v| beta * v)
+                                .collect()
+                        }
+                        _ => vec![0.0; n],
+                    };
+                    if weight.iter().chain(&bias).any(|v| !v.is_finite()) {
+                        return Err(format!("{op} with non-finite weights"));
+                    }
+                    steps.push(Step::Dense { weight: pack(&weight, k, n), bias });
+                    dims = vec![n];
+                }
+                "Add" | "Sub" | "Mul" | "Div" => {
+                    let (c_at, c) = match (constant(0), constant(1)) {
+                        (None, Some(c)) => (1, c),
+                        (Some(c), None) => (0, c),
+                        _ => return Err(format!("{op} of two computed values")),
+                    };
+                    let (c_dims, c) = constants.floats(c).ok_or(format!("{op} with a constant that is not float32"))?;
+                    let fits = c.len() == 1 || strip_ones(&c_dims) == strip_ones(&dims);
+                    let c = if fits { broadcast(&c, width) } else { None }
+                        .ok_or(format!("{op} with a constant of dims {c_dims:?} on a row of dims {dims:?}"))?;
+                    let ones = vec![1.0; width];
+                    let (scale, shift) = match (op, c_at) {
+                        ("Add", _) => (ones, c),
+                        ("Mul", _) => (c, vec![0.0; width]),
+                        ("Sub", 1) => (ones, c.iter().map(|v| -v).collect()),
+                        ("Sub", _) => (vec![-1.0; width], c),
+                        ("Div", 1) => (c.iter().map(|v| 1.0 / v).collect(), vec![0.0; width]),
+                        _ => return Err("Div of a constant by a computed value".into()),
+                    };
+                    steps.push(Step::Affine { scale, shift });
+                }
+                other => {
+                    let name = node.output.first().map_or("", String::as_str);
+                    return Err(format!("`{name}` is computed by {other}, which a dense chain does not have"));
+                }
+            }
+        }
+        let widest = steps
+            .iter()
+            .filter_map(|s| match s {
+                Step::Dense { bias, .. } => Some(bias.len()),
+                _ => None,
+            })
+            .chain([in_width])
+            .max()
+            .unwrap_or(in_width);
+        Ok(DenseEngine {
+            input: input.name.clone(),
+            output: output.to_string(),
+            in_width,
+            out_dims: dims,
+            steps,
+            row: Vec::with_capacity(widest),
+            next: Vec::with_capacity(widest),
+            active: vec![0; widest],
+        })
+    }
+
+    /// Runs the chain on one row; the result is left in `self.row`.
+    fn forward(&mut self, x: &[f32]) {
+        self.row.clear();
+        self.row.extend_from_slice(x);
+        for step in &self.steps {
+            match step {
+                Step::Dense { weight, bias } => {
+                    dense(&self.row, weight, bias, &mut self.next, &mut self.active);
+                    std::mem::swap(&mut self.row, &mut self.next);
+                }
+                // Not `max`, which would turn NaN into 0: a NaN must reach the caller's checks.
+                Step::Relu => self.row.iter_mut().filter(|v| **v < 0.0).for_each(|v| *v = 0.0),
+                Step::Tanh => self.row.iter_mut().for_each(|v| *v = v.tanh()),
+                Step::Sigmoid => self.row.iter_mut().for_each(|v| *v = 1.0 / (1.0 + (-*v).exp())),
+                Step::Affine { scale, shift } => {
+                    for ((v, a), b) in self.row.iter_mut().zip(scale).zip(shift) {
+                        *v = *v * a + b;
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// `y = b + Σ_i x_i W_i`, W packed by [`pack`], with AVX2 and FMA where the CPU has them (the
+/// check is made once per process; the portable loop is the same arithmetic, unfused).
+/// `active` is scratch of at least `x.len()` indices.
+fn dense(x: &[f32], weight: &[f32], bias: &[f32], y: &mut Vec<f32>, active: &mut [u32]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+        // SAFETY: the CPU has both features the function is compiled for, as just checked.
+        return unsafe { dense_avx2_fma(x, weight, bias, y, active) };
+    }
+    dense_body::<false>(x, weight, bias, y, active)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn dense_avx2_fma(x: &[f32], weight: &[f32], bias: &[f32], y: &mut Vec<f32>, active: &mut [u32]) {
+    dense_body::<true>(x, weight, bias, y, active)
+}
+
+/// Rows of W whose input is zero are skipped: after a ReLU about half are, and the weights are
+/// checked finite at load, so 0 · W_i would add nothing. The nonzero inputs are listed first,
+/// without a branch: a branch per input would be mispredicted half the time. The outputs are
+/// then summed in blocks held in registers across all inputs, so only W is read in the loop.
+/// `FUSED` multiplies and adds in one rounding (`mul_add`, one instruction only where FMA is
+/// enabled).
+#[inline(always)]
+fn dense_body<const FUSED: bool>(x: &[f32], weight: &[f32], bias: &[f32], y: &mut Vec<f32>, active: &mut [u32]) {
+    let mut n = 0;
+    for (i, xi) in x.iter().enumerate() {
+        active[n] = i as u32;
+        n += usize::from(*xi != 0.0);
+    }
+    let active = &active[..n];
+    y.clear();
+    y.extend_from_slice(bias);
+    // Panel after panel, as `pack` laid them out.
+    let (inputs, mut panel) = (x.len(), weight);
+    for (at, b) in panels(y.len()) {
+        let (this, rest) = panel.split_at(b.max(8) * inputs);
+        panel = rest;
+        let y = &mut y[at..at + b];
+        match b {
+            64 => block::<64, FUSED>(x, this, y, active),
+            32 => block::<32, FUSED>(x, this, y, active),
+            _ => block::<8, FUSED>(x, this, y, active),
+        }
+    }
+}
+
+/// The output blocks a dense layer of `width` outputs is summed in, as (first output, size):
+/// 64 outputs are eight AVX registers, eight independent chains of FMAs, enough to hide the
+/// FMA latency; the rest in blocks of 32 and 8, and the last few (a Q-value head's 3) in one
+/// block of 8 padded with zero weights, one vector chain instead of a scalar chain per output.
+fn panels(width: usize) -> impl Iterator<Item = (usize, usize)> {
+    let mut at = 0;
+    std::iter::from_fn(move || {
+        let b = [64, 32, 8].into_iter().find(|b| width - at >= *b).unwrap_or(width - at);
+        at += b;
+        (b > 0).then_some((at - b, b))
+    })
+}
+
+/// W [in][out] rearranged into one [in][max(b, 8)] panel per output block of [`panels`], end
+/// to end (a block under 8 padded with zeros), so that summing a block reads its weights in order.
+fn pack(weight: &[f32], inputs: usize, outputs: usize) -> Vec<f32> {
+    let mut packed = Vec::with_capacity(inputs * outputs.next_multiple_of(8));
+    for (at, b) in panels(outputs) {
+        for i in 0..inputs {
+            packed.extend_from_slice(&weight[i * outputs + at..i * outputs + at + b]);
+            packed.extend(std::iter::repeat_n(0.0, b.max(8) - b));
+        }
+    }
+    packed
+}
+
+/// `y += Σ_i x_i panel_i` over the active inputs, for one panel [in][B] whose first `y.len()`
+/// columns are real (the rest padding). Blocks of 32 and 8 outputs (four registers, one) keep
+/// two sums, over alternate inputs, so that twice as many FMAs are in flight.
+#[inline(always)]
+fn block<const B: usize, const FUSED: bool>(x: &[f32], panel: &[f32], y: &mut [f32], active: &[u32]) {
+    let step = |sum: &mut [f32; B], i: u32| {
+        let (xi, w) = (x[i as usize], &panel[i as usize * B..][..B]);
+        for (s, wj) in sum.iter_mut().zip(w) {
+            *s = if FUSED { xi.mul_add(*wj, *s) } else { *s + xi * wj };
+        }
+    };
+    let mut sum = [0.0f32; B];
+    sum[..y.len()].copy_from_slice(y);
+    if B > 32 {
+        active.iter().for_each(|&i| step(&mut sum, i));
+    } else {
+        let mut odd = [0.0f32; B];
+        let pairs = active.chunks_exact(2);
+        if let [last] = pairs.remainder() {
+            step(&mut sum, *last);
+        }
+        for pair in pairs {
+            step(&mut sum, pair[0]);
+            step(&mut odd, pair[1]);
+        }
+        sum.iter_mut().zip(odd).for_each(|(s, o)| *s += o);
+    }
+    y.copy_from_slice(&sum[..y.len()]);
+}
+
+fn strip_ones(dims: &[usize]) -> &[usize] {
+    let first = dims.iter().position(|d| *d != 1).unwrap_or(dims.len());
+    &dims[first..]
+}
+
+/// `values` as `width` floats: itself, or one value repeated.
+fn broadcast(values: &[f32], width: usize) -> Option<Vec<f32>> {
+    match values.len() {
+        1 => Some(vec![values[0]; width]),
+        n if n == width => Some(values.to_vec()),
+        _ => None,
+    }
+}
+
+fn failed(why: String) -> Error {
+    Error::Backend { backend: "dense", why }
+}
+
+impl Engine for DenseEngine {
+    fn name(&self) -> &'static str {
+        "dense"
+    }
+
+    fn run(&mut self, inputs: &[Input<'_>], outputs: &mut [Output]) -> Result<()> {
+        let input = inputs
+            .iter()
+            .find(|i| i.name == self.input)
+            .ok_or_else(|| failed(format!("no value given for graph input `{}`", self.input)))?;
+        let rows = input.shape.first().copied().unwrap_or(0);
+        if input.shape.iter().product::<usize>() != input.data.len() || rows * self.in_width != input.data.len() {
+            return Err(failed(format!(
+                "input `{}` of shape {:?} ({} floats): a row has {} floats",
+                self.input,
+                input.shape,
+                input.data.len(),
+                self.in_width
+            )));
+        }
+        for output in outputs.iter_mut() {
+            if output.name != self.output {
+                return Err(failed(format!("this engine computes `{}` only, not `{}`", self.output, output.name)));
+            }
+            output.shape.clear();
+            output.shape.push(rows);
+            output.shape.extend_from_slice(&self.out_dims);
+            output.data.clear();
+        }
+        for x in input.data.chunks_exact(self.in_width) {
+            self.forward(x);
+            for output in outputs.iter_mut() {
+                output.data.extend_from_slice(&self.row);
+            }
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::backend::{tract::TractEngine, BackendOptions};
+
+    fn tensor(name: &str, dims: &[i64], values: &[f32]) -> onnx::TensorProto {
+        let raw_data = values.iter().flat_map(|v| v.to_le_bytes()).collect();
+        onnx::TensorProto { dims: dims.to_vec(), data_type: 1, name: name.into(), raw_data, ..Default::default() }
+    }
+
+    fn node(op: &str, inputs: &[&str], output: &str, attributes: &[(&str, f32)]) -> onnx::NodeProto {
+        let attribute = attributes
+            .iter()
+            .map(|(name, v)| match *name {
+                "alpha" | "beta" => onnx::AttributeProto { name: name.to_string(), f: Some(*v), r#type: Some(1), ..Default::default() },
+                _ => onnx::AttributeProto { name: name.to_string(), i: Some(*v as i64), r#type: Some(2), ..Default::default() },
+            })
+            .collect();
+        let input = inputs.iter().map(|s| s.to_string()).collect();
+        onnx::NodeProto { input, output: vec![output.into()], op_type: op.into(), attribute }
+    }
+
+    fn value(name: &str, dims: &[i64]) -> onnx::ValueInfoProto {
+        let mut dim = vec![onnx::Dimension { dim_value: None, dim_param: Some("batch".into()) }];
+        dim.extend(dims.iter().map(|d| onnx::Dimension { dim_value: Some(*d), dim_param: None }));
+        onnx::ValueInfoProto {
+            name: name.into(),
+            r#type: Some(onnx::TypeProto {
+                tensor_type: Some(onnx::TensorTypeProto { elem_type: 1, shape: Some(onnx::TensorShapeProto { dim }) }),
+            }),
+        }
+    }
+
+    /// Writes the graph as an ONNX file and reads its info back.
+    fn model(
+        dir: &tempfile::TempDir,
+        nodes: Vec<onnx::NodeProto>,
+        initializer: Vec<onnx::TensorProto>,
+        inputs: Vec<onnx::ValueInfoProto>,
+        output: onnx::ValueInfoProto,
+    ) -> ModelInfo {
+        let model = onnx::ModelProto {
+            ir_version: 8,
+            graph: Some(onnx::GraphProto { node: nodes, initializer, input: inputs, output: vec![output], ..Default::default() }),
+            opset_import: vec![onnx::OperatorSetIdProto { domain: String::new(), version: 17 }],
+            ..Default::default()
+        };
+        let path = dir.path().join(format!("m{}.onnx", std::fs::read_dir(dir.path()).unwrap().count()));
+        std::fs::write(&path, model.encode_to_vec()).unwrap();
+        ModelInfo::read(&path).unwrap()
+    }
+
+    /// Pseudo-random values in [-1, 1), some of them exact zeros (the skipped rows).
+    fn values(n: usize, seed: u32) -> Vec<f32> {
+        (0..n).map(|i| ((i as u32 * 2654435761 ^ seed) % 1000) as f32 / 500.0 - 1.0).map(|v| if v.abs() < 0.1 { 0.0 } else { v }).collect()
+    }
+
+    /// Every op the lowering accepts, in one graph, against tract on the same file:
+    /// [B, 2, 3] -> Flatten -> Gemm(transB, alpha, beta) -> Relu -> MatMul -> Add -> (c - x) -> / c
+    /// -> Tanh -> Reshape -> Gemm -> Sigmoid -> x 2.5 -> [B, 4].
+    #[test]
+    fn every_accepted_op_matches_tract() {
+        let dir = tempfile::tempdir().unwrap();
+        let nodes = vec![
+            node("Flatten", &["x"], "f", &[("axis", 1.0)]),
+            node("Gemm", &["f", "w1", "b1"], "g1", &[("transB", 1.0), ("alpha", 0.5), ("beta", 2.0)]),
+            node("Relu", &["g1"], "r1", &[]),
+            node("MatMul", &["r1", "w2"], "m2", &[]),
+            node("Add", &["b2", "m2"], "a2", &[]),
+            node("Sub", &["c2", "a2"], "s2", &[]),
+            node("Div", &["s2", "d2"], "q2", &[]),
+            node("Tanh", &["q2"], "t2", &[]),
+            node("Reshape", &["t2", "shape"], "v2", &[]),
+            node("Gemm", &["v2", "w3", "b3"], "g3", &[]),
+            node("Sigmoid", &["g3"], "sg", &[]),
+            node("Mul", &["sg", "two"], "y", &[]),
+        ];
+        let shape = onnx::TensorProto {
+            dims: vec![2],
+            data_type: 7,
+            name: "shape".into(),
+            int64_data: vec![-1, 75],
+            ..Default::default()
+        };
+        let initializer = vec![
+            tensor("w1", &[8, 6], &values(48, 1)),
+            tensor("b1", &[8], &values(8, 2)),
+            // 75 outputs: panels of 64, 8 and 3 padded to 8.
+            tensor("w2", &[8, 75], &values(600, 3)),
+            tensor("b2", &[1, 75], &values(75, 4)),
+            tensor("c2", &[], &[0.25]),
+            tensor("d2", &[75], &values(75, 8).iter().map(|v| 1.5 + v).collect::<Vec<_>>()),
+            shape,
+            tensor("w3", &[75, 4], &values(300, 5)),
+            tensor("b3", &[4], &values(4, 6)),
+            tensor("two", &[1], &[2.5]),
+        ];
+        let info = model(&dir, nodes, initializer, vec![value("x", &[2, 3])], value("y", &[4]));
+        let mut dense = DenseEngine::lower(&info, "y").unwrap();
+        let mut tract = TractEngine::load(&info, 1, &BackendOptions::default()).unwrap();
+        let x = values(3 * 6, 7);
+        let input = [Input { name: "x", shape: &[3, 2, 3], data: &x }];
+        let (mut got, mut want) = ([Output::named("y")], [Output::named("y")]);
+        dense.run(&input, &mut got).unwrap();
+        tract.run(&input, &mut want).unwrap();
+        assert_eq!(got[0].shape, [3, 4]);
+        assert_eq!(got[0].shape, want[0].shape);
+        for (g, w) in got[0].data.iter().zip(&want[0].data) {
+            assert!((g - w).abs() <= 1e-6 * (1.0 + w.abs()), "dense {g} vs tract {w}");
+        }
+        // A NaN input stays NaN through ReLU and the skipped rows, as it would in tract.
+        let mut bad = x.clone();
+        bad[0] = f32::NAN;
+        dense.run(&[Input { name: "x", shape: &[3, 2, 3], data: &bad }], &mut got).unwrap();
+        assert!(got[0].data[..4].iter().all(|v| v.is_nan()), "{:?}", &got[0].data[..4]);
+        assert!(got[0].data[4..].iter().all(|v| v.is_finite()));
+        // Wrong inputs are refused.
+        let err = dense.run(&[Input { name: "x", shape: &[1, 5], data: &x[..5] }], &mut got).unwrap_err();
+        assert!(err.to_string().contains("a row has 6 floats"), "{err}");
+        let err = dense.run(&input, &mut [Output::named("f")]).unwrap_err();
+        assert!(err.to_string().contains("computes `y` only"), "{err}");
+    }
+
+    #[test]
+    fn graphs_that_are_not_dense_chains_are_refused_with_the_reason() {
+        let dir = tempfile::tempdir().unwrap();
+        let w = || tensor("w", &[3, 3], &values(9, 1));
+        let refusal = |nodes, initializer, inputs| {
+            let info = model(&dir, nodes, initializer, inputs, value("y", &[3]));
+            DenseEngine::lower(&info, "y").err().expect("refused")
+        };
+        // A residual connection: two computed inputs.
+        let why = refusal(
+            vec![node("MatMul", &["x", "w"], "h", &[]), node("Add", &["h", "x"], "y", &[])],
+            vec![w()],
+            vec![value("x", &[3])],
+        );
+        assert!(why.contains("does not take exactly one computed input"), "{why}");
+        // An op outside the chain's vocabulary.
+        let why = refusal(vec![node("Softmax", &["x"], "y", &[])], vec![], vec![value("x", &[3])]);
+        assert!(why.contains("computed by Softmax"), "{why}");
+        // Two graph inputs.
+        let why = refusal(
+            vec![node("MatMul", &["x", "w"], "y", &[])],
+            vec![w()],
+            vec![value("x", &[3]), value("z", &[3])],
+        );
+        assert!(why.contains("2 inputs"), "{why}");
+        // Gemm with transA, and a weight whose inner dim is not the row's.
+        let why = refusal(vec![node("Gemm", &["x", "w"], "y", &[("transA", 1.0)])], vec![w()], vec![value("x", &[3])]);
+        assert!(why.contains("transA"), "{why}");
+        let why = refusal(vec![node("MatMul", &["x", "w"], "y", &[])], vec![w()], vec![value("x", &[4])]);
+        assert!(why.contains("on a row of 4"), "{why}");
+        // Non-finite weights would break the skipped-row shortcut: refused, tract runs them.
+        let inf = tensor("w", &[3, 3], &[f32::INFINITY; 9]);
+        let why = refusal(vec![node("MatMul", &["x", "w"], "y", &[])], vec![inf], vec![value("x", &[3])]);
+        assert!(why.contains("non-finite"), "{why}");
+    }
+}
