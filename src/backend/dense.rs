@@ -269,8 +269,9 @@ impl DenseEngine {
                     dense(&self.row, weight, bias, &mut self.next, &mut self.active);
                     std::mem::swap(&mut self.row, &mut self.next);
                 }
-                // Not `max`, which would turn NaN into 0: a NaN must reach the caller's checks.
-                Step::Relu => self.row.iter_mut().filter(|v| **v < 0.0).for_each(|v| *v = 0.0),
+                // A select, not a branch (mispredicted half the time), and not `max`, which would
+                // turn NaN into 0: a NaN must reach the caller's checks.
+                Step::Relu => self.row.iter_mut().for_each(|v| *v = if *v < 0.0 { 0.0 } else { *v }),
                 Step::Tanh => self.row.iter_mut().for_each(|v| *v = v.tanh()),
                 Step::Sigmoid => self.row.iter_mut().for_each(|v| *v = 1.0 / (1.0 + (-*v).exp())),
                 Step::Affine { scale, shift } => {
