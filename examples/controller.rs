@@ -6,7 +6,7 @@
 //! cargo run --release --example controller [-- POLICY.onnx]
 //! ```
 //! Expected output (2-core AMD EPYC; latencies vary by machine: each decision starts on a thread
-//! woken from sleep, with cold caches, so it takes about three times `cargo bench --bench policy`):
+//! woken from sleep, with cold caches, so it takes two to four times `cargo bench --bench policy`):
 //! ```text
 //! 2000 ticks at 200 Hz, 5 episodes; act() latency p50 9.7 µs, p99 21.5 µs, max 46.2 µs; 0 deadlines missed
 //! ```
