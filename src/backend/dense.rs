@@ -272,7 +272,7 @@ impl DenseEngine {
                 // A select, not a branch (mispredicted half the time), and not `max`, which would
                 // turn NaN into 0: a NaN must reach the caller's checks.
                 Step::Relu => self.row.iter_mut().for_each(|v| *v = if *v < 0.0 { 0.0 } else { *v }),
-                Step::Tanh => self.row.iter_mut().for_each(|v| *v = v.tanh()),
+                Step::Tanh => self.row.iter_mut().for_each(|v| *v = tanh(*v)),
                 Step::Sigmoid => self.row.iter_mut().for_each(|v| *v = 1.0 / (1.0 + (-*v).exp())),
                 Step::Affine { scale, shift } => {
                     for ((v, a), b) in self.row.iter_mut().zip(scale).zip(shift) {
@@ -386,6 +386,30 @@ fn block<const B: usize, const FUSED: bool>(x: &[f32], panel: &[f32], y: &mut [f
         sum.iter_mut().zip(odd).for_each(|(s, o)| *s += o);
     }
     y.copy_from_slice(&sum[..y.len()]);
+}
+
+/// tanh as a 13/6 rational function of x on [-7.9, 7.9] (Eigen's `ptanh_float`; beyond, tanh
+/// is ±1 in float32), within 5e-7 of libm's `tanhf` (4 ulp near ±1): `tanhf` goes through
+/// `expm1f` and took about 5 % of a TD3 call for its 6 outputs. NaN stays NaN.
+fn tanh(x: f32) -> f32 {
+    const ALPHA: [f32; 7] = [
+        4.893_524_6e-3,
+        6.372_619_3e-4,
+        1.485_722_4e-5,
+        5.122_297e-8,
+        -8.604_672e-11,
+        2.000_188e-13,
+        -2.760_768_5e-16,
+    ];
+    const BETA: [f32; 4] = [4.893_525e-3, 2.268_434_6e-3, 1.185_347_1e-4, 1.198_258_4e-6];
+    if x.abs() < 4e-4 {
+        return x; // tanh x = x - x³/3 + ...: x³/3 is under half an ulp of x here
+    }
+    let x = x.clamp(-7.905_311, 7.905_311);
+    let x2 = x * x;
+    let p = ALPHA.iter().rev().fold(0.0, |acc, a| acc * x2 + a) * x;
+    let q = BETA.iter().rev().fold(0.0, |acc, b| acc * x2 + b);
+    p / q
 }
 
 fn strip_ones(dims: &[usize]) -> &[usize] {
@@ -566,6 +590,18 @@ mod tests {
         assert!(err.to_string().contains("a row has 6 floats"), "{err}");
         let err = dense.run(&input, &mut [Output::named("f")]).unwrap_err();
         assert!(err.to_string().contains("computes `y` only"), "{err}");
+    }
+
+    #[test]
+    fn tanh_is_within_5e7_of_libm() {
+        let mut worst = 0.0f32;
+        for k in -2_000_000..=2_000_000 {
+            let x = k as f32 * 5e-6; // [-10, 10]
+            worst = worst.max((tanh(x) - x.tanh()).abs());
+        }
+        assert!(worst <= 5e-7, "max |tanh - tanhf| = {worst}");
+        assert!(tanh(f32::NAN).is_nan());
+        assert_eq!((tanh(f32::INFINITY), tanh(f32::NEG_INFINITY)), (1.0, -1.0));
     }
 
     #[test]
