@@ -523,7 +523,10 @@ mod tests {
 
     /// Pseudo-random values in [-1, 1), some of them exact zeros (the skipped rows).
     fn values(n: usize, seed: u32) -> Vec<f32> {
-        (0..n).map(|i| ((i as u32 * 2654435761 ^ seed) % 1000) as f32 / 500.0 - 1.0).map(|v| if v.abs() < 0.1 { 0.0 } else { v }).collect()
+        (0..n)
+            .map(|i| (((i as u32).wrapping_mul(2_654_435_761) ^ seed) % 1000) as f32 / 500.0 - 1.0)
+            .map(|v| if v.abs() < 0.1 { 0.0 } else { v })
+            .collect()
     }
 
     /// Every op the lowering accepts, in one graph, against tract on the same file:
