@@ -14,6 +14,7 @@ matplotlib.use("Agg")  # files only, no display
 import matplotlib.pyplot as plt  # noqa: E402
 
 from .checkpoint import write_atomically  # noqa: E402
+from .suite import COLLECT_ENV_FLAGS, S_CTDG_ENV_FLAGS, S_CTDG_ENV_ITERATIONS  # noqa: E402
 
 # log.csv columns drawn per framework: (panel title, columns)
 PANELS = {
@@ -73,7 +74,12 @@ def write_report(args, out: Path, results: list[dict], report: Path) -> None:
         + "the checkpoint kept is the best on the validation episodes of the training seed",
         f"- WRe-CTDG: {args.wre_iterations} iterations (thesis 10 000), the last checkpoint kept "
         "(choosing on ground truth would hand it the supervision it does without)",
-        "- batch 32, Adam lr 1e-4, betas (0.5, 0.9) for both, as the thesis",
+        "- batch 32, Adam lr 1e-4, betas (0.5, 0.9) for both, as the thesis"
+        + ("; except on " + ", ".join(
+            f"{env} (collect `{' '.join(COLLECT_ENV_FLAGS.get(env, []))}`, S-CTDG `{' '.join(S_CTDG_ENV_FLAGS.get(env, []))}`"
+            f" for at most {S_CTDG_ENV_ITERATIONS.get(env, args.s_ctdg_iterations)} iterations)"
+            for env in sorted(COLLECT_ENV_FLAGS.keys() | S_CTDG_ENV_FLAGS.keys()))
+           + "; suite.py says why" if args.env_flags else ""),
         "",
         "Thesis Table 5.2 is beside ours for reference, not as a like-for-like comparison: its S-CTDG",
         "robotic rows compare rendered images and its WRe-CTDG rows autoencoder codes, while ours compare",

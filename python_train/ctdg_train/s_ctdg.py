@@ -39,6 +39,10 @@ class Args:
     lr: float = arg(1e-4, "Adam learning rate (thesis §5.4.3: 1e-4)")
     betas: tuple[float, float] = arg((0.5, 0.9), "Adam betas (thesis §5.4.3: 0.5, 0.9)")
     hidden: tuple[int, ...] = arg((512, 512, 512, 256), "hidden layer widths (thesis §5.3.2)")
+    state_inputs: tuple[int, int] | None = arg(None, "read only state dimensions [start, end) of each frame "
+                                               "(all are still predicted); default: all of them")
+    loss: str = arg("mse", "Eq. 4.10's error: mse (the thesis) or l1, whose minimiser is the conditional "
+                    "median, the MAE-optimal prediction (see SCTDG.loss)", choices=("mse", "l1"))
     val_fraction: float = arg(0.1, "share of transitions held back for validation, whole episodes")
     eval_every: int = arg(1_000, "iterations between validation passes")
     patience: int = arg(0, "stop after this many validation passes without a better state MAE (0: never)")
@@ -61,13 +65,23 @@ class SCTDG(nn.Module):
     but far better conditioned: both frames carry the same noise u_{t+1} (std 1 on Acrobot,
     larger than most of the signal), so the offset is small and nearly noise-free while the
     frame itself is not.
+
+    `state_inputs` = (start, end) makes the network read only those dimensions of each frame,
+    for observations where the others are noise at the inputs: Ant-v5's 78 contact forces are
+    clipped to [-1, 1], zero most of the time, and observed under noise of std 1, so as inputs
+    they are 390 columns of noise to overfit (see models/ant/README.md). Every dimension is
+    still predicted.
     """
 
-    def __init__(self, stack_len: int, state_dim: int, action_dim: int, hidden=(512, 512, 512, 256)):
+    def __init__(self, stack_len: int, state_dim: int, action_dim: int, hidden=(512, 512, 512, 256),
+                 state_inputs: tuple[int, int] | None = None):
         super().__init__()
+        start, end = state_inputs or (0, state_dim)
+        if not 0 <= start < end <= state_dim:
+            raise ValueError(f"state inputs [{start}, {end}) are not within the {state_dim} state dimensions")
         self.config = {"stack_len": stack_len, "state_dim": state_dim, "action_dim": action_dim,
-                       "hidden": list(hidden)}
-        layers, width = [], stack_len * state_dim + state_dim + 2 * action_dim
+                       "hidden": list(hidden), "state_inputs": [start, end]}
+        layers, width = [], (stack_len + 1) * (end - start) + 2 * action_dim
         for h in hidden:
             layers += [nn.Linear(width, h), nn.ReLU()]
             width = h
@@ -99,8 +113,11 @@ class SCTDG(nn.Module):
 
     def heads(self, state, next_state, action, cf_action):
         """Standardised outputs: (offset of s'_{t+1} from S_{t+1}, r'_{t+1})."""
-        x = torch.cat([((state - self.state_mean) / self.state_std).flatten(1),
-                       (next_state - self.next_mean) / self.next_std, action, cf_action], dim=1)
+        z_state, z_next = (state - self.state_mean) / self.state_std, (next_state - self.next_mean) / self.next_std
+        start, end = self.config["state_inputs"]
+        if (start, end) != (0, self.config["state_dim"]):
+            z_state, z_next = z_state[..., start:end], z_next[:, start:end]
+        x = torch.cat([z_state.flatten(1), z_next, action, cf_action], dim=1)
         h = self.trunk(x)
         return self.state_head(h), self.reward_head(h)
 
@@ -110,12 +127,24 @@ class SCTDG(nn.Module):
         cf_reward = self.reward_mean + self.reward_std * z_reward
         return cf_next_state, cf_reward
 
-    def loss(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
+    def loss(self, batch: dict[str, torch.Tensor], kind: str = "mse") -> torch.Tensor:
         """Eq. 4.10, MSE(state) + MSE(reward), taken in the standardised units of the targets so
-        that neither term swamps the other whatever the scales of the environment."""
+        that neither term swamps the other whatever the scales of the environment.
+
+        With kind "l1" the errors are absolute, and each output, the reward and every state
+        dimension, weighs the same. The thesis scores generators by MAE (Table 5.2), and an offset
+        that is zero for most pairs and large for a few (Ant's contact forces, a joint pressed
+        against its limit) has a conditional mean that misses the usual zero on every pair, while
+        its median does not: on Ant, MSE training left the 78 contact-force dimensions worse than
+        copying the factual frame. Absolute errors pull on every output alike however small its
+        error, so Eq. 4.10's two equal terms would let the one reward output pull on the shared
+        trunk as hard as all the state dimensions together (on Ant, validation state MAE 0.194
+        after 6 000 steps with the two terms equal, 0.130 with every output weighed alike)."""
         z_state, z_reward = self.heads(batch["state"], batch["next_state"], batch["action"], batch["cf_action"])
         target_state = (batch["cf_next_state"] - batch["next_state"] - self.offset_mean) / self.offset_std
         target_reward = (batch["cf_reward"] - self.reward_mean) / self.reward_std
+        if kind == "l1":
+            return torch.cat([z_state - target_state, z_reward - target_reward], dim=1).abs().mean()
         return ((z_state - target_state) ** 2).mean() + ((z_reward - target_reward) ** 2).mean()
 
 
@@ -181,7 +210,7 @@ def main(args: Args) -> None:
     print(f"{len(train['state'])} training pairs, {len(val['state'])} validation pairs "
           f"({len(train_rows)} / {len(val_rows)} transitions)")
 
-    model = SCTDG(ds.stack_len, ds.state_dim, ds.action.shape[1], args.hidden)
+    model = SCTDG(ds.stack_len, ds.state_dim, ds.action.shape[1], args.hidden, args.state_inputs)
     model.fit_normalisation(train["state"], train["next_state"], train["cf_next_state"], train["cf_reward"])
     optimiser = torch.optim.Adam(model.parameters(), lr=args.lr, betas=args.betas)
 
@@ -197,7 +226,7 @@ def main(args: Args) -> None:
         bar = tqdm(range(1, args.iterations + 1), desc="train S-CTDG", unit="it")
         for it in bar:
             idx = torch.randint(len(train["state"]), (args.batch_size,))
-            loss = model.loss({k: v[idx] for k, v in train.items()})
+            loss = model.loss({k: v[idx] for k, v in train.items()}, args.loss)
             optimiser.zero_grad(set_to_none=True)
             loss.backward()
             optimiser.step()
@@ -228,6 +257,6 @@ def main(args: Args) -> None:
 def load_checkpoint(run_dir: str | os.PathLike) -> tuple[SCTDG, dict]:
     ckpt = checkpoint.load(Path(run_dir) / CHECKPOINT)
     c = ckpt["config"]
-    model = SCTDG(c["stack_len"], c["state_dim"], c["action_dim"], tuple(c["hidden"]))
+    model = SCTDG(c["stack_len"], c["state_dim"], c["action_dim"], tuple(c["hidden"]), c.get("state_inputs"))
     model.load_state_dict(ckpt["model"])
     return model.eval(), ckpt

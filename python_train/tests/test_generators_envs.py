@@ -14,6 +14,7 @@ import torch
 from ctdg_train.__main__ import main as cli
 from ctdg_train import s_ctdg, wre_ctdg
 from ctdg_train.s_ctdg import counterfactual_pairs
+from ctdg_train.suite import S_CTDG_ENV_FLAGS
 from ctdg_train.validate import score
 
 INPUTS = ["state", "next_state", "action", "cf_action"]
@@ -50,6 +51,8 @@ def run(request, tmp_path_factory, collected):
     out = tmp_path_factory.mktemp(f"{framework}-{env}")
     data = collected(env)
     command, _, extra = FRAMEWORKS[framework]
+    if framework == "s-ctdg":  # as the suite trains it: Ant reads dims [0, 27) and fits absolute errors
+        extra = [*extra, *S_CTDG_ENV_FLAGS.get(env, [])]
     cli([command, "--data", str(data), "--out", str(out), "--iterations", "20", "--eval-every", "10",
          "--val-fraction", "0.05", *extra])
     cli(["export", "--run", str(out), "--out", str(out / "model.onnx"), "--golden", str(out / "golden.json")])
@@ -89,7 +92,10 @@ def test_train_export_validate(run, read):
     if box:
         assert m["pairs"] == 2 * len(ds)
         np.testing.assert_array_equal(pairs["cf_action"], ds.cf_action)
-    torch_model, _ = FRAMEWORKS[framework][1](out)
+    torch_model, ckpt = FRAMEWORKS[framework][1](out)
+    if framework == "s-ctdg":
+        assert ckpt["config"]["state_inputs"] == ([0, 27] if env == "ant" else [0, state_dim])
+        assert ckpt["args"]["loss"] == ("l1" if env == "ant" else "mse")
     with torch.no_grad():
         s, r = torch_model(*(torch.from_numpy(pairs[k]) for k in INPUTS))[:2]  # WRe-CTDG: and u
     assert m["mae_state"] == pytest.approx(np.abs(s.numpy() - pairs["cf_next_state"]).mean(), rel=1e-4)

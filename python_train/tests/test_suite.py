@@ -67,3 +67,24 @@ def test_a_failed_stage_names_itself_and_leaves_no_stamp(tmp_path):
         cli(["suite", "--out", str(tmp_path), "--envs", "acrobot", "--transitions", "-1"])
     assert not (tmp_path / "stamps" / "acrobot-collect-train.json").exists()
     assert not (tmp_path / "acrobot" / "train.mcap").exists()
+
+
+def test_ant_gets_its_own_settings_unless_told_otherwise(tmp_path):
+    from ctdg_train import suite
+
+    def commands(**flags):
+        args = suite.Args(out=str(tmp_path), **flags)
+        return suite.dataset_stages(args, "ant", tmp_path)[0].argv, suite.model_stages(args, "ant", "s-ctdg", tmp_path)[0].argv
+
+    collect, train = commands()
+    assert collect[-2:] == ["--counterfactuals", "10"]
+    assert train[train.index("--iterations") + 1] == "25000"
+    assert train[-len(suite.S_CTDG_ENV_FLAGS["ant"]):] == suite.S_CTDG_ENV_FLAGS["ant"]
+    _, tiny = commands(s_ctdg_iterations=40)  # a smaller budget stays smaller
+    assert tiny[tiny.index("--iterations") + 1] == "40"
+    collect, train = commands(env_flags=False)
+    assert "--counterfactuals" not in collect and "--loss" not in train and "--state-inputs" not in train
+    assert train[train.index("--iterations") + 1] == "100000"
+    # Other environments keep the thesis' settings.
+    args = suite.Args(out=str(tmp_path))
+    assert "--loss" not in suite.model_stages(args, "halfcheetah", "s-ctdg", tmp_path)[0].argv
