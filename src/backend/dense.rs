@@ -191,10 +191,7 @@ impl DenseEngine {
                     }
                     let alpha = if op == "Gemm" { get("alpha").and_then(|a| a.f).unwrap_or(1.0) } else { 1.0 };
                     let beta = get("beta").and_then(|a| a.f).unwrap_or(1.0);
-                    let weight: Vec<f32> = (0..k)
-                        .flat_map(|i| (0..n).map(move |j| (i, j)))
-                        .map(|(i, j)| alpha * if trans_b { w[j * k + i] } else { w[i * n + j] })
-                        .collect();
+                    let weight = pack(k, n, |i, j| alpha * if trans_b { w[j * k + i] } else { w[i * n + j] });
                     let bias = match (op, node.input.get(2).filter(|c| !c.is_empty())) {
                         ("Gemm", Some(c)) => {
                             let (_, c) = constants.floats(c).ok_or("Gemm with a bias that is not a float constant")?;
@@ -208,7 +205,7 @@ impl DenseEngine {
                     if weight.iter().chain(&bias).any(|v| !v.is_finite()) {
                         return Err(format!("{op} with non-finite weights"));
                     }
-                    steps.push(Step::Dense { weight: pack(&weight, k, n), bias });
+                    steps.push(Step::Dense { weight, bias });
                     dims = vec![n];
                 }
                 "Add" | "Sub" | "Mul" | "Div" => {
@@ -345,13 +342,14 @@ fn panels(width: usize) -> impl Iterator<Item = (usize, usize)> {
     })
 }
 
-/// W [in][out] rearranged into one [in][max(b, 8)] panel per output block of [`panels`], end
-/// to end (a block under 8 padded with zeros), so that summing a block reads its weights in order.
-fn pack(weight: &[f32], inputs: usize, outputs: usize) -> Vec<f32> {
+/// W, given as `w(i, j)` for input i and output j, laid out as one [in][max(b, 8)] panel per
+/// output block of [`panels`], end to end (a block under 8 padded with zeros), so that summing a
+/// block reads its weights in order.
+fn pack(inputs: usize, outputs: usize, w: impl Fn(usize, usize) -> f32) -> Vec<f32> {
     let mut packed = Vec::with_capacity(inputs * outputs.next_multiple_of(8));
     for (at, b) in panels(outputs) {
         for i in 0..inputs {
-            packed.extend_from_slice(&weight[i * outputs + at..i * outputs + at + b]);
+            packed.extend((at..at + b).map(|j| w(i, j)));
             packed.extend(std::iter::repeat_n(0.0, b.max(8) - b));
         }
     }
