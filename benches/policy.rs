@@ -1,6 +1,7 @@
 //! One-observation latency of the shipped policies inside a controller: `Policy::act` on one
-//! stacked state (the golden file's dataset states in turn), for the D3QN (Acrobot) and the TD3 actor (HalfCheetah), as `Policy::load`
-//! runs it (the dense engine) and on tract's plan (`Policy::load_with`). The target
+//! stacked state (the golden file's dataset states in turn), for the D3QN (Acrobot) and the TD3
+//! actor (HalfCheetah), as `Policy::load` runs it (the dense engine) and on tract's plan
+//! (`Policy::load_with`). The target
 //! (issue "Policies"): p99 at most 20 µs, and at least 10x faster than onnxruntime-python's
 //! per-call latency (`benches/eval_compare.py` measures that one). After criterion's mean, each
 //! policy prints the percentiles of 200 000 timed calls.

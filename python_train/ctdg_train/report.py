@@ -53,6 +53,17 @@ def plot_run(log: dict[str, list[float]], framework: str, title: str, path: Path
     write_atomically(path, png.getvalue())
 
 
+def departures(args) -> str:
+    """The per-environment settings the suite added (suite.py's tables), as a clause."""
+    if not args.env_flags:
+        return ""
+    envs = sorted(COLLECT_ENV_FLAGS.keys() | S_CTDG_ENV_FLAGS.keys())
+    return "; except on " + ", ".join(
+        f"{env} (collect `{' '.join(COLLECT_ENV_FLAGS.get(env, []))}`, S-CTDG `{' '.join(S_CTDG_ENV_FLAGS.get(env, []))}`"
+        f" for at most {S_CTDG_ENV_ITERATIONS.get(env, args.s_ctdg_iterations)} iterations)" for env in envs
+    ) + "; suite.py says why"
+
+
 def write_report(args, out: Path, results: list[dict], report: Path) -> None:
     figures = report / "figures"
     figures.mkdir(parents=True, exist_ok=True)
@@ -74,12 +85,7 @@ def write_report(args, out: Path, results: list[dict], report: Path) -> None:
         + "the checkpoint kept is the best on the validation episodes of the training seed",
         f"- WRe-CTDG: {args.wre_iterations} iterations (thesis 10 000), the last checkpoint kept "
         "(choosing on ground truth would hand it the supervision it does without)",
-        "- batch 32, Adam lr 1e-4, betas (0.5, 0.9) for both, as the thesis"
-        + ("; except on " + ", ".join(
-            f"{env} (collect `{' '.join(COLLECT_ENV_FLAGS.get(env, []))}`, S-CTDG `{' '.join(S_CTDG_ENV_FLAGS.get(env, []))}`"
-            f" for at most {S_CTDG_ENV_ITERATIONS.get(env, args.s_ctdg_iterations)} iterations)"
-            for env in sorted(COLLECT_ENV_FLAGS.keys() | S_CTDG_ENV_FLAGS.keys()))
-           + "; suite.py says why" if args.env_flags else ""),
+        "- batch 32, Adam lr 1e-4, betas (0.5, 0.9) for both, as the thesis" + departures(args),
         "",
         "Thesis Table 5.2 is beside ours for reference, not as a like-for-like comparison: its S-CTDG",
         "robotic rows compare rendered images and its WRe-CTDG rows autoencoder codes, while ours compare",
