@@ -4,7 +4,9 @@
 //! (`Policy::load_with`). The target
 //! (issue "Policies"): p99 at most 20 µs, and at least 10x faster than onnxruntime-python's
 //! per-call latency (`benches/eval_compare.py` measures that one). After criterion's mean, each
-//! policy prints the percentiles of 200 000 timed calls.
+//! policy prints the percentiles of 200 000 timed calls, and those of a control: a loop of pure
+//! arithmetic as long as the policy's median, whose tail is the machine's own (interrupts, the
+//! hypervisor), since it touches no memory and allocates nothing.
 //!
 //! ```sh
 //! cargo bench --bench policy
@@ -51,7 +53,10 @@ fn act(c: &mut Criterion) {
                 policy.act(black_box(rows.next().expect("cycled"))).expect("the policy runs");
             })
         });
-        percentiles(&name, &mut policy, &mut rows);
+        let median = percentiles(&name, || {
+            policy.act(black_box(rows.next().expect("cycled"))).expect("the policy runs");
+        });
+        control(&name, median);
     }
     group.finish();
 }
@@ -64,24 +69,45 @@ fn golden_states(path: &std::path::Path) -> Vec<f32> {
 }
 
 /// Criterion reports means; the target is on the tail. Times 200 000 single calls one by one
-/// (`Instant` costs about 20 ns of each) and prints their p50, p90, p99 and p99.9.
-fn percentiles<'a>(name: &str, policy: &mut Policy, states: &mut impl Iterator<Item = &'a [f32]>) {
+/// (`Instant` costs about 20 ns of each), prints their p50, p90, p99 and p99.9, and returns p50.
+fn percentiles(name: &str, mut call: impl FnMut()) -> Duration {
     const CALLS: usize = 200_000;
     let mut took: Vec<Duration> = Vec::with_capacity(CALLS);
-    for state in states.take(CALLS) {
+    for _ in 0..CALLS {
         let started = Instant::now();
-        policy.act(black_box(state)).expect("the policy runs");
+        call();
         took.push(started.elapsed());
     }
     took.sort_unstable();
-    let at = |q: f64| took[((CALLS as f64 * q) as usize).min(CALLS - 1)].as_secs_f64() * 1e6;
+    let at = |q: f64| took[((CALLS as f64 * q) as usize).min(CALLS - 1)];
+    let us = |q: f64| at(q).as_secs_f64() * 1e6;
     println!(
         "{name}: {CALLS} calls, p50 {:.1} µs, p90 {:.1} µs, p99 {:.1} µs, p99.9 {:.1} µs",
-        at(0.5),
-        at(0.9),
-        at(0.99),
-        at(0.999)
+        us(0.5),
+        us(0.9),
+        us(0.99),
+        us(0.999)
     );
+    at(0.5)
+}
+
+/// The percentiles of a dependent chain of integer multiply-adds sized to last `median`: what
+/// the machine alone adds to a call of that length.
+fn control(name: &str, median: Duration) {
+    let spin = |n: u64| (0..n).fold(1u64, |x, i| black_box(x.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(i)));
+    let probe = 100_000;
+    let fastest = (0..5)
+        .map(|_| {
+            let started = Instant::now();
+            black_box(spin(black_box(probe)));
+            started.elapsed()
+        })
+        .min()
+        .expect("five probes");
+    let n = (probe as f64 * median.as_secs_f64() / fastest.as_secs_f64()) as u64;
+    percentiles(&format!("{name} control"), || {
+        black_box(spin(black_box(n)));
+    });
 }
 
 criterion_group! { name = benches; config = common::criterion(); targets = act }

@@ -55,8 +55,6 @@ pub struct DenseEngine {
     /// The current row and the next layer's, swapped after each dense step.
     row: Vec<f32>,
     next: Vec<f32>,
-    /// Scratch for [`dense`]: the indices of a row's nonzero inputs.
-    active: Vec<u32>,
 }
 
 /// The graph's constants by name: initializers and `Constant` nodes, as declared.
@@ -202,9 +200,6 @@ impl DenseEngine {
                         }
                         _ => vec![0.0; n],
                     };
-                    if weight.iter().chain(&bias).any(|v| !v.is_finite()) {
-                        return Err(format!("{op} with non-finite weights"));
-                    }
                     steps.push(Step::Dense { weight, bias });
                     dims = vec![n];
                 }
@@ -252,7 +247,6 @@ impl DenseEngine {
             steps,
             row: Vec::with_capacity(widest),
             next: Vec::with_capacity(widest),
-            active: vec![0; widest],
         })
     }
 
@@ -263,7 +257,7 @@ impl DenseEngine {
         for step in &self.steps {
             match step {
                 Step::Dense { weight, bias } => {
-                    dense(&self.row, weight, bias, &mut self.next, &mut self.active);
+                    dense(&self.row, weight, bias, &mut self.next);
                     std::mem::swap(&mut self.row, &mut self.next);
                 }
                 // A select, not a branch (mispredicted half the time), and not `max`, which would
@@ -283,36 +277,30 @@ impl DenseEngine {
 
 /// `y = b + Σ_i x_i W_i`, W packed by [`pack`], with AVX2 and FMA where the CPU has them (the
 /// check is made once per process; the portable loop is the same arithmetic, unfused).
-/// `active` is scratch of at least `x.len()` indices.
-fn dense(x: &[f32], weight: &[f32], bias: &[f32], y: &mut Vec<f32>, active: &mut [u32]) {
+fn dense(x: &[f32], weight: &[f32], bias: &[f32], y: &mut Vec<f32>) {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
         // SAFETY: the CPU has both features the function is compiled for, as just checked.
-        return unsafe { dense_avx2_fma(x, weight, bias, y, active) };
+        return unsafe { dense_avx2_fma(x, weight, bias, y) };
     }
-    dense_body::<false>(x, weight, bias, y, active)
+    dense_body::<false>(x, weight, bias, y)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-fn dense_avx2_fma(x: &[f32], weight: &[f32], bias: &[f32], y: &mut Vec<f32>, active: &mut [u32]) {
-    dense_body::<true>(x, weight, bias, y, active)
+fn dense_avx2_fma(x: &[f32], weight: &[f32], bias: &[f32], y: &mut Vec<f32>) {
+    dense_body::<true>(x, weight, bias, y)
 }
 
-/// Rows of W whose input is zero are skipped: after a ReLU about half are, and the weights are
-/// checked finite at load, so 0 · W_i would add nothing. The nonzero inputs are listed first,
-/// without a branch: a branch per input would be mispredicted half the time. The outputs are
-/// then summed in blocks held in registers across all inputs, so only W is read in the loop.
-/// `FUSED` multiplies and adds in one rounding (`mul_add`, one instruction only where FMA is
-/// enabled).
+/// The outputs are summed in blocks held in registers across all inputs, so only W is read in
+/// the loop, front to back. Every row of W is read, zero input or not: a ReLU zeroes only 9 % (TD3
+/// actor) to 21 % (D3QN) of the inputs of the shipped policies' 128-wide layers, and skipping
+/// those rows, after a compaction of the nonzero inputs, made the TD3 actor slower: 2.9 µs
+/// against 2.0 µs for this stream, which the prefetcher keeps ahead of and which leaves the call
+/// bound by the FMA unit (benches/RESULTS.md). `FUSED` multiplies and adds in one rounding
+/// (`mul_add`, one instruction only where FMA is enabled).
 #[inline(always)]
-fn dense_body<const FUSED: bool>(x: &[f32], weight: &[f32], bias: &[f32], y: &mut Vec<f32>, active: &mut [u32]) {
-    let mut n = 0;
-    for (i, xi) in x.iter().enumerate() {
-        active[n] = i as u32;
-        n += usize::from(*xi != 0.0);
-    }
-    let active = &active[..n];
+fn dense_body<const FUSED: bool>(x: &[f32], weight: &[f32], bias: &[f32], y: &mut Vec<f32>) {
     y.clear();
     y.extend_from_slice(bias);
     // Panel after panel, as `pack` laid them out.
@@ -322,9 +310,9 @@ fn dense_body<const FUSED: bool>(x: &[f32], weight: &[f32], bias: &[f32], y: &mu
         panel = rest;
         let y = &mut y[at..at + b];
         match b {
-            64 => block::<64, FUSED>(x, this, y, active),
-            32 => block::<32, FUSED>(x, this, y, active),
-            _ => block::<8, FUSED>(x, this, y, active),
+            64 => block::<64, 1, FUSED>(x, this, y),
+            32 => block::<32, 2, FUSED>(x, this, y),
+            _ => block::<8, 4, FUSED>(x, this, y),
         }
     }
 }
@@ -356,34 +344,34 @@ fn pack(inputs: usize, outputs: usize, w: impl Fn(usize, usize) -> f32) -> Vec<f
     packed
 }
 
-/// `y += Σ_i x_i panel_i` over the active inputs, for one panel [in][B] whose first `y.len()`
-/// columns are real (the rest padding). Blocks of 32 and 8 outputs (four registers, one) keep
-/// two sums, over alternate inputs, so that twice as many FMAs are in flight.
+/// `y += Σ_i x_i panel_i`, for one panel [in][B] whose first `y.len()` columns are real (the
+/// rest padding), in `C` sums over inputs i mod C: B / 8 registers per sum, so C chains of FMAs
+/// are in flight, enough to hide the FMA's latency (5 cycles on Zen) for every block size.
 #[inline(always)]
-fn block<const B: usize, const FUSED: bool>(x: &[f32], panel: &[f32], y: &mut [f32], active: &[u32]) {
-    let step = |sum: &mut [f32; B], i: u32| {
-        let (xi, w) = (x[i as usize], &panel[i as usize * B..][..B]);
+fn block<const B: usize, const C: usize, const FUSED: bool>(x: &[f32], panel: &[f32], y: &mut [f32]) {
+    let step = |sum: &mut [f32; B], xi: f32, w: &[f32; B]| {
         for (s, wj) in sum.iter_mut().zip(w) {
             *s = if FUSED { xi.mul_add(*wj, *s) } else { *s + xi * wj };
         }
     };
-    let mut sum = [0.0f32; B];
-    sum[..y.len()].copy_from_slice(y);
-    if B > 32 {
-        active.iter().for_each(|&i| step(&mut sum, i));
-    } else {
-        let mut odd = [0.0f32; B];
-        let pairs = active.chunks_exact(2);
-        if let [last] = pairs.remainder() {
-            step(&mut sum, *last);
+    let (rows, _) = panel.as_chunks::<B>();
+    let (x_groups, x_rest) = x.as_chunks::<C>();
+    let (row_groups, row_rest) = rows.as_chunks::<C>();
+    let mut sums = [[0.0f32; B]; C];
+    sums[0][..y.len()].copy_from_slice(y);
+    for (xs, ws) in x_groups.iter().zip(row_groups) {
+        for c in 0..C {
+            step(&mut sums[c], xs[c], &ws[c]);
         }
-        for pair in pairs {
-            step(&mut sum, pair[0]);
-            step(&mut odd, pair[1]);
-        }
-        sum.iter_mut().zip(odd).for_each(|(s, o)| *s += o);
     }
-    y.copy_from_slice(&sum[..y.len()]);
+    for (xi, w) in x_rest.iter().zip(row_rest) {
+        step(&mut sums[0], *xi, w);
+    }
+    let (first, others) = sums.split_first_mut().expect("C > 0");
+    for other in others {
+        first.iter_mut().zip(other.iter()).for_each(|(s, o)| *s += o);
+    }
+    y.copy_from_slice(&first[..y.len()]);
 }
 
 /// tanh as a 13/6 rational function of x on [-7.9, 7.9] (Eigen's `ptanh_float`; beyond, tanh
@@ -519,7 +507,7 @@ mod tests {
         ModelInfo::read(&path).unwrap()
     }
 
-    /// Pseudo-random values in [-1, 1), some of them exact zeros (the skipped rows).
+    /// Pseudo-random values in [-1, 1), some of them exact zeros (at ReLU's kink).
     fn values(n: usize, seed: u32) -> Vec<f32> {
         (0..n)
             .map(|i| (((i as u32).wrapping_mul(2_654_435_761) ^ seed) % 1000) as f32 / 500.0 - 1.0)
@@ -580,7 +568,7 @@ mod tests {
         for (g, w) in got[0].data.iter().zip(&want[0].data) {
             assert!((g - w).abs() <= 1e-6 * (1.0 + w.abs()), "dense {g} vs tract {w}");
         }
-        // A NaN input stays NaN through ReLU and the skipped rows, as it would in tract.
+        // A NaN input stays NaN through ReLU, as it would in tract.
         let mut bad = x.clone();
         bad[0] = f32::NAN;
         dense.run(&[Input { name: "x", shape: &[3, 2, 3], data: &bad }], &mut got).unwrap();
@@ -591,6 +579,24 @@ mod tests {
         assert!(err.to_string().contains("a row has 6 floats"), "{err}");
         let err = dense.run(&input, &mut [Output::named("f")]).unwrap_err();
         assert!(err.to_string().contains("computes `y` only"), "{err}");
+    }
+
+    /// Both kernels, against the sum in f64: every block size and chain remainder, since 75
+    /// outputs are panels of 64, 8 and a padded 3, and 13 inputs leave a remainder for C = 2 and 4.
+    #[test]
+    fn portable_and_fused_kernels_agree_with_the_exact_sum() {
+        let (inputs, outputs) = (13, 75);
+        let (w, bias, x) = (values(inputs * outputs, 3), values(outputs, 4), values(inputs, 5));
+        let packed = pack(inputs, outputs, |i, j| w[i * outputs + j]);
+        let (mut portable, mut chosen) = (Vec::new(), Vec::new());
+        dense_body::<false>(&x, &packed, &bias, &mut portable);
+        dense(&x, &packed, &bias, &mut chosen);
+        for j in 0..outputs {
+            let exact = bias[j] as f64 + (0..inputs).map(|i| x[i] as f64 * w[i * outputs + j] as f64).sum::<f64>();
+            for got in [portable[j], chosen[j]] {
+                assert!((got as f64 - exact).abs() <= 1e-5, "output {j}: {got} vs {exact}");
+            }
+        }
     }
 
     #[test]
@@ -635,9 +641,5 @@ mod tests {
         assert!(why.contains("transA"), "{why}");
         let why = refusal(vec![node("MatMul", &["x", "w"], "y", &[])], vec![w()], vec![value("x", &[4])]);
         assert!(why.contains("on a row of 4"), "{why}");
-        // Non-finite weights would break the skipped-row shortcut: refused, tract runs them.
-        let inf = tensor("w", &[3, 3], &[f32::INFINITY; 9]);
-        let why = refusal(vec![node("MatMul", &["x", "w"], "y", &[])], vec![inf], vec![value("x", &[3])]);
-        assert!(why.contains("non-finite"), "{why}");
     }
 }
