@@ -27,7 +27,8 @@ struct Cli {
 
 #[derive(clap::Args)]
 struct BackendFlags {
-    /// auto (ONNX Runtime on CUDA if it registers, else tract), ort, ort-cuda, ort-cpu, tract.
+    /// auto (ONNX Runtime on CUDA if it registers, else tract), ort, ort-cuda, ort-cpu, tract, or
+    /// dense (graphs that are one chain of dense layers, such as the policies).
     #[arg(long, default_value = "auto")]
     backend: BackendChoice,
     /// ONNX Runtime shared library (otherwise ORT_DYLIB_PATH, the Python wheel, the system).
@@ -154,7 +155,7 @@ fn run(cli: Cli) -> Result<()> {
             let info = ModelInfo::read(&model)?;
             let all = backend == "all";
             let choices: Vec<BackendChoice> = if all {
-                vec![BackendChoice::Tract, BackendChoice::OrtCpu, BackendChoice::OrtCuda]
+                vec![BackendChoice::Tract, BackendChoice::Dense, BackendChoice::OrtCpu, BackendChoice::OrtCuda]
             } else {
                 backend.split(',').map(|b| b.parse().map_err(anyhow::Error::msg)).collect::<Result<_>>()?
             };

@@ -5,7 +5,7 @@
 //! graph is a chain of fully connected layers, as the thesis' policies are: its buffers are
 //! sized at load, so [`Policy::act`] makes no allocation. Other graphs, and every batch, run on
 //! tract (pure Rust, no shared library to ship with a controller); [`Policy::load_with`] picks
-//! tract or ONNX Runtime for both. [`Policy::act_batch`] serves vectorised evaluation.
+//! tract, ONNX Runtime or the dense engine for both. [`Policy::act_batch`] serves vectorised evaluation.
 //! [`FrameStack`] keeps the last N_S frames the policy's state is made of: a controller pushes
 //! each raw frame into it.
 //!

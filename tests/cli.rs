@@ -543,6 +543,33 @@ fn bench_reports_throughput_against_the_measured_ceiling() {
 }
 
 #[test]
+fn bench_and_augment_run_the_dense_engine_on_dense_chains_only() {
+    let out = ctdg(&["bench", D3QN, "--backend", "dense,tract", "--batch", "1,8", "--seconds", "0.1", "--json"]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let measured: Vec<(String, u64)> = report["results"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| (r["measurement"]["backend"].as_str().unwrap().to_string(), r["measurement"]["batch"].as_u64().unwrap()))
+        .collect();
+    assert_eq!(measured, [("dense".into(), 1), ("dense".into(), 8), ("tract".into(), 1), ("tract".into(), 8)]);
+    // The S-CTDG graph has four inputs: with `all` the dense engine is reported as skipped, and
+    // asked for by name it is an error, with no output written.
+    let out = ctdg(&["bench", MODEL, "--batch", "1", "--seconds", "0.05", "--json"]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let skipped = report["skipped"].to_string();
+    assert!(skipped.contains("dense: backend dense: not a dense chain: the graph has 4 inputs"), "{skipped}");
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("out.mcap");
+    let run = ctdg(&["augment", MODEL, DEMO, "-o", path.to_str().unwrap(), "--backend", "dense"]);
+    assert!(!run.status.success());
+    assert!(text(&run.stderr).contains("not a dense chain"), "{}", text(&run.stderr));
+    assert!(!path.exists());
+}
+
+#[test]
 fn output_is_byte_identical_across_thread_counts_and_runs() {
     let dir = tempfile::tempdir().unwrap();
     let run = |name: &str, threads: &str| {
@@ -652,6 +679,21 @@ fn act_makes_no_allocation_and_agrees_with_tract_and_torch() {
                 assert!((g - w).abs() <= 1e-4 * (1.0 + w.abs()), "{model}: dense {g} vs torch {w}");
                 assert!((g - p).abs() <= 1e-5 * (1.0 + p.abs()), "{model}: dense {g} vs tract {p}");
             }
+        }
+        // Asked for by name, the dense engine serves batches too, and agrees with tract's.
+        let states = &golden.inputs["state"].data;
+        let mut by_name = Policy::load_with(&repo(model), BackendChoice::Dense, &tract).unwrap();
+        assert_eq!(by_name.engine().0, "dense");
+        let ((mut a, mut x), (mut b, mut y)) = ((Vec::new(), Vec::new()), (Vec::new(), Vec::new()));
+        by_name.act_batch(states, &mut a, &mut x).unwrap();
+        planned.act_batch(states, &mut b, &mut y).unwrap();
+        assert_eq!(a, b, "{model}: dense and tract choose different actions");
+        if x.is_empty() {
+            (x, y) = (by_name.q_values().unwrap().to_vec(), planned.q_values().unwrap().to_vec());
+        }
+        assert_eq!(x.len(), want.len());
+        for (g, p) in x.iter().zip(&y) {
+            assert!((g - p).abs() <= 1e-5 * (1.0 + p.abs()), "{model}: dense batch {g} vs tract {p}");
         }
         let state = golden.inputs["state"].data[..n].to_vec();
         dense.act(&state).unwrap();

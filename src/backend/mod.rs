@@ -79,6 +79,9 @@ pub enum BackendChoice {
     OrtCpu,
     /// tract on the CPU.
     Tract,
+    /// The [`dense`] engine on the CPU, for a graph that is one chain of dense layers, or an
+    /// error saying why the graph is not one.
+    Dense,
 }
 
 impl FromStr for BackendChoice {
@@ -90,7 +93,8 @@ impl FromStr for BackendChoice {
             "ort-cuda" => BackendChoice::OrtCuda,
             "ort-cpu" => BackendChoice::OrtCpu,
             "tract" => BackendChoice::Tract,
-            other => return Err(format!("unknown backend `{other}` (auto, ort, ort-cuda, ort-cpu, tract)")),
+            "dense" => BackendChoice::Dense,
+            other => return Err(format!("unknown backend `{other}` (auto, ort, ort-cuda, ort-cpu, tract, dense)")),
         })
     }
 }
@@ -103,6 +107,7 @@ impl fmt::Display for BackendChoice {
             BackendChoice::OrtCuda => "ort-cuda",
             BackendChoice::OrtCpu => "ort-cpu",
             BackendChoice::Tract => "tract",
+            BackendChoice::Dense => "dense",
         })
     }
 }
@@ -154,6 +159,19 @@ pub fn open(choice: BackendChoice, model: &ModelInfo, options: &BackendOptions) 
     };
     match choice {
         BackendChoice::Tract => tract("tract (CPU): asked for with --backend tract".into()),
+        BackendChoice::Dense => {
+            let refused = |why: String| crate::Error::Backend { backend: "dense", why };
+            // The chain ends at one output: the one asked for, or the graph's first float output.
+            let output = match options.outputs.as_slice() {
+                [] => model.outputs.iter().find(|t| t.dtype == "float").map(|t| t.name.as_str()),
+                [one] => Some(one.as_str()),
+                many => return Err(refused(format!("it computes one output, and {} were asked for", many.len()))),
+            }
+            .ok_or_else(|| refused("the graph has no float output".into()))?;
+            let engine = dense::DenseEngine::lower(model, output).map_err(|why| refused(format!("not a dense chain: {why}")))?;
+            let reason = format!("dense (CPU, one thread): asked for with --backend dense, computing `{output}`");
+            Ok(Selection { engine: Box::new(engine), reason })
+        }
         #[cfg(feature = "ort")]
         BackendChoice::Auto => match ort::OrtEngine::load(model, ort::Device::Cuda, options) {
             Ok(engine) => {
