@@ -38,6 +38,9 @@ class Args:
     batch_size: int = arg(32, "pairs per step (thesis §5.4.3: 32)")
     lr: float = arg(1e-4, "Adam learning rate (thesis §5.4.3: 1e-4)")
     betas: tuple[float, float] = arg((0.5, 0.9), "Adam betas (thesis §5.4.3: 0.5, 0.9)")
+    lr_schedule: str = arg("constant", "constant (the thesis) or cosine, annealed to 0 over --iterations: the "
+                           "gradient of an absolute error keeps its size at the optimum, so only a falling "
+                           "step lets an l1 fit settle", choices=("constant", "cosine"))
     hidden: tuple[int, ...] = arg((512, 512, 512, 256), "hidden layer widths (thesis §5.3.2)")
     state_inputs: tuple[int, int] | None = arg(None, "read only state dimensions [start, end) of each frame "
                                                "(all are still predicted); default: all of them")
@@ -213,6 +216,8 @@ def main(args: Args) -> None:
     model = SCTDG(ds.stack_len, ds.state_dim, ds.action.shape[1], args.hidden, args.state_inputs)
     model.fit_normalisation(train["state"], train["next_state"], train["cf_next_state"], train["cf_reward"])
     optimiser = torch.optim.Adam(model.parameters(), lr=args.lr, betas=args.betas)
+    schedule = (torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, args.iterations)
+                if args.lr_schedule == "cosine" else None)
 
     # A fixed slice of real validation inputs travels with the checkpoint: export checks ONNX
     # parity and writes its golden file on them without needing the dataset again.
@@ -222,7 +227,7 @@ def main(args: Args) -> None:
     with open(log_path, "w", newline="") as log_file:
         log = csv.writer(log_file)
         log.writerow(["iteration", "train_loss", "val_mae_state", "val_mae_reward",
-                      "copy_mae_state", "copy_mae_reward", "seconds"])
+                      "copy_mae_state", "copy_mae_reward", "seconds", "lr"])
         bar = tqdm(range(1, args.iterations + 1), desc="train S-CTDG", unit="it")
         for it in bar:
             idx = torch.randint(len(train["state"]), (args.batch_size,))
@@ -230,13 +235,15 @@ def main(args: Args) -> None:
             optimiser.zero_grad(set_to_none=True)
             loss.backward()
             optimiser.step()
+            if schedule is not None:
+                schedule.step()
             running.append(loss.item())
             if it % args.eval_every and it != args.iterations:
                 continue
             m, train_loss, running = evaluate(model, val), np.mean(running), []
             log.writerow([it, f"{train_loss:.6g}", f"{m['mae_state']:.6g}", f"{m['mae_reward']:.6g}",
                           f"{m['copy_mae_state']:.6g}", f"{m['copy_mae_reward']:.6g}",
-                          f"{time.time() - start:.1f}"])
+                          f"{time.time() - start:.1f}", f"{optimiser.param_groups[0]['lr']:.6g}"])
             log_file.flush()
             bar.set_postfix(loss=f"{train_loss:.4f}", mae_s=f"{m['mae_state']:.5f}",
                             mae_r=f"{m['mae_reward']:.5f}", copy_s=f"{m['copy_mae_state']:.4f}")

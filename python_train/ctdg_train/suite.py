@@ -55,14 +55,17 @@ THESIS_MAE = {
 # [0, 27) and is trained on absolute errors, at batch 256 and lr 1e-3, which reached in minutes
 # what batch 32 at lr 1e-4 had not after its whole budget. The thesis leaves K, the ground-truth
 # counterfactual actions per transition, open: with one instead of three, a probe overfit the
-# noisy states sooner (state MAE 0.146 against 0.124), so Ant's training set has ten. Its budget is
-# 25 000 steps, 22 minutes at batch 256 here: the validation MAE was still falling slowly at
-# 24 000 (0.1177) in a run stopped by hand there.
+# noisy states sooner (state MAE 0.146 against 0.124), so Ant's training set has ten. An absolute
+# error's gradient keeps its size at the optimum, so the lr is annealed (cosine, to 0): after a
+# 6 000-step schedule the validation MAE was 0.1224, where a constant lr had 0.1277 at 6 000 and
+# needed 14 000 for that. The budget is 50 000 steps, 45 minutes at batch 256 here: with a
+# constant lr the validation MAE was still falling slowly at 24 000 (0.1177).
 COLLECT_ENV_FLAGS = {"ant": ["--counterfactuals", "10"]}
 S_CTDG_ENV_FLAGS = {
-    "ant": ["--state-inputs", "0", "27", "--loss", "l1", "--batch-size", "256", "--lr", "1e-3"],
+    "ant": ["--state-inputs", "0", "27", "--loss", "l1", "--batch-size", "256", "--lr", "1e-3",
+            "--lr-schedule", "cosine"],
 }
-S_CTDG_ENV_ITERATIONS = {"ant": 25_000}  # at most, whatever --s-ctdg-iterations says
+S_CTDG_ENV_ITERATIONS = {"ant": 50_000}  # at most, whatever --s-ctdg-iterations says
 
 
 @dataclass

@@ -3,6 +3,7 @@ counterfactual actions per transition) and Diabetes (discrete:2, N_S = 1) train,
 onnxruntime parity, and validate, with box counterfactual actions entering the graph as their
 values."""
 
+import csv
 import json
 
 import numpy as np
@@ -96,6 +97,9 @@ def test_train_export_validate(run, read):
     if framework == "s-ctdg":
         assert ckpt["config"]["state_inputs"] == ([0, 27] if env == "ant" else [0, state_dim])
         assert ckpt["args"]["loss"] == ("l1" if env == "ant" else "mse")
+        # Ant's lr is annealed to 0 over the run, the others' stays the thesis' 1e-4.
+        last = list(csv.DictReader(open(out / "log.csv")))[-1]
+        assert float(last["lr"]) == pytest.approx(0.0 if env == "ant" else 1e-4, abs=1e-12)
     with torch.no_grad():
         s, r = torch_model(*(torch.from_numpy(pairs[k]) for k in INPUTS))[:2]  # WRe-CTDG: and u
     assert m["mae_state"] == pytest.approx(np.abs(s.numpy() - pairs["cf_next_state"]).mean(), rel=1e-4)

@@ -78,12 +78,13 @@ def test_ant_gets_its_own_settings_unless_told_otherwise(tmp_path):
 
     collect, train = commands()
     assert collect[-2:] == ["--counterfactuals", "10"]
-    assert train[train.index("--iterations") + 1] == "25000"
+    assert train[train.index("--iterations") + 1] == "50000"
     assert train[-len(suite.S_CTDG_ENV_FLAGS["ant"]):] == suite.S_CTDG_ENV_FLAGS["ant"]
     _, tiny = commands(s_ctdg_iterations=40)  # a smaller budget stays smaller
     assert tiny[tiny.index("--iterations") + 1] == "40"
     collect, train = commands(env_flags=False)
     assert "--counterfactuals" not in collect and "--loss" not in train and "--state-inputs" not in train
+    assert "--lr-schedule" not in train
     assert train[train.index("--iterations") + 1] == "100000"
     # Other environments keep the thesis' settings.
     args = suite.Args(out=str(tmp_path))
