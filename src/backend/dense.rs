@@ -581,11 +581,12 @@ mod tests {
         assert!(err.to_string().contains("computes `y` only"), "{err}");
     }
 
-    /// Both kernels, against the sum in f64: every block size and chain remainder, since 75
-    /// outputs are panels of 64, 8 and a padded 3, and 13 inputs leave a remainder for C = 2 and 4.
+    /// Both kernels, against the sum in f64: every block size and chain remainder, since 107
+    /// outputs are panels of 64, 32, 8 and a padded 3, and 13 inputs leave a remainder for the
+    /// 2 and 4 sums of the 32 and 8 blocks.
     #[test]
     fn portable_and_fused_kernels_agree_with_the_exact_sum() {
-        let (inputs, outputs) = (13, 75);
+        let (inputs, outputs) = (13, 107);
         let (w, bias, x) = (values(inputs * outputs, 3), values(outputs, 4), values(inputs, 5));
         let packed = pack(inputs, outputs, |i, j| w[i * outputs + j]);
         let (mut portable, mut chosen) = (Vec::new(), Vec::new());
