@@ -58,7 +58,7 @@ THESIS_MAE = {
 # noisy states sooner (state MAE 0.146 against 0.124), so Ant's training set has ten. An absolute
 # error's gradient keeps its size at the optimum, so the lr is annealed (cosine, to 0): after a
 # 6 000-step schedule the validation MAE was 0.1224, where a constant lr had 0.1277 at 6 000 and
-# needed 14 000 for that. The budget is 50 000 steps, 45 minutes at batch 256 here: with a
+# needed 11 000 to get there. The budget is 50 000 steps, 45 minutes at batch 256 here: with a
 # constant lr the validation MAE was still falling slowly at 24 000 (0.1177).
 COLLECT_ENV_FLAGS = {"ant": ["--counterfactuals", "10"]}
 S_CTDG_ENV_FLAGS = {
