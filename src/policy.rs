@@ -24,7 +24,7 @@
 use std::path::Path;
 
 use crate::{
-    backend::{self, dense::DenseEngine, BackendChoice, BackendOptions, Engine, Input, Output},
+    backend::{self, BackendChoice, BackendOptions, Engine, Input, Output},
     contract::{ActionSpace, Spec, StateKind},
     error::{Error, Result},
     model::ModelInfo,
@@ -107,12 +107,12 @@ impl Policy {
         // Both engines compute the one output the policy reads (D3QN's argmax is taken here).
         let outputs = vec![output.to_string()];
         let one = BackendOptions { fixed_batch: Some(1), outputs: outputs.clone(), ..options.clone() };
-        let (single, reason) = match dense.then(|| DenseEngine::lower(&info, output)) {
-            Some(Ok(engine)) => (Box::new(engine) as Box<dyn Engine>, "dense: the graph is a chain of dense layers".to_string()),
+        let (single, reason) = match dense.then(|| backend::open(BackendChoice::Dense, &info, &one)) {
+            Some(Ok(selection)) => (selection.engine, "dense: the graph is a chain of dense layers".to_string()),
             refused => {
                 let engine = backend::open(choice, &info, &one)?.engine;
                 let why = match refused {
-                    Some(Err(why)) => format!("{}: not a dense chain ({why})", engine.name()),
+                    Some(Err(refusal)) => format!("{}: {refusal}", engine.name()),
                     _ => format!("{}: asked for", engine.name()),
                 };
                 (engine, why)
