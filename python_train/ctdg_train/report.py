@@ -14,7 +14,7 @@ matplotlib.use("Agg")  # files only, no display
 import matplotlib.pyplot as plt  # noqa: E402
 
 from .checkpoint import write_atomically  # noqa: E402
-from .suite import COLLECT_ENV_FLAGS, S_CTDG_ENV_FLAGS, S_CTDG_ENV_ITERATIONS  # noqa: E402
+from .suite import COLLECT_ENV_FLAGS, S_CTDG_ENV_FLAGS, s_ctdg_settings  # noqa: E402
 
 # log.csv columns drawn per framework: (panel title, columns)
 PANELS = {
@@ -58,10 +58,12 @@ def departures(args) -> str:
     if not args.env_flags:
         return ""
     envs = sorted(COLLECT_ENV_FLAGS.keys() | S_CTDG_ENV_FLAGS.keys())
-    return "; except on " + ", ".join(
-        f"{env} (collect `{' '.join(COLLECT_ENV_FLAGS.get(env, []))}`, S-CTDG `{' '.join(S_CTDG_ENV_FLAGS.get(env, []))}`"
-        f" for at most {S_CTDG_ENV_ITERATIONS.get(env, args.s_ctdg_iterations)} iterations)" for env in envs
-    ) + "; suite.py says why"
+    clauses = []
+    for env in envs:
+        iterations, flags = s_ctdg_settings(args, env)
+        clauses.append(f"{env} (collect `{' '.join(COLLECT_ENV_FLAGS.get(env, []))}`, S-CTDG `{' '.join(flags)}`"
+                       f" for at most {iterations} iterations)")
+    return "; except on " + ", ".join(clauses) + "; suite.py says why"
 
 
 def write_report(args, out: Path, results: list[dict], report: Path) -> None:

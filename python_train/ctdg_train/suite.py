@@ -163,13 +163,20 @@ def dataset_stages(args: Args, env: str, out: Path) -> list[Stage]:
     ]
 
 
+def s_ctdg_settings(args: Args, env: str) -> tuple[int, list[str]]:
+    """S-CTDG's iterations and extra flags on `env`: the env's own (S_CTDG_ENV_*) unless
+    --no-env-flags, its iteration cap never raising a smaller --s-ctdg-iterations."""
+    if not args.env_flags:
+        return args.s_ctdg_iterations, []
+    cap = S_CTDG_ENV_ITERATIONS.get(env, args.s_ctdg_iterations)
+    return min(args.s_ctdg_iterations, cap), S_CTDG_ENV_FLAGS.get(env, [])
+
+
 def model_stages(args: Args, env: str, framework: str, out: Path) -> list[Stage]:
     """Train, export and score one framework on one environment."""
     run, data, test = out / env / framework, out / env / "train.mcap", out / env / "test.mcap"
     if framework == "s-ctdg":
-        iterations, extra = args.s_ctdg_iterations, []
-        if args.env_flags:
-            iterations, extra = min(iterations, S_CTDG_ENV_ITERATIONS.get(env, iterations)), S_CTDG_ENV_FLAGS.get(env, [])
+        iterations, extra = s_ctdg_settings(args, env)
         budget = ["--iterations", str(iterations), "--patience", str(args.s_ctdg_patience),
                   "--eval-every", str(args.s_ctdg_eval_every), *extra]
     else:
