@@ -6,6 +6,7 @@ The file is written only after ONNX Runtime reproduces torch on random and real 
 batch sizes, and it is written to a temporary name first, so a failed export leaves nothing.
 
     python -m ctdg_train export --run run_dir --out model.onnx [--golden golden.json]
+    python -m ctdg_train export --run run_a run_b run_c --out model.onnx   # an S-CTDG ensemble
 """
 
 from __future__ import annotations
@@ -40,7 +41,8 @@ CHECKPOINTS = {"s-ctdg": s_ctdg.CHECKPOINT, "wre-ctdg": wre_ctdg.CHECKPOINT, "d3
 
 @dataclass
 class Args:
-    run: str = arg(help="run directory written by `train`, `wre-ctdg`, `d3qn` or `td3`")
+    run: tuple[str, ...] = arg(help="run directory written by `train`, `wre-ctdg`, `d3qn` or `td3`; several "
+                               "S-CTDG runs on one dataset export as one graph, their median (s_ctdg.Ensemble)")
     out: str = arg(help="ONNX file to write")
     golden: str | None = arg(None, "also write a JSON golden file: 8 real rows and torch's outputs")
     opset: int = arg(18, "ONNX opset (contract: 17 or later)")
@@ -172,17 +174,26 @@ def random_inputs(model: nn.Module, action_space: str, batch: int, rng: np.rando
     }
 
 
-def counterfactual_graph(run: str, framework: str) -> Graph:
-    """S-CTDG's G_sup, or WRe-CTDG's Algorithm 1 whole (abduction, prediction, reward) as one graph."""
-    module, ckpt = (s_ctdg if framework == "s-ctdg" else wre_ctdg).load_checkpoint(run)
+def counterfactual_graph(runs: tuple[str, ...], framework: str) -> Graph:
+    """S-CTDG's G_sup (one run, or the ensemble of several), or WRe-CTDG's Algorithm 1 whole
+    (abduction, prediction, reward) as one graph."""
+    loaded = [(s_ctdg if framework == "s-ctdg" else wre_ctdg).load_checkpoint(run) for run in runs]
+    first, ckpt = loaded[0]
     meta = ckpt["dataset_metadata"]
+    for run, (_, other) in zip(runs[1:], loaded[1:]):
+        if other["dataset_metadata"] != meta:
+            raise ValueError(f"{run} was trained on data described otherwise than {runs[0]}'s: "
+                             f"{other['dataset_metadata']} against {meta}")
+    module = first if len(loaded) == 1 else s_ctdg.Ensemble([m for m, _ in loaded])
+    # Each member held out its own validation episodes, so no split scores the ensemble: its
+    # figures are the members' mean (the test set's `validate` scores the ensemble itself).
+    val = {k: float(np.mean([c["val"][k] for _, c in loaded])) for k in ("mae_state", "mae_reward")}
     props = {"ctdg.format_version": FORMAT_VERSION, "ctdg.kind": "counterfactual", "ctdg.framework": framework,
              "ctdg.model_id": model_id(module), **shape_props(meta),
-             "ctdg.val_mae_state": repr(ckpt["val"]["mae_state"]),
-             "ctdg.val_mae_reward": repr(ckpt["val"]["mae_reward"])}
+             "ctdg.val_mae_state": repr(val["mae_state"]), "ctdg.val_mae_reward": repr(val["mae_reward"])}
     return Graph(module, module, INPUTS, OUTPUTS if framework == "s-ctdg" else WRE_OUTPUTS,
                  {k: v.numpy() for k, v in ckpt["val_sample"].items()},
-                 lambda batch, rng: random_inputs(module, meta["action_space"], batch, rng), props, ATOL)
+                 lambda batch, rng: random_inputs(first, meta["action_space"], batch, rng), props, ATOL)
 
 
 def policy_graph(run: str, algo: str) -> Graph:
@@ -240,11 +251,17 @@ def check_parity(graph: Graph, proto: onnx.ModelProto) -> float:
 def main(args: Args) -> None:
     if args.opset < 17:
         raise ValueError(f"the contract requires opset 17 or later, got {args.opset}")
-    found = [kind for kind, name in CHECKPOINTS.items() if (Path(args.run) / name).exists()]
-    if len(found) != 1:
-        raise ValueError(f"{args.run} must hold exactly one of {sorted(CHECKPOINTS.values())}, found {found}")
-    graph = (counterfactual_graph(args.run, found[0]) if found[0] in ("s-ctdg", "wre-ctdg")
-             else policy_graph(args.run, found[0]))
+    kinds = []
+    for run in args.run:
+        found = [kind for kind, name in CHECKPOINTS.items() if (Path(run) / name).exists()]
+        if len(found) != 1:
+            raise ValueError(f"{run} must hold exactly one of {sorted(CHECKPOINTS.values())}, found {found}")
+        kinds += found
+    kind = kinds[0]
+    if len(kinds) > 1 and set(kinds) != {"s-ctdg"}:
+        raise ValueError(f"only S-CTDG runs export as an ensemble; the runs hold {kinds}")
+    graph = (counterfactual_graph(args.run, kind) if kind in ("s-ctdg", "wre-ctdg")
+             else policy_graph(args.run[0], kind))
     graph.module.eval()
     graph.reference.eval()
 
@@ -263,7 +280,7 @@ def main(args: Args) -> None:
 
     out = Path(args.out)
     write_atomically(out, proto.SerializeToString())
-    print(f"wrote {out} ({found[0]}, opset {args.opset}, model_id {graph.props['ctdg.model_id']}, "
+    print(f"wrote {out} ({kind}{f' ensemble of {len(kinds)}' if len(kinds) > 1 else ''}, opset {args.opset}, model_id {graph.props['ctdg.model_id']}, "
           f"max |onnxruntime - torch| {worst:.2g})")
     if args.golden:
         rows = {k: v[:8] for k, v in graph.real.items()}

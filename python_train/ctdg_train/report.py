@@ -14,7 +14,7 @@ matplotlib.use("Agg")  # files only, no display
 import matplotlib.pyplot as plt  # noqa: E402
 
 from .checkpoint import write_atomically  # noqa: E402
-from .suite import COLLECT_ENV_FLAGS, S_CTDG_ENV_FLAGS, s_ctdg_settings  # noqa: E402
+from .suite import COLLECT_ENV_FLAGS, S_CTDG_ENV_FLAGS, runs, s_ctdg_settings  # noqa: E402
 
 # log.csv columns drawn per framework: (panel title, columns)
 PANELS = {
@@ -34,13 +34,16 @@ def read_log(path: Path) -> dict[str, list[float]]:
     return {k: [float(r[k]) for r in rows] for k in rows[0]} if rows else {}
 
 
-def plot_run(log: dict[str, list[float]], framework: str, title: str, path: Path) -> None:
+def plot_run(logs: list[dict[str, list[float]]], framework: str, title: str, path: Path) -> None:
+    """One panel per PANELS entry; an ensemble's members are drawn over each other, labelled by seed offset."""
     panels = PANELS[framework]
     fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.4), constrained_layout=True)
     for ax, (name, columns) in zip(axes, panels):
-        for c in columns:
-            ax.plot(log["iteration"], log[c], label=c, linestyle="--" if c.startswith("copy") else "-")
-        if "MAE" in name and all(v > 0 for c in columns for v in log[c]):
+        for i, log in enumerate(logs):
+            for c in columns:
+                ax.plot(log["iteration"], log[c], label=c + (f" (member {i})" if len(logs) > 1 else ""),
+                        linestyle="--" if c.startswith("copy") else "-")
+        if "MAE" in name and all(v > 0 for log in logs for c in columns for v in log[c]):
             ax.set_yscale("log")  # a zero (Acrobot's copied reward is exact) keeps it linear
         ax.set_title(name, fontsize=9)
         ax.set_xlabel("iteration")
@@ -60,9 +63,10 @@ def departures(args) -> str:
     envs = sorted(COLLECT_ENV_FLAGS.keys() | S_CTDG_ENV_FLAGS.keys())
     clauses = []
     for env in envs:
-        iterations, flags = s_ctdg_settings(args, env)
+        iterations, flags, members = s_ctdg_settings(args, env)
+        ensemble = f", the median of {members} generators from seeds {args.seed} to {args.seed + members - 1}" if members > 1 else ""
         clauses.append(f"{env} (collect `{' '.join(COLLECT_ENV_FLAGS.get(env, []))}`, S-CTDG `{' '.join(flags)}`"
-                       f" for at most {iterations} iterations)")
+                       f" for at most {iterations} iterations{ensemble})")
     return "; except on " + ", ".join(clauses) + "; suite.py says why"
 
 
@@ -84,7 +88,8 @@ def write_report(args, out: Path, results: list[dict], report: Path) -> None:
         f"{args.s_ctdg_eval_every}, "
         + (f"early stop after {args.s_ctdg_patience} passes without improvement; " if args.s_ctdg_patience
            else "no early stop; ")
-        + "the checkpoint kept is the best on the validation episodes of the training seed",
+        + "the checkpoint kept is the best on the validation episodes of the training seed "
+          "(an ensemble member's: its own seed)",
         f"- WRe-CTDG: {args.wre_iterations} iterations (thesis 10 000), the last checkpoint kept "
         "(choosing on ground truth would hand it the supervision it does without)",
         "- batch 32, Adam lr 1e-4, betas (0.5, 0.9) for both, as the thesis" + departures(args),
@@ -102,7 +107,10 @@ def write_report(args, out: Path, results: list[dict], report: Path) -> None:
         lines.append(
             f"| {r['env']} | {r['framework']} | {r['pairs']} | {r['mae_state']:.5f} | {r['copy_mae_state']:.5f} | "
             f"{r['copy_mae_state'] / r['mae_state']:.2f}x | {r['mae_reward']:.5f} | {r['copy_mae_reward']:.5f} | "
-            f"{t_state:.5f} | {t_reward:.5f} | {r['iteration']} / {r['iterations']} | {secs} |")
+            f"{t_state:.5f} | {t_reward:.5f} | {', '.join(map(str, r['iteration']))} / {r['iterations']} | {secs} |")
+    if any(r["members"] > 1 for r in results):
+        lines += ["", "An ensemble's row lists each member's kept iteration, and its training seconds are the "
+                  "members' summed (they train side by side)."]
     lines += ["", "Against the bars of the training-suite issue (state MAE on the test set):", ""]
     for r in results:
         ratio = r["copy_mae_state"] / r["mae_state"]
@@ -115,7 +123,7 @@ def write_report(args, out: Path, results: list[dict], report: Path) -> None:
               "the reward.", "", "## Training curves", ""]
     for r in results:
         name = f"{r['env']}-{r['framework']}.png"
-        plot_run(read_log(out / r["env"] / r["framework"] / "log.csv"), r["framework"],
-                 f"{r['framework']} on {r['env']}", figures / name)
+        logs = [read_log(run / "log.csv") for run in runs(args, r["env"], r["framework"], out)]
+        plot_run(logs, r["framework"], f"{r['framework']} on {r['env']}", figures / name)
         lines += [f"![{r['framework']} on {r['env']}](figures/{name})", ""]
     write_atomically(report / "RESULTS.md", "\n".join(lines))

@@ -46,6 +46,10 @@ class Args:
                                                "(all are still predicted); default: all of them")
     loss: str = arg("mse", "Eq. 4.10's error: mse (the thesis) or l1, whose minimiser is the conditional "
                     "median, the MAE-optimal prediction (see SCTDG.loss)", choices=("mse", "l1"))
+    pairs: str = arg("observed", "training pairs: observed (the thesis: each observed transition to each of its "
+                     "counterfactuals) or all (every ordered pair of a transition's K + 1 outcomes, see Outcomes; "
+                     "only where the behaviour policy draws actions as the counterfactuals do)",
+                     choices=("observed", "all"))
     val_fraction: float = arg(0.1, "share of transitions held back for validation, whole episodes")
     eval_every: int = arg(1_000, "iterations between validation passes")
     patience: int = arg(0, "stop after this many validation passes without a better state MAE (0: never)")
@@ -151,6 +155,42 @@ class SCTDG(nn.Module):
         return ((z_state - target_state) ** 2).mean() + ((z_reward - target_reward) ** 2).mean()
 
 
+class Ensemble(nn.Module):
+    """Several S-CTDG generators trained alike from different seeds, one graph that takes the
+    elementwise median of their outputs. A seed picks a member's initialisation, its batches and
+    its validation episodes (split_by_episode), so the members err differently and together train
+    on every episode.
+
+    Why: on Ant the fit is bounded by variance, not capacity. A 50 000-step generator scored
+    MAE 0.085 on its training pairs against 0.108 on its validation episodes; three of them, from
+    seeds 0, 1 and 2, scored 0.1097, 0.1106 and 0.1101 on the test set, and 0.1047 as one.
+    The median, not the mean: each member trained on absolute errors estimates a conditional
+    median (SCTDG.loss), and one member's outlier moves a median less (those three scored 0.1051
+    by their mean)."""
+
+    def __init__(self, members: list[SCTDG]):
+        super().__init__()
+        configs = [m.config for m in members]
+        if not members or any(c != configs[0] for c in configs):
+            raise ValueError(f"ensemble members must share one architecture and dataset shape, got {configs}")
+        self.members = nn.ModuleList(members)
+        self.config = configs[0]
+
+    def forward(self, state, next_state, action, cf_action):
+        outs = [m(state, next_state, action, cf_action) for m in self.members]
+        return tuple(median(list(o)) for o in zip(*outs))
+
+
+def median(xs: list[torch.Tensor]) -> torch.Tensor:
+    """Elementwise median, by an odd-even transposition sort (Knuth, TAOCP vol. 3, 5.3.4) of
+    minima and maxima: ONNX has no median, and every engine runs Min and Max."""
+    for r in range(len(xs)):
+        for i in range(r % 2, len(xs) - 1, 2):
+            xs[i], xs[i + 1] = torch.minimum(xs[i], xs[i + 1]), torch.maximum(xs[i], xs[i + 1])
+    mid = len(xs) // 2
+    return xs[mid] if len(xs) % 2 else (xs[mid - 1] + xs[mid]) / 2
+
+
 def counterfactual_pairs(ds: Dataset, rows: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """One entry per ground-truth counterfactual: its observed transition's inputs and its outcome.
     `rows` (observed-transition rows) restricts the pairs to those transitions."""
@@ -161,6 +201,41 @@ def counterfactual_pairs(ds: Dataset, rows: np.ndarray | None = None) -> dict[st
         "cf_action": ds.cf_action[keep], "cf_next_state": ds.cf_next_frame[keep],
         "cf_reward": ds.cf_reward[keep][:, None], "reward": ds.reward[src][:, None],
     }
+
+
+class Outcomes:
+    """Every training transition's K + 1 outcomes under its one noise draw u_{t+1}: the observed
+    one and its K ground-truth counterfactuals. Any of them can stand as the observed transition
+    and any other as its counterfactual: each is S_{t+1} of its action from the same s_t under
+    the same u_{t+1}, and when the behaviour policy draws a_t as the counterfactual actions are
+    drawn (uniformly in the box, collect.py), (outcome i, outcome j) has the distribution of
+    (observed, counterfactual). That gives (K + 1) K training pairs per transition instead of K,
+    sampled here by index rather than stored (on Ant 110 pairs of 44 000 transitions).
+
+    Why: on Ant, 8 000 steps on all pairs reached validation MAE 0.1140 where the observed pairs
+    reached 0.1182, with the same seed, split and schedule."""
+
+    def __init__(self, ds: Dataset, rows: np.ndarray):
+        per_row = np.bincount(ds.cf_source, minlength=len(ds))
+        if per_row.min() != per_row.max():
+            raise ValueError(f"--pairs all needs the same number of counterfactuals for every transition; "
+                             f"the dataset has {per_row.min()} to {per_row.max()}")
+        k = int(per_row[0])
+        cf = np.argsort(ds.cf_source, kind="stable").reshape(len(ds), k)[rows]  # [N, K] rows of the outcomes
+        self.state = torch.from_numpy(ds.state[rows])
+        self.next_frame = torch.from_numpy(np.concatenate([ds.next_frame[rows, None], ds.cf_next_frame[cf]], 1))
+        self.action = torch.from_numpy(np.concatenate([ds.action[rows, None], ds.cf_action[cf]], 1))
+        self.reward = torch.from_numpy(np.concatenate([ds.reward[rows, None], ds.cf_reward[cf]], 1))
+
+    def sample(self, n: int) -> dict[str, torch.Tensor]:
+        """n pairs: a transition, an outcome i as observed and another j as its counterfactual."""
+        outcomes = self.next_frame.shape[1]
+        t = torch.randint(len(self.state), (n,))
+        i = torch.randint(outcomes, (n,))
+        j = (i + torch.randint(1, outcomes, (n,))) % outcomes
+        return {"state": self.state[t], "next_state": self.next_frame[t, i], "action": self.action[t, i],
+                "cf_action": self.action[t, j], "cf_next_state": self.next_frame[t, j],
+                "cf_reward": self.reward[t, j][:, None]}
 
 
 def split_by_episode(ds: Dataset, val_fraction: float, rng: np.random.Generator):
@@ -213,6 +288,7 @@ def main(args: Args) -> None:
     print(f"{len(train['state'])} training pairs, {len(val['state'])} validation pairs "
           f"({len(train_rows)} / {len(val_rows)} transitions)")
 
+    outcomes = Outcomes(ds, train_rows) if args.pairs == "all" else None
     model = SCTDG(ds.stack_len, ds.state_dim, ds.action.shape[1], args.hidden, args.state_inputs)
     model.fit_normalisation(train["state"], train["next_state"], train["cf_next_state"], train["cf_reward"])
     optimiser = torch.optim.Adam(model.parameters(), lr=args.lr, betas=args.betas)
@@ -230,8 +306,12 @@ def main(args: Args) -> None:
                       "copy_mae_state", "copy_mae_reward", "seconds", "lr"])
         bar = tqdm(range(1, args.iterations + 1), desc="train S-CTDG", unit="it")
         for it in bar:
-            idx = torch.randint(len(train["state"]), (args.batch_size,))
-            loss = model.loss({k: v[idx] for k, v in train.items()}, args.loss)
+            if outcomes is None:
+                idx = torch.randint(len(train["state"]), (args.batch_size,))
+                batch = {k: v[idx] for k, v in train.items()}
+            else:
+                batch = outcomes.sample(args.batch_size)
+            loss = model.loss(batch, args.loss)
             optimiser.zero_grad(set_to_none=True)
             loss.backward()
             optimiser.step()

@@ -1,6 +1,7 @@
 """Training, ONNX export (contract §2.1, §2.3), the golden file and the validate tool."""
 
 import csv
+import dataclasses
 import json
 
 import numpy as np
@@ -12,7 +13,7 @@ import torch
 from ctdg_train.__main__ import main as cli
 from ctdg_train.dataset import DatasetWriter, read_dataset
 from ctdg_train.export import model_id
-from ctdg_train.s_ctdg import counterfactual_pairs, load_checkpoint
+from ctdg_train.s_ctdg import SCTDG, Ensemble, Outcomes, counterfactual_pairs, load_checkpoint, median
 from ctdg_train.validate import score
 
 INPUTS = ["state", "next_state", "action", "cf_action"]
@@ -110,3 +111,97 @@ def test_validate_refuses_a_mismatched_dataset(exported, tmp_path):
         pass
     with pytest.raises(ValueError, match="ctdg.stack_len is '2' but the dataset's stack_len is '3'"):
         score(str(exported[0]), str(tmp_path / "n3.mcap"))
+
+
+@pytest.fixture(scope="module")
+def second_run(tmp_path_factory, dataset_path):
+    """Another member: the same data and budget as run_dir, from another seed."""
+    path = tmp_path_factory.mktemp("run-seed1")
+    cli(["train", "--data", str(dataset_path), "--out", str(path), "--iterations", "200",
+         "--eval-every", "100", "--val-fraction", "0.3", "--seed", "1"])
+    return path
+
+
+@pytest.mark.parametrize("members", [1, 2, 3, 4, 5])
+def test_the_ensemble_takes_its_members_elementwise_median(members):
+    torch.manual_seed(members)
+    xs = [torch.randn(40, 9) for _ in range(members)]
+    torch.testing.assert_close(median(list(xs)), torch.stack(xs).quantile(0.5, dim=0))
+    nets = [SCTDG(2, 6, 3, hidden=(16,)) for _ in range(members)]
+    inputs = (torch.randn(40, 2, 6), torch.randn(40, 6), torch.eye(3)[torch.arange(40) % 3],
+              torch.eye(3)[torch.arange(40) % 2])
+    with torch.no_grad():
+        got = Ensemble(nets)(*inputs)
+        outs = [net(*inputs) for net in nets]
+    for i, g in enumerate(got):
+        torch.testing.assert_close(g, torch.stack([o[i] for o in outs]).quantile(0.5, dim=0))
+
+
+def test_an_ensemble_of_differing_members_is_refused():
+    with pytest.raises(ValueError, match="must share one architecture"):
+        Ensemble([SCTDG(2, 6, 3, hidden=(16,)), SCTDG(2, 6, 3, hidden=(32,))])
+
+
+def test_an_ensemble_exports_the_median_of_its_members(run_dir, second_run, dataset_path, tmp_path):
+    model = tmp_path / "ensemble.onnx"
+    cli(["export", "--run", str(run_dir), str(second_run), "--out", str(model), "--golden", str(tmp_path / "g.json")])
+    pairs = counterfactual_pairs(read_dataset(dataset_path))
+    inputs = {k: pairs[k][:257] for k in INPUTS}
+    got = ort.InferenceSession(str(model)).run(["cf_next_state", "cf_reward"], inputs)
+    members = [load_checkpoint(run)[0] for run in (run_dir, second_run)]
+    with torch.no_grad():
+        outs = [m(*(torch.from_numpy(inputs[k]) for k in INPUTS)) for m in members]
+    for i, g in enumerate(got):
+        # the median of two is their mean
+        np.testing.assert_allclose(g, (outs[0][i].numpy() + outs[1][i].numpy()) / 2, atol=1e-4, rtol=0)
+        assert np.abs(outs[0][i].numpy() - outs[1][i].numpy()).max() > 1e-2  # the members differ
+    props = {p.key: p.value for p in onnx.load(model).metadata_props}
+    vals = [load_checkpoint(run)[1]["val"]["mae_state"] for run in (run_dir, second_run)]
+    assert float(props["ctdg.val_mae_state"]) == pytest.approx(np.mean(vals))
+    assert props["ctdg.model_id"] != model_id(members[0])
+
+
+def test_an_ensemble_refuses_members_of_other_data_or_kind(run_dir, tmp_path):
+    other = tmp_path / "diabetes.mcap"
+    cli(["collect", "--env", "diabetes", "--transitions", "200", "--seed", "12", "--out", str(other)])
+    run = tmp_path / "diabetes-run"
+    cli(["train", "--data", str(other), "--out", str(run), "--iterations", "20", "--eval-every", "10",
+         "--val-fraction", "0.5"])
+    out = tmp_path / "bad.onnx"
+    with pytest.raises(ValueError, match=f"{run} was trained on data described otherwise than {run_dir}'s"):
+        cli(["export", "--run", str(run_dir), str(run), "--out", str(out)])
+    with pytest.raises(ValueError, match=f"{tmp_path} must hold exactly one of"):
+        cli(["export", "--run", str(run_dir), str(tmp_path), "--out", str(out)])
+    assert not out.exists()
+
+
+def test_all_pairs_are_true_outcome_pairs_of_one_transition(dataset_path, read):
+    ds = read(dataset_path)
+    rows = np.arange(0, len(ds), 3)
+    outcomes = Outcomes(ds, rows)
+    k = len(ds.cf_source) // len(ds)
+    assert outcomes.next_frame.shape == (len(rows), k + 1, 6)
+    batch = {name: v.numpy() for name, v in outcomes.sample(4000).items()}
+    # the transition each pair came from: its stacked state is unique to it
+    flat = ds.state[rows].reshape(len(rows), -1)
+    t = np.array([np.flatnonzero((flat == s.ravel()).all(1))[0] for s in batch["state"]])
+    seen = set()
+    for n, r in enumerate(rows[t]):
+        cf = np.flatnonzero(ds.cf_source == r)
+        outs = [(ds.action[r], ds.next_frame[r], ds.reward[r])] + [
+            (ds.cf_action[c], ds.cf_next_frame[c], ds.cf_reward[c]) for c in cf]
+        i = next(m for m, (a, f, _) in enumerate(outs) if (a == batch["action"][n]).all() and (f == batch["next_state"][n]).all())
+        j = next(m for m, (a, f, w) in enumerate(outs) if (a == batch["cf_action"][n]).all()
+                 and (f == batch["cf_next_state"][n]).all() and w == batch["cf_reward"][n, 0])
+        assert i != j
+        seen.add((i, j))
+    assert seen == {(i, j) for i in range(k + 1) for j in range(k + 1) if i != j}  # the observed one swaps too
+
+
+def test_all_pairs_need_as_many_counterfactuals_per_transition(dataset_path, read):
+    ds = read(dataset_path)
+    keep = np.ones(len(ds.cf_source), bool)
+    keep[0] = False
+    short = dataclasses.replace(ds, cf_source=ds.cf_source[keep])
+    with pytest.raises(ValueError, match="the same number of counterfactuals for every transition; the dataset has 1 to 2"):
+        Outcomes(short, np.arange(len(ds)))

@@ -89,3 +89,26 @@ def test_ant_gets_its_own_settings_unless_told_otherwise(tmp_path):
     # Other environments keep the thesis' settings.
     args = suite.Args(out=str(tmp_path))
     assert "--loss" not in suite.model_stages(args, "halfcheetah", "s-ctdg", tmp_path)[0].argv
+
+
+def test_ant_s_ctdg_is_an_ensemble_of_seeds_side_by_side(tmp_path):
+    from ctdg_train import suite
+
+    def stages(env, **flags):
+        return suite.model_stages(suite.Args(out=str(tmp_path), seed=5, **flags), env, "s-ctdg", tmp_path)
+
+    ant = stages("ant")
+    trains, (export, validate) = ant[:-2], ant[-2:]
+    members = suite.S_CTDG_ENV_MEMBERS["ant"]
+    assert members > 1
+    runs = [tmp_path / "ant" / "s-ctdg"] + [tmp_path / "ant" / f"s-ctdg-{i}" for i in range(1, members)]
+    assert [s.name for s in trains] == ["ant-s-ctdg-train"] + [f"ant-s-ctdg-train-{i}" for i in range(1, members)]
+    for stage, run, seed in zip(trains, runs, [str(5 + i) for i in range(members)], strict=True):
+        argv = stage.argv
+        assert (argv[argv.index("--out") + 1], argv[argv.index("--seed") + 1]) == (str(run), seed)
+        # the members differ in their seed and run directory only
+        assert [a for a in argv if a not in (str(run), seed)] == [a for a in trains[0].argv if a not in (str(runs[0]), "5")]
+    assert export.argv[:2 + members] == ["export", "--run", *map(str, runs)]
+    assert export.inputs == [run / "s_ctdg.pt" for run in runs]
+    assert validate.inputs[0] == runs[0] / "s-ctdg.onnx"
+    assert len(stages("ant", env_flags=False)) == len(stages("halfcheetah")) == 3  # one run each

@@ -78,6 +78,13 @@ def test_graph_interface_and_metadata(acrobot):
     assert (props["ctdg.env"], props["ctdg.stack_len"], props["ctdg.action_space"]) == ("Acrobot-v1", "2", "discrete:3")
 
 
+def test_only_s_ctdg_runs_make_an_ensemble(acrobot, run_dir, tmp_path):
+    out = tmp_path / "mixed.onnx"
+    with pytest.raises(ValueError, match=r"only S-CTDG runs export as an ensemble; the runs hold \['s-ctdg', 'wre-ctdg'\]"):
+        cli(["export", "--run", str(run_dir), str(acrobot), "--out", str(out)])
+    assert not out.exists()
+
+
 def test_onnx_is_algorithm_1(acrobot, read, dataset_path):
     """onnxruntime on real rows equals the torch steps of Algorithm 1 done one by one."""
     pairs = counterfactual_pairs(read(dataset_path))
