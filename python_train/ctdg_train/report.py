@@ -64,7 +64,8 @@ def departures(args) -> str:
     clauses = []
     for env in envs:
         iterations, flags, members = s_ctdg_settings(args, env)
-        ensemble = f", the median of {members} generators from seeds {args.seed} to {args.seed + members - 1}" if members > 1 else ""
+        seeds = ", ".join(str(args.seed + i) for i in range(members))
+        ensemble = f", the median of {members} generators from seeds {seeds}" if members > 1 else ""
         clauses.append(f"{env} (collect `{' '.join(COLLECT_ENV_FLAGS.get(env, []))}`, S-CTDG `{' '.join(flags)}`"
                        f" for at most {iterations} iterations{ensemble})")
     return "; except on " + ", ".join(clauses) + "; suite.py says why"
