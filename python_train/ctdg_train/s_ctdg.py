@@ -178,12 +178,13 @@ class Ensemble(nn.Module):
 
     def forward(self, state, next_state, action, cf_action):
         outs = [m(state, next_state, action, cf_action) for m in self.members]
-        return tuple(median(list(o)) for o in zip(*outs))
+        return tuple(median(o) for o in zip(*outs))
 
 
-def median(xs: list[torch.Tensor]) -> torch.Tensor:
+def median(tensors) -> torch.Tensor:
     """Elementwise median, by an odd-even transposition sort (Knuth, TAOCP vol. 3, 5.3.4) of
     minima and maxima: ONNX has no median, and every engine runs Min and Max."""
+    xs = list(tensors)  # sorted here, not in the caller's sequence
     for r in range(len(xs)):
         for i in range(r % 2, len(xs) - 1, 2):
             xs[i], xs[i + 1] = torch.minimum(xs[i], xs[i + 1]), torch.maximum(xs[i], xs[i + 1])

@@ -126,7 +126,7 @@ def second_run(tmp_path_factory, dataset_path):
 def test_the_ensemble_takes_its_members_elementwise_median(members):
     torch.manual_seed(members)
     xs = [torch.randn(40, 9) for _ in range(members)]
-    torch.testing.assert_close(median(list(xs)), torch.stack(xs).quantile(0.5, dim=0))
+    torch.testing.assert_close(median(xs), torch.stack(xs).quantile(0.5, dim=0))
     nets = [SCTDG(2, 6, 3, hidden=(16,)) for _ in range(members)]
     inputs = (torch.randn(40, 2, 6), torch.randn(40, 6), torch.eye(3)[torch.arange(40) % 3],
               torch.eye(3)[torch.arange(40) % 2])
@@ -161,7 +161,7 @@ def test_an_ensemble_exports_the_median_of_its_members(run_dir, second_run, data
     assert props["ctdg.model_id"] != model_id(members[0])
 
 
-def test_an_ensemble_refuses_members_of_other_data_or_kind(run_dir, tmp_path):
+def test_an_ensemble_refuses_members_of_other_data_or_without_a_checkpoint(run_dir, tmp_path):
     other = tmp_path / "diabetes.mcap"
     cli(["collect", "--env", "diabetes", "--transitions", "200", "--seed", "12", "--out", str(other)])
     run = tmp_path / "diabetes-run"
