@@ -49,7 +49,8 @@ pub struct AugmentOptions {
     /// The dataset grows by this factor: `factor - 1` counterfactuals per observed transition.
     pub factor: u32,
     pub seed: u64,
-    /// Model rows per batch (a transition's counterfactuals stay in one batch).
+    /// Model rows per batch, at most [`MAX_BATCH`]; a transition's counterfactuals may span
+    /// batches, so memory does not grow with the factor.
     pub batch: usize,
     /// Draw a progress bar on standard error.
     pub progress: bool,
@@ -74,19 +75,21 @@ pub struct AugmentReport {
     pub backend: &'static str,
 }
 
-/// Draws `count` counterfactual actions for observed transition `index` whose action was
-/// `observed` (discrete): uniformly among the *other* actions; (box): uniformly in the box.
-/// Appends each as the model sees it to `model_input` (one-hot, or the box values) and, for
-/// discrete spaces, its index to `indices`.
+/// The largest `--batch`: the engines' working memory grows with the rows of a batch.
+pub const MAX_BATCH: usize = 65_536;
+
+/// Draws `count` counterfactual actions from `draws`, the stream of an observed transition
+/// whose action was `observed` (discrete): uniformly among the *other* actions; (box):
+/// uniformly in the box. Appends each as the model sees it to `model_input` (one-hot, or the
+/// box values) and, for discrete spaces, its index to `indices`.
 fn draw_actions(
     space: ActionSpace,
-    (seed, index): (u64, u64),
+    draws: &mut Rng,
     observed: u32,
-    count: u32,
+    count: usize,
     model_input: &mut Vec<f32>,
     indices: &mut Vec<u32>,
 ) {
-    let mut draws = Rng::keyed(seed, index);
     for _ in 0..count {
         match space {
             ActionSpace::Discrete(n) => {
@@ -142,10 +145,24 @@ fn check_transition(t: &proto::Transition, spec: &Spec, action: &mut Vec<f32>) -
     Ok(())
 }
 
-/// An observed transition of a slot.
+/// An observed transition of a slot, and which of the slot's rows hold its counterfactuals:
+/// all of them, or the part that fitted (the rest are in the next slots).
 struct Observed {
     header: MessageHeader,
     transition: proto::Transition,
+    first_row: usize,
+    rows: usize,
+}
+
+impl Observed {
+    fn empty() -> Observed {
+        let header = MessageHeader { channel_id: 0, sequence: 0, log_time: 0, publish_time: 0 };
+        Observed { header, transition: proto::Transition::default(), first_row: 0, rows: 0 }
+    }
+
+    fn holds(&self, row: usize) -> bool {
+        (self.first_row..self.first_row + self.rows).contains(&row)
+    }
 }
 
 /// One batch in flight through the pipeline: the records read since the previous slot, in
@@ -194,6 +211,9 @@ impl Slot {
     }
 }
 
+/// A slot is handed on once it holds this many records, even with few model rows (factor 1).
+const MAX_RECORDS_PER_SLOT: usize = 4096;
+
 /// Stage 1: reads records into slots; decodes, checks and expands observed transitions.
 struct Reader<'a> {
     dataset: &'a Dataset,
@@ -201,7 +221,8 @@ struct Reader<'a> {
     factor: u32,
     seed: u64,
     rows_per_batch: usize,
-    /// The observed action as the model sees it, reused.
+    /// The transition being expanded and its observed action as the model sees it, reused.
+    current: Observed,
     action: Vec<f32>,
     progress: ProgressBar,
     observed: u64,
@@ -222,16 +243,26 @@ impl Reader<'_> {
         while let Some(record) = records.next() {
             let record = record?;
             self.copied += 1;
-            if let Record::Message { channel_id, header, data } = &record {
-                if *channel_id == self.dataset.transitions_channel {
-                    self.expand(&mut slot, *header, data)?;
+            let observed = match &record {
+                Record::Message { channel_id, header, data } if *channel_id == self.dataset.transitions_channel => {
+                    self.current.header = *header;
+                    decode_transition_into(data, &mut self.current.transition)?;
+                    true
                 }
-            }
+                _ => false,
+            };
+            // The record goes first, so that its counterfactuals are written after it.
             slot.records.push(record);
-            if slot.batch.rows() >= self.rows_per_batch {
-                match self.hand_over(slot, &mut records, free, full)? {
+            if observed {
+                match self.expand(slot, &mut records, free, full)? {
                     Some(next) => slot = next,
                     None => return Ok(()), // a later stage stopped; it reports why
+                }
+            }
+            if slot.batch.rows() >= self.rows_per_batch || slot.records.len() >= MAX_RECORDS_PER_SLOT {
+                match self.hand_over(slot, &mut records, free, full)? {
+                    Some(next) => slot = next,
+                    None => return Ok(()),
                 }
             }
         }
@@ -256,35 +287,52 @@ impl Reader<'_> {
         }))
     }
 
-    fn expand(&mut self, slot: &mut Slot, header: MessageHeader, data: &[u8]) -> Result<()> {
-        if slot.used == slot.observed.len() {
-            slot.observed.push(Observed { header, transition: proto::Transition::default() });
-        }
-        let entry = &mut slot.observed[slot.used];
-        entry.header = header;
-        decode_transition_into(data, &mut entry.transition)?;
-        let t = &entry.transition;
+    /// Checks the transition in `self.current` and adds its `factor - 1` model rows to `slot`,
+    /// handing full slots on as it goes. Returns the slot to go on with (`None` once the later
+    /// stages are gone).
+    fn expand(
+        &mut self,
+        mut slot: Slot,
+        records: &mut Records,
+        free: &Receiver<Slot>,
+        full: &SyncSender<Result<Slot>>,
+    ) -> Result<Option<Slot>> {
         self.action.clear();
-        check_transition(t, &self.spec, &mut self.action)?;
-        // One model row per counterfactual: the observed inputs repeated, a drawn a' each.
-        let batch = &mut slot.batch;
-        for _ in 1..self.factor {
-            batch.state.extend_from_slice(&t.state);
-            batch.next_state.extend_from_slice(&t.next_frame);
-            batch.action.extend_from_slice(&self.action);
+        check_transition(&self.current.transition, &self.spec, &mut self.action)?;
+        let t = &self.current.transition;
+        let mut draws = Rng::keyed(self.seed, t.index);
+        let mut left = (self.factor - 1) as usize;
+        while left > 0 {
+            let rows = left.min(self.rows_per_batch.saturating_sub(slot.batch.rows()));
+            if rows == 0 {
+                match self.hand_over(slot, records, free, full)? {
+                    Some(next) => slot = next,
+                    None => return Ok(None),
+                }
+                continue;
+            }
+            let t = &self.current.transition;
+            if slot.used == slot.observed.len() {
+                slot.observed.push(Observed::empty());
+            }
+            let entry = &mut slot.observed[slot.used];
+            entry.header = self.current.header;
+            entry.transition.clone_from(t);
+            (entry.first_row, entry.rows) = (slot.batch.rows(), rows);
+            // One model row per counterfactual: the observed inputs repeated, a drawn a' each.
+            let batch = &mut slot.batch;
+            for _ in 0..rows {
+                batch.state.extend_from_slice(&t.state);
+                batch.next_state.extend_from_slice(&t.next_frame);
+                batch.action.extend_from_slice(&self.action);
+            }
+            draw_actions(self.spec.action_space, &mut draws, t.discrete_action, rows, &mut batch.cf_action, &mut slot.cf_indices);
+            slot.used += 1;
+            left -= rows;
         }
-        draw_actions(
-            self.spec.action_space,
-            (self.seed, t.index),
-            t.discrete_action,
-            self.factor - 1,
-            &mut batch.cf_action,
-            &mut slot.cf_indices,
-        );
-        slot.used += 1;
         self.observed += 1;
         self.progress.inc(1);
-        Ok(())
+        Ok(Some(slot))
     }
 }
 
@@ -292,7 +340,6 @@ impl Reader<'_> {
 struct Writer {
     output: Output,
     channel: u16,
-    factor: u32,
     state_dim: usize,
     action_space: ActionSpace,
     message: proto::Transition,
@@ -315,10 +362,10 @@ impl Writer {
         for record in &slot.records {
             self.output.copy(record)?;
         }
-        let (d, per) = (self.state_dim, (self.factor - 1) as usize);
+        let d = self.state_dim;
         let width = slot.batch.cf_action.len() / slot.batch.rows().max(1);
-        for (i, source) in slot.observed[..slot.used].iter().enumerate() {
-            for row in i * per..(i + 1) * per {
+        for source in &slot.observed[..slot.used] {
+            for row in source.first_row..source.first_row + source.rows {
                 let t = &source.transition;
                 let m = &mut self.message;
                 m.index = self.written;
@@ -394,6 +441,57 @@ fn predict(model: &mut CounterfactualModel, slot: &mut Slot) -> Result<NonFinite
 /// Slots in circulation: one being read, one at the model, one being written.
 const SLOTS: usize = 3;
 
+/// Refuses a factor whose output could not be written: more counterfactuals than a count can
+/// hold, or more bytes than the destination's filesystem has free. Each counterfactual
+/// carries at least its generated frame and reward, four bytes a float, however well the
+/// rest compresses.
+fn check_room(dataset: &Dataset, options: &AugmentOptions) -> Result<()> {
+    let per = u64::from(options.factor - 1);
+    let floats = dataset.spec.state_dim.unwrap_or(0) as u64 + 1;
+    let too_many = || {
+        Error::Usage(format!(
+            "--factor {} asks for {} x {per} counterfactuals, more than a 64-bit count holds",
+            options.factor, dataset.transitions
+        ))
+    };
+    let count = dataset.transitions.checked_mul(per).ok_or_else(too_many)?;
+    let bytes = count.checked_mul(4 * floats).ok_or_else(too_many)?;
+    let dir = match options.output.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p,
+        _ => std::path::Path::new("."),
+    };
+    if let Some(free) = free_bytes(dir) {
+        if bytes > free {
+            return Err(Error::Usage(format!(
+                "--factor {} asks for {count} counterfactuals, at least {:.1} GB of output, and the filesystem of {} has {:.1} GB free; choose a smaller factor",
+                options.factor,
+                bytes as f64 * 1e-9,
+                options.output.display(),
+                free as f64 * 1e-9
+            )));
+        }
+    }
+    Ok(())
+}
+
+/// Bytes free to this process on the filesystem of `dir`, if the system says.
+fn free_bytes(dir: &std::path::Path) -> Option<u64> {
+    use std::os::unix::ffi::OsStrExt;
+    let path = std::ffi::CString::new(dir.as_os_str().as_bytes()).ok()?;
+    let mut stat = std::mem::MaybeUninit::<libc::statvfs>::uninit();
+    // SAFETY: `path` is NUL-terminated and `stat` is written by a successful call.
+    let stat = unsafe {
+        if libc::statvfs(path.as_ptr(), stat.as_mut_ptr()) != 0 {
+            return None;
+        }
+        stat.assume_init()
+    };
+    // The fields' widths differ between platforms.
+    #[allow(clippy::useless_conversion)]
+    let (blocks, size) = (u64::from(stat.f_bavail), u64::from(stat.f_frsize));
+    Some(blocks.saturating_mul(size))
+}
+
 /// Augments `dataset` with `model` into `options.output` (see the module documentation).
 /// Checks everything it can before writing; on any failure the output does not appear.
 pub fn augment(dataset: &Dataset, model: &mut CounterfactualModel, options: &AugmentOptions) -> Result<AugmentReport> {
@@ -401,8 +499,8 @@ pub fn augment(dataset: &Dataset, model: &mut CounterfactualModel, options: &Aug
     if options.factor < 1 {
         return Err(Error::Usage(format!("--factor {} is below 1; 1 copies the dataset, 4 quadruples it", options.factor)));
     }
-    if options.batch == 0 {
-        return Err(Error::Usage("--batch 0: a batch needs at least one row".into()));
+    if !(1..=MAX_BATCH).contains(&options.batch) {
+        return Err(Error::Usage(format!("--batch {}: a batch has 1 to {MAX_BATCH} rows", options.batch)));
     }
     dataset.spec.check_model(&model.spec)?;
     if let ActionSpace::Discrete(1) = dataset.spec.action_space {
@@ -421,15 +519,15 @@ pub fn augment(dataset: &Dataset, model: &mut CounterfactualModel, options: &Aug
     let backend = model.engine().name();
     let spec = model.spec.clone();
 
-    let mut output = Output::create(&options.output, &dataset.path, &dataset.profile)?;
-    let ids = dataset.free_ids();
+    check_room(dataset, options)?;
+    let mut output = Output::create(&options.output, &[&dataset.path, &model.info.path], &dataset.profile)?;
+    let ids = dataset.free_ids()?;
     output.add_transition_channel(COUNTERFACTUALS_TOPIC, ids)?;
     let mut message = proto::Transition { origin: proto::Origin::Counterfactual as i32, ..Default::default() };
     message.generator = model_id.clone();
     let writer = Writer {
         output,
         channel: ids.1,
-        factor: options.factor,
         state_dim: spec.state_dim.unwrap_or(0),
         action_space: spec.action_space,
         message,
@@ -453,6 +551,7 @@ pub fn augment(dataset: &Dataset, model: &mut CounterfactualModel, options: &Aug
         factor: options.factor,
         seed: options.seed,
         rows_per_batch: options.batch,
+        current: Observed::empty(),
         action: Vec::new(),
         progress: progress.clone(),
         observed: 0,
@@ -467,7 +566,6 @@ pub fn augment(dataset: &Dataset, model: &mut CounterfactualModel, options: &Aug
     for _ in 0..SLOTS {
         free_tx.send(Slot::new(&spec)).expect("the channel holds every slot");
     }
-    let per = (options.factor - 1) as usize;
     let (mut non_finite, mut first_bad) = (0u64, None);
     let (model_result, written) = std::thread::scope(|scope| {
         let reader_thread = scope.spawn(|| reader.run(free_rx, full_tx));
@@ -492,7 +590,7 @@ pub fn augment(dataset: &Dataset, model: &mut CounterfactualModel, options: &Aug
                     // Nothing of this run will be kept: keep counting, stop writing.
                     non_finite += found.count;
                     if let (None, Some(row)) = (first_bad, found.first_row) {
-                        first_bad = Some(slot.observed[row / per].transition.index);
+                        first_bad = slot.observed[..slot.used].iter().find(|o| o.holds(row)).map(|o| o.transition.index);
                     }
                     slot.clear();
                     let _ = free_tx.send(slot);
@@ -551,7 +649,7 @@ mod tests {
         for index in 0..2000 {
             let observed = (index % 5) as u32;
             let (mut one_hot, mut indices) = (Vec::new(), Vec::new());
-            draw_actions(ActionSpace::Discrete(5), (7, index), observed, 3, &mut one_hot, &mut indices);
+            draw_actions(ActionSpace::Discrete(5), &mut Rng::keyed(7, index), observed, 3, &mut one_hot, &mut indices);
             assert_eq!(one_hot.len(), 15);
             for (row, &k) in indices.iter().enumerate() {
                 assert_ne!(k, observed);
@@ -569,7 +667,7 @@ mod tests {
         let space = ActionSpace::Box { dim: 6, low: -1.0, high: 1.0 };
         let draw = |index| {
             let (mut values, mut indices) = (Vec::new(), Vec::new());
-            draw_actions(space, (3, index), 0, 4, &mut values, &mut indices);
+            draw_actions(space, &mut Rng::keyed(3, index), 0, 4, &mut values, &mut indices);
             assert!(indices.is_empty());
             values
         };

@@ -1,13 +1,18 @@
 //! The dataset layer: ctdg datasets in MCAP (contract §1), read as a stream and rewritten
 //! safely. It knows nothing of models.
 //!
+//! - [`Source`] holds the bytes: a regular file in place, a pipe copied once into an unnamed
+//!   temporary file, so that every pass reads the same bytes.
 //! - [`Dataset::open`] checks a file end to end before anything else happens: MCAP magic at
 //!   both ends, every record and chunk readable, the `ctdg.dataset` record present and valid,
 //!   the `/ctdg/transitions` channel of the right schema. It also gathers what `inspect` shows.
 //! - [`Records`] streams every record of the data section in file order, decompressing chunks
-//!   as it goes, so memory is bounded by the largest chunk, not the file.
+//!   as it goes, so memory is bounded by the largest record, not the file; no length field
+//!   is trusted beyond what the file holds.
 //! - [`Output`] writes a new MCAP to a temporary file beside its destination and renames it
-//!   over the destination only in [`Output::commit`]; dropped uncommitted, it leaves nothing.
+//!   over the destination only in [`Output::commit`]; dropped uncommitted, or on a signal
+//!   through [`remove_partials`], it leaves nothing, and the next run removes what a killed
+//!   one left.
 //!
 //! ```no_run
 //! use ctdg_infer::dataset::{Dataset, Record};
@@ -28,11 +33,13 @@ use std::{
     collections::BTreeMap,
     fs::{self, File},
     io::{BufReader, BufWriter, Read},
+    os::unix::fs::{FileExt, MetadataExt},
     path::{Path, PathBuf},
+    sync::{Arc, Mutex, MutexGuard},
 };
 
 use mcap::{
-    records::{self, MessageHeader},
+    records::{self, op, MessageHeader},
     sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions},
     McapError,
 };
@@ -62,6 +69,8 @@ pub struct ChannelSummary {
 #[derive(Debug, Clone)]
 pub struct Dataset {
     pub path: PathBuf,
+    /// The bytes, read once per pass.
+    pub source: Source,
     /// The MCAP header's profile, kept by rewrites.
     pub profile: String,
     /// The `ctdg.dataset` record as written.
@@ -85,13 +94,20 @@ pub struct Dataset {
 impl Dataset {
     /// Reads the whole file once to check it (see the module documentation).
     pub fn open(path: &Path) -> Result<Dataset> {
+        Dataset::from_source(Source::open(path)?)
+    }
+
+    /// Checks `source` as [`Dataset::open`] does.
+    pub fn from_source(source: Source) -> Result<Dataset> {
+        let path = source.path.clone();
+        let path = path.as_path();
         let mut schemas: BTreeMap<u16, (String, String)> = BTreeMap::new();
         let mut channels: BTreeMap<u16, ChannelSummary> = BTreeMap::new();
         let mut record = None;
         let mut metadata_names = Vec::new();
         let mut attachments = 0;
         let mut time_span: Option<(u64, u64)> = None;
-        let mut records = Records::open(path)?;
+        let mut records = Records::open(&source)?;
         for item in records.by_ref() {
             match item? {
                 Record::Schema { header, .. } => {
@@ -159,6 +175,7 @@ impl Dataset {
         }
         Ok(Dataset {
             path: path.to_path_buf(),
+            source,
             profile: records.profile,
             record,
             spec,
@@ -175,14 +192,18 @@ impl Dataset {
 
     /// The smallest schema id and channel id that the file does not use, for a new channel
     /// that cannot collide with any record copied through.
-    pub fn free_ids(&self) -> (u16, u16) {
-        let free = |used: Vec<u16>| (1..=u16::MAX).find(|id| !used.contains(id)).expect("fewer than 65535 ids in use");
-        (free(self.schema_ids.clone()), free(self.channels.iter().map(|c| c.id).collect()))
+    pub fn free_ids(&self) -> Result<(u16, u16)> {
+        let free = |used: Vec<u16>, what: &str| {
+            (1..=u16::MAX).find(|id| !used.contains(id)).ok_or_else(|| {
+                Error::Usage(format!("{}: every {what} id is in use; there is none left for a new channel", self.path.display()))
+            })
+        };
+        Ok((free(self.schema_ids.clone(), "schema")?, free(self.channels.iter().map(|c| c.id).collect(), "channel")?))
     }
 
     /// Streams the file's records again, in order.
     pub fn records(&self) -> Result<Records> {
-        Records::open(&self.path)
+        Records::open(&self.source)
     }
 }
 
@@ -224,10 +245,95 @@ pub enum Record {
     Metadata(records::Metadata),
 }
 
+/// Where a dataset's bytes come from, opened once and read by position for every pass. A
+/// regular file is read in place; anything else (a pipe, `/dev/stdin`) can be read only once,
+/// so it is first copied into an unnamed temporary file, which the system deletes with the
+/// last handle, whatever ends the process.
+#[derive(Debug, Clone)]
+pub struct Source {
+    path: PathBuf,
+    file: Arc<File>,
+    len: u64,
+}
+
+impl Source {
+    pub fn open(path: &Path) -> Result<Source> {
+        let mut file = File::open(path).map_err(Error::io(path))?;
+        let meta = file.metadata().map_err(Error::io(path))?;
+        if meta.is_dir() {
+            return Err(Error::Usage(format!("{} is a directory, not a dataset file", path.display())));
+        }
+        if meta.is_file() {
+            return Ok(Source { path: path.to_path_buf(), file: Arc::new(file), len: meta.len() });
+        }
+        let mut spool = tempfile::tempfile().map_err(|e| Error::Io {
+            path: std::env::temp_dir(),
+            error: std::io::Error::new(e.kind(), format!("cannot make a temporary file to hold the streamed input: {e}")),
+        })?;
+        let len = std::io::copy(&mut file, &mut spool).map_err(Error::io(path))?;
+        Ok(Source { path: path.to_path_buf(), file: Arc::new(spool), len })
+    }
+
+    pub fn len(&self) -> u64 {
+        self.len
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    /// Whether the bytes start with the MCAP magic.
+    pub fn is_mcap(&self) -> Result<bool> {
+        let mut magic = [0u8; 8];
+        let got = read_up_to(&mut self.reader(), &mut magic).map_err(Error::io(&self.path))?;
+        Ok(got == magic.len() && magic == mcap::MAGIC)
+    }
+
+    /// A reader of the bytes from the start, independent of any other.
+    fn reader(&self) -> impl Read {
+        At { file: self.file.clone(), offset: 0, end: self.len }
+    }
+}
+
+/// Positional reads of a shared file, up to the length it had when opened.
+struct At {
+    file: Arc<File>,
+    offset: u64,
+    end: u64,
+}
+
+impl Read for At {
+    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+        let left = usize::try_from(self.end - self.offset).unwrap_or(usize::MAX);
+        let want = buf.len().min(left);
+        let n = self.file.read_at(&mut buf[..want], self.offset)?;
+        self.offset += n as u64;
+        Ok(n)
+    }
+}
+
+fn read_up_to(source: &mut impl Read, buf: &mut [u8]) -> std::io::Result<usize> {
+    let mut filled = 0;
+    while filled < buf.len() {
+        match source.read(&mut buf[filled..]) {
+            Ok(0) => break,
+            Ok(n) => filled += n,
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+            Err(e) => return Err(e),
+        }
+    }
+    Ok(filled)
+}
+
+/// The most bytes handed to the MCAP reader at once. The reader asks for a whole record at a
+/// time, and a damaged length field can ask for exabytes: its buffer grows only by what was
+/// really read.
+const READ_PIECE: usize = 1 << 20;
+
 /// Streaming reader of a file's data section (see the module documentation).
 pub struct Records {
     path: PathBuf,
-    file: BufReader<File>,
+    source: Box<dyn Read + Send>,
     reader: LinearReader,
     /// Schemas and channels seen so far, to refuse records that name unknown ones.
     schemas: Vec<u16>,
@@ -240,21 +346,20 @@ pub struct Records {
 }
 
 impl Records {
-    pub fn open(path: &Path) -> Result<Records> {
-        let mut file = File::open(path).map_err(Error::io(path))?;
-        let mut magic = [0u8; 8];
-        let got = read_up_to(&mut file, &mut magic).map_err(Error::io(path))?;
-        if got < magic.len() || magic != mcap::MAGIC {
+    pub fn open(source: &Source) -> Result<Records> {
+        if !source.is_mcap()? {
             return Err(Error::Mcap {
-                path: path.to_path_buf(),
+                path: source.path.clone(),
                 why: "not an MCAP file (it does not start with the MCAP magic bytes)".into(),
             });
         }
-        let file = BufReader::with_capacity(1 << 20, File::open(path).map_err(Error::io(path))?);
-        let options = LinearReaderOptions::default().with_validate_chunk_crcs(true);
+        // No record, not even one decompressed from a chunk, is longer than the file: the
+        // reader reserves a record's claimed length before reading it.
+        let limit = usize::try_from(source.len).unwrap_or(usize::MAX);
+        let options = LinearReaderOptions::default().with_validate_chunk_crcs(true).with_record_length_limit(limit);
         Ok(Records {
-            path: path.to_path_buf(),
-            file,
+            path: source.path.clone(),
+            source: Box::new(BufReader::with_capacity(READ_PIECE, source.reader())),
             reader: LinearReader::new_with_options(options),
             schemas: Vec::new(),
             channels: Vec::new(),
@@ -276,20 +381,87 @@ impl Records {
                     .into(),
             ),
             McapError::BadMagic => self.damaged("damaged MCAP: bad magic bytes".into()),
+            McapError::RecordTooLarge { opcode, len } => self.damaged(format!(
+                "damaged MCAP: a record (opcode 0x{opcode:02x}) claims {len} bytes, more than the whole file holds"
+            )),
+            McapError::ChunkTooLarge(len) => {
+                self.damaged(format!("damaged MCAP: a chunk claims {len} bytes, more than the whole file holds"))
+            }
             other => self.damaged(format!("damaged MCAP: {other}")),
         }
     }
 }
 
-fn read_up_to(file: &mut File, buf: &mut [u8]) -> std::io::Result<usize> {
-    let mut filled = 0;
-    while filled < buf.len() {
-        match file.read(&mut buf[filled..])? {
-            0 => break,
-            n => filled += n,
+/// Checks that every length prefix inside a record's body stays inside the body, before the
+/// mcap crate parses it: its parsers reserve a string's claimed length before reading it, and
+/// slice an attachment by its claimed length. Only the records [`Records`] parses are checked.
+fn check_layout(opcode: u8, body: &[u8]) -> std::result::Result<(), String> {
+    struct Fields<'a> {
+        body: &'a [u8],
+        at: usize,
+    }
+    impl Fields<'_> {
+        fn take(&mut self, n: u64, what: &str) -> std::result::Result<&[u8], String> {
+            let left = self.body.len() - self.at;
+            if n > left as u64 {
+                return Err(format!("its {what} claims {n} bytes where {left} remain"));
+            }
+            let field = &self.body[self.at..self.at + n as usize];
+            self.at += n as usize;
+            Ok(field)
+        }
+        fn fixed(&mut self, n: u64) -> std::result::Result<(), String> {
+            self.take(n, "header").map(drop)
+        }
+        fn prefixed<const N: usize>(&mut self, what: &str) -> std::result::Result<&[u8], String> {
+            let mut len = [0u8; 8];
+            len[..N].copy_from_slice(self.take(N as u64, what)?);
+            self.take(u64::from_le_bytes(len), what)
+        }
+        /// A map of strings: a u32 byte length, then key and value strings.
+        fn map(&mut self) -> std::result::Result<(), String> {
+            let mut inner = Fields { body: self.prefixed::<4>("map")?, at: 0 };
+            while inner.at < inner.body.len() {
+                inner.prefixed::<4>("map key")?;
+                inner.prefixed::<4>("map value")?;
+            }
+            Ok(())
         }
     }
-    Ok(filled)
+    let mut f = Fields { body, at: 0 };
+    match opcode {
+        op::HEADER => {
+            f.prefixed::<4>("profile")?;
+            f.prefixed::<4>("library")?;
+        }
+        op::SCHEMA => {
+            f.fixed(2)?;
+            f.prefixed::<4>("name")?;
+            f.prefixed::<4>("encoding")?;
+            f.prefixed::<4>("data")?;
+        }
+        op::CHANNEL => {
+            f.fixed(4)?;
+            f.prefixed::<4>("topic")?;
+            f.prefixed::<4>("message encoding")?;
+            f.map()?;
+        }
+        op::MESSAGE => f.fixed(22)?,
+        op::ATTACHMENT => {
+            f.fixed(16)?;
+            f.prefixed::<4>("name")?;
+            f.prefixed::<4>("media type")?;
+            f.prefixed::<8>("data")?;
+            f.fixed(4)?;
+        }
+        op::METADATA => {
+            f.prefixed::<4>("name")?;
+            f.map()?;
+        }
+        op::DATA_END => f.fixed(4)?,
+        _ => {}
+    }
+    Ok(())
 }
 
 impl Iterator for Records {
@@ -299,45 +471,50 @@ impl Iterator for Records {
         if self.done {
             return None;
         }
+        let item = self.next_record();
+        if !matches!(item, Some(Ok(_))) {
+            self.done = true;
+        }
+        item
+    }
+}
+
+impl Records {
+    fn next_record(&mut self) -> Option<Result<Record>> {
         loop {
-            let event = match self.reader.next_event() {
-                None => {
-                    self.done = true;
-                    return None;
-                }
-                Some(Err(e)) => {
-                    self.done = true;
-                    return Some(Err(self.explain(e)));
-                }
-                Some(Ok(event)) => event,
-            };
-            let (opcode, body) = match event {
-                LinearReadEvent::ReadRequest(need) => {
+            let (opcode, body) = match self.reader.next_event()? {
+                Err(e) => return Some(Err(self.explain(e))),
+                Ok(LinearReadEvent::ReadRequest(need)) => {
                     if let Err(e) = self.feed(need) {
-                        self.done = true;
                         return Some(Err(e));
                     }
                     continue;
                 }
-                LinearReadEvent::Record { opcode, data } => (opcode, data),
+                Ok(LinearReadEvent::Record { opcode, data }) => (opcode, data),
             };
+            // Indexes, statistics and unknown records are not needed: a rewrite makes its own.
+            if !matches!(
+                opcode,
+                op::HEADER | op::SCHEMA | op::CHANNEL | op::MESSAGE | op::ATTACHMENT | op::METADATA | op::DATA_END
+            ) {
+                continue;
+            }
+            if let Err(why) = check_layout(opcode, body) {
+                let why = format!("damaged MCAP: a record (opcode 0x{opcode:02x}) is malformed: {why}");
+                return Some(Err(Error::Mcap { path: self.path.clone(), why }));
+            }
             let parsed = match mcap::parse_record(opcode, body) {
                 Ok(r) => r,
-                Err(e) => {
-                    self.done = true;
-                    return Some(Err(self.explain(e)));
-                }
+                Err(e) => return Some(Err(self.explain(e))),
             };
             let item = match parsed {
                 records::Record::DataEnd(_) => {
                     // What follows is the summary section: copies and indexes of what was read.
                     // Drain it so that a truncated summary or missing end magic is still caught.
-                    self.done = true;
                     return self.drain_summary().err().map(Err);
                 }
                 records::Record::Schema { header, data } => {
                     if header.id == 0 {
-                        self.done = true;
                         return Some(Err(self.damaged("damaged MCAP: a schema record has id 0".into())));
                     }
                     self.schemas.push(header.id);
@@ -345,7 +522,6 @@ impl Iterator for Records {
                 }
                 records::Record::Channel(channel) => {
                     if channel.schema_id != 0 && !self.schemas.contains(&channel.schema_id) {
-                        self.done = true;
                         return Some(Err(self.damaged(format!(
                             "damaged MCAP: channel `{}` names schema {} before any schema record of that id",
                             channel.topic, channel.schema_id
@@ -356,7 +532,6 @@ impl Iterator for Records {
                 }
                 records::Record::Message { header, data } => {
                     if !self.channels.contains(&header.channel_id) {
-                        self.done = true;
                         return Some(Err(self.damaged(format!(
                             "damaged MCAP: message {} on channel {} that has no channel record before it",
                             header.sequence, header.channel_id
@@ -375,19 +550,16 @@ impl Iterator for Records {
                     self.profile = h.profile;
                     continue;
                 }
-                // indexes, statistics, chunks (already flattened) and unknown records.
                 _ => continue,
             };
             return Some(Ok(item));
         }
     }
-}
 
-impl Records {
-    /// Hands the reader up to `need` more bytes of the file (0 at its end).
+    /// Hands the reader up to `need` more bytes of the file, [`READ_PIECE`] at most (0 at its end).
     fn feed(&mut self, need: usize) -> Result<()> {
         let read = loop {
-            match self.file.read(self.reader.insert(need)) {
+            match self.source.read(self.reader.insert(need.min(READ_PIECE))) {
                 Ok(n) => break n,
                 // `Read` asks for a retry; notifying zero bytes would signal the end instead.
                 Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
@@ -415,35 +587,135 @@ impl Records {
     }
 }
 
+/// Temporary files of uncommitted [`Output`]s, for [`remove_partials`].
+static PARTIALS: Mutex<Vec<PathBuf>> = Mutex::new(Vec::new());
+
+fn partials() -> MutexGuard<'static, Vec<PathBuf>> {
+    PARTIALS.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
+/// Removes the temporary file of every uncommitted [`Output`] of this process, and keeps any
+/// from being committed afterwards: for a signal handler about to end the process (the
+/// binary's, on SIGINT, SIGTERM and SIGHUP). The returned guard must live until the end.
+pub fn remove_partials() -> MutexGuard<'static, Vec<PathBuf>> {
+    remove_all(partials())
+}
+
+/// [`remove_partials`] unless another thread holds the registry (it may be the caller's own):
+/// for an allocator that ran out of memory and cannot wait.
+pub fn try_remove_partials() -> Option<MutexGuard<'static, Vec<PathBuf>>> {
+    PARTIALS.try_lock().ok().map(remove_all)
+}
+
+fn remove_all(mut partials: MutexGuard<'static, Vec<PathBuf>>) -> MutexGuard<'static, Vec<PathBuf>> {
+    for path in partials.drain(..) {
+        let _ = fs::remove_file(path);
+    }
+    partials
+}
+
+/// The temporary name of `destination` for process `pid`.
+fn partial_name(name: &std::ffi::OsStr, pid: u32) -> std::ffi::OsString {
+    let mut temporary = std::ffi::OsString::from(".");
+    temporary.push(name);
+    temporary.push(format!(".{pid}.partial"));
+    temporary
+}
+
+/// Removes the temporary files that earlier runs, since dead, left for `name` in `dir` (a run
+/// killed with SIGKILL has no chance to).
+fn remove_stale_partials(dir: &Path, name: &std::ffi::OsStr) {
+    let Ok(entries) = fs::read_dir(dir) else { return };
+    let (prefix, suffix) = (partial_name(name, 0), ".partial");
+    let prefix = prefix.to_string_lossy();
+    let prefix = &prefix[..prefix.len() - "0.partial".len()];
+    for entry in entries.flatten() {
+        let file = entry.file_name();
+        let Some(pid) = file
+            .to_str()
+            .and_then(|f| f.strip_prefix(prefix))
+            .and_then(|f| f.strip_suffix(suffix))
+            .and_then(|pid| pid.parse::<u32>().ok())
+        else {
+            continue;
+        };
+        if pid != std::process::id() && !alive(pid) {
+            let _ = fs::remove_file(entry.path());
+        }
+    }
+}
+
+/// Whether process `pid` exists (signal 0 checks without sending anything).
+fn alive(pid: u32) -> bool {
+    let Ok(pid) = libc::pid_t::try_from(pid) else { return false };
+    // SAFETY: kill with signal 0 only checks for the process.
+    unsafe { libc::kill(pid, 0) == 0 || std::io::Error::last_os_error().raw_os_error() != Some(libc::ESRCH) }
+}
+
 /// An MCAP file being written to a temporary path; it appears at its destination only on
 /// [`Output::commit`].
 pub struct Output {
+    /// Where the file appears: the path given, or the file a symbolic link there points to.
     destination: PathBuf,
+    /// The path given, for messages.
+    given: PathBuf,
     temporary: PathBuf,
+    /// The permissions of the file being replaced, kept by the replacement.
+    replaces: Option<fs::Permissions>,
     writer: Option<mcap::Writer<BufWriter<File>>>,
 }
 
 impl Output {
-    /// Refuses a destination that is the input itself: the input must stay readable until the
-    /// output is complete, and must survive a failure.
-    pub fn create(destination: &Path, input: &Path, profile: &str) -> Result<Output> {
-        if let (Ok(a), Ok(b)) = (fs::canonicalize(destination), fs::canonicalize(input)) {
-            if a == b {
-                return Err(Error::Usage(format!(
-                    "the output {} is the input file; choose another path with -o",
-                    destination.display()
-                )));
+    /// Refuses a destination that is one of `inputs` (which must stay readable until the output
+    /// is complete, and survive a failure) or that exists and is not a regular file (a device,
+    /// a FIFO, a directory: replacing it by a file would destroy it).
+    pub fn create(destination: &Path, inputs: &[&Path], profile: &str) -> Result<Output> {
+        let given = destination.to_path_buf();
+        let usage = |why: String| Error::Usage(format!("cannot write {}: {why}", given.display()));
+        let (destination, replaces) = match fs::metadata(&given) {
+            Ok(meta) if !meta.is_file() => {
+                return Err(usage(format!(
+                    "it exists and is {}, not a regular file; choose a file path with -o",
+                    file_kind(&meta.file_type())
+                )))
             }
+            Ok(meta) => {
+                for input in inputs {
+                    if fs::metadata(input).is_ok_and(|m| m.dev() == meta.dev() && m.ino() == meta.ino()) {
+                        return Err(usage(format!("it is the input {}; choose another path with -o", input.display())));
+                    }
+                }
+                // Through a symbolic link, the file it points to is replaced and the link kept.
+                let target = fs::canonicalize(&given).map_err(Error::io(&given))?;
+                (target, Some(meta.permissions()))
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+                if fs::symlink_metadata(&given).is_ok() {
+                    return Err(usage("it is a symbolic link to a file that does not exist".into()));
+                }
+                (given.clone(), None)
+            }
+            Err(e) => return Err(Error::Io { path: given, error: e }),
+        };
+        let name = destination.file_name().ok_or_else(|| usage("not a file path".into()))?;
+        let dir = match destination.parent() {
+            Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+            _ => PathBuf::from("."),
+        };
+        if !dir.is_dir() {
+            return Err(usage(format!("its directory {} does not exist", dir.display())));
         }
-        let name = destination
-            .file_name()
-            .ok_or_else(|| Error::Usage(format!("{} is not a file path", destination.display())))?;
-        let mut temporary_name = std::ffi::OsString::from(".");
-        temporary_name.push(name);
-        temporary_name.push(format!(".{}.partial", std::process::id()));
-        let temporary = destination.with_file_name(temporary_name);
-        let file = File::create(&temporary).map_err(Error::io(&temporary))?;
-        let mut output = Output { destination: destination.to_path_buf(), temporary, writer: None };
+        remove_stale_partials(&dir, name);
+        let temporary = destination.with_file_name(partial_name(name, std::process::id()));
+        let mut registry = partials();
+        let file = fs::OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .open(&temporary)
+            .map_err(|e| Error::Io { path: given.clone(), error: e })?;
+        registry.push(temporary.clone());
+        drop(registry);
+        let mut output = Output { destination, given, temporary, replaces, writer: None };
         let writer = mcap::WriteOptions::new()
             .compression(Some(mcap::Compression::Lz4))
             .profile(profile)
@@ -454,12 +726,13 @@ impl Output {
         Ok(output)
     }
 
+    /// A write failure, named by the path the user gave.
     fn write_error(&self, e: McapError) -> Error {
-        let why = match e {
-            McapError::Io(io) => io.to_string(),
-            other => other.to_string(),
+        let error = match e {
+            McapError::Io(io) => io,
+            other => std::io::Error::other(other.to_string()),
         };
-        Error::Io { path: self.temporary.clone(), error: std::io::Error::other(why) }
+        Error::Io { path: self.given.clone(), error }
     }
 
     fn writer(&mut self) -> &mut mcap::Writer<BufWriter<File>> {
@@ -518,10 +791,45 @@ impl Output {
         let file = writer
             .into_inner()
             .into_inner()
-            .map_err(|e| Error::Io { path: self.temporary.clone(), error: e.into_error() })?;
-        file.sync_all().map_err(Error::io(&self.temporary))?;
-        fs::rename(&self.temporary, &self.destination).map_err(Error::io(&self.destination))?;
+            .map_err(|e| Error::Io { path: self.given.clone(), error: e.into_error() })?;
+        if let Some(permissions) = self.replaces.take() {
+            file.set_permissions(permissions).map_err(Error::io(&self.given))?;
+        }
+        file.sync_all().map_err(Error::io(&self.given))?;
+        // Under the registry's lock, so that a signal's cleanup sees the file either whole at
+        // its destination or still temporary, never half renamed.
+        let mut registry = partials();
+        if !registry.contains(&self.temporary) {
+            return Err(Error::Usage("interrupted: the output was removed".into()));
+        }
+        fs::rename(&self.temporary, &self.destination).map_err(Error::io(&self.given))?;
+        registry.retain(|p| *p != self.temporary);
+        drop(registry);
+        // The rename itself is durable once the directory is.
+        if let Some(dir) = self.destination.parent().filter(|d| !d.as_os_str().is_empty()) {
+            if let Ok(dir) = File::open(dir) {
+                let _ = dir.sync_all();
+            }
+        }
         Ok(())
+    }
+}
+
+/// What a non-regular file is, in words.
+fn file_kind(kind: &fs::FileType) -> &'static str {
+    use std::os::unix::fs::FileTypeExt;
+    if kind.is_dir() {
+        "a directory"
+    } else if kind.is_char_device() {
+        "a character device"
+    } else if kind.is_block_device() {
+        "a block device"
+    } else if kind.is_fifo() {
+        "a FIFO"
+    } else if kind.is_socket() {
+        "a socket"
+    } else {
+        "something other than a file"
     }
 }
 
@@ -529,7 +837,10 @@ impl Drop for Output {
     fn drop(&mut self) {
         // Not committed: take the partial file away. The writer is dropped first so its
         // descriptor is closed; its own drop may try to finish the file, harmlessly.
-        if self.writer.take().is_some() || self.temporary.exists() {
+        drop(self.writer.take());
+        let mut registry = partials();
+        if let Some(at) = registry.iter().position(|p| *p == self.temporary) {
+            registry.remove(at);
             let _ = fs::remove_file(&self.temporary);
         }
     }

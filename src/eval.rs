@@ -125,12 +125,13 @@ pub fn rollouts(policy: &mut Policy, env: &mut dyn VecEnv, options: &RolloutOpti
         && spec.action_space == crate::contract::ActionSpace::Discrete(env.n_actions());
     if !fits {
         return Err(Error::Usage(format!(
-            "the {} environment observes {} floats and takes {} discrete actions; the policy ({:?}) declares state_dim {:?} and `{}`",
+            "the {} environment observes {} floats and takes {} discrete actions; the policy, a {} for {}, takes {} floats and `{}`",
             env.id(),
             env.obs_dim(),
             env.n_actions(),
             policy.algo(),
-            spec.state_dim,
+            spec.env,
+            spec.state_dim.map_or("image".to_string(), |d| d.to_string()),
             spec.action_space
         )));
     }
@@ -151,7 +152,7 @@ pub fn rollouts(policy: &mut Policy, env: &mut dyn VecEnv, options: &RolloutOpti
     };
     let mut slots: Vec<Slot> = (0..parallel).map(|i| start(env, i, i as u64, &mut frame)).collect();
     let mut next_episode = parallel as u64;
-    let (mut returns, mut env_steps) = (Vec::with_capacity(options.episodes as usize), 0u64);
+    let (mut returns, mut env_steps) = (Vec::with_capacity(options.episodes.min(1 << 20) as usize), 0u64);
     let (mut states, mut live, mut actions, mut unused) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     while !live_slots(&slots, &mut live).is_empty() {
         states.clear();

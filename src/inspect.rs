@@ -1,6 +1,7 @@
 //! `ctdg-infer inspect`: what a model or a dataset declares, for people and for scripts.
 //!
-//! [`inspect`] tells the two apart by their first bytes (MCAP magic or not), then builds a
+//! [`inspect`] tells the two apart by their first bytes (MCAP magic or not; a piped dataset is
+//! read once), then builds a
 //! [`Report`] that prints as text or serialises to JSON.
 //!
 //! ```no_run
@@ -8,12 +9,12 @@
 //! println!("{report}");
 //! # Ok::<(), ctdg_infer::Error>(())
 //! ```
-use std::{collections::BTreeMap, fmt, io::Read, path::Path};
+use std::{collections::BTreeMap, fmt, path::Path};
 
 use serde::Serialize;
 
 use crate::{
-    dataset::{ChannelSummary, Dataset},
+    dataset::{ChannelSummary, Dataset, Source},
     error::{Error, Result},
     model::{ModelInfo, TensorInfo},
 };
@@ -48,11 +49,10 @@ pub enum Report {
 }
 
 pub fn inspect(path: &Path) -> Result<Report> {
-    let mut head = [0u8; 8];
-    let mut file = std::fs::File::open(path).map_err(Error::io(path))?;
-    let n = file.read(&mut head).map_err(Error::io(path))?;
-    if n == head.len() && head == mcap::MAGIC {
-        let d = Dataset::open(path)?;
+    // Opened once: a pipe's bytes, read to tell the kinds apart, are kept for the dataset.
+    let source = Source::open(path)?;
+    if source.is_mcap()? {
+        let d = Dataset::from_source(source)?;
         return Ok(Report::Dataset {
             path: path.display().to_string(),
             profile: d.profile,

@@ -1,15 +1,17 @@
 //! The `ctdg-infer` command line: a thin layer over the library. Flags are parsed here and
 //! resolved into built objects (dataset, model, engine, options) in one place, `main`.
 use std::{
-    io::IsTerminal,
+    fmt::Display,
+    io::{IsTerminal, Write},
     path::{Path, PathBuf},
     process::ExitCode,
+    str::FromStr,
 };
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 use ctdg_infer::{
-    augment::{augment, AugmentOptions},
+    augment::{augment, AugmentOptions, MAX_BATCH},
     backend::{self, BackendChoice, BackendOptions},
     bench, envs, eval,
     dataset::Dataset,
@@ -17,6 +19,27 @@ use ctdg_infer::{
     model::{CounterfactualModel, ModelInfo},
     policy::Policy,
 };
+
+/// A parser of numbers within `lo..=hi`, so that a hostile value is refused with the bound
+/// before any work starts.
+fn within<T>(lo: T, hi: T) -> impl Fn(&str) -> Result<T, String> + Clone
+where
+    T: FromStr + PartialOrd + Display + Copy + Send + Sync + 'static,
+    T::Err: Display,
+{
+    move |s| {
+        let v: T = s.trim().parse().map_err(|e| format!("`{s}` is not a number here: {e}"))?;
+        // Written so that NaN, which compares false, is refused too.
+        if v >= lo && v <= hi {
+            Ok(v)
+        } else {
+            Err(format!("{s} is outside {lo}..={hi}"))
+        }
+    }
+}
+
+/// Most threads an engine is given: more than any machine has cores.
+const MAX_THREADS: usize = 1024;
 
 #[derive(Parser)]
 #[command(name = "ctdg-infer", version, about = "Counterfactual data generation for offline RL: run CTDG models on MCAP datasets")]
@@ -35,7 +58,7 @@ struct BackendFlags {
     #[arg(long, value_name = "PATH")]
     ort_lib: Option<PathBuf>,
     /// Intra-op threads for ONNX Runtime.
-    #[arg(long)]
+    #[arg(long, value_parser = within(1, MAX_THREADS))]
     threads: Option<usize>,
 }
 
@@ -49,12 +72,12 @@ enum Command {
         #[arg(short, long)]
         output: Option<PathBuf>,
         /// The dataset grows by this factor: FACTOR - 1 counterfactuals per transition.
-        #[arg(long, default_value_t = 4)]
+        #[arg(long, default_value_t = 4, value_parser = within(1, u32::MAX))]
         factor: u32,
         #[arg(long, default_value_t = 0)]
         seed: u64,
         /// Model rows per batch.
-        #[arg(long, default_value_t = 4096)]
+        #[arg(long, default_value_t = 4096, value_parser = within(1, MAX_BATCH))]
         batch: usize,
         #[command(flatten)]
         backend: BackendFlags,
@@ -63,20 +86,20 @@ enum Command {
     Bench {
         model: PathBuf,
         /// Batch sizes, comma-separated.
-        #[arg(long, value_delimiter = ',', default_value = "1,8,64,512,4096")]
+        #[arg(long, value_delimiter = ',', default_value = "1,8,64,512,4096", value_parser = within(1, MAX_BATCH))]
         batch: Vec<usize>,
         /// `all` (every backend that opens here) or a comma-separated list.
         #[arg(long, default_value = "all")]
         backend: String,
         /// Seconds of timed runs per backend and batch size, after a warm-up.
-        #[arg(long, default_value_t = 5.0)]
+        #[arg(long, default_value_t = 5.0, value_parser = within(0.001, 3600.0))]
         seconds: f64,
         /// Print JSON instead of a table.
         #[arg(long)]
         json: bool,
         #[arg(long, value_name = "PATH")]
         ort_lib: Option<PathBuf>,
-        #[arg(long)]
+        #[arg(long, value_parser = within(1, MAX_THREADS))]
         threads: Option<usize>,
     },
     /// Evaluate a policy: rollouts in a native environment, or offline on a dataset.
@@ -87,10 +110,10 @@ enum Command {
         /// Native environment: acrobot or diabetes [default: the policy's `ctdg.env`].
         #[arg(long)]
         env: Option<String>,
-        #[arg(long, default_value_t = 1000)]
+        #[arg(long, default_value_t = 1000, value_parser = within(1u64, 10_000_000))]
         episodes: u64,
         /// Environments stepped together, the policy batched across them.
-        #[arg(long, default_value_t = 256)]
+        #[arg(long, default_value_t = 256, value_parser = within(1, MAX_BATCH))]
         parallel: usize,
         #[arg(long, default_value_t = 0)]
         seed: u64,
@@ -105,7 +128,7 @@ enum Command {
         backend: BackendChoice,
         #[arg(long, value_name = "PATH")]
         ort_lib: Option<PathBuf>,
-        #[arg(long)]
+        #[arg(long, value_parser = within(1, MAX_THREADS))]
         threads: Option<usize>,
     },
     /// Show what a model (.onnx) or a dataset (.mcap) declares.
@@ -122,22 +145,36 @@ fn default_output(data: &Path) -> PathBuf {
     data.with_file_name(format!("{stem}.augmented.mcap"))
 }
 
+/// A line of diagnostics on standard error. A closed standard error is no reason to stop.
+fn note(line: std::fmt::Arguments) {
+    let _ = writeln!(std::io::stderr(), "{line}");
+}
+
 fn run(cli: Cli) -> Result<()> {
+    let mut out = std::io::stdout().lock();
     match cli.command {
         Command::Augment { model, data, output, factor, seed, batch, backend: flags } => {
-            let output = output.unwrap_or_else(|| default_output(&data));
+            let output = match output {
+                Some(output) => output,
+                None if std::fs::metadata(&data).is_ok_and(|m| !m.is_file()) => {
+                    anyhow::bail!("{} is not a regular file (a pipe?): name the output with -o", data.display())
+                }
+                None => default_output(&data),
+            };
             let options = AugmentOptions { output, factor, seed, batch, progress: std::io::stderr().is_terminal() };
-            let dataset = Dataset::open(&data)?;
             let info = ModelInfo::read(&model)?;
             let spec = info.spec()?;
+            let dataset = Dataset::open(&data)?;
             // Refuse a mismatched model before spending time on loading an engine.
             dataset.spec.check_model(&spec)?;
+            CounterfactualModel::check(&info, &spec)?;
             let backend_options = BackendOptions { ort_lib: flags.ort_lib, threads: flags.threads, fixed_batch: None, outputs: Vec::new() };
             let selection = backend::open(flags.backend, &info, &backend_options)?;
-            eprintln!("backend: {}", selection.reason);
+            note(format_args!("backend: {}", selection.reason));
             let mut model = CounterfactualModel::new(info, spec, selection.engine)?;
             let report = augment(&dataset, &mut model, &options)?;
-            println!(
+            writeln!(
+                out,
                 "augmented {} -> {}: {} observed + {} counterfactual transitions ({} records copied) in {:.2} s, \
                  {:.0} transitions/s, backend {}",
                 data.display(),
@@ -148,7 +185,7 @@ fn run(cli: Cli) -> Result<()> {
                 report.seconds,
                 (report.observed + report.counterfactuals) as f64 / report.seconds.max(1e-9),
                 report.backend
-            );
+            )?;
         }
         Command::Bench { model, batch, backend, seconds, json, ort_lib, threads } => {
             let options = BackendOptions { ort_lib, threads, fixed_batch: None, outputs: Vec::new() };
@@ -186,20 +223,21 @@ fn run(cli: Cli) -> Result<()> {
                     }).collect::<Vec<_>>(),
                     "skipped": skipped,
                 });
-                println!("{}", serde_json::to_string_pretty(&report)?);
+                writeln!(out, "{}", serde_json::to_string_pretty(&report)?)?;
             } else {
-                println!("GEMM ceiling: {:.1} GFLOP/s ({})", ceiling.gflops, ceiling.how);
-                println!("model: {} ({:.3} MFLOP per row)", model.display(), info.flops_per_row as f64 * 1e-6);
-                println!("{:9} {:>6} {:>12} {:>12} {:>12} {:>9} {:>7}", "backend", "batch", "median", "p99", "rows/s", "GFLOP/s", "share");
+                writeln!(out, "GEMM ceiling: {:.1} GFLOP/s ({})", ceiling.gflops, ceiling.how)?;
+                writeln!(out, "model: {} ({:.3} MFLOP per row)", model.display(), info.flops_per_row as f64 * 1e-6)?;
+                writeln!(out, "{:9} {:>6} {:>12} {:>12} {:>12} {:>9} {:>7}", "backend", "batch", "median", "p99", "rows/s", "GFLOP/s", "share")?;
                 for m in &rows {
                     let gflops = m.gflops(info.flops_per_row);
-                    println!(
+                    writeln!(
+                        out,
                         "{:9} {:>6} {:>9.1} µs {:>9.1} µs {:>12.0} {:>9.2} {:>6.1}%",
                         m.backend, m.batch, m.median_us, m.p99_us, m.rows_per_second, gflops, 100.0 * gflops / ceiling.gflops
-                    );
+                    )?;
                 }
                 for s in skipped {
-                    println!("skipped {s}");
+                    writeln!(out, "skipped {s}")?;
                 }
             }
         }
@@ -210,19 +248,20 @@ fn run(cli: Cli) -> Result<()> {
                 let dataset = Dataset::open(&data)?;
                 let report = eval::offline(&mut policy, &dataset, 4096)?;
                 if json {
-                    println!("{}", serde_json::to_string_pretty(&report)?);
+                    writeln!(out, "{}", serde_json::to_string_pretty(&report)?)?;
                 } else {
                     let f = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.4}"));
-                    println!(
+                    writeln!(
+                        out,
                         "{}: {} transitions, agreement with logged actions {}, mean max Q {}, mean Q of logged actions {}",
                         data.display(),
                         report.transitions,
                         f(report.agreement),
                         f(report.mean_max_q),
                         f(report.mean_logged_q)
-                    );
-                    println!("policy action mean {:.4?}, std {:.4?}", report.policy_action_mean, report.policy_action_std);
-                    println!("logged action mean {:.4?}", report.logged_action_mean);
+                    )?;
+                    writeln!(out, "policy action mean {:.4?}, std {:.4?}", report.policy_action_mean, report.policy_action_std)?;
+                    writeln!(out, "logged action mean {:.4?}", report.logged_action_mean)?;
                 }
                 return Ok(());
             }
@@ -231,9 +270,10 @@ fn run(cli: Cli) -> Result<()> {
             let mut envs = envs::make(&env_name, parallel)?;
             let report = eval::rollouts(&mut policy, envs.as_mut(), &eval::RolloutOptions { episodes, seed, noise })?;
             if json {
-                println!("{}", serde_json::to_string_pretty(&report)?);
+                writeln!(out, "{}", serde_json::to_string_pretty(&report)?)?;
             } else {
-                println!(
+                writeln!(
+                    out,
                     "{}: {} episodes ({} in parallel), return mean {:.3} std {:.3} min {:.3} max {:.3}; \
                      {} environment steps in {:.2} s ({:.0} steps/s), noise {}",
                     report.env,
@@ -247,26 +287,99 @@ fn run(cli: Cli) -> Result<()> {
                     report.seconds,
                     report.steps_per_second,
                     report.noise
-                );
+                )?;
             }
         }
         Command::Inspect { file, json } => {
             let report = inspect(&file)?;
             if json {
-                println!("{}", serde_json::to_string_pretty(&report).context("serialising the report")?);
+                writeln!(out, "{}", serde_json::to_string_pretty(&report).context("serialising the report")?)?;
             } else {
-                println!("{report}");
+                writeln!(out, "{report}")?;
             }
         }
     }
     Ok(())
 }
 
+/// The system allocator, except that running out of memory (under `ulimit -v`, say) ends the
+/// run as an error does, with a message, exit status 1 and no partial output, instead of the
+/// default abort, which would leave the temporary file behind.
+struct Allocator;
+
+// SAFETY: every call is the system allocator's; only a failed one changes what happens.
+unsafe impl std::alloc::GlobalAlloc for Allocator {
+    unsafe fn alloc(&self, layout: std::alloc::Layout) -> *mut u8 {
+        let p = unsafe { std::alloc::System.alloc(layout) };
+        if p.is_null() {
+            out_of_memory(layout.size());
+        }
+        p
+    }
+    unsafe fn alloc_zeroed(&self, layout: std::alloc::Layout) -> *mut u8 {
+        let p = unsafe { std::alloc::System.alloc_zeroed(layout) };
+        if p.is_null() {
+            out_of_memory(layout.size());
+        }
+        p
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: std::alloc::Layout, size: usize) -> *mut u8 {
+        let p = unsafe { std::alloc::System.realloc(ptr, layout, size) };
+        if p.is_null() {
+            out_of_memory(size);
+        }
+        p
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: std::alloc::Layout) {
+        unsafe { std::alloc::System.dealloc(ptr, layout) }
+    }
+}
+
+#[global_allocator]
+static ALLOCATOR: Allocator = Allocator;
+
+/// Reports an allocation that failed and ends the process, allocating nothing on the way: the
+/// message is formatted on the stack, and the temporary output removed by path.
+fn out_of_memory(size: usize) -> ! {
+    let mut message = [0u8; 192];
+    let mut cursor = std::io::Cursor::new(&mut message[..]);
+    let _ = writeln!(cursor, "error: out of memory: an allocation of {size} bytes failed; nothing was written");
+    let len = cursor.position() as usize;
+    // SAFETY: writes `len` initialised bytes to standard error, then ends the process at once.
+    unsafe {
+        libc::write(2, message.as_ptr().cast(), len);
+        if let Some(held) = ctdg_infer::dataset::try_remove_partials() {
+            std::mem::forget(held);
+        }
+        libc::_exit(1)
+    }
+}
+
+/// On SIGINT, SIGTERM or SIGHUP, removes the temporary file of an output being written, then
+/// ends the process as the signal would have.
+fn clean_up_on_signals() {
+    use signal_hook::consts::{SIGHUP, SIGINT, SIGTERM};
+    let Ok(mut signals) = signal_hook::iterator::Signals::new([SIGINT, SIGTERM, SIGHUP]) else { return };
+    std::thread::spawn(move || {
+        if let Some(signal) = signals.forever().next() {
+            // Held until the end, so that no output is committed after its removal.
+            let _held = ctdg_infer::dataset::remove_partials();
+            let _ = signal_hook::low_level::emulate_default_handler(signal);
+            std::process::exit(128 + signal);
+        }
+    });
+}
+
 fn main() -> ExitCode {
+    clean_up_on_signals();
     match run(Cli::parse()) {
         Ok(()) => ExitCode::SUCCESS,
+        // The reader of standard output went away (`| head`): stop quietly, as ripgrep does.
+        Err(e) if e.chain().any(|c| c.downcast_ref::<std::io::Error>().is_some_and(|e| e.kind() == std::io::ErrorKind::BrokenPipe)) => {
+            ExitCode::SUCCESS
+        }
         Err(e) => {
-            eprintln!("error: {e:#}");
+            note(format_args!("error: {e:#}"));
             ExitCode::FAILURE
         }
     }

@@ -220,14 +220,20 @@ pub struct ModelInfo {
 
 impl ModelInfo {
     pub fn read(path: &Path) -> Result<ModelInfo> {
-        let bytes = std::fs::read(path).map_err(Error::io(path))?;
         let bad = |why: String| Error::Model { path: path.to_path_buf(), why };
+        let meta = std::fs::metadata(path).map_err(Error::io(path))?;
+        if !meta.is_file() {
+            // The engines open the file again by its path, which a pipe cannot serve.
+            return Err(bad("not a regular file: a model is read by path, more than once; save it to a file".into()));
+        }
+        let bytes = std::fs::read(path).map_err(Error::io(path))?;
         let model = onnx::ModelProto::decode(bytes.as_slice())
             .map_err(|e| bad(format!("not an ONNX model (protobuf decoding failed: {e})")))?;
         let graph = model
             .graph
             .filter(|g| !g.output.is_empty())
             .ok_or_else(|| bad("not an ONNX model (no graph with outputs)".into()))?;
+        check_constants(&graph).map_err(|why| bad(format!("damaged ONNX model: {why}")))?;
         let tensors = |values: Vec<onnx::ValueInfoProto>| -> Vec<TensorInfo> {
             values
                 .into_iter()
@@ -297,9 +303,55 @@ impl ModelInfo {
     }
 }
 
+/// Bytes per element of the ONNX tensor types of fixed width.
+fn element_size(data_type: i32) -> Option<u64> {
+    Some(match data_type {
+        2 | 3 | 9 => 1,     // uint8, int8, bool
+        4 | 5 | 10 | 16 => 2, // uint16, int16, float16, bfloat16
+        1 | 6 | 12 => 4,    // float, int32, uint32
+        7 | 11 | 13 => 8,   // int64, double, uint64
+        _ => return None,
+    })
+}
+
+/// Checks every constant of the graph (initializers and `Constant` nodes' tensors): its
+/// declared shape must be the data it carries. An engine allocates a constant by its shape
+/// before it reads the data, so a damaged dimension would otherwise ask for any amount of
+/// memory. Tensors that carry no data here (stored outside the file) are left to the engine.
+fn check_constants(graph: &onnx::GraphProto) -> std::result::Result<(), String> {
+    let attributes = graph.node.iter().flat_map(|n| &n.attribute).filter_map(|a| a.t.as_ref());
+    for t in graph.initializer.iter().chain(attributes) {
+        let count = t
+            .dims
+            .iter()
+            .try_fold(1u64, |n, &d| u64::try_from(d).ok().and_then(|d| n.checked_mul(d)))
+            .ok_or_else(|| format!("constant `{}` has the shape {:?}", t.name, t.dims))?;
+        let carried = if !t.raw_data.is_empty() {
+            let bytes = t.raw_data.len() as u64;
+            element_size(t.data_type).map(|size| (bytes / size, bytes.is_multiple_of(size)))
+        } else if !t.float_data.is_empty() {
+            Some((t.float_data.len() as u64, true))
+        } else if !t.int64_data.is_empty() {
+            Some((t.int64_data.len() as u64, true))
+        } else {
+            None
+        };
+        match carried {
+            Some((n, whole)) if n != count || !whole => {
+                return Err(format!(
+                    "constant `{}` declares the shape {:?} ({count} values) and carries {n}",
+                    t.name, t.dims
+                ))
+            }
+            _ => {}
+        }
+    }
+    Ok(())
+}
+
 /// Checks that a declared tensor is float32 of the expected dims: the first a symbolic batch,
 /// the others equal to `dims` where the file fixes them.
-fn check_tensor(info: &ModelInfo, tensor: Option<&TensorInfo>, role: &str, name: &str, dims: &[usize]) -> Result<()> {
+pub(crate) fn check_tensor(info: &ModelInfo, tensor: Option<&TensorInfo>, role: &str, name: &str, dims: &[usize]) -> Result<()> {
     let tensor = tensor.ok_or_else(|| {
         info.error(format!("has no {role} `{name}`; the contract's counterfactual interface (§2.1) needs it"))
     })?;
@@ -402,6 +454,14 @@ pub struct CounterfactualModel {
 impl CounterfactualModel {
     /// Checks kind, framework and the interface's names and shapes against `spec`.
     pub fn new(info: ModelInfo, spec: Spec, engine: Box<dyn Engine>) -> Result<CounterfactualModel> {
+        let names = CounterfactualModel::check(&info, &spec)?;
+        let outputs = names.into_iter().map(Output::named).collect();
+        Ok(CounterfactualModel { info, spec, engine, outputs })
+    }
+
+    /// The checks of [`CounterfactualModel::new`], without an engine: run them before
+    /// building one, which trusts the declared shapes. Returns the outputs to compute.
+    pub fn check(info: &ModelInfo, spec: &Spec) -> Result<Vec<&'static str>> {
         match info.get("ctdg.kind") {
             Some("counterfactual") => {}
             other => {
@@ -417,19 +477,18 @@ impl CounterfactualModel {
             ));
         }
         let (n, d, a) = (spec.stack_len, spec.state_dim.unwrap_or(0), spec.action_width());
-        check_tensor(&info, info.input("state"), "input", "state", &[n, d])?;
-        check_tensor(&info, info.input("next_state"), "input", "next_state", &[d])?;
-        check_tensor(&info, info.input("action"), "input", "action", &[a])?;
-        check_tensor(&info, info.input("cf_action"), "input", "cf_action", &[a])?;
-        check_tensor(&info, info.output("cf_next_state"), "output", "cf_next_state", &[d])?;
-        check_tensor(&info, info.output("cf_reward"), "output", "cf_reward", &[1])?;
+        check_tensor(info, info.input("state"), "input", "state", &[n, d])?;
+        check_tensor(info, info.input("next_state"), "input", "next_state", &[d])?;
+        check_tensor(info, info.input("action"), "input", "action", &[a])?;
+        check_tensor(info, info.input("cf_action"), "input", "cf_action", &[a])?;
+        check_tensor(info, info.output("cf_next_state"), "output", "cf_next_state", &[d])?;
+        check_tensor(info, info.output("cf_reward"), "output", "cf_reward", &[1])?;
         let mut names = vec!["cf_next_state", "cf_reward"];
         if info.output("cf_terminated").is_some() {
-            check_tensor(&info, info.output("cf_terminated"), "output", "cf_terminated", &[1])?;
+            check_tensor(info, info.output("cf_terminated"), "output", "cf_terminated", &[1])?;
             names.push("cf_terminated");
         }
-        let outputs = names.into_iter().map(Output::named).collect();
-        Ok(CounterfactualModel { info, spec, engine, outputs })
+        Ok(names)
     }
 
     pub fn engine(&self) -> &dyn Engine {

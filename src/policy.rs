@@ -27,7 +27,7 @@ use crate::{
     backend::{self, BackendChoice, BackendOptions, Engine, Input, Output},
     contract::{ActionSpace, Spec, StateKind},
     error::{Error, Result},
-    model::ModelInfo,
+    model::{check_tensor, ModelInfo},
 };
 
 /// What a policy decided for one state.
@@ -38,13 +38,24 @@ pub enum Action<'a> {
     Box(&'a [f32]),
 }
 
-/// The two algorithms of the thesis (§3.2.1).
+/// The two policy interfaces of contract §2.2, named by the thesis' algorithms (§3.2.1). The
+/// offline variants export the same graphs: `cql` (D3QN with the CQL regulariser) is a
+/// [`Algo::D3qn`], `td3bc` (TD3+BC) a [`Algo::Td3`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Algo {
     /// Dueling double DQN: `q_values` [B, n] and the argmax `action` [B] (int64).
     D3qn,
     /// TD3's actor: `action` [B, A] within the box.
     Td3,
+}
+
+impl std::fmt::Display for Algo {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Algo::D3qn => "Q-network",
+            Algo::Td3 => "actor",
+        })
+    }
 }
 
 /// A loaded policy model.
@@ -92,18 +103,25 @@ impl Policy {
         }
         // D3QN's float output is `q_values`; its int64 `action` is the same argmax, taken here.
         let (algo, output) = match (info.get("ctdg.algo"), spec.action_space) {
-            (Some("d3qn"), ActionSpace::Discrete(_)) => (Algo::D3qn, "q_values"),
-            (Some("td3"), ActionSpace::Box { .. }) => (Algo::Td3, "action"),
+            (Some("d3qn" | "cql"), ActionSpace::Discrete(_)) => (Algo::D3qn, "q_values"),
+            (Some("td3" | "td3bc"), ActionSpace::Box { .. }) => (Algo::Td3, "action"),
             (algo, space) => {
                 return Err(bad(format!(
-                    "`ctdg.algo` {} with action space `{space}`: expected d3qn with a discrete space or td3 with a box",
+                    "`ctdg.algo` {} with action space `{space}`: expected d3qn or cql with a discrete space, td3 or td3bc with a box",
                     algo.map_or("absent".to_string(), |a| format!("`{a}`"))
                 )))
             }
         };
         if info.input("state").is_none() || info.output(output).is_none() {
-            return Err(bad(format!("a {algo:?} policy needs input `state` and output `{output}` (contract §2.2)")));
+            return Err(bad(format!("a {algo} needs input `state` and output `{output}` (contract §2.2)")));
         }
+        // Before an engine trusts the declared shapes.
+        let width = match spec.action_space {
+            ActionSpace::Discrete(n) => n as usize,
+            ActionSpace::Box { dim, .. } => dim,
+        };
+        check_tensor(&info, info.input("state"), "input", "state", &[spec.stack_len, spec.state_dim.unwrap_or(0)])?;
+        check_tensor(&info, info.output(output), "output", output, &[width])?;
         // Both engines compute the one output the policy reads (D3QN's argmax is taken here).
         let outputs = vec![output.to_string()];
         let one = BackendOptions { fixed_batch: Some(1), outputs: outputs.clone(), ..options.clone() };

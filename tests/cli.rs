@@ -260,9 +260,19 @@ fn every_backend_matches_torch_on_every_shipped_model() {
 /// A dataset written from the contract alone with the mcap crate: lz4 chunks of a few KiB,
 /// the `ctdg.dataset` record after the messages, a foreign channel, an attachment.
 fn write_contract_dataset(path: &Path, n: u64, value: impl Fn(u64) -> f32, with_record: bool) {
+    write_contract_dataset_with(path, n, value, with_record, Some(mcap::Compression::Lz4));
+}
+
+fn write_contract_dataset_with(
+    path: &Path,
+    n: u64,
+    value: impl Fn(u64) -> f32,
+    with_record: bool,
+    compression: Option<mcap::Compression>,
+) {
     let file = std::io::BufWriter::new(fs::File::create(path).unwrap());
     let mut w = mcap::WriteOptions::new()
-        .compression(Some(mcap::Compression::Lz4))
+        .compression(compression)
         .chunk_size(Some(4096))
         .profile("ros2")
         .create(file)
@@ -399,7 +409,7 @@ fn refuses_bad_input_before_writing_anything() {
         (vec![MODEL, MODEL], "not an MCAP file"),
         (vec![DEMO, DEMO], "not an ONNX model"),
         (vec![MODEL, no_record.to_str().unwrap()], "no `ctdg.dataset` metadata record"),
-        (vec![MODEL, DEMO, "--factor", "0"], "--factor 0 is below 1"),
+        (vec![MODEL, DEMO, "--factor", "0"], "0 is outside 1..=4294967295"),
         (vec![MODEL, missing.to_str().unwrap()], "No such file"),
     ];
     for (args, needle) in cases {
@@ -417,7 +427,7 @@ fn refuses_an_already_augmented_file_and_the_input_as_output() {
     refused(&["augment", MODEL, once.to_str().unwrap(), "-o", twice.to_str().unwrap()], "already has a `/ctdg/counterfactuals`", dir.path());
     let original = dir.path().join("original.mcap");
     fs::copy(repo(DEMO), &original).unwrap();
-    refused(&["augment", MODEL, original.to_str().unwrap(), "-o", original.to_str().unwrap()], "is the input file", dir.path());
+    refused(&["augment", MODEL, original.to_str().unwrap(), "-o", original.to_str().unwrap()], "it is the input", dir.path());
 }
 
 #[test]
@@ -623,18 +633,22 @@ fn the_policy_api_matches_torch_and_keeps_its_frame_stack() {
     assert!(err.contains("not `policy`"), "{err}");
 }
 
-/// Counts the allocations each thread makes, so a test can see that a call made none.
+/// Counts the allocations each thread makes, so a test can see that a call made none, and
+/// keeps the largest single request of any thread, so a test can bound it.
 struct CountingAllocator;
 
 thread_local! {
     static ALLOCATIONS: std::cell::Cell<u64> = const { std::cell::Cell::new(0) };
 }
 
+static LARGEST: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+
 // SAFETY: every call is passed to the system allocator unchanged; the count is a plain
-// thread-local that needs no allocation of its own.
+// thread-local and the maximum an atomic, neither of which allocates.
 unsafe impl std::alloc::GlobalAlloc for CountingAllocator {
     unsafe fn alloc(&self, layout: std::alloc::Layout) -> *mut u8 {
         let _ = ALLOCATIONS.try_with(|n| n.set(n.get() + 1));
+        LARGEST.fetch_max(layout.size(), std::sync::atomic::Ordering::Relaxed);
         unsafe { std::alloc::System.alloc(layout) }
     }
     unsafe fn dealloc(&self, ptr: *mut u8, layout: std::alloc::Layout) {
@@ -754,8 +768,10 @@ fn eval_refuses_what_it_cannot_run() {
     refused(&["eval", MODEL, "--env", "acrobot"], "not `policy`", dir.path());
     refused(&["eval", D3QN, "--env", "cartpole"], "unknown environment `cartpole`", dir.path());
     refused(&["eval", D3QN, "--env", "diabetes"], "the Diabetes-Daniel2013 environment observes 3 floats", dir.path());
+    let out = ctdg(&["eval", D3QN, "--env", "diabetes"]);
+    assert!(!text(&out.stderr).contains("Some("), "Rust debug text in a message: {}", text(&out.stderr));
     refused(&["eval", D3QN, "--noise", "process:normal:0:1"], "this evaluator adds `none` or `observation:normal:MEAN:STD`", dir.path());
-    refused(&["eval", D3QN, "--episodes", "0"], "nothing to evaluate", dir.path());
+    refused(&["eval", D3QN, "--episodes", "0"], "0 is outside 1..=10000000", dir.path());
 }
 
 #[test]
@@ -775,4 +791,571 @@ fn a_full_disk_is_reported_and_leaves_nothing() {
     assert!(!run.status.success());
     assert!(text(&run.stderr).contains("No space left on device"), "{}", text(&run.stderr));
     assert!(left.is_empty(), "left behind: {left:?}");
+}
+
+// ---------------------------------------------------------------------------------------------
+// Hostile input: damaged files, hostile arguments, signals. Nothing may panic, abort, allocate
+// beyond what the input can hold, leave a file behind, or alter an input.
+
+/// A finished run of the binary under a memory limit.
+struct Limited {
+    code: Option<i32>,
+    signal: Option<i32>,
+    stdout: String,
+    stderr: String,
+}
+
+impl Limited {
+    /// Failed cleanly: an ordinary error exit (1, or clap's 2), no panic, no abort, and not
+    /// for want of memory.
+    fn refused(&self, needle: &str) {
+        assert!(matches!(self.code, Some(1 | 2)), "exit {:?} signal {:?}:\n{}", self.code, self.signal, self.stderr);
+        assert!(!self.stderr.contains("panicked") && !self.stderr.contains("out of memory"), "{}", self.stderr);
+        assert!(self.stderr.contains(needle), "expected `{needle}` in:\n{}", self.stderr);
+    }
+
+    fn succeeded(&self) {
+        assert_eq!(self.code, Some(0), "signal {:?}:\n{}", self.signal, self.stderr);
+    }
+}
+
+/// The data memory (heap and private mappings, `RLIMIT_DATA`) a run of the binary may use.
+/// A limit rather than a measure: a child's peak resident size as `wait4` reports it starts at
+/// the spawning process's own, the test harness's, which other tests inflate. Past the limit
+/// the binary's allocator reports "out of memory".
+const DATA_LIMIT_MB: u64 = 128;
+
+/// Runs the binary with `stdin` (or none) under `limit_mb` of data memory.
+fn ctdg_limited(args: &[&str], stdin: Option<std::process::Stdio>, limit_mb: u64) -> Limited {
+    use std::{io::Read, os::unix::process::CommandExt};
+    let limit = libc::rlimit { rlim_cur: limit_mb << 20, rlim_max: limit_mb << 20 };
+    let mut command = Command::new(env!("CARGO_BIN_EXE_ctdg-infer"));
+    // SAFETY: setrlimit is async-signal-safe and touches nothing of the parent.
+    unsafe {
+        command.pre_exec(move || {
+            if libc::setrlimit(libc::RLIMIT_DATA, &limit) == 0 {
+                Ok(())
+            } else {
+                Err(std::io::Error::last_os_error())
+            }
+        });
+    }
+    let mut child = command
+        .args(args)
+        .stdin(stdin.unwrap_or_else(std::process::Stdio::null))
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("the binary runs");
+    let drain = |mut pipe: Box<dyn Read + Send>| {
+        std::thread::spawn(move || {
+            let mut text = String::new();
+            let _ = pipe.read_to_string(&mut text);
+            text
+        })
+    };
+    let (stdout, stderr) = (drain(Box::new(child.stdout.take().unwrap())), drain(Box::new(child.stderr.take().unwrap())));
+    use std::os::unix::process::ExitStatusExt;
+    let status = child.wait().unwrap();
+    Limited { code: status.code(), signal: status.signal(), stdout: stdout.join().unwrap(), stderr: stderr.join().unwrap() }
+}
+
+/// A copy of `bytes` with `patch` written at `at`.
+fn patched(bytes: &[u8], at: usize, patch: &[u8]) -> Vec<u8> {
+    let mut out = bytes.to_vec();
+    out[at..at + patch.len()].copy_from_slice(patch);
+    out
+}
+
+#[test]
+fn damaged_datasets_are_refused_without_a_crash_or_a_large_allocation() {
+    let dir = tempfile::tempdir().unwrap();
+    let demo = fs::read(repo(DEMO)).unwrap();
+    // A byte flip inside a record length (the reproducer), and the header record's
+    // length set to 0x25000000: both once crashed or cost hundreds of MB.
+    let flipped = dir.path().join("flipped.mcap");
+    fs::write(&flipped, patched(&demo, 152373, &[0x33])).unwrap();
+    let long_header = dir.path().join("long-header.mcap");
+    fs::write(&long_header, patched(&demo, 9, &0x2500_0000u64.to_le_bytes())).unwrap();
+    let out = dir.path().join("out.mcap");
+    for input in [&flipped, &long_header] {
+        let path = input.to_str().unwrap();
+        let before = listing(dir.path());
+        for args in [
+            vec!["augment", MODEL, path, "-o", out.to_str().unwrap(), "--backend", "tract"],
+            vec!["inspect", path],
+            vec!["eval", D3QN, path],
+        ] {
+            ctdg_limited(&args, None, DATA_LIMIT_MB).refused("MCAP");
+            assert_eq!(listing(dir.path()), before, "{args:?} left files behind");
+        }
+    }
+    assert_eq!(fs::read(repo(DEMO)).unwrap(), demo);
+}
+
+/// An engine that runs another and keeps the most rows it was given at once.
+struct Widest {
+    inner: Box<dyn ctdg_infer::backend::Engine>,
+    rows: std::sync::Arc<std::sync::atomic::AtomicUsize>,
+}
+
+impl ctdg_infer::backend::Engine for Widest {
+    fn name(&self) -> &'static str {
+        self.inner.name()
+    }
+    fn run(&mut self, inputs: &[ctdg_infer::backend::Input<'_>], outputs: &mut [ctdg_infer::backend::Output]) -> ctdg_infer::Result<()> {
+        self.rows.fetch_max(inputs[0].shape[0], std::sync::atomic::Ordering::Relaxed);
+        self.inner.run(inputs, outputs)
+    }
+}
+
+#[test]
+fn a_model_whose_constant_disagrees_with_its_shape_is_refused_by_every_command() {
+    let dir = tempfile::tempdir().unwrap();
+    // The first weight's dims [32, 12] become [33, 12]; its 384 floats stay.
+    let mut bytes = fs::read(repo(D3QN)).unwrap();
+    let at = bytes.windows(6).position(|w| w == b"\x08\x20\x08\x0c\x10\x01").expect("the dims of trunk.0.weight");
+    bytes[at + 1] = 33;
+    let model = dir.path().join("damaged.onnx");
+    fs::write(&model, &bytes).unwrap();
+    let m = model.to_str().unwrap();
+    for args in [vec!["inspect", m], vec!["eval", m, "--episodes", "2"], vec!["bench", m, "--seconds", "0.01"]] {
+        ctdg_limited(&args, None, DATA_LIMIT_MB).refused("declares the shape [33, 12] (396 values) and carries 384");
+    }
+}
+
+#[test]
+fn a_factor_above_the_batch_keeps_batches_and_memory_bounded() {
+    use ctdg_infer::{augment, backend, dataset::Dataset, model};
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("five.mcap");
+    write_contract_dataset(&input, 5, |i| (i as f32 * 0.3).cos(), true);
+    let dataset = Dataset::open(&input).unwrap();
+    let run = |batch: usize, name: &str| {
+        let info = model::ModelInfo::read(&repo(MODEL)).unwrap();
+        let spec = info.spec().unwrap();
+        let options = backend::BackendOptions { threads: Some(1), ..Default::default() };
+        let inner = backend::open(backend::BackendChoice::Tract, &info, &options).unwrap().engine;
+        let rows = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
+        let engine = Box::new(Widest { inner, rows: rows.clone() });
+        let mut model = model::CounterfactualModel::new(info, spec, engine).unwrap();
+        let output = dir.path().join(name);
+        let options = augment::AugmentOptions { factor: 1001, batch, ..augment::AugmentOptions::new(output.clone()) };
+        let report = augment::augment(&dataset, &mut model, &options).unwrap();
+        assert_eq!(report.counterfactuals, 5000);
+        (rows.load(std::sync::atomic::Ordering::Relaxed), transitions(&messages(&output), "/ctdg/counterfactuals"))
+    };
+    let (narrow, split) = run(64, "narrow.mcap");
+    let (wide, whole) = run(4096, "wide.mcap");
+    assert_eq!((narrow, wide), (64, 4096), "a batch held more rows than --batch");
+    // Split across batches or not, the same draws and (up to rounding) the same outcomes.
+    assert_eq!(split.len(), whole.len());
+    for (a, b) in split.iter().zip(&whole) {
+        assert_eq!((a.index, a.source_index, a.discrete_action), (b.index, b.source_index, b.discrete_action));
+        for (x, y) in a.next_frame.iter().chain([&a.reward]).zip(b.next_frame.iter().chain([&b.reward])) {
+            assert!((x - y).abs() <= 1e-5 * (1.0 + y.abs()), "{x} vs {y}");
+        }
+    }
+    // The binary: 40 000 rows of one transition (a batch of them needs several times the
+    // limit) run in the memory of small batches.
+    let out = dir.path().join("many.mcap");
+    let (input, out) = (input.to_str().unwrap(), out.to_str().unwrap());
+    let args = ["augment", MODEL, input, "-o", out, "--factor", "40001", "--batch", "256", "--backend", "tract"];
+    ctdg_limited(&args, None, DATA_LIMIT_MB).succeeded();
+    // A factor whose output no disk could hold is refused before anything is written.
+    let demo_out = dir.path().join("huge.mcap");
+    let huge = ctdg_limited(&["augment", MODEL, DEMO, "-o", demo_out.to_str().unwrap(), "--factor", "4294967295"], None, DATA_LIMIT_MB);
+    huge.refused("choose a smaller factor");
+    assert!(!demo_out.exists());
+}
+
+/// A process id that no process has now.
+fn dead_pid() -> u32 {
+    let mut child = Command::new("true").spawn().unwrap();
+    child.wait().unwrap();
+    child.id()
+}
+
+#[test]
+fn signals_remove_the_partial_output_and_a_later_run_removes_stale_ones() {
+    use std::os::unix::process::ExitStatusExt;
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("out.mcap");
+    for signal in [libc::SIGINT, libc::SIGTERM] {
+        // Long enough to be caught in the middle: 400 rows per observed transition.
+        let mut child = Command::new(env!("CARGO_BIN_EXE_ctdg-infer"))
+            .args(["augment", MODEL, DEMO, "-o", out.to_str().unwrap(), "--factor", "401", "--backend", "tract"])
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .unwrap();
+        let partial = dir.path().join(format!(".out.mcap.{}.partial", child.id()));
+        let started = std::time::Instant::now();
+        while !partial.exists() {
+            assert!(started.elapsed().as_secs() < 60, "no partial file appeared");
+            std::thread::sleep(std::time::Duration::from_millis(20));
+        }
+        std::thread::sleep(std::time::Duration::from_millis(300));
+        // SAFETY: the child is ours and still running (it has not been waited for).
+        unsafe { libc::kill(child.id() as libc::pid_t, signal) };
+        let status = child.wait().unwrap();
+        assert_eq!(status.signal(), Some(signal), "{status:?}");
+        assert_eq!(listing(dir.path()), Vec::<PathBuf>::new(), "signal {signal} left files behind");
+    }
+    // SIGKILL leaves no chance to clean up: the next run for the same destination does.
+    let stale = dir.path().join(format!(".out.mcap.{}.partial", dead_pid()));
+    fs::write(&stale, b"half a file").unwrap();
+    let other = dir.path().join(".other.mcap.1.partial");
+    fs::write(&other, b"another destination's").unwrap();
+    augment_ok(&[MODEL, DEMO, "-o", out.to_str().unwrap(), "--backend", "tract"]);
+    assert_eq!(listing(dir.path()), vec![other, out]);
+}
+
+#[test]
+fn destinations_that_must_not_be_replaced_are_refused() {
+    use std::os::unix::fs::{FileTypeExt, PermissionsExt};
+    let dir = tempfile::tempdir().unwrap();
+    let model = dir.path().join("model.onnx");
+    fs::copy(repo(MODEL), &model).unwrap();
+    let data = dir.path().join("data.mcap");
+    fs::copy(repo(DEMO), &data).unwrap();
+    let linked = dir.path().join("linked.mcap");
+    fs::hard_link(&data, &linked).unwrap();
+    let fifo = dir.path().join("fifo");
+    let c = std::ffi::CString::new(fifo.to_str().unwrap()).unwrap();
+    // SAFETY: a NUL-terminated path.
+    assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o644) }, 0);
+    let (m, d) = (model.to_str().unwrap(), data.to_str().unwrap());
+    let (model_bytes, data_bytes) = (fs::read(&model).unwrap(), fs::read(&data).unwrap());
+    for (output, needle) in [
+        (m, "it is the input"),
+        (linked.to_str().unwrap(), "it is the input"),
+        ("/dev/null", "a character device"),
+        (fifo.to_str().unwrap(), "a FIFO"),
+        (dir.path().to_str().unwrap(), "a directory"),
+    ] {
+        refused(&["augment", m, d, "-o", output, "--backend", "tract"], needle, dir.path());
+    }
+    assert_eq!((fs::read(&model).unwrap(), fs::read(&data).unwrap()), (model_bytes, data_bytes));
+    assert!(fs::metadata("/dev/null").unwrap().file_type().is_char_device());
+    assert!(fs::metadata(&fifo).unwrap().file_type().is_fifo());
+    // A missing directory is named as the user gave it, not by a hidden temporary name.
+    let missing = dir.path().join("no/such/dir/out.mcap");
+    let run = ctdg(&["augment", m, d, "-o", missing.to_str().unwrap(), "--backend", "tract"]);
+    let stderr = text(&run.stderr);
+    assert!(!run.status.success());
+    assert!(stderr.contains(missing.to_str().unwrap()) && stderr.contains("does not exist") && !stderr.contains("partial"), "{stderr}");
+    // Replacing a file keeps its permissions; through a symbolic link, the link stays.
+    let kept = dir.path().join("kept.mcap");
+    fs::write(&kept, b"old").unwrap();
+    fs::set_permissions(&kept, fs::Permissions::from_mode(0o600)).unwrap();
+    let link = dir.path().join("link.mcap");
+    std::os::unix::fs::symlink(&kept, &link).unwrap();
+    augment_ok(&[m, d, "-o", link.to_str().unwrap(), "--backend", "tract"]);
+    assert!(fs::symlink_metadata(&link).unwrap().file_type().is_symlink(), "the link was replaced");
+    assert_eq!(fs::metadata(&kept).unwrap().permissions().mode() & 0o777, 0o600);
+    check_augmented(&data, &kept, 4);
+}
+
+#[test]
+fn a_piped_dataset_is_read_once_and_a_piped_model_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let (piped, direct) = (dir.path().join("piped.mcap"), dir.path().join("direct.mcap"));
+    let mut cats = Vec::new();
+    let mut cat = |path: &str| {
+        let mut cat = Command::new("cat").arg(repo(path)).stdout(std::process::Stdio::piped()).spawn().unwrap();
+        let stdout = cat.stdout.take().unwrap();
+        cats.push(cat);
+        std::process::Stdio::from(stdout)
+    };
+    ctdg_limited(&["augment", MODEL, "/dev/stdin", "-o", piped.to_str().unwrap(), "--backend", "tract"], Some(cat(DEMO)), DATA_LIMIT_MB)
+        .succeeded();
+    augment_ok(&[MODEL, DEMO, "-o", direct.to_str().unwrap(), "--backend", "tract"]);
+    assert_eq!(fs::read(&piped).unwrap(), fs::read(&direct).unwrap(), "a piped input gave another output");
+    let inspected = ctdg_limited(&["inspect", "/dev/stdin"], Some(cat(DEMO)), DATA_LIMIT_MB);
+    inspected.succeeded();
+    assert!(inspected.stdout.contains("2000"), "{}", inspected.stdout);
+    ctdg_limited(&["augment", "/dev/stdin", DEMO, "-o", piped.to_str().unwrap()], Some(cat(MODEL)), DATA_LIMIT_MB)
+        .refused("not a regular file");
+    for mut cat in cats {
+        cat.wait().unwrap();
+    }
+}
+
+#[test]
+fn a_closed_standard_output_ends_the_run_quietly() {
+    use std::os::fd::FromRawFd;
+    let mut fds = [0; 2];
+    // SAFETY: `fds` has room for both ends; the read end is closed at once, so every write to
+    // the other fails with EPIPE.
+    let write_end = unsafe {
+        assert_eq!(libc::pipe(fds.as_mut_ptr()), 0);
+        libc::close(fds[0]);
+        std::os::fd::OwnedFd::from_raw_fd(fds[1])
+    };
+    let out = Command::new(env!("CARGO_BIN_EXE_ctdg-infer"))
+        .args(["inspect", DEMO])
+        .stdout(std::process::Stdio::from(write_end))
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out.stderr));
+    assert_eq!(text(&out.stderr), "");
+}
+
+#[test]
+fn hostile_arguments_are_refused_while_parsing() {
+    for args in [
+        &["bench", MODEL, "--batch", "0"][..],
+        &["bench", MODEL, "--batch", "1,0"],
+        &["bench", MODEL, "--batch", "100000000"],
+        &["bench", MODEL, "--seconds", "nan"],
+        &["bench", MODEL, "--seconds=-1"],
+        &["bench", MODEL, "--seconds", "inf"],
+        &["bench", MODEL, "--threads", "0"],
+        &["augment", MODEL, DEMO, "--batch", "0"],
+        &["augment", MODEL, DEMO, "--batch", "18446744073709551615"],
+        &["augment", MODEL, DEMO, "--factor", "0"],
+        &["augment", MODEL, DEMO, "--threads", "100000"],
+        &["eval", D3QN, "--episodes", "1000000000000"],
+        &["eval", D3QN, "--parallel", "0"],
+        &["eval", D3QN, "--parallel", "1000000000"],
+    ] {
+        let run = ctdg_limited(args, None, DATA_LIMIT_MB);
+        assert_eq!(run.code, Some(2), "{args:?}: {:?}\n{}", run.code, run.stderr);
+        assert!(run.stderr.contains("outside") || run.stderr.contains("not a number"), "{args:?}: {}", run.stderr);
+    }
+}
+
+/// A deterministic stream of damaged copies of `bytes`: byte flips, truncations, length fields
+/// of records and chunks set huge, chunk CRCs broken, and huge 32- and 64-bit values at random
+/// places (string lengths, counts).
+fn mutants(bytes: &[u8], count: usize, seed: u64) -> impl Iterator<Item = (String, Vec<u8>)> + '_ {
+    // The top-level records: (offset of the opcode, body length).
+    let mut records = Vec::new();
+    let mut at = 8;
+    while at + 9 <= bytes.len() {
+        let len = u64::from_le_bytes(bytes[at + 1..at + 9].try_into().unwrap()) as usize;
+        records.push((at, len));
+        at = at.saturating_add(9).saturating_add(len);
+    }
+    let chunks: Vec<usize> = records.iter().filter(|(at, _)| bytes[*at] == 0x06).map(|(at, _)| at + 9).collect();
+    (0..count).map(move |k| {
+        let mut rng = ctdg_infer::rng::Rng::keyed(seed, k as u64);
+        let mut pick = |n: usize| (rng.next_u64() % n.max(1) as u64) as usize;
+        let huge = [1u64 << 28, 1 << 31, u32::MAX as u64, 1 << 40, 1 << 62, u64::MAX, bytes.len() as u64 + 1][pick(7)];
+        let mut out = bytes.to_vec();
+        let what = match pick(7) {
+            0 | 1 => {
+                let i = pick(out.len());
+                out[i] ^= 1 + pick(255) as u8;
+                format!("byte {i} flipped")
+            }
+            2 => {
+                let len = pick(out.len());
+                out.truncate(len);
+                format!("truncated to {len}")
+            }
+            3 => {
+                let (at, _) = records[pick(records.len())];
+                out[at + 1..at + 9].copy_from_slice(&huge.to_le_bytes());
+                format!("record at {at}: length {huge}")
+            }
+            4 if !chunks.is_empty() => {
+                // Uncompressed size, CRC, or compressed size of a chunk.
+                let body = chunks[pick(chunks.len())];
+                let compression = u32::from_le_bytes(out[body + 28..body + 32].try_into().unwrap()) as usize;
+                match pick(3) {
+                    0 => out[body + 16..body + 24].copy_from_slice(&huge.to_le_bytes()),
+                    1 => out[body + 24] ^= 0x5a,
+                    _ => out[body + 32 + compression..body + 40 + compression].copy_from_slice(&huge.to_le_bytes()),
+                }
+                format!("chunk at {body}: header damaged")
+            }
+            5 => {
+                let i = pick(out.len().saturating_sub(4));
+                out[i..i + 4].copy_from_slice(&(huge as u32 | 0x1000_0000).to_le_bytes());
+                format!("u32 at {i} set huge")
+            }
+            _ => {
+                let i = pick(out.len().saturating_sub(8));
+                out[i..i + 8].copy_from_slice(&huge.to_le_bytes());
+                format!("u64 at {i} set {huge}")
+            }
+        };
+        (what, out)
+    })
+}
+
+/// How many mutants of each file the test tries (more with CTDG_MUTANTS, as
+/// `scripts/mutate.sh` sets it).
+fn mutant_count(default: usize) -> usize {
+    std::env::var("CTDG_MUTANTS").ok().and_then(|n| n.parse().ok()).unwrap_or(default)
+}
+
+/// Outcomes of one campaign, by kind, for `docs/RELIABILITY.md`.
+#[derive(Default, Debug)]
+struct Tally {
+    tried: usize,
+    refused: usize,
+    accepted: usize,
+    failures: Vec<String>,
+}
+
+impl Tally {
+    fn check(&self, what: &str) {
+        eprintln!("{what}: {} mutants, {} refused with an error, {} accepted, {} failures", self.tried, self.refused, self.accepted, self.failures.len());
+        assert!(self.failures.is_empty(), "{what}:\n{}", self.failures.join("\n"));
+    }
+}
+
+/// Every damaged file is refused with an error or read in full; no read panics or allocates
+/// more than a bound far below what a damaged length asks for; `augment` leaves its output
+/// only when it succeeds.
+#[test]
+fn mutants_of_datasets_never_crash_allocate_beyond_the_file_or_leave_output() {
+    use ctdg_infer::{augment, backend, dataset::Dataset, eval, inspect, model, policy::Policy};
+    const BOUND: usize = 64 << 20;
+    let dir = tempfile::tempdir().unwrap();
+    let rich = |name: &str, compression| {
+        let path = dir.path().join(name);
+        write_contract_dataset_with(&path, 120, |i| (i as f32 * 0.2).sin(), true, compression);
+        fs::read(path).unwrap()
+    };
+    let files = [
+        ("demo", fs::read(repo(DEMO)).unwrap()),
+        ("lz4", rich("lz4.mcap", Some(mcap::Compression::Lz4))),
+        ("zstd", rich("zstd.mcap", Some(mcap::Compression::Zstd))),
+        ("uncompressed", rich("none.mcap", None)),
+    ];
+    let info = model::ModelInfo::read(&repo(MODEL)).unwrap();
+    let spec = info.spec().unwrap();
+    let options = backend::BackendOptions { threads: Some(1), ..Default::default() };
+    let engine = backend::open(backend::BackendChoice::Tract, &info, &options).unwrap().engine;
+    let mut generator = model::CounterfactualModel::new(info, spec, engine).unwrap();
+    let mut policy = Policy::load(&repo(D3QN)).unwrap();
+    let (input, output) = (dir.path().join("mutant.mcap"), dir.path().join("out.mcap"));
+    let mut tally = Tally::default();
+    for (name, bytes) in &files {
+        for (what, mutant) in mutants(bytes, mutant_count(600), name.len() as u64) {
+            fs::write(&input, &mutant).unwrap();
+            LARGEST.store(0, std::sync::atomic::Ordering::Relaxed);
+            let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                let _ = inspect::inspect(&input);
+                let dataset = Dataset::open(&input)?;
+                let _ = eval::offline(&mut policy, &dataset, 512);
+                let options = augment::AugmentOptions { factor: 2, ..augment::AugmentOptions::new(output.clone()) };
+                augment::augment(&dataset, &mut generator, &options).map(drop)
+            }));
+            tally.tried += 1;
+            let largest = LARGEST.load(std::sync::atomic::Ordering::Relaxed);
+            let left = listing(dir.path()).into_iter().filter(|p| p.file_name().unwrap().to_string_lossy().contains("out.mcap")).count();
+            let failure = match outcome {
+                Err(_) => Some("panicked".to_string()),
+                Ok(Ok(())) if left != 1 => Some(format!("succeeded with {left} outputs")),
+                Ok(Ok(())) => {
+                    tally.accepted += 1;
+                    fs::remove_file(&output).unwrap();
+                    None
+                }
+                Ok(Err(_)) if left != 0 => Some("failed and left a file".into()),
+                Ok(Err(_)) => {
+                    tally.refused += 1;
+                    None
+                }
+            };
+            let failure = failure.or_else(|| (largest > BOUND).then(|| format!("allocated {largest} bytes at once")));
+            if let Some(f) = failure {
+                tally.failures.push(format!("{name}, {what}: {f}"));
+            }
+        }
+    }
+    tally.check("datasets");
+}
+
+/// Damaged models are refused with an error by `inspect`, `Policy::load` and `augment`; none
+/// panics or allocates more than the file could describe.
+#[test]
+fn mutants_of_models_never_crash() {
+    use ctdg_infer::{augment, backend, dataset::Dataset, inspect, model, policy::Policy};
+    const BOUND: usize = 64 << 20;
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data.mcap");
+    write_contract_dataset(&data, 20, |i| (i as f32 * 0.2).sin(), true);
+    let dataset = Dataset::open(&data).unwrap();
+    let (input, output) = (dir.path().join("mutant.onnx"), dir.path().join("out.mcap"));
+    let mut tally = Tally::default();
+    for (k, name) in [MODEL, D3QN, "models/acrobot/wre-ctdg.onnx"].into_iter().enumerate() {
+        let bytes = fs::read(repo(name)).unwrap();
+        for (what, mutant) in mutants(&bytes, mutant_count(150), 100 + k as u64) {
+            fs::write(&input, &mutant).unwrap();
+            LARGEST.store(0, std::sync::atomic::Ordering::Relaxed);
+            let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                let _ = inspect::inspect(&input);
+                let _ = Policy::load(&input);
+                let info = model::ModelInfo::read(&input)?;
+                let spec = info.spec()?;
+                model::CounterfactualModel::check(&info, &spec)?;
+                let options = backend::BackendOptions { threads: Some(1), ..Default::default() };
+                let engine = backend::open(backend::BackendChoice::Tract, &info, &options)?.engine;
+                let mut generator = model::CounterfactualModel::new(info, spec, engine)?;
+                let options = augment::AugmentOptions { factor: 2, ..augment::AugmentOptions::new(output.clone()) };
+                augment::augment(&dataset, &mut generator, &options).map(drop)
+            }));
+            tally.tried += 1;
+            let largest = LARGEST.load(std::sync::atomic::Ordering::Relaxed);
+            match outcome {
+                Err(_) => tally.failures.push(format!("{name}, {what}: panicked")),
+                Ok(Ok(())) => {
+                    tally.accepted += 1;
+                    fs::remove_file(&output).unwrap();
+                }
+                Ok(Err(_)) => tally.refused += 1,
+            }
+            if largest > BOUND {
+                tally.failures.push(format!("{name}, {what}: allocated {largest} bytes at once"));
+            }
+            if output.exists() {
+                tally.failures.push(format!("{name}, {what}: left {}", output.display()));
+                fs::remove_file(&output).unwrap();
+            }
+        }
+    }
+    tally.check("models");
+}
+
+/// A sample of the mutants through the real binary: an ordinary error exit or success, never a
+/// panic, an abort, a signal or a want of memory under the limit, and no file left behind on
+/// failure.
+#[test]
+fn mutants_through_the_binary_exit_cleanly() {
+    let dir = tempfile::tempdir().unwrap();
+    let demo = fs::read(repo(DEMO)).unwrap();
+    let model = fs::read(repo(MODEL)).unwrap();
+    let (data, onnx, out) = (dir.path().join("mutant.mcap"), dir.path().join("mutant.onnx"), dir.path().join("out.mcap"));
+    let (d, m, o) = (data.to_str().unwrap(), onnx.to_str().unwrap(), out.to_str().unwrap());
+    let mut tally = Tally::default();
+    let runs = mutants(&demo, mutant_count(400) / 10, 7).map(|(what, bytes)| (what, bytes, true)).chain(
+        mutants(&model, mutant_count(400) / 10, 8).map(|(what, bytes)| (what, bytes, false)),
+    );
+    for (what, bytes, is_data) in runs {
+        fs::write(&data, if is_data { &bytes } else { &demo }).unwrap();
+        fs::write(&onnx, if is_data { &model } else { &bytes }).unwrap();
+        for args in [vec!["augment", m, d, "-o", o], vec!["inspect", if is_data { d } else { m }]] {
+            let run = ctdg_limited(&args, None, DATA_LIMIT_MB);
+            tally.tried += 1;
+            let clean = matches!(run.code, Some(0 | 1)) && !run.stderr.contains("panicked") && !run.stderr.contains("out of memory");
+            let left = listing(dir.path()).len() - 2;
+            if !clean {
+                tally.failures.push(format!("{what}, {}: exit {:?} signal {:?}: {}", args[0], run.code, run.signal, run.stderr));
+            } else if run.code == Some(0) {
+                tally.accepted += 1;
+            } else if left != 0 {
+                tally.failures.push(format!("{what}, {}: failed and left {left} file(s)", args[0]));
+            } else {
+                tally.refused += 1;
+            }
+            let _ = fs::remove_file(&out);
+        }
+    }
+    tally.check("binary");
 }

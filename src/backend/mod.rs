@@ -135,6 +135,39 @@ pub struct Selection {
     pub reason: String,
 }
 
+thread_local! {
+    /// Depth of [`contain`] calls on this thread: panics inside them are reported as errors,
+    /// not printed.
+    static CONTAINED: std::cell::Cell<usize> = const { std::cell::Cell::new(0) };
+}
+
+/// Runs `f`, turning a panic inside it into an error of `backend`. The engines are
+/// third-party code that can panic on a damaged model; a command-line tool must report that as
+/// an error about the model, not crash. The panic message is kept for the error instead of
+/// being printed (the process's panic hook is wrapped once, and still prints every other panic).
+pub(crate) fn contain<T>(backend: &'static str, f: impl FnOnce() -> Result<T>) -> Result<T> {
+    static HOOK: std::sync::Once = std::sync::Once::new();
+    HOOK.call_once(|| {
+        let previous = std::panic::take_hook();
+        std::panic::set_hook(Box::new(move |info| {
+            if CONTAINED.with(|c| c.get()) == 0 {
+                previous(info);
+            }
+        }));
+    });
+    CONTAINED.with(|c| c.set(c.get() + 1));
+    let result = std::panic::catch_unwind(std::panic::AssertUnwindSafe(f));
+    CONTAINED.with(|c| c.set(c.get() - 1));
+    result.unwrap_or_else(|payload| {
+        let message = payload
+            .downcast_ref::<&str>()
+            .map(|s| s.to_string())
+            .or_else(|| payload.downcast_ref::<String>().cloned())
+            .unwrap_or_else(|| "an unknown panic".into());
+        Err(crate::Error::Backend { backend, why: format!("the engine failed on this model ({message})") })
+    })
+}
+
 /// Cores available to this process.
 pub fn cores() -> usize {
     std::thread::available_parallelism().map_or(1, |n| n.get())
@@ -168,7 +201,9 @@ pub fn open(choice: BackendChoice, model: &ModelInfo, options: &BackendOptions) 
                 many => return Err(refused(format!("it computes one output, and {} were asked for", many.len()))),
             }
             .ok_or_else(|| refused("the graph has no float output".into()))?;
-            let engine = dense::DenseEngine::lower(model, output).map_err(|why| refused(format!("not a dense chain: {why}")))?;
+            let engine = contain("dense", || {
+                dense::DenseEngine::lower(model, output).map_err(|why| refused(format!("not a dense chain: {why}")))
+            })?;
             let reason = format!("dense (CPU, one thread): asked for with --backend dense, computing `{output}`");
             Ok(Selection { engine: Box::new(engine), reason })
         }

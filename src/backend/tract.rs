@@ -80,8 +80,8 @@ impl TractEngine {
             let outputs = output_labels(&model)?.into_iter().map(|(_, label)| label).collect();
             Ok((model.into_runnable()?, names, outputs))
         };
-        let (plan, inputs, outputs) = load().map_err(|e| {
-            Error::Model { path: info.path.clone(), why: format!("tract cannot load it: {e:#}") }
+        let (plan, inputs, outputs) = super::contain("tract", || {
+            load().map_err(|e| Error::Model { path: info.path.clone(), why: format!("tract cannot load it: {e:#}") })
         })?;
         let states = (0..threads.max(1)).map(|_| plan.spawn().map_err(failed)).collect::<Result<_>>()?;
         Ok(TractEngine { states, inputs, outputs })
@@ -137,7 +137,7 @@ fn run_rows(state: &mut TypedSimpleState, inputs: &[Input<'_>], rows: std::ops::
             Tensor::from_shape(&shape, data).map(|t| t.into_tvalue()).map_err(failed)
         })
         .collect::<Result<TVec<_>>>()?;
-    state.run(tensors).map_err(failed)
+    super::contain("tract", || state.run(tensors).map_err(failed))
 }
 
 impl Engine for TractEngine {
@@ -174,7 +174,8 @@ impl Engine for TractEngine {
                     scope.spawn(move || run_rows(state, ordered, range))
                 })
                 .collect();
-            handles.into_iter().map(|h| h.join().expect("a tract worker panicked")).collect()
+            // `run_rows` contains the workers' panics: each join returns their result.
+            handles.into_iter().map(|h| h.join().unwrap_or_else(|_| Err(failed("a worker stopped")))).collect()
         });
         let parts = parts.into_iter().collect::<Result<Vec<_>>>()?;
         self.collect(&parts, outputs)
