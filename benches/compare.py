@@ -384,7 +384,8 @@ def ctdg_infer_bench(args, rows: int, commands: list[str]) -> list[tuple[str, fl
         return [(name, None, f"failed: {result.stderr.strip()}")]
     report = json.loads(result.stdout)
     measured = [(f"ctdg-infer bench --backend {r['measurement']['backend']}", r["measurement"]["rows_per_second"],
-                 f"{100 * r['share_of_ceiling']:.0f}% of the {report['ceiling']['gflops']:.1f} GFLOP/s GEMM ceiling it measured")
+                 f"{100 * r['share_of_peak']:.0f}% of the {report['peak']['gflops']:.1f} GFLOP/s peak it computed, "
+                 f"{100 * r['share_of_ceiling']:.0f}% of the best MatMul it measured ({report['ceiling']['gflops']:.1f} GFLOP/s)")
                 for r in report["results"]]
     return measured + [(name, None, f"skipped {why}") for why in report["skipped"]]
 
@@ -507,7 +508,7 @@ def main() -> None:
         for model_class in (OrtModel, TorchModel):
             print(f"timing Python + {model_class.name}", file=sys.stderr)
             rows.append(time_python(model_class, args, data, work, observed))
-        for backend in ("tract", "ort-cpu"):
+        for backend in ("tract", "dense", "ort-cpu"):
             print(f"timing ctdg-infer --backend {backend}", file=sys.stderr)
             result = time_ctdg_infer(backend, args, data, work, observed, commands)
             if isinstance(result, Row):

@@ -1,11 +1,17 @@
 //! `ctdg-infer bench`: inference throughput per backend and batch size, against this
-//! machine's float32 GEMM ceiling measured on the spot. It knows models and engines, not MCAP.
+//! machine's float32 peak and the best matrix product its engines reach. It knows models and
+//! engines, not MCAP.
 //!
-//! The ceiling is measured with the same engines: a one-node ONNX graph, `y = x · W` with
-//! x [4096, 1024] and W [1024, 1024] (8.6 GFLOP a run), is written to a temporary file and run
-//! on every CPU backend available; the best GFLOP/s over [`CEILING_SECONDS`] is the ceiling.
-//! A model's work per row is [`ModelInfo::flops_per_row`] (its matrix products), so its
-//! share of the ceiling is `rows/s × flops per row / ceiling`.
+//! Two references, and a model's share of each is `rows/s × flops per row / reference`, its
+//! work per row being [`ModelInfo::flops_per_row`] (its matrix products):
+//! - [`peak`], the theoretical float32 peak computed from the CPU: cores × clock × FMA units ×
+//!   vector lanes × 2 FLOPs. The lanes come from the instruction set (cpuid: AVX-512F, AVX2
+//!   and FMA), the clock from cpuid leaf 0x16 or, where a hypervisor leaves it empty, the
+//!   kernel's `cpu MHz`, and the FMA units per core from a short probe of independent FMAs at
+//!   that width, rounded to a whole unit. No engine can exceed it.
+//! - [`ceiling`], the best measured: a one-node ONNX graph, `y = x · W` with x [4096, 1024]
+//!   and W [1024, 1024] (8.6 GFLOP a run), is written to a temporary file and run on every
+//!   CPU backend available; each backend's GFLOP/s over [`CEILING_SECONDS`] is kept.
 //!
 //! ```no_run
 //! use ctdg_infer::{backend::{BackendChoice, BackendOptions}, bench, model::ModelInfo};
@@ -58,6 +64,188 @@ pub struct Measurement {
 impl Measurement {
     pub fn gflops(&self, flops_per_row: u64) -> f64 {
         self.rows_per_second * flops_per_row as f64 * 1e-9
+    }
+}
+
+/// The theoretical float32 peak of the cores an engine runs on (see the module documentation).
+#[derive(Debug, Clone, Serialize)]
+pub struct Peak {
+    pub gflops: f64,
+    pub cores: usize,
+    pub ghz: f64,
+    pub fma_units: u32,
+    pub lanes: u32,
+    /// The widest float32 instruction set: `avx512f`, `avx2+fma`, or `sse2` (no FMA: a
+    /// multiply and an add count as one FMA unit).
+    pub isa: &'static str,
+    pub how: String,
+}
+
+/// Computes the peak for `cores` cores (see the module documentation).
+pub fn peak(cores: usize) -> Peak {
+    let (isa, lanes, probe) = fma_probe();
+    let (mhz, clock_from) = clock_mhz();
+    let ghz = mhz * 1e-3;
+    // One or two units (no x86 core has more vector FMA pipes), told apart at 1.5 FMAs per
+    // reported cycle, which a turbo above the reported clock cannot reach with one unit; the
+    // clock then rises to what the probe saw if that is higher, so the peak is never below
+    // what an FMA loop reaches.
+    let (fma_units, ghz) = match probe {
+        Some(rate) if ghz > 0.0 => {
+            let units = if rate / (ghz * 1e9) > 1.5 { 2.0 } else { 1.0 };
+            (units as u32, ghz.max(rate / units * 1e-9))
+        }
+        Some(rate) => (1, rate * 1e-9),
+        None => (1, ghz),
+    };
+    let gflops = cores as f64 * ghz * f64::from(fma_units) * f64::from(lanes) * 2.0;
+    let probe_text = probe.map_or("no probe at this width".to_string(), |r| format!("{:.2} G {isa} FMAs/s on one core", r * 1e-9));
+    let how = format!(
+        "{cores} core(s) x {ghz:.2} GHz x {fma_units} FMA unit(s) x {lanes} lanes ({isa}) x 2; clock from {clock_from}, FMA units from a probe ({probe_text})"
+    );
+    Peak { gflops, cores, ghz, fma_units, lanes, isa, how }
+}
+
+/// The clock in MHz and where it was read: cpuid leaf 0x16's maximum, else the highest
+/// `cpu MHz` of `/proc/cpuinfo`; 0 when neither says.
+fn clock_mhz() -> (f64, &'static str) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        // Leaf 0x16 is read only where leaf 0 says it exists.
+        let max = std::arch::x86_64::__cpuid(0).eax;
+        if max >= 0x16 {
+            let leaf = std::arch::x86_64::__cpuid(0x16);
+            if leaf.ebx > 0 {
+                return (f64::from(leaf.ebx), "cpuid leaf 0x16");
+            }
+        }
+    }
+    let mhz = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|text| {
+            text.lines()
+                .filter(|l| l.starts_with("cpu MHz"))
+                .filter_map(|l| l.split(':').nth(1)?.trim().parse::<f64>().ok())
+                .max_by(f64::total_cmp)
+        })
+        .unwrap_or(0.0);
+    (mhz, "/proc/cpuinfo (cpuid leaf 0x16 is empty)")
+}
+
+/// The widest float32 FMA this CPU has, its lanes, and how many of those FMAs one core
+/// retires per second, in more independent chains than any x86 core's FMA latency
+/// times its units (4 cycles x 2 on Intel, 5 x 2 on AMD's 256-bit) and fewer than its
+/// registers: 24 of the 32 AVX-512 registers, 12 of the 16 AVX2 ones.
+fn fma_probe() -> (&'static str, u32, Option<f64>) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        // The best of three 0.1 s rounds: the others may have shared the core.
+        let rate = |chains: u64, run: &dyn Fn(u64)| {
+            run(1000); // warm up to the frequency this width runs at
+            let mut iters = 1_000_000u64;
+            let mut best = 0.0f64;
+            for _ in 0..3 {
+                loop {
+                    let t = Instant::now();
+                    run(iters);
+                    let seconds = t.elapsed().as_secs_f64();
+                    if seconds > 0.1 {
+                        best = best.max((iters * chains) as f64 / seconds);
+                        break;
+                    }
+                    iters *= 2;
+                }
+            }
+            best
+        };
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU has AVX-512F, as just checked.
+            return ("avx512f", 16, Some(rate(24, &|n| unsafe { probe::avx512(n) })));
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+            // SAFETY: the CPU has AVX2 and FMA, as just checked.
+            return ("avx2+fma", 8, Some(rate(12, &|n| unsafe { probe::avx2(n) })));
+        }
+    }
+    ("sse2", 4, None)
+}
+
+/// FMA loops in assembly, so that what is counted is exactly the instructions issued: the
+/// compiler merges identical chains and spills accumulators, and either would halve the count.
+#[cfg(target_arch = "x86_64")]
+mod probe {
+    use std::arch::asm;
+
+    /// `iters` rounds of 24 independent FMAs on 16 lanes (zmm0-23; zmm30 and zmm31 the operands).
+    #[target_feature(enable = "avx512f")]
+    pub(super) fn avx512(iters: u64) {
+        // SAFETY: only the named registers and flags are written; nothing in memory is touched.
+        unsafe {
+            asm!(
+            "vxorps xmm30, xmm30, xmm30",
+            "vxorps xmm31, xmm31, xmm31",
+            "2:",
+            "vfmadd231ps zmm0, zmm30, zmm31",
+            "vfmadd231ps zmm1, zmm30, zmm31",
+            "vfmadd231ps zmm2, zmm30, zmm31",
+            "vfmadd231ps zmm3, zmm30, zmm31",
+            "vfmadd231ps zmm4, zmm30, zmm31",
+            "vfmadd231ps zmm5, zmm30, zmm31",
+            "vfmadd231ps zmm6, zmm30, zmm31",
+            "vfmadd231ps zmm7, zmm30, zmm31",
+            "vfmadd231ps zmm8, zmm30, zmm31",
+            "vfmadd231ps zmm9, zmm30, zmm31",
+            "vfmadd231ps zmm10, zmm30, zmm31",
+            "vfmadd231ps zmm11, zmm30, zmm31",
+            "vfmadd231ps zmm12, zmm30, zmm31",
+            "vfmadd231ps zmm13, zmm30, zmm31",
+            "vfmadd231ps zmm14, zmm30, zmm31",
+            "vfmadd231ps zmm15, zmm30, zmm31",
+            "vfmadd231ps zmm16, zmm30, zmm31",
+            "vfmadd231ps zmm17, zmm30, zmm31",
+            "vfmadd231ps zmm18, zmm30, zmm31",
+            "vfmadd231ps zmm19, zmm30, zmm31",
+            "vfmadd231ps zmm20, zmm30, zmm31",
+            "vfmadd231ps zmm21, zmm30, zmm31",
+            "vfmadd231ps zmm22, zmm30, zmm31",
+            "vfmadd231ps zmm23, zmm30, zmm31",
+            "dec {n}",
+            "jnz 2b",
+            n = inout(reg) iters.max(1) => _,
+            out("zmm30") _, out("zmm31") _, out("zmm0") _, out("zmm1") _, out("zmm2") _, out("zmm3") _, out("zmm4") _, out("zmm5") _, out("zmm6") _, out("zmm7") _, out("zmm8") _, out("zmm9") _, out("zmm10") _, out("zmm11") _, out("zmm12") _, out("zmm13") _, out("zmm14") _, out("zmm15") _, out("zmm16") _, out("zmm17") _, out("zmm18") _, out("zmm19") _, out("zmm20") _, out("zmm21") _, out("zmm22") _, out("zmm23") _,
+            options(nostack, nomem),
+            );
+        }
+    }
+
+    /// `iters` rounds of 12 independent FMAs on 8 lanes (ymm0-11; ymm14 and ymm15 the operands).
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) fn avx2(iters: u64) {
+        // SAFETY: only the named registers and flags are written; nothing in memory is touched.
+        unsafe {
+            asm!(
+            "vxorps ymm14, ymm14, ymm14",
+            "vxorps ymm15, ymm15, ymm15",
+            "2:",
+            "vfmadd231ps ymm0, ymm14, ymm15",
+            "vfmadd231ps ymm1, ymm14, ymm15",
+            "vfmadd231ps ymm2, ymm14, ymm15",
+            "vfmadd231ps ymm3, ymm14, ymm15",
+            "vfmadd231ps ymm4, ymm14, ymm15",
+            "vfmadd231ps ymm5, ymm14, ymm15",
+            "vfmadd231ps ymm6, ymm14, ymm15",
+            "vfmadd231ps ymm7, ymm14, ymm15",
+            "vfmadd231ps ymm8, ymm14, ymm15",
+            "vfmadd231ps ymm9, ymm14, ymm15",
+            "vfmadd231ps ymm10, ymm14, ymm15",
+            "vfmadd231ps ymm11, ymm14, ymm15",
+            "dec {n}",
+            "jnz 2b",
+            n = inout(reg) iters.max(1) => _,
+            out("ymm14") _, out("ymm15") _, out("ymm0") _, out("ymm1") _, out("ymm2") _, out("ymm3") _, out("ymm4") _, out("ymm5") _, out("ymm6") _, out("ymm7") _, out("ymm8") _, out("ymm9") _, out("ymm10") _, out("ymm11") _,
+            options(nostack, nomem),
+            );
+        }
     }
 }
 

@@ -50,8 +50,8 @@ struct Cli {
 
 #[derive(clap::Args)]
 struct BackendFlags {
-    /// auto (ONNX Runtime on CUDA if it registers, else tract), ort, ort-cuda, ort-cpu, tract, or
-    /// dense (graphs that are one chain of dense layers, such as the policies).
+    /// auto (the fastest that opens: ort-cuda, ort-cpu, dense, tract), ort, ort-cuda, ort-cpu,
+    /// tract, or dense (pure Rust, for graphs of dense layers, as the shipped models are).
     #[arg(long, default_value = "auto")]
     backend: BackendChoice,
     /// ONNX Runtime shared library (otherwise ORT_DYLIB_PATH, the Python wheel, the system).
@@ -82,7 +82,8 @@ enum Command {
         #[command(flatten)]
         backend: BackendFlags,
     },
-    /// Inference throughput per backend and batch size, against the measured GEMM ceiling.
+    /// Inference throughput per backend and batch size, against this CPU's computed float32
+    /// peak and the best matrix product its engines reach.
     Bench {
         model: PathBuf,
         /// Batch sizes, comma-separated.
@@ -196,8 +197,12 @@ fn run(cli: Cli) -> Result<()> {
             } else {
                 backend.split(',').map(|b| b.parse().map_err(anyhow::Error::msg)).collect::<Result<_>>()?
             };
-            let cpu: Vec<BackendChoice> =
-                choices.iter().copied().filter(|c| matches!(c, BackendChoice::Tract | BackendChoice::OrtCpu)).collect();
+            let cpu: Vec<BackendChoice> = choices
+                .iter()
+                .copied()
+                .filter(|c| matches!(c, BackendChoice::Tract | BackendChoice::OrtCpu | BackendChoice::Dense))
+                .collect();
+            let peak = bench::peak(options.threads.unwrap_or_else(backend::cores));
             let ceiling = bench::ceiling(if cpu.is_empty() { &[BackendChoice::Tract] } else { &cpu }, &options)?;
             let mut rows = Vec::new();
             let mut skipped = Vec::new();
@@ -216,24 +221,39 @@ fn run(cli: Cli) -> Result<()> {
             }
             if json {
                 let report = serde_json::json!({
-                    "model": model, "flops_per_row": info.flops_per_row, "ceiling": ceiling,
+                    "model": model, "flops_per_row": info.flops_per_row, "peak": peak, "ceiling": ceiling,
                     "results": rows.iter().map(|m| {
                         let gflops = m.gflops(info.flops_per_row);
-                        serde_json::json!({"measurement": m, "gflops": gflops, "share_of_ceiling": gflops / ceiling.gflops})
+                        serde_json::json!({
+                            "measurement": m, "gflops": gflops,
+                            "share_of_peak": gflops / peak.gflops, "share_of_ceiling": gflops / ceiling.gflops,
+                        })
                     }).collect::<Vec<_>>(),
                     "skipped": skipped,
                 });
                 writeln!(out, "{}", serde_json::to_string_pretty(&report)?)?;
             } else {
-                writeln!(out, "GEMM ceiling: {:.1} GFLOP/s ({})", ceiling.gflops, ceiling.how)?;
+                writeln!(out, "peak: {:.1} GFLOP/s ({})", peak.gflops, peak.how)?;
+                writeln!(out, "best MatMul: {:.1} GFLOP/s, {} ({})", ceiling.gflops, ceiling.best, ceiling.how)?;
                 writeln!(out, "model: {} ({:.3} MFLOP per row)", model.display(), info.flops_per_row as f64 * 1e-6)?;
-                writeln!(out, "{:9} {:>6} {:>12} {:>12} {:>12} {:>9} {:>7}", "backend", "batch", "median", "p99", "rows/s", "GFLOP/s", "share")?;
+                writeln!(
+                    out,
+                    "{:9} {:>6} {:>12} {:>12} {:>12} {:>9} {:>7} {:>7}",
+                    "backend", "batch", "median", "p99", "rows/s", "GFLOP/s", "%peak", "%MatMul"
+                )?;
                 for m in &rows {
                     let gflops = m.gflops(info.flops_per_row);
                     writeln!(
                         out,
-                        "{:9} {:>6} {:>9.1} µs {:>9.1} µs {:>12.0} {:>9.2} {:>6.1}%",
-                        m.backend, m.batch, m.median_us, m.p99_us, m.rows_per_second, gflops, 100.0 * gflops / ceiling.gflops
+                        "{:9} {:>6} {:>9.1} µs {:>9.1} µs {:>12.0} {:>9.2} {:>6.1}% {:>6.1}%",
+                        m.backend,
+                        m.batch,
+                        m.median_us,
+                        m.p99_us,
+                        m.rows_per_second,
+                        gflops,
+                        100.0 * gflops / peak.gflops,
+                        100.0 * gflops / ceiling.gflops
                     )?;
                 }
                 for s in skipped {

@@ -223,7 +223,8 @@ fn every_backend_matches_torch_on_every_shipped_model() {
         let info = ctdg_infer::model::ModelInfo::read(&model).unwrap();
         let name = model.strip_prefix(repo("models")).unwrap().display().to_string();
         // Relative tolerances: 1e-4 on the CPU; 1e-3 on CUDA, whose matrix products may use TF32.
-        let mut choices = vec![(BackendChoice::Tract, 1e-4)];
+        // Every shipped counterfactual model is a graph of dense layers.
+        let mut choices = vec![(BackendChoice::Tract, 1e-4), (BackendChoice::Dense, 1e-4)];
         let ort_missing = backend::open(BackendChoice::OrtCpu, &info, &BackendOptions::default()).is_err();
         if ort_missing {
             assert!(std::env::var_os("CTDG_REQUIRE_ORT").is_none(), "ONNX Runtime required but not found");
@@ -483,22 +484,23 @@ fn inspect_reports_models_and_datasets() {
 }
 
 #[test]
-fn auto_falls_back_to_tract_and_says_why() {
+fn auto_takes_the_fastest_engine_that_opens_and_says_why() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("out.mcap");
     let o = out.to_str().unwrap();
-    // No library at all.
+    // No library at all: the dense engines, since the S-CTDG is a graph of dense layers.
     let run = ctdg(&["augment", MODEL, DEMO, "-o", o, "--ort-lib", "/nonexistent/libonnxruntime.so"]);
     assert!(run.status.success(), "{}", text(&run.stderr));
     let stderr = text(&run.stderr);
-    assert!(stderr.contains("tract (CPU): ort-cuda unavailable: no usable ONNX Runtime library"), "{stderr}");
-    assert!(text(&run.stdout).contains("backend tract"));
-    // A CPU-only library (the `onnxruntime` wheel the test command installs).
+    assert!(stderr.contains("backend: dense (CPU, batched"), "{stderr}");
+    assert!(stderr.contains("ort-cuda unavailable: no usable ONNX Runtime library") && stderr.contains("ort-cpu unavailable"), "{stderr}");
+    assert!(text(&run.stdout).contains("backend dense"));
+    // A CPU-only library (the `onnxruntime` wheel the test command installs): its CPU provider.
     let run = ctdg(&["augment", MODEL, DEMO, "-o", o]);
     if ort_or_skip(&run) {
         let stderr = text(&run.stderr);
         let cuda_here = stderr.contains("backend: ort-cuda");
-        assert!(cuda_here || stderr.contains("no CUDA execution provider in ONNX Runtime"), "{stderr}");
+        assert!(cuda_here || (stderr.contains("backend: ort-cpu") && stderr.contains("no CUDA execution provider in ONNX Runtime")), "{stderr}");
     }
     // Asked for explicitly, CUDA is never replaced by the CPU.
     let before = listing(dir.path());
@@ -528,12 +530,21 @@ fn a_too_old_onnx_runtime_is_refused_naming_both_versions() {
 }
 
 #[test]
-fn bench_reports_throughput_against_the_measured_ceiling() {
+fn bench_reports_throughput_against_the_peak_and_the_measured_ceiling() {
     let out = ctdg(&["bench", MODEL, "--backend", "tract", "--batch", "1,64", "--seconds", "0.2", "--json"]);
     assert!(out.status.success(), "{}", text(&out.stderr));
     let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     let ceiling = report["ceiling"]["gflops"].as_f64().unwrap();
     assert!(ceiling > 0.1, "{report}");
+    // The peak is its stated product, and no measured matrix product exceeds it.
+    let peak = &report["peak"];
+    let product = peak["cores"].as_f64().unwrap()
+        * peak["ghz"].as_f64().unwrap()
+        * peak["fma_units"].as_f64().unwrap()
+        * peak["lanes"].as_f64().unwrap()
+        * 2.0;
+    assert!((peak["gflops"].as_f64().unwrap() - product).abs() < 1e-6 * product, "{peak}");
+    assert!(ceiling < peak["gflops"].as_f64().unwrap(), "the best MatMul {ceiling} GFLOP/s is above the peak: {peak}");
     // The shipped MLP: 24 -> 512 -> 512 -> 512 -> 256 -> (6, 1), two FLOPs per multiply-add.
     let flops = 2 * (24 * 512 + 512 * 512 * 2 + 512 * 256 + 256 * 6 + 256);
     assert_eq!(report["flops_per_row"], flops);
@@ -546,14 +557,16 @@ fn bench_reports_throughput_against_the_measured_ceiling() {
         assert!(m["median_us"].as_f64().unwrap() <= m["p99_us"].as_f64().unwrap());
         let share = r["share_of_ceiling"].as_f64().unwrap();
         assert!(share > 0.0 && share < 1.5, "{r}");
+        let share = r["share_of_peak"].as_f64().unwrap();
+        assert!(share > 0.0 && share < 1.0, "{r}");
     }
     let table = ctdg(&["bench", MODEL, "--backend", "tract", "--batch", "8", "--seconds", "0.1"]);
     let stdout = text(&table.stdout);
-    assert!(stdout.contains("GEMM ceiling:") && stdout.contains("share"), "{stdout}");
+    assert!(stdout.contains("peak:") && stdout.contains("best MatMul:") && stdout.contains("%peak"), "{stdout}");
 }
 
 #[test]
-fn bench_and_augment_run_the_dense_engine_on_dense_chains_only() {
+fn bench_and_augment_run_the_dense_engines_on_graphs_of_dense_layers() {
     let out = ctdg(&["bench", D3QN, "--backend", "dense,tract", "--batch", "1,8", "--seconds", "0.1", "--json"]);
     assert!(out.status.success(), "{}", text(&out.stderr));
     let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
@@ -564,19 +577,25 @@ fn bench_and_augment_run_the_dense_engine_on_dense_chains_only() {
         .map(|r| (r["measurement"]["backend"].as_str().unwrap().to_string(), r["measurement"]["batch"].as_u64().unwrap()))
         .collect();
     assert_eq!(measured, [("dense".into(), 1), ("dense".into(), 8), ("tract".into(), 1), ("tract".into(), 8)]);
-    // The S-CTDG graph has four inputs: with `all` the dense engine is reported as skipped, and
-    // asked for by name it is an error, with no output written.
-    let out = ctdg(&["bench", MODEL, "--batch", "1", "--seconds", "0.05", "--json"]);
+    // The S-CTDG's four inputs run on the batched dense engine, in bench and in augment, and
+    // its counterfactuals agree with tract's.
+    let out = ctdg(&["bench", MODEL, "--backend", "dense", "--batch", "64", "--seconds", "0.05", "--json"]);
     assert!(out.status.success(), "{}", text(&out.stderr));
     let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
-    let skipped = report["skipped"].to_string();
-    assert!(skipped.contains("dense: backend dense: not a dense chain: the graph has 4 inputs"), "{skipped}");
+    assert_eq!(report["results"][0]["measurement"]["backend"], "dense", "{report}");
     let dir = tempfile::tempdir().unwrap();
-    let path = dir.path().join("out.mcap");
-    let run = ctdg(&["augment", MODEL, DEMO, "-o", path.to_str().unwrap(), "--backend", "dense"]);
-    assert!(!run.status.success());
-    assert!(text(&run.stderr).contains("not a dense chain"), "{}", text(&run.stderr));
-    assert!(!path.exists());
+    let (dense, tract) = (dir.path().join("dense.mcap"), dir.path().join("tract.mcap"));
+    let run = ctdg(&["augment", MODEL, DEMO, "-o", dense.to_str().unwrap(), "--backend", "dense"]);
+    assert!(run.status.success(), "{}", text(&run.stderr));
+    assert!(text(&run.stderr).contains("dense (CPU, batched"), "{}", text(&run.stderr));
+    augment_ok(&[MODEL, DEMO, "-o", tract.to_str().unwrap(), "--backend", "tract"]);
+    let (a, b) = (check_augmented(&repo(DEMO), &dense, 4), check_augmented(&repo(DEMO), &tract, 4));
+    for (a, b) in a.iter().zip(&b) {
+        assert_eq!(a.discrete_action, b.discrete_action);
+        for (x, y) in a.next_frame.iter().chain([&a.reward]).zip(b.next_frame.iter().chain([&b.reward])) {
+            assert!((x - y).abs() <= 1e-5 * (1.0 + y.abs()), "dense {x} vs tract {y}");
+        }
+    }
 }
 
 #[test]

@@ -58,11 +58,25 @@ pub struct DenseEngine {
 }
 
 /// The graph's constants by name: initializers and `Constant` nodes, as declared.
-struct Constants<'a>(HashMap<&'a str, &'a onnx::TensorProto>);
+pub(super) struct Constants<'a>(HashMap<&'a str, &'a onnx::TensorProto>);
 
-impl Constants<'_> {
+impl<'a> Constants<'a> {
+    pub(super) fn of(graph: &'a onnx::GraphProto) -> Constants<'a> {
+        let mut constants: HashMap<&str, &onnx::TensorProto> = graph.initializer.iter().map(|t| (t.name.as_str(), t)).collect();
+        for node in graph.node.iter().filter(|n| n.op_type == "Constant") {
+            if let (Some(out), Some(t)) = (node.output.first(), attribute(node, "value").and_then(|a| a.t.as_ref())) {
+                constants.insert(out, t);
+            }
+        }
+        Constants(constants)
+    }
+
+    pub(super) fn has(&self, name: &str) -> bool {
+        self.0.contains_key(name)
+    }
+
     /// The constant's dims and float values (float32 only).
-    fn floats(&self, name: &str) -> Option<(Vec<usize>, Vec<f32>)> {
+    pub(super) fn floats(&self, name: &str) -> Option<(Vec<usize>, Vec<f32>)> {
         let t = self.0.get(name)?;
         let dims = t.dims.iter().map(|d| usize::try_from(*d).ok()).collect::<Option<Vec<_>>>()?;
         let values: Vec<f32> = match t.data_type {
@@ -75,7 +89,7 @@ impl Constants<'_> {
         (values.len() == dims.iter().product::<usize>()).then_some((dims, values))
     }
 
-    fn ints(&self, name: &str) -> Option<Vec<i64>> {
+    pub(super) fn ints(&self, name: &str) -> Option<Vec<i64>> {
         let t = self.0.get(name)?;
         match t.data_type {
             7 if !t.raw_data.is_empty() => Some(
@@ -98,14 +112,7 @@ impl DenseEngine {
         let bytes = std::fs::read(&info.path).map_err(|e| format!("cannot read the model: {e}"))?;
         let model = onnx::ModelProto::decode(bytes.as_slice()).map_err(|e| format!("not an ONNX model: {e}"))?;
         let graph = model.graph.ok_or("the model has no graph")?;
-        let mut constants: HashMap<&str, &onnx::TensorProto> =
-            graph.initializer.iter().map(|t| (t.name.as_str(), t)).collect();
-        for node in graph.node.iter().filter(|n| n.op_type == "Constant") {
-            if let (Some(out), Some(t)) = (node.output.first(), attribute(node, "value").and_then(|a| a.t.as_ref())) {
-                constants.insert(out, t);
-            }
-        }
-        let constants = Constants(constants);
+        let constants = Constants::of(&graph);
         let producer: HashMap<&str, &onnx::NodeProto> =
             graph.node.iter().flat_map(|n| n.output.iter().map(move |o| (o.as_str(), n))).collect();
         let inputs: Vec<&onnx::ValueInfoProto> =
@@ -119,7 +126,7 @@ impl DenseEngine {
         let mut at = output;
         while at != input.name {
             let node = producer.get(at).ok_or_else(|| format!("nothing in the graph computes `{at}`"))?;
-            let mut variable = node.input.iter().filter(|i| !i.is_empty() && !constants.0.contains_key(i.as_str()));
+            let mut variable = node.input.iter().filter(|i| !i.is_empty() && !constants.has(i));
             let (Some(from), None) = (variable.next(), variable.next()) else {
                 return Err(format!("node `{}` ({}) does not take exactly one computed input", at, node.op_type));
             };
@@ -275,21 +282,76 @@ impl DenseEngine {
     }
 }
 
-/// `y = b + Σ_i x_i W_i`, W packed by [`pack`], with AVX2 and FMA where the CPU has them (the
-/// check is made once per process; the portable loop is the same arithmetic, unfused).
-fn dense(x: &[f32], weight: &[f32], bias: &[f32], y: &mut Vec<f32>) {
-    #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-        // SAFETY: the CPU has both features the function is compiled for, as just checked.
-        return unsafe { dense_avx2_fma(x, weight, bias, y) };
+/// The instruction sets the kernels are compiled for, narrowest first: a CPU that runs one
+/// runs every one before it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Kernel {
+    /// Whatever the build targets, unfused.
+    Portable,
+    /// AVX2 and FMA: 8 lanes.
+    Avx2Fma,
+    /// AVX-512F: 16 lanes, twice as many independent sums per block.
+    Avx512,
+}
+
+impl Kernel {
+    /// The widest this CPU runs (the check is made once per process and cached by std).
+    pub fn detect() -> Kernel {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                return Kernel::Avx512;
+            }
+            if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+                return Kernel::Avx2Fma;
+            }
+        }
+        Kernel::Portable
     }
-    dense_body::<false>(x, weight, bias, y)
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Kernel::Portable => "portable",
+            Kernel::Avx2Fma => "avx2+fma",
+            Kernel::Avx512 => "avx512f",
+        }
+    }
+
+    /// Every kernel this CPU runs, for tests that force each.
+    pub fn available() -> Vec<Kernel> {
+        let widest = Kernel::detect();
+        [Kernel::Portable, Kernel::Avx2Fma, Kernel::Avx512].into_iter().filter(|k| *k <= widest).collect()
+    }
+}
+
+/// `y = b + Σ_i x_i W_i`, W packed by [`pack`], with the widest kernel the CPU has (the
+/// portable loop is the same arithmetic, unfused).
+fn dense(x: &[f32], weight: &[f32], bias: &[f32], y: &mut Vec<f32>) {
+    dense_with(Kernel::detect(), x, weight, bias, y)
+}
+
+/// [`dense`] on `kernel`, which the CPU must run ([`Kernel::available`]).
+fn dense_with(kernel: Kernel, x: &[f32], weight: &[f32], bias: &[f32], y: &mut Vec<f32>) {
+    match kernel {
+        // SAFETY (both): `kernel` is one the CPU runs, so it has the features compiled for.
+        #[cfg(target_arch = "x86_64")]
+        Kernel::Avx512 => unsafe { dense_avx512(x, weight, bias, y) },
+        #[cfg(target_arch = "x86_64")]
+        Kernel::Avx2Fma => unsafe { dense_avx2_fma(x, weight, bias, y) },
+        _ => dense_body::<false, false>(x, weight, bias, y),
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512vl,fma")]
+fn dense_avx512(x: &[f32], weight: &[f32], bias: &[f32], y: &mut Vec<f32>) {
+    dense_body::<true, true>(x, weight, bias, y)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 fn dense_avx2_fma(x: &[f32], weight: &[f32], bias: &[f32], y: &mut Vec<f32>) {
-    dense_body::<true>(x, weight, bias, y)
+    dense_body::<true, false>(x, weight, bias, y)
 }
 
 /// The outputs are summed in blocks held in registers across all inputs, so only W is read in
@@ -298,9 +360,11 @@ fn dense_avx2_fma(x: &[f32], weight: &[f32], bias: &[f32], y: &mut Vec<f32>) {
 /// those rows, after a compaction of the nonzero inputs, made the TD3 actor slower: 2.9 µs
 /// against 2.0 µs for this stream, which the prefetcher keeps ahead of and which leaves the call
 /// bound by the FMA unit (benches/RESULTS.md). `FUSED` multiplies and adds in one rounding
-/// (`mul_add`, one instruction only where FMA is enabled).
+/// (`mul_add`, one instruction only where FMA is enabled). `WIDE` (16 lanes) keeps twice the
+/// sums of the 64- and 32-output blocks, since each then fills half the registers it does on 8
+/// lanes, and the FMA latency needs as many chains in flight.
 #[inline(always)]
-fn dense_body<const FUSED: bool>(x: &[f32], weight: &[f32], bias: &[f32], y: &mut Vec<f32>) {
+fn dense_body<const FUSED: bool, const WIDE: bool>(x: &[f32], weight: &[f32], bias: &[f32], y: &mut Vec<f32>) {
     y.clear();
     y.extend_from_slice(bias);
     // Panel after panel, as `pack` laid them out.
@@ -309,9 +373,11 @@ fn dense_body<const FUSED: bool>(x: &[f32], weight: &[f32], bias: &[f32], y: &mu
         let (this, rest) = panel.split_at(b.max(8) * inputs);
         panel = rest;
         let y = &mut y[at..at + b];
-        match b {
-            64 => block::<64, 1, FUSED>(x, this, y),
-            32 => block::<32, 2, FUSED>(x, this, y),
+        match (b, WIDE) {
+            (64, false) => block::<64, 1, FUSED>(x, this, y),
+            (64, true) => block::<64, 2, FUSED>(x, this, y),
+            (32, false) => block::<32, 2, FUSED>(x, this, y),
+            (32, true) => block::<32, 4, FUSED>(x, this, y),
             _ => block::<8, 4, FUSED>(x, this, y),
         }
     }
@@ -398,9 +464,45 @@ fn tanh(x: f32) -> f32 {
     p / q
 }
 
-fn strip_ones(dims: &[usize]) -> &[usize] {
+pub(super) fn strip_ones(dims: &[usize]) -> &[usize] {
     let first = dims.iter().position(|d| *d != 1).unwrap_or(dims.len());
     &dims[first..]
+}
+
+/// A constant of `c_dims` broadcast, as numpy does (aligned on the last axis), to a row of
+/// `dims` (the batch excluded: a constant may have one more axis, of 1, for it).
+pub(super) fn broadcast_to(c_dims: &[usize], values: &[f32], dims: &[usize]) -> Option<Vec<f32>> {
+    let mut c = c_dims;
+    while c.len() > dims.len() && c.first() == Some(&1) {
+        c = &c[1..];
+    }
+    if c.len() > dims.len() {
+        return None;
+    }
+    let c: Vec<usize> = std::iter::repeat_n(1, dims.len() - c.len()).chain(c.iter().copied()).collect();
+    if c.iter().zip(dims).any(|(c, d)| *c != *d && *c != 1) {
+        return None;
+    }
+    // Row-major strides of the constant, 0 along its broadcast axes.
+    let mut strides = vec![0; dims.len()];
+    let mut step = 1;
+    for a in (0..dims.len()).rev() {
+        strides[a] = if c[a] == 1 { 0 } else { step };
+        step *= c[a];
+    }
+    let width: usize = dims.iter().product();
+    Some(
+        (0..width)
+            .map(|flat| {
+                let (mut rest, mut at) = (flat, 0);
+                for a in (0..dims.len()).rev() {
+                    at += (rest % dims[a]) * strides[a];
+                    rest /= dims[a];
+                }
+                values[at]
+            })
+            .collect(),
+    )
 }
 
 /// `values` as `width` floats: itself, or one value repeated.
@@ -581,21 +683,22 @@ mod tests {
         assert!(err.to_string().contains("computes `y` only"), "{err}");
     }
 
-    /// Both kernels, against the sum in f64: every block size and chain remainder, since 107
-    /// outputs are panels of 64, 32, 8 and a padded 3, and 13 inputs leave a remainder for the
-    /// 2 and 4 sums of the 32 and 8 blocks.
+    /// Every kernel this CPU runs, each forced, against the sum in f64: every block size and
+    /// chain remainder, since 107 outputs are panels of 64, 32, 8 and a padded 3, and 13 inputs
+    /// leave a remainder for the 2 and 4 sums of the 32 and 8 blocks.
     #[test]
-    fn portable_and_fused_kernels_agree_with_the_exact_sum() {
+    fn every_kernel_agrees_with_the_exact_sum() {
         let (inputs, outputs) = (13, 107);
         let (w, bias, x) = (values(inputs * outputs, 3), values(outputs, 4), values(inputs, 5));
         let packed = pack(inputs, outputs, |i, j| w[i * outputs + j]);
-        let (mut portable, mut chosen) = (Vec::new(), Vec::new());
-        dense_body::<false>(&x, &packed, &bias, &mut portable);
-        dense(&x, &packed, &bias, &mut chosen);
-        for j in 0..outputs {
-            let exact = bias[j] as f64 + (0..inputs).map(|i| x[i] as f64 * w[i * outputs + j] as f64).sum::<f64>();
-            for got in [portable[j], chosen[j]] {
-                assert!((got as f64 - exact).abs() <= 1e-5, "output {j}: {got} vs {exact}");
+        let kernels = Kernel::available();
+        assert!(kernels.contains(&Kernel::Portable) && kernels.contains(&Kernel::detect()));
+        for kernel in kernels {
+            let mut got = Vec::new();
+            dense_with(kernel, &x, &packed, &bias, &mut got);
+            for j in 0..outputs {
+                let exact = bias[j] as f64 + (0..inputs).map(|i| x[i] as f64 * w[i * outputs + j] as f64).sum::<f64>();
+                assert!((got[j] as f64 - exact).abs() <= 1e-5, "{kernel:?}, output {j}: {} vs {exact}", got[j]);
             }
         }
     }

@@ -1,8 +1,9 @@
 //! The backend layer: one narrow trait, [`Engine`], between a loaded model and whoever feeds
 //! it, with two general implementations: [`tract`] (pure Rust, always built, CPU) and `ort`
-//! (ONNX Runtime loaded from a shared library at run time, CPU or CUDA; feature `ort`), and one
-//! narrow one, [`dense`], for graphs that are a chain of fully connected layers (policies in
-//! controllers). It knows nothing of MCAP or of the contract's meaning: named float32 tensors
+//! (ONNX Runtime loaded from a shared library at run time, CPU or CUDA; feature `ort`), and two
+//! narrow pure-Rust ones for graphs of fully connected layers: [`dense`], one row at a time
+//! with no allocation (policies in controllers), and [`batched`], large batches of multi-input
+//! graphs (the counterfactual models). It knows nothing of MCAP or of the contract's meaning: named float32 tensors
 //! in, named tensors out.
 //!
 //! [`open`] resolves a [`BackendChoice`] into an engine and says why it chose it.
@@ -23,6 +24,7 @@ use std::{fmt, path::PathBuf, str::FromStr};
 
 use crate::{error::Result, model::ModelInfo};
 
+pub mod batched;
 pub mod dense;
 #[cfg(feature = "ort")]
 pub mod ort;
@@ -69,7 +71,8 @@ pub trait Engine: Send {
 /// What the user asked for with `--backend`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum BackendChoice {
-    /// ONNX Runtime on CUDA if its provider really registers, otherwise tract on the CPU.
+    /// The fastest engine that opens: ONNX Runtime on CUDA, its CPU provider, the dense
+    /// engines, tract, in that order (see `auto` in the source for the measurements behind it).
     Auto,
     /// ONNX Runtime, on CUDA if it registers, otherwise on its CPU provider.
     Ort,
@@ -79,7 +82,7 @@ pub enum BackendChoice {
     OrtCpu,
     /// tract on the CPU.
     Tract,
-    /// The [`dense`] engine on the CPU, for a graph that is one chain of dense layers, or an
+    /// The pure-Rust [`dense`] and [`batched`] engines on the CPU, for graphs of dense layers, or an
     /// error saying why the graph is not one.
     Dense,
 }
@@ -182,8 +185,83 @@ fn reason(e: crate::Error) -> String {
     }
 }
 
+/// The pure-Rust dense engines for `model`: one row at a time on [`dense::DenseEngine`] (a
+/// chain of layers, no allocation per call) when a plan for one row is asked for, batches on
+/// [`batched::BatchedEngine`]; each falls back to the other, and a graph neither can state is
+/// refused with both reasons.
+fn dense_engine(model: &ModelInfo, options: &BackendOptions) -> Result<Selection> {
+    let threads = options.threads.unwrap_or_else(cores);
+    let kernels = dense::Kernel::detect().name();
+    let chain = || -> std::result::Result<Selection, String> {
+        // The chain ends at one output: the one asked for, or the graph's first float output.
+        let output = match options.outputs.as_slice() {
+            [] => model.outputs.iter().find(|t| t.dtype == "float").map(|t| t.name.as_str()),
+            [one] => Some(one.as_str()),
+            many => return Err(format!("a chain computes one output, and {} were asked for", many.len())),
+        }
+        .ok_or("the graph has no float output")?;
+        let engine = dense::DenseEngine::lower(model, output).map_err(|why| format!("not a dense chain: {why}"))?;
+        let reason = format!("dense (CPU, one row at a time, one thread, {kernels} kernels), computing `{output}`");
+        Ok(Selection { engine: Box::new(engine), reason })
+    };
+    let batched = || -> std::result::Result<Selection, String> {
+        let engine = batched::BatchedEngine::lower(model, &options.outputs, threads).map_err(|why| format!("not a dense graph: {why}"))?;
+        let reason = format!("dense (CPU, batched, {threads} thread(s), {kernels} kernels)");
+        Ok(Selection { engine: Box::new(engine), reason })
+    };
+    let (first, second): (&dyn Fn() -> _, &dyn Fn() -> _) =
+        if options.fixed_batch == Some(1) { (&chain, &batched) } else { (&batched, &chain) };
+    first().or_else(|a| second().map_err(|b| crate::Error::Backend { backend: "dense", why: format!("{a}; {b}") }))
+}
+
+/// The `auto` rule: the fastest engine that opens for this graph, in the order the
+/// measurements of `benches/RESULTS.md` rank them on the CPUs measured. ONNX Runtime on CUDA
+/// when its provider registers; otherwise ONNX Runtime's CPU provider when the library is
+/// found; otherwise the pure-Rust dense engines when the graph is one of dense layers;
+/// otherwise tract. Every step passed over is named in the reason.
+fn auto(model: &ModelInfo, options: &BackendOptions) -> Result<Selection> {
+    let mut passed = Vec::new();
+    #[cfg(feature = "ort")]
+    {
+        match ort::OrtEngine::load(model, ort::Device::Cuda, options) {
+            Ok(engine) => {
+                let reason = format!("ort-cuda: {}", engine.library());
+                return Ok(Selection { engine: Box::new(engine), reason });
+            }
+            Err(e) => passed.push(format!("ort-cuda unavailable: {}", reason(e))),
+        }
+        match ort::OrtEngine::load(model, ort::Device::Cpu, options) {
+            Ok(engine) => {
+                let reason = format!("ort-cpu: {} ({})", engine.library(), passed.join("; "));
+                return Ok(Selection { engine: Box::new(engine), reason });
+            }
+            Err(e) => passed.push(format!("ort-cpu unavailable: {}", reason(e))),
+        }
+    }
+    #[cfg(not(feature = "ort"))]
+    passed.push("this build has no ONNX Runtime support (feature `ort`)".to_string());
+    without_onnx_runtime(model, options, passed)
+}
+
+/// The pure-Rust end of [`auto`]'s rule, after the steps `passed` over: the dense engines,
+/// else tract.
+fn without_onnx_runtime(model: &ModelInfo, options: &BackendOptions, mut passed: Vec<String>) -> Result<Selection> {
+    match contain("dense", || dense_engine(model, options)) {
+        Ok(selection) => {
+            let reason = format!("{} ({})", selection.reason, passed.join("; "));
+            Ok(Selection { engine: selection.engine, reason })
+        }
+        Err(e) => {
+            passed.push(e.to_string());
+            let engine = tract::TractEngine::load(model, options.threads.unwrap_or_else(cores), options)?;
+            let reason = format!("tract (CPU) [{} thread(s)] ({})", engine.threads(), passed.join("; "));
+            Ok(Selection { engine: Box::new(engine), reason })
+        }
+    }
+}
+
 /// Builds the engine for `choice`. `Auto` never fails for want of ONNX Runtime or a GPU: it
-/// falls back to tract and says why in [`Selection::reason`].
+/// takes the fastest engine that opens ([`auto`]'s rule) and says why in [`Selection::reason`].
 pub fn open(choice: BackendChoice, model: &ModelInfo, options: &BackendOptions) -> Result<Selection> {
     let tract = |why: String| -> Result<Selection> {
         let engine = tract::TractEngine::load(model, options.threads.unwrap_or_else(cores), options)?;
@@ -192,31 +270,8 @@ pub fn open(choice: BackendChoice, model: &ModelInfo, options: &BackendOptions) 
     };
     match choice {
         BackendChoice::Tract => tract("tract (CPU): asked for with --backend tract".into()),
-        BackendChoice::Dense => {
-            let refused = |why: String| crate::Error::Backend { backend: "dense", why };
-            // The chain ends at one output: the one asked for, or the graph's first float output.
-            let output = match options.outputs.as_slice() {
-                [] => model.outputs.iter().find(|t| t.dtype == "float").map(|t| t.name.as_str()),
-                [one] => Some(one.as_str()),
-                many => return Err(refused(format!("it computes one output, and {} were asked for", many.len()))),
-            }
-            .ok_or_else(|| refused("the graph has no float output".into()))?;
-            let engine = contain("dense", || {
-                dense::DenseEngine::lower(model, output).map_err(|why| refused(format!("not a dense chain: {why}")))
-            })?;
-            let reason = format!("dense (CPU, one thread): asked for with --backend dense, computing `{output}`");
-            Ok(Selection { engine: Box::new(engine), reason })
-        }
-        #[cfg(feature = "ort")]
-        BackendChoice::Auto => match ort::OrtEngine::load(model, ort::Device::Cuda, options) {
-            Ok(engine) => {
-                let reason = format!("ort-cuda: {}", engine.library());
-                Ok(Selection { engine: Box::new(engine), reason })
-            }
-            Err(e) => tract(format!("tract (CPU): ort-cuda unavailable: {}", reason(e))),
-        },
-        #[cfg(not(feature = "ort"))]
-        BackendChoice::Auto => tract("tract (CPU): this build has no ONNX Runtime support (feature `ort`)".into()),
+        BackendChoice::Dense => contain("dense", || dense_engine(model, options)),
+        BackendChoice::Auto => auto(model, options),
         #[cfg(feature = "ort")]
         BackendChoice::Ort | BackendChoice::OrtCuda | BackendChoice::OrtCpu => {
             let engine = match choice {
@@ -239,5 +294,32 @@ pub fn open(choice: BackendChoice, model: &ModelInfo, options: &BackendOptions) 
             backend: "ort",
             why: "this ctdg-infer was built without the `ort` feature".into(),
         }),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn model(path: &str) -> ModelInfo {
+        ModelInfo::read(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(path)).unwrap()
+    }
+
+    /// Without ONNX Runtime, `auto` takes the dense engines for a graph of dense layers and
+    /// tract for any other, naming what it passed over.
+    #[test]
+    fn auto_without_onnx_runtime_takes_dense_then_tract() {
+        let options = BackendOptions::default();
+        let passed = || vec!["ort-cpu unavailable: none here".to_string()];
+        let s_ctdg = without_onnx_runtime(&model("models/acrobot/s-ctdg.onnx"), &options, passed()).unwrap();
+        assert_eq!(s_ctdg.engine.name(), "dense");
+        assert!(s_ctdg.reason.starts_with("dense (CPU, batched") && s_ctdg.reason.contains("none here"), "{}", s_ctdg.reason);
+        // The D3QN's int64 argmax, asked for, is in no dense engine.
+        let argmax = BackendOptions { outputs: vec!["action".into()], ..Default::default() };
+        let d3qn = without_onnx_runtime(&model("models/acrobot/d3qn.onnx"), &argmax, passed()).unwrap();
+        assert_eq!(d3qn.engine.name(), "tract");
+        for why in ["none here", "ArgMax is not an op this engine has", "not a dense chain"] {
+            assert!(d3qn.reason.contains(why), "{why}: {}", d3qn.reason);
+        }
     }
 }

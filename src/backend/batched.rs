@@ -1,0 +1,908 @@
+//! The batched dense engine: graphs of fully connected layers over several inputs, such as the
+//! counterfactual models' MLPs (contract §2.1: the inputs standardised and concatenated, a
+//! trunk of `Gemm` + ReLU, heads, the factual frame added back; an ensemble's median by `Min`
+//! and `Max`), run on blocks of rows with a packed, cache-blocked matrix product whose
+//! microkernels use AVX-512, AVX2 + FMA or portable code ([`Kernel`]), in parallel over
+//! contiguous row ranges.
+//!
+//! [`BatchedEngine::lower`] translates the graph node by node into [`Op`]s on values laid out
+//! as [rows, width], accepting only what it can state exactly: `Gemm`/`MatMul` with a constant
+//! weight (over a `Concat`, the weight is split by part, so the concatenation is never
+//! copied), `Relu` (fused into the product before it), `Tanh`, `Sigmoid`, `Add`/`Sub`/`Mul`/
+//! `Div` with a constant or of two computed values, `Min`/`Max`, `Slice` and `Concat` past the
+//! batch axis, and the `Reshape`/`Flatten`/`Unsqueeze`/`Squeeze`/`Identity` that only relabel
+//! a row. Anything else is refused with the reason, and tract runs the graph instead.
+//!
+//! ```no_run
+//! use ctdg_infer::backend::{batched::BatchedEngine, Engine, Input, Output};
+//! use ctdg_infer::model::ModelInfo;
+//!
+//! let info = ModelInfo::read("models/acrobot/s-ctdg.onnx".as_ref())?;
+//! let mut engine = BatchedEngine::lower(&info, &[], 2).map_err(ctdg_infer::Error::Usage)?;
+//! let (state, next, a) = (vec![0.0f32; 4096 * 12], vec![0.0f32; 4096 * 6], vec![0.0f32; 4096 * 3]);
+//! let inputs = [
+//!     Input { name: "state", shape: &[4096, 2, 6], data: &state },
+//!     Input { name: "next_state", shape: &[4096, 6], data: &next },
+//!     Input { name: "action", shape: &[4096, 3], data: &a },
+//!     Input { name: "cf_action", shape: &[4096, 3], data: &a },
+//! ];
+//! let mut outputs = [Output::named("cf_next_state"), Output::named("cf_reward")];
+//! engine.run(&inputs, &mut outputs)?;
+//! assert_eq!(outputs[0].shape, [4096, 6]);
+//! # Ok::<(), ctdg_infer::Error>(())
+//! ```
+use std::collections::HashMap;
+
+use prost::Message;
+
+use super::{
+    dense::{broadcast_to, Constants, Kernel},
+    Engine, Input, Output,
+};
+use crate::{
+    error::{Error, Result},
+    model::{onnx, Dim, ModelInfo},
+};
+
+#[derive(Debug, Clone, Copy)]
+enum Unary {
+    Relu,
+    Tanh,
+    Sigmoid,
+}
+
+#[derive(Debug, Clone, Copy)]
+enum Binary {
+    Add,
+    Sub,
+    Mul,
+    Div,
+    Min,
+    Max,
+}
+
+/// One step, computing a new value from earlier ones (graph inputs first, then the values of
+/// earlier ops, in order).
+#[derive(Debug)]
+enum Op {
+    /// `x * scale + shift`, per column.
+    Affine { x: usize, scale: Vec<f32>, shift: Vec<f32> },
+    Binary { a: usize, b: usize, op: Binary },
+    Unary { x: usize, op: Unary },
+    /// The listed columns of `x`, in order (`Slice`).
+    Gather { x: usize, columns: Vec<usize> },
+    /// Rows of the parts, end to end (`Concat` on the first axis after the batch).
+    Concat { parts: Vec<usize> },
+    /// `y = [x_1 ... x_p] W + bias`, then ReLU if `relu`: the parts of a concatenation are
+    /// gathered where the product packs its operand anyway, so they are never concatenated.
+    /// `bias` is padded to whole panels.
+    Dense { parts: Vec<usize>, weight: Packed, bias: Vec<f32>, relu: bool },
+}
+
+/// A weight [k, n] in panels of `nr` columns, each [k][nr] (the last padded with zeros), the
+/// order in which the microkernel reads them.
+#[derive(Debug)]
+struct Packed {
+    k: usize,
+    n: usize,
+    nr: usize,
+    data: Vec<f32>,
+}
+
+impl Packed {
+    fn new(k: usize, n: usize, nr: usize, w: impl Fn(usize, usize) -> f32) -> Packed {
+        let mut data = Vec::with_capacity(k * n.next_multiple_of(nr));
+        for panel in 0..n.div_ceil(nr) {
+            for i in 0..k {
+                data.extend((panel * nr..(panel + 1) * nr).map(|j| if j < n { w(i, j) } else { 0.0 }));
+            }
+        }
+        Packed { k, n, nr, data }
+    }
+
+    fn panel(&self, p: usize) -> &[f32] {
+        &self.data[p * self.k * self.nr..(p + 1) * self.k * self.nr]
+    }
+}
+
+/// A value as the lowering sees it: which one, and its dims after the batch.
+#[derive(Debug, Clone)]
+struct Value {
+    id: usize,
+    dims: Vec<usize>,
+}
+
+impl Value {
+    fn width(&self) -> usize {
+        self.dims.iter().product()
+    }
+}
+
+/// Rows of one block: the product's microkernel tiles divide it for every kernel, and a
+/// block's values (a few hundred KB for 512-wide layers) stay in the core's L2 cache.
+const BLOCK_ROWS: usize = 96;
+
+/// Fewer rows than this per thread are run on one thread.
+const MIN_ROWS_PER_THREAD: usize = 192;
+
+/// Buffers of one thread, sized at the first run and reused.
+#[derive(Default)]
+struct Scratch {
+    values: Vec<Vec<f32>>,
+    /// One group of rows of the product's left operand, packed [k][mr].
+    group: Vec<f32>,
+}
+
+pub struct BatchedEngine {
+    kernel: Kernel,
+    /// Graph inputs in value order: name and width.
+    inputs: Vec<(String, usize)>,
+    ops: Vec<Op>,
+    /// Width of every value, inputs first.
+    widths: Vec<usize>,
+    /// Whether each op's value is needed by an output.
+    needed: Vec<bool>,
+    /// Outputs by name: value and dims after the batch.
+    outputs: Vec<(String, Value)>,
+    scratch: Vec<Scratch>,
+}
+
+impl BatchedEngine {
+    /// Lowers `info`'s graph for `outputs` (all its float outputs if empty), run on `threads`
+    /// threads with the widest kernel this CPU has; or says in one sentence why it cannot.
+    pub fn lower(info: &ModelInfo, outputs: &[String], threads: usize) -> std::result::Result<BatchedEngine, String> {
+        BatchedEngine::lower_with(info, outputs, threads, Kernel::detect())
+    }
+
+    /// [`BatchedEngine::lower`] with a given kernel, which the CPU must run ([`Kernel::available`]).
+    pub fn lower_with(
+        info: &ModelInfo,
+        outputs: &[String],
+        threads: usize,
+        kernel: Kernel,
+    ) -> std::result::Result<BatchedEngine, String> {
+        let bytes = std::fs::read(&info.path).map_err(|e| format!("cannot read the model: {e}"))?;
+        let model = onnx::ModelProto::decode(bytes.as_slice()).map_err(|e| format!("not an ONNX model: {e}"))?;
+        let graph = model.graph.ok_or("the model has no graph")?;
+        let constants = Constants::of(&graph);
+        let mut values: HashMap<&str, Value> = HashMap::new();
+        let mut inputs = Vec::new();
+        for input in graph.input.iter().filter(|i| !constants.has(&i.name)) {
+            let dims = match info.input(&input.name).and_then(|t| t.shape.as_ref()) {
+                Some(shape) if !shape.is_empty() => shape[1..]
+                    .iter()
+                    .map(|d| match d {
+                        Dim::Fixed(n) => usize::try_from(*n).ok(),
+                        Dim::Symbol(_) => None,
+                    })
+                    .collect::<Option<Vec<_>>>()
+                    .ok_or(format!("input `{}` has dims after the batch that are not all fixed", input.name))?,
+                _ => return Err(format!("input `{}` is not declared as [batch, ...]", input.name)),
+            };
+            let value = Value { id: inputs.len(), dims };
+            inputs.push((input.name.clone(), value.width()));
+            values.insert(&input.name, value);
+        }
+        // How many nodes and graph outputs read each name: a product's ReLU is fused only where
+        // nothing else reads the product.
+        let mut readers: HashMap<&str, usize> = HashMap::new();
+        for name in graph.node.iter().flat_map(|n| &n.input).chain(graph.output.iter().map(|o| &o.name)) {
+            *readers.entry(name.as_str()).or_default() += 1;
+        }
+        let mut lowering = Lowering { kernel, constants: &constants, ops: Vec::new(), widths: inputs.iter().map(|i| i.1).collect() };
+        // A node that cannot be lowered matters only if a wanted output depends on it (the
+        // D3QN's argmax beside its Q-values): its reason is kept, and passed on to its readers.
+        let mut refused: HashMap<&str, String> = HashMap::new();
+        for node in &graph.node {
+            if node.op_type == "Constant" {
+                continue;
+            }
+            let name = node.output.first().map_or("", String::as_str);
+            let why = match node.input.iter().find_map(|i| refused.get(i.as_str())) {
+                Some(why) => Err(why.clone()),
+                None => lowering.node(node, &values, &readers).map_err(|why| format!("`{name}` ({}): {why}", node.op_type)),
+            };
+            match why {
+                Ok(value) => {
+                    values.insert(name, value);
+                }
+                Err(why) => {
+                    refused.insert(name, why);
+                }
+            }
+        }
+        let wanted: Vec<&str> = if outputs.is_empty() {
+            info.outputs.iter().filter(|t| t.dtype == "float").map(|t| t.name.as_str()).collect()
+        } else {
+            outputs.iter().map(String::as_str).collect()
+        };
+        let outputs = wanted
+            .iter()
+            .map(|name| match (values.get(name), refused.get(name)) {
+                (Some(v), _) => Ok((name.to_string(), v.clone())),
+                (None, Some(why)) => Err(why.clone()),
+                (None, None) => Err(format!("the graph computes no `{name}`")),
+            })
+            .collect::<std::result::Result<Vec<_>, _>>()?;
+        if outputs.is_empty() {
+            return Err("the graph has no float output".into());
+        }
+        let Lowering { ops, widths, .. } = lowering;
+        // Back from the outputs: only what they need is computed.
+        let n_in = inputs.len();
+        let mut needed = vec![false; ops.len()];
+        let mut stack: Vec<usize> = outputs.iter().map(|(_, v)| v.id).collect();
+        while let Some(id) = stack.pop() {
+            if id < n_in || needed[id - n_in] {
+                continue;
+            }
+            needed[id - n_in] = true;
+            match &ops[id - n_in] {
+                Op::Affine { x, .. } | Op::Unary { x, .. } | Op::Gather { x, .. } => stack.push(*x),
+                Op::Binary { a, b, .. } => stack.extend([*a, *b]),
+                Op::Concat { parts } | Op::Dense { parts, .. } => stack.extend(parts),
+            }
+        }
+        let scratch = (0..threads.max(1)).map(|_| Scratch::default()).collect();
+        Ok(BatchedEngine { kernel, inputs, ops, widths, needed, outputs, scratch })
+    }
+
+    pub fn kernel(&self) -> Kernel {
+        self.kernel
+    }
+
+    pub fn threads(&self) -> usize {
+        self.scratch.len()
+    }
+}
+
+/// The state of a lowering: the ops so far and every value's width.
+struct Lowering<'a> {
+    kernel: Kernel,
+    constants: &'a Constants<'a>,
+    ops: Vec<Op>,
+    widths: Vec<usize>,
+}
+
+impl Lowering<'_> {
+    fn push(&mut self, op: Op, dims: Vec<usize>) -> Value {
+        self.widths.push(dims.iter().product());
+        self.ops.push(op);
+        Value { id: self.widths.len() - 1, dims }
+    }
+
+    /// The op of value `id`, if an op computes it (not a graph input).
+    fn op(&mut self, id: usize) -> Option<&mut Op> {
+        let n_in = self.widths.len() - self.ops.len();
+        id.checked_sub(n_in).and_then(|i| self.ops.get_mut(i))
+    }
+
+    /// Lowers one node into an op (or a relabelling of its input) and returns its value.
+    fn node(
+        &mut self,
+        node: &onnx::NodeProto,
+        values: &HashMap<&str, Value>,
+        readers: &HashMap<&str, usize>,
+    ) -> std::result::Result<Value, String> {
+        let c = self.constants;
+        let op = node.op_type.as_str();
+        let attr = |name: &str| node.attribute.iter().find(|a| a.name == name);
+        let computed: Vec<&Value> = node.input.iter().filter(|i| !i.is_empty()).filter_map(|i| values.get(i.as_str())).collect();
+        let constant = |i: usize| node.input.get(i).filter(|n| c.has(n)).map(String::as_str);
+        let first = || computed.first().copied().ok_or("no computed input".to_string());
+        // The value's axis `axis` of ONNX's numbering (0 the batch), for ops that leave the batch.
+        let axis = |x: &Value, a: i64| -> std::result::Result<usize, String> {
+            let rank = x.dims.len() as i64 + 1;
+            let a = if a < 0 { a + rank } else { a };
+            if a < 1 || a >= rank {
+                return Err(format!("axis {a} is the batch or outside a value of rank {rank}"));
+            }
+            Ok(a as usize - 1)
+        };
+        match op {
+            "Identity" => Ok(first()?.clone()),
+            "Flatten" if attr("axis").and_then(|a| a.i).unwrap_or(1) == 1 => {
+                let x = first()?;
+                Ok(Value { id: x.id, dims: vec![x.width()] })
+            }
+            "Reshape" => {
+                let x = first()?;
+                let shape = constant(1).and_then(|n| c.ints(n)).ok_or("a Reshape without a constant shape")?;
+                let copy = attr("allowzero").and_then(|a| a.i).unwrap_or(0) == 0;
+                let (batch, rest) = shape.split_first().ok_or("a Reshape to a scalar")?;
+                if !(*batch == -1 || (copy && *batch == 0)) {
+                    return Err(format!("Reshape to {shape:?} fixes the batch"));
+                }
+                let known: i64 = rest.iter().filter(|d| **d > 0).product();
+                let dims = rest
+                    .iter()
+                    .map(|d| match d {
+                        -1 if known > 0 && x.width() as i64 % known == 0 => Ok(x.width() / known as usize),
+                        d if *d > 0 => Ok(*d as usize),
+                        _ => Err(format!("Reshape to {shape:?} on a row of {}", x.width())),
+                    })
+                    .collect::<std::result::Result<Vec<usize>, String>>()?;
+                if dims.iter().product::<usize>() != x.width() || rest.iter().filter(|d| **d == -1).count() > 1 {
+                    return Err(format!("Reshape to {shape:?} on a row of {}", x.width()));
+                }
+                Ok(Value { id: x.id, dims })
+            }
+            "Unsqueeze" | "Squeeze" => {
+                let x = first()?;
+                let axes = constant(1).and_then(|n| c.ints(n)).or_else(|| attr("axes").map(|_| Vec::new()));
+                let axes = axes.filter(|a| !a.is_empty()).ok_or(format!("{op} without constant axes"))?;
+                let mut dims = x.dims.clone();
+                if op == "Unsqueeze" {
+                    let rank = (dims.len() + 1 + axes.len()) as i64;
+                    let mut axes: Vec<i64> = axes.iter().map(|a| if *a < 0 { a + rank } else { *a }).collect();
+                    axes.sort_unstable();
+                    for a in axes {
+                        if a < 1 || a as usize - 1 > dims.len() {
+                            return Err(format!("Unsqueeze at axis {a}"));
+                        }
+                        dims.insert(a as usize - 1, 1);
+                    }
+                } else {
+                    let mut at: Vec<usize> = axes.iter().map(|a| axis(x, *a)).collect::<std::result::Result<_, _>>()?;
+                    at.sort_unstable();
+                    for a in at.into_iter().rev() {
+                        if dims[a] != 1 {
+                            return Err(format!("Squeeze of an axis of {}", dims[a]));
+                        }
+                        dims.remove(a);
+                    }
+                }
+                Ok(Value { id: x.id, dims })
+            }
+            "Slice" => {
+                let x = first()?;
+                let get = |i: usize| constant(i).and_then(|n| c.ints(n));
+                let (starts, ends) = (get(1).ok_or("non-constant starts")?, get(2).ok_or("non-constant ends")?);
+                let axes = get(3).unwrap_or_else(|| (0..starts.len() as i64).collect());
+                if get(4).is_some_and(|s| s.iter().any(|s| *s != 1)) {
+                    return Err("a Slice with a step other than 1".into());
+                }
+                // Per axis of the row, the kept range.
+                let mut ranges: Vec<std::ops::Range<usize>> = x.dims.iter().map(|d| 0..*d).collect();
+                for ((a, s), e) in axes.iter().zip(&starts).zip(&ends) {
+                    let a = axis(x, *a)?;
+                    let d = x.dims[a] as i64;
+                    let clamp = |v: i64| (if v < 0 { v + d } else { v }).clamp(0, d) as usize;
+                    ranges[a] = clamp(*s)..clamp(*e).max(clamp(*s));
+                }
+                let dims: Vec<usize> = ranges.iter().map(|r| r.len()).collect();
+                // Row-major columns of the kept block.
+                let mut columns = vec![0usize];
+                for (r, d) in ranges.iter().zip(&x.dims) {
+                    columns = columns.iter().flat_map(|base| r.clone().map(move |i| base * d + i)).collect();
+                }
+                if columns.iter().copied().eq(0..x.width()) {
+                    return Ok(x.clone());
+                }
+                Ok(self.push(Op::Gather { x: x.id, columns }, dims))
+            }
+            "Concat" => {
+                let parts: Vec<&Value> = node.input.iter().map(|i| values.get(i.as_str()).ok_or("a constant part")).collect::<std::result::Result<_, _>>()?;
+                let a = axis(parts.first().ok_or("no parts")?, attr("axis").and_then(|a| a.i).unwrap_or(0))?;
+                // On the first axis after the batch, rows are the parts' rows end to end.
+                if a != 0 || parts.iter().any(|p| p.dims.len() != parts[0].dims.len() || p.dims[1..] != parts[0].dims[1..]) {
+                    return Err("a Concat other than of rows along the first axis after the batch".into());
+                }
+                let mut dims = parts[0].dims.clone();
+                dims[0] = parts.iter().map(|p| p.dims[0]).sum();
+                Ok(self.push(Op::Concat { parts: parts.iter().map(|p| p.id).collect() }, dims))
+            }
+            "Gemm" | "MatMul" => {
+                let x = first()?;
+                if x.dims.len() != 1 || node.input.first().is_some_and(|a| c.has(a)) {
+                    return Err(format!("{op} of a value of dims {:?}, or with a constant first operand", x.dims));
+                }
+                if attr("transA").and_then(|a| a.i).unwrap_or(0) != 0 {
+                    return Err("Gemm with transA".into());
+                }
+                let (w_dims, w) = constant(1).and_then(|n| c.floats(n)).ok_or(format!("{op} without a constant float weight"))?;
+                let trans_b = op == "Gemm" && attr("transB").and_then(|a| a.i).unwrap_or(0) != 0;
+                let (k, n) = match (w_dims.as_slice(), trans_b) {
+                    ([k, n], false) => (*k, *n),
+                    ([n, k], true) => (*k, *n),
+                    _ => return Err(format!("a weight of dims {w_dims:?}")),
+                };
+                if k != x.width() {
+                    return Err(format!("a weight of dims {w_dims:?} on a row of {}", x.width()));
+                }
+                let alpha = if op == "Gemm" { attr("alpha").and_then(|a| a.f).unwrap_or(1.0) } else { 1.0 };
+                let beta = attr("beta").and_then(|a| a.f).unwrap_or(1.0);
+                let bias = match (op, constant(2)) {
+                    ("Gemm", Some(b)) => {
+                        let (_, b) = c.floats(b).ok_or("a bias that is not a float constant")?;
+                        let b = if b.len() == 1 { vec![b[0]; n] } else { b };
+                        if b.len() != n {
+                            return Err(format!("a bias of {} values for {n} outputs", b.len()));
+                        }
+                        b.into_iter().map(|v| beta * v).collect()
+                    }
+                    _ => vec![0.0; n],
+                };
+                // Over a concatenation: its parts, gathered by the product itself.
+                let parts = match self.op(x.id) {
+                    Some(Op::Concat { parts }) => parts.clone(),
+                    _ => vec![x.id],
+                };
+                let nr = self.kernel.tile().1;
+                let weight = Packed::new(k, n, nr, |i, j| alpha * if trans_b { w[j * k + i] } else { w[i * n + j] });
+                let mut bias = bias;
+                bias.resize(n.next_multiple_of(nr), 0.0);
+                Ok(self.push(Op::Dense { parts, weight, bias, relu: false }, vec![n]))
+            }
+            "Relu" | "Tanh" | "Sigmoid" => {
+                let x = first()?;
+                let alone = node.input.first().is_some_and(|i| readers.get(i.as_str()) == Some(&1));
+                if let (true, "Relu", Some(Op::Dense { relu, .. })) = (alone, op, self.op(x.id)) {
+                    if !*relu {
+                        *relu = true;
+                        return Ok(x.clone());
+                    }
+                }
+                let op = match op {
+                    "Relu" => Unary::Relu,
+                    "Tanh" => Unary::Tanh,
+                    _ => Unary::Sigmoid,
+                };
+                Ok(self.push(Op::Unary { x: x.id, op }, x.dims.clone()))
+            }
+            "Add" | "Sub" | "Mul" | "Div" | "Min" | "Max" => {
+                let binary = match op {
+                    "Add" => Binary::Add,
+                    "Sub" => Binary::Sub,
+                    "Mul" => Binary::Mul,
+                    "Div" => Binary::Div,
+                    "Min" => Binary::Min,
+                    _ => Binary::Max,
+                };
+                match (computed.as_slice(), node.input.len()) {
+                    ([a, b], 2) => {
+                        if a.dims != b.dims {
+                            return Err(format!("{op} of values of dims {:?} and {:?}", a.dims, b.dims));
+                        }
+                        Ok(self.push(Op::Binary { a: a.id, b: b.id, op: binary }, a.dims.clone()))
+                    }
+                    ([x], 2) if !matches!(binary, Binary::Min | Binary::Max) => {
+                        let (at, name) = match (constant(0), constant(1)) {
+                            (None, Some(n)) => (1, n),
+                            (Some(n), None) => (0, n),
+                            _ => return Err("a constant that is not float32".into()),
+                        };
+                        let (c_dims, values) = c.floats(name).ok_or("a constant that is not float32")?;
+                        let v = broadcast_to(&c_dims, &values, &x.dims)
+                            .ok_or(format!("a constant of dims {c_dims:?} on a value of dims {:?}", x.dims))?;
+                        let w = x.width();
+                        let (scale, shift) = match (binary, at) {
+                            (Binary::Add, _) => (vec![1.0; w], v),
+                            (Binary::Mul, _) => (v, vec![0.0; w]),
+                            (Binary::Sub, 1) => (vec![1.0; w], v.iter().map(|c| -c).collect()),
+                            (Binary::Sub, _) => (vec![-1.0; w], v),
+                            (Binary::Div, 1) => (v.iter().map(|c| 1.0 / c).collect(), vec![0.0; w]),
+                            _ => return Err("Div of a constant by a computed value".into()),
+                        };
+                        Ok(self.push(Op::Affine { x: x.id, scale, shift }, x.dims.clone()))
+                    }
+                    _ => Err(format!("{op} of {} inputs, {} computed", node.input.len(), computed.len())),
+                }
+            }
+            other => Err(format!("{other} is not an op this engine has")),
+        }
+    }
+}
+
+impl Kernel {
+    /// The product's microkernel tile: (rows, columns) of outputs held in registers.
+    fn tile(self) -> (usize, usize) {
+        match self {
+            Kernel::Avx512 => (12, 32),
+            Kernel::Avx2Fma => (6, 16),
+            Kernel::Portable => (4, 16),
+        }
+    }
+}
+
+/// `c[rows, n] = relu?([a_1 ... a_p] · W + bias)`, the parts [rows, k_p] side by side, one
+/// microkernel tile after another: per group of `mr` rows, the group is packed once (gathering
+/// the parts) and every panel of W is streamed past it. Whole tiles are stored by the
+/// microkernel straight from its registers; the edges of `c` go through a tile of scratch.
+#[allow(clippy::too_many_arguments)]
+fn product(kernel: Kernel, parts: &[(&[f32], usize)], rows: usize, w: &Packed, bias: &[f32], relu: bool, c: &mut [f32], group: &mut Vec<f32>) {
+    let (mr, nr) = kernel.tile();
+    let (k, n) = (w.k, w.n);
+    let mut edge = [0.0f32; 12 * 32];
+    for g in (0..rows).step_by(mr) {
+        let in_group = mr.min(rows - g);
+        group.clear();
+        group.resize(k * mr, 0.0);
+        let mut from = 0;
+        for (a, width) in parts {
+            for r in 0..in_group {
+                for (i, v) in a[(g + r) * width..(g + r + 1) * width].iter().enumerate() {
+                    group[(from + i) * mr + r] = *v;
+                }
+            }
+            from += width;
+        }
+        for p in 0..n.div_ceil(nr) {
+            let cols = nr.min(n - p * nr);
+            let tile = Tile { bias: &bias[p * nr..(p + 1) * nr], relu };
+            if in_group == mr && cols == nr {
+                microkernel(kernel, k, group, w.panel(p), &mut c[g * n + p * nr..], n, tile);
+            } else {
+                microkernel(kernel, k, group, w.panel(p), &mut edge, nr, tile);
+                for r in 0..in_group {
+                    c[(g + r) * n + p * nr..(g + r) * n + p * nr + cols].copy_from_slice(&edge[r * nr..r * nr + cols]);
+                }
+            }
+        }
+    }
+}
+
+/// What a tile adds to its sums before it is stored.
+#[derive(Clone, Copy)]
+struct Tile<'a> {
+    /// The tile's `nr` columns of the bias.
+    bias: &'a [f32],
+    relu: bool,
+}
+
+/// One tile: `c[r * ldc + j] = relu?(Σ_i group[i][r] · panel[i][j] + bias[j])` for the kernel's
+/// (mr, nr); `c` holds the whole tile.
+fn microkernel(kernel: Kernel, k: usize, group: &[f32], panel: &[f32], c: &mut [f32], ldc: usize, tile: Tile) {
+    let (mr, nr) = kernel.tile();
+    assert!(group.len() >= k * mr && panel.len() >= k * nr && tile.bias.len() >= nr && c.len() >= (mr - 1) * ldc + nr);
+    match kernel {
+        // SAFETY (both): the engine's kernel is one the CPU runs ([`Kernel::available`]), and
+        // every slice holds what the kernel reads or writes, as asserted above.
+        #[cfg(target_arch = "x86_64")]
+        Kernel::Avx512 => unsafe { tiles::avx512(k, group, panel, c, ldc, tile) },
+        #[cfg(target_arch = "x86_64")]
+        Kernel::Avx2Fma => unsafe { tiles::avx2(k, group, panel, c, ldc, tile) },
+        _ => tiles::portable(k, group, panel, c, ldc, tile),
+    }
+}
+
+/// The microkernels. Each holds its tile's sums in registers across the whole inner dimension
+/// (12 × 2 and 6 × 2 vector registers), reading one broadcast value of the group and the
+/// panel's row per step, which keeps both FMA units busy at every width. Bounds are the
+/// caller's ([`microkernel`] asserts them).
+mod tiles {
+    #[cfg(target_arch = "x86_64")]
+    use std::arch::x86_64::*;
+
+    use super::Tile;
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn avx512(k: usize, group: &[f32], panel: &[f32], c: &mut [f32], ldc: usize, tile: Tile) {
+        const MR: usize = 12;
+        let (a, b, c) = (group.as_ptr(), panel.as_ptr(), c.as_mut_ptr());
+        let mut sums = [[_mm512_setzero_ps(); 2]; MR];
+        for i in 0..k {
+            // SAFETY (all in this function): in bounds, as the caller asserts.
+            let (b0, b1) = unsafe { (_mm512_loadu_ps(b.add(i * 32)), _mm512_loadu_ps(b.add(i * 32 + 16))) };
+            for (r, s) in sums.iter_mut().enumerate() {
+                let a = _mm512_set1_ps(unsafe { *a.add(i * MR + r) });
+                s[0] = _mm512_fmadd_ps(a, b0, s[0]);
+                s[1] = _mm512_fmadd_ps(a, b1, s[1]);
+            }
+        }
+        let bias = unsafe { [_mm512_loadu_ps(tile.bias.as_ptr()), _mm512_loadu_ps(tile.bias.as_ptr().add(16))] };
+        let zero = _mm512_setzero_ps();
+        for (r, s) in sums.iter().enumerate() {
+            for h in 0..2 {
+                let mut v = _mm512_add_ps(s[h], bias[h]);
+                if tile.relu {
+                    // Zero where v < 0 only, so that NaN stays NaN.
+                    v = _mm512_mask_mov_ps(v, _mm512_cmp_ps_mask::<_CMP_LT_OQ>(v, zero), zero);
+                }
+                unsafe { _mm512_storeu_ps(c.add(r * ldc + h * 16), v) };
+            }
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn avx2(k: usize, group: &[f32], panel: &[f32], c: &mut [f32], ldc: usize, tile: Tile) {
+        const MR: usize = 6;
+        let (a, b, c) = (group.as_ptr(), panel.as_ptr(), c.as_mut_ptr());
+        let mut sums = [[_mm256_setzero_ps(); 2]; MR];
+        for i in 0..k {
+            // SAFETY (all in this function): in bounds, as the caller asserts.
+            let (b0, b1) = unsafe { (_mm256_loadu_ps(b.add(i * 16)), _mm256_loadu_ps(b.add(i * 16 + 8))) };
+            for (r, s) in sums.iter_mut().enumerate() {
+                let a = _mm256_set1_ps(unsafe { *a.add(i * MR + r) });
+                s[0] = _mm256_fmadd_ps(a, b0, s[0]);
+                s[1] = _mm256_fmadd_ps(a, b1, s[1]);
+            }
+        }
+        let bias = unsafe { [_mm256_loadu_ps(tile.bias.as_ptr()), _mm256_loadu_ps(tile.bias.as_ptr().add(8))] };
+        let zero = _mm256_setzero_ps();
+        for (r, s) in sums.iter().enumerate() {
+            for h in 0..2 {
+                let mut v = _mm256_add_ps(s[h], bias[h]);
+                if tile.relu {
+                    // Zero where v < 0 only, so that NaN stays NaN.
+                    v = _mm256_blendv_ps(v, zero, _mm256_cmp_ps::<_CMP_LT_OQ>(v, zero));
+                }
+                unsafe { _mm256_storeu_ps(c.add(r * ldc + h * 8), v) };
+            }
+        }
+    }
+
+    /// The same sums in plain code (unfused), for any CPU.
+    pub(super) fn portable(k: usize, group: &[f32], panel: &[f32], c: &mut [f32], ldc: usize, tile: Tile) {
+        const MR: usize = 4;
+        const NR: usize = 16;
+        let mut sums = [[0.0f32; NR]; MR];
+        for (a, b) in group.chunks_exact(MR).zip(panel.chunks_exact(NR)).take(k) {
+            for (s, a) in sums.iter_mut().zip(a) {
+                for (s, b) in s.iter_mut().zip(b) {
+                    *s += a * b;
+                }
+            }
+        }
+        for (r, s) in sums.iter().enumerate() {
+            for ((c, s), b) in c[r * ldc..r * ldc + NR].iter_mut().zip(s).zip(tile.bias) {
+                let v = s + b;
+                *c = if tile.relu { super::relu(v) } else { v };
+            }
+        }
+    }
+}
+
+fn failed(why: String) -> Error {
+    Error::Backend { backend: "dense", why }
+}
+
+impl BatchedEngine {
+    /// Computes rows `[at, at + rows)` of every needed value into `scratch`, whose buffers hold
+    /// [`BLOCK_ROWS`] rows.
+    fn block(&self, scratch: &mut Scratch, inputs: &[&[f32]], at: usize, rows: usize) {
+        let n_in = self.inputs.len();
+        let Scratch { values, group } = scratch;
+        for (i, op) in self.ops.iter().enumerate() {
+            if !self.needed[i] {
+                continue;
+            }
+            let (done, rest) = values.split_at_mut(i);
+            let out = &mut rest[0][..rows * self.widths[n_in + i]];
+            let get = |id: usize| -> &[f32] {
+                let w = self.widths[id];
+                if id < n_in {
+                    &inputs[id][at * w..(at + rows) * w]
+                } else {
+                    &done[id - n_in][..rows * w]
+                }
+            };
+            match op {
+                Op::Affine { x, scale, shift } => {
+                    for (o, x) in out.chunks_exact_mut(scale.len()).zip(get(*x).chunks_exact(scale.len())) {
+                        for (((o, x), a), b) in o.iter_mut().zip(x).zip(scale).zip(shift) {
+                            *o = x * a + b;
+                        }
+                    }
+                }
+                Op::Binary { a, b, op } => {
+                    let f = match op {
+                        Binary::Add => |a: f32, b: f32| a + b,
+                        Binary::Sub => |a, b| a - b,
+                        Binary::Mul => |a, b| a * b,
+                        Binary::Div => |a, b| a / b,
+                        // As ONNX's Min and Max: NaN in, NaN out.
+                        Binary::Min => |a: f32, b: f32| if a.is_nan() || b.is_nan() { f32::NAN } else { a.min(b) },
+                        Binary::Max => |a: f32, b: f32| if a.is_nan() || b.is_nan() { f32::NAN } else { a.max(b) },
+                    };
+                    for ((o, a), b) in out.iter_mut().zip(get(*a)).zip(get(*b)) {
+                        *o = f(*a, *b);
+                    }
+                }
+                Op::Unary { x, op } => {
+                    for (o, x) in out.iter_mut().zip(get(*x)) {
+                        *o = match op {
+                            Unary::Relu => relu(*x),
+                            Unary::Tanh => x.tanh(),
+                            Unary::Sigmoid => 1.0 / (1.0 + (-x).exp()),
+                        };
+                    }
+                }
+                Op::Gather { x, columns } => {
+                    let source = get(*x);
+                    let w = self.widths[*x];
+                    for (o, row) in out.chunks_exact_mut(columns.len()).zip(source.chunks_exact(w)) {
+                        for (o, c) in o.iter_mut().zip(columns) {
+                            *o = row[*c];
+                        }
+                    }
+                }
+                Op::Concat { parts } => {
+                    let width = self.widths[n_in + i];
+                    let mut from = 0;
+                    for p in parts {
+                        let w = self.widths[*p];
+                        for (o, row) in out.chunks_exact_mut(width).zip(get(*p).chunks_exact(w)) {
+                            o[from..from + w].copy_from_slice(row);
+                        }
+                        from += w;
+                    }
+                }
+                Op::Dense { parts, weight, bias, relu } => {
+                    let parts: Vec<(&[f32], usize)> = parts.iter().map(|p| (get(*p), self.widths[*p])).collect();
+                    product(self.kernel, &parts, rows, weight, bias, *relu, out, group);
+                }
+            }
+        }
+    }
+}
+
+/// A select, not `max`, which would turn NaN into 0: a NaN must reach the caller's checks.
+fn relu(v: f32) -> f32 {
+    if v < 0.0 {
+        0.0
+    } else {
+        v
+    }
+}
+
+impl Engine for BatchedEngine {
+    fn name(&self) -> &'static str {
+        "dense"
+    }
+
+    fn run(&mut self, inputs: &[Input<'_>], outputs: &mut [Output]) -> Result<()> {
+        // Inputs in value order, checked against the widths the graph declares.
+        let mut rows = None;
+        let data = self
+            .inputs
+            .iter()
+            .map(|(name, width)| {
+                let input = inputs.iter().find(|i| i.name == name).ok_or_else(|| failed(format!("no value given for graph input `{name}`")))?;
+                let r = input.shape.first().copied().unwrap_or(0);
+                if input.shape.iter().product::<usize>() != input.data.len() || r * width != input.data.len() {
+                    return Err(failed(format!("input `{name}` of shape {:?}: a row has {width} floats", input.shape)));
+                }
+                if rows.is_some_and(|rows| rows != r) {
+                    return Err(failed(format!("input `{name}` has {r} rows, another input {}", rows.unwrap_or(0))));
+                }
+                rows = Some(r);
+                Ok(input.data)
+            })
+            .collect::<Result<Vec<&[f32]>>>()?;
+        let rows = rows.unwrap_or(0);
+        let wanted = outputs
+            .iter()
+            .map(|o| {
+                self.outputs.iter().position(|(name, _)| *name == o.name).ok_or_else(|| failed(format!("the graph has no output `{}`", o.name)))
+            })
+            .collect::<Result<Vec<usize>>>()?;
+        for (output, &at) in outputs.iter_mut().zip(&wanted) {
+            let value = &self.outputs[at].1;
+            output.shape.clear();
+            output.shape.push(rows);
+            output.shape.extend_from_slice(&value.dims);
+            output.data.clear();
+            output.data.resize(rows * value.width(), 0.0);
+        }
+        // Contiguous row ranges, whole tiles each, one per thread.
+        let mr = self.kernel.tile().0;
+        let threads = self.scratch.len().min(rows / MIN_ROWS_PER_THREAD).max(1);
+        let per = rows.div_ceil(threads).next_multiple_of(mr);
+        let n_in = self.inputs.len();
+        for scratch in &mut self.scratch[..threads] {
+            scratch.values.resize_with(self.ops.len(), Vec::new);
+            for (buffer, width) in scratch.values.iter_mut().zip(&self.widths[n_in..]) {
+                buffer.resize(BLOCK_ROWS * width, 0.0);
+            }
+        }
+        // Each thread's slice of each output.
+        let mut slices: Vec<Vec<&mut [f32]>> = (0..threads).map(|_| Vec::new()).collect();
+        for (output, &at) in outputs.iter_mut().zip(&wanted) {
+            let width = self.outputs[at].1.width();
+            let mut rest = output.data.as_mut_slice();
+            for slice in slices.iter_mut() {
+                let (mine, others) = rest.split_at_mut((per * width).min(rest.len()));
+                slice.push(mine);
+                rest = others;
+            }
+        }
+        // The buffers are taken out for the run, so that the workers can share `self`.
+        let mut scratch = std::mem::take(&mut self.scratch);
+        let (this, data, wanted) = (&*self, &data, &wanted);
+        let work = |t: usize, scratch: &mut Scratch, mut mine: Vec<&mut [f32]>| {
+            let (start, end) = (t * per, ((t + 1) * per).min(rows));
+            for at in (start..end).step_by(BLOCK_ROWS) {
+                let n = BLOCK_ROWS.min(end - at);
+                this.block(scratch, data, at, n);
+                for (slice, &o) in mine.iter_mut().zip(wanted) {
+                    let value = &this.outputs[o].1;
+                    let w = value.width();
+                    let source: &[f32] = if value.id < n_in {
+                        &data[value.id][at * w..(at + n) * w]
+                    } else {
+                        &scratch.values[value.id - n_in][..n * w]
+                    };
+                    slice[(at - start) * w..(at - start + n) * w].copy_from_slice(source);
+                }
+            }
+        };
+        if threads == 1 {
+            work(0, &mut scratch[0], slices.pop().unwrap_or_default());
+        } else {
+            std::thread::scope(|s| {
+                for (t, (scratch, mine)) in scratch.iter_mut().zip(slices).enumerate() {
+                    s.spawn(move || work(t, scratch, mine));
+                }
+            });
+        }
+        self.scratch = scratch;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::backend::{tract::TractEngine, BackendOptions};
+
+    fn repo(path: &str) -> std::path::PathBuf {
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(path)
+    }
+
+    /// Every shipped counterfactual model lowers, and on every kernel this CPU runs agrees with
+    /// tract on the same inputs, over a batch that is not a whole number of tiles or blocks.
+    #[test]
+    fn every_shipped_counterfactual_model_matches_tract_on_every_kernel() {
+        for env in ["acrobot", "halfcheetah", "ant", "diabetes"] {
+            for framework in ["s-ctdg", "wre-ctdg"] {
+                let info = ModelInfo::read(&repo(&format!("models/{env}/{framework}.onnx"))).unwrap();
+                let rows = 517;
+                let shapes: Vec<Vec<usize>> = info
+                    .inputs
+                    .iter()
+                    .map(|t| {
+                        let dims = t.shape.as_ref().unwrap();
+                        std::iter::once(rows).chain(dims[1..].iter().map(|d| match d {
+                            Dim::Fixed(n) => *n as usize,
+                            Dim::Symbol(_) => unreachable!(),
+                        }))
+                        .collect()
+                    })
+                    .collect();
+                let data: Vec<Vec<f32>> = shapes
+                    .iter()
+                    .enumerate()
+                    .map(|(k, s)| (0..s.iter().product::<usize>()).map(|i| ((i * 7919 + k * 31) % 2000) as f32 / 1000.0 - 1.0).collect())
+                    .collect();
+                let inputs: Vec<Input> = info.inputs.iter().zip(&shapes).zip(&data).map(|((t, s), d)| Input { name: &t.name, shape: s, data: d }).collect();
+                let names: Vec<&str> = info.outputs.iter().filter(|t| t.dtype == "float").map(|t| t.name.as_str()).collect();
+                let mut want: Vec<Output> = names.iter().map(|n| Output::named(n)).collect();
+                TractEngine::load(&info, 1, &BackendOptions::default()).unwrap().run(&inputs, &mut want).unwrap();
+                for kernel in Kernel::available() {
+                    for threads in [1, 2] {
+                        let mut engine = BatchedEngine::lower_with(&info, &[], threads, kernel).unwrap_or_else(|why| panic!("{env} {framework}: {why}"));
+                        let mut got: Vec<Output> = names.iter().map(|n| Output::named(n)).collect();
+                        engine.run(&inputs, &mut got).unwrap();
+                        for (g, w) in got.iter().zip(&want) {
+                            assert_eq!(g.shape, w.shape, "{env} {framework} {}", g.name);
+                            let worst = g.data.iter().zip(&w.data).map(|(a, b)| (a - b).abs() / (1.0 + b.abs())).fold(0.0f32, f32::max);
+                            assert!(worst <= 2e-5, "{env} {framework} {} on {kernel:?} x{threads}: relative error {worst}", g.name);
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn graphs_it_cannot_state_are_refused_with_the_reason() {
+        let info = ModelInfo::read(&repo("models/acrobot/d3qn.onnx")).unwrap();
+        // The D3QN's int64 argmax is outside this engine; its Q-values are not.
+        let why = BatchedEngine::lower(&info, &["action".into()], 1).err().expect("refused");
+        assert!(why.contains("ArgMax is not an op this engine has"), "{why}");
+        assert!(BatchedEngine::lower(&info, &["q_values".into()], 1).is_ok());
+    }
+}
