@@ -1,20 +1,27 @@
-"""python -m ctdg_train {collect,train,wre-ctdg,d3qn,td3,export,validate,evaluate,suite} [flags]; flags come from each Args dataclass."""
+"""python -m ctdg_train {collect,subset,train,wre-ctdg,dynamics,d3qn,td3,td3bc,cql,export,validate,evaluate,
+suite,study} [flags]; flags come from each Args dataclass."""
 
 import argparse
 
-from . import collect, d3qn, evaluate, export, s_ctdg, suite, td3, validate, wre_ctdg
+from . import (collect, cql, d3qn, dynamics, evaluate, export, s_ctdg, study, subset, suite, td3, td3bc,
+               validate, wre_ctdg)
 from .cli import add_dataclass_arguments, parse_into
 
 COMMANDS = {
     "collect": (collect, "record transitions and ground-truth counterfactuals from a simulator"),
+    "subset": (subset, "the first N observed transitions of a dataset; --oracle: with their recorded ground truth"),
     "train": (s_ctdg, "train S-CTDG (thesis §4.3.2, §5.3.2) on a collected dataset"),
     "wre-ctdg": (wre_ctdg, "train WRe-CTDG (thesis §4.3.1, §5.3.1) on a dataset's observed transitions"),
+    "dynamics": (dynamics, "train the dynamics baseline, a one-step forward model, on a dataset's observed transitions"),
     "d3qn": (d3qn, "train an offline D3QN policy (thesis §5.3.3, §5.4.4) on discrete-action datasets"),
     "td3": (td3, "train an offline TD3 policy (thesis §5.3.3, §5.4.4) on box-action datasets"),
+    "td3bc": (td3bc, "train an offline TD3+BC policy (Fujimoto & Gu, 2021) on box-action datasets"),
+    "cql": (cql, "train an offline D3QN with the CQL(H) regulariser (Kumar et al., 2020) on discrete-action datasets"),
     "export": (export, "export a trained run to ONNX per contract §2.1-§2.3"),
     "validate": (validate, "score an ONNX counterfactual model on a dataset's ground truth"),
     "evaluate": (evaluate, "run an ONNX policy in its real environment and print its return"),
     "suite": (suite, "collect, train, export and score both frameworks on every environment, resumably"),
+    "study": (study, "do counterfactuals make better offline policies? every data arm and learner, resumably"),
 }
 
 

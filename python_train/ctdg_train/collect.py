@@ -13,6 +13,10 @@ Discrete spaces get every other action; box spaces get --counterfactuals actions
 uniformly in the box. Diabetes (diabetes.py) is different: its observations are exact (noise
 `none`), its exogenous terms are the subject's [U0, u_L, eps], recorded in `noise`, and its
 behaviour policy is the study's prescription rule rather than a uniform one.
+
+On Acrobot, `--behaviour mixed:P` takes a share P of the actions from an energy-pumping rule
+instead: uniformly random torques almost never swing the tip to the goal, so such data holds no
+termination and no reward but -1, and no offline learner can do better than random on it.
 """
 
 from __future__ import annotations
@@ -57,6 +61,33 @@ class Args:
                                   "drawn uniformly in the box (discrete spaces take every other action)")
     noise_mean: float = arg(0.01, "mean of the Gaussian observation noise (thesis §4.2; not diabetes)")
     noise_std: float = arg(1.0, "std of the Gaussian observation noise (thesis §4.2; not diabetes)")
+    behaviour: str = arg("uniform", "behaviour policy (not diabetes): uniform (the thesis, §5.4.1), or, on "
+                         "acrobot, mixed:P: with probability P the energy-pumping rule a = 2 if dtheta2 > 0 "
+                         "else 0 on the simulator's true state, else uniform (see energy_pumping)")
+
+
+def parse_behaviour(spec: str, env: str) -> float:
+    """The probability of the energy-pumping rule: 0 for `uniform`, P for `mixed:P`."""
+    if spec == "uniform":
+        return 0.0
+    kind, _, p = spec.partition(":")
+    try:
+        share = float(p)
+    except ValueError:
+        share = -1.0
+    if kind != "mixed" or not 0.0 <= share <= 1.0:
+        raise ValueError(f"--behaviour {spec!r}: expected `uniform` or `mixed:P` with P in [0, 1]")
+    if env != "acrobot":
+        raise ValueError(f"--behaviour {spec}: the energy-pumping rule is Acrobot's, not {env}'s")
+    return share
+
+
+def energy_pumping(sim_state) -> int:
+    """Torque in the direction the second joint already turns (+1 as action 2, -1 as action 0):
+    it feeds the swing energy, so the tip reaches the goal height, which a uniformly random
+    policy almost never does. Read from the simulator's true state [θ1, θ2, dθ1, dθ2], not the
+    noisy observation, so it is the same rule whatever the noise."""
+    return 2 if sim_state[3] > 0 else 0
 
 
 def make_env(env_id: str) -> gym.Env:
@@ -126,6 +157,7 @@ def main(args: Args) -> None:
     exact = args.env == "diabetes"
     snapshot = Snapshot(sim)
     rng = np.random.default_rng(args.seed)
+    rule_share = parse_behaviour(args.behaviour, args.env)
 
     def draw_noise() -> np.ndarray:
         if exact:
@@ -135,6 +167,9 @@ def main(args: Args) -> None:
     def behaviour(obs) -> int | np.ndarray:
         if exact:
             return diabetes.behaviour_action(obs, rng)
+        # `uniform` draws nothing more, so its datasets are those collected before the flag existed
+        if rule_share and rng.random() < rule_share:
+            return energy_pumping(sim.state)
         if discrete:
             return int(rng.integers(int(space.n)))
         return rng.uniform(space.low, space.high).astype(np.float32)
@@ -157,7 +192,10 @@ def main(args: Args) -> None:
     with DatasetWriter(args.out, metadata) as writer:
         writer.add_metadata("ctdg.collection", {
             "tool": "ctdg_train.collect", "seed": str(args.seed),
-            "behaviour_policy": "Daniel et al. (2013) prescriptions" if exact else "uniform random",
+            "behaviour_policy": ("Daniel et al. (2013) prescriptions" if exact else "uniform random" if not rule_share
+                                 else f"mixed: with probability {rule_share:g} the energy-pumping rule "
+                                      f"a = 2 if dtheta2 > 0 else 0, else uniform random"),
+            **({"behaviour": args.behaviour} if args.behaviour != "uniform" else {}),
             "transitions": str(transitions),
             **({} if discrete else {"counterfactuals_per_transition": str(args.counterfactuals)}),
         })

@@ -27,7 +27,8 @@ from tqdm import tqdm
 from . import checkpoint
 from .cli import arg
 from .dataset import parse_action_space
-from .offline import EvalLog, default_steps, episode_returns, eval_episodes_for, load_experience
+from .nets import mean_std, mlp
+from .offline import EvalLog, budget, evaluate, load_experience, state_sample
 
 CHECKPOINT = "d3qn.pt"
 
@@ -63,11 +64,7 @@ class QNetwork(nn.Module):
         super().__init__()
         self.config = {"stack_len": stack_len, "state_dim": state_dim, "n_actions": n_actions,
                        "hidden": list(hidden)}
-        layers, width = [], stack_len * state_dim
-        for h in hidden:
-            layers += [nn.Linear(width, h), nn.ReLU()]
-            width = h
-        self.trunk = nn.Sequential(*layers)
+        self.trunk, width = mlp(stack_len * state_dim, hidden)
         self.value = nn.Linear(width, 1)
         self.advantage = nn.Linear(width, n_actions)
         self.register_buffer("state_mean", torch.zeros(stack_len, state_dim))
@@ -75,9 +72,9 @@ class QNetwork(nn.Module):
 
     def fit_normalisation(self, state: torch.Tensor) -> None:
         """Per-frame, per-dimension statistics of the training states; a constant column keeps std 1."""
-        std = state.std(0)
-        self.state_mean.copy_(state.mean(0))
-        self.state_std.copy_(torch.where(std > 1e-6, std, torch.ones_like(std)))
+        mean, std = mean_std(state)
+        self.state_mean.copy_(mean)
+        self.state_std.copy_(std)
 
     def forward(self, state: torch.Tensor) -> torch.Tensor:
         h = self.trunk(((state - self.state_mean) / self.state_std).flatten(1))
@@ -96,9 +93,7 @@ def main(args: Args) -> None:
     kind, n_actions = parse_action_space(metadata["action_space"])
     if kind != "discrete":
         raise ValueError(f"D3QN needs a discrete action space, the data has {metadata['action_space']}; use td3")
-    steps = default_steps(metadata["env"]) if args.steps is None else args.steps
-    eval_every = max(1, steps // 10) if args.eval_every is None else args.eval_every
-    eval_episodes = eval_episodes_for(metadata["env"]) if args.eval_episodes is None else args.eval_episodes
+    steps, eval_every, eval_episodes = budget(metadata, args.steps, args.eval_every, args.eval_episodes)
     n = len(data["state"])
     print(f"{counts['observed']} observed + {counts['generated']} generated transitions "
           f"from {len(args.data)} file(s); {steps} steps, evaluation every {eval_every} on {eval_episodes} episodes")
@@ -112,9 +107,7 @@ def main(args: Args) -> None:
     def greedy(states: np.ndarray) -> np.ndarray:
         return q(torch.from_numpy(states)).argmax(1).numpy()
 
-    # Real states travel with the checkpoint: export checks ONNX parity and writes its golden
-    # file on them without needing the datasets again.
-    sample = data["state"][torch.randperm(n, generator=torch.Generator().manual_seed(args.seed))[:64]].clone()
+    sample = state_sample(data["state"], args.seed)
     log, losses, q_means, start = EvalLog(out), [], [], time.time()
     for step in tqdm(range(1, steps + 1), desc="train D3QN", unit="step"):
         idx = torch.randint(n, (args.batch_size,))
@@ -137,15 +130,7 @@ def main(args: Args) -> None:
         q_means.append(q_taken.mean().item())
         if step % eval_every and step != steps:
             continue
-        returns = episode_returns(greedy, metadata, eval_episodes, args.eval_seed)
-        evaluation = {"step": step, "mean": float(returns.mean()), "std": float(returns.std()),
-                      "episodes": eval_episodes}
-        log.write(step=step, loss=float(np.mean(losses)), q_mean=float(np.mean(q_means)),
-                  eval_return_mean=evaluation["mean"], eval_return_std=evaluation["std"],
-                  eval_return_min=float(returns.min()), eval_return_max=float(returns.max()),
-                  seconds=time.time() - start)
-        tqdm.write(f"step {step}: return {returns.mean():.4g} ± {returns.std():.3g} over {eval_episodes} "
-                   f"episodes, loss {np.mean(losses):.4g}")
+        evaluation = evaluate(greedy, metadata, eval_episodes, args.eval_seed, step, log, losses, q_means, start)
         losses, q_means = [], []
         checkpoint.save(out / CHECKPOINT, q, args, dataset_metadata=metadata, eval=evaluation, counts=counts,
                         sample=sample)
@@ -154,8 +139,9 @@ def main(args: Args) -> None:
           f"checkpoint {out / CHECKPOINT}, log {log.csv_path}, plot {log.png_path}")
 
 
-def load_checkpoint(run_dir: str | os.PathLike) -> tuple[QNetwork, dict]:
-    ckpt = checkpoint.load(Path(run_dir) / CHECKPOINT)
+def load_checkpoint(run_dir: str | os.PathLike, name: str = CHECKPOINT) -> tuple[QNetwork, dict]:
+    """The Q-network of a run's checkpoint `name` (CQL's networks are d3qn.QNetwork too)."""
+    ckpt = checkpoint.load(Path(run_dir) / name)
     c = ckpt["config"]
     q = QNetwork(c["stack_len"], c["state_dim"], c["n_actions"], tuple(c["hidden"]))
     q.load_state_dict(ckpt["model"])

@@ -47,7 +47,8 @@ def parse_action_space(spec: str) -> tuple[str, int]:
 
 
 class DatasetWriter:
-    """Writes observed transitions in time order; `log_time` is derived from `index` and `dt`.
+    """Writes observed transitions in time order (`log_time` derived from `index` and `dt`
+    unless given) and, for augmented files, generated ones on `/ctdg/counterfactuals`.
 
     The file is built under a temporary name beside `path` and renamed over it only when the
     writer closes cleanly: an interrupted collection (an exception, Ctrl-C, a full disk) leaves
@@ -69,19 +70,37 @@ class DatasetWriter:
         self._mcap.add_metadata(METADATA_NAME, {k: str(v) for k, v in metadata.items()})
         schema_id = self._mcap.register_schema(SCHEMA_NAME, "protobuf", schema_data())
         self._channel = self._mcap.register_channel(TRANSITIONS_TOPIC, "protobuf", schema_id)
+        self._schema_id = schema_id
+        self._cf_channel = None  # /ctdg/counterfactuals, registered by the first write_counterfactual
+        self._next_cf_index = 0
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         self._mcap.add_metadata(name, data)
 
-    def write(self, transition: ctdg_pb2.Transition) -> None:
+    def write(self, transition: ctdg_pb2.Transition, log_time: int | None = None) -> None:
+        """An observed transition; `log_time` (ns) defaults to the simulated clock below, a copy
+        of a recorded file passes the recorded one."""
         if transition.index != self._next_index:
             raise ValueError(f"transition index {transition.index}, expected {self._next_index} (dense from 0)")
         self._next_index += 1
         # The contract's log_time is the time of s_{t+1}. Simulations have no clock, so we count
         # environment steps over the whole recording: s_0 is at 0, and transition i ends at
         # (i + 1) * dt. This stays increasing across episode resets, as time order requires.
-        t = (transition.index + 1) * self._dt_ns
+        t = (transition.index + 1) * self._dt_ns if log_time is None else log_time
         self._mcap.add_message(self._channel, log_time=t, publish_time=t,
+                               data=transition.SerializeToString(), sequence=transition.index)
+
+    def write_counterfactual(self, transition: ctdg_pb2.Transition, log_time: int) -> None:
+        """A generated transition on `/ctdg/counterfactuals` (contract §1.4), at its source's `log_time`."""
+        if transition.index != self._next_cf_index or transition.origin != ctdg_pb2.COUNTERFACTUAL:
+            raise ValueError(f"counterfactual index {transition.index} origin {transition.origin}, expected "
+                             f"index {self._next_cf_index} (dense from 0) and origin COUNTERFACTUAL")
+        if transition.source_index >= self._next_index:
+            raise ValueError(f"counterfactual of transition {transition.source_index}, which is not written yet")
+        if self._cf_channel is None:
+            self._cf_channel = self._mcap.register_channel(COUNTERFACTUALS_TOPIC, "protobuf", self._schema_id)
+        self._next_cf_index += 1
+        self._mcap.add_message(self._cf_channel, log_time=log_time, publish_time=log_time,
                                data=transition.SerializeToString(), sequence=transition.index)
 
     def close(self) -> None:

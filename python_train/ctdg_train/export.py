@@ -1,6 +1,6 @@
-"""Export a trained run to ONNX: S-CTDG and WRe-CTDG per contract §2.1, D3QN and TD3 policies per
-§2.2, with the metadata of §2.3. The run directory's checkpoint (s_ctdg.pt, wre_ctdg.pt, d3qn.pt
-or td3.pt) says which.
+"""Export a trained run to ONNX: S-CTDG, WRe-CTDG and the dynamics baseline per contract §2.1, D3QN,
+CQL, TD3 and TD3+BC policies per §2.2, with the metadata of §2.3. The run directory's checkpoint
+(s_ctdg.pt, wre_ctdg.pt, dynamics.pt, d3qn.pt, cql.pt, td3.pt or td3bc.pt) says which.
 
 The file is written only after ONNX Runtime reproduces torch on random and real inputs at two
 batch sizes, and it is written to a temporary name first, so a failed export leaves nothing.
@@ -24,7 +24,7 @@ import onnxruntime as ort
 import torch
 from torch import nn
 
-from . import FORMAT_VERSION, d3qn, s_ctdg, td3, wre_ctdg
+from . import FORMAT_VERSION, cql, d3qn, dynamics, s_ctdg, td3, td3bc, wre_ctdg
 from .checkpoint import write_atomically
 from .cli import arg
 from .dataset import parse_action_space
@@ -32,17 +32,24 @@ from .dataset import parse_action_space
 INPUTS = ("state", "next_state", "action", "cf_action")  # counterfactual models', contract §2.1
 OUTPUTS = ("cf_next_state", "cf_reward")
 WRE_OUTPUTS = (*OUTPUTS, "noise")  # WRe-CTDG also returns its abduced u_{t+1} (contract §2.1, optional)
+TERMINATED_OUTPUTS = (*OUTPUTS, "cf_terminated")  # with the optional termination probability (§2.1)
 BATCH = "batch"
 ATOL = 1e-4         # largest |onnxruntime - torch| allowed, counterfactual models
 POLICY_ATOL = 1e-5  # and policies
 CHECKPOINTS = {"s-ctdg": s_ctdg.CHECKPOINT, "wre-ctdg": wre_ctdg.CHECKPOINT, "d3qn": d3qn.CHECKPOINT,
-               "td3": td3.CHECKPOINT}
+               "td3": td3.CHECKPOINT, "td3bc": td3bc.CHECKPOINT, "cql": cql.CHECKPOINT,
+               "dynamics": dynamics.CHECKPOINT}
+GENERATORS = {"s-ctdg": s_ctdg, "wre-ctdg": wre_ctdg, "dynamics": dynamics}  # by `ctdg.framework`
+# Policies by `ctdg.algo`: the module that loads them; CQL's are D3QN networks, TD3+BC's TD3 actors.
+POLICIES = {"d3qn": d3qn, "cql": cql, "td3": td3, "td3bc": td3bc}
+Q_LEARNERS = ("d3qn", "cql")
 
 
 @dataclass
 class Args:
-    run: tuple[str, ...] = arg(help="run directory written by `train`, `wre-ctdg`, `d3qn` or `td3`; several "
-                               "S-CTDG runs on one dataset export as one graph, their median (s_ctdg.Ensemble)")
+    run: tuple[str, ...] = arg(help="run directory written by `train`, `wre-ctdg`, `dynamics`, `d3qn`, `td3`, "
+                               "`td3bc` or `cql`; several S-CTDG runs on one dataset export as one graph, their "
+                               "median (s_ctdg.Ensemble)")
     out: str = arg(help="ONNX file to write")
     golden: str | None = arg(None, "also write a JSON golden file: 8 real rows and torch's outputs")
     opset: int = arg(18, "ONNX opset (contract: 17 or later)")
@@ -175,9 +182,9 @@ def random_inputs(model: nn.Module, action_space: str, batch: int, rng: np.rando
 
 
 def counterfactual_graph(runs: tuple[str, ...], framework: str) -> Graph:
-    """S-CTDG's G_sup (one run, or the ensemble of several), or WRe-CTDG's Algorithm 1 whole
-    (abduction, prediction, reward) as one graph."""
-    loaded = [(s_ctdg if framework == "s-ctdg" else wre_ctdg).load_checkpoint(run) for run in runs]
+    """S-CTDG's G_sup (one run, or the ensemble of several), WRe-CTDG's Algorithm 1 whole
+    (abduction, prediction, reward) as one graph, or the dynamics baseline's forward model."""
+    loaded = [GENERATORS[framework].load_checkpoint(run) for run in runs]
     first, ckpt = loaded[0]
     meta = ckpt["dataset_metadata"]
     for run, (_, other) in zip(runs[1:], loaded[1:]):
@@ -191,17 +198,18 @@ def counterfactual_graph(runs: tuple[str, ...], framework: str) -> Graph:
     props = {"ctdg.format_version": FORMAT_VERSION, "ctdg.kind": "counterfactual", "ctdg.framework": framework,
              "ctdg.model_id": model_id(module), **shape_props(meta),
              "ctdg.val_mae_state": repr(val["mae_state"]), "ctdg.val_mae_reward": repr(val["mae_reward"])}
-    return Graph(module, module, INPUTS, OUTPUTS if framework == "s-ctdg" else WRE_OUTPUTS,
+    outputs = {"s-ctdg": TERMINATED_OUTPUTS if first.config.get("terminated_head") else OUTPUTS,
+               "wre-ctdg": WRE_OUTPUTS, "dynamics": TERMINATED_OUTPUTS}[framework]
+    return Graph(module, module, INPUTS, outputs,
                  {k: v.numpy() for k, v in ckpt["val_sample"].items()},
                  lambda batch, rng: random_inputs(first, meta["action_space"], batch, rng), props, ATOL)
 
 
 def policy_graph(run: str, algo: str) -> Graph:
-    if algo == "d3qn":
-        q, ckpt = d3qn.load_checkpoint(run)
-        module, reference, net, outputs = FoldedGreedy(q), Greedy(q), q, ("q_values", "action")
+    net, ckpt = POLICIES[algo].load_checkpoint(run)
+    if algo in Q_LEARNERS:
+        module, reference, outputs = FoldedGreedy(net), Greedy(net), ("q_values", "action")
     else:
-        net, ckpt = td3.load_checkpoint(run)
         module, reference, outputs = FoldedActor(net), net, ("action",)
     evaluation = ckpt["eval"]
     props = {"ctdg.format_version": FORMAT_VERSION, "ctdg.kind": "policy", "ctdg.algo": algo,
@@ -260,7 +268,7 @@ def main(args: Args) -> None:
     kind = kinds[0]
     if len(kinds) > 1 and set(kinds) != {"s-ctdg"}:
         raise ValueError(f"only S-CTDG runs export as an ensemble; the runs hold {kinds}")
-    graph = (counterfactual_graph(args.run, kind) if kind in ("s-ctdg", "wre-ctdg")
+    graph = (counterfactual_graph(args.run, kind) if kind in GENERATORS
              else policy_graph(args.run[0], kind))
     graph.module.eval()
     graph.reference.eval()

@@ -1,5 +1,6 @@
-"""What the offline RL algorithms (d3qn.py, td3.py) share: experience read from datasets,
-evaluation episodes in the real environment, and the evaluation log.
+"""What the offline RL algorithms (d3qn.py, td3.py, td3bc.py, cql.py) share: experience read
+from datasets, evaluation episodes in the real environment, the run's budget and the
+evaluation log.
 
 Offline (thesis §3.2.1): the agent never acts while it learns; it samples minibatches from a
 fixed set of transitions, the observed ones of one or several MCAP files plus, in files written
@@ -11,12 +12,14 @@ observation noise (metadata `noise`) and the same stack of N_S frames.
 from __future__ import annotations
 
 import csv
+import time
 from collections import deque
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from .collect import make_env
 from .dataset import read_dataset
@@ -71,6 +74,38 @@ def default_steps(env_id: str) -> int:
     if env_id not in TRAINING_STEPS:
         raise ValueError(f"no thesis step count for env {env_id!r}; pass --steps")
     return TRAINING_STEPS[env_id]
+
+
+def budget(metadata: dict[str, str], steps: int | None, eval_every: int | None,
+           eval_episodes: int | None) -> tuple[int, int, int]:
+    """A run's gradient steps, steps between evaluations and episodes per evaluation: the flags
+    where set, else the thesis' steps for the env, a tenth of them, and the env's episodes."""
+    steps = default_steps(metadata["env"]) if steps is None else steps
+    eval_every = max(1, steps // 10) if eval_every is None else eval_every
+    eval_episodes = eval_episodes_for(metadata["env"]) if eval_episodes is None else eval_episodes
+    return steps, eval_every, eval_episodes
+
+
+def state_sample(state: torch.Tensor, seed: int) -> torch.Tensor:
+    """64 real training states that travel with a policy's checkpoint: export checks ONNX
+    parity and writes its golden file on them without needing the datasets again."""
+    return state[torch.randperm(len(state), generator=torch.Generator().manual_seed(seed))[:64]].clone()
+
+
+def evaluate(act: Callable[[np.ndarray], np.ndarray], metadata: dict[str, str], episodes: int, seed: int,
+             step: int, log: "EvalLog", losses: list[float], q_means: list[float], start: float,
+             loss_name: str = "loss") -> dict:
+    """One periodic evaluation: the returns of `act`, a row of the log (the mean training loss
+    and Q since the last one) and a progress line. Returns what the checkpoint records."""
+    returns = episode_returns(act, metadata, episodes, seed)
+    evaluation = {"step": step, "mean": float(returns.mean()), "std": float(returns.std()), "episodes": episodes}
+    log.write(step=step, loss=float(np.mean(losses)), q_mean=float(np.mean(q_means)),
+              eval_return_mean=evaluation["mean"], eval_return_std=evaluation["std"],
+              eval_return_min=float(returns.min()), eval_return_max=float(returns.max()),
+              seconds=time.time() - start)
+    tqdm.write(f"step {step}: return {returns.mean():.4g} ± {returns.std():.3g} over {episodes} "
+               f"episodes, {loss_name} {np.mean(losses):.4g}")
+    return evaluation
 
 
 def observation_noise(spec: str) -> tuple[float, float]:

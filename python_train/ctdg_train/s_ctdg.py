@@ -20,12 +20,14 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import nn
 from tqdm import tqdm
 
 from . import checkpoint
 from .cli import arg
 from .dataset import Dataset, read_dataset
+from .nets import mean_std, mlp
 
 CHECKPOINT = "s_ctdg.pt"
 
@@ -50,6 +52,9 @@ class Args:
                      "counterfactuals) or all (every ordered pair of a transition's K + 1 outcomes, see Outcomes; "
                      "only where the behaviour policy draws actions as the counterfactuals do)",
                      choices=("observed", "all"))
+    terminated_head: bool = arg(False, "also learn P(terminated) of the counterfactual from the ground truth's "
+                                "`terminated` (binary cross-entropy added to the loss), exported as the contract's "
+                                "optional `cf_terminated` output, so a generated transition can end its episode")
     val_fraction: float = arg(0.1, "share of transitions held back for validation, whole episodes")
     eval_every: int = arg(1_000, "iterations between validation passes")
     patience: int = arg(0, "stop after this many validation passes without a better state MAE (0: never)")
@@ -78,23 +83,24 @@ class SCTDG(nn.Module):
     clipped to [-1, 1], zero most of the time, and observed under noise of std 1, so as inputs
     they are 390 columns of noise to overfit (see models/ant/README.md). Every dimension is
     still predicted.
+
+    `terminated_head` adds a third head, the logit of the counterfactual's termination, whose
+    sigmoid is the contract's optional `cf_terminated` output. It is created after the other
+    layers, so the rest of the network starts from the same weights with or without it.
     """
 
     def __init__(self, stack_len: int, state_dim: int, action_dim: int, hidden=(512, 512, 512, 256),
-                 state_inputs: tuple[int, int] | None = None):
+                 state_inputs: tuple[int, int] | None = None, terminated_head: bool = False):
         super().__init__()
         start, end = state_inputs or (0, state_dim)
         if not 0 <= start < end <= state_dim:
             raise ValueError(f"state inputs [{start}, {end}) are not within the {state_dim} state dimensions")
         self.config = {"stack_len": stack_len, "state_dim": state_dim, "action_dim": action_dim,
-                       "hidden": list(hidden), "state_inputs": [start, end]}
-        layers, width = [], (stack_len + 1) * (end - start) + 2 * action_dim
-        for h in hidden:
-            layers += [nn.Linear(width, h), nn.ReLU()]
-            width = h
-        self.trunk = nn.Sequential(*layers)
+                       "hidden": list(hidden), "state_inputs": [start, end], "terminated_head": terminated_head}
+        self.trunk, width = mlp((stack_len + 1) * (end - start) + 2 * action_dim, hidden)
         self.state_head = nn.Linear(width, state_dim)  # linear activation (§5.3.2)
         self.reward_head = nn.Linear(width, 1)  # identity activation (§5.3.2)
+        self.terminated_head = nn.Linear(width, 1) if terminated_head else None
         for name, shape in [("state_mean", (stack_len, state_dim)), ("state_std", (stack_len, state_dim)),
                             ("next_mean", (state_dim,)), ("next_std", (state_dim,)),
                             ("offset_mean", (state_dim,)), ("offset_std", (state_dim,)),
@@ -103,11 +109,8 @@ class SCTDG(nn.Module):
 
     def fit_normalisation(self, state, next_state, cf_next_state, cf_reward) -> None:
         """Input and target statistics from the training split; a constant column keeps std 1."""
-        def stats(x):
-            std = x.std(0)
-            return x.mean(0), torch.where(std > 1e-6, std, torch.ones_like(std))
         for prefix, x in [("state", state), ("next", next_state), ("reward", cf_reward)]:
-            mean, std = stats(x)
+            mean, std = mean_std(x)
             getattr(self, f"{prefix}_mean").copy_(mean)
             getattr(self, f"{prefix}_std").copy_(std)
         # The offset is scaled by one number for all its dimensions, so the state term of Eq. 4.10
@@ -119,20 +122,23 @@ class SCTDG(nn.Module):
         self.offset_std.fill_(max(float((offset - self.offset_mean).std()), 1e-6))
 
     def heads(self, state, next_state, action, cf_action):
-        """Standardised outputs: (offset of s'_{t+1} from S_{t+1}, r'_{t+1})."""
+        """Standardised outputs: (offset of s'_{t+1} from S_{t+1}, r'_{t+1}), and the logit of
+        termination with the terminated head."""
         z_state, z_next = (state - self.state_mean) / self.state_std, (next_state - self.next_mean) / self.next_std
         start, end = self.config["state_inputs"]
         if (start, end) != (0, self.config["state_dim"]):
             z_state, z_next = z_state[..., start:end], z_next[:, start:end]
         x = torch.cat([z_state.flatten(1), z_next, action, cf_action], dim=1)
         h = self.trunk(x)
-        return self.state_head(h), self.reward_head(h)
+        if self.terminated_head is None:
+            return self.state_head(h), self.reward_head(h)
+        return self.state_head(h), self.reward_head(h), self.terminated_head(h)
 
     def forward(self, state, next_state, action, cf_action):
-        z_state, z_reward = self.heads(state, next_state, action, cf_action)
+        z_state, z_reward, *logit = self.heads(state, next_state, action, cf_action)
         cf_next_state = next_state + self.offset_mean + self.offset_std * z_state
         cf_reward = self.reward_mean + self.reward_std * z_reward
-        return cf_next_state, cf_reward
+        return (cf_next_state, cf_reward, *(torch.sigmoid(z) for z in logit))
 
     def loss(self, batch: dict[str, torch.Tensor], kind: str = "mse") -> torch.Tensor:
         """Eq. 4.10, MSE(state) + MSE(reward), taken in the standardised units of the targets so
@@ -146,13 +152,21 @@ class SCTDG(nn.Module):
         copying the factual frame. Absolute errors pull on every output alike however small its
         error, so Eq. 4.10's two equal terms would let the one reward output pull on the shared
         trunk as hard as all the state dimensions together (on Ant, validation state MAE 0.194
-        after 6 000 steps with the two terms equal, 0.130 with every output weighed alike)."""
-        z_state, z_reward = self.heads(batch["state"], batch["next_state"], batch["action"], batch["cf_action"])
+        after 6 000 steps with the two terms equal, 0.130 with every output weighed alike).
+
+        With the terminated head, the binary cross-entropy of the ground truth's termination is
+        added, whichever the kind."""
+        z_state, z_reward, *logit = self.heads(batch["state"], batch["next_state"], batch["action"],
+                                               batch["cf_action"])
         target_state = (batch["cf_next_state"] - batch["next_state"] - self.offset_mean) / self.offset_std
         target_reward = (batch["cf_reward"] - self.reward_mean) / self.reward_std
         if kind == "l1":
-            return torch.cat([z_state - target_state, z_reward - target_reward], dim=1).abs().mean()
-        return ((z_state - target_state) ** 2).mean() + ((z_reward - target_reward) ** 2).mean()
+            loss = torch.cat([z_state - target_state, z_reward - target_reward], dim=1).abs().mean()
+        else:
+            loss = ((z_state - target_state) ** 2).mean() + ((z_reward - target_reward) ** 2).mean()
+        if logit:
+            loss = loss + F.binary_cross_entropy_with_logits(logit[0], batch["cf_terminated"])
+        return loss
 
 
 class Ensemble(nn.Module):
@@ -201,6 +215,7 @@ def counterfactual_pairs(ds: Dataset, rows: np.ndarray | None = None) -> dict[st
         "state": ds.state[src], "next_state": ds.next_frame[src], "action": ds.action[src],
         "cf_action": ds.cf_action[keep], "cf_next_state": ds.cf_next_frame[keep],
         "cf_reward": ds.cf_reward[keep][:, None], "reward": ds.reward[src][:, None],
+        "cf_terminated": ds.cf_terminated[keep][:, None].astype(np.float32),
     }
 
 
@@ -227,6 +242,8 @@ class Outcomes:
         self.next_frame = torch.from_numpy(np.concatenate([ds.next_frame[rows, None], ds.cf_next_frame[cf]], 1))
         self.action = torch.from_numpy(np.concatenate([ds.action[rows, None], ds.cf_action[cf]], 1))
         self.reward = torch.from_numpy(np.concatenate([ds.reward[rows, None], ds.cf_reward[cf]], 1))
+        self.terminated = torch.from_numpy(np.concatenate([ds.terminated[rows, None], ds.cf_terminated[cf]], 1)
+                                           .astype(np.float32))
 
     def sample(self, n: int) -> dict[str, torch.Tensor]:
         """n pairs: a transition, an outcome i as observed and another j as its counterfactual."""
@@ -236,7 +253,7 @@ class Outcomes:
         j = (i + torch.randint(1, outcomes, (n,))) % outcomes
         return {"state": self.state[t], "next_state": self.next_frame[t, i], "action": self.action[t, i],
                 "cf_action": self.action[t, j], "cf_next_state": self.next_frame[t, j],
-                "cf_reward": self.reward[t, j][:, None]}
+                "cf_reward": self.reward[t, j][:, None], "cf_terminated": self.terminated[t, j][:, None]}
 
 
 def split_by_episode(ds: Dataset, val_fraction: float, rng: np.random.Generator):
@@ -254,20 +271,24 @@ def split_by_episode(ds: Dataset, val_fraction: float, rng: np.random.Generator)
 @torch.no_grad()
 def evaluate(model: SCTDG, pairs: dict[str, torch.Tensor], chunk: int = 4096) -> dict[str, float]:
     """MAE of the counterfactual next frame and reward, and of the copy-the-factual baseline
-    (s'_{t+1} = S_{t+1}, r'_{t+1} = r_{t+1}) on the same pairs."""
+    (s'_{t+1} = S_{t+1}, r'_{t+1} = r_{t+1}) on the same pairs. With the terminated head, also
+    `terminated_error`: the share of pairs where cf_terminated > 0.5 disagrees with the truth."""
     model.eval()
-    err_s = err_r = 0.0
+    err_s = err_r = err_t = 0.0
     for i in range(0, len(pairs["state"]), chunk):
         b = {k: v[i:i + chunk] for k, v in pairs.items()}
-        s, r = model(b["state"], b["next_state"], b["action"], b["cf_action"])
+        s, r, *p = model(b["state"], b["next_state"], b["action"], b["cf_action"])
         err_s += (s - b["cf_next_state"]).abs().sum().item()
         err_r += (r - b["cf_reward"]).abs().sum().item()
+        if p:
+            err_t += ((p[0] > 0.5).float() != b["cf_terminated"]).sum().item()
     model.train()
     n = len(pairs["state"])
     return {
         "mae_state": err_s / pairs["cf_next_state"].numel(), "mae_reward": err_r / n,
         "copy_mae_state": (pairs["next_state"] - pairs["cf_next_state"]).abs().mean().item(),
         "copy_mae_reward": (pairs["reward"] - pairs["cf_reward"]).abs().mean().item(),
+        **({"terminated_error": err_t / n} if model.terminated_head is not None else {}),
     }
 
 
@@ -290,7 +311,8 @@ def main(args: Args) -> None:
           f"({len(train_rows)} / {len(val_rows)} transitions)")
 
     outcomes = Outcomes(ds, train_rows) if args.pairs == "all" else None
-    model = SCTDG(ds.stack_len, ds.state_dim, ds.action.shape[1], args.hidden, args.state_inputs)
+    model = SCTDG(ds.stack_len, ds.state_dim, ds.action.shape[1], args.hidden, args.state_inputs,
+                  args.terminated_head)
     model.fit_normalisation(train["state"], train["next_state"], train["cf_next_state"], train["cf_reward"])
     optimiser = torch.optim.Adam(model.parameters(), lr=args.lr, betas=args.betas)
     schedule = (torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, args.iterations)
@@ -304,7 +326,8 @@ def main(args: Args) -> None:
     with open(log_path, "w", newline="") as log_file:
         log = csv.writer(log_file)
         log.writerow(["iteration", "train_loss", "val_mae_state", "val_mae_reward",
-                      "copy_mae_state", "copy_mae_reward", "seconds", "lr"])
+                      "copy_mae_state", "copy_mae_reward", "seconds", "lr"]
+                     + (["val_terminated_error"] if args.terminated_head else []))
         bar = tqdm(range(1, args.iterations + 1), desc="train S-CTDG", unit="it")
         for it in bar:
             if outcomes is None:
@@ -324,7 +347,8 @@ def main(args: Args) -> None:
             m, train_loss, running = evaluate(model, val), np.mean(running), []
             log.writerow([it, f"{train_loss:.6g}", f"{m['mae_state']:.6g}", f"{m['mae_reward']:.6g}",
                           f"{m['copy_mae_state']:.6g}", f"{m['copy_mae_reward']:.6g}",
-                          f"{time.time() - start:.1f}", f"{optimiser.param_groups[0]['lr']:.6g}"])
+                          f"{time.time() - start:.1f}", f"{optimiser.param_groups[0]['lr']:.6g}"]
+                         + ([f"{m['terminated_error']:.6g}"] if args.terminated_head else []))
             log_file.flush()
             bar.set_postfix(loss=f"{train_loss:.4f}", mae_s=f"{m['mae_state']:.5f}",
                             mae_r=f"{m['mae_reward']:.5f}", copy_s=f"{m['copy_mae_state']:.4f}")
@@ -345,6 +369,7 @@ def main(args: Args) -> None:
 def load_checkpoint(run_dir: str | os.PathLike) -> tuple[SCTDG, dict]:
     ckpt = checkpoint.load(Path(run_dir) / CHECKPOINT)
     c = ckpt["config"]
-    model = SCTDG(c["stack_len"], c["state_dim"], c["action_dim"], tuple(c["hidden"]), c.get("state_inputs"))
+    model = SCTDG(c["stack_len"], c["state_dim"], c["action_dim"], tuple(c["hidden"]), c.get("state_inputs"),
+                  c.get("terminated_head", False))
     model.load_state_dict(ckpt["model"])
     return model.eval(), ckpt

@@ -101,17 +101,22 @@ class Args:
 
 @dataclass
 class Stage:
-    """One `python -m ctdg_train` command, the files it reads and the files it writes."""
+    """One `python -m ctdg_train` command (or, with `program`, that program's: the study's
+    `ctdg-infer augment`), the files it reads and the files it writes."""
 
     name: str
     argv: list[str]
     inputs: list[Path] = field(default_factory=list)
     outputs: list[Path] = field(default_factory=list)
+    program: str | None = None
+
+    def command(self) -> list[str]:
+        return [self.program, *self.argv] if self.program else [sys.executable, "-m", "ctdg_train", *self.argv]
 
 
 class Runner:
-    def __init__(self, out: Path, threads: int):
-        self.out, self.threads = out, threads
+    def __init__(self, out: Path, threads: int, tag: str = "suite"):
+        self.out, self.threads, self.tag = out, threads, tag
         self._print_lock = threading.Lock()
         (out / "logs").mkdir(parents=True, exist_ok=True)
         (out / "stamps").mkdir(exist_ok=True)
@@ -124,7 +129,8 @@ class Runner:
         stamp = self.stamp(stage)
         if not stamp.exists() or not all(p.exists() for p in stage.outputs):
             return False
-        if json.loads(stamp.read_text())["argv"] != stage.argv:
+        stamped = json.loads(stamp.read_text())
+        if (stamped["argv"], stamped.get("program")) != (stage.argv, stage.program):
             return False
         return all(p.stat().st_mtime <= stamp.stat().st_mtime for p in stage.inputs)
 
@@ -138,19 +144,19 @@ class Runner:
         env = {**os.environ, "TQDM_DISABLE": "1", "OMP_NUM_THREADS": str(self.threads)}
         start = time.time()
         with open(log, "w") as f:
-            done = subprocess.run([sys.executable, "-m", "ctdg_train", *stage.argv], stdout=f,
-                                  stderr=subprocess.STDOUT, env=env)
+            done = subprocess.run(stage.command(), stdout=f, stderr=subprocess.STDOUT, env=env)
         if done.returncode != 0:
             tail = log.read_text().strip().splitlines()[-5:]
             raise RuntimeError(f"stage {stage.name} failed (exit {done.returncode}), log {log}:\n"
                                + "\n".join(tail))
         seconds = time.time() - start
-        write_atomically(self.stamp(stage), json.dumps({"argv": stage.argv, "seconds": round(seconds, 1)}))
+        write_atomically(self.stamp(stage), json.dumps({"argv": stage.argv, "seconds": round(seconds, 1),
+                                                        **({"program": stage.program} if stage.program else {})}))
         self.say(f"{stage.name}: done in {seconds:.0f} s")
 
     def say(self, line: str) -> None:
         with self._print_lock:  # stages finish on several threads
-            print(f"[suite] {line}", flush=True)
+            print(f"[{self.tag}] {line}", flush=True)
 
     def seconds(self, name: str) -> float | None:
         stamp = self.out / "stamps" / f"{name}.json"

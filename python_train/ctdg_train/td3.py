@@ -26,7 +26,8 @@ from tqdm import tqdm
 
 from . import checkpoint
 from .cli import arg
-from .offline import EvalLog, default_steps, episode_returns, eval_episodes_for, load_experience
+from .nets import mean_std, mlp
+from .offline import EvalLog, budget, evaluate, load_experience, state_sample
 
 CHECKPOINT = "td3.pt"
 
@@ -63,14 +64,6 @@ def parse_box(spec: str) -> tuple[int, float, float]:
     return int(parts[1]), float(parts[2]), float(parts[3])
 
 
-def mlp(width: int, hidden) -> tuple[nn.Sequential, int]:
-    layers = []
-    for h in hidden:
-        layers += [nn.Linear(width, h), nn.ReLU()]
-        width = h
-    return nn.Sequential(*layers), width
-
-
 class Scaled(nn.Module):
     """Standardised states and actions in [-1, 1] from raw ones; the buffers go with the export."""
 
@@ -83,9 +76,9 @@ class Scaled(nn.Module):
 
     def fit_normalisation(self, state: torch.Tensor) -> None:
         """Per-frame, per-dimension statistics of the training states; a constant column keeps std 1."""
-        std = state.std(0)
-        self.state_mean.copy_(state.mean(0))
-        self.state_std.copy_(torch.where(std > 1e-6, std, torch.ones_like(std)))
+        mean, std = mean_std(state)
+        self.state_mean.copy_(mean)
+        self.state_std.copy_(std)
 
     def features(self, state: torch.Tensor) -> torch.Tensor:
         return ((state - self.state_mean) / self.state_std).flatten(1)
@@ -130,9 +123,7 @@ def main(args: Args) -> None:
 
     metadata, data, counts = load_experience(args.data)
     action_dim, low, high = parse_box(metadata["action_space"])
-    steps = default_steps(metadata["env"]) if args.steps is None else args.steps
-    eval_every = max(1, steps // 10) if args.eval_every is None else args.eval_every
-    eval_episodes = eval_episodes_for(metadata["env"]) if args.eval_episodes is None else args.eval_episodes
+    steps, eval_every, eval_episodes = budget(metadata, args.steps, args.eval_every, args.eval_episodes)
     n = len(data["state"])
     print(f"{counts['observed']} observed + {counts['generated']} generated transitions "
           f"from {len(args.data)} file(s); {steps} steps, evaluation every {eval_every} on {eval_episodes} episodes")
@@ -150,9 +141,7 @@ def main(args: Args) -> None:
     def act(states: np.ndarray) -> np.ndarray:
         return actor(torch.from_numpy(states)).numpy()
 
-    # Real states travel with the checkpoint: export checks ONNX parity and writes its golden
-    # file on them without needing the datasets again.
-    sample = data["state"][torch.randperm(n, generator=torch.Generator().manual_seed(args.seed))[:64]].clone()
+    sample = state_sample(data["state"], args.seed)
     log, losses, q_means, start = EvalLog(out), [], [], time.time()
     for step in tqdm(range(1, steps + 1), desc="train TD3", unit="step"):
         idx = torch.randint(n, (args.batch_size,))
@@ -182,15 +171,8 @@ def main(args: Args) -> None:
                         p_target.lerp_(p, args.tau)
         if step % eval_every and step != steps:
             continue
-        returns = episode_returns(act, metadata, eval_episodes, args.eval_seed)
-        evaluation = {"step": step, "mean": float(returns.mean()), "std": float(returns.std()),
-                      "episodes": eval_episodes}
-        log.write(step=step, loss=float(np.mean(losses)), q_mean=float(np.mean(q_means)),
-                  eval_return_mean=evaluation["mean"], eval_return_std=evaluation["std"],
-                  eval_return_min=float(returns.min()), eval_return_max=float(returns.max()),
-                  seconds=time.time() - start)
-        tqdm.write(f"step {step}: return {returns.mean():.4g} ± {returns.std():.3g} over {eval_episodes} "
-                   f"episodes, critic loss {np.mean(losses):.4g}")
+        evaluation = evaluate(act, metadata, eval_episodes, args.eval_seed, step, log, losses, q_means, start,
+                              "critic loss")
         losses, q_means = [], []
         # The actor alone: it is the policy that export writes (contract §2.2).
         checkpoint.save(out / CHECKPOINT, actor, args, dataset_metadata=metadata, eval=evaluation, counts=counts,
@@ -200,8 +182,9 @@ def main(args: Args) -> None:
           f"checkpoint {out / CHECKPOINT}, log {log.csv_path}, plot {log.png_path}")
 
 
-def load_checkpoint(run_dir: str | os.PathLike) -> tuple[Actor, dict]:
-    ckpt = checkpoint.load(Path(run_dir) / CHECKPOINT)
+def load_checkpoint(run_dir: str | os.PathLike, name: str = CHECKPOINT) -> tuple[Actor, dict]:
+    """The actor of a run's checkpoint `name` (TD3+BC's actors are td3.Actor too)."""
+    ckpt = checkpoint.load(Path(run_dir) / name)
     c = ckpt["config"]
     actor = Actor(c["stack_len"], c["state_dim"], c["action_dim"], c["low"], c["high"], tuple(c["hidden"]))
     actor.load_state_dict(ckpt["model"])

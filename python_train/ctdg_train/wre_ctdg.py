@@ -33,7 +33,7 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
-from . import checkpoint
+from . import checkpoint, nets
 from .cli import arg
 from .dataset import Dataset, read_dataset
 from .s_ctdg import counterfactual_pairs, split_by_episode
@@ -79,11 +79,8 @@ class Args:
 
 def mlp(width: int, hidden: tuple[int, ...], out: int) -> nn.Sequential:
     """Fully connected, ReLU hidden layers, linear output (thesis §5.3.1)."""
-    layers = []
-    for h in hidden:
-        layers += [nn.Linear(width, h), nn.ReLU()]
-        width = h
-    return nn.Sequential(*layers, nn.Linear(width, out))
+    trunk, width = nets.mlp(width, hidden)
+    return nn.Sequential(*trunk, nn.Linear(width, out))
 
 
 class WReCTDG(nn.Module):
@@ -131,9 +128,9 @@ class WReCTDG(nn.Module):
     def fit_normalisation(self, state, next_state, reward) -> None:
         """Statistics of the observed training transitions; a constant column keeps std 1."""
         for prefix, x in [("state", state), ("next", next_state), ("reward", reward)]:
-            std = x.std(0)
-            getattr(self, f"{prefix}_mean").copy_(x.mean(0))
-            getattr(self, f"{prefix}_std").copy_(torch.where(std > 1e-6, std, torch.ones_like(std)))
+            mean, std = nets.mean_std(x)
+            getattr(self, f"{prefix}_mean").copy_(mean)
+            getattr(self, f"{prefix}_std").copy_(std)
 
     def x(self, state, action):
         """X_t = (s_t, a_t), standardised and flattened."""

@@ -4,6 +4,8 @@ They go through the real command line (python -m ctdg_train ...), so the flags a
 """
 
 import functools
+import os
+import pathlib
 
 import pytest
 import torch
@@ -11,8 +13,21 @@ import torch
 from ctdg_train.__main__ import main as cli
 from ctdg_train.dataset import read_dataset
 
+REPO = pathlib.Path(__file__).resolve().parents[2]
 SEED = 3
 TRANSITIONS = 1_200  # Acrobot episodes under a random policy run to the 500-step limit: 3 episodes
+
+
+def ctdg_infer() -> pathlib.Path:
+    """The Rust binary: $CTDG_INFER (scripts/test.sh sets it) or the default cargo target; the
+    test is skipped when neither is there."""
+    path = os.environ.get("CTDG_INFER")
+    if path:
+        return pathlib.Path(path)
+    default = pathlib.Path(os.environ.get("CARGO_TARGET_DIR", REPO / "target")) / "release/ctdg-infer"
+    if not default.exists():
+        pytest.skip("ctdg-infer is not built (cargo build --release, or set CTDG_INFER)")
+    return default
 
 
 @pytest.fixture(scope="session", autouse=True)

@@ -107,3 +107,74 @@ def test_mujoco_ground_truth_matches_restored_simulator(mujoco_path, env_name, e
         assert (ds.terminated[row], ds.truncated[row]) == (terminated, truncated)
     # the counterfactual actions are other actions, with other outcomes
     assert (np.abs(ds.cf_next_frame - ds.next_frame[ds.cf_source]).max(axis=1) > 0).all()
+
+
+def collection_metadata(path):
+    from mcap.reader import make_reader
+    with open(path, "rb") as f:
+        return next(m.metadata for m in make_reader(f).iter_metadata() if m.name == "ctdg.collection")
+
+
+def replayed_actions(ds, seed: int, rule_share: float):
+    """The behaviour actions the collector must have drawn, re-derived from its seed: its rng
+    draws the first frame's noise, then per step (rule or not with probability `rule_share`,
+    only when it is not 0) an action and the noise u_{t+1}, and the first frame's noise again
+    after each reset. The rule reads a separate Acrobot replaying the recorded run. Returns
+    the actions and which of them the rule chose."""
+    env = gym.make("Acrobot-v1")
+    env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    rng.normal(size=6)
+    actions, by_rule = [], []
+    for row in range(len(ds)):
+        if row > 0 and ds.step[row] == 0:
+            env.reset()
+            rng.normal(size=6)
+        rule = bool(rule_share) and rng.random() < rule_share
+        a = (2 if env.unwrapped.state[3] > 0 else 0) if rule else int(rng.integers(3))
+        rng.normal(size=6)
+        env.step(int(ds.discrete_action[row]))
+        actions.append(a)
+        by_rule.append(rule)
+    return np.array(actions), np.array(by_rule)
+
+
+def test_default_behaviour_is_the_uniform_one(dataset_path):
+    meta = collection_metadata(dataset_path)
+    assert meta["behaviour_policy"] == "uniform random" and "behaviour" not in meta
+    ds = read_dataset(dataset_path)
+    actions, by_rule = replayed_actions(ds, SEED, 0.0)
+    assert not by_rule.any()
+    np.testing.assert_array_equal(ds.discrete_action, actions)
+
+
+def test_mixed_behaviour_takes_the_energy_pumping_rule_with_its_probability(tmp_path):
+    from ctdg_train.__main__ import main as cli
+    path = tmp_path / "mixed.mcap"
+    cli(["collect", "--transitions", "1500", "--seed", "5", "--behaviour", "mixed:0.3", "--out", str(path)])
+    meta = collection_metadata(path)
+    assert meta["behaviour"] == "mixed:0.3"
+    assert meta["behaviour_policy"] == ("mixed: with probability 0.3 the energy-pumping rule "
+                                        "a = 2 if dtheta2 > 0 else 0, else uniform random")
+    ds = read_dataset(path)
+    actions, by_rule = replayed_actions(ds, 5, 0.3)
+    np.testing.assert_array_equal(ds.discrete_action, actions)
+    # 1500 Bernoulli(0.3) draws: std 0.012
+    assert abs(by_rule.mean() - 0.3) < 0.05
+    # the rule never takes action 1 (no torque); uniform steps take each action about a third of the time
+    assert set(ds.discrete_action[by_rule]) <= {0, 2}
+    assert abs((ds.discrete_action[~by_rule] == 1).mean() - 1 / 3) < 0.05
+    # the ground truth is unchanged by the behaviour: every other action, every transition
+    assert len(ds.cf_source) == 2 * len(ds)
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--behaviour", "mixed:0.3", "--env", "halfcheetah"], "the energy-pumping rule is Acrobot's, not halfcheetah's"),
+    (["--behaviour", "mixed:1.5"], "expected `uniform` or `mixed:P` with P in \\[0, 1\\]"),
+    (["--behaviour", "greedy"], "expected `uniform` or `mixed:P`"),
+])
+def test_behaviour_refuses_what_it_cannot_do(tmp_path, flags, message):
+    from ctdg_train.__main__ import main as cli
+    with pytest.raises(ValueError, match=message):
+        cli(["collect", "--transitions", "10", "--out", str(tmp_path / "x.mcap"), *flags])
+    assert not (tmp_path / "x.mcap").exists()

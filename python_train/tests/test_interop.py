@@ -3,10 +3,9 @@
 from the schema embedded in the file), checked message by message, and compared with
 onnxruntime-python run on the same inputs.
 
-The binary comes from $CTDG_INFER (scripts/test.sh sets it) or the default cargo target.
+The binary comes from $CTDG_INFER (scripts/test.sh sets it) or the default cargo target (conftest.ctdg_infer).
 """
 
-import os
 import pathlib
 import subprocess
 
@@ -16,18 +15,10 @@ import pytest
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
+from conftest import ctdg_infer
+
 REPO = pathlib.Path(__file__).resolve().parents[2]
 MODEL = REPO / "models/acrobot/s-ctdg.onnx"
-
-
-def ctdg_infer() -> pathlib.Path:
-    path = os.environ.get("CTDG_INFER")
-    if path:
-        return pathlib.Path(path)
-    default = pathlib.Path(os.environ.get("CARGO_TARGET_DIR", REPO / "target")) / "release/ctdg-infer"
-    if not default.exists():
-        pytest.skip("ctdg-infer is not built (cargo build --release, or set CTDG_INFER)")
-    return default
 
 
 def decoded(path):

@@ -1,0 +1,25 @@
+"""The building blocks every model here shares: a ReLU MLP trunk and the statistics that
+standardise its inputs and targets (kept as buffers in each model, so exported graphs take and
+return raw values, contract §2)."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+
+def mlp(width: int, hidden) -> tuple[nn.Sequential, int]:
+    """Linear + ReLU layers of the `hidden` widths from `width` inputs, and the last width
+    (the head that follows is the caller's)."""
+    layers = []
+    for h in hidden:
+        layers += [nn.Linear(width, h), nn.ReLU()]
+        width = h
+    return nn.Sequential(*layers), width
+
+
+def mean_std(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-column mean and std over the first dimension; a constant column keeps std 1, so
+    standardising it leaves it at 0 instead of dividing by 0."""
+    std = x.std(0)
+    return x.mean(0), torch.where(std > 1e-6, std, torch.ones_like(std))

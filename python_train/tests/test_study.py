@@ -1,0 +1,165 @@
+"""`python -m ctdg_train study`: the report builder on a made-up results folder, and `--quick`
+end to end (collect, subset, S-CTDG, ctdg-infer augment, D3QN and CQL on both arms), resumed."""
+
+import json
+
+import numpy as np
+import onnxruntime as ort
+import pytest
+
+from ctdg_train.__main__ import main as cli
+from ctdg_train.offline import EvalLog
+from ctdg_train import d3qn
+from ctdg_train.diabetes import DiabetesEnv
+from ctdg_train.study import (ARMS, ROWS, Args, data_stages, diabetes_figures, policy_stages, row_arms, seeds,
+                              settle)
+from ctdg_train.study_report import fmt, write_report
+from ctdg_train.stats import difference
+from conftest import ctdg_infer
+
+FINALS = {"none": [-500.0, -490.0, -495.0], "s-ctdg": [-200.0, -210.0, -190.0], "oracle": [-520.0, -480.0, -470.0]}
+
+
+def fake_results(root):
+    """Three seeds per arm of one Acrobot D3QN table; each run's log has two evaluations, the
+    last with mean FINALS[arm][seed] and best episode 10 above it."""
+    runs = []
+    for arm, finals in FINALS.items():
+        for seed, final in enumerate(finals):
+            run = root / arm / f"seed-{seed}"
+            run.mkdir(parents=True)
+            log = EvalLog(run)
+            for step, mean in ((500, final - 50), (1000, final)):
+                log.write(step=step, loss=1.0, q_mean=0.0, eval_return_mean=mean, eval_return_std=5.0,
+                          eval_return_min=mean - 10, eval_return_max=mean + 10, seconds=1.0)
+            log.close("fake")
+            runs.append({"row": "acrobot", "env": "Acrobot-v1", "arm": arm, "learner": "d3qn", "budget": 1,
+                         "steps": 1000, "seed": seed, "log": str(run / "log.csv"), "best": final + 10,
+                         "best_mean": final, "final": final, "final_std": 5.0})
+    data = [{"row": "acrobot", "arm": a, "observed": 100, "generated": g, "observed_terminated": 0,
+             "generated_terminated": t} for a, g, t in (("none", 0, 0), ("s-ctdg", 300, 4), ("oracle", 200, 9))]
+    return {"command": "python -m ctdg_train study --seeds 3", "settings": {"seeds": 3, "subset": 100},
+            "machine": {"platform": "test", "cpus": 2, "torch": "x"}, "data": data, "runs": runs}
+
+
+def test_report_from_a_made_up_results_folder(tmp_path):
+    results = fake_results(tmp_path / "runs")
+    report = tmp_path / "docs" / "STUDY.md"
+    write_report(results, tmp_path / "runs", report)
+    text = report.read_text()
+    assert "`python -m ctdg_train study --seeds 3`" in text
+    assert "| acrobot | s-ctdg | 100 | 300 | 0 | 4 |" in text and "| acrobot | oracle | 100 | 200 | 0 | 9 |" in text
+    rows = {line.split(" | ")[0].lstrip("| "): line for line in text.splitlines() if line.startswith("| ")}
+    none, s_ctdg, oracle = (np.array(FINALS[a]) for a in ("none", "s-ctdg", "oracle"))
+    assert rows["none"] == f"| none | 3 | {(none + 10).mean():.4g} ± {(none + 10).std():.3g} | " \
+                           f"{none.mean():.4g} ± {none.std():.3g} |  |  |  | -57.47 |"
+    # s-ctdg's finals are all far above none's: its interval excludes 0; the oracle's spread holds it
+    assert rows["s-ctdg"].endswith(f"| {fmt(difference(s_ctdg, none))} | above none | -53.35 |")
+    assert f"| {fmt(difference(s_ctdg + 10, none + 10))} |" in rows["s-ctdg"]
+    assert rows["oracle"].endswith(f"| {fmt(difference(oracle, none))} | within noise |  |")
+    d = difference(oracle, none)
+    assert d.low < 0 < d.high
+    figure = report.with_name("STUDY-acrobot-d3qn-x1.png")
+    assert f"![acrobot, d3qn, budget x1 (1000 steps)]({figure.name})" in text
+    assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_ablation_rows_make_their_data_and_arms(tmp_path):
+    args = settle(Args(out=str(tmp_path), seeds=5, ablation_seeds=3))
+    assert args.envs == tuple(ROWS) and args.arms == ARMS
+    stages = {s.name: s.argv for s in data_stages(args, "acrobot-mixed-gt10", tmp_path)}
+    assert sorted(stages) == ["acrobot-mixed-gt10-collect", "acrobot-mixed-gt10-subset"]  # no oracle arm here
+    collect = stages["acrobot-mixed-gt10-collect"]
+    assert collect[collect.index("--behaviour") + 1] == "mixed:0.3"
+    subset = stages["acrobot-mixed-gt10-subset"]
+    assert subset[subset.index("--transitions") + 1] == "10000"
+    assert subset[subset.index("--ground-truth-share") + 1] == "0.1"
+    assert row_arms(args, "acrobot-mixed-gt10") == ["none", "s-ctdg"] and row_arms(args, "acrobot") == list(ARMS)
+    assert (seeds(args, "acrobot-mixed-gt10"), seeds(args, "acrobot-mixed")) == (3, 5)
+    assert len(policy_stages(args, "acrobot-mixed-gt10", "s-ctdg", tmp_path)) == 2 * 2 * 3  # learners x budgets x seeds
+    n10 = {s.name: s.argv for s in data_stages(args, "diabetes-n10", tmp_path)}["diabetes-n10-subset"]
+    assert n10[n10.index("--transitions") + 1] == "10" and "--ground-truth-share" not in n10
+    std = {s.name: s.argv for s in data_stages(args, "acrobot-mixed-std0.1", tmp_path)}["acrobot-mixed-std0.1-collect"]
+    assert std[std.index("--noise-std") + 1] == "0.1"
+    learner = policy_stages(args, "halfcheetah", "oracle", tmp_path)
+    assert {s.argv[0] for s in learner} == {"td3", "td3bc"}
+    assert {s.argv[s.argv.index("--steps") + 1] for s in learner} == {"2000", "20000"}  # thesis' x1 and x10
+    assert all(s.argv[s.argv.index("--data") + 1].endswith("halfcheetah/oracle.mcap") for s in learner)
+
+
+def test_diabetes_figures_by_an_independent_loop(diabetes_d3qn):
+    """The final policy's subjects replayed here with the exported ONNX file and a loop of our
+    own: each subject i is DiabetesEnv reset with seed 10 000 + i, its exact state the policy's input."""
+    run_dir, model_path, _ = diabetes_d3qn
+    figures = diabetes_figures(run_dir, "d3qn")
+    session = ort.InferenceSession(str(model_path))
+    episodes = d3qn.load_checkpoint(run_dir)[1]["eval"]["episodes"]
+    ys, returns, actions = [], [], []
+    for i in range(episodes):
+        env = DiabetesEnv()
+        obs, _ = env.reset(seed=10_000 + i)
+        total, done = 0.0, False
+        while not done:
+            (a,) = session.run(["action"], {"state": obs[None, None, :].astype(np.float32)})[0]
+            actions.append(int(a))
+            obs, reward, done, _, _ = env.step(int(a))
+            total += reward
+        ys.append(float(obs[2]))
+        returns.append(total)
+    assert figures["mean_y"] == pytest.approx(np.mean(ys), rel=1e-6)
+    assert figures["median_return"] == pytest.approx(np.median(returns), rel=1e-6)
+    assert figures["treats"] == pytest.approx(np.mean(actions)) and len(actions) == 2 * episodes
+    # it treats at visit 1 (test_policy), so E[Y] is at most 1.35 where never treating's is 2.1 (Eq. 4.5);
+    # 400 subjects: standard error about 0.03
+    assert figures["mean_y"] < 1.5
+
+
+def test_quick_fills_in_only_what_was_left_unset(tmp_path):
+    args = settle(Args(out=str(tmp_path), quick=True, eval_episodes=50, arms=("none", "oracle")))
+    assert (args.eval_episodes, args.arms, args.envs, args.seeds, args.subset) == (50, ("none", "oracle"),
+                                                                                  ("acrobot",), 1, 1100)
+
+
+def test_generator_arms_need_the_binary(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no ctdg-infer binary"):
+        cli(["study", "--quick", "--out", str(tmp_path), "--ctdg-infer", str(tmp_path / "missing")])
+
+
+@pytest.fixture(scope="module")
+def quick(tmp_path_factory):
+    root = tmp_path_factory.mktemp("study")
+    argv = ["study", "--quick", "--out", str(root / "runs"), "--report", str(root / "STUDY.md"),
+            "--ctdg-infer", str(ctdg_infer())]
+    cli(argv)
+    return root, argv
+
+
+def test_quick_runs_every_stage(quick):
+    root, _ = quick
+    results = json.loads((root / "runs" / "results.json").read_text())
+    runs = results["runs"]
+    assert sorted((r["arm"], r["learner"]) for r in runs) == [("none", "cql"), ("none", "d3qn"),
+                                                              ("s-ctdg", "cql"), ("s-ctdg", "d3qn")]
+    assert all(r["steps"] == 20 and r["seed"] == 0 and r["best"] >= r["final"] for r in runs)
+    data = {d["arm"]: d for d in results["data"]}
+    assert data["none"]["observed"] == data["s-ctdg"]["observed"] == 1100 and data["none"]["generated"] == 0
+    assert data["s-ctdg"]["generated"] == 3 * 1100  # factor 4: three generated per observed
+    assert "--quick" not in results["command"] and "--subset 1100" in results["command"]
+    text = (root / "STUDY.md").read_text()
+    assert "## acrobot, d3qn, budget x1 (20 steps)" in text and "## acrobot, cql, budget x1 (20 steps)" in text
+    augment = json.loads((root / "runs" / "stamps" / "acrobot-s-ctdg-augment.json").read_text())
+    assert augment["program"] == str(ctdg_infer().resolve()) and augment["argv"][0] == "augment"
+    # the S-CTDG arm was made from the subset alone, with its termination head
+    train = json.loads((root / "runs" / "stamps" / "acrobot-s-ctdg-train.json").read_text())["argv"]
+    assert train[train.index("--data") + 1].endswith("acrobot/subset.mcap") and "--terminated-head" in train
+
+
+def test_quick_resumes_without_redoing_anything(quick, capsys):
+    root, argv = quick
+    stamps = {p.name: p.stat().st_mtime_ns for p in (root / "runs" / "stamps").iterdir()}
+    capsys.readouterr()
+    cli(argv)
+    out = capsys.readouterr().out
+    assert "running" not in out and out.count("up to date") == len(stamps)
+    assert "4 of 4 policy runs finished" in out
+    assert {p.name: p.stat().st_mtime_ns for p in (root / "runs" / "stamps").iterdir()} == stamps
