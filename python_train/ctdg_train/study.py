@@ -23,7 +23,7 @@ redoes the stages it reaches. The results (results.json) and, with --report, the
 written from the runs' logs (stats.py, study_report.py).
 
     python -m ctdg_train study --out runs/study --report docs/STUDY.md
-    python -m ctdg_train study --quick --out /tmp/study --report /tmp/study/STUDY.md   # minutes
+    python -m ctdg_train study --quick --out runs/study-quick --report runs/study-quick/STUDY.md   # minutes
 """
 
 from __future__ import annotations
