@@ -36,7 +36,7 @@ use std::collections::HashMap;
 use prost::Message;
 
 use super::{
-    dense::{broadcast_to, Constants, Kernel},
+    dense::{affine, broadcast_to, Constants, Kernel, Linear},
     Engine, Input, Output,
 };
 use crate::{
@@ -394,42 +394,17 @@ impl Lowering<'_> {
             }
             "Gemm" | "MatMul" => {
                 let x = first()?;
-                if x.dims.len() != 1 || node.input.first().is_some_and(|a| c.has(a)) {
-                    return Err(format!("{op} of a value of dims {:?}, or with a constant first operand", x.dims));
+                if x.dims.len() != 1 {
+                    return Err(format!("{op} of a value of dims {:?}", x.dims));
                 }
-                if attr("transA").and_then(|a| a.i).unwrap_or(0) != 0 {
-                    return Err("Gemm with transA".into());
-                }
-                let (w_dims, w) = constant(1).and_then(|n| c.floats(n)).ok_or(format!("{op} without a constant float weight"))?;
-                let trans_b = op == "Gemm" && attr("transB").and_then(|a| a.i).unwrap_or(0) != 0;
-                let (k, n) = match (w_dims.as_slice(), trans_b) {
-                    ([k, n], false) => (*k, *n),
-                    ([n, k], true) => (*k, *n),
-                    _ => return Err(format!("a weight of dims {w_dims:?}")),
-                };
-                if k != x.width() {
-                    return Err(format!("a weight of dims {w_dims:?} on a row of {}", x.width()));
-                }
-                let alpha = if op == "Gemm" { attr("alpha").and_then(|a| a.f).unwrap_or(1.0) } else { 1.0 };
-                let beta = attr("beta").and_then(|a| a.f).unwrap_or(1.0);
-                let bias = match (op, constant(2)) {
-                    ("Gemm", Some(b)) => {
-                        let (_, b) = c.floats(b).ok_or("a bias that is not a float constant")?;
-                        let b = if b.len() == 1 { vec![b[0]; n] } else { b };
-                        if b.len() != n {
-                            return Err(format!("a bias of {} values for {n} outputs", b.len()));
-                        }
-                        b.into_iter().map(|v| beta * v).collect()
-                    }
-                    _ => vec![0.0; n],
-                };
+                let Linear { outputs: n, weight: w, bias } = Linear::of(node, c, x.width())?;
                 // Over a concatenation: its parts, gathered by the product itself.
                 let parts = match self.op(x.id) {
                     Some(Op::Concat { parts }) => parts.clone(),
                     _ => vec![x.id],
                 };
                 let nr = self.kernel.tile().1;
-                let weight = Packed::new(k, n, nr, |i, j| alpha * if trans_b { w[j * k + i] } else { w[i * n + j] });
+                let weight = Packed::new(x.width(), n, nr, |i, j| w[i * n + j]);
                 let mut bias = bias;
                 bias.resize(n.next_multiple_of(nr), 0.0);
                 Ok(self.push(Op::Dense { parts, weight, bias, relu: false }, vec![n]))
@@ -475,15 +450,7 @@ impl Lowering<'_> {
                         let (c_dims, values) = c.floats(name).ok_or("a constant that is not float32")?;
                         let v = broadcast_to(&c_dims, &values, &x.dims)
                             .ok_or(format!("a constant of dims {c_dims:?} on a value of dims {:?}", x.dims))?;
-                        let w = x.width();
-                        let (scale, shift) = match (binary, at) {
-                            (Binary::Add, _) => (vec![1.0; w], v),
-                            (Binary::Mul, _) => (v, vec![0.0; w]),
-                            (Binary::Sub, 1) => (vec![1.0; w], v.iter().map(|c| -c).collect()),
-                            (Binary::Sub, _) => (vec![-1.0; w], v),
-                            (Binary::Div, 1) => (v.iter().map(|c| 1.0 / c).collect(), vec![0.0; w]),
-                            _ => return Err("Div of a constant by a computed value".into()),
-                        };
+                        let (scale, shift) = affine(op, at, v)?;
                         Ok(self.push(Op::Affine { x: x.id, scale, shift }, x.dims.clone()))
                     }
                     _ => Err(format!("{op} of {} inputs, {} computed", node.input.len(), computed.len())),

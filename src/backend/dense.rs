@@ -177,37 +177,10 @@ impl DenseEngine {
                     if dims.len() != 1 {
                         return Err(format!("{op} on a row of dims {dims:?}; a dense chain flattens first"));
                     }
-                    if node.input.first().is_some_and(|a| constants.0.contains_key(a.as_str())) {
-                        return Err(format!("{op} with a constant first operand"));
-                    }
-                    let get = |name: &str| attribute(node, name);
-                    if get("transA").and_then(|a| a.i).unwrap_or(0) != 0 {
-                        return Err("Gemm with transA".into());
-                    }
-                    let (w_dims, w) = constant(1).and_then(|n| constants.floats(n)).ok_or(format!("{op} without a constant float weight"))?;
-                    let trans_b = op == "Gemm" && get("transB").and_then(|a| a.i).unwrap_or(0) != 0;
-                    let (k, n) = match (w_dims.as_slice(), trans_b) {
-                        ([k, n], false) => (*k, *n),
-                        ([n, k], true) => (*k, *n),
-                        _ => return Err(format!("{op} weight of dims {w_dims:?}")),
-                    };
-                    if k != width {
-                        return Err(format!("{op} weight of dims {w_dims:?} on a row of {width}"));
-                    }
-                    let alpha = if op == "Gemm" { get("alpha").and_then(|a| a.f).unwrap_or(1.0) } else { 1.0 };
-                    let beta = get("beta").and_then(|a| a.f).unwrap_or(1.0);
-                    let weight = pack(k, n, |i, j| alpha * if trans_b { w[j * k + i] } else { w[i * n + j] });
-                    let bias = match (op, node.input.get(2).filter(|c| !c.is_empty())) {
-                        ("Gemm", Some(c)) => {
-                            let (_, c) = constants.floats(c).ok_or("Gemm with a bias that is not a float constant")?;
-                            broadcast(&c, n).ok_or(format!("Gemm bias of {} values for {n} outputs", c.len()))?
-                                .into_iter()
-                                .map(|v| beta * v)
-                                .collect()
-                        }
-                        _ => vec![0.0; n],
-                    };
-                    steps.push(Step::Dense { weight, bias });
+                    let linear = Linear::of(node, &constants, width)?;
+                    let n = linear.outputs;
+                    let weight = pack(width, n, |i, j| linear.weight[i * n + j]);
+                    steps.push(Step::Dense { weight, bias: linear.bias });
                     dims = vec![n];
                 }
                 "Add" | "Sub" | "Mul" | "Div" => {
@@ -220,15 +193,7 @@ impl DenseEngine {
                     let fits = c.len() == 1 || strip_ones(&c_dims) == strip_ones(&dims);
                     let c = if fits { broadcast(&c, width) } else { None }
                         .ok_or(format!("{op} with a constant of dims {c_dims:?} on a row of dims {dims:?}"))?;
-                    let ones = vec![1.0; width];
-                    let (scale, shift) = match (op, c_at) {
-                        ("Add", _) => (ones, c),
-                        ("Mul", _) => (c, vec![0.0; width]),
-                        ("Sub", 1) => (ones, c.iter().map(|v| -v).collect()),
-                        ("Sub", _) => (vec![-1.0; width], c),
-                        ("Div", 1) => (c.iter().map(|v| 1.0 / v).collect(), vec![0.0; width]),
-                        _ => return Err("Div of a constant by a computed value".into()),
-                    };
+                    let (scale, shift) = affine(op, c_at, c)?;
                     steps.push(Step::Affine { scale, shift });
                 }
                 other => {
@@ -467,6 +432,66 @@ fn tanh(x: f32) -> f32 {
 pub(super) fn strip_ones(dims: &[usize]) -> &[usize] {
     let first = dims.iter().position(|d| *d != 1).unwrap_or(dims.len());
     &dims[first..]
+}
+
+/// A `Gemm` or `MatMul` node with a constant weight, as `y = x W + bias` on rows of `inputs`:
+/// the lowering both dense engines share.
+pub(super) struct Linear {
+    pub(super) outputs: usize,
+    /// W [inputs, outputs], row-major, Gemm's alpha applied.
+    pub(super) weight: Vec<f32>,
+    /// Gemm's C times beta, broadcast to the outputs; zeros without one.
+    pub(super) bias: Vec<f32>,
+}
+
+impl Linear {
+    pub(super) fn of(node: &onnx::NodeProto, constants: &Constants, inputs: usize) -> std::result::Result<Linear, String> {
+        let op = node.op_type.as_str();
+        let get = |name: &str| attribute(node, name);
+        if node.input.first().is_some_and(|a| constants.has(a)) {
+            return Err(format!("{op} with a constant first operand"));
+        }
+        if get("transA").and_then(|a| a.i).unwrap_or(0) != 0 {
+            return Err("Gemm with transA".into());
+        }
+        let constant = |i: usize| node.input.get(i).filter(|n| constants.has(n));
+        let (w_dims, w) = constant(1).and_then(|n| constants.floats(n)).ok_or(format!("{op} without a constant float weight"))?;
+        let trans_b = op == "Gemm" && get("transB").and_then(|a| a.i).unwrap_or(0) != 0;
+        let (k, n) = match (w_dims.as_slice(), trans_b) {
+            ([k, n], false) => (*k, *n),
+            ([n, k], true) => (*k, *n),
+            _ => return Err(format!("{op} weight of dims {w_dims:?}")),
+        };
+        if k != inputs {
+            return Err(format!("{op} weight of dims {w_dims:?} on a row of {inputs}"));
+        }
+        let alpha = if op == "Gemm" { get("alpha").and_then(|a| a.f).unwrap_or(1.0) } else { 1.0 };
+        let beta = get("beta").and_then(|a| a.f).unwrap_or(1.0);
+        let weight = (0..k * n).map(|at| alpha * if trans_b { w[(at % n) * k + at / n] } else { w[at] }).collect();
+        let bias = match (op, node.input.get(2).filter(|c| !c.is_empty())) {
+            ("Gemm", Some(c)) => {
+                let (_, c) = constants.floats(c).ok_or("Gemm with a bias that is not a float constant")?;
+                broadcast(&c, n).ok_or(format!("Gemm bias of {} values for {n} outputs", c.len()))?.into_iter().map(|v| beta * v).collect()
+            }
+            _ => vec![0.0; n],
+        };
+        Ok(Linear { outputs: n, weight, bias })
+    }
+}
+
+/// `Add`, `Sub`, `Mul` or `Div` of a computed value and the constant `c` (broadcast to the row)
+/// at input `c_at`, as `x * scale + shift` per element.
+pub(super) fn affine(op: &str, c_at: usize, c: Vec<f32>) -> std::result::Result<(Vec<f32>, Vec<f32>), String> {
+    let width = c.len();
+    Ok(match (op, c_at) {
+        ("Add", _) => (vec![1.0; width], c),
+        ("Mul", _) => (c, vec![0.0; width]),
+        ("Sub", 1) => (vec![1.0; width], c.iter().map(|v| -v).collect()),
+        ("Sub", _) => (vec![-1.0; width], c),
+        ("Div", 1) => (c.iter().map(|v| 1.0 / v).collect(), vec![0.0; width]),
+        ("Div", _) => return Err("Div of a constant by a computed value".into()),
+        _ => return Err(format!("{op} is not an affine op")),
+    })
 }
 
 /// A constant of `c_dims` broadcast, as numpy does (aligned on the last axis), to a row of
