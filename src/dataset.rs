@@ -626,16 +626,14 @@ fn partial_name(name: &std::ffi::OsStr, pid: u32) -> std::ffi::OsString {
 /// killed with SIGKILL has no chance to).
 fn remove_stale_partials(dir: &Path, name: &std::ffi::OsStr) {
     let Ok(entries) = fs::read_dir(dir) else { return };
-    let (prefix, suffix) = (partial_name(name, 0), ".partial");
-    let prefix = prefix.to_string_lossy();
-    let prefix = &prefix[..prefix.len() - "0.partial".len()];
     for entry in entries.flatten() {
         let file = entry.file_name();
+        // The number before `.partial`, kept only if [`partial_name`] gives this very name.
         let Some(pid) = file
             .to_str()
-            .and_then(|f| f.strip_prefix(prefix))
-            .and_then(|f| f.strip_suffix(suffix))
-            .and_then(|pid| pid.parse::<u32>().ok())
+            .and_then(|f| f.strip_suffix(".partial")?.rsplit_once('.'))
+            .and_then(|(_, pid)| pid.parse::<u32>().ok())
+            .filter(|pid| file == partial_name(name, *pid))
         else {
             continue;
         };

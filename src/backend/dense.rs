@@ -429,7 +429,7 @@ fn tanh(x: f32) -> f32 {
     p / q
 }
 
-pub(super) fn strip_ones(dims: &[usize]) -> &[usize] {
+fn strip_ones(dims: &[usize]) -> &[usize] {
     let first = dims.iter().position(|d| *d != 1).unwrap_or(dims.len());
     &dims[first..]
 }
