@@ -12,7 +12,8 @@ use ctdg_infer::{
     augment::{augment, AugmentOptions},
     backend::{self, BackendChoice, BackendOptions},
     dataset::Dataset,
-    model::{CounterfactualModel, ModelInfo},
+    model::CounterfactualModel,
+    onnx::ModelInfo,
 };
 
 mod common;

@@ -10,7 +10,8 @@ use std::hint::black_box;
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, SamplingMode, Throughput};
 use ctdg_infer::{
     backend::{self, BackendChoice, BackendOptions},
-    model::{Batch, CounterfactualModel, ModelInfo},
+    model::{Batch, CounterfactualModel},
+    onnx::ModelInfo,
 };
 
 mod common;
@@ -19,9 +20,8 @@ const BATCH_SIZES: [usize; 3] = [1, 64, 4096];
 
 /// A batch of `rows` rows with varied states and every pair of discrete actions.
 fn batch(model: &CounterfactualModel, rows: usize) -> Batch {
-    let spec = &model.spec;
-    let (n, d, a) = (spec.stack_len, spec.state_dim.expect("a numeric model"), spec.action_width());
-    let mut batch = Batch::new(spec);
+    let (n, d, a) = (model.spec.stack_len, model.state_dim(), model.spec.action_width());
+    let mut batch = model.batch();
     for row in 0..rows {
         let value = |k: usize| ((row * 31 + k) as f32 * 0.37).sin();
         let state: Vec<f32> = (0..n * d).map(value).collect();

@@ -14,14 +14,14 @@ use std::time::{Duration, Instant};
 
 use ctdg_infer::{
     envs::{Acrobot, Env, Rng},
-    policy::{Action, FrameStack, Policy},
+    policy::{Action, Policy},
 };
 
 fn main() -> Result<(), ctdg_infer::Error> {
     let path = std::env::args().nth(1).unwrap_or_else(|| "models/acrobot/d3qn.onnx".into());
     // Load once: a dense chain, run by the crate's own allocation-free engine (pure Rust).
     let mut policy = Policy::load(path.as_ref())?;
-    let mut frames = FrameStack::new(policy.spec()); // state [N_S, D] = [2, 6]
+    let mut frames = policy.frame_stack(); // state [N_S, D] = [2, 6]
     let (mut robot, mut rng) = (Acrobot::default(), Rng::keyed(0, 0));
     let mut frame = [0.0f32; 6]; // one sensor frame [D]
 

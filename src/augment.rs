@@ -11,10 +11,10 @@
 //! the batch size or on how the work is split.
 //!
 //! ```no_run
-//! use ctdg_infer::{augment::{augment, AugmentOptions}, backend, dataset::Dataset, model};
+//! use ctdg_infer::{augment::{augment, AugmentOptions}, backend, dataset::Dataset, model, onnx};
 //!
 //! let dataset = Dataset::open("data.mcap".as_ref())?;
-//! let info = model::ModelInfo::read("s-ctdg.onnx".as_ref())?;
+//! let info = onnx::ModelInfo::read("s-ctdg.onnx".as_ref())?;
 //! let spec = info.spec()?;
 //! let engine = backend::open(backend::BackendChoice::Tract, &info, &Default::default())?.engine;
 //! let mut model = model::CounterfactualModel::new(info, spec, engine)?;
@@ -35,7 +35,7 @@ use mcap::records::MessageHeader;
 
 use crate::{
     contract::{ActionSpace, Spec, AUGMENTATION_RECORD, COUNTERFACTUALS_TOPIC, FORMAT_VERSION},
-    dataset::{decode_transition_into, encode_into, Dataset, Output, Record, Records},
+    dataset::{decode_transition_into, encode_into, Dataset, OutputFile, Record, Records},
     error::{Error, Result},
     model::{Batch, CounterfactualModel},
     proto,
@@ -107,10 +107,10 @@ fn draw_actions(
     }
 }
 
-/// Checks one observed transition against the dataset's spec and appends its action as the
-/// model sees it (one-hot, or the box values) to `action`.
-fn check_transition(t: &proto::Transition, spec: &Spec, action: &mut Vec<f32>) -> Result<()> {
-    let d = spec.state_dim.unwrap_or(0);
+/// Checks one observed transition against the dataset's spec, whose frames are `d` floats (a
+/// model of numeric states was bound to it), and appends its action as the model sees it
+/// (one-hot, or the box values) to `action`.
+fn check_transition(t: &proto::Transition, spec: &Spec, d: usize, action: &mut Vec<f32>) -> Result<()> {
     let bad = |why: String| Error::Data(format!("observed transition {}: {why}", t.index));
     if t.state.len() != spec.stack_len * d {
         return Err(bad(format!(
@@ -185,12 +185,12 @@ struct Slot {
 }
 
 impl Slot {
-    fn new(spec: &Spec) -> Slot {
+    fn new(batch: Batch) -> Slot {
         Slot {
             records: Vec::new(),
             observed: Vec::new(),
             used: 0,
-            batch: Batch::new(spec),
+            batch,
             cf_indices: Vec::new(),
             cf_next_state: Vec::new(),
             cf_reward: Vec::new(),
@@ -218,6 +218,7 @@ const MAX_RECORDS_PER_SLOT: usize = 4096;
 struct Reader<'a> {
     dataset: &'a Dataset,
     spec: Spec,
+    state_dim: usize,
     factor: u32,
     seed: u64,
     rows_per_batch: usize,
@@ -298,7 +299,7 @@ impl Reader<'_> {
         full: &SyncSender<Result<Slot>>,
     ) -> Result<Option<Slot>> {
         self.action.clear();
-        check_transition(&self.current.transition, &self.spec, &mut self.action)?;
+        check_transition(&self.current.transition, &self.spec, self.state_dim, &mut self.action)?;
         let t = &self.current.transition;
         let mut draws = Rng::keyed(self.seed, t.index);
         let mut left = (self.factor - 1) as usize;
@@ -338,7 +339,7 @@ impl Reader<'_> {
 
 /// Stage 3: copies each slot's records through, then writes its counterfactuals.
 struct Writer {
-    output: Output,
+    output: OutputFile,
     channel: u16,
     state_dim: usize,
     action_space: ActionSpace,
@@ -348,7 +349,7 @@ struct Writer {
 }
 
 impl Writer {
-    fn run(mut self, done: Receiver<Slot>, free: SyncSender<Slot>) -> Result<(Output, u64)> {
+    fn run(mut self, done: Receiver<Slot>, free: SyncSender<Slot>) -> Result<(OutputFile, u64)> {
         for mut slot in done {
             self.write(&slot)?;
             slot.clear();
@@ -445,9 +446,9 @@ const SLOTS: usize = 3;
 /// hold, or more bytes than the destination's filesystem has free. Each counterfactual
 /// carries at least its generated frame and reward, four bytes a float, however well the
 /// rest compresses.
-fn check_room(dataset: &Dataset, options: &AugmentOptions) -> Result<()> {
+fn check_room(dataset: &Dataset, state_dim: usize, options: &AugmentOptions) -> Result<()> {
     let per = u64::from(options.factor - 1);
-    let floats = dataset.spec.state_dim.unwrap_or(0) as u64 + 1;
+    let floats = state_dim as u64 + 1;
     let too_many = || {
         Error::Usage(format!(
             "--factor {} asks for {} x {per} counterfactuals, more than a 64-bit count holds",
@@ -517,10 +518,10 @@ pub fn augment(dataset: &Dataset, model: &mut CounterfactualModel, options: &Aug
     let model_id = model.info.get("ctdg.model_id").unwrap_or("").to_string();
     let framework = model.info.get("ctdg.framework").unwrap_or("").to_string();
     let backend = model.engine().name();
-    let spec = model.spec.clone();
+    let (spec, state_dim) = (model.spec.clone(), model.state_dim());
 
-    check_room(dataset, options)?;
-    let mut output = Output::create(&options.output, &[&dataset.path, &model.info.path], &dataset.profile)?;
+    check_room(dataset, state_dim, options)?;
+    let mut output = OutputFile::create(&options.output, &[&dataset.path, &model.info.path], &dataset.profile)?;
     let ids = dataset.free_ids()?;
     output.add_transition_channel(COUNTERFACTUALS_TOPIC, ids)?;
     let mut message = proto::Transition { origin: proto::Origin::Counterfactual as i32, ..Default::default() };
@@ -528,7 +529,7 @@ pub fn augment(dataset: &Dataset, model: &mut CounterfactualModel, options: &Aug
     let writer = Writer {
         output,
         channel: ids.1,
-        state_dim: spec.state_dim.unwrap_or(0),
+        state_dim,
         action_space: spec.action_space,
         message,
         buffer: Vec::new(),
@@ -548,6 +549,7 @@ pub fn augment(dataset: &Dataset, model: &mut CounterfactualModel, options: &Aug
     let mut reader = Reader {
         dataset,
         spec: spec.clone(),
+        state_dim,
         factor: options.factor,
         seed: options.seed,
         rows_per_batch: options.batch,
@@ -564,7 +566,7 @@ pub fn augment(dataset: &Dataset, model: &mut CounterfactualModel, options: &Aug
     let (full_tx, full_rx) = sync_channel::<Result<Slot>>(1);
     let (done_tx, done_rx) = sync_channel::<Slot>(1);
     for _ in 0..SLOTS {
-        free_tx.send(Slot::new(&spec)).expect("the channel holds every slot");
+        free_tx.send(Slot::new(model.batch())).expect("the channel holds every slot");
     }
     let (mut non_finite, mut first_bad) = (0u64, None);
     let (model_result, written) = std::thread::scope(|scope| {

@@ -14,7 +14,7 @@
 //!   CPU backend available; each backend's GFLOP/s over [`CEILING_SECONDS`] is kept.
 //!
 //! ```no_run
-//! use ctdg_infer::{backend::{BackendChoice, BackendOptions}, bench, model::ModelInfo};
+//! use ctdg_infer::{backend::{BackendChoice, BackendOptions}, bench, onnx::ModelInfo};
 //!
 //! let info = ModelInfo::read("models/acrobot/s-ctdg.onnx".as_ref())?;
 //! let options = BackendOptions::default();
@@ -32,7 +32,7 @@ use serde::Serialize;
 use crate::{
     backend::{self, BackendChoice, BackendOptions, Input, Output},
     error::{Error, Result},
-    model::{Dim, ModelInfo},
+    onnx::{Dim, ModelInfo},
 };
 
 /// Seconds each backend spends on the ceiling's matrix product.
@@ -252,16 +252,16 @@ mod probe {
 /// The ceiling's graph, `y [batch, K] = x [batch, K] · W [K, K]`, as ONNX bytes; W is fixed
 /// pseudo-random data so no kernel can take a shortcut on zeros.
 fn matmul_model() -> Vec<u8> {
-    use crate::model::onnx;
-    let value = |name: &str| onnx::ValueInfoProto {
+    use crate::onnx::pb;
+    let value = |name: &str| pb::ValueInfoProto {
         name: name.into(),
-        r#type: Some(onnx::TypeProto {
-            tensor_type: Some(onnx::TensorTypeProto {
+        r#type: Some(pb::TypeProto {
+            tensor_type: Some(pb::TensorTypeProto {
                 elem_type: 1,
-                shape: Some(onnx::TensorShapeProto {
+                shape: Some(pb::TensorShapeProto {
                     dim: vec![
-                        onnx::Dimension { dim_value: None, dim_param: Some("batch".into()) },
-                        onnx::Dimension { dim_value: Some(CEILING_K as i64), dim_param: None },
+                        pb::Dimension { dim_value: None, dim_param: Some("batch".into()) },
+                        pb::Dimension { dim_value: Some(CEILING_K as i64), dim_param: None },
                     ],
                 }),
             }),
@@ -276,13 +276,13 @@ fn matmul_model() -> Vec<u8> {
             ((seed >> 40) as f32 / (1u64 << 24) as f32 - 0.5).to_le_bytes()
         })
         .collect();
-    let model = onnx::ModelProto {
+    let model = pb::ModelProto {
         ir_version: 8,
         producer_name: "ctdg-infer bench".into(),
-        graph: Some(onnx::GraphProto {
-            node: vec![onnx::NodeProto { input: vec!["x".into(), "w".into()], output: vec!["y".into()], op_type: "MatMul".into(), ..Default::default() }],
+        graph: Some(pb::GraphProto {
+            node: vec![pb::NodeProto { input: vec!["x".into(), "w".into()], output: vec!["y".into()], op_type: "MatMul".into(), ..Default::default() }],
             name: "gemm-ceiling".into(),
-            initializer: vec![onnx::TensorProto {
+            initializer: vec![pb::TensorProto {
                 dims: vec![CEILING_K as i64, CEILING_K as i64],
                 data_type: 1,
                 name: "w".into(),
@@ -292,7 +292,7 @@ fn matmul_model() -> Vec<u8> {
             input: vec![value("x")],
             output: vec![value("y")],
         }),
-        opset_import: vec![onnx::OperatorSetIdProto { domain: String::new(), version: 17 }],
+        opset_import: vec![pb::OperatorSetIdProto { domain: String::new(), version: 17 }],
         metadata_props: Vec::new(),
     };
     model.encode_to_vec()

@@ -38,20 +38,121 @@ pub const COUNTERFACTUALS_TOPIC: &str = "/ctdg/counterfactuals";
 /// Schema name of both transition channels.
 pub const TRANSITION_SCHEMA: &str = "ctdg.Transition";
 
-/// What one frame of state is.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
-#[serde(rename_all = "lowercase")]
-pub enum StateKind {
-    Numeric,
-    Image,
+/// What one frame of state is: `state_kind` with `state_dim` or `image_shape` (§1.1), one
+/// value, so a numeric frame cannot lack its dimension nor an image its size.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StateShape {
+    /// `dim` floats, carried in a transition's `state` and `next_frame` (§1.2).
+    Numeric { dim: usize },
+    /// A `channels` × `height` × `width` image, carried as a frame id (§1.3).
+    Image { channels: usize, height: usize, width: usize },
 }
 
-impl fmt::Display for StateKind {
+impl StateShape {
+    /// The contract's `state_kind`.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            StateShape::Numeric { .. } => "numeric",
+            StateShape::Image { .. } => "image",
+        }
+    }
+
+    /// Floats in one numeric frame; `None` for an image.
+    pub fn numeric_dim(&self) -> Option<usize> {
+        match *self {
+            StateShape::Numeric { dim } => Some(dim),
+            StateShape::Image { .. } => None,
+        }
+    }
+
+    /// The contract's keys and values that declare this shape: `state_kind` and `state_dim`, or
+    /// `state_kind` and `image_shape`.
+    pub fn keys(&self) -> [(&'static str, String); 2] {
+        match *self {
+            StateShape::Numeric { dim } => [("state_kind", "numeric".into()), ("state_dim", dim.to_string())],
+            StateShape::Image { channels, height, width } => {
+                [("state_kind", "image".into()), ("image_shape", format!("{channels},{height},{width}"))]
+            }
+        }
+    }
+}
+
+/// `numeric, state_dim D` or `image C,H,W`.
+impl fmt::Display for StateShape {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(match self {
-            StateKind::Numeric => "numeric",
-            StateKind::Image => "image",
-        })
+        match self {
+            StateShape::Numeric { dim } => write!(f, "numeric, state_dim {dim}"),
+            StateShape::Image { channels, height, width } => write!(f, "image {channels},{height},{width}"),
+        }
+    }
+}
+
+/// Where the exogenous noise of a simulated dataset acts (§1.1 `noise`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum NoiseKind {
+    /// Added to every observed frame: a policy's evaluation can replay it.
+    Observation,
+    /// Inside the simulator's transition: only the simulator can replay it.
+    Process,
+}
+
+/// The noise a dataset was collected under (§1.1 `noise`): `none` (real data), or
+/// `KIND:normal:MEAN:STD`. An absent key reads as `none`.
+///
+/// ```
+/// use ctdg_infer::contract::{Noise, NoiseKind};
+///
+/// let noise: Noise = "observation:normal:0.01:1.0".parse().unwrap();
+/// assert_eq!(noise, Noise::Normal { kind: NoiseKind::Observation, mean: 0.01, std: 1.0 });
+/// assert_eq!(noise.to_string(), "observation:normal:0.01:1");
+/// assert!("observation:normal:0:-1".parse::<Noise>().is_err()); // a negative std
+/// ```
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Noise {
+    None,
+    Normal { kind: NoiseKind, mean: f32, std: f32 },
+}
+
+impl FromStr for Noise {
+    type Err = String;
+
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        let parts: Vec<&str> = s.split(':').collect();
+        let kind = match parts.as_slice() {
+            ["none"] => return Ok(Noise::None),
+            ["observation", "normal", _, _] => NoiseKind::Observation,
+            ["process", "normal", _, _] => NoiseKind::Process,
+            _ => return Err(format!("`{s}` is neither `none` nor `observation|process:normal:MEAN:STD`")),
+        };
+        match (parts[2].parse::<f32>(), parts[3].parse::<f32>()) {
+            (Ok(mean), Ok(std)) if mean.is_finite() && std.is_finite() && std >= 0.0 => {
+                Ok(Noise::Normal { kind, mean, std })
+            }
+            _ => Err(format!("`{s}`: MEAN and STD must be finite numbers, STD >= 0")),
+        }
+    }
+}
+
+/// The contract's spelling, which [`Noise::from_str`] reads back.
+impl fmt::Display for Noise {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Noise::None => f.write_str("none"),
+            Noise::Normal { kind, mean, std } => {
+                let kind = match kind {
+                    NoiseKind::Observation => "observation",
+                    NoiseKind::Process => "process",
+                };
+                write!(f, "{kind}:normal:{mean}:{std}")
+            }
+        }
+    }
+}
+
+/// Reports carry the contract's spelling.
+impl Serialize for Noise {
+    fn serialize<S: serde::Serializer>(&self, serializer: S) -> std::result::Result<S::Ok, S::Error> {
+        serializer.collect_str(self)
     }
 }
 
@@ -100,18 +201,14 @@ impl fmt::Display for ActionSpace {
 }
 
 /// The shape of experience a dataset holds or a model expects.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct Spec {
     pub env: String,
-    pub state_kind: StateKind,
-    /// Floats in one numeric frame (`None` for images).
-    pub state_dim: Option<usize>,
-    /// C, H, W of one image frame (`None` for numeric states).
-    pub image_shape: Option<[usize; 3]>,
+    pub state: StateShape,
     /// N_S: frames in a state, oldest first.
     pub stack_len: usize,
     pub action_space: ActionSpace,
-    pub noise: String,
+    pub noise: Noise,
 }
 
 impl Spec {
@@ -132,11 +229,6 @@ impl Spec {
                 "{source} is contract version `{version}`, this ctdg-infer reads version `{FORMAT_VERSION}`"
             )));
         }
-        let state_kind = match require("state_kind")? {
-            "numeric" => StateKind::Numeric,
-            "image" => StateKind::Image,
-            other => return Err(invalid("state_kind", other, "is neither `numeric` nor `image`")),
-        };
         let positive = |key: &str| -> Result<usize> {
             let value = require(key)?;
             match value.parse::<usize>() {
@@ -144,32 +236,32 @@ impl Spec {
                 _ => Err(invalid(key, value, "is not a positive integer")),
             }
         };
-        let (state_dim, image_shape) = match state_kind {
-            StateKind::Numeric => (Some(positive("state_dim")?), None),
-            StateKind::Image => {
+        let state = match require("state_kind")? {
+            "numeric" => StateShape::Numeric { dim: positive("state_dim")? },
+            "image" => {
                 let value = require("image_shape")?;
-                let dims: Vec<usize> =
-                    value.split(',').filter_map(|d| d.trim().parse().ok()).collect();
+                let dims: Vec<usize> = value.split(',').filter_map(|d| d.trim().parse().ok()).collect();
                 match dims.as_slice() {
-                    [c, h, w] if *c > 0 && *h > 0 && *w > 0 => (None, Some([*c, *h, *w])),
+                    [c, h, w] if *c > 0 && *h > 0 && *w > 0 => {
+                        StateShape::Image { channels: *c, height: *h, width: *w }
+                    }
                     _ => return Err(invalid("image_shape", value, "is not `C,H,W`")),
                 }
             }
+            other => return Err(invalid("state_kind", other, "is neither `numeric` nor `image`")),
         };
         let stack_len = positive("stack_len")?;
         let action_text = require("action_space")?;
         let action_space = action_text
             .parse()
             .map_err(|why: String| Error::Contract(format!("{source}: `{prefix}action_space` {why}")))?;
-        Ok(Spec {
-            env: get("env").unwrap_or("").to_string(),
-            state_kind,
-            state_dim,
-            image_shape,
-            stack_len,
-            action_space,
-            noise: get("noise").unwrap_or("").to_string(),
-        })
+        let noise = match get("noise") {
+            None => Noise::None,
+            Some(text) => text
+                .parse()
+                .map_err(|why: String| Error::Contract(format!("{source}: `{prefix}noise` {why}")))?,
+        };
+        Ok(Spec { env: get("env").unwrap_or("").to_string(), state, stack_len, action_space, noise })
     }
 
     /// Width of one action as a model input: one-hot for discrete actions (§2).
@@ -183,20 +275,20 @@ impl Spec {
     /// Refuses a model whose declared shape of experience disagrees with this dataset's
     /// (§2.3), naming every key that differs with both values.
     pub fn check_model(&self, model: &Spec) -> Result<()> {
-        let show_shape = |s: &Option<[usize; 3]>| match s {
-            Some([c, h, w]) => format!("{c},{h},{w}"),
-            None => "(absent)".to_string(),
-        };
-        let show_dim = |d: &Option<usize>| d.map_or("(absent)".to_string(), |d| d.to_string());
         let mut differences = Vec::new();
         let mut differ = |key: &str, model_value: String, data_value: String| {
             if model_value != data_value {
                 differences.push(format!("{key}: model `{model_value}`, dataset `{data_value}`"));
             }
         };
-        differ("state_kind", model.state_kind.to_string(), self.state_kind.to_string());
-        differ("state_dim", show_dim(&model.state_dim), show_dim(&self.state_dim));
-        differ("image_shape", show_shape(&model.image_shape), show_shape(&self.image_shape));
+        // Key by key, a key one side lacks shown as absent.
+        let (model_keys, data_keys) = (model.state.keys(), self.state.keys());
+        for key in ["state_kind", "state_dim", "image_shape"] {
+            let value = |keys: &[(&str, String); 2]| {
+                keys.iter().find(|(k, _)| *k == key).map_or("(absent)".to_string(), |(_, v)| v.clone())
+            };
+            differ(key, value(&model_keys), value(&data_keys));
+        }
         differ("stack_len", model.stack_len.to_string(), self.stack_len.to_string());
         // Compared as parsed values, so `box:6:-1:1` and `box:6:-1.0:1.0` agree.
         if model.action_space != self.action_space {
@@ -263,6 +355,35 @@ mod tests {
         let message = data.check_model(&model).unwrap_err().to_string();
         assert!(message.contains("stack_len: model `4`, dataset `2`"), "{message}");
         assert!(message.contains("action_space: model `box:6:-1:1`, dataset `discrete:3`"), "{message}");
+    }
+
+    #[test]
+    fn state_shapes_and_noise_parse_or_are_refused() {
+        let data = Spec::from_map(&acrobot(""), "", "dataset").unwrap();
+        assert_eq!(data.state, StateShape::Numeric { dim: 6 });
+        assert_eq!(data.noise, Noise::None); // the key is absent
+        let mut image = acrobot("");
+        image.insert("state_kind".into(), "image".into());
+        image.insert("image_shape".into(), "3, 64,64".into());
+        image.insert("noise".into(), "process:normal:0:0.5".into());
+        let spec = Spec::from_map(&image, "", "dataset").unwrap();
+        assert_eq!(spec.state, StateShape::Image { channels: 3, height: 64, width: 64 });
+        assert_eq!(spec.noise, Noise::Normal { kind: NoiseKind::Process, mean: 0.0, std: 0.5 });
+        let message = data.check_model(&spec).unwrap_err().to_string();
+        assert!(message.contains("state_kind: model `image`, dataset `numeric`"), "{message}");
+        assert!(message.contains("state_dim: model `(absent)`, dataset `6`"), "{message}");
+        assert!(message.contains("image_shape: model `3,64,64`, dataset `(absent)`"), "{message}");
+        for (key, value, why) in [
+            ("image_shape", "3,64", "is not `C,H,W`"),
+            ("state_kind", "voxels", "is neither `numeric` nor `image`"),
+            ("noise", "observation:uniform:0:1", "is neither `none` nor"),
+            ("noise", "observation:normal:0:nan", "MEAN and STD must be finite"),
+        ] {
+            let mut bad = image.clone();
+            bad.insert(key.into(), value.into());
+            let message = Spec::from_map(&bad, "", "dataset").unwrap_err().to_string();
+            assert!(message.contains(&format!("`{key}`")) && message.contains(why), "{message}");
+        }
     }
 
     #[test]

@@ -9,8 +9,8 @@
 //! - [`Records`] streams every record of the data section in file order, decompressing chunks
 //!   as it goes, so memory is bounded by the largest record, not the file; no length field
 //!   is trusted beyond what the file holds.
-//! - [`Output`] writes a new MCAP to a temporary file beside its destination and renames it
-//!   over the destination only in [`Output::commit`]; dropped uncommitted, or on a signal
+//! - [`OutputFile`] writes a new MCAP to a temporary file beside its destination and renames it
+//!   over the destination only in [`OutputFile::commit`]; dropped uncommitted, or on a signal
 //!   through [`remove_partials`], it leaves nothing, and the next run removes what a killed
 //!   one left.
 //!
@@ -23,7 +23,7 @@
 //!     if let Record::Message { channel_id, data, .. } = record? {
 //!         if channel_id == dataset.transitions_channel {
 //!             let t = ctdg_infer::dataset::decode_transition(&data)?;
-//!             assert_eq!(t.next_frame.len(), dataset.spec.state_dim.unwrap());
+//!             assert_eq!(t.next_frame.len(), dataset.spec.state.numeric_dim().unwrap());
 //!         }
 //!     }
 //! }
@@ -587,14 +587,14 @@ impl Records {
     }
 }
 
-/// Temporary files of uncommitted [`Output`]s, for [`remove_partials`].
+/// Temporary files of uncommitted [`OutputFile`]s, for [`remove_partials`].
 static PARTIALS: Mutex<Vec<PathBuf>> = Mutex::new(Vec::new());
 
 fn partials() -> MutexGuard<'static, Vec<PathBuf>> {
     PARTIALS.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
 }
 
-/// Removes the temporary file of every uncommitted [`Output`] of this process, and keeps any
+/// Removes the temporary file of every uncommitted [`OutputFile`] of this process, and keeps any
 /// from being committed afterwards: for a signal handler about to end the process (the
 /// binary's, on SIGINT, SIGTERM and SIGHUP). The returned guard must live until the end.
 pub fn remove_partials() -> MutexGuard<'static, Vec<PathBuf>> {
@@ -651,8 +651,8 @@ fn alive(pid: u32) -> bool {
 }
 
 /// An MCAP file being written to a temporary path; it appears at its destination only on
-/// [`Output::commit`].
-pub struct Output {
+/// [`OutputFile::commit`].
+pub struct OutputFile {
     /// Where the file appears: the path given, or the file a symbolic link there points to.
     destination: PathBuf,
     /// The path given, for messages.
@@ -663,11 +663,11 @@ pub struct Output {
     writer: Option<mcap::Writer<BufWriter<File>>>,
 }
 
-impl Output {
+impl OutputFile {
     /// Refuses a destination that is one of `inputs` (which must stay readable until the output
     /// is complete, and survive a failure) or that exists and is not a regular file (a device,
     /// a FIFO, a directory: replacing it by a file would destroy it).
-    pub fn create(destination: &Path, inputs: &[&Path], profile: &str) -> Result<Output> {
+    pub fn create(destination: &Path, inputs: &[&Path], profile: &str) -> Result<OutputFile> {
         let given = destination.to_path_buf();
         let usage = |why: String| Error::Usage(format!("cannot write {}: {why}", given.display()));
         let (destination, replaces) = match fs::metadata(&given) {
@@ -713,7 +713,7 @@ impl Output {
             .map_err(|e| Error::Io { path: given.clone(), error: e })?;
         registry.push(temporary.clone());
         drop(registry);
-        let mut output = Output { destination, given, temporary, replaces, writer: None };
+        let mut output = OutputFile { destination, given, temporary, replaces, writer: None };
         let writer = mcap::WriteOptions::new()
             .compression(Some(mcap::Compression::Lz4))
             .profile(profile)
@@ -831,7 +831,7 @@ fn file_kind(kind: &fs::FileType) -> &'static str {
     }
 }
 
-impl Drop for Output {
+impl Drop for OutputFile {
     fn drop(&mut self) {
         // Not committed: take the partial file away. The writer is dropped first so its
         // descriptor is closed; its own drop may try to finish the file, harmlessly.

@@ -12,7 +12,7 @@
 //! use ctdg_infer::{envs, eval, policy::Policy};
 //!
 //! let mut policy = Policy::load("models/acrobot/d3qn.onnx".as_ref())?;
-//! let noise = eval::Noise::parse(&policy.spec().noise)?;
+//! let noise = policy.spec().noise; // the contract's `ctdg.noise`, parsed
 //! let mut env = envs::make("acrobot", 256)?;
 //! let report = eval::rollouts(&mut policy, env.as_mut(), &eval::RolloutOptions { episodes: 1000, seed: 0, noise })?;
 //! println!("return {:.1} ± {:.1}", report.mean, report.std);
@@ -23,7 +23,7 @@ use std::time::Instant;
 use serde::Serialize;
 
 use crate::{
-    contract::TRANSITIONS_TOPIC,
+    contract::{Noise, NoiseKind, TRANSITIONS_TOPIC},
     dataset::{decode_transition_into, Dataset, Record},
     envs::{Rng, VecEnv},
     error::{Error, Result},
@@ -31,53 +31,11 @@ use crate::{
     proto,
 };
 
-/// Observation noise added to every frame before the policy sees it (CONTRACT.md §1.1).
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum Noise {
-    None,
-    Normal { mean: f32, std: f32 },
-}
-
-impl std::fmt::Display for Noise {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        match self {
-            Noise::None => f.write_str("none"),
-            Noise::Normal { mean, std } => write!(f, "observation:normal:{mean}:{std}"),
-        }
-    }
-}
-
-/// Reports carry the contract's spelling, `none` or `observation:normal:MEAN:STD`.
-impl Serialize for Noise {
-    fn serialize<S: serde::Serializer>(&self, serializer: S) -> std::result::Result<S::Ok, S::Error> {
-        serializer.collect_str(self)
-    }
-}
-
-impl Noise {
-    /// `none`, or `observation:normal:MEAN:STD`. Process noise acts inside the simulator
-    /// and cannot be replayed by adding values to observations, so it is refused.
-    pub fn parse(spec: &str) -> Result<Noise> {
-        let parts: Vec<&str> = spec.split(':').collect();
-        match parts.as_slice() {
-            ["none"] | [""] => Ok(Noise::None),
-            ["observation", "normal", mean, std] => match (mean.parse(), std.parse()) {
-                (Ok(mean), Ok(std)) if f32::is_finite(mean) && f32::is_finite(std) && std >= 0.0 => {
-                    Ok(Noise::Normal { mean, std })
-                }
-                _ => Err(Error::Usage(format!("noise `{spec}`: MEAN and STD must be numbers, STD >= 0"))),
-            },
-            _ => Err(Error::Usage(format!(
-                "noise `{spec}`: this evaluator adds `none` or `observation:normal:MEAN:STD`"
-            ))),
-        }
-    }
-
-    fn apply(&self, rng: &mut Rng, frame: &mut [f32]) {
-        if let Noise::Normal { mean, std } = *self {
-            for x in frame {
-                *x += mean + std * rng.normal() as f32;
-            }
+/// Adds observation noise to a frame before the policy sees it, as its training data had it.
+fn add_noise(noise: Noise, rng: &mut Rng, frame: &mut [f32]) {
+    if let Noise::Normal { mean, std, .. } = noise {
+        for x in frame {
+            *x += mean + std * rng.normal() as f32;
         }
     }
 }
@@ -121,7 +79,7 @@ struct Slot {
 pub fn rollouts(policy: &mut Policy, env: &mut dyn VecEnv, options: &RolloutOptions) -> Result<RolloutReport> {
     let spec = policy.spec().clone();
     let fits = policy.algo() == Algo::D3qn
-        && spec.state_dim == Some(env.obs_dim())
+        && spec.state.numeric_dim() == Some(env.obs_dim())
         && spec.action_space == crate::contract::ActionSpace::Discrete(env.n_actions());
     if !fits {
         return Err(Error::Usage(format!(
@@ -131,22 +89,30 @@ pub fn rollouts(policy: &mut Policy, env: &mut dyn VecEnv, options: &RolloutOpti
             env.n_actions(),
             policy.algo(),
             spec.env,
-            spec.state_dim.map_or("image".to_string(), |d| d.to_string()),
+            spec.state.numeric_dim().map_or("image".to_string(), |d| d.to_string()),
             spec.action_space
         )));
     }
     if options.episodes == 0 {
         return Err(Error::Usage("--episodes 0: nothing to evaluate".into()));
     }
+    if let Noise::Normal { kind: NoiseKind::Process, .. } = options.noise {
+        // It acts inside the simulator: adding values to observations would not replay it.
+        return Err(Error::Usage(format!(
+            "noise `{}`: this evaluator adds observation noise only (`none` or `observation:normal:MEAN:STD`)",
+            options.noise
+        )));
+    }
     let started = Instant::now();
     let parallel = env.len().min(options.episodes as usize);
     let mut frame = vec![0.0f32; env.obs_dim()];
+    let policy_stack = policy.frame_stack();
     let start = |env: &mut dyn VecEnv, i: usize, episode: u64, frame: &mut Vec<f32>| {
         env.reset_one(i, options.seed, episode);
         let mut noise = Rng::keyed(options.seed ^ NOISE_SALT, episode);
         env.observe(i, frame);
-        options.noise.apply(&mut noise, frame);
-        let mut stack = FrameStack::new(&spec);
+        add_noise(options.noise, &mut noise, frame);
+        let mut stack = policy_stack.clone();
         stack.reset(frame);
         Slot { live: true, stack, noise, ret: 0.0 }
     };
@@ -167,7 +133,7 @@ pub fn rollouts(policy: &mut Policy, env: &mut dyn VecEnv, options: &RolloutOpti
             slot.ret += step.reward;
             if !step.done() {
                 env.observe(i, &mut frame);
-                options.noise.apply(&mut slot.noise, &mut frame);
+                add_noise(options.noise, &mut slot.noise, &mut frame);
                 slot.stack.push(&frame);
                 continue;
             }
@@ -355,20 +321,11 @@ mod tests {
     use super::*;
 
     #[test]
-    fn noise_specs_parse_or_are_refused() {
-        assert_eq!(Noise::parse("none").unwrap(), Noise::None);
-        assert_eq!(Noise::parse("observation:normal:0.01:1.0").unwrap(), Noise::Normal { mean: 0.01, std: 1.0 });
-        for bad in ["process:normal:0:1", "observation:normal:x:1", "observation:normal:0:-1", "observation:uniform:0:1"] {
-            assert!(Noise::parse(bad).is_err(), "{bad} accepted");
-        }
-    }
-
-    #[test]
     fn normal_noise_has_its_mean_and_std() {
-        let noise = Noise::Normal { mean: 0.5, std: 2.0 };
+        let noise = Noise::Normal { kind: NoiseKind::Observation, mean: 0.5, std: 2.0 };
         let mut rng = Rng::keyed(1, 2);
         let mut values = vec![0.0f32; 100_000];
-        noise.apply(&mut rng, &mut values);
+        add_noise(noise, &mut rng, &mut values);
         let mean = values.iter().map(|&v| v as f64).sum::<f64>() / values.len() as f64;
         let std = (values.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / values.len() as f64).sqrt();
         assert!((mean - 0.5).abs() < 0.03 && (std - 2.0).abs() < 0.03, "{mean} {std}");

@@ -16,7 +16,7 @@ use serde::Serialize;
 use crate::{
     dataset::{ChannelSummary, Dataset, Source},
     error::{Error, Result},
-    model::{ModelInfo, TensorInfo},
+    onnx::{ModelInfo, TensorInfo},
 };
 
 #[derive(Debug, Serialize)]

@@ -5,8 +5,9 @@
 //! The layers, each knowing only what it must:
 //! - [`contract`]: the shared vocabulary of `CONTRACT.md` (state and action specs).
 //! - [`dataset`]: MCAP reading and safe rewriting; nothing of models.
-//! - [`model`] and [`backend`]: ONNX files and the engines (tract, ONNX Runtime) that run
-//!   them; nothing of MCAP.
+//! - [`onnx`]: what an ONNX file declares, read without an engine; [`backend`]: the engines
+//!   (tract, ONNX Runtime, the dense ones) that run it, named tensors in and out; [`model`]:
+//!   the counterfactual interface on top of an engine. None of them knows MCAP.
 //! - [`augment`]: where datasets and models meet (Algorithms 1 and 2 of the thesis).
 //! - [`inspect`]: reports on a model or a dataset; [`bench`]: inference throughput.
 //! - [`policy`]: exported policies inside controllers, with their frame stack.
@@ -23,6 +24,7 @@ pub mod error;
 pub mod eval;
 pub mod inspect;
 pub mod model;
+pub mod onnx;
 pub mod policy;
 pub mod rng;
 

@@ -13,10 +13,13 @@ use clap::{Parser, Subcommand};
 use ctdg_infer::{
     augment::{augment, AugmentOptions, MAX_BATCH},
     backend::{self, BackendChoice, BackendOptions},
-    bench, envs, eval,
+    bench,
+    contract::Noise,
     dataset::Dataset,
+    envs, eval,
     inspect::inspect,
-    model::{CounterfactualModel, ModelInfo},
+    model::CounterfactualModel,
+    onnx::ModelInfo,
     policy::Policy,
 };
 
@@ -119,8 +122,8 @@ enum Command {
         #[arg(long, default_value_t = 0)]
         seed: u64,
         /// Observation noise, `none` or `observation:normal:MEAN:STD` [default: the policy's `ctdg.noise`].
-        #[arg(long)]
-        noise: Option<String>,
+        #[arg(long, value_parser = |s: &str| s.parse::<Noise>())]
+        noise: Option<Noise>,
         /// Print JSON instead of text.
         #[arg(long)]
         json: bool,
@@ -286,7 +289,7 @@ fn run(cli: Cli) -> Result<()> {
                 return Ok(());
             }
             let env_name = env.unwrap_or_else(|| policy.spec().env.clone());
-            let noise = eval::Noise::parse(noise.as_deref().unwrap_or(&policy.spec().noise))?;
+            let noise = noise.unwrap_or(policy.spec().noise);
             let mut envs = envs::make(&env_name, parallel)?;
             let report = eval::rollouts(&mut policy, envs.as_mut(), &eval::RolloutOptions { episodes, seed, noise })?;
             if json {

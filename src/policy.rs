@@ -10,10 +10,10 @@
 //! each raw frame into it.
 //!
 //! ```no_run
-//! use ctdg_infer::policy::{Action, FrameStack, Policy};
+//! use ctdg_infer::policy::{Action, Policy};
 //!
 //! let mut policy = Policy::load("models/acrobot/d3qn.onnx".as_ref())?;
-//! let mut frames = FrameStack::new(policy.spec());
+//! let mut frames = policy.frame_stack();
 //! frames.reset(&[1.0, 0.0, 1.0, 0.0, 0.0, 0.0]); // first frame, repeated N_S times
 //! match policy.act(frames.state())? {
 //!     Action::Discrete(a) => println!("torque index {a}"),
@@ -25,9 +25,10 @@ use std::path::Path;
 
 use crate::{
     backend::{self, BackendChoice, BackendOptions, Engine, Input, Output},
-    contract::{ActionSpace, Spec, StateKind},
+    contract::{ActionSpace, Spec},
     error::{Error, Result},
-    model::{check_tensor, ModelInfo},
+    model::check_tensor,
+    onnx::ModelInfo,
 };
 
 /// What a policy decided for one state.
@@ -98,9 +99,9 @@ impl Policy {
             )));
         }
         let spec = info.spec()?;
-        if spec.state_kind != StateKind::Numeric {
+        let Some(dim) = spec.state.numeric_dim() else {
             return Err(bad("image-state policies are not supported by this version of ctdg-infer".into()));
-        }
+        };
         // D3QN's float output is `q_values`; its int64 `action` is the same argmax, taken here.
         let (algo, output) = match (info.get("ctdg.algo"), spec.action_space) {
             (Some("d3qn" | "cql"), ActionSpace::Discrete(_)) => (Algo::D3qn, "q_values"),
@@ -120,7 +121,7 @@ impl Policy {
             ActionSpace::Discrete(n) => n as usize,
             ActionSpace::Box { dim, .. } => dim,
         };
-        check_tensor(&info, info.input("state"), "input", "state", &[spec.stack_len, spec.state_dim.unwrap_or(0)])?;
+        check_tensor(&info, info.input("state"), "input", "state", &[spec.stack_len, dim])?;
         check_tensor(&info, info.output(output), "output", output, &[width])?;
         // Both engines compute the one output the policy reads (D3QN's argmax is taken here).
         let outputs = vec![output.to_string()];
@@ -136,9 +137,14 @@ impl Policy {
                 (engine, why)
             }
         };
-        let shape = [1, spec.stack_len, spec.state_dim.unwrap_or(0)];
+        let shape = [1, spec.stack_len, dim];
         let options = BackendOptions { fixed_batch: None, outputs, ..options.clone() };
         Ok(Policy { info, spec, algo, single, reason, batched: None, choice, options, outputs: [Output::named(output)], shape })
+    }
+
+    /// An empty stack of this policy's frames, to feed it observations one at a time.
+    pub fn frame_stack(&self) -> FrameStack {
+        FrameStack::new(self.shape[1], self.shape[2])
     }
 
     pub fn spec(&self) -> &Spec {
@@ -235,9 +241,9 @@ pub struct FrameStack {
 }
 
 impl FrameStack {
-    pub fn new(spec: &Spec) -> FrameStack {
-        let dim = spec.state_dim.unwrap_or(0);
-        FrameStack { frames: vec![0.0; spec.stack_len * dim], dim }
+    /// A stack of `stack_len` frames of `dim` floats; [`Policy::frame_stack`] makes one for a policy.
+    pub fn new(stack_len: usize, dim: usize) -> FrameStack {
+        FrameStack { frames: vec![0.0; stack_len * dim], dim }
     }
 
     /// Starts an episode: every slot holds `first`.
@@ -264,23 +270,10 @@ impl FrameStack {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::contract::StateKind;
-
-    fn spec(stack_len: usize, dim: usize) -> Spec {
-        Spec {
-            env: String::new(),
-            state_kind: StateKind::Numeric,
-            state_dim: Some(dim),
-            image_shape: None,
-            stack_len,
-            action_space: ActionSpace::Discrete(3),
-            noise: String::new(),
-        }
-    }
 
     #[test]
     fn frame_stack_pads_then_shifts() {
-        let mut stack = FrameStack::new(&spec(3, 2));
+        let mut stack = FrameStack::new(3, 2);
         stack.reset(&[1.0, 2.0]);
         assert_eq!(stack.state(), &[1.0, 2.0, 1.0, 2.0, 1.0, 2.0]);
         stack.push(&[3.0, 4.0]);

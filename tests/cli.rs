@@ -220,7 +220,7 @@ fn every_backend_matches_torch_on_every_shipped_model() {
     use ctdg_infer::backend::{self, BackendChoice, BackendOptions, Input};
     for (model, golden) in shipped_counterfactual_models() {
         let golden: Golden = serde_json::from_str(&fs::read_to_string(&golden).unwrap()).unwrap();
-        let info = ctdg_infer::model::ModelInfo::read(&model).unwrap();
+        let info = ctdg_infer::onnx::ModelInfo::read(&model).unwrap();
         let name = model.strip_prefix(repo("models")).unwrap().display().to_string();
         // Relative tolerances: 1e-4 on the CPU; 1e-3 on CUDA, whose matrix products may use TF32.
         // Every shipped counterfactual model is a graph of dense layers.
@@ -621,7 +621,7 @@ struct PolicyGolden {
 
 #[test]
 fn the_policy_api_matches_torch_and_keeps_its_frame_stack() {
-    use ctdg_infer::policy::{Action, FrameStack, Policy};
+    use ctdg_infer::policy::{Action, Policy};
     let golden: PolicyGolden = serde_json::from_str(&fs::read_to_string(repo("models/acrobot/d3qn.golden.json")).unwrap()).unwrap();
     let states = &golden.inputs["state"];
     let q: Vec<f32> = serde_json::from_value(golden.outputs["q_values"]["data"].clone()).unwrap();
@@ -642,7 +642,7 @@ fn the_policy_api_matches_torch_and_keeps_its_frame_stack() {
     assert_eq!(discrete, actions);
     assert!(boxed.is_empty());
     // A frame stack fed the golden rows' frames gives the same states.
-    let mut stack = FrameStack::new(policy.spec());
+    let mut stack = policy.frame_stack();
     stack.reset(&states.data[..6]);
     stack.push(&states.data[6..12]);
     assert_eq!(stack.state(), &states.data[..12]);
@@ -789,7 +789,8 @@ fn eval_refuses_what_it_cannot_run() {
     refused(&["eval", D3QN, "--env", "diabetes"], "the Diabetes-Daniel2013 environment observes 3 floats", dir.path());
     let out = ctdg(&["eval", D3QN, "--env", "diabetes"]);
     assert!(!text(&out.stderr).contains("Some("), "Rust debug text in a message: {}", text(&out.stderr));
-    refused(&["eval", D3QN, "--noise", "process:normal:0:1"], "this evaluator adds `none` or `observation:normal:MEAN:STD`", dir.path());
+    refused(&["eval", D3QN, "--noise", "process:normal:0:1"], "this evaluator adds observation noise only", dir.path());
+    refused(&["eval", D3QN, "--noise", "observation:normal:0:-1"], "MEAN and STD must be finite numbers, STD >= 0", dir.path());
     refused(&["eval", D3QN, "--episodes", "0"], "0 is outside 1..=10000000", dir.path());
 }
 
@@ -945,13 +946,13 @@ fn a_model_whose_constant_disagrees_with_its_shape_is_refused_by_every_command()
 
 #[test]
 fn a_factor_above_the_batch_keeps_batches_and_memory_bounded() {
-    use ctdg_infer::{augment, backend, dataset::Dataset, model};
+    use ctdg_infer::{augment, backend, dataset::Dataset, model, onnx};
     let dir = tempfile::tempdir().unwrap();
     let input = dir.path().join("five.mcap");
     write_contract_dataset(&input, 5, |i| (i as f32 * 0.3).cos(), true);
     let dataset = Dataset::open(&input).unwrap();
     let run = |batch: usize, name: &str| {
-        let info = model::ModelInfo::read(&repo(MODEL)).unwrap();
+        let info = onnx::ModelInfo::read(&repo(MODEL)).unwrap();
         let spec = info.spec().unwrap();
         let options = backend::BackendOptions { threads: Some(1), ..Default::default() };
         let inner = backend::open(backend::BackendChoice::Tract, &info, &options).unwrap().engine;
@@ -1232,7 +1233,7 @@ impl Tally {
 /// only when it succeeds.
 #[test]
 fn mutants_of_datasets_never_crash_allocate_beyond_the_file_or_leave_output() {
-    use ctdg_infer::{augment, backend, dataset::Dataset, eval, inspect, model, policy::Policy};
+    use ctdg_infer::{augment, backend, dataset::Dataset, eval, inspect, model, onnx, policy::Policy};
     const BOUND: usize = 64 << 20;
     let dir = tempfile::tempdir().unwrap();
     let rich = |name: &str, compression| {
@@ -1246,7 +1247,7 @@ fn mutants_of_datasets_never_crash_allocate_beyond_the_file_or_leave_output() {
         ("zstd", rich("zstd.mcap", Some(mcap::Compression::Zstd))),
         ("uncompressed", rich("none.mcap", None)),
     ];
-    let info = model::ModelInfo::read(&repo(MODEL)).unwrap();
+    let info = onnx::ModelInfo::read(&repo(MODEL)).unwrap();
     let spec = info.spec().unwrap();
     let options = backend::BackendOptions { threads: Some(1), ..Default::default() };
     let engine = backend::open(backend::BackendChoice::Tract, &info, &options).unwrap().engine;
@@ -1295,7 +1296,7 @@ fn mutants_of_datasets_never_crash_allocate_beyond_the_file_or_leave_output() {
 /// panics or allocates more than the file could describe.
 #[test]
 fn mutants_of_models_never_crash() {
-    use ctdg_infer::{augment, backend, dataset::Dataset, inspect, model, policy::Policy};
+    use ctdg_infer::{augment, backend, dataset::Dataset, inspect, model, onnx, policy::Policy};
     const BOUND: usize = 64 << 20;
     let dir = tempfile::tempdir().unwrap();
     let data = dir.path().join("data.mcap");
@@ -1311,7 +1312,7 @@ fn mutants_of_models_never_crash() {
             let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
                 let _ = inspect::inspect(&input);
                 let _ = Policy::load(&input);
-                let info = model::ModelInfo::read(&input)?;
+                let info = onnx::ModelInfo::read(&input)?;
                 let spec = info.spec()?;
                 model::CounterfactualModel::check(&info, &spec)?;
                 let options = backend::BackendOptions { threads: Some(1), ..Default::default() };

@@ -15,7 +15,7 @@
 //!
 //! ```no_run
 //! use ctdg_infer::backend::{batched::BatchedEngine, Engine, Input, Output};
-//! use ctdg_infer::model::ModelInfo;
+//! use ctdg_infer::onnx::ModelInfo;
 //!
 //! let info = ModelInfo::read("models/acrobot/s-ctdg.onnx".as_ref())?;
 //! let mut engine = BatchedEngine::lower(&info, &[], 2).map_err(ctdg_infer::Error::Usage)?;
@@ -41,7 +41,7 @@ use super::{
 };
 use crate::{
     error::{Error, Result},
-    model::{onnx, Dim, ModelInfo},
+    onnx::{pb, Dim, ModelInfo},
 };
 
 #[derive(Debug, Clone, Copy)]
@@ -162,7 +162,7 @@ impl BatchedEngine {
         kernel: Kernel,
     ) -> std::result::Result<BatchedEngine, String> {
         let bytes = std::fs::read(&info.path).map_err(|e| format!("cannot read the model: {e}"))?;
-        let model = onnx::ModelProto::decode(bytes.as_slice()).map_err(|e| format!("not an ONNX model: {e}"))?;
+        let model = pb::ModelProto::decode(bytes.as_slice()).map_err(|e| format!("not an ONNX model: {e}"))?;
         let graph = model.graph.ok_or("the model has no graph")?;
         let constants = Constants::of(&graph);
         let mut values: HashMap<&str, Value> = HashMap::new();
@@ -280,7 +280,7 @@ impl Lowering<'_> {
     /// Lowers one node into an op (or a relabelling of its input) and returns its value.
     fn node(
         &mut self,
-        node: &onnx::NodeProto,
+        node: &pb::NodeProto,
         values: &HashMap<&str, Value>,
         readers: &HashMap<&str, usize>,
     ) -> std::result::Result<Value, String> {

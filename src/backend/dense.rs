@@ -11,7 +11,7 @@
 //!
 //! ```no_run
 //! use ctdg_infer::backend::{dense::DenseEngine, Engine, Input, Output};
-//! use ctdg_infer::model::ModelInfo;
+//! use ctdg_infer::onnx::ModelInfo;
 //!
 //! let info = ModelInfo::read("models/acrobot/d3qn.onnx".as_ref())?;
 //! let mut engine = DenseEngine::lower(&info, "q_values").map_err(ctdg_infer::Error::Usage)?;
@@ -28,7 +28,7 @@ use prost::Message;
 use super::{Engine, Input, Output};
 use crate::{
     error::{Error, Result},
-    model::{onnx, Dim, ModelInfo},
+    onnx::{pb, Dim, ModelInfo},
 };
 
 /// One step of the chain, on a row of `width` floats.
@@ -58,11 +58,11 @@ pub struct DenseEngine {
 }
 
 /// The graph's constants by name: initializers and `Constant` nodes, as declared.
-pub(super) struct Constants<'a>(HashMap<&'a str, &'a onnx::TensorProto>);
+pub(super) struct Constants<'a>(HashMap<&'a str, &'a pb::TensorProto>);
 
 impl<'a> Constants<'a> {
-    pub(super) fn of(graph: &'a onnx::GraphProto) -> Constants<'a> {
-        let mut constants: HashMap<&str, &onnx::TensorProto> = graph.initializer.iter().map(|t| (t.name.as_str(), t)).collect();
+    pub(super) fn of(graph: &'a pb::GraphProto) -> Constants<'a> {
+        let mut constants: HashMap<&str, &pb::TensorProto> = graph.initializer.iter().map(|t| (t.name.as_str(), t)).collect();
         for node in graph.node.iter().filter(|n| n.op_type == "Constant") {
             if let (Some(out), Some(t)) = (node.output.first(), attribute(node, "value").and_then(|a| a.t.as_ref())) {
                 constants.insert(out, t);
@@ -101,7 +101,7 @@ impl<'a> Constants<'a> {
     }
 }
 
-fn attribute<'a>(node: &'a onnx::NodeProto, name: &str) -> Option<&'a onnx::AttributeProto> {
+fn attribute<'a>(node: &'a pb::NodeProto, name: &str) -> Option<&'a pb::AttributeProto> {
     node.attribute.iter().find(|a| a.name == name)
 }
 
@@ -110,12 +110,12 @@ impl DenseEngine {
     /// one sentence why it is not one.
     pub fn lower(info: &ModelInfo, output: &str) -> std::result::Result<DenseEngine, String> {
         let bytes = std::fs::read(&info.path).map_err(|e| format!("cannot read the model: {e}"))?;
-        let model = onnx::ModelProto::decode(bytes.as_slice()).map_err(|e| format!("not an ONNX model: {e}"))?;
+        let model = pb::ModelProto::decode(bytes.as_slice()).map_err(|e| format!("not an ONNX model: {e}"))?;
         let graph = model.graph.ok_or("the model has no graph")?;
         let constants = Constants::of(&graph);
-        let producer: HashMap<&str, &onnx::NodeProto> =
+        let producer: HashMap<&str, &pb::NodeProto> =
             graph.node.iter().flat_map(|n| n.output.iter().map(move |o| (o.as_str(), n))).collect();
-        let inputs: Vec<&onnx::ValueInfoProto> =
+        let inputs: Vec<&pb::ValueInfoProto> =
             graph.input.iter().filter(|i| !constants.0.contains_key(i.name.as_str())).collect();
         let [input] = inputs.as_slice() else {
             return Err(format!("the graph has {} inputs, a dense chain has one", inputs.len()));
@@ -445,7 +445,7 @@ pub(super) struct Linear {
 }
 
 impl Linear {
-    pub(super) fn of(node: &onnx::NodeProto, constants: &Constants, inputs: usize) -> std::result::Result<Linear, String> {
+    pub(super) fn of(node: &pb::NodeProto, constants: &Constants, inputs: usize) -> std::result::Result<Linear, String> {
         let op = node.op_type.as_str();
         let get = |name: &str| attribute(node, name);
         if node.input.first().is_some_and(|a| constants.has(a)) {
@@ -587,30 +587,30 @@ mod tests {
     use super::*;
     use crate::backend::{tract::TractEngine, BackendOptions};
 
-    fn tensor(name: &str, dims: &[i64], values: &[f32]) -> onnx::TensorProto {
+    fn tensor(name: &str, dims: &[i64], values: &[f32]) -> pb::TensorProto {
         let raw_data = values.iter().flat_map(|v| v.to_le_bytes()).collect();
-        onnx::TensorProto { dims: dims.to_vec(), data_type: 1, name: name.into(), raw_data, ..Default::default() }
+        pb::TensorProto { dims: dims.to_vec(), data_type: 1, name: name.into(), raw_data, ..Default::default() }
     }
 
-    fn node(op: &str, inputs: &[&str], output: &str, attributes: &[(&str, f32)]) -> onnx::NodeProto {
+    fn node(op: &str, inputs: &[&str], output: &str, attributes: &[(&str, f32)]) -> pb::NodeProto {
         let attribute = attributes
             .iter()
             .map(|(name, v)| match *name {
-                "alpha" | "beta" => onnx::AttributeProto { name: name.to_string(), f: Some(*v), r#type: Some(1), ..Default::default() },
-                _ => onnx::AttributeProto { name: name.to_string(), i: Some(*v as i64), r#type: Some(2), ..Default::default() },
+                "alpha" | "beta" => pb::AttributeProto { name: name.to_string(), f: Some(*v), r#type: Some(1), ..Default::default() },
+                _ => pb::AttributeProto { name: name.to_string(), i: Some(*v as i64), r#type: Some(2), ..Default::default() },
             })
             .collect();
         let input = inputs.iter().map(|s| s.to_string()).collect();
-        onnx::NodeProto { input, output: vec![output.into()], op_type: op.into(), attribute }
+        pb::NodeProto { input, output: vec![output.into()], op_type: op.into(), attribute }
     }
 
-    fn value(name: &str, dims: &[i64]) -> onnx::ValueInfoProto {
-        let mut dim = vec![onnx::Dimension { dim_value: None, dim_param: Some("batch".into()) }];
-        dim.extend(dims.iter().map(|d| onnx::Dimension { dim_value: Some(*d), dim_param: None }));
-        onnx::ValueInfoProto {
+    fn value(name: &str, dims: &[i64]) -> pb::ValueInfoProto {
+        let mut dim = vec![pb::Dimension { dim_value: None, dim_param: Some("batch".into()) }];
+        dim.extend(dims.iter().map(|d| pb::Dimension { dim_value: Some(*d), dim_param: None }));
+        pb::ValueInfoProto {
             name: name.into(),
-            r#type: Some(onnx::TypeProto {
-                tensor_type: Some(onnx::TensorTypeProto { elem_type: 1, shape: Some(onnx::TensorShapeProto { dim }) }),
+            r#type: Some(pb::TypeProto {
+                tensor_type: Some(pb::TensorTypeProto { elem_type: 1, shape: Some(pb::TensorShapeProto { dim }) }),
             }),
         }
     }
@@ -618,15 +618,15 @@ mod tests {
     /// Writes the graph as an ONNX file and reads its info back.
     fn model(
         dir: &tempfile::TempDir,
-        nodes: Vec<onnx::NodeProto>,
-        initializer: Vec<onnx::TensorProto>,
-        inputs: Vec<onnx::ValueInfoProto>,
-        output: onnx::ValueInfoProto,
+        nodes: Vec<pb::NodeProto>,
+        initializer: Vec<pb::TensorProto>,
+        inputs: Vec<pb::ValueInfoProto>,
+        output: pb::ValueInfoProto,
     ) -> ModelInfo {
-        let model = onnx::ModelProto {
+        let model = pb::ModelProto {
             ir_version: 8,
-            graph: Some(onnx::GraphProto { node: nodes, initializer, input: inputs, output: vec![output], ..Default::default() }),
-            opset_import: vec![onnx::OperatorSetIdProto { domain: String::new(), version: 17 }],
+            graph: Some(pb::GraphProto { node: nodes, initializer, input: inputs, output: vec![output], ..Default::default() }),
+            opset_import: vec![pb::OperatorSetIdProto { domain: String::new(), version: 17 }],
             ..Default::default()
         };
         let path = dir.path().join(format!("m{}.onnx", std::fs::read_dir(dir.path()).unwrap().count()));
@@ -662,7 +662,7 @@ mod tests {
             node("Sigmoid", &["g3"], "sg", &[]),
             node("Mul", &["sg", "two"], "y", &[]),
         ];
-        let shape = onnx::TensorProto {
+        let shape = pb::TensorProto {
             dims: vec![2],
             data_type: 7,
             name: "shape".into(),

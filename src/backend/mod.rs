@@ -10,7 +10,7 @@
 //!
 //! ```no_run
 //! use ctdg_infer::backend::{self, BackendChoice, BackendOptions, Input, Output};
-//! use ctdg_infer::model::ModelInfo;
+//! use ctdg_infer::onnx::ModelInfo;
 //!
 //! let info = ModelInfo::read("model.onnx".as_ref())?;
 //! let mut selection = backend::open(BackendChoice::Auto, &info, &BackendOptions::default())?;
@@ -22,7 +22,7 @@
 //! ```
 use std::{fmt, path::PathBuf, str::FromStr};
 
-use crate::{error::Result, model::ModelInfo};
+use crate::{error::Result, onnx::ModelInfo};
 
 pub mod batched;
 pub mod dense;

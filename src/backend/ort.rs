@@ -23,7 +23,7 @@ use ort::{
 use super::{BackendOptions, Engine, Input, Output};
 use crate::{
     error::{Error, Result},
-    model::ModelInfo,
+    onnx::ModelInfo,
 };
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -10,7 +10,7 @@ use tract_onnx::prelude::*;
 use super::{BackendOptions, Engine, Input, Output};
 use crate::{
     error::{Error, Result},
-    model::{Dim, ModelInfo},
+    onnx::{Dim, ModelInfo},
 };
 
 pub struct TractEngine {

@@ -6,7 +6,7 @@
 //! Source: `gymnasium/envs/classic_control/acrobot.py`, with the 500-step `TimeLimit` of the
 //! `Acrobot-v1` registration.
 //!
-//! [`Acrobot`] is one environment, [`AcrobotBatch`] many. The state is [θ1, θ2, θ̇1, θ̇2]
+//! [`Acrobot`] is one environment, [`AcrobotVec`] many. The state is [θ1, θ2, θ̇1, θ̇2]
 //! (θ1 from straight down, θ2 relative to the first link); the observation is
 //! [cos θ1, sin θ1, cos θ2, sin θ2, θ̇1, θ̇2] in f32; actions 0, 1, 2 apply torque −1, 0, +1.
 //!
@@ -22,10 +22,10 @@
 //! ```
 use std::f64::consts::PI;
 
-use super::{Batch, Env, Rng, Step};
+use super::{Env, EnvVec, Rng, Step};
 
 /// Many Acrobots, for [`VecEnv`](super::VecEnv).
-pub type AcrobotBatch = Batch<Acrobot>;
+pub type AcrobotVec = EnvVec<Acrobot>;
 
 /// One Acrobot and its `TimeLimit` step count.
 #[derive(Debug, Clone, Default)]

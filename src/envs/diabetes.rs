@@ -26,10 +26,10 @@
 //! let y = subject.y(1, 0); // 2.5 - 0.5 - 1 + 0.05
 //! assert!((last.reward - 1.0 / y).abs() < 1e-12);
 //! ```
-use super::{Batch, Env, Rng, Step};
+use super::{Env, EnvVec, Rng, Step};
 
 /// Many subjects, for [`VecEnv`](super::VecEnv).
-pub type DiabetesBatch = Batch<Diabetes>;
+pub type DiabetesVec = EnvVec<Diabetes>;
 
 /// One subject's exogenous terms, which fix the outcome of every action sequence.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]

@@ -26,8 +26,8 @@
 pub mod acrobot;
 pub mod diabetes;
 
-pub use acrobot::{Acrobot, AcrobotBatch};
-pub use diabetes::{Diabetes, DiabetesBatch, Subject};
+pub use acrobot::{Acrobot, AcrobotVec};
+pub use diabetes::{Diabetes, DiabetesVec, Subject};
 
 pub use crate::rng::Rng;
 use crate::error::{Error, Result};
@@ -123,14 +123,14 @@ pub trait VecEnv: Send {
 /// N environments of one kind in a vector (array of structs): each slot's state is small, and
 /// stepping one slot alone, as a rollout with finished slots does, stays cheap.
 #[derive(Debug, Clone)]
-pub struct Batch<E> {
+pub struct EnvVec<E> {
     envs: Vec<E>,
 }
 
-impl<E: Env> Batch<E> {
+impl<E: Env> EnvVec<E> {
     /// `n` environments, to be reset before their first step.
-    pub fn new(n: usize) -> Batch<E> {
-        Batch { envs: (0..n).map(|_| E::default()).collect() }
+    pub fn new(n: usize) -> EnvVec<E> {
+        EnvVec { envs: (0..n).map(|_| E::default()).collect() }
     }
 
     /// The environments, slot by slot.
@@ -139,7 +139,7 @@ impl<E: Env> Batch<E> {
     }
 }
 
-impl<E: Env> VecEnv for Batch<E> {
+impl<E: Env> VecEnv for EnvVec<E> {
     fn id(&self) -> &'static str {
         E::ID
     }
@@ -177,8 +177,8 @@ pub fn make(name: &str, n: usize) -> Result<Box<dyn VecEnv>> {
         return Err(Error::Usage("an environment batch needs at least one slot".into()));
     }
     match name {
-        "acrobot" | Acrobot::ID => Ok(Box::new(AcrobotBatch::new(n))),
-        "diabetes" | Diabetes::ID => Ok(Box::new(DiabetesBatch::new(n))),
+        "acrobot" | Acrobot::ID => Ok(Box::new(AcrobotVec::new(n))),
+        "diabetes" | Diabetes::ID => Ok(Box::new(DiabetesVec::new(n))),
         _ => Err(Error::Usage(format!(
             "unknown environment `{name}`: the native ones are acrobot ({}) and diabetes ({})",
             Acrobot::ID,
@@ -195,7 +195,7 @@ mod tests {
     /// finished slots with fresh episode numbers, and requires identical results.
     fn batch_equals_singles<E: Env>(n: usize, steps: usize) {
         let seed = 11;
-        let mut batch = Batch::<E>::new(n);
+        let mut batch = EnvVec::<E>::new(n);
         batch.reset_all(seed);
         let mut singles: Vec<E> = (0..n)
             .map(|i| {

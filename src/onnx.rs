@@ -1,0 +1,347 @@
+//! What an exported ONNX file declares, read without any engine: its metadata, its graph's
+//! inputs and outputs with their shapes ([`ModelInfo`], [`TensorInfo`], [`Dim`]), and the opset.
+//! The layer below [`backend`](crate::backend): engines are opened from a [`ModelInfo`], and
+//! the narrow pure-Rust ones lower the graph from the same protobuf subset ([`pb`]), so a
+//! file is described once. It knows nothing of what the contract's tensors mean; the
+//! counterfactual interface on top of an engine is [`model`](crate::model).
+//!
+//! [`ModelInfo::read`] decodes only the parts of the protobuf it needs, and refuses a file
+//! whose constants' declared shapes disagree with their data before any engine allocates them.
+//!
+//! ```no_run
+//! use ctdg_infer::onnx::ModelInfo;
+//!
+//! let info = ModelInfo::read("models/acrobot/s-ctdg.onnx".as_ref())?;
+//! println!("opset {:?}: {} in, {} out", info.opset, info.inputs.len(), info.outputs.len());
+//! assert_eq!(info.get("ctdg.kind"), Some("counterfactual"));
+//! # Ok::<(), ctdg_infer::Error>(())
+//! ```
+use std::{
+    collections::BTreeMap,
+    path::{Path, PathBuf},
+};
+
+use prost::Message;
+use serde::Serialize;
+
+use crate::{
+    contract::Spec,
+    error::{Error, Result},
+};
+
+/// The subset of `onnx.proto` read here (prost skips every other field); `bench` also writes
+/// its one-node graph with it.
+pub(crate) mod pb {
+    #[derive(Clone, PartialEq, prost::Message)]
+    pub struct ModelProto {
+        #[prost(int64, tag = "1")]
+        pub ir_version: i64,
+        #[prost(string, tag = "2")]
+        pub producer_name: String,
+        #[prost(message, optional, tag = "7")]
+        pub graph: Option<GraphProto>,
+        #[prost(message, repeated, tag = "8")]
+        pub opset_import: Vec<OperatorSetIdProto>,
+        #[prost(message, repeated, tag = "14")]
+        pub metadata_props: Vec<StringStringEntryProto>,
+    }
+    #[derive(Clone, PartialEq, prost::Message)]
+    pub struct OperatorSetIdProto {
+        #[prost(string, tag = "1")]
+        pub domain: String,
+        #[prost(int64, tag = "2")]
+        pub version: i64,
+    }
+    #[derive(Clone, PartialEq, prost::Message)]
+    pub struct StringStringEntryProto {
+        #[prost(string, tag = "1")]
+        pub key: String,
+        #[prost(string, tag = "2")]
+        pub value: String,
+    }
+    #[derive(Clone, PartialEq, prost::Message)]
+    pub struct GraphProto {
+        #[prost(message, repeated, tag = "1")]
+        pub node: Vec<NodeProto>,
+        #[prost(string, tag = "2")]
+        pub name: String,
+        #[prost(message, repeated, tag = "5")]
+        pub initializer: Vec<TensorProto>,
+        #[prost(message, repeated, tag = "11")]
+        pub input: Vec<ValueInfoProto>,
+        #[prost(message, repeated, tag = "12")]
+        pub output: Vec<ValueInfoProto>,
+    }
+    #[derive(Clone, PartialEq, prost::Message)]
+    pub struct NodeProto {
+        #[prost(string, repeated, tag = "1")]
+        pub input: Vec<String>,
+        #[prost(string, repeated, tag = "2")]
+        pub output: Vec<String>,
+        #[prost(string, tag = "4")]
+        pub op_type: String,
+        #[prost(message, repeated, tag = "5")]
+        pub attribute: Vec<AttributeProto>,
+    }
+    /// onnx.proto is proto2: `f` and `i` are optional, and absent is not zero (Gemm's alpha).
+    #[derive(Clone, PartialEq, prost::Message)]
+    pub struct AttributeProto {
+        #[prost(string, tag = "1")]
+        pub name: String,
+        #[prost(float, optional, tag = "2")]
+        pub f: Option<f32>,
+        #[prost(int64, optional, tag = "3")]
+        pub i: Option<i64>,
+        #[prost(message, optional, tag = "5")]
+        pub t: Option<TensorProto>,
+        /// `AttributeType`: 1 float, 2 int, 4 tensor.
+        #[prost(int32, optional, tag = "20")]
+        pub r#type: Option<i32>,
+    }
+    #[derive(Clone, PartialEq, prost::Message)]
+    pub struct TensorProto {
+        #[prost(int64, repeated, tag = "1")]
+        pub dims: Vec<i64>,
+        #[prost(int32, tag = "2")]
+        pub data_type: i32,
+        #[prost(float, repeated, tag = "4")]
+        pub float_data: Vec<f32>,
+        #[prost(int64, repeated, tag = "7")]
+        pub int64_data: Vec<i64>,
+        #[prost(string, tag = "8")]
+        pub name: String,
+        #[prost(bytes = "vec", tag = "9")]
+        pub raw_data: Vec<u8>,
+    }
+    #[derive(Clone, PartialEq, prost::Message)]
+    pub struct ValueInfoProto {
+        #[prost(string, tag = "1")]
+        pub name: String,
+        #[prost(message, optional, tag = "2")]
+        pub r#type: Option<TypeProto>,
+    }
+    #[derive(Clone, PartialEq, prost::Message)]
+    pub struct TypeProto {
+        #[prost(message, optional, tag = "1")]
+        pub tensor_type: Option<TensorTypeProto>,
+    }
+    #[derive(Clone, PartialEq, prost::Message)]
+    pub struct TensorTypeProto {
+        #[prost(int32, tag = "1")]
+        pub elem_type: i32,
+        #[prost(message, optional, tag = "2")]
+        pub shape: Option<TensorShapeProto>,
+    }
+    #[derive(Clone, PartialEq, prost::Message)]
+    pub struct TensorShapeProto {
+        #[prost(message, repeated, tag = "1")]
+        pub dim: Vec<Dimension>,
+    }
+    /// `value` is a oneof in onnx.proto; on the wire that is two optional fields.
+    #[derive(Clone, PartialEq, prost::Message)]
+    pub struct Dimension {
+        #[prost(int64, optional, tag = "1")]
+        pub dim_value: Option<i64>,
+        #[prost(string, optional, tag = "2")]
+        pub dim_param: Option<String>,
+    }
+}
+
+/// One dimension of a declared tensor shape.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+#[serde(untagged)]
+pub enum Dim {
+    Fixed(i64),
+    Symbol(String),
+}
+
+impl std::fmt::Display for Dim {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Dim::Fixed(n) => write!(f, "{n}"),
+            Dim::Symbol(s) if s.is_empty() => f.write_str("?"),
+            Dim::Symbol(s) => f.write_str(s),
+        }
+    }
+}
+
+/// A graph input or output.
+#[derive(Debug, Clone, Serialize)]
+pub struct TensorInfo {
+    pub name: String,
+    /// ONNX element type name (`float`, `int64`, ...).
+    pub dtype: &'static str,
+    /// `None` when the file declares no shape.
+    pub shape: Option<Vec<Dim>>,
+}
+
+impl TensorInfo {
+    pub fn shape_text(&self) -> String {
+        match &self.shape {
+            Some(dims) => format!("[{}]", dims.iter().map(|d| d.to_string()).collect::<Vec<_>>().join(", ")),
+            None => "(no shape)".into(),
+        }
+    }
+}
+
+fn dtype_name(elem_type: i32) -> &'static str {
+    match elem_type {
+        1 => "float",
+        2 => "uint8",
+        3 => "int8",
+        6 => "int32",
+        7 => "int64",
+        9 => "bool",
+        10 => "float16",
+        11 => "double",
+        16 => "bfloat16",
+        _ => "other",
+    }
+}
+
+/// What an ONNX file declares, read without any backend.
+#[derive(Debug, Clone, Serialize)]
+pub struct ModelInfo {
+    pub path: PathBuf,
+    /// `metadata_props`, all of them.
+    pub metadata: BTreeMap<String, String>,
+    pub inputs: Vec<TensorInfo>,
+    pub outputs: Vec<TensorInfo>,
+    /// Version of the default (`ai.onnx`) opset.
+    pub opset: Option<i64>,
+    pub producer: String,
+    /// Multiply-adds times two per batch row in the graph's `MatMul` and `Gemm` nodes with a
+    /// constant weight matrix: what the throughput figures of `bench` are measured against.
+    pub flops_per_row: u64,
+}
+
+impl ModelInfo {
+    pub fn read(path: &Path) -> Result<ModelInfo> {
+        let bad = |why: String| Error::Model { path: path.to_path_buf(), why };
+        let meta = std::fs::metadata(path).map_err(Error::io(path))?;
+        if !meta.is_file() {
+            // The engines open the file again by its path, which a pipe cannot serve.
+            return Err(bad("not a regular file: a model is read by path, more than once; save it to a file".into()));
+        }
+        let bytes = std::fs::read(path).map_err(Error::io(path))?;
+        let model = pb::ModelProto::decode(bytes.as_slice())
+            .map_err(|e| bad(format!("not an ONNX model (protobuf decoding failed: {e})")))?;
+        let graph = model
+            .graph
+            .filter(|g| !g.output.is_empty())
+            .ok_or_else(|| bad("not an ONNX model (no graph with outputs)".into()))?;
+        check_constants(&graph).map_err(|why| bad(format!("damaged ONNX model: {why}")))?;
+        let tensors = |values: Vec<pb::ValueInfoProto>| -> Vec<TensorInfo> {
+            values
+                .into_iter()
+                .map(|v| {
+                    let tensor = v.r#type.and_then(|t| t.tensor_type);
+                    TensorInfo {
+                        name: v.name,
+                        dtype: tensor.as_ref().map_or("other", |t| dtype_name(t.elem_type)),
+                        shape: tensor.and_then(|t| t.shape).map(|s| {
+                            s.dim
+                                .into_iter()
+                                .map(|d| match (d.dim_value, d.dim_param) {
+                                    (Some(n), _) => Dim::Fixed(n),
+                                    (None, p) => Dim::Symbol(p.unwrap_or_default()),
+                                })
+                                .collect()
+                        }),
+                    }
+                })
+                .collect()
+        };
+        let weights: BTreeMap<&str, &[i64]> =
+            graph.initializer.iter().map(|t| (t.name.as_str(), t.dims.as_slice())).collect();
+        let flops_per_row = graph
+            .node
+            .iter()
+            .filter(|n| n.op_type == "MatMul" || n.op_type == "Gemm")
+            .filter_map(|n| match n.input.get(1).and_then(|w| weights.get(w.as_str())) {
+                Some([k, n]) => Some(2 * (*k as u64) * (*n as u64)),
+                _ => None,
+            })
+            .sum();
+        Ok(ModelInfo {
+            path: path.to_path_buf(),
+            flops_per_row,
+            metadata: model.metadata_props.into_iter().map(|e| (e.key, e.value)).collect(),
+            inputs: tensors(graph.input),
+            outputs: tensors(graph.output),
+            opset: model
+                .opset_import
+                .iter()
+                .find(|o| o.domain.is_empty() || o.domain == "ai.onnx")
+                .map(|o| o.version),
+            producer: model.producer_name,
+        })
+    }
+
+    pub(crate) fn error(&self, why: String) -> Error {
+        Error::Model { path: self.path.clone(), why }
+    }
+
+    pub fn get(&self, key: &str) -> Option<&str> {
+        self.metadata.get(key).map(String::as_str)
+    }
+
+    /// The contract metadata (§2.3) as a [`Spec`].
+    pub fn spec(&self) -> Result<Spec> {
+        Spec::from_map(&self.metadata, "ctdg.", &format!("model {}", self.path.display()))
+    }
+
+    pub fn input(&self, name: &str) -> Option<&TensorInfo> {
+        self.inputs.iter().find(|t| t.name == name)
+    }
+
+    pub fn output(&self, name: &str) -> Option<&TensorInfo> {
+        self.outputs.iter().find(|t| t.name == name)
+    }
+}
+
+/// Bytes per element of the ONNX tensor types of fixed width.
+fn element_size(data_type: i32) -> Option<u64> {
+    Some(match data_type {
+        2 | 3 | 9 => 1,     // uint8, int8, bool
+        4 | 5 | 10 | 16 => 2, // uint16, int16, float16, bfloat16
+        1 | 6 | 12 => 4,    // float, int32, uint32
+        7 | 11 | 13 => 8,   // int64, double, uint64
+        _ => return None,
+    })
+}
+
+/// Checks every constant of the graph (initializers and `Constant` nodes' tensors): its
+/// declared shape must be the data it carries. An engine allocates a constant by its shape
+/// before it reads the data, so a damaged dimension would otherwise ask for any amount of
+/// memory. Tensors that carry no data here (stored outside the file) are left to the engine.
+fn check_constants(graph: &pb::GraphProto) -> std::result::Result<(), String> {
+    let attributes = graph.node.iter().flat_map(|n| &n.attribute).filter_map(|a| a.t.as_ref());
+    for t in graph.initializer.iter().chain(attributes) {
+        let count = t
+            .dims
+            .iter()
+            .try_fold(1u64, |n, &d| u64::try_from(d).ok().and_then(|d| n.checked_mul(d)))
+            .ok_or_else(|| format!("constant `{}` has the shape {:?}", t.name, t.dims))?;
+        let carried = if !t.raw_data.is_empty() {
+            let bytes = t.raw_data.len() as u64;
+            element_size(t.data_type).map(|size| (bytes / size, bytes.is_multiple_of(size)))
+        } else if !t.float_data.is_empty() {
+            Some((t.float_data.len() as u64, true))
+        } else if !t.int64_data.is_empty() {
+            Some((t.int64_data.len() as u64, true))
+        } else {
+            None
+        };
+        match carried {
+            Some((n, whole)) if n != count || !whole => {
+                return Err(format!(
+                    "constant `{}` declares the shape {:?} ({count} values) and carries {n}",
+                    t.name, t.dims
+                ))
+            }
+            _ => {}
+        }
+    }
+    Ok(())
+}
