@@ -96,6 +96,8 @@ class Args:
     seeds: int | None = arg(None, "training seeds 0..S-1 of every learner; unset: 5 (with --quick: 1)")
     ablation_seeds: int | None = arg(None, "the same for the ablation rows (ROWS); unset: --seeds")
     budgets: tuple[int, ...] = arg((1, 10), "learner budgets, in multiples of the thesis' steps (§5.4.4)")
+    max_steps: int | None = arg(None, "skip (and report as cut) a learner run of more steps than this: the "
+                                      "compute cut that keeps every arm of a table")
     transitions: int | None = arg(None, "collected transitions per row; unset: the thesis' (§5.4.1)")
     subset: int | None = arg(None, "observed transitions every arm starts from; unset: 10 000, Diabetes 20 (§5.4.3)")
     factor: int | None = arg(None, "augmentation factor; unset: 4, Diabetes 8 (§5.4.3)")
@@ -152,6 +154,11 @@ def policy_run(out: Path, row: str, arm: str, learner: str, budget: int, seed: i
     return out / row / "policies" / arm / f"{learner}-x{budget}" / f"seed-{seed}"
 
 
+def budgets(args: Args, env: str) -> list[int]:
+    """The budgets an env's learners run at: --budgets less those --max-steps cuts."""
+    return [b for b in args.budgets if args.max_steps is None or steps(args, env, b) <= args.max_steps]
+
+
 def seeds(args: Args, row: str) -> int:
     return args.ablation_seeds if ROWS[row].ablation and args.ablation_seeds else args.seeds
 
@@ -202,7 +209,7 @@ def generator_stages(args: Args, row: str, arm: str, out: Path, program: str) ->
 def policy_stages(args: Args, row: str, arm: str, out: Path) -> list[Stage]:
     env, data, stages = ROWS[row].env, arm_data(out, row, arm), []
     for learner in learners(env):
-        for budget in args.budgets:
+        for budget in budgets(args, env):
             for seed in range(seeds(args, row)):
                 run = policy_run(out, row, arm, learner, budget, seed)
                 argv = [learner, "--data", str(data), "--out", str(run), "--seed", str(seed),
@@ -255,16 +262,18 @@ def main(args: Args) -> None:
 def collect_results(args: Args, out: Path) -> dict:
     """Per policy run its returns (stats.run_returns) and per arm what its data holds; with the
     command and the settings, everything the report is built from."""
-    runs, data = [], []
+    runs, data, cut = [], [], []
     for row in args.envs:
         env = ROWS[row].env
+        cut += [{"row": row, "budget": b, "steps": steps(args, env, b)}
+                for b in args.budgets if b not in budgets(args, env)]
         for arm in row_arms(args, row):
             ds = read_dataset(arm_data(out, row, arm))
             data.append({"row": row, "arm": arm, "observed": len(ds), "generated": len(ds.generated),
                          "observed_terminated": int(ds.terminated.sum()),
                          "generated_terminated": int(ds.generated.terminated.sum())})
             for learner in learners(env):
-                for budget in args.budgets:
+                for budget in budgets(args, env):
                     for seed in range(seeds(args, row)):
                         run = policy_run(out, row, arm, learner, budget, seed)
                         runs.append({"row": row, "env": ENVS[env].id, "arm": arm, "learner": learner,
@@ -276,7 +285,7 @@ def collect_results(args: Args, out: Path) -> dict:
     import torch
 
     machine = {"platform": platform.platform(), "cpus": os.cpu_count(), "torch": torch.__version__}
-    return {"command": command_line(args), "machine": machine, "data": data, "runs": runs,
+    return {"command": command_line(args), "machine": machine, "data": data, "runs": runs, "cut": cut,
             "settings": {k: list(v) if isinstance(v, tuple) else v for k, v in args.__dict__.items()}}
 
 

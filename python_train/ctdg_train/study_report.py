@@ -2,9 +2,11 @@
 its difference from `none` with a bootstrap interval (stats.py), beside the thesis' Table 5.3,
 the generated transitions' terminations beside the oracle's, and one reward-trend figure per
 table (mean and std band over seeds per arm, like the thesis' Figures 5.7-5.10); for Diabetes
-also the policies' mean Y, median return and share of treating decisions. Built from
-results.json alone (and the logs it names), so it can be rebuilt without training anything.
-Imported lazily by study.py: matplotlib is needed only here."""
+also the policies' mean Y, median return and share of treating decisions; and a summary figure
+of every table's differences from `none`. Built from results.json alone (and the logs it names),
+so it can be rebuilt without training anything; the discussion, written by hand between the
+DISCUSSION markers of an existing report, is kept when it is rebuilt. Imported lazily by
+study.py: matplotlib is needed only here."""
 
 from __future__ import annotations
 
@@ -26,6 +28,7 @@ THESIS_BEST = {"acrobot": (-57.47, -55.90, -53.35), "halfcheetah": (8.19, 74.13,
                "ant": (27.06, 25.28, 168.54), "diabetes": (0.04, 0.06, 0.12)}
 THESIS_LEARNERS = ("d3qn", "td3")
 OPTIMUM_Y = 1.05  # Eq. 4.5: E[Y] when always treating, the lowest of the four treatment sequences
+DISCUSSION = ("<!-- discussion: written by hand, kept when the report is rebuilt -->", "<!-- /discussion -->")
 
 
 def reading(d) -> str:
@@ -97,6 +100,65 @@ def plot_trends(runs: list[dict], title: str, path: Path) -> None:
     write_atomically(path, png.getvalue())
 
 
+def plot_summary(runs: list[dict], path: Path) -> None:
+    """Per table (row, learner, budget) a panel: each arm's final return minus none's, with its
+    95% bootstrap interval over seeds, so every comparison of the study reads off one figure."""
+    keys = list(dict.fromkeys((r["row"], r["learner"], r["budget"]) for r in runs))
+    cols = min(3, len(keys))
+    rows = -(-len(keys) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 2.6 * rows), constrained_layout=True, squeeze=False)
+    for ax, (row, learner, budget) in zip(axes.flat, keys):
+        group = [r for r in runs if (r["row"], r["learner"], r["budget"]) == (row, learner, budget)]
+        none = [r["final"] for r in group if r["arm"] == "none"]
+        arms = [a for a in dict.fromkeys(r["arm"] for r in group) if a != "none"]
+        for i, arm in enumerate(arms):
+            d = interval([r["final"] for r in group if r["arm"] == arm], none) if none else None
+            if d is not None:
+                ax.errorbar([d.mean], [i], xerr=[[d.mean - d.low], [d.high - d.mean]], fmt="o", capsize=3,
+                            color="tab:green" if d.low > 0 else "tab:red" if d.high < 0 else "tab:gray")
+        ax.axvline(0, color="black", lw=0.8)
+        ax.set_yticks(range(len(arms)), arms, fontsize=8)
+        ax.set_ylim(-0.7, len(arms) - 0.3)
+        ax.set_title(f"{row}, {learner}, x{budget}", fontsize=9)
+        ax.tick_params(axis="x", labelsize=8)
+        ax.grid(alpha=0.3, axis="x")
+    for ax in list(axes.flat)[len(keys):]:
+        ax.axis("off")
+    fig.supxlabel("final return − none's (95% bootstrap over seeds; grey: holds 0)", fontsize=9)
+    png = io.BytesIO()
+    fig.savefig(png, format="png", dpi=90)
+    plt.close(fig)
+    write_atomically(path, png.getvalue())
+
+
+def best_runs(runs: list[dict]) -> list[dict]:
+    """Per env the run with the highest final return (the last evaluation's mean: the policy a
+    run ends with, which is what export ships), over every row, arm, learner and budget; a
+    re-evaluation on fresh episodes then says how much of that came from the choice itself."""
+    best: dict[str, dict] = {}
+    for r in runs:
+        if r["env"] not in best or r["final"] > best[r["env"]]["final"]:
+            best[r["env"]] = r
+    return list(best.values())
+
+
+def discussion(path: Path) -> list[str]:
+    """The hand-written discussion of an existing report at `path`, markers included, else empty markers."""
+    text = path.read_text() if path.exists() else ""
+    start, end = text.find(DISCUSSION[0]), text.find(DISCUSSION[1])
+    if start < 0 or end < start:
+        return [DISCUSSION[0], DISCUSSION[1]]
+    return text[start:end + len(DISCUSSION[1])].splitlines()
+
+
+def cuts(results: dict, settings: dict) -> list[str]:
+    """What --max-steps left out, said before any table."""
+    if not results.get("cut"):
+        return []
+    rows = ", ".join(f"{c['row']} x{c['budget']} ({c['steps']} steps)" for c in results["cut"])
+    return [f"Cut for compute (`--max-steps {settings['max_steps']}`), every arm alike: {rows}.", ""]
+
+
 def write_report(results: dict, out: Path, path: Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     runs, s = results["runs"], results["settings"]
@@ -115,12 +177,24 @@ def write_report(results: dict, out: Path, path: Path) -> None:
              "(stats.difference). An interval that holds 0 is within noise. A generated transition "
              "terminates where the model's cf_terminated says so (S-CTDG with its head, dynamics), else "
              "where its source does (WRe-CTDG; contract §1.4).", "",
-             "## Data per arm", "",
+             *cuts(results, s), "## Data per arm", "",
              "| row | arm | observed | generated | observed terminating | generated terminating |",
              "|---|---|---|---|---|---|"]
     for d in results["data"]:
         lines.append(f"| {d['row']} | {d['arm']} | {d['observed']} | {d['generated']} | "
                      f"{d['observed_terminated']} | {d['generated_terminated']} |")
+    lines += ["", "## Best policy per env", "",
+              "The run with the highest final return per env; `ship` is its export, to be re-evaluated on "
+              "fresh episodes before it replaces a shipped policy.", "",
+              "| env | row | arm | learner | budget | seed | final | best | ship |", "|---|---|---|---|---|---|---|---|---|"]
+    for r in best_runs(runs):
+        lines.append(f"| {r['env']} | {r['row']} | {r['arm']} | {r['learner']} | x{r['budget']} | {r['seed']} | "
+                     f"{r['final']:.4g} | {r['best']:.4g} | `python -m ctdg_train export --run "
+                     f"{Path(r['log']).parent} --out {r['learner']}.onnx` |")
+    summary = path.with_name(f"{path.stem}-summary.png")
+    plot_summary(runs, summary)
+    lines += ["", "## Summary", "", f"![every table's final return minus none's]({summary.name})", "",
+              *discussion(path)]
     keys = list(dict.fromkeys((r["row"], r["learner"], r["budget"]) for r in runs))
     for row, learner, budget in keys:
         group = [r for r in runs if (r["row"], r["learner"], r["budget"]) == (row, learner, budget)]

@@ -11,9 +11,9 @@ from ctdg_train.__main__ import main as cli
 from ctdg_train.offline import EvalLog
 from ctdg_train import d3qn
 from ctdg_train.diabetes import DiabetesEnv
-from ctdg_train.study import (ARMS, ROWS, Args, data_stages, diabetes_figures, policy_stages, row_arms, seeds,
+from ctdg_train.study import (ARMS, ROWS, Args, budgets, data_stages, diabetes_figures, policy_stages, row_arms, seeds,
                               settle)
-from ctdg_train.study_report import fmt, write_report
+from ctdg_train.study_report import DISCUSSION, fmt, write_report
 from ctdg_train.stats import difference
 from conftest import ctdg_infer
 
@@ -62,6 +62,32 @@ def test_report_from_a_made_up_results_folder(tmp_path):
     figure = report.with_name("STUDY-acrobot-d3qn-x1.png")
     assert f"![acrobot, d3qn, budget x1 (1000 steps)]({figure.name})" in text
     assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_rebuilding_the_report_keeps_the_discussion_and_says_the_cuts(tmp_path):
+    results = fake_results(tmp_path / "runs")
+    report = tmp_path / "STUDY.md"
+    write_report(results, tmp_path / "runs", report)
+    assert report.with_name("STUDY-summary.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    start, end = DISCUSSION
+    written = report.read_text().replace(f"{start}\n{end}", f"{start}\nS-CTDG helped here.\n{end}")
+    report.write_text(written)
+    results["cut"] = [{"row": "acrobot", "budget": 10, "steps": 10_000}]
+    results["settings"]["max_steps"] = 5_000
+    write_report(results, tmp_path / "runs", report)
+    text = report.read_text()
+    assert f"{start}\nS-CTDG helped here.\n{end}" in text and text.count(start) == 1
+    top = max(results["runs"], key=lambda r: r["final"])
+    assert f"| {top['env']} | acrobot | {top['arm']} | d3qn | x1 | {top['seed']} | {top['final']:.4g} |" in text
+    assert "Cut for compute (`--max-steps 5000`), every arm alike: acrobot x10 (10000 steps)." in text
+
+
+def test_max_steps_cuts_a_budget_for_every_arm(tmp_path):
+    args = settle(Args(out=str(tmp_path), envs=("acrobot", "diabetes"), seeds=2, budgets=(1, 10), max_steps=10_000))
+    names = [s.name for row in args.envs for arm in args.arms for s in policy_stages(args, row, arm, tmp_path)]
+    assert "acrobot-oracle-cql-x10-s1" in names and "diabetes-none-d3qn-x1-s0" in names
+    assert not [n for n in names if n.startswith("diabetes") and "-x10-" in n]
+    assert budgets(args, "acrobot") == [1, 10] and budgets(args, "diabetes") == [1]
 
 
 def test_ablation_rows_make_their_data_and_arms(tmp_path):
