@@ -17,10 +17,19 @@ behaviour policy is the study's prescription rule rather than a uniform one.
 On Acrobot, `--behaviour mixed:P` takes a share P of the actions from an energy-pumping rule
 instead: uniformly random torques almost never swing the tip to the goal, so such data holds no
 termination and no reward but -1, and no offline learner can do better than random on it.
+
+`--render SIZE` makes image states (thesis §4.3, §5.4.1: 128x128; 64x64 for CPU work): every
+state, factual or counterfactual, is the env's `rgb_array` render resized to SIZE x SIZE,
+stored as PNG on `/ctdg/frames` (frames.py) and named by id. The thesis puts its Gaussian noise
+on the state (§4.2) and says nothing of images; here that noise is observation noise that the
+simulator never sees, so a render, which draws the simulator's state, carries none of it, and
+an image dataset is declared `noise none`. A careful reading rather than a pixel noise of std 1
+on values in [0, 1], which would drown the frame.
 """
 
 from __future__ import annotations
 
+import os
 from collections import deque
 from dataclasses import dataclass
 
@@ -31,6 +40,7 @@ from tqdm import tqdm
 from . import ctdg_pb2, diabetes
 from .cli import arg
 from .dataset import DatasetWriter
+from .frames import encode_png, render
 
 
 @dataclass(frozen=True)
@@ -64,6 +74,8 @@ class Args:
     behaviour: str = arg("uniform", "behaviour policy (not diabetes): uniform (the thesis, §5.4.1), or, on "
                          "acrobot, mixed:P: with probability P the energy-pumping rule a = 2 if dtheta2 > 0 "
                          "else 0 on the simulator's true state, else uniform (see energy_pumping)")
+    render: int | None = arg(None, "image states: render every state as SIZE x SIZE RGB PNG frames (thesis "
+                                   "128; 64 for CPU work), noise none; unset: numeric states (not diabetes)")
 
 
 def parse_behaviour(spec: str, env: str) -> float:
@@ -90,13 +102,22 @@ def energy_pumping(sim_state) -> int:
     return 2 if sim_state[3] > 0 else 0
 
 
-def make_env(env_id: str) -> gym.Env:
-    """A Gymnasium environment by id, the Diabetes simulator included (used for evaluation too)."""
-    return diabetes.DiabetesEnv() if env_id == diabetes.ENV_ID else gym.make(env_id)
+def make_env(env_id: str, render: int | None = None) -> gym.Env:
+    """A Gymnasium environment by id, the Diabetes simulator included (used for evaluation too);
+    with `render`, one that renders `rgb_array` frames (MuJoCo's straight at that size)."""
+    if env_id == diabetes.ENV_ID:
+        return diabetes.DiabetesEnv()
+    if render is None:
+        return gym.make(env_id)
+    # Headless: pygame (classic control) draws without a display, MuJoCo through EGL.
+    os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    size = {"width": render, "height": render} if env_id.split("-")[0] in ("HalfCheetah", "Ant") else {}
+    return gym.make(env_id, render_mode="rgb_array", **size)
 
 
 def noise_spec(args: Args) -> str:
-    if args.env == "diabetes":
+    if args.env == "diabetes" or args.render:
         return "none"
     return f"observation:normal:{args.noise_mean}:{args.noise_std}"
 
@@ -149,18 +170,21 @@ def main(args: Args) -> None:
     stack_len = setting.stack_len if args.stack_len is None else args.stack_len
     if transitions < 1 or stack_len < 1:
         raise ValueError(f"--transitions is {transitions} and --stack-len {stack_len}: both must be at least 1")
-    env = make_env(setting.id)
+    if args.render is not None and (args.env == "diabetes" or not 8 <= args.render <= 1024):
+        raise ValueError(f"--render {args.render}: diabetes has no images, and a frame is 8 to 1024 pixels wide")
+    env = make_env(setting.id, args.render)
     sim = env.unwrapped
     space = env.action_space
     discrete = isinstance(space, gym.spaces.Discrete)
     state_dim = int(env.observation_space.shape[0])
     exact = args.env == "diabetes"
+    images = args.render is not None
     snapshot = Snapshot(sim)
     rng = np.random.default_rng(args.seed)
     rule_share = parse_behaviour(args.behaviour, args.env)
 
     def draw_noise() -> np.ndarray:
-        if exact:
+        if exact or images:
             return np.zeros(state_dim, dtype=np.float32)
         return rng.normal(args.noise_mean, args.noise_std, size=state_dim).astype(np.float32)
 
@@ -179,16 +203,30 @@ def main(args: Args) -> None:
             return [a for a in range(int(space.n)) if a != action]
         return [rng.uniform(space.low, space.high).astype(np.float32) for _ in range(args.counterfactuals)]
 
-    def outcome_message(action, next_frame, reward, terminated) -> ctdg_pb2.Outcome:
-        if discrete:
-            return ctdg_pb2.Outcome(discrete_action=action, next_frame=next_frame, reward=reward, terminated=terminated)
-        return ctdg_pb2.Outcome(action=action, next_frame=next_frame, reward=reward, terminated=terminated)
+    frame_ids = iter(range(2**63))
 
+    def frame(obs, log_time: int) -> dict:
+        """The state's fields of one frame: its noisy values, or, for images, the id of its render,
+        written now (before the transition that names it)."""
+        if not images:
+            return {"next_frame": obs}
+        frame_id = next(frame_ids)
+        writer.write_frame(frame_id, encode_png(render(sim, args.render)), log_time)
+        return {"next_frame_id": frame_id}
+
+    def outcome_message(action, next_frame: dict, reward, terminated) -> ctdg_pb2.Outcome:
+        if discrete:
+            return ctdg_pb2.Outcome(discrete_action=action, reward=reward, terminated=terminated, **next_frame)
+        return ctdg_pb2.Outcome(action=action, reward=reward, terminated=terminated, **next_frame)
+
+    shape = ({"state_kind": "image", "image_shape": f"3,{args.render},{args.render}"} if images
+             else {"state_kind": "numeric", "state_dim": str(state_dim)})
     metadata = {
-        "env": setting.id, "state_kind": "numeric", "state_dim": str(state_dim),
+        "env": setting.id, **shape,
         "stack_len": str(stack_len), "action_space": action_space_spec(space),
         "noise": noise_spec(args), "dt": f"{sim.dt:g}",
     }
+    dt_ns = round(sim.dt * 1e9)
     with DatasetWriter(args.out, metadata) as writer:
         writer.add_metadata("ctdg.collection", {
             "tool": "ctdg_train.collect", "seed": str(args.seed),
@@ -199,32 +237,42 @@ def main(args: Args) -> None:
             "transitions": str(transitions),
             **({} if discrete else {"counterfactuals_per_transition": str(args.counterfactuals)}),
         })
+        def first_frame(obs, index: int) -> deque:
+            # Episode start: the stack is padded by repeating the first (noisy) frame.
+            first = frame(obs + draw_noise(), index * dt_ns)
+            return deque([first] * stack_len, maxlen=stack_len)
+
+        def state(stack: deque) -> dict:
+            if images:
+                return {"state_frames": [f["next_frame_id"] for f in stack]}
+            return {"state": np.concatenate([f["next_frame"] for f in stack])}
+
         obs, _ = env.reset(seed=args.seed)
-        # Episode start: the stack is padded by repeating the first (noisy) frame.
-        stack = deque([obs + draw_noise()] * stack_len, maxlen=stack_len)
+        stack = first_frame(obs, 0)
         episode, step = 0, 0
         for index in tqdm(range(transitions), desc="collect", unit="transition"):
             action = behaviour(obs)
             u = draw_noise()  # u_{t+1}, shared by the factual step and every counterfactual one
+            log_time = (index + 1) * dt_ns  # of s_{t+1}, as DatasetWriter.write stamps the transition
             snapshot.save()
             outcomes = []
             for cf_action in other_actions(action):
                 snapshot.restore()
                 # Step the bare simulator: the TimeLimit wrapper must count only the real step.
                 cf_obs, cf_reward, cf_terminated, _, _ = sim.step(cf_action)
-                outcomes.append(outcome_message(cf_action, cf_obs + u, cf_reward, cf_terminated))
+                outcomes.append(outcome_message(cf_action, frame(cf_obs + u, log_time), cf_reward, cf_terminated))
             snapshot.restore()
             obs, reward, terminated, truncated, _ = env.step(action)
-            next_frame = obs + u
+            next_frame = frame(obs + u, log_time)
             writer.write(ctdg_pb2.Transition(
-                index=index, episode=episode, step=step, state=np.concatenate(stack),
-                next_frame=next_frame, reward=reward, terminated=terminated, truncated=truncated,
-                noise=sim.exogenous if exact else u, counterfactuals=outcomes, origin=ctdg_pb2.OBSERVED,
+                index=index, episode=episode, step=step, **state(stack), **next_frame,
+                reward=reward, terminated=terminated, truncated=truncated,
+                noise=sim.exogenous if exact else [] if images else u, counterfactuals=outcomes, origin=ctdg_pb2.OBSERVED,
                 **({"discrete_action": action} if discrete else {"action": action}),
             ))
             if terminated or truncated:
                 obs, _ = env.reset()
-                stack = deque([obs + draw_noise()] * stack_len, maxlen=stack_len)
+                stack = first_frame(obs, index + 1)
                 episode, step = episode + 1, 0
             else:
                 stack.append(next_frame)

@@ -1,10 +1,11 @@
 """The contract's dataset (CONTRACT.md §1): one MCAP file of protobuf `ctdg.Transition` messages.
 
-The writer makes exactly the layout of §1.1-§1.2. The reader accepts any file made by that
+The writer makes exactly the layout of §1.1-§1.3. The reader accepts any file made by that
 page: it walks every record in one pass (so it needs neither a summary section nor indexes,
 and any chunking or compression that the mcap library decodes, i.e. none, zstd, lz4), keeps
 the `ctdg.dataset` metadata, the `/ctdg/transitions` messages and the generated ones of
-`/ctdg/counterfactuals` (§1.4, written by `ctdg-infer augment`) and ignores everything else.
+`/ctdg/counterfactuals` (§1.4, written by `ctdg-infer augment`), on request the image frames
+of `/ctdg/frames` and `/ctdg/counterfactual_frames` (§1.3, frames.py), and ignores everything else.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 from . import FORMAT_VERSION
-from . import ctdg_pb2
+from . import ctdg_pb2, frames as framing
 
 METADATA_NAME = "ctdg.dataset"
 TRANSITIONS_TOPIC = "/ctdg/transitions"
@@ -73,6 +74,33 @@ class DatasetWriter:
         self._schema_id = schema_id
         self._cf_channel = None  # /ctdg/counterfactuals, registered by the first write_counterfactual
         self._next_cf_index = 0
+        self._image = metadata["state_kind"] == "image"
+        self._frame_channels: dict[str, int] = {}  # frame topic -> channel, registered by the first frame
+        self._frames: set[int] = set()  # ids written, which transitions may name
+
+    def write_frame(self, frame_id: int, png: bytes, log_time: int, generated: bool = False) -> None:
+        """One PNG frame on `/ctdg/frames` (or `/ctdg/counterfactual_frames`), before the first
+        transition that names it (§1.3); ids are unique across both channels."""
+        if not self._image:
+            raise ValueError("a numeric dataset has no frames (state_kind is numeric)")
+        if frame_id in self._frames:
+            raise ValueError(f"frame {frame_id} is written already")
+        topic = framing.COUNTERFACTUAL_FRAMES_TOPIC if generated else framing.FRAMES_TOPIC
+        if topic not in self._frame_channels:
+            if not self._frame_channels:
+                self._frame_schema = self._mcap.register_schema(framing.SCHEMA_NAME, "protobuf", framing.schema_data())
+            self._frame_channels[topic] = self._mcap.register_channel(topic, "protobuf", self._frame_schema)
+        self._frames.add(frame_id)
+        message = framing.compressed_image(frame_id, png, log_time)
+        self._mcap.add_message(self._frame_channels[topic], log_time=log_time, publish_time=log_time,
+                               data=message.SerializeToString(), sequence=frame_id & 0xFFFFFFFF)
+
+    def _check_frames(self, transition: ctdg_pb2.Transition) -> None:
+        named = [*transition.state_frames, transition.next_frame_id,
+                 *(o.next_frame_id for o in transition.counterfactuals)]
+        missing = [i for i in named if i not in self._frames]
+        if missing:
+            raise ValueError(f"transition {transition.index} names frame {missing[0]}, which is not written yet")
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         self._mcap.add_metadata(name, data)
@@ -82,6 +110,8 @@ class DatasetWriter:
         of a recorded file passes the recorded one."""
         if transition.index != self._next_index:
             raise ValueError(f"transition index {transition.index}, expected {self._next_index} (dense from 0)")
+        if self._image:
+            self._check_frames(transition)
         self._next_index += 1
         # The contract's log_time is the time of s_{t+1}. Simulations have no clock, so we count
         # environment steps over the whole recording: s_0 is at 0, and transition i ends at
@@ -97,6 +127,8 @@ class DatasetWriter:
                              f"index {self._next_cf_index} (dense from 0) and origin COUNTERFACTUAL")
         if transition.source_index >= self._next_index:
             raise ValueError(f"counterfactual of transition {transition.source_index}, which is not written yet")
+        if self._image:
+            self._check_frames(transition)
         if self._cf_channel is None:
             self._cf_channel = self._mcap.register_channel(COUNTERFACTUALS_TOPIC, "protobuf", self._schema_id)
         self._next_cf_index += 1
@@ -164,7 +196,8 @@ class Dataset:
     the generated transitions of an augmented file (`generated`, K rows, empty when absent).
 
     Numeric states fill `state`/`next_frame`; image states fill `state_frames`/`next_frame_id`
-    (frame ids; the frames themselves live on `/ctdg/frames`, which this reader does not load).
+    (frame ids; the frames themselves, observed and generated, are in `frames` when the reader
+    was asked for them: id -> uint8 [H, W, C]).
     Actions are always given both ways: `discrete_action` (index) and `action` (float vector:
     one-hot for discrete spaces, the raw vector for box spaces), which is what the models take.
     """
@@ -191,9 +224,16 @@ class Dataset:
     cf_reward: np.ndarray        # [M] float32
     cf_terminated: np.ndarray    # [M] bool
     generated: Generated
+    frames: dict[int, np.ndarray] | None = None
 
     def __len__(self) -> int:
         return len(self.index)
+
+    @property
+    def image_shape(self) -> tuple[int, int, int]:
+        """C, H, W of one frame of an image dataset."""
+        c, h, w = (int(v) for v in self.metadata["image_shape"].split(","))
+        return c, h, w
 
     @property
     def stack_len(self) -> int:
@@ -239,7 +279,7 @@ def _transition_fields(messages: list[ctdg_pb2.Transition], metadata: dict[str, 
         index=np.array([m.index for m in messages], dtype=np.uint64),
         episode=np.array([m.episode for m in messages], dtype=np.uint64),
         step=np.array([m.step for m in messages], dtype=np.uint32),
-        state=_rows([m.state for m in messages], n_s * d, np.float32, "state").reshape(-1, n_s, d),
+        state=_rows([m.state for m in messages], n_s * d, np.float32, "state").reshape(len(messages), n_s, d),
         next_frame=_rows([m.next_frame for m in messages], d, np.float32, "next_frame"),
         state_frames=_rows([m.state_frames for m in messages], 0 if numeric else n_s, np.uint64, "state_frames"),
         next_frame_id=np.array([m.next_frame_id for m in messages], dtype=np.uint64),
@@ -251,25 +291,41 @@ def _transition_fields(messages: list[ctdg_pb2.Transition], metadata: dict[str, 
     )
 
 
-def read_dataset(path: str | os.PathLike) -> Dataset:
+FRAME_TOPICS = (framing.FRAMES_TOPIC, framing.COUNTERFACTUAL_FRAMES_TOPIC)
+
+
+def read_dataset(path: str | os.PathLike, frames: bool = False) -> Dataset:
+    """The dataset at `path`; with `frames`, its image frames decoded too (and every frame id a
+    transition names checked to be there)."""
     metadata = None
     schemas: dict[int, Schema] = {}
-    topics: dict[int, str] = {}  # channel id -> one of our two topics
+    topics: dict[int, str] = {}  # channel id -> one of our topics
     messages: dict[str, list[ctdg_pb2.Transition]] = {TRANSITIONS_TOPIC: [], COUNTERFACTUALS_TOPIC: []}
+    wanted = {TRANSITIONS_TOPIC: SCHEMA_NAME, COUNTERFACTUALS_TOPIC: SCHEMA_NAME,
+              **({t: framing.SCHEMA_NAME for t in FRAME_TOPICS} if frames else {})}
+    pngs: dict[int, bytes] = {}
     with open(path, "rb") as f:
         for record in StreamReader(f).records:
             if isinstance(record, Metadata) and record.name == METADATA_NAME and metadata is None:
                 metadata = dict(record.metadata)
             elif isinstance(record, Schema):
                 schemas[record.id] = record
-            elif isinstance(record, Channel) and record.topic in messages:
-                schema = schemas.get(record.schema_id)
-                if record.message_encoding != "protobuf" or schema is None or schema.name != SCHEMA_NAME:
-                    raise ValueError(f"{record.topic} must carry protobuf {SCHEMA_NAME}, found "
+            elif isinstance(record, Channel) and record.topic in wanted:
+                schema, name = schemas.get(record.schema_id), wanted[record.topic]
+                if record.message_encoding != "protobuf" or schema is None or schema.name != name:
+                    raise ValueError(f"{record.topic} must carry protobuf {name}, found "
                                      f"{record.message_encoding} {schema.name if schema else 'no schema'}")
                 topics[record.id] = record.topic
             elif isinstance(record, Message) and record.channel_id in topics:
-                messages[topics[record.channel_id]].append(ctdg_pb2.Transition.FromString(record.data))
+                topic = topics[record.channel_id]
+                if topic in messages:
+                    messages[topic].append(ctdg_pb2.Transition.FromString(record.data))
+                    continue
+                image = framing.CompressedImage.FromString(record.data)
+                if not image.frame_id.isdigit() or int(image.frame_id) in pngs:
+                    raise ValueError(f"{path}: {topic} has a frame whose frame_id {image.frame_id!r} is not a "
+                                     f"new decimal id")
+                pngs[int(image.frame_id)] = image.data
     if metadata is None:
         raise ValueError(f"{path}: no `{METADATA_NAME}` metadata record")
     if metadata.get("format_version") != FORMAT_VERSION:
@@ -290,7 +346,16 @@ def read_dataset(path: str | os.PathLike) -> Dataset:
                          f"but there are {len(observed)} observed transitions")
     outcomes = [(row, o) for row, m in enumerate(observed) for o in m.counterfactuals]
     noise = [list(m.noise) for m in observed]
+    decoded = None
+    if frames and not numeric:
+        shape = tuple(int(v) for v in metadata["image_shape"].split(","))
+        decoded = {i: framing.decode_png(data, i, shape) for i, data in pngs.items()}
+        for m in observed + generated:
+            for i in [*m.state_frames, m.next_frame_id, *(o.next_frame_id for o in m.counterfactuals)]:
+                if i not in decoded:
+                    raise ValueError(f"{path}: transition {m.index} names frame {i}, which the file does not hold")
     return Dataset(
+        frames=decoded,
         metadata=metadata,
         **_transition_fields(observed, metadata),
         noise=_rows(noise, len(noise[0]) if noise else 0, np.float32, "noise"),

@@ -1,0 +1,125 @@
+"""Image states (contract §1.3): the collector's rendered frames checked against Gymnasium
+rendering an independent replay, and the reader against files written from the contract alone,
+with every refusal it owes (a missing frame, a frame of the wrong size, an undecodable PNG)."""
+
+import io
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from mcap.writer import Writer
+from PIL import Image
+
+from ctdg_train import ctdg_pb2, frames
+from ctdg_train.__main__ import main as cli
+from ctdg_train.dataset import SCHEMA_NAME, read_dataset, schema_data
+
+SIZE, TRANSITIONS = 32, 60
+
+
+@pytest.fixture(scope="module")
+def image_path(tmp_path_factory):
+    path = tmp_path_factory.mktemp("frames") / "acrobot-images.mcap"
+    cli(["collect", "--env", "acrobot", "--render", str(SIZE), "--transitions", str(TRANSITIONS), "--seed", "3",
+         "--out", str(path)])
+    return path
+
+
+def gym_render(env) -> np.ndarray:
+    pixels = env.render()
+    return np.asarray(Image.fromarray(pixels).resize((SIZE, SIZE), Image.BILINEAR))
+
+
+def test_metadata_and_frame_layout(image_path):
+    ds = read_dataset(image_path, frames=True)
+    assert ds.metadata["state_kind"] == "image" and ds.metadata["image_shape"] == f"3,{SIZE},{SIZE}"
+    assert "state_dim" not in ds.metadata and ds.metadata["noise"] == "none"
+    assert ds.state.shape == (TRANSITIONS, 2, 0) and ds.state_frames.shape == (TRANSITIONS, 2)
+    # one frame per episode start, then per transition the factual one and both other actions'
+    episodes = int(ds.episode.max()) + 1
+    assert len(ds.frames) == episodes + 3 * TRANSITIONS
+    assert all(f.shape == (SIZE, SIZE, 3) and f.dtype == np.uint8 for f in ds.frames.values())
+    for row in range(1, TRANSITIONS):
+        if ds.step[row]:  # the stack shifts by one frame id
+            assert ds.state_frames[row][-1] == ds.next_frame_id[row - 1]
+            assert ds.state_frames[row][0] == ds.state_frames[row - 1][1]
+
+
+def test_frames_are_gymnasium_renders_of_an_independent_replay(image_path, monkeypatch):
+    monkeypatch.setenv("SDL_VIDEODRIVER", "dummy")
+    ds = read_dataset(image_path, frames=True)
+    env = gym.make("Acrobot-v1", render_mode="rgb_array")
+    other = gym.make("Acrobot-v1", render_mode="rgb_array")
+    env.reset(seed=3)
+    other.reset(seed=4)
+    np.testing.assert_array_equal(ds.frames[int(ds.state_frames[0][0])], gym_render(env))
+    for row in range(len(ds)):
+        assert ds.step[row] == row, "a random Acrobot episode outlasts the 60 transitions"
+        for j in np.flatnonzero(ds.cf_source == row):
+            other.unwrapped.state = np.array(env.unwrapped.state, copy=True)
+            _, reward, terminated, _, _ = other.step(int(ds.cf_discrete_action[j]))
+            np.testing.assert_array_equal(ds.frames[int(ds.cf_next_frame_id[j])], gym_render(other))
+            assert ds.cf_reward[j] == reward and ds.cf_terminated[j] == terminated
+        env.step(int(ds.discrete_action[row]))
+        np.testing.assert_array_equal(ds.frames[int(ds.next_frame_id[row])], gym_render(env))
+
+
+def png(pixels) -> bytes:
+    out = io.BytesIO()
+    Image.fromarray(np.asarray(pixels, dtype=np.uint8)).save(out, format="png")
+    return out.getvalue()
+
+
+def contract_file(path, frame_data: dict[int, bytes], named: list[int]) -> None:
+    """One image transition naming frames `named`, with the frames `frame_data` before it,
+    written with the mcap library from the contract's text alone (not DatasetWriter)."""
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start()
+        w.add_metadata("ctdg.dataset", {"format_version": "1", "env": "Acrobot-v1", "state_kind": "image",
+                                        "image_shape": "3,4,4", "stack_len": "2", "action_space": "discrete:3",
+                                        "noise": "none", "dt": "0.2"})
+        image_schema = w.register_schema("foxglove.CompressedImage", "protobuf", frames.schema_data())
+        frame_channel = w.register_channel("/ctdg/frames", "protobuf", image_schema)
+        for i, data in frame_data.items():
+            message = frames.CompressedImage(data=data, format="png", frame_id=str(i))
+            w.add_message(frame_channel, log_time=0, publish_time=0, data=message.SerializeToString())
+        channel = w.register_channel("/ctdg/transitions", "protobuf", w.register_schema(SCHEMA_NAME, "protobuf", schema_data()))
+        t = ctdg_pb2.Transition(index=0, state_frames=named[:2], next_frame_id=named[2], discrete_action=1)
+        w.add_message(channel, log_time=1, publish_time=1, data=t.SerializeToString())
+        w.finish()
+
+
+def test_reads_a_file_written_from_the_contract_alone(tmp_path):
+    pixels = {i: np.full((4, 4, 3), 40 * i) for i in range(3)}
+    contract_file(tmp_path / "ok.mcap", {i: png(p) for i, p in pixels.items()}, [0, 1, 2])
+    ds = read_dataset(tmp_path / "ok.mcap", frames=True)
+    assert ds.state_frames.tolist() == [[0, 1]] and ds.next_frame_id.tolist() == [2]
+    for i, p in pixels.items():
+        np.testing.assert_array_equal(ds.frames[i], p)
+    # without frames=True the reader leaves the frames alone
+    assert read_dataset(tmp_path / "ok.mcap").frames is None
+
+
+@pytest.mark.parametrize("frame_data, named, message", [
+    ({0: None, 1: None}, [0, 1, 7], "transition 0 names frame 7, which the file does not hold"),
+    ({0: np.zeros((4, 5, 3)), 1: None, 2: None}, [0, 1, 2], "frame 0: 5x4 pixels of 3 channel(s), uint8; the dataset's image_shape is 3,4,4"),
+    ({1: np.zeros((4, 4)), 0: None, 2: None}, [0, 1, 2], "frame 1: 4x4 pixels of 1 channel(s)"),
+    ({0: b"\x89PNG not really", 1: None, 2: None}, [0, 1, 2], "frame 0: not a decodable PNG"),
+])
+def test_refusals_name_the_frame(tmp_path, frame_data, named, message):
+    data = {i: png(np.zeros((4, 4, 3))) if v is None else v if isinstance(v, bytes) else png(v)
+            for i, v in frame_data.items()}
+    contract_file(tmp_path / "bad.mcap", data, named)
+    with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        read_dataset(tmp_path / "bad.mcap", frames=True)
+
+
+def test_model_pixels_round_trip_within_one_level():
+    rng = np.random.default_rng(0)
+    pixels = rng.integers(0, 256, size=(2, 5, 6, 3), dtype=np.uint8)
+    values = frames.to_model(pixels)
+    assert values.shape == (2, 3, 5, 6) and values.dtype == np.float32 and 0 <= values.min() <= values.max() <= 1
+    np.testing.assert_array_equal(frames.from_model(values), pixels)
+    noisy = values + rng.uniform(-0.49, 0.49, size=values.shape).astype(np.float32) / 255
+    assert np.abs(frames.from_model(noisy).astype(int) - pixels).max() <= 1
