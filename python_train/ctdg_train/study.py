@@ -96,6 +96,7 @@ class Args:
     seeds: int | None = arg(None, "training seeds 0..S-1 of every learner; unset: 5 (with --quick: 1)")
     ablation_seeds: int | None = arg(None, "the same for the ablation rows (ROWS); unset: --seeds")
     budgets: tuple[int, ...] = arg((1, 10), "learner budgets, in multiples of the thesis' steps (§5.4.4)")
+    ablation_budgets: tuple[int, ...] | None = arg(None, "the same for the ablation rows; unset: --budgets")
     max_steps: int | None = arg(None, "skip (and report as cut) a learner run of more steps than this: the "
                                       "compute cut that keeps every arm of a table")
     transitions: int | None = arg(None, "collected transitions per row; unset: the thesis' (§5.4.1)")
@@ -154,9 +155,15 @@ def policy_run(out: Path, row: str, arm: str, learner: str, budget: int, seed: i
     return out / row / "policies" / arm / f"{learner}-x{budget}" / f"seed-{seed}"
 
 
-def budgets(args: Args, env: str) -> list[int]:
-    """The budgets an env's learners run at: --budgets less those --max-steps cuts."""
-    return [b for b in args.budgets if args.max_steps is None or steps(args, env, b) <= args.max_steps]
+def row_budgets(args: Args, row: str) -> tuple[int, ...]:
+    return args.ablation_budgets if ROWS[row].ablation and args.ablation_budgets else args.budgets
+
+
+def budgets(args: Args, row: str) -> list[int]:
+    """The budgets a row's learners run at: --budgets (or --ablation-budgets) less those
+    --max-steps cuts."""
+    env = ROWS[row].env
+    return [b for b in row_budgets(args, row) if args.max_steps is None or steps(args, env, b) <= args.max_steps]
 
 
 def seeds(args: Args, row: str) -> int:
@@ -209,7 +216,7 @@ def generator_stages(args: Args, row: str, arm: str, out: Path, program: str) ->
 def policy_stages(args: Args, row: str, arm: str, out: Path) -> list[Stage]:
     env, data, stages = ROWS[row].env, arm_data(out, row, arm), []
     for learner in learners(env):
-        for budget in budgets(args, env):
+        for budget in budgets(args, row):
             for seed in range(seeds(args, row)):
                 run = policy_run(out, row, arm, learner, budget, seed)
                 argv = [learner, "--data", str(data), "--out", str(run), "--seed", str(seed),
@@ -266,14 +273,14 @@ def collect_results(args: Args, out: Path) -> dict:
     for row in args.envs:
         env = ROWS[row].env
         cut += [{"row": row, "budget": b, "steps": steps(args, env, b)}
-                for b in args.budgets if b not in budgets(args, env)]
+                for b in row_budgets(args, row) if b not in budgets(args, row)]
         for arm in row_arms(args, row):
             ds = read_dataset(arm_data(out, row, arm))
             data.append({"row": row, "arm": arm, "observed": len(ds), "generated": len(ds.generated),
                          "observed_terminated": int(ds.terminated.sum()),
                          "generated_terminated": int(ds.generated.terminated.sum())})
             for learner in learners(env):
-                for budget in budgets(args, env):
+                for budget in budgets(args, row):
                     for seed in range(seeds(args, row)):
                         run = policy_run(out, row, arm, learner, budget, seed)
                         runs.append({"row": row, "env": ENVS[env].id, "arm": arm, "learner": learner,

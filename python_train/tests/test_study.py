@@ -88,6 +88,10 @@ def test_max_steps_cuts_a_budget_for_every_arm(tmp_path):
     assert "acrobot-oracle-cql-x10-s1" in names and "diabetes-none-d3qn-x1-s0" in names
     assert not [n for n in names if n.startswith("diabetes") and "-x10-" in n]
     assert budgets(args, "acrobot") == [1, 10] and budgets(args, "diabetes") == [1]
+    ablations = settle(Args(out=str(tmp_path), seeds=3, ablation_seeds=2, budgets=(1, 10), ablation_budgets=(1,)))
+    assert budgets(ablations, "acrobot-mixed-n1000") == [1] and budgets(ablations, "acrobot-mixed") == [1, 10]
+    names = [s.name for s in policy_stages(ablations, "acrobot-mixed-n1000", "none", tmp_path)]
+    assert names == [f"acrobot-mixed-n1000-none-{l}-x1-s{s}" for l in ("d3qn", "cql") for s in (0, 1)]
 
 
 def test_ablation_rows_make_their_data_and_arms(tmp_path):
