@@ -1,16 +1,18 @@
-"""python -m ctdg_train {collect,subset,train,wre-ctdg,dynamics,d3qn,td3,td3bc,cql,export,validate,evaluate,
+"""python -m ctdg_train {collect,subset,train,s-ctdg-image,wre-ctdg,dynamics,d3qn,td3,td3bc,cql,export,validate,evaluate,
 suite,study} [flags]; flags come from each Args dataclass."""
 
 import argparse
 
-from . import (collect, cql, d3qn, dynamics, evaluate, export, s_ctdg, study, subset, suite, td3, td3bc,
-               validate, wre_ctdg)
+from . import (collect, cql, d3qn, dynamics, evaluate, export, s_ctdg, s_ctdg_image, study, subset, suite, td3,
+               td3bc, validate, wre_ctdg)
 from .cli import add_dataclass_arguments, parse_into
 
 COMMANDS = {
     "collect": (collect, "record transitions and ground-truth counterfactuals from a simulator"),
     "subset": (subset, "the first N observed transitions of a dataset; --oracle: with their recorded ground truth"),
     "train": (s_ctdg, "train S-CTDG (thesis §4.3.2, §5.3.2) on a collected dataset"),
+    "s-ctdg-image": (s_ctdg_image, "train the image S-CTDG, a U-Net and a reward network (thesis §4.3.2, §5.3.2), "
+                                   "on a dataset of `collect --render`"),
     "wre-ctdg": (wre_ctdg, "train WRe-CTDG (thesis §4.3.1, §5.3.1) on a dataset's observed transitions"),
     "dynamics": (dynamics, "train the dynamics baseline, a one-step forward model, on a dataset's observed transitions"),
     "d3qn": (d3qn, "train an offline D3QN policy (thesis §5.3.3, §5.4.4) on discrete-action datasets"),

@@ -24,7 +24,7 @@ import onnxruntime as ort
 import torch
 from torch import nn
 
-from . import FORMAT_VERSION, cql, d3qn, dynamics, s_ctdg, td3, td3bc, wre_ctdg
+from . import FORMAT_VERSION, cql, d3qn, dynamics, s_ctdg, s_ctdg_image, td3, td3bc, wre_ctdg
 from .checkpoint import write_atomically
 from .cli import arg
 from .dataset import parse_action_space
@@ -36,10 +36,13 @@ TERMINATED_OUTPUTS = (*OUTPUTS, "cf_terminated")  # with the optional terminatio
 BATCH = "batch"
 ATOL = 1e-4         # largest |onnxruntime - torch| allowed, counterfactual models
 POLICY_ATOL = 1e-5  # and policies
-CHECKPOINTS = {"s-ctdg": s_ctdg.CHECKPOINT, "wre-ctdg": wre_ctdg.CHECKPOINT, "d3qn": d3qn.CHECKPOINT,
-               "td3": td3.CHECKPOINT, "td3bc": td3bc.CHECKPOINT, "cql": cql.CHECKPOINT,
+CHECKPOINTS = {"s-ctdg": s_ctdg.CHECKPOINT, "s-ctdg-image": s_ctdg_image.CHECKPOINT, "wre-ctdg": wre_ctdg.CHECKPOINT,
+               "d3qn": d3qn.CHECKPOINT, "td3": td3.CHECKPOINT, "td3bc": td3bc.CHECKPOINT, "cql": cql.CHECKPOINT,
                "dynamics": dynamics.CHECKPOINT}
-GENERATORS = {"s-ctdg": s_ctdg, "wre-ctdg": wre_ctdg, "dynamics": dynamics}  # by `ctdg.framework`
+# Generators by run kind: the module that loads them and their `ctdg.framework`.
+GENERATORS = {"s-ctdg": (s_ctdg, "s-ctdg"), "s-ctdg-image": (s_ctdg_image, "s-ctdg"),
+              "wre-ctdg": (wre_ctdg, "wre-ctdg"), "dynamics": (dynamics, "dynamics")}
+IMAGE_ATOL = 1e-3   # pixels in [0, 1] through a deep conv graph: far below one PNG level (1/255)
 # Policies by `ctdg.algo`: the module that loads them; CQL's are D3QN networks, TD3+BC's TD3 actors.
 POLICIES = {"d3qn": d3qn, "cql": cql, "td3": td3, "td3bc": td3bc}
 Q_LEARNERS = ("d3qn", "cql")
@@ -155,7 +158,8 @@ def name_batch_dim(proto: onnx.ModelProto) -> None:
 
 def shape_props(meta: dict[str, str]) -> dict[str, str]:
     """The dataset's description that a model carries (contract §2.3)."""
-    return {"ctdg.env": meta["env"], "ctdg.state_kind": meta["state_kind"], "ctdg.state_dim": meta["state_dim"],
+    shape = "state_dim" if meta["state_kind"] == "numeric" else "image_shape"
+    return {"ctdg.env": meta["env"], "ctdg.state_kind": meta["state_kind"], f"ctdg.{shape}": meta[shape],
             "ctdg.stack_len": meta["stack_len"], "ctdg.action_space": meta["action_space"],
             "ctdg.noise": meta["noise"]}
 
@@ -170,8 +174,14 @@ def random_actions(action_space: str, batch: int, rng: np.random.Generator) -> n
 
 
 def random_inputs(model: nn.Module, action_space: str, batch: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
-    """Counterfactual-model inputs around the training data's statistics (the model's buffers)."""
+    """Counterfactual-model inputs around the training data's statistics (the model's buffers);
+    for images, uniform pixels."""
     c = model.config
+    if "channels" in c:
+        n, ch, h, w = c["stack_len"], c["channels"], c["height"], c["width"]
+        return {"state": rng.uniform(0, 1, (batch, n * ch, h, w)).astype(np.float32),
+                "next_state": rng.uniform(0, 1, (batch, ch, h, w)).astype(np.float32),
+                "action": random_actions(action_space, batch, rng), "cf_action": random_actions(action_space, batch, rng)}
     mean, std = model.state_mean.numpy(), model.state_std.numpy()
     return {
         "state": (mean + std * rng.standard_normal((batch, c["stack_len"], c["state_dim"]))).astype(np.float32),
@@ -181,10 +191,12 @@ def random_inputs(model: nn.Module, action_space: str, batch: int, rng: np.rando
     }
 
 
-def counterfactual_graph(runs: tuple[str, ...], framework: str) -> Graph:
-    """S-CTDG's G_sup (one run, or the ensemble of several), WRe-CTDG's Algorithm 1 whole
-    (abduction, prediction, reward) as one graph, or the dynamics baseline's forward model."""
-    loaded = [GENERATORS[framework].load_checkpoint(run) for run in runs]
+def counterfactual_graph(runs: tuple[str, ...], kind: str) -> Graph:
+    """S-CTDG's G_sup (one run, or the ensemble of several; the U-Net's for images), WRe-CTDG's
+    Algorithm 1 whole (abduction, prediction, reward) as one graph, or the dynamics baseline's
+    forward model."""
+    module_of, framework = GENERATORS[kind]
+    loaded = [module_of.load_checkpoint(run) for run in runs]
     first, ckpt = loaded[0]
     meta = ckpt["dataset_metadata"]
     for run, (_, other) in zip(runs[1:], loaded[1:]):
@@ -199,10 +211,11 @@ def counterfactual_graph(runs: tuple[str, ...], framework: str) -> Graph:
              "ctdg.model_id": model_id(module), **shape_props(meta),
              "ctdg.val_mae_state": repr(val["mae_state"]), "ctdg.val_mae_reward": repr(val["mae_reward"])}
     outputs = {"s-ctdg": TERMINATED_OUTPUTS if first.config.get("terminated_head") else OUTPUTS,
-               "wre-ctdg": WRE_OUTPUTS, "dynamics": TERMINATED_OUTPUTS}[framework]
+               "s-ctdg-image": OUTPUTS, "wre-ctdg": WRE_OUTPUTS, "dynamics": TERMINATED_OUTPUTS}[kind]
     return Graph(module, module, INPUTS, outputs,
                  {k: v.numpy() for k, v in ckpt["val_sample"].items()},
-                 lambda batch, rng: random_inputs(first, meta["action_space"], batch, rng), props, ATOL)
+                 lambda batch, rng: random_inputs(first, meta["action_space"], batch, rng), props,
+                 IMAGE_ATOL if meta["state_kind"] == "image" else ATOL)
 
 
 def policy_graph(run: str, algo: str) -> Graph:

@@ -301,7 +301,7 @@ def main(args: Args) -> None:
 
     ds = read_dataset(args.data)
     if ds.metadata["state_kind"] != "numeric":
-        raise ValueError(f"this S-CTDG is for numeric states, the dataset has state_kind {ds.metadata['state_kind']}")
+        raise ValueError(f"{args.data} has image states: train its S-CTDG with `python -m ctdg_train s-ctdg-image`")
     if len(ds.cf_source) == 0:
         raise ValueError(f"{args.data} has no ground-truth counterfactuals; S-CTDG needs them (collect.py)")
     train_rows, val_rows = split_by_episode(ds, args.val_fraction, rng)

@@ -1,0 +1,63 @@
+"""The image S-CTDG (s_ctdg_image.py): the U-Net's widths are the thesis' (§5.3.2), an untrained
+generator copies the factual frame, a tiny run trains and exports with the contract's image
+interface, and onnxruntime reproduces torch on real frames."""
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import pytest
+import torch
+
+from ctdg_train.__main__ import main as cli
+from ctdg_train.s_ctdg_image import ImageSCTDG, UNet, load_checkpoint
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("s-ctdg-image")
+    data = root / "images.mcap"
+    # two Acrobot episodes (500 random steps each, then a second one): a validation split needs two
+    cli(["collect", "--env", "acrobot", "--render", "32", "--transitions", "520", "--seed", "5", "--out", str(data)])
+    cli(["s-ctdg-image", "--data", str(data), "--out", str(root / "run"), "--iterations", "3", "--eval-every", "3",
+         "--base", "4", "--batch-size", "4"])
+    cli(["export", "--run", str(root / "run"), "--out", str(root / "s-ctdg.onnx")])
+    return root
+
+
+def test_unet_widths_are_the_thesis():
+    unet = UNet(c_in=11, c_out=3, base=8)
+    assert [b[0].in_channels for b in unet.down] == [11, 8, 16, 32, 64]
+    # up blocks read the upsampled level and its skip: 16 base x 2, 8 base x 2, ..., base x 2
+    assert [b[0].in_channels for b in [*unet.up, unet.last]] == [256, 128, 64, 32, 16]
+    assert unet(torch.zeros(2, 11, 64, 64)).shape == (2, 3, 64, 64)
+
+
+def test_an_untrained_generator_copies_the_factual_frame():
+    model = ImageSCTDG(stack_len=2, channels=3, height=32, width=32, action_dim=3, base=4).eval()
+    rng = np.random.default_rng(0)
+    next_state = torch.from_numpy(rng.uniform(0, 1, (5, 3, 32, 32)).astype(np.float32))
+    action = torch.eye(3)[[0, 1, 2, 0, 1]]
+    cf, reward = model(torch.rand(5, 6, 32, 32), next_state, action, action.roll(1, 0))
+    torch.testing.assert_close(cf, next_state, rtol=0, atol=0)
+    assert reward.shape == (5, 1)
+    with pytest.raises(ValueError, match="divisible by 32"):
+        ImageSCTDG(2, 3, 48, 48, 3)
+
+
+def test_export_has_the_image_interface_and_matches_torch(run):
+    proto = onnx.load(run / "s-ctdg.onnx")
+    meta = {p.key: p.value for p in proto.metadata_props}
+    assert meta["ctdg.state_kind"] == "image" and meta["ctdg.image_shape"] == "3,32,32"
+    assert meta["ctdg.framework"] == "s-ctdg" and "ctdg.state_dim" not in meta
+    model, ckpt = load_checkpoint(run / "run")
+    inputs = {k: v.numpy() for k, v in ckpt["val_sample"].items()}
+    assert inputs["state"].shape[1:] == (6, 32, 32) and inputs["next_state"].shape[1:] == (3, 32, 32)
+    session = ort.InferenceSession(str(run / "s-ctdg.onnx"), providers=["CPUExecutionProvider"])
+    cf, reward = session.run(["cf_next_state", "cf_reward"], inputs)
+    with torch.no_grad():
+        want_cf, want_reward = model(*(torch.from_numpy(inputs[k]) for k in ("state", "next_state", "action", "cf_action")))
+    assert cf.shape == want_cf.shape and 0 <= cf.min() and cf.max() <= 1
+    np.testing.assert_allclose(cf, want_cf.numpy(), atol=1e-3)
+    np.testing.assert_allclose(reward, want_reward.numpy(), atol=1e-3)
+    log = (run / "run" / "log.csv").read_text().splitlines()
+    assert log[0].startswith("iteration,train_loss,val_mae_state,copy_mae_state,val_mae_state_fg") and len(log) == 2
