@@ -20,7 +20,7 @@ const BATCH_SIZES: [usize; 3] = [1, 64, 4096];
 
 /// A batch of `rows` rows with varied states and every pair of discrete actions.
 fn batch(model: &CounterfactualModel, rows: usize) -> Batch {
-    let (n, d, a) = (model.spec.stack_len, model.state_dim(), model.spec.action_width());
+    let (n, d, a) = (model.spec.stack_len, model.frame_len(), model.spec.action_width());
     let mut batch = model.batch();
     for row in 0..rows {
         let value = |k: usize| ((row * 31 + k) as f32 * 0.37).sin();

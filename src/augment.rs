@@ -33,10 +33,13 @@ use std::{
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use mcap::records::MessageHeader;
 
+use prost::Message as _;
+
 use crate::{
-    contract::{ActionSpace, Spec, AUGMENTATION_RECORD, COUNTERFACTUALS_TOPIC, FORMAT_VERSION},
+    contract::{ActionSpace, Spec, StateShape, AUGMENTATION_RECORD, COUNTERFACTUALS_TOPIC, FORMAT_VERSION},
     dataset::{decode_transition_into, encode_into, Dataset, OutputFile, Record, Records},
     error::{Error, Result},
+    frames::{self, CompressedImage, FrameCache, FrameShape, COUNTERFACTUAL_FRAMES_TOPIC, FRAME_DESCRIPTORS, FRAME_SCHEMA},
     model::{Batch, CounterfactualModel},
     proto,
     rng::Rng,
@@ -54,14 +57,28 @@ pub struct AugmentOptions {
     pub batch: usize,
     /// Draw a progress bar on standard error.
     pub progress: bool,
+    /// Image states: the decoded frames kept to assemble stacks ([`FrameCache`]); a transition
+    /// may name only frames among the last this many written before it.
+    pub frame_cache: usize,
 }
 
 impl AugmentOptions {
-    /// The defaults of the command line: factor 4, seed 0, batches of 4096 rows.
+    /// The defaults of the command line: factor 4, seed 0, batches of 4096 rows, a cache of
+    /// 1024 frames.
     pub fn new(output: PathBuf) -> AugmentOptions {
-        AugmentOptions { output, factor: 4, seed: 0, batch: 4096, progress: false }
+        AugmentOptions { output, factor: 4, seed: 0, batch: 4096, progress: false, frame_cache: DEFAULT_FRAME_CACHE }
     }
 }
+
+/// Frames kept by default: enough for a stack of 4 frames and 200 ground-truth frames per
+/// transition, 48 MiB of 128 x 128 RGB frames.
+pub const DEFAULT_FRAME_CACHE: usize = 1024;
+/// Generated frames take the ids from 2^63 up (2^63 + the counterfactual's index), so they
+/// cannot collide with a dataset's own, which must stay below.
+pub const GENERATED_FRAME_IDS: u64 = 1 << 63;
+/// The most bytes of model inputs and outputs one batch may hold: an image batch has fewer
+/// rows than `--batch` where its frames would take more.
+const BATCH_BYTES: usize = 64 << 20;
 
 /// What [`augment`] did.
 #[derive(Debug, Clone, serde::Serialize)]
@@ -107,12 +124,22 @@ fn draw_actions(
     }
 }
 
-/// Checks one observed transition against the dataset's spec, whose frames are `d` floats (a
-/// model of numeric states was bound to it), and appends its action as the model sees it
-/// (one-hot, or the box values) to `action`.
+/// Checks one observed transition against the dataset's spec, whose numeric frames are `d`
+/// floats, and appends its action as the model sees it (one-hot, or the box values) to `action`.
 fn check_transition(t: &proto::Transition, spec: &Spec, d: usize, action: &mut Vec<f32>) -> Result<()> {
     let bad = |why: String| Error::Data(format!("observed transition {}: {why}", t.index));
-    if t.state.len() != spec.stack_len * d {
+    if let StateShape::Image { .. } = spec.state {
+        if !t.state.is_empty() || !t.next_frame.is_empty() || t.state_frames.len() != spec.stack_len {
+            return Err(bad(format!(
+                "an image state names stack_len {} frames in `state_frames` and has no numeric `state` or \
+                 `next_frame`; it has {} frame ids and {} and {} floats",
+                spec.stack_len,
+                t.state_frames.len(),
+                t.state.len(),
+                t.next_frame.len()
+            )));
+        }
+    } else if t.state.len() != spec.stack_len * d {
         return Err(bad(format!(
             "`state` has {} floats, the dataset declares stack_len {} x state_dim {d} = {}",
             t.state.len(),
@@ -120,7 +147,7 @@ fn check_transition(t: &proto::Transition, spec: &Spec, d: usize, action: &mut V
             spec.stack_len * d
         )));
     }
-    if t.next_frame.len() != d {
+    if spec.state.numeric_dim().is_some() && t.next_frame.len() != d {
         return Err(bad(format!("`next_frame` has {} floats, state_dim is {d}", t.next_frame.len())));
     }
     if let Some(v) = t.state.iter().chain(&t.next_frame).find(|v| !v.is_finite()) {
@@ -214,11 +241,15 @@ impl Slot {
 /// A slot is handed on once it holds this many records, even with few model rows (factor 1).
 const MAX_RECORDS_PER_SLOT: usize = 4096;
 
-/// Stage 1: reads records into slots; decodes, checks and expands observed transitions.
+/// Stage 1: reads records into slots; decodes, checks and expands observed transitions, and
+/// for image states decodes the frames into the cache their stacks are assembled from.
 struct Reader<'a> {
     dataset: &'a Dataset,
     spec: Spec,
-    state_dim: usize,
+    frame_len: usize,
+    /// Image states: the frames channel, the cache, a message to decode into, and the
+    /// transition's state and next frame as model inputs.
+    frames: Option<FrameInput>,
     factor: u32,
     seed: u64,
     rows_per_batch: usize,
@@ -249,6 +280,10 @@ impl Reader<'_> {
                     self.current.header = *header;
                     decode_transition_into(data, &mut self.current.transition)?;
                     true
+                }
+                Record::Message { channel_id, data, .. } if self.frames.as_ref().is_some_and(|f| f.channel == *channel_id) => {
+                    self.frames.as_mut().expect("matched").insert(data)?;
+                    false
                 }
                 _ => false,
             };
@@ -299,8 +334,15 @@ impl Reader<'_> {
         full: &SyncSender<Result<Slot>>,
     ) -> Result<Option<Slot>> {
         self.action.clear();
-        check_transition(&self.current.transition, &self.spec, self.state_dim, &mut self.action)?;
+        check_transition(&self.current.transition, &self.spec, self.frame_len, &mut self.action)?;
+        if let Some(frames) = self.frames.as_mut() {
+            frames.assemble(&self.current.transition)?;
+        }
         let t = &self.current.transition;
+        let (state, next) = match &self.frames {
+            Some(f) => (f.state.as_slice(), f.next.as_slice()),
+            None => (t.state.as_slice(), t.next_frame.as_slice()),
+        };
         let mut draws = Rng::keyed(self.seed, t.index);
         let mut left = (self.factor - 1) as usize;
         while left > 0 {
@@ -323,8 +365,8 @@ impl Reader<'_> {
             // One model row per counterfactual: the observed inputs repeated, a drawn a' each.
             let batch = &mut slot.batch;
             for _ in 0..rows {
-                batch.state.extend_from_slice(&t.state);
-                batch.next_state.extend_from_slice(&t.next_frame);
+                batch.state.extend_from_slice(state);
+                batch.next_state.extend_from_slice(next);
                 batch.action.extend_from_slice(&self.action);
             }
             draw_actions(self.spec.action_space, &mut draws, t.discrete_action, rows, &mut batch.cf_action, &mut slot.cf_indices);
@@ -337,11 +379,48 @@ impl Reader<'_> {
     }
 }
 
-/// Stage 3: copies each slot's records through, then writes its counterfactuals.
+/// An image dataset's frames on their way to the model.
+struct FrameInput {
+    channel: u16,
+    cache: FrameCache,
+    message: CompressedImage,
+    /// The transition being expanded: its stack, [N_S * C, H, W], and next frame, [C, H, W].
+    state: Vec<f32>,
+    next: Vec<f32>,
+}
+
+impl FrameInput {
+    /// Decodes one `/ctdg/frames` message into the cache.
+    fn insert(&mut self, data: &[u8]) -> Result<()> {
+        self.message = CompressedImage::decode(data).map_err(|e| Error::Data(format!("a frame message does not decode: {e}")))?;
+        let id = self.message.id()?;
+        if id >= GENERATED_FRAME_IDS {
+            return Err(Error::Data(format!(
+                "frame {id}: ids from 2^63 up are where augment writes its generated frames; renumber the dataset's frames"
+            )));
+        }
+        self.cache.insert(id, &self.message.data)
+    }
+
+    /// The model inputs of `t`'s frames, from the cache.
+    fn assemble(&mut self, t: &proto::Transition) -> Result<()> {
+        self.state.clear();
+        self.next.clear();
+        for &id in &t.state_frames {
+            self.cache.append_pixels(id, &mut self.state, t.index)?;
+        }
+        self.cache.append_pixels(t.next_frame_id, &mut self.next, t.index)
+    }
+}
+
+/// Stage 3: copies each slot's records through, then writes its counterfactuals (with their
+/// generated frames first, for image states).
 struct Writer {
     output: OutputFile,
     channel: u16,
-    state_dim: usize,
+    /// Image states: the generated frames' channel and shape.
+    frames: Option<(u16, FrameShape)>,
+    frame_len: usize,
     action_space: ActionSpace,
     message: proto::Transition,
     buffer: Vec<u8>,
@@ -363,19 +442,38 @@ impl Writer {
         for record in &slot.records {
             self.output.copy(record)?;
         }
-        let d = self.state_dim;
+        let d = self.frame_len;
         let width = slot.batch.cf_action.len() / slot.batch.rows().max(1);
         for source in &slot.observed[..slot.used] {
             for row in source.first_row..source.first_row + source.rows {
                 let t = &source.transition;
+                let generated = &slot.cf_next_state[row * d..(row + 1) * d];
                 let m = &mut self.message;
                 m.index = self.written;
                 m.episode = t.episode;
                 m.step = t.step;
                 m.state.clear();
-                m.state.extend_from_slice(&t.state);
                 m.next_frame.clear();
-                m.next_frame.extend_from_slice(&slot.cf_next_state[row * d..(row + 1) * d]);
+                m.state_frames.clear();
+                if let Some((channel, shape)) = self.frames {
+                    // The frame goes before the transition that names it (§1.3).
+                    let id = GENERATED_FRAME_IDS + self.written;
+                    let image = CompressedImage::png(id, frames::encode_png(generated, shape), source.header.log_time);
+                    self.buffer.clear();
+                    image.encode(&mut self.buffer).expect("a Vec grows as needed");
+                    let header = MessageHeader {
+                        channel_id: channel,
+                        sequence: self.written as u32,
+                        log_time: source.header.log_time,
+                        publish_time: source.header.publish_time,
+                    };
+                    self.output.write_message(&header, &self.buffer)?;
+                    m.state_frames.extend_from_slice(&t.state_frames);
+                    m.next_frame_id = id;
+                } else {
+                    m.state.extend_from_slice(&t.state);
+                    m.next_frame.extend_from_slice(generated);
+                }
                 m.action.clear();
                 match self.action_space {
                     ActionSpace::Discrete(_) => m.discrete_action = slot.cf_indices[row],
@@ -446,9 +544,11 @@ const SLOTS: usize = 3;
 /// hold, or more bytes than the destination's filesystem has free. Each counterfactual
 /// carries at least its generated frame and reward, four bytes a float, however well the
 /// rest compresses.
-fn check_room(dataset: &Dataset, state_dim: usize, options: &AugmentOptions) -> Result<()> {
+fn check_room(dataset: &Dataset, frame_len: usize, options: &AugmentOptions) -> Result<()> {
     let per = u64::from(options.factor - 1);
-    let floats = state_dim as u64 + 1;
+    // An image's frame is a PNG of at least 57 bytes (signature, IHDR, one IDAT, IEND), about
+    // the size of 14 floats, however well it compresses.
+    let floats = if dataset.spec.state.numeric_dim().is_some() { frame_len as u64 } else { 14 } + 1;
     let too_many = || {
         Error::Usage(format!(
             "--factor {} asks for {} x {per} counterfactuals, more than a 64-bit count holds",
@@ -515,21 +615,35 @@ pub fn augment(dataset: &Dataset, model: &mut CounterfactualModel, options: &Aug
             dataset.path.display()
         )));
     }
+    if options.frame_cache == 0 {
+        return Err(Error::Usage("--frame-cache 0: a stack is assembled from at least one cached frame".into()));
+    }
     let model_id = model.info.get("ctdg.model_id").unwrap_or("").to_string();
     let framework = model.info.get("ctdg.framework").unwrap_or("").to_string();
     let backend = model.engine().name();
-    let (spec, state_dim) = (model.spec.clone(), model.state_dim());
+    let (spec, frame_len) = (model.spec.clone(), model.frame_len());
+    let shape = match spec.state {
+        StateShape::Image { channels, height, width } => Some(FrameShape { channels, height, width }),
+        StateShape::Numeric { .. } => None,
+    };
+    // Rows of model inputs and outputs: N_S + 1 frames in, one out, and the actions.
+    let row_bytes = 4 * ((spec.stack_len + 2) * frame_len + 2 * spec.action_width() + 2);
+    let rows_per_batch = options.batch.min((BATCH_BYTES / row_bytes).max(1));
 
-    check_room(dataset, state_dim, options)?;
+    check_room(dataset, frame_len, options)?;
     let mut output = OutputFile::create(&options.output, &[&dataset.path, &model.info.path], &dataset.profile)?;
-    let ids = dataset.free_ids()?;
-    output.add_transition_channel(COUNTERFACTUALS_TOPIC, ids)?;
+    let ids = dataset.free_ids(if shape.is_some() { 2 } else { 1 })?;
+    output.add_transition_channel(COUNTERFACTUALS_TOPIC, ids[0])?;
+    if shape.is_some() {
+        output.add_channel(COUNTERFACTUAL_FRAMES_TOPIC, FRAME_SCHEMA, FRAME_DESCRIPTORS, ids[1])?;
+    }
     let mut message = proto::Transition { origin: proto::Origin::Counterfactual as i32, ..Default::default() };
     message.generator = model_id.clone();
     let writer = Writer {
         output,
-        channel: ids.1,
-        state_dim,
+        channel: ids[0].1,
+        frames: shape.map(|shape| (ids[1].1, shape)),
+        frame_len,
         action_space: spec.action_space,
         message,
         buffer: Vec::new(),
@@ -546,13 +660,31 @@ pub fn augment(dataset: &Dataset, model: &mut CounterfactualModel, options: &Aug
     } else {
         ProgressBar::hidden()
     };
+    let frames = match (shape, dataset.frames_channel) {
+        (Some(shape), Some(channel)) => Some(FrameInput {
+            channel,
+            cache: FrameCache::new(shape, options.frame_cache),
+            message: CompressedImage::default(),
+            state: Vec::new(),
+            next: Vec::new(),
+        }),
+        (Some(_), None) if dataset.transitions > 0 => {
+            return Err(Error::Contract(format!(
+                "{}: image states, and no `{}` channel holds their frames",
+                dataset.path.display(),
+                frames::FRAMES_TOPIC
+            )))
+        }
+        _ => None,
+    };
     let mut reader = Reader {
         dataset,
         spec: spec.clone(),
-        state_dim,
+        frame_len,
+        frames,
         factor: options.factor,
         seed: options.seed,
-        rows_per_batch: options.batch,
+        rows_per_batch,
         current: Observed::empty(),
         action: Vec::new(),
         progress: progress.clone(),

@@ -49,6 +49,7 @@ use serde::Serialize;
 use crate::{
     contract::{Spec, COUNTERFACTUALS_TOPIC, DATASET_RECORD, TRANSITIONS_TOPIC, TRANSITION_SCHEMA},
     error::{Error, Result},
+    frames::{COUNTERFACTUAL_FRAMES_TOPIC, FRAMES_TOPIC, FRAME_SCHEMA},
     proto,
 };
 
@@ -82,6 +83,8 @@ pub struct Dataset {
     pub transitions: u64,
     /// Channel id of `/ctdg/counterfactuals`, if the file is already augmented.
     pub counterfactuals_channel: Option<u16>,
+    /// Channel id of `/ctdg/frames`, the image frames of image states (§1.3).
+    pub frames_channel: Option<u16>,
     pub channels: Vec<ChannelSummary>,
     /// Ids of every schema in the file.
     pub schema_ids: Vec<u16>,
@@ -157,15 +160,18 @@ impl Dataset {
         let transitions = find(TRANSITIONS_TOPIC).ok_or_else(|| {
             Error::Contract(format!("{}: no `{TRANSITIONS_TOPIC}` channel", path.display()))
         })?;
-        for channel in [Some(transitions), find(COUNTERFACTUALS_TOPIC)].into_iter().flatten() {
+        let ours = [
+            (Some(transitions), TRANSITION_SCHEMA),
+            (find(COUNTERFACTUALS_TOPIC), TRANSITION_SCHEMA),
+            (find(FRAMES_TOPIC), FRAME_SCHEMA),
+            (find(COUNTERFACTUAL_FRAMES_TOPIC), FRAME_SCHEMA),
+        ];
+        for (channel, wanted) in ours.into_iter().filter_map(|(c, w)| Some((c?, w))) {
             let schema_encoding = channel_schema_encoding(&channels, &schemas, channel.id);
-            if channel.schema != TRANSITION_SCHEMA
-                || channel.message_encoding != "protobuf"
-                || schema_encoding != "protobuf"
-            {
+            if channel.schema != wanted || channel.message_encoding != "protobuf" || schema_encoding != "protobuf" {
                 return Err(Error::Contract(format!(
                     "{}: channel `{}` has schema `{}` ({schema_encoding}) with message encoding `{}`; \
-                     the contract wants schema `{TRANSITION_SCHEMA}` (protobuf), message encoding `protobuf`",
+                     the contract wants schema `{wanted}` (protobuf), message encoding `protobuf`",
                     path.display(),
                     channel.topic,
                     channel.schema,
@@ -182,6 +188,7 @@ impl Dataset {
             transitions_channel: transitions.id,
             transitions: transitions.messages,
             counterfactuals_channel: find(COUNTERFACTUALS_TOPIC).map(|c| c.id),
+            frames_channel: find(FRAMES_TOPIC).map(|c| c.id),
             channels: channels.into_values().collect(),
             schema_ids: schemas.keys().copied().collect(),
             time_span,
@@ -190,15 +197,22 @@ impl Dataset {
         })
     }
 
-    /// The smallest schema id and channel id that the file does not use, for a new channel
-    /// that cannot collide with any record copied through.
-    pub fn free_ids(&self) -> Result<(u16, u16)> {
+    /// The `count` smallest schema ids and channel ids that the file does not use, paired,
+    /// for new channels that cannot collide with any record copied through.
+    pub fn free_ids(&self, count: usize) -> Result<Vec<(u16, u16)>> {
         let free = |used: Vec<u16>, what: &str| {
-            (1..=u16::MAX).find(|id| !used.contains(id)).ok_or_else(|| {
-                Error::Usage(format!("{}: every {what} id is in use; there is none left for a new channel", self.path.display()))
-            })
+            let ids: Vec<u16> = (1..=u16::MAX).filter(|id| !used.contains(id)).take(count).collect();
+            if ids.len() < count {
+                return Err(Error::Usage(format!(
+                    "{}: too few {what} ids are free for {count} new channel(s)",
+                    self.path.display()
+                )));
+            }
+            Ok(ids)
         };
-        Ok((free(self.schema_ids.clone(), "schema")?, free(self.channels.iter().map(|c| c.id).collect(), "channel")?))
+        let schemas = free(self.schema_ids.clone(), "schema")?;
+        let channels = free(self.channels.iter().map(|c| c.id).collect(), "channel")?;
+        Ok(schemas.into_iter().zip(channels).collect())
     }
 
     /// Streams the file's records again, in order.
@@ -762,10 +776,16 @@ impl OutputFile {
 
     /// Adds the contract's transition schema and a channel on `topic`, under ids that no
     /// copied record uses ([`Dataset::free_ids`]).
-    pub fn add_transition_channel(&mut self, topic: &str, (schema_id, channel_id): (u16, u16)) -> Result<()> {
+    pub fn add_transition_channel(&mut self, topic: &str, ids: (u16, u16)) -> Result<()> {
+        self.add_channel(topic, TRANSITION_SCHEMA, TRANSITION_DESCRIPTORS, ids)
+    }
+
+    /// A protobuf channel of schema `schema` (its `FileDescriptorSet` `descriptors`), with ids
+    /// as for [`OutputFile::add_transition_channel`].
+    pub fn add_channel(&mut self, topic: &str, schema: &str, descriptors: &[u8], (schema_id, channel_id): (u16, u16)) -> Result<()> {
         let w = self.writer();
         let result = w
-            .add_schema_with_id(schema_id, TRANSITION_SCHEMA, "protobuf", TRANSITION_DESCRIPTORS)
+            .add_schema_with_id(schema_id, schema, "protobuf", descriptors)
             .and_then(|schema| w.add_channel_with_id(channel_id, schema, topic, "protobuf", &BTreeMap::new()));
         result.map(drop).map_err(|e| self.write_error(e))
     }

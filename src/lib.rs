@@ -4,7 +4,8 @@
 //!
 //! The layers, each knowing only what it must:
 //! - [`contract`]: the shared vocabulary of `CONTRACT.md` (state and action specs).
-//! - [`dataset`]: MCAP reading and safe rewriting; nothing of models.
+//! - [`dataset`]: MCAP reading and safe rewriting; nothing of models. [`frames`]: the PNG
+//!   image frames of image states, decoded into the pixels a model reads, and their cache.
 //! - [`onnx`]: what an ONNX file declares, read without an engine; [`backend`]: the engines
 //!   (tract, ONNX Runtime, the dense ones) that run it, named tensors in and out; [`model`]:
 //!   the counterfactual interface on top of an engine. None of them knows MCAP.
@@ -22,6 +23,7 @@ pub mod dataset;
 pub mod envs;
 pub mod error;
 pub mod eval;
+pub mod frames;
 pub mod inspect;
 pub mod model;
 pub mod onnx;

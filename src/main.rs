@@ -11,7 +11,7 @@ use std::{
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 use ctdg_infer::{
-    augment::{augment, AugmentOptions, MAX_BATCH},
+    augment::{augment, AugmentOptions, DEFAULT_FRAME_CACHE, MAX_BATCH},
     backend::{self, BackendChoice, BackendOptions},
     bench,
     contract::Noise,
@@ -79,9 +79,13 @@ enum Command {
         factor: u32,
         #[arg(long, default_value_t = 0)]
         seed: u64,
-        /// Model rows per batch.
+        /// Model rows per batch (fewer for image states whose frames would take over 64 MiB).
         #[arg(long, default_value_t = 4096, value_parser = within(1, MAX_BATCH))]
         batch: usize,
+        /// Image states: decoded frames kept to assemble stacks; a transition may name only
+        /// frames among the last FRAMES written before it.
+        #[arg(long, value_name = "FRAMES", default_value_t = DEFAULT_FRAME_CACHE, value_parser = within(1usize, 1 << 20))]
+        frame_cache: usize,
         #[command(flatten)]
         backend: BackendFlags,
     },
@@ -157,7 +161,7 @@ fn note(line: std::fmt::Arguments) {
 fn run(cli: Cli) -> Result<()> {
     let mut out = std::io::stdout().lock();
     match cli.command {
-        Command::Augment { model, data, output, factor, seed, batch, backend: flags } => {
+        Command::Augment { model, data, output, factor, seed, batch, frame_cache, backend: flags } => {
             let output = match output {
                 Some(output) => output,
                 None if std::fs::metadata(&data).is_ok_and(|m| !m.is_file()) => {
@@ -165,7 +169,8 @@ fn run(cli: Cli) -> Result<()> {
                 }
                 None => default_output(&data),
             };
-            let options = AugmentOptions { output, factor, seed, batch, progress: std::io::stderr().is_terminal() };
+            let options =
+                AugmentOptions { output, factor, seed, batch, frame_cache, progress: std::io::stderr().is_terminal() };
             let info = ModelInfo::read(&model)?;
             let spec = info.spec()?;
             let dataset = Dataset::open(&data)?;

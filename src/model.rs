@@ -21,7 +21,7 @@
 //! ```
 use crate::{
     backend::{Engine, Input, Output},
-    contract::Spec,
+    contract::{Spec, StateShape},
     error::{Error, Result},
     onnx::{Dim, ModelInfo, TensorInfo},
 };
@@ -55,39 +55,40 @@ pub(crate) fn check_tensor(info: &ModelInfo, tensor: Option<&TensorInfo>, role: 
     Ok(())
 }
 
-/// One batch of rows for a counterfactual model, laid out as its inputs (§2.1).
+/// One batch of rows for a counterfactual model, laid out as its inputs (§2.1). A frame is D
+/// floats for numeric states, C × H × W pixels in [0, 1] for images.
 #[derive(Debug, Clone)]
 pub struct Batch {
-    /// [B, N_S, D]
+    /// [B, N_S, D], or [B, N_S * C, H, W]
     pub state: Vec<f32>,
-    /// [B, D]
+    /// [B, D], or [B, C, H, W]
     pub next_state: Vec<f32>,
     /// [B, A]
     pub action: Vec<f32>,
     /// [B, A]
     pub cf_action: Vec<f32>,
     stack_len: usize,
-    state_dim: usize,
+    frame_len: usize,
     action_width: usize,
 }
 
 impl Batch {
-    /// An empty batch of states of `stack_len` frames of `state_dim` floats and actions of
+    /// An empty batch of states of `stack_len` frames of `frame_len` floats and actions of
     /// `action_width` floats; [`CounterfactualModel::batch`] makes one for a model.
-    pub fn new(stack_len: usize, state_dim: usize, action_width: usize) -> Batch {
+    pub fn new(stack_len: usize, frame_len: usize, action_width: usize) -> Batch {
         Batch {
             state: Vec::new(),
             next_state: Vec::new(),
             action: Vec::new(),
             cf_action: Vec::new(),
             stack_len,
-            state_dim,
+            frame_len,
             action_width,
         }
     }
 
     pub fn rows(&self) -> usize {
-        self.next_state.len() / self.state_dim.max(1)
+        self.next_state.len() / self.frame_len.max(1)
     }
 
     pub fn clear(&mut self) {
@@ -99,8 +100,8 @@ impl Batch {
 
     /// Appends one row. Panics on lengths that disagree with the spec: callers validate data.
     pub fn push(&mut self, state: &[f32], next_state: &[f32], action: &[f32], cf_action: &[f32]) {
-        assert_eq!(state.len(), self.stack_len * self.state_dim);
-        assert_eq!(next_state.len(), self.state_dim);
+        assert_eq!(state.len(), self.stack_len * self.frame_len);
+        assert_eq!(next_state.len(), self.frame_len);
         assert_eq!(action.len(), self.action_width);
         assert_eq!(cf_action.len(), self.action_width);
         self.state.extend_from_slice(state);
@@ -122,14 +123,32 @@ pub struct Prediction<'a> {
     pub cf_terminated: Option<&'a [f32]>,
 }
 
-/// A counterfactual model (§2.1) of numeric states, bound to an engine.
+/// A counterfactual model (§2.1) of numeric or image states, bound to an engine.
 pub struct CounterfactualModel {
     pub info: ModelInfo,
     pub spec: Spec,
-    /// D: floats in one frame (the spec's numeric dimension).
-    state_dim: usize,
+    /// One frame's shape after the batch: [D], or [C, H, W].
+    frame: Vec<usize>,
     engine: Box<dyn Engine>,
     outputs: Vec<Output>,
+}
+
+/// One frame's shape after the batch dimension: [D], or [C, H, W] (§2.1).
+fn frame_dims(state: StateShape) -> Vec<usize> {
+    match state {
+        StateShape::Numeric { dim } => vec![dim],
+        StateShape::Image { channels, height, width } => vec![channels, height, width],
+    }
+}
+
+/// A state's shape after the batch: [N_S, D], or [N_S * C, H, W] (the frames stacked on channels).
+fn state_dims(state: StateShape, stack_len: usize) -> Vec<usize> {
+    let mut dims = frame_dims(state);
+    match state {
+        StateShape::Numeric { .. } => dims.insert(0, stack_len),
+        StateShape::Image { .. } => dims[0] *= stack_len,
+    }
+    dims
 }
 
 impl CounterfactualModel {
@@ -137,8 +156,8 @@ impl CounterfactualModel {
     pub fn new(info: ModelInfo, spec: Spec, engine: Box<dyn Engine>) -> Result<CounterfactualModel> {
         let names = CounterfactualModel::check(&info, &spec)?;
         let outputs = names.into_iter().map(Output::named).collect();
-        let state_dim = spec.state.numeric_dim().expect("check refuses image states");
-        Ok(CounterfactualModel { info, spec, state_dim, engine, outputs })
+        let frame = frame_dims(spec.state);
+        Ok(CounterfactualModel { info, spec, frame, engine, outputs })
     }
 
     /// The checks of [`CounterfactualModel::new`], without an engine: run them before
@@ -153,17 +172,12 @@ impl CounterfactualModel {
                 )))
             }
         }
-        let Some(d) = spec.state.numeric_dim() else {
-            return Err(info.error(
-                "image-state models are not supported by this version of ctdg-infer (numeric states only)".into(),
-            ));
-        };
-        let (n, a) = (spec.stack_len, spec.action_width());
-        check_tensor(info, info.input("state"), "input", "state", &[n, d])?;
-        check_tensor(info, info.input("next_state"), "input", "next_state", &[d])?;
+        let (frame, state, a) = (frame_dims(spec.state), state_dims(spec.state, spec.stack_len), spec.action_width());
+        check_tensor(info, info.input("state"), "input", "state", &state)?;
+        check_tensor(info, info.input("next_state"), "input", "next_state", &frame)?;
         check_tensor(info, info.input("action"), "input", "action", &[a])?;
         check_tensor(info, info.input("cf_action"), "input", "cf_action", &[a])?;
-        check_tensor(info, info.output("cf_next_state"), "output", "cf_next_state", &[d])?;
+        check_tensor(info, info.output("cf_next_state"), "output", "cf_next_state", &frame)?;
         check_tensor(info, info.output("cf_reward"), "output", "cf_reward", &[1])?;
         let mut names = vec!["cf_next_state", "cf_reward"];
         if info.output("cf_terminated").is_some() {
@@ -177,29 +191,31 @@ impl CounterfactualModel {
         self.engine.as_ref()
     }
 
-    /// D: floats in one frame of this model's states.
-    pub fn state_dim(&self) -> usize {
-        self.state_dim
+    /// Floats in one frame of this model's states: D, or C × H × W.
+    pub fn frame_len(&self) -> usize {
+        self.frame.iter().product()
     }
 
     /// An empty batch laid out as this model's inputs.
     pub fn batch(&self) -> Batch {
-        Batch::new(self.spec.stack_len, self.state_dim, self.spec.action_width())
+        Batch::new(self.spec.stack_len, self.frame_len(), self.spec.action_width())
     }
 
     /// Abduction and prediction for every row of `batch` (Algorithm 1 for WRe-CTDG, the
     /// supervised G_sup for S-CTDG: the graph decides, the interface is the same).
     pub fn predict(&mut self, batch: &Batch) -> Result<Prediction<'_>> {
         let b = batch.rows();
-        let (n, d, a) = (self.spec.stack_len, self.state_dim, self.spec.action_width());
+        let a = self.spec.action_width();
+        let state = [vec![b], state_dims(self.spec.state, self.spec.stack_len)].concat();
+        let next_state = [vec![b], self.frame.clone()].concat();
         let inputs = [
-            Input { name: "state", shape: &[b, n, d], data: &batch.state },
-            Input { name: "next_state", shape: &[b, d], data: &batch.next_state },
+            Input { name: "state", shape: &state, data: &batch.state },
+            Input { name: "next_state", shape: &next_state, data: &batch.next_state },
             Input { name: "action", shape: &[b, a], data: &batch.action },
             Input { name: "cf_action", shape: &[b, a], data: &batch.cf_action },
         ];
         self.engine.run(&inputs, &mut self.outputs)?;
-        let wanted = [b * d, b, b];
+        let wanted = [b * self.frame_len(), b, b];
         for (output, want) in self.outputs.iter().zip(wanted) {
             if output.data.len() != want {
                 return Err(Error::Backend {

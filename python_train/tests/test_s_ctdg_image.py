@@ -15,7 +15,7 @@ from ctdg_train.s_ctdg_image import ImageSCTDG, UNet, load_checkpoint
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
     root = tmp_path_factory.mktemp("s-ctdg-image")
-    data = root / "images.mcap"
+    data = root / "images.mcap"  # beside the run: the augment test reads it
     # two Acrobot episodes (500 random steps each, then a second one): a validation split needs two
     cli(["collect", "--env", "acrobot", "--render", "32", "--transitions", "520", "--seed", "5", "--out", str(data)])
     cli(["s-ctdg-image", "--data", str(data), "--out", str(root / "run"), "--iterations", "3", "--eval-every", "3",
@@ -61,3 +61,36 @@ def test_export_has_the_image_interface_and_matches_torch(run):
     np.testing.assert_allclose(reward, want_reward.numpy(), atol=1e-3)
     log = (run / "run" / "log.csv").read_text().splitlines()
     assert log[0].startswith("iteration,train_loss,val_mae_state,copy_mae_state,val_mae_state_fg") and len(log) == 2
+
+
+@pytest.mark.parametrize("backend", ["tract", "ort-cpu"])
+def test_ctdg_infer_augments_images_and_matches_onnxruntime(run, tmp_path, backend):
+    """`ctdg-infer augment` on image states: every input record kept, the generated frames on
+    /ctdg/counterfactual_frames before the transitions naming them, and each one onnxruntime's
+    output on the same inputs after PNG quantisation (within one level of 1/255)."""
+    import subprocess
+
+    from conftest import ctdg_infer
+    from ctdg_train import frames
+    from ctdg_train.dataset import read_dataset
+
+    out = tmp_path / "augmented.mcap"
+    done = subprocess.run([str(ctdg_infer()), "augment", str(run / "s-ctdg.onnx"), str(run / "images.mcap"), "-o",
+                           str(out), "--factor", "3", "--seed", "2", "--backend", backend, "--batch", "64"],
+                          capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    before, after = read_dataset(run / "images.mcap", frames=True), read_dataset(out, frames=True)
+    assert len(after) == len(before) and len(after.generated) == 2 * len(before)
+    assert all(np.array_equal(after.frames[i], f) for i, f in before.frames.items())
+    g = after.generated
+    assert set(after.frames) - set(before.frames) == {int(i) for i in g.next_frame_id}
+    assert (g.next_frame_id >= 2 ** 63).all() and (g.state_frames == before.state_frames[g.source_index]).all()
+    src = g.source_index.astype(np.int64)
+    pixels = lambda ids: frames.to_model(np.stack([before.frames[int(i)] for i in ids]))
+    inputs = {"state": pixels(before.state_frames[src].ravel()).reshape(len(src), -1, 32, 32),
+              "next_state": pixels(before.next_frame_id[src]), "action": before.action[src], "cf_action": g.action}
+    session = ort.InferenceSession(str(run / "s-ctdg.onnx"), providers=["CPUExecutionProvider"])
+    cf, reward = session.run(["cf_next_state", "cf_reward"], inputs)
+    generated = np.stack([after.frames[int(i)] for i in g.next_frame_id]).astype(int)
+    assert np.abs(generated - frames.from_model(cf).astype(int)).max() <= 1
+    np.testing.assert_allclose(g.reward, reward[:, 0], atol=1e-4)

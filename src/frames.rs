@@ -1,0 +1,273 @@
+//! Image frames of the contract (§1.3): PNG images in `foxglove.CompressedImage` messages on
+//! `/ctdg/frames` (observed) and `/ctdg/counterfactual_frames` (generated), named from
+//! transitions by their decimal `frame_id`. It owns the message, the PNG decoding into the
+//! pixels a model reads and the encoding of the pixels it returns, and the bounded cache that
+//! assembles stacks of recent frames; it knows nothing of models or of MCAP records.
+//!
+//! [`Frame::decode`] refuses, by frame id, a PNG that does not decode or is not of the
+//! dataset's size and channel count; [`FrameCache`] keeps the last [`FrameCache::capacity`]
+//! frames, so memory stays flat however long the file.
+//!
+//! ```
+//! use ctdg_infer::frames::{self, FrameCache, FrameShape};
+//!
+//! let shape = FrameShape { channels: 3, height: 2, width: 2 };
+//! let png = frames::encode_png(&[0.5; 12], shape); // [C, H, W] in [0, 1]
+//! let mut cache = FrameCache::new(shape, 8);
+//! cache.insert(7, &png)?;
+//! let mut pixels = Vec::new();
+//! cache.append_pixels(7, &mut pixels, 0)?; // [C, H, W] floats, 128/255 each
+//! assert_eq!(pixels.len(), 12);
+//! # Ok::<(), ctdg_infer::Error>(())
+//! ```
+use std::collections::{HashMap, VecDeque};
+
+use image::{codecs::png::PngEncoder, ColorType, ExtendedColorType, ImageEncoder, ImageFormat};
+
+use crate::error::{Error, Result};
+
+/// Channel of observed frames.
+pub const FRAMES_TOPIC: &str = "/ctdg/frames";
+/// Channel of generated frames.
+pub const COUNTERFACTUAL_FRAMES_TOPIC: &str = "/ctdg/counterfactual_frames";
+/// Schema name of both frame channels.
+pub const FRAME_SCHEMA: &str = "foxglove.CompressedImage";
+/// The schema data written with a generated frames channel: `foxglove/CompressedImage.proto`
+/// and the `google/protobuf/timestamp.proto` it imports, as a `FileDescriptorSet`.
+pub const FRAME_DESCRIPTORS: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "/foxglove.fds"));
+
+/// `google.protobuf.Timestamp`.
+#[derive(Clone, PartialEq, prost::Message)]
+pub struct Timestamp {
+    #[prost(int64, tag = "1")]
+    pub seconds: i64,
+    #[prost(int32, tag = "2")]
+    pub nanos: i32,
+}
+
+/// `foxglove.CompressedImage`.
+#[derive(Clone, PartialEq, prost::Message)]
+pub struct CompressedImage {
+    #[prost(message, optional, tag = "1")]
+    pub timestamp: Option<Timestamp>,
+    #[prost(bytes = "vec", tag = "2")]
+    pub data: Vec<u8>,
+    #[prost(string, tag = "3")]
+    pub format: String,
+    #[prost(string, tag = "4")]
+    pub frame_id: String,
+}
+
+impl CompressedImage {
+    /// The frame id it carries, or an error naming the bad `frame_id`.
+    pub fn id(&self) -> Result<u64> {
+        self.frame_id
+            .parse()
+            .map_err(|_| Error::Data(format!("a frame's `frame_id` is `{}`, not a decimal frame id", self.frame_id)))
+    }
+
+    /// A PNG frame stamped with `log_time` (nanoseconds).
+    pub fn png(id: u64, data: Vec<u8>, log_time: u64) -> CompressedImage {
+        let timestamp = Timestamp { seconds: (log_time / 1_000_000_000) as i64, nanos: (log_time % 1_000_000_000) as i32 };
+        CompressedImage { timestamp: Some(timestamp), data, format: "png".into(), frame_id: id.to_string() }
+    }
+}
+
+/// C, H, W of one frame (the contract's `image_shape`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct FrameShape {
+    pub channels: usize,
+    pub height: usize,
+    pub width: usize,
+}
+
+impl FrameShape {
+    /// Values in one frame, C × H × W.
+    pub fn len(&self) -> usize {
+        self.channels * self.height * self.width
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+/// One decoded frame: 8-bit pixels in the model's layout, [C, H, W].
+#[derive(Debug, Clone, PartialEq)]
+pub struct Frame(Vec<u8>);
+
+impl Frame {
+    /// Decodes the PNG of frame `id`, refusing one that does not decode or is not `shape`
+    /// with 8 bits a channel.
+    pub fn decode(id: u64, png: &[u8], shape: FrameShape) -> Result<Frame> {
+        let bad = |why: String| Error::Data(format!("frame {id}: {why}"));
+        let image = image::load_from_memory_with_format(png, ImageFormat::Png)
+            .map_err(|e| bad(format!("not a decodable PNG ({e})")))?;
+        let (w, h, color) = (image.width() as usize, image.height() as usize, image.color());
+        let channels = match color {
+            ColorType::L8 => 1,
+            ColorType::La8 => 2,
+            ColorType::Rgb8 => 3,
+            ColorType::Rgba8 => 4,
+            other => return Err(bad(format!("{other:?} pixels; the contract's frames have 8 bits a channel"))),
+        };
+        if (channels, h, w) != (shape.channels, shape.height, shape.width) {
+            return Err(bad(format!(
+                "{w}x{h} pixels of {channels} channel(s); the dataset's image_shape is {},{},{}",
+                shape.channels, shape.height, shape.width
+            )));
+        }
+        // PNG rows are [H, W, C]; the model reads planes, [C, H, W].
+        let hwc = image.as_bytes();
+        let mut chw = vec![0u8; hwc.len()];
+        for (i, pixel) in hwc.chunks_exact(channels).enumerate() {
+            for (c, &v) in pixel.iter().enumerate() {
+                chw[c * h * w + i] = v;
+            }
+        }
+        Ok(Frame(chw))
+    }
+}
+
+/// Encodes a model's frame, [C, H, W] floats in [0, 1], as a PNG of 8 bits a channel: each
+/// value clipped to [0, 1] and rounded to the nearest level.
+pub fn encode_png(chw: &[f32], shape: FrameShape) -> Vec<u8> {
+    assert_eq!(chw.len(), shape.len(), "a frame has C x H x W values");
+    let plane = shape.height * shape.width;
+    let mut hwc = vec![0u8; chw.len()];
+    for (c, values) in chw.chunks_exact(plane).enumerate() {
+        for (i, &v) in values.iter().enumerate() {
+            hwc[i * shape.channels + c] = (v.clamp(0.0, 1.0) * 255.0).round() as u8;
+        }
+    }
+    let color = match shape.channels {
+        1 => ExtendedColorType::L8,
+        2 => ExtendedColorType::La8,
+        3 => ExtendedColorType::Rgb8,
+        4 => ExtendedColorType::Rgba8,
+        n => panic!("{n} channels: a PNG has 1 to 4"),
+    };
+    let mut png = Vec::new();
+    PngEncoder::new(&mut png)
+        .write_image(&hwc, shape.width as u32, shape.height as u32, color)
+        .expect("encoding into memory does not fail");
+    png
+}
+
+/// The last `capacity` frames inserted, by id, in insertion order: what a transition's stack
+/// and next frame are assembled from. A frame is written before the first transition that
+/// names it (§1.3), and a transition names frames of its recent past, so a bound on their
+/// count keeps memory flat on any file; a transition naming a frame older than that is refused.
+pub struct FrameCache {
+    shape: FrameShape,
+    capacity: usize,
+    frames: HashMap<u64, Frame>,
+    order: VecDeque<u64>,
+}
+
+impl FrameCache {
+    pub fn new(shape: FrameShape, capacity: usize) -> FrameCache {
+        assert!(capacity > 0, "a cache holds at least one frame");
+        FrameCache { shape, capacity, frames: HashMap::with_capacity(capacity), order: VecDeque::with_capacity(capacity) }
+    }
+
+    pub fn capacity(&self) -> usize {
+        self.capacity
+    }
+
+    pub fn len(&self) -> usize {
+        self.frames.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.frames.is_empty()
+    }
+
+    /// Decodes frame `id` and keeps it, dropping the oldest frame beyond the capacity. An id
+    /// seen before is refused while the cache still holds it.
+    pub fn insert(&mut self, id: u64, png: &[u8]) -> Result<()> {
+        if self.frames.contains_key(&id) {
+            return Err(Error::Data(format!("frame {id} is written twice")));
+        }
+        let frame = Frame::decode(id, png, self.shape)?;
+        if self.order.len() == self.capacity {
+            let oldest = self.order.pop_front().expect("a full cache has an oldest frame");
+            self.frames.remove(&oldest);
+        }
+        self.order.push_back(id);
+        self.frames.insert(id, frame);
+        Ok(())
+    }
+
+    /// Appends frame `id`'s values, [C, H, W] in [0, 1], to `out`; `transition` names the
+    /// observed transition in the error when the frame is not held.
+    pub fn append_pixels(&self, id: u64, out: &mut Vec<f32>, transition: u64) -> Result<()> {
+        let frame = self.frames.get(&id).ok_or_else(|| {
+            Error::Data(format!(
+                "observed transition {transition} names frame {id}, which is not among the {} frames written last \
+                 before it: it was never written, or written too long before (frames come before the transitions \
+                 that name them, contract §1.3)",
+                self.capacity
+            ))
+        })?;
+        out.extend(frame.0.iter().map(|&v| f32::from(v) / 255.0));
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const SHAPE: FrameShape = FrameShape { channels: 3, height: 4, width: 5 };
+
+    #[test]
+    fn png_round_trip_is_exact_on_levels_and_within_half_a_level_otherwise() {
+        let levels: Vec<f32> = (0..SHAPE.len()).map(|i| ((i * 37) % 256) as f32 / 255.0).collect();
+        let frame = Frame::decode(1, &encode_png(&levels, SHAPE), SHAPE).unwrap();
+        let back: Vec<f32> = frame.0.iter().map(|&v| f32::from(v) / 255.0).collect();
+        assert_eq!(back, levels);
+        let between: Vec<f32> = levels.iter().map(|v| (v + 0.4 / 255.0).min(1.0)).collect();
+        let frame = Frame::decode(1, &encode_png(&between, SHAPE), SHAPE).unwrap();
+        assert!(frame.0.iter().zip(&levels).all(|(&v, &l)| (f32::from(v) / 255.0 - l).abs() < 0.5 / 255.0 + 1e-6));
+        // out-of-range values are clipped, not wrapped
+        let frame = Frame::decode(1, &encode_png(&vec![1.7; SHAPE.len()], SHAPE), SHAPE).unwrap();
+        assert!(frame.0.iter().all(|&v| v == 255));
+    }
+
+    #[test]
+    fn planes_are_channels_of_the_png() {
+        // channel c of pixel (y, x) holds 100 c + 10 y + x
+        let chw: Vec<f32> = (0..3).flat_map(|c| (0..4).flat_map(move |y| (0..5).map(move |x| (100 * c + 10 * y + x) as f32 / 255.0))).collect();
+        let png = encode_png(&chw, SHAPE);
+        let rgb = image::load_from_memory(&png).unwrap().to_rgb8();
+        assert_eq!(rgb.get_pixel(4, 3).0, [34, 134, 234]);
+    }
+
+    #[test]
+    fn refusals_name_the_frame() {
+        let message = |id, png: &[u8], shape| Frame::decode(id, png, shape).unwrap_err().to_string();
+        let png = encode_png(&[0.0; 60], SHAPE);
+        let other = FrameShape { channels: 3, height: 4, width: 6 };
+        assert!(message(9, &png, other).contains("frame 9: 5x4 pixels of 3 channel(s); the dataset's image_shape is 3,4,6"));
+        let grey = FrameShape { channels: 1, ..SHAPE };
+        assert!(message(2, &png, grey).contains("frame 2: 5x4 pixels of 3 channel(s)"));
+        assert!(message(4, b"\x89PNG\r\n\x1a\nnot really", SHAPE).contains("frame 4: not a decodable PNG"));
+    }
+
+    #[test]
+    fn the_cache_holds_its_capacity_and_drops_the_oldest() {
+        let mut cache = FrameCache::new(SHAPE, 3);
+        let png = encode_png(&[0.25; 60], SHAPE);
+        for id in [10, 11, 12, 13] {
+            cache.insert(id, &png).unwrap();
+        }
+        assert_eq!(cache.len(), 3);
+        let mut out = Vec::new();
+        let message = cache.append_pixels(10, &mut out, 5).unwrap_err().to_string();
+        assert!(message.contains("observed transition 5 names frame 10, which is not among the 3 frames"), "{message}");
+        cache.append_pixels(13, &mut out, 5).unwrap();
+        assert_eq!(out.len(), 60);
+        assert!(cache.insert(12, &png).unwrap_err().to_string().contains("frame 12 is written twice"));
+    }
+}
