@@ -243,7 +243,13 @@ fn run(cli: Cli) -> Result<()> {
             } else {
                 writeln!(out, "peak: {:.1} GFLOP/s ({})", peak.gflops, peak.how)?;
                 writeln!(out, "best MatMul: {:.1} GFLOP/s, {} ({})", ceiling.gflops, ceiling.best, ceiling.how)?;
-                writeln!(out, "model: {} ({:.3} MFLOP per row)", model.display(), info.flops_per_row as f64 * 1e-6)?;
+                let counted = info.flops_per_row > 0;
+                if counted {
+                    writeln!(out, "model: {} ({:.3} MFLOP per row)", model.display(), info.flops_per_row as f64 * 1e-6)?;
+                } else {
+                    // Convolutions' work depends on shapes inside the graph, which are not inferred here.
+                    writeln!(out, "model: {} (FLOPs not counted: no MatMul or Gemm of a constant weight; a row of an image model is one generated frame)", model.display())?;
+                }
                 writeln!(
                     out,
                     "{:9} {:>6} {:>12} {:>12} {:>12} {:>9} {:>7} {:>7}",
@@ -251,17 +257,15 @@ fn run(cli: Cli) -> Result<()> {
                 )?;
                 for m in &rows {
                     let gflops = m.gflops(info.flops_per_row);
+                    let shares = if counted {
+                        format!("{gflops:>9.2} {:>6.1}% {:>6.1}%", 100.0 * gflops / peak.gflops, 100.0 * gflops / ceiling.gflops)
+                    } else {
+                        format!("{:>9} {:>7} {:>7}", "-", "-", "-")
+                    };
                     writeln!(
                         out,
-                        "{:9} {:>6} {:>9.1} µs {:>9.1} µs {:>12.0} {:>9.2} {:>6.1}% {:>6.1}%",
-                        m.backend,
-                        m.batch,
-                        m.median_us,
-                        m.p99_us,
-                        m.rows_per_second,
-                        gflops,
-                        100.0 * gflops / peak.gflops,
-                        100.0 * gflops / ceiling.gflops
+                        "{:9} {:>6} {:>9.1} µs {:>9.1} µs {:>12.0} {shares}",
+                        m.backend, m.batch, m.median_us, m.p99_us, m.rows_per_second,
                     )?;
                 }
                 for s in skipped {

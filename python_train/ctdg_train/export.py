@@ -304,7 +304,9 @@ def main(args: Args) -> None:
     print(f"wrote {out} ({kind}{f' ensemble of {len(kinds)}' if len(kinds) > 1 else ''}, opset {args.opset}, model_id {graph.props['ctdg.model_id']}, "
           f"max |onnxruntime - torch| {worst:.2g})")
     if args.golden:
-        rows = {k: v[:8] for k, v in graph.real.items()}
+        # A stack of image frames is tens of thousands of floats: two rows keep the JSON near a megabyte.
+        n = 2 if graph.props.get("ctdg.state_kind") == "image" else 8
+        rows = {k: v[:n] for k, v in graph.real.items()}
         expected = torch_outputs(graph, rows)
         # tolist(): float32 values become the same doubles as before, int64 actions JSON integers
         as_json = lambda a: {"shape": list(a.shape), "data": a.ravel().tolist()}

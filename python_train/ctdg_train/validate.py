@@ -3,7 +3,10 @@
 Runs the model with ONNX Runtime on every (observed transition, ground-truth counterfactual)
 pair of the dataset and prints the MAE of the counterfactual next frame and reward, beside the
 copy-the-factual baseline (s'_{t+1} = S_{t+1}, r'_{t+1} = r_{t+1}). Use a dataset collected with
-a seed the model was not trained on.
+a seed the model was not trained on. For image states the pixel MAE (values in [0, 1]) is given
+over the whole frame and over the foreground only (pixels where the true or the factual frame
+differs from the background, the per-pixel median of the dataset's frames): on rendered frames
+the moving parts cover few pixels, so a copy already scores a small whole-frame MAE.
 
     python -m ctdg_train validate MODEL.onnx DATA.mcap
 """
@@ -43,10 +46,43 @@ def check_compatible(model_meta: dict[str, str], data_meta: dict[str, str]) -> N
             raise ValueError(f"model ctdg.{key} is {m!r} but the dataset's {key} is {d!r}")
 
 
+def score_images(session: ort.InferenceSession, ds, batch_size: int) -> dict[str, float]:
+    import torch
+
+    from .s_ctdg_image import Pairs
+
+    pairs = Pairs(ds, np.arange(len(ds)))
+    if len(pairs) == 0:
+        raise ValueError("the dataset has no ground-truth counterfactuals to score against")
+    background = (np.median(pairs.pixels.numpy(), axis=0) / 255.0).astype(np.float32)
+    sums = dict.fromkeys(("all", "copy_all", "fg", "copy_fg", "fg_pixels", "reward", "copy_reward"), 0.0)
+    for i in range(0, len(pairs), batch_size):
+        b = {k: v.numpy() for k, v in pairs.batch(torch.arange(i, min(i + batch_size, len(pairs)))).items()}
+        cf, reward = session.run(["cf_next_state", "cf_reward"], {k: b[k] for k in INPUTS})
+        err, copy = np.abs(cf - b["cf_next_state"]), np.abs(b["next_state"] - b["cf_next_state"])
+        fg = np.broadcast_to(((b["cf_next_state"] != background) | (b["next_state"] != background)).any(1, keepdims=True),
+                             err.shape)
+        sums["all"] += err.sum()
+        sums["copy_all"] += copy.sum()
+        sums["fg"] += err[fg].sum()
+        sums["copy_fg"] += copy[fg].sum()
+        sums["fg_pixels"] += fg.sum()
+        sums["reward"] += np.abs(reward - b["cf_reward"]).sum()
+        sums["copy_reward"] += np.abs(b["reward"] - b["cf_reward"]).sum()
+    n, values, fg = len(pairs), len(pairs) * background.size, max(sums["fg_pixels"], 1.0)
+    return {"pairs": n, "mae_state": float(sums["all"] / values), "mae_reward": float(sums["reward"] / n),
+            "copy_mae_state": float(sums["copy_all"] / values), "copy_mae_reward": float(sums["copy_reward"] / n),
+            "mae_state_fg": float(sums["fg"] / fg), "copy_mae_state_fg": float(sums["copy_fg"] / fg),
+            "foreground_share": float(sums["fg_pixels"] / values)}
+
+
 def score(model_path: str, data_path: str, batch_size: int = 4096) -> dict[str, float]:
     session = ort.InferenceSession(model_path, providers=["CPUExecutionProvider"])
-    ds = read_dataset(data_path)
+    image = session.get_modelmeta().custom_metadata_map.get("ctdg.state_kind") == "image"
+    ds = read_dataset(data_path, frames=image)
     check_compatible(session.get_modelmeta().custom_metadata_map, ds.metadata)
+    if image:
+        return score_images(session, ds, min(batch_size, 64))
     pairs = counterfactual_pairs(ds)
     n = len(pairs["state"])
     if n == 0:
@@ -72,5 +108,8 @@ def main(args: Args) -> None:
     print(f"model           MAE state {m['mae_state']:.6f}  reward {m['mae_reward']:.6f}")
     print(f"copy-the-factual MAE state {m['copy_mae_state']:.6f}  reward {m['copy_mae_reward']:.6f}")
     print(f"state MAE ratio model / copy: {m['mae_state'] / m['copy_mae_state']:.4f}")
+    if "mae_state_fg" in m:
+        print(f"foreground ({m['foreground_share']:.2%} of the pixels): model {m['mae_state_fg']:.6f}, "
+              f"copy {m['copy_mae_state_fg']:.6f}")
     if args.json:
         write_atomically(args.json, json.dumps({"model": args.model, "data": args.data, **m}, indent=2) + "\n")

@@ -94,3 +94,18 @@ def test_ctdg_infer_augments_images_and_matches_onnxruntime(run, tmp_path, backe
     generated = np.stack([after.frames[int(i)] for i in g.next_frame_id]).astype(int)
     assert np.abs(generated - frames.from_model(cf).astype(int)).max() <= 1
     np.testing.assert_allclose(g.reward, reward[:, 0], atol=1e-4)
+
+
+def test_validate_scores_images_beside_copy_on_all_pixels_and_the_foreground(run):
+    from ctdg_train import frames
+    from ctdg_train.dataset import read_dataset
+    from ctdg_train.validate import score
+
+    m = score(str(run / "s-ctdg.onnx"), str(run / "images.mcap"))
+    ds = read_dataset(run / "images.mcap", frames=True)
+    true = frames.to_model(np.stack([ds.frames[int(i)] for i in ds.cf_next_frame_id]))
+    factual = frames.to_model(np.stack([ds.frames[int(i)] for i in ds.next_frame_id[ds.cf_source]]))
+    assert m["pairs"] == len(ds.cf_source)
+    assert m["copy_mae_state"] == pytest.approx(np.abs(factual - true).mean(), rel=1e-5)
+    # the foreground is a small part of a rendered Acrobot frame, where a copy errs most
+    assert 0 < m["foreground_share"] < 0.2 and m["copy_mae_state_fg"] > 5 * m["copy_mae_state"]
