@@ -8,7 +8,7 @@
    and p99 per call); `cargo bench --bench policy` gives the Rust figure (target: at least 10x
    faster, and p99 at most 20 us).
 
-    .venv/bin/python benches/eval_compare.py [--policy models/acrobot/d3qn.onnx] [--episodes 20]
+    .venv/bin/python benches/eval_compare.py [--policy models/acrobot/cql.onnx] [--episodes 20]
 """
 
 import argparse
@@ -84,7 +84,7 @@ def rust_eval(binary: str, policy: str, episodes: int, parallel: int, seed: int)
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--policy", default=str(REPO / "models/acrobot/d3qn.onnx"))
+    parser.add_argument("--policy", default=str(REPO / "models/acrobot/cql.onnx"))
     parser.add_argument("--ctdg-infer", default=str(pathlib.Path(os.environ.get("CARGO_TARGET_DIR", REPO / "target")) / "release/ctdg-infer"))
     parser.add_argument("--episodes", type=int, default=20, help="episodes of the Python loop (Rust runs 50x as many)")
     parser.add_argument("--parallel", type=int, default=256)

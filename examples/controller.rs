@@ -1,5 +1,5 @@
 //! A controller: a fixed-rate loop that reads a sensor frame, keeps the frame stack, asks the
-//! shipped D3QN policy for an action and applies it. The native Acrobot stands in for the
+//! shipped Acrobot policy (a dueling Q-network trained by CQL) for an action and applies it. The native Acrobot stands in for the
 //! robot; the loop runs at 200 Hz for 2 000 ticks and prints the latency of each decision.
 //!
 //! ```sh
@@ -18,7 +18,7 @@ use ctdg_infer::{
 };
 
 fn main() -> Result<(), ctdg_infer::Error> {
-    let path = std::env::args().nth(1).unwrap_or_else(|| "models/acrobot/d3qn.onnx".into());
+    let path = std::env::args().nth(1).unwrap_or_else(|| "models/acrobot/cql.onnx".into());
     // Load once: a dense chain, run by the crate's own allocation-free engine (pure Rust).
     let mut policy = Policy::load(path.as_ref())?;
     let mut frames = policy.frame_stack(); // state [N_S, D] = [2, 6]

@@ -11,7 +11,7 @@
 //! ```no_run
 //! use ctdg_infer::{envs, eval, policy::Policy};
 //!
-//! let mut policy = Policy::load("models/acrobot/d3qn.onnx".as_ref())?;
+//! let mut policy = Policy::load("models/acrobot/cql.onnx".as_ref())?;
 //! let noise = policy.spec().noise; // the contract's `ctdg.noise`, parsed
 //! let mut env = envs::make("acrobot", 256)?;
 //! let report = eval::rollouts(&mut policy, env.as_mut(), &eval::RolloutOptions { episodes: 1000, seed: 0, noise })?;

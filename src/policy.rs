@@ -12,7 +12,7 @@
 //! ```no_run
 //! use ctdg_infer::policy::{Action, Policy};
 //!
-//! let mut policy = Policy::load("models/acrobot/d3qn.onnx".as_ref())?;
+//! let mut policy = Policy::load("models/acrobot/cql.onnx".as_ref())?;
 //! let mut frames = policy.frame_stack();
 //! frames.reset(&[1.0, 0.0, 1.0, 0.0, 0.0, 0.0]); // first frame, repeated N_S times
 //! match policy.act(frames.state())? {

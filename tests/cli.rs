@@ -203,7 +203,8 @@ struct GoldenTensor {
     data: Vec<f32>,
 }
 
-/// Every shipped counterfactual model: (model, golden file), S-CTDG and WRe-CTDG per env.
+/// Every shipped counterfactual model: (model, golden file), S-CTDG and WRe-CTDG per env and
+/// the image S-CTDG of Acrobot.
 fn shipped_counterfactual_models() -> Vec<(PathBuf, PathBuf)> {
     let mut found = Vec::new();
     for env in ["acrobot", "halfcheetah", "ant", "diabetes"] {
@@ -212,6 +213,7 @@ fn shipped_counterfactual_models() -> Vec<(PathBuf, PathBuf)> {
             found.push((dir.join(format!("{framework}.onnx")), dir.join(format!("{framework}.golden.json"))));
         }
     }
+    found.push((repo(IMAGE_MODEL), repo("models/acrobot/s-ctdg-image.golden.json")));
     found
 }
 
@@ -223,8 +225,14 @@ fn every_backend_matches_torch_on_every_shipped_model() {
         let info = ctdg_infer::onnx::ModelInfo::read(&model).unwrap();
         let name = model.strip_prefix(repo("models")).unwrap().display().to_string();
         // Relative tolerances: 1e-4 on the CPU; 1e-3 on CUDA, whose matrix products may use TF32.
-        // Every shipped counterfactual model is a graph of dense layers.
-        let mut choices = vec![(BackendChoice::Tract, 1e-4), (BackendChoice::Dense, 1e-4)];
+        // Every shipped numeric counterfactual model is a graph of dense layers; the image
+        // model's convolutions are not, and the dense engines must say so.
+        let mut choices = vec![(BackendChoice::Tract, 1e-4)];
+        match backend::open(BackendChoice::Dense, &info, &BackendOptions::default()) {
+            Ok(_) if info.get("ctdg.state_kind") == Some("image") => panic!("{name}: the dense engine took convolutions"),
+            Err(e) if info.get("ctdg.state_kind") == Some("image") => assert!(e.to_string().contains("not a dense graph"), "{name}: {e}"),
+            _ => choices.push((BackendChoice::Dense, 1e-4)),
+        }
         let ort_missing = backend::open(BackendChoice::OrtCpu, &info, &BackendOptions::default()).is_err();
         if ort_missing {
             assert!(std::env::var_os("CTDG_REQUIRE_ORT").is_none(), "ONNX Runtime required but not found");
@@ -611,7 +619,7 @@ fn output_is_byte_identical_across_thread_counts_and_runs() {
     assert!(one == run("again.mcap", "1"), "the output differs between two runs");
 }
 
-const D3QN: &str = "models/acrobot/d3qn.onnx";
+const D3QN: &str = "models/acrobot/cql.onnx";
 
 #[derive(serde::Deserialize)]
 struct PolicyGolden {
@@ -622,7 +630,7 @@ struct PolicyGolden {
 #[test]
 fn the_policy_api_matches_torch_and_keeps_its_frame_stack() {
     use ctdg_infer::policy::{Action, Policy};
-    let golden: PolicyGolden = serde_json::from_str(&fs::read_to_string(repo("models/acrobot/d3qn.golden.json")).unwrap()).unwrap();
+    let golden: PolicyGolden = serde_json::from_str(&fs::read_to_string(repo("models/acrobot/cql.golden.json")).unwrap()).unwrap();
     let states = &golden.inputs["state"];
     let q: Vec<f32> = serde_json::from_value(golden.outputs["q_values"]["data"].clone()).unwrap();
     let actions: Vec<u32> = serde_json::from_value(golden.outputs["action"]["data"].clone()).unwrap();
@@ -688,7 +696,7 @@ fn act_makes_no_allocation_and_agrees_with_tract_and_torch() {
     };
     let tract = BackendOptions { threads: Some(1), ..Default::default() };
     for (model, golden, output) in [
-        (D3QN, "models/acrobot/d3qn.golden.json", "q_values"),
+        (D3QN, "models/acrobot/cql.golden.json", "q_values"),
         ("models/halfcheetah/td3.onnx", "models/halfcheetah/td3.golden.json", "action"),
     ] {
         let golden: PolicyGolden = serde_json::from_str(&fs::read_to_string(repo(golden)).unwrap()).unwrap();
@@ -1378,4 +1386,133 @@ fn mutants_through_the_binary_exit_cleanly() {
         }
     }
     tally.check("binary");
+}
+
+// Image states (contract §1.3): the shipped CPU-sized image S-CTDG on the image demo, and
+// image datasets written here from the contract alone, frames encoded by the image crate.
+
+const IMAGE_MODEL: &str = "models/acrobot/s-ctdg-image.onnx";
+const IMAGE_DEMO: &str = "models/acrobot/demo-images.mcap";
+
+fn png_of(image: image::DynamicImage) -> Vec<u8> {
+    let mut png = std::io::Cursor::new(Vec::new());
+    image.write_to(&mut png, image::ImageFormat::Png).unwrap();
+    png.into_inner()
+}
+
+/// A 64x64 RGB frame whose pixels depend on `id`.
+fn frame_png(id: u64) -> Vec<u8> {
+    png_of(image::RgbImage::from_fn(64, 64, |x, y| image::Rgb([(x * 4) as u8, (y * 4) as u8, (id * 9) as u8])).into())
+}
+
+/// An Acrobot-shaped image dataset of `n` transitions, a stack of 2: frame 0, then per
+/// transition i its new frame i + 1; transition i names frames [i - 1, i] (frame 0 twice at
+/// the start) and i + 1. `frame(id, png)` may replace a frame's PNG or drop it (`None`).
+/// With `frames_first`, every frame is written before the first transition.
+fn write_image_dataset(path: &Path, n: u64, frames_first: bool, frame: impl Fn(u64, Vec<u8>) -> Option<Vec<u8>>) {
+    let file = std::io::BufWriter::new(fs::File::create(path).unwrap());
+    let mut w = mcap::WriteOptions::new().compression(None).create(file).unwrap();
+    let record = [
+        ("format_version", "1"), ("env", "Acrobot-v1"), ("state_kind", "image"), ("image_shape", "3,64,64"),
+        ("stack_len", "2"), ("action_space", "discrete:3"), ("noise", "none"), ("dt", "0.2"),
+    ];
+    let metadata = record.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect();
+    w.write_metadata(&mcap::records::Metadata { name: "ctdg.dataset".into(), metadata }).unwrap();
+    let images = w.add_schema("foxglove.CompressedImage", "protobuf", ctdg_infer::frames::FRAME_DESCRIPTORS).unwrap();
+    let frames = w.add_channel(images, "/ctdg/frames", "protobuf", &BTreeMap::new()).unwrap();
+    let schema = w.add_schema("ctdg.Transition", "protobuf", ctdg_infer::dataset::TRANSITION_DESCRIPTORS).unwrap();
+    let transitions = w.add_channel(schema, "/ctdg/transitions", "protobuf", &BTreeMap::new()).unwrap();
+    let write_frame = |w: &mut mcap::Writer<_>, id: u64| {
+        if let Some(data) = frame(id, frame_png(id)) {
+            let image = ctdg_infer::frames::CompressedImage { data, format: "png".into(), frame_id: id.to_string(), timestamp: None };
+            let header = mcap::records::MessageHeader { channel_id: frames, sequence: id as u32, log_time: id, publish_time: id };
+            w.write_to_known_channel(&header, &image.encode_to_vec()).unwrap();
+        }
+    };
+    let ids = if frames_first { 0..=n } else { 0..=0 };
+    ids.for_each(|id| write_frame(&mut w, id));
+    for i in 0..n {
+        if !frames_first {
+            write_frame(&mut w, i + 1);
+        }
+        let t = proto::Transition {
+            index: i,
+            step: i as u32,
+            state_frames: vec![i.saturating_sub(1), i],
+            next_frame_id: i + 1,
+            discrete_action: (i % 3) as u32,
+            reward: -1.0,
+            ..Default::default()
+        };
+        let header = mcap::records::MessageHeader { channel_id: transitions, sequence: i as u32, log_time: i + 1, publish_time: i + 1 };
+        w.write_to_known_channel(&header, &t.encode_to_vec()).unwrap();
+    }
+    w.finish().unwrap();
+}
+
+#[test]
+fn augments_image_states_and_writes_each_frame_before_the_transition_naming_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let third = dir.path().join("third.mcap");
+    write_image_dataset(&third, 30, false, |_, png| Some(png));
+    for (input, observed) in [(repo(IMAGE_DEMO), 200), (third, 30)] {
+        let output = dir.path().join("out.mcap");
+        augment_ok(&[IMAGE_MODEL, input.to_str().unwrap(), "-o", output.to_str().unwrap(), "--backend", "tract", "--factor", "3"]);
+        let (before, after) = (messages(&input), messages(&output));
+        let kept: Vec<_> = after.iter().filter(|m| !m.topic.contains("counterfactual")).cloned().collect();
+        assert_eq!(kept, before, "an input message was lost or changed");
+        let mut generated = std::collections::HashSet::new();
+        let mut counterfactuals = 0;
+        for Msg { topic, data, .. } in &after {
+            match topic.as_str() {
+                "/ctdg/counterfactual_frames" => {
+                    let image = ctdg_infer::frames::CompressedImage::decode(data.as_slice()).unwrap();
+                    assert_eq!(image.format, "png");
+                    let pixels = image::load_from_memory(&image.data).unwrap();
+                    assert_eq!((pixels.width(), pixels.height(), pixels.color()), (64, 64, image::ColorType::Rgb8));
+                    generated.insert(image.id().unwrap());
+                }
+                "/ctdg/counterfactuals" => {
+                    let t = proto::Transition::decode(data.as_slice()).unwrap();
+                    assert!(generated.contains(&t.next_frame_id), "counterfactual {} names a frame not written before it", t.index);
+                    assert!(t.next_frame_id >= 1 << 63 && t.state_frames.len() == 2 && t.state.is_empty());
+                    counterfactuals += 1;
+                }
+                _ => {}
+            }
+        }
+        assert_eq!((counterfactuals, generated.len()), (2 * observed, 2 * observed));
+    }
+}
+
+#[test]
+fn image_refusals_name_the_frame() {
+    let dir = tempfile::tempdir().unwrap();
+    let grey = png_of(image::GrayImage::new(64, 64).into());
+    let small = png_of(image::RgbImage::new(32, 64).into());
+    let cases: [(u64, Option<Vec<u8>>, &str); 4] = [
+        (5, None, "observed transition 4 names frame 5, which is not among the 1024 frames written last before it"),
+        (7, Some(small), "frame 7: 32x64 pixels of 3 channel(s); the dataset's image_shape is 3,64,64"),
+        (9, Some(grey), "frame 9: 64x64 pixels of 1 channel(s)"),
+        (3, Some(b"\x89PNG\r\n\x1a\n truncated".to_vec()), "frame 3: not a decodable PNG"),
+    ];
+    for (bad, replacement, needle) in cases {
+        let input = dir.path().join(format!("bad-{bad}.mcap"));
+        write_image_dataset(&input, 12, false, |id, png| if id == bad { replacement.clone() } else { Some(png) });
+        let output = dir.path().join("out.mcap");
+        refused(&["augment", IMAGE_MODEL, input.to_str().unwrap(), "-o", output.to_str().unwrap(), "--backend", "tract"], needle, dir.path());
+    }
+}
+
+#[test]
+fn the_frame_cache_bounds_how_far_back_a_transition_may_name_a_frame() {
+    let dir = tempfile::tempdir().unwrap();
+    // 41 frames before the first transition, which names frames 0 and 1.
+    let input = dir.path().join("frames-first.mcap");
+    write_image_dataset(&input, 40, true, |_, png| Some(png));
+    let output = dir.path().join("out.mcap");
+    let args = |cache: &'static str| ["augment", IMAGE_MODEL, input.to_str().unwrap(), "-o", output.to_str().unwrap(), "--backend", "tract", "--frame-cache", cache];
+    refused(&args("16"), "observed transition 0 names frame 0, which is not among the 16 frames written last before it", dir.path());
+    augment_ok(&args("41")[1..]);
+    assert!(output.exists());
 }

@@ -1,10 +1,10 @@
 """python -m ctdg_train {collect,subset,train,s-ctdg-image,wre-ctdg,dynamics,d3qn,td3,td3bc,cql,export,validate,evaluate,
-suite,study} [flags]; flags come from each Args dataclass."""
+suite,study,strips} [flags]; flags come from each Args dataclass."""
 
 import argparse
 
-from . import (collect, cql, d3qn, dynamics, evaluate, export, s_ctdg, s_ctdg_image, study, subset, suite, td3,
-               td3bc, validate, wre_ctdg)
+from . import (collect, cql, d3qn, dynamics, evaluate, export, s_ctdg, s_ctdg_image, strips, study, subset, suite,
+               td3, td3bc, validate, wre_ctdg)
 from .cli import add_dataclass_arguments, parse_into
 
 COMMANDS = {
@@ -23,6 +23,7 @@ COMMANDS = {
     "validate": (validate, "score an ONNX counterfactual model on a dataset's ground truth"),
     "evaluate": (evaluate, "run an ONNX policy in its real environment and print its return"),
     "suite": (suite, "collect, train, export and score both frameworks on every environment, resumably"),
+    "strips": (strips, "image strips of an augmented image dataset: observed, true and generated counterfactual frames"),
     "study": (study, "do counterfactuals make better offline policies? every data arm and learner, resumably"),
 }
 

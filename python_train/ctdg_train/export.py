@@ -34,8 +34,10 @@ OUTPUTS = ("cf_next_state", "cf_reward")
 WRE_OUTPUTS = (*OUTPUTS, "noise")  # WRe-CTDG also returns its abduced u_{t+1} (contract §2.1, optional)
 TERMINATED_OUTPUTS = (*OUTPUTS, "cf_terminated")  # with the optional termination probability (§2.1)
 BATCH = "batch"
-ATOL = 1e-4         # largest |onnxruntime - torch| allowed, counterfactual models
-POLICY_ATOL = 1e-5  # and policies
+# Largest |onnxruntime - torch| / (1 + |torch|) allowed: absolute near 0, relative for large
+# values (a Q-value of -60 is held to float32's 8 ulps there, not to an absolute 1e-5).
+ATOL = 1e-4         # counterfactual models
+POLICY_ATOL = 1e-5  # policies
 CHECKPOINTS = {"s-ctdg": s_ctdg.CHECKPOINT, "s-ctdg-image": s_ctdg_image.CHECKPOINT, "wre-ctdg": wre_ctdg.CHECKPOINT,
                "d3qn": d3qn.CHECKPOINT, "td3": td3.CHECKPOINT, "td3bc": td3bc.CHECKPOINT, "cql": cql.CHECKPOINT,
                "dynamics": dynamics.CHECKPOINT}
@@ -69,7 +71,7 @@ class Graph:
     real: dict[str, np.ndarray]  # real inputs from the run's data, at least 64 rows
     random_inputs: Callable[[int, np.random.Generator], dict[str, np.ndarray]]
     props: dict[str, str]        # metadata_props (contract §2.3)
-    atol: float
+    atol: float                  # of |onnxruntime - torch| / (1 + |torch|)
 
 
 class Greedy(nn.Module):
@@ -245,7 +247,7 @@ def torch_outputs(graph: Graph, inputs: dict[str, np.ndarray]) -> dict[str, np.n
 
 
 def check_parity(graph: Graph, proto: onnx.ModelProto) -> float:
-    """Largest |onnxruntime - torch| over random and real inputs at batch sizes 1 and 64.
+    """Largest |onnxruntime - torch| / (1 + |torch|) over random and real inputs at batch sizes 1 and 64.
     Integer outputs (D3QN's argmax) must agree exactly: a flip would need two Q-values within
     rounding of each other, which random and real states do not produce."""
     session = ort.InferenceSession(proto.SerializeToString(), providers=["CPUExecutionProvider"])
@@ -263,9 +265,10 @@ def check_parity(graph: Graph, proto: onnx.ModelProto) -> float:
                     if not np.array_equal(got[k], expected[k]):
                         raise RuntimeError(f"{k}: onnxruntime and torch disagree: not writing the model")
                 else:
-                    worst = max(worst, float(np.abs(got[k] - expected[k]).max()))
+                    worst = max(worst, float((np.abs(got[k] - expected[k]) / (1 + np.abs(expected[k]))).max()))
     if worst > graph.atol:
-        raise RuntimeError(f"onnxruntime differs from torch by {worst:.3g} > {graph.atol}: not writing the model")
+        raise RuntimeError(f"onnxruntime differs from torch by {worst:.3g} > {graph.atol} (relative to 1 + |torch|): "
+                           "not writing the model")
     return worst
 
 
@@ -302,7 +305,7 @@ def main(args: Args) -> None:
     out = Path(args.out)
     write_atomically(out, proto.SerializeToString())
     print(f"wrote {out} ({kind}{f' ensemble of {len(kinds)}' if len(kinds) > 1 else ''}, opset {args.opset}, model_id {graph.props['ctdg.model_id']}, "
-          f"max |onnxruntime - torch| {worst:.2g})")
+          f"max |onnxruntime - torch| / (1 + |torch|) {worst:.2g})")
     if args.golden:
         # A stack of image frames is tens of thousands of floats: two rows keep the JSON near a megabyte.
         n = 2 if graph.props.get("ctdg.state_kind") == "image" else 8

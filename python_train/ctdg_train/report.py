@@ -16,6 +16,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 from .checkpoint import write_atomically  # noqa: E402
 from .suite import COLLECT_ENV_FLAGS, S_CTDG_ENV_FLAGS, runs, s_ctdg_settings  # noqa: E402
 
+IMAGE_SECTION = "## Image states"  # from here on RESULTS.md is not the suite's (see write_report)
+
 # log.csv columns drawn per framework: (panel title, columns)
 PANELS = {
     "s-ctdg": [("loss (Eq. 4.10)", ["train_loss"]),
@@ -127,4 +129,7 @@ def write_report(args, out: Path, results: list[dict], report: Path) -> None:
         logs = [read_log(run / "log.csv") for run in runs(args, r["env"], r["framework"], out)]
         plot_run(logs, r["framework"], f"{r['framework']} on {r['env']}", figures / name)
         lines += [f"![{r['framework']} on {r['env']}](figures/{name})", ""]
-    write_atomically(report / "RESULTS.md", "\n".join(lines))
+    # The image-state results are made by other commands (they say which); a rebuild keeps them.
+    previous = (report / "RESULTS.md").read_text() if (report / "RESULTS.md").exists() else ""
+    kept = previous[previous.find(IMAGE_SECTION):] if IMAGE_SECTION in previous else ""
+    write_atomically(report / "RESULTS.md", "\n".join(lines) + ("\n" + kept if kept else ""))

@@ -94,6 +94,14 @@ def test_ctdg_infer_augments_images_and_matches_onnxruntime(run, tmp_path, backe
     generated = np.stack([after.frames[int(i)] for i in g.next_frame_id]).astype(int)
     assert np.abs(generated - frames.from_model(cf).astype(int)).max() <= 1
     np.testing.assert_allclose(g.reward, reward[:, 0], atol=1e-4)
+    # strips of the output: every generated transition has its ground truth on Acrobot
+    from PIL import Image
+
+    from ctdg_train.strips import triples
+
+    assert len(triples(after)) == len(g)
+    cli(["strips", str(out), "--out", str(tmp_path / "strips.png"), "--rows", "2", "--scale", "1"])
+    assert Image.open(tmp_path / "strips.png").size == (4 * 32 + 3 * 4, 2 * (32 + 4))
 
 
 def test_validate_scores_images_beside_copy_on_all_pixels_and_the_foreground(run):

@@ -866,7 +866,7 @@ mod tests {
 
     #[test]
     fn graphs_it_cannot_state_are_refused_with_the_reason() {
-        let info = ModelInfo::read(&repo("models/acrobot/d3qn.onnx")).unwrap();
+        let info = ModelInfo::read(&repo("models/acrobot/cql.onnx")).unwrap();
         // The D3QN's int64 argmax is outside this engine; its Q-values are not.
         let why = BatchedEngine::lower(&info, &["action".into()], 1).err().expect("refused");
         assert!(why.contains("ArgMax is not an op this engine has"), "{why}");

@@ -13,7 +13,7 @@
 //! use ctdg_infer::backend::{dense::DenseEngine, Engine, Input, Output};
 //! use ctdg_infer::onnx::ModelInfo;
 //!
-//! let info = ModelInfo::read("models/acrobot/d3qn.onnx".as_ref())?;
+//! let info = ModelInfo::read("models/acrobot/cql.onnx".as_ref())?;
 //! let mut engine = DenseEngine::lower(&info, "q_values").map_err(ctdg_infer::Error::Usage)?;
 //! let state = [0.0f32; 12]; // [1, N_S = 2, D = 6]
 //! let mut q = [Output::named("q_values")];

@@ -316,7 +316,7 @@ mod tests {
         assert!(s_ctdg.reason.starts_with("dense (CPU, batched") && s_ctdg.reason.contains("none here"), "{}", s_ctdg.reason);
         // The D3QN's int64 argmax, asked for, is in no dense engine.
         let argmax = BackendOptions { outputs: vec!["action".into()], ..Default::default() };
-        let d3qn = without_onnx_runtime(&model("models/acrobot/d3qn.onnx"), &argmax, passed()).unwrap();
+        let d3qn = without_onnx_runtime(&model("models/acrobot/cql.onnx"), &argmax, passed()).unwrap();
         assert_eq!(d3qn.engine.name(), "tract");
         for why in ["none here", "ArgMax is not an op this engine has", "not a dense chain"] {
             assert!(d3qn.reason.contains(why), "{why}: {}", d3qn.reason);
