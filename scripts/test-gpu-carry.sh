@@ -51,7 +51,9 @@ wheel "$src/.gpu-carry/download/$name" onnxruntime-gpu 1.31.1 \
 wheel="$src/.gpu-carry/download/$name"
 
 # Stand-ins for the release and test binaries (real ELF files, so strip works on them; the test
-# binary holds the test names and the CLI path, as the real one does).
+# binary holds the test names and the CLI path, as the real one does). Plan finds binaries under
+# $CARGO_TARGET_DIR: point it at them, not at the caller's real build (CI may set one).
+export CARGO_TARGET_DIR="$src/target"
 mkdir -p "$src/target/release/deps"
 cp "$(type -P true)" "$src/target/release/ctdg-infer"
 { cat "$(type -P true)"; printf '%s\n' every_backend_matches_torch_on_every_shipped_model ort_and_tract_agree \
