@@ -184,33 +184,54 @@ class Pairs:
                 "reward": self.reward[idx], "cf_reward": self.cf_reward[idx]}
 
 
+class ImageErrors:
+    """Pixel MAE of counterfactual frames over all pixels and over the foreground only (pixels
+    where the true or the factual frame differs from the background), each beside copying the
+    factual frame, and the reward's MAE, summed batch by batch. On rendered frames the links
+    cover few pixels, so the whole-frame MAE of a copy is already small: the foreground figures
+    are where the differences are. Training's validation and `validate` both score with it."""
+
+    def __init__(self, background: torch.Tensor):
+        self.background = background  # [C, H, W] in [0, 1]
+        self.pairs = 0
+        self.sums = dict.fromkeys(("all", "copy_all", "fg", "copy_fg", "fg_pixels", "reward", "copy_reward"), 0.0)
+
+    def add(self, cf, b: dict[str, torch.Tensor], reward) -> None:
+        """One batch: generated frames `cf` [B, C, H, W] and rewards [B, 1] against the pairs `b`
+        (Pairs.batch's fields)."""
+        err, copy = (cf - b["cf_next_state"]).abs(), (b["next_state"] - b["cf_next_state"]).abs()
+        fg = ((b["cf_next_state"] != self.background) | (b["next_state"] != self.background)).any(1, keepdim=True)
+        fg = fg.expand_as(err)
+        s = self.sums
+        s["all"] += err.sum().item()
+        s["copy_all"] += copy.sum().item()
+        s["fg"] += err[fg].sum().item()
+        s["copy_fg"] += copy[fg].sum().item()
+        s["fg_pixels"] += fg.sum().item()
+        s["reward"] += (reward - b["cf_reward"]).abs().sum().item()
+        s["copy_reward"] += (b["reward"] - b["cf_reward"]).abs().sum().item()
+        self.pairs += len(cf)
+
+    def figures(self) -> dict[str, float]:
+        s, n = self.sums, self.pairs
+        values, fg = n * self.background.numel(), max(self.sums["fg_pixels"], 1.0)
+        return {"mae_state": s["all"] / values, "copy_mae_state": s["copy_all"] / values,
+                "mae_state_fg": s["fg"] / fg, "copy_mae_state_fg": s["copy_fg"] / fg,
+                "mae_reward": s["reward"] / n, "copy_mae_reward": s["copy_reward"] / n,
+                "foreground_share": s["fg_pixels"] / values}
+
+
 @torch.no_grad()
 def evaluate(model: ImageSCTDG, pairs: Pairs, background: torch.Tensor, chunk: int = 256) -> dict[str, float]:
-    """Pixel MAE of the counterfactual frame over all pixels and over the foreground only (pixels
-    where the true or the factual frame differs from the background), each beside copying the
-    factual frame, and the reward's MAE. On rendered frames the links cover few pixels, so the
-    whole-frame MAE of a copy is already small: the foreground figures are where the
-    differences are."""
+    """ImageErrors of the model on every pair."""
     model.eval()
-    sums = dict.fromkeys(("all", "copy_all", "fg", "copy_fg", "fg_pixels", "reward", "copy_reward"), 0.0)
+    errors = ImageErrors(background)
     for i in range(0, len(pairs), chunk):
         b = pairs.batch(torch.arange(i, min(i + chunk, len(pairs))))
         cf, r = model(b["state"], b["next_state"], b["action"], b["cf_action"])
-        err, copy = (cf - b["cf_next_state"]).abs(), (b["next_state"] - b["cf_next_state"]).abs()
-        fg = ((b["cf_next_state"] != background) | (b["next_state"] != background)).any(1, keepdim=True).expand_as(err)
-        sums["all"] += err.sum().item()
-        sums["copy_all"] += copy.sum().item()
-        sums["fg"] += err[fg].sum().item()
-        sums["copy_fg"] += copy[fg].sum().item()
-        sums["fg_pixels"] += fg.sum().item()
-        sums["reward"] += (r - b["cf_reward"]).abs().sum().item()
-        sums["copy_reward"] += (b["reward"] - b["cf_reward"]).abs().sum().item()
+        errors.add(cf, b, r)
     model.train()
-    n, values = len(pairs), len(pairs) * background.numel()
-    fg = max(sums["fg_pixels"], 1.0)
-    return {"mae_state": sums["all"] / values, "copy_mae_state": sums["copy_all"] / values,
-            "mae_state_fg": sums["fg"] / fg, "copy_mae_state_fg": sums["copy_fg"] / fg,
-            "mae_reward": sums["reward"] / n, "copy_mae_reward": sums["copy_reward"] / n}
+    return errors.figures()
 
 
 def background_of(pairs: Pairs, sample: int = 512) -> torch.Tensor:

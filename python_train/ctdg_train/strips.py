@@ -33,9 +33,13 @@ def triples(ds) -> list[tuple[int, int, int]]:
     """(observed next frame, true counterfactual, generated) frame ids, one per generated
     transition whose action has a recorded ground truth, in file order."""
     g, found = ds.generated, []
+    # each observed transition's ground-truth rows, so a generated row searches only its source's
+    order = np.argsort(ds.cf_source, kind="stable")
+    starts = np.searchsorted(ds.cf_source[order], np.arange(len(ds) + 1))
     for k in range(len(g)):
         src = int(g.source_index[k])
-        match = np.flatnonzero((ds.cf_source == src) & np.all(np.isclose(ds.cf_action, g.action[k]), axis=1))
+        rows = order[starts[src]:starts[src + 1]]
+        match = rows[np.all(np.isclose(ds.cf_action[rows], g.action[k]), axis=1)]
         if len(match):
             found.append((int(ds.next_frame_id[src]), int(ds.cf_next_frame_id[match[0]]), int(g.next_frame_id[k])))
     return found

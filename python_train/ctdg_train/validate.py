@@ -49,31 +49,17 @@ def check_compatible(model_meta: dict[str, str], data_meta: dict[str, str]) -> N
 def score_images(session: ort.InferenceSession, ds, batch_size: int) -> dict[str, float]:
     import torch
 
-    from .s_ctdg_image import Pairs
+    from .s_ctdg_image import ImageErrors, Pairs
 
     pairs = Pairs(ds, np.arange(len(ds)))
     if len(pairs) == 0:
         raise ValueError("the dataset has no ground-truth counterfactuals to score against")
-    background = (np.median(pairs.pixels.numpy(), axis=0) / 255.0).astype(np.float32)
-    sums = dict.fromkeys(("all", "copy_all", "fg", "copy_fg", "fg_pixels", "reward", "copy_reward"), 0.0)
+    errors = ImageErrors(torch.from_numpy((np.median(pairs.pixels.numpy(), axis=0) / 255.0).astype(np.float32)))
     for i in range(0, len(pairs), batch_size):
-        b = {k: v.numpy() for k, v in pairs.batch(torch.arange(i, min(i + batch_size, len(pairs)))).items()}
-        cf, reward = session.run(["cf_next_state", "cf_reward"], {k: b[k] for k in INPUTS})
-        err, copy = np.abs(cf - b["cf_next_state"]), np.abs(b["next_state"] - b["cf_next_state"])
-        fg = np.broadcast_to(((b["cf_next_state"] != background) | (b["next_state"] != background)).any(1, keepdims=True),
-                             err.shape)
-        sums["all"] += err.sum()
-        sums["copy_all"] += copy.sum()
-        sums["fg"] += err[fg].sum()
-        sums["copy_fg"] += copy[fg].sum()
-        sums["fg_pixels"] += fg.sum()
-        sums["reward"] += np.abs(reward - b["cf_reward"]).sum()
-        sums["copy_reward"] += np.abs(b["reward"] - b["cf_reward"]).sum()
-    n, values, fg = len(pairs), len(pairs) * background.size, max(sums["fg_pixels"], 1.0)
-    return {"pairs": n, "mae_state": float(sums["all"] / values), "mae_reward": float(sums["reward"] / n),
-            "copy_mae_state": float(sums["copy_all"] / values), "copy_mae_reward": float(sums["copy_reward"] / n),
-            "mae_state_fg": float(sums["fg"] / fg), "copy_mae_state_fg": float(sums["copy_fg"] / fg),
-            "foreground_share": float(sums["fg_pixels"] / values)}
+        b = pairs.batch(torch.arange(i, min(i + batch_size, len(pairs))))
+        cf, reward = session.run(["cf_next_state", "cf_reward"], {k: b[k].numpy() for k in INPUTS})
+        errors.add(torch.from_numpy(cf), b, torch.from_numpy(reward))
+    return {"pairs": len(pairs), **errors.figures()}
 
 
 def score(model_path: str, data_path: str, batch_size: int = 4096) -> dict[str, float]:
