@@ -1,15 +1,24 @@
 #!/usr/bin/env bash
-# Every test: the Rust crate's (unit, integration, doc), the GPU carry script's and python_train's (the
-# ctdg_infer module's among them: python_train/tests/test_module.py), after installing
-# what they need. ONNX Runtime tests are required here, not skipped (CTDG_REQUIRE_ORT).
+# Every test: the README's demo, the Rust crate's (unit, integration, doc), the GPU carry script's
+# and python_train's (the ctdg_infer module's among them: python_train/tests/test_module.py),
+# after installing what they need. ONNX Runtime tests are required here, not skipped (CTDG_REQUIRE_ORT).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 # The module is built after the workspace's tests, which compile what it shares with them.
 CTDG_MODULE=later source scripts/setup.sh full
 export CTDG_REQUIRE_ORT=1
+# The README's first command, first: its build leaves tract out (scripts/demo.sh), and the
+# workspace's build below puts it back into target/release/ctdg-infer.
+scripts/demo.sh > /dev/null
 # The workspace: its dependencies are compiled once, with the features the module needs too, and
 # the module's build below compiles the binding crate alone (whose tests are Python's).
 cargo test --release --locked --workspace
+# The demo's output is the full build's, byte for byte.
+bin="${CARGO_TARGET_DIR:-target}/release/ctdg-infer"
+demo="$(mktemp -d)"
+trap 'rm -rf "$demo"' EXIT
+"$bin" augment models/acrobot/s-ctdg.onnx models/acrobot/demo.mcap -o "$demo/full.mcap" > /dev/null 2>&1
+cmp demo.augmented.mcap "$demo/full.mcap"
 install_ctdg_infer
 # The GPU machine's carry plan: its split and reassembly, on synthetic parts (no network).
 scripts/test-gpu-carry.sh

@@ -333,57 +333,111 @@ pub fn ceiling(backends: &[BackendChoice], options: &BackendOptions) -> Result<C
 /// Runs `info`'s model on `choice` at batch size `batch` for about `seconds` after a warm-up,
 /// with inputs of pseudo-random values in [-1, 1).
 pub fn measure(info: &ModelInfo, choice: BackendChoice, options: &BackendOptions, batch: usize, seconds: f64) -> Result<Measurement> {
-    // Batch 1 is served the way a controller is: a plan built for exactly one row.
-    let options = BackendOptions { fixed_batch: (batch == 1).then_some(1), ..options.clone() };
-    let mut engine = backend::open(choice, info, &options)?.engine;
-    let shapes: Vec<Vec<usize>> = info
-        .inputs
-        .iter()
-        .map(|input| {
-            let dims = input.shape.as_deref().unwrap_or_default();
-            std::iter::once(Ok(batch))
-                .chain(dims.iter().skip(1).map(|d| match d {
-                    Dim::Fixed(n) => Ok(*n as usize),
-                    Dim::Symbol(s) => Err(Error::Usage(format!("input `{}` has a symbolic dimension `{s}` besides the batch", input.name))),
-                }))
-                .collect()
-        })
-        .collect::<Result<_>>()?;
-    let data: Vec<Vec<f32>> = shapes
-        .iter()
-        .map(|shape| (0..shape.iter().product::<usize>()).map(|i| ((i * 7919 % 2000) as f32 / 1000.0) - 1.0).collect())
-        .collect();
-    let inputs: Vec<Input> = info
-        .inputs
-        .iter()
-        .zip(shapes.iter().zip(&data))
-        .map(|(t, (shape, data))| Input { name: &t.name, shape, data })
-        .collect();
-    // Every float output (a D3QN's int64 `action` is its `q_values`' argmax: nothing more to time).
-    let mut outputs: Vec<Output> = info.outputs.iter().filter(|t| t.dtype == "float").map(|t| Output::named(&t.name)).collect();
+    let mut trial = Trial::open(info, choice, options, batch)?;
+    trial.run_for(seconds)?;
+    Ok(trial.measurement())
+}
 
-    // Warm-up: the first runs pay for allocation, and CUDA's for kernel selection.
-    let warm = Instant::now();
-    for _ in 0..3 {
-        engine.run(&inputs, &mut outputs)?;
+/// Turns each backend's time is cut into by [`compare`].
+pub const TURNS: usize = 5;
+
+/// [`measure`] of every backend in `choices` at one batch size, their `seconds` each cut into
+/// [`TURNS`] turns taken in rotation, so that a machine whose speed drifts while it runs (a
+/// VM's host does) slows every backend alike and their figures compare. A backend that does
+/// not open is returned as its error, in its place.
+pub fn compare(info: &ModelInfo, choices: &[BackendChoice], options: &BackendOptions, batch: usize, seconds: f64) -> Vec<Result<Measurement>> {
+    let mut trials: Vec<Result<Trial>> = choices.iter().map(|&c| Trial::open(info, c, options, batch)).collect();
+    for _ in 0..TURNS {
+        for slot in trials.iter_mut() {
+            if let Ok(trial) = slot {
+                if let Err(e) = trial.run_for(seconds / TURNS as f64) {
+                    *slot = Err(e);
+                }
+            }
+        }
     }
-    let budget = Duration::from_secs_f64(seconds.max(warm.elapsed().as_secs_f64() / 3.0));
-    let mut times = Vec::new();
-    let started = Instant::now();
-    while started.elapsed() < budget || times.len() < 3 {
+    trials.into_iter().map(|t| t.map(|t| t.measurement())).collect()
+}
+
+/// One backend at one batch size: its engine, inputs and the times of its runs so far.
+struct Trial {
+    engine: Box<dyn backend::Engine>,
+    names: Vec<String>,
+    shapes: Vec<Vec<usize>>,
+    data: Vec<Vec<f32>>,
+    outputs: Vec<Output>,
+    batch: usize,
+    times: Vec<f64>,
+}
+
+impl Trial {
+    /// Opens the engine, makes the inputs and warms it up.
+    fn open(info: &ModelInfo, choice: BackendChoice, options: &BackendOptions, batch: usize) -> Result<Trial> {
+        // Batch 1 is served the way a controller is: a plan built for exactly one row.
+        let options = BackendOptions { fixed_batch: (batch == 1).then_some(1), ..options.clone() };
+        let engine = backend::open(choice, info, &options)?.engine;
+        let shapes: Vec<Vec<usize>> = info
+            .inputs
+            .iter()
+            .map(|input| {
+                let dims = input.shape.as_deref().unwrap_or_default();
+                std::iter::once(Ok(batch))
+                    .chain(dims.iter().skip(1).map(|d| match d {
+                        Dim::Fixed(n) => Ok(*n as usize),
+                        Dim::Symbol(s) => Err(Error::Usage(format!("input `{}` has a symbolic dimension `{s}` besides the batch", input.name))),
+                    }))
+                    .collect()
+            })
+            .collect::<Result<_>>()?;
+        let data = shapes
+            .iter()
+            .map(|shape| (0..shape.iter().product::<usize>()).map(|i| ((i * 7919 % 2000) as f32 / 1000.0) - 1.0).collect())
+            .collect();
+        let names = info.inputs.iter().map(|t| t.name.clone()).collect();
+        // Every float output (a D3QN's int64 `action` is its `q_values`' argmax: nothing more to time).
+        let outputs = info.outputs.iter().filter(|t| t.dtype == "float").map(|t| Output::named(&t.name)).collect();
+        let mut trial = Trial { engine, names, shapes, data, outputs, batch, times: Vec::new() };
+        // Warm-up: the first runs pay for allocation, and CUDA's for kernel selection.
+        for _ in 0..3 {
+            trial.run()?;
+        }
+        Ok(trial)
+    }
+
+    /// One timed run, in seconds.
+    fn run(&mut self) -> Result<f64> {
+        let inputs: Vec<Input> =
+            self.names.iter().zip(self.shapes.iter().zip(&self.data)).map(|(name, (shape, data))| Input { name, shape, data }).collect();
         let t = Instant::now();
-        engine.run(&inputs, &mut outputs)?;
-        times.push(t.elapsed().as_secs_f64());
+        self.engine.run(&inputs, &mut self.outputs)?;
+        Ok(t.elapsed().as_secs_f64())
     }
-    let total: f64 = times.iter().sum();
-    times.sort_by(f64::total_cmp);
-    let at = |q: f64| times[((times.len() - 1) as f64 * q).round() as usize] * 1e6;
-    Ok(Measurement {
-        backend: engine.name(),
-        batch,
-        runs: times.len(),
-        median_us: at(0.5),
-        p99_us: at(0.99),
-        rows_per_second: (batch * times.len()) as f64 / total,
-    })
+
+    /// Runs for about `seconds`, and at least three times.
+    fn run_for(&mut self, seconds: f64) -> Result<()> {
+        let started = Instant::now();
+        let budget = Duration::from_secs_f64(seconds);
+        let mut runs = 0;
+        while started.elapsed() < budget || runs < 3 {
+            let took = self.run()?;
+            self.times.push(took);
+            runs += 1;
+        }
+        Ok(())
+    }
+
+    fn measurement(&self) -> Measurement {
+        let total: f64 = self.times.iter().sum();
+        let mut times = self.times.clone();
+        times.sort_by(f64::total_cmp);
+        let at = |q: f64| times[((times.len() - 1) as f64 * q).round() as usize] * 1e6;
+        Measurement {
+            backend: self.engine.name(),
+            batch: self.batch,
+            runs: times.len(),
+            median_us: at(0.5),
+            p99_us: at(0.99),
+            rows_per_second: (self.batch * times.len()) as f64 / total,
+        }
+    }
 }

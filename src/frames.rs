@@ -22,7 +22,9 @@
 //! ```
 use std::collections::{HashMap, VecDeque};
 
-use image::{codecs::png::PngEncoder, ColorType, ExtendedColorType, ImageEncoder, ImageFormat};
+use std::io::Cursor;
+
+use png::{BitDepth, ColorType};
 
 use crate::error::{Error, Result};
 
@@ -101,15 +103,16 @@ impl Frame {
     /// with 8 bits a channel.
     pub fn decode(id: u64, png: &[u8], shape: FrameShape) -> Result<Frame> {
         let bad = |why: String| Error::Data(format!("frame {id}: {why}"));
-        let image = image::load_from_memory_with_format(png, ImageFormat::Png)
-            .map_err(|e| bad(format!("not a decodable PNG ({e})")))?;
-        let (w, h, color) = (image.width() as usize, image.height() as usize, image.color());
-        let channels = match color {
-            ColorType::L8 => 1,
-            ColorType::La8 => 2,
-            ColorType::Rgb8 => 3,
-            ColorType::Rgba8 => 4,
-            other => return Err(bad(format!("{other:?} pixels; the contract's frames have 8 bits a channel"))),
+        let (hwc, info) = decode_png(png).map_err(|e| bad(format!("not a decodable PNG ({e})")))?;
+        let (w, h) = (info.width as usize, info.height as usize);
+        let channels = match (info.color_type, info.bit_depth) {
+            (ColorType::Grayscale, BitDepth::Eight) => 1,
+            (ColorType::GrayscaleAlpha, BitDepth::Eight) => 2,
+            (ColorType::Rgb, BitDepth::Eight) => 3,
+            (ColorType::Rgba, BitDepth::Eight) => 4,
+            (color, depth) => {
+                return Err(bad(format!("{color:?} pixels of {} bits; the contract's frames have 8 bits a channel", depth as u8)))
+            }
         };
         if (channels, h, w) != (shape.channels, shape.height, shape.width) {
             return Err(bad(format!(
@@ -118,7 +121,6 @@ impl Frame {
             )));
         }
         // PNG rows are [H, W, C]; the model reads planes, [C, H, W].
-        let hwc = image.as_bytes();
         let mut chw = vec![0u8; hwc.len()];
         for (i, pixel) in hwc.chunks_exact(channels).enumerate() {
             for (c, &v) in pixel.iter().enumerate() {
@@ -127,6 +129,19 @@ impl Frame {
         }
         Ok(Frame(chw))
     }
+}
+
+/// The pixels of a PNG, [H, W, C], with its size and colour: palettes and grey levels of fewer
+/// than 8 bits expanded to 8 bits a channel, a transparency chunk to an alpha channel.
+fn decode_png(png: &[u8]) -> std::result::Result<(Vec<u8>, png::OutputInfo), png::DecodingError> {
+    let mut decoder = png::Decoder::new(Cursor::new(png));
+    decoder.set_transformations(png::Transformations::EXPAND);
+    let mut reader = decoder.read_info()?;
+    let size = reader.output_buffer_size().ok_or(png::DecodingError::LimitsExceeded)?;
+    let mut pixels = vec![0u8; size];
+    let info = reader.next_frame(&mut pixels)?;
+    pixels.truncate(info.buffer_size());
+    Ok((pixels, info))
 }
 
 /// Encodes a model's frame, [C, H, W] floats in [0, 1], as a PNG of 8 bits a channel: each
@@ -141,16 +156,22 @@ pub fn encode_png(chw: &[f32], shape: FrameShape) -> Vec<u8> {
         }
     }
     let color = match shape.channels {
-        1 => ExtendedColorType::L8,
-        2 => ExtendedColorType::La8,
-        3 => ExtendedColorType::Rgb8,
-        4 => ExtendedColorType::Rgba8,
+        1 => ColorType::Grayscale,
+        2 => ColorType::GrayscaleAlpha,
+        3 => ColorType::Rgb,
+        4 => ColorType::Rgba,
         n => panic!("{n} channels: a PNG has 1 to 4"),
     };
     let mut png = Vec::new();
-    PngEncoder::new(&mut png)
-        .write_image(&hwc, shape.width as u32, shape.height as u32, color)
-        .expect("encoding into memory does not fail");
+    let mut encoder = png::Encoder::new(&mut png, shape.width as u32, shape.height as u32);
+    encoder.set_color(color);
+    encoder.set_depth(BitDepth::Eight);
+    // Fast deflate, as an augment writes a frame per counterfactual; a filter chosen per row.
+    encoder.set_compression(png::Compression::Fast);
+    encoder.set_filter(png::Filter::Adaptive);
+    let mut writer = encoder.write_header().expect("encoding into memory does not fail");
+    writer.write_image_data(&hwc).expect("encoding into memory does not fail");
+    writer.finish().expect("encoding into memory does not fail");
     png
 }
 
@@ -251,8 +272,9 @@ mod tests {
         // channel c of pixel (y, x) holds 100 c + 10 y + x
         let chw: Vec<f32> = (0..3).flat_map(|c| (0..4).flat_map(move |y| (0..5).map(move |x| (100 * c + 10 * y + x) as f32 / 255.0))).collect();
         let png = encode_png(&chw, SHAPE);
-        let rgb = image::load_from_memory(&png).unwrap().to_rgb8();
-        assert_eq!(rgb.get_pixel(4, 3).0, [34, 134, 234]);
+        let (hwc, info) = decode_png(&png).unwrap();
+        assert_eq!((info.width, info.height, info.color_type, info.bit_depth), (5, 4, ColorType::Rgb, BitDepth::Eight));
+        assert_eq!(hwc[(3 * 5 + 4) * 3..][..3], [34, 134, 234]);
     }
 
     #[test]

@@ -53,8 +53,9 @@ struct Cli {
 
 #[derive(clap::Args)]
 struct BackendFlags {
-    /// auto (the fastest that opens: ort-cuda, ort-cpu, dense, tract), ort, ort-cuda, ort-cpu,
-    /// tract, or dense (pure Rust, for graphs of dense layers, as the shipped models are).
+    /// auto (the fastest that opens: ort-cuda, then dense where it outruns ort-cpu, ort-cpu,
+    /// dense, tract), ort, ort-cuda, ort-cpu, tract, or dense (pure Rust, for graphs of dense
+    /// layers, as the shipped models are).
     #[arg(long, default_value = "auto")]
     backend: BackendChoice,
     /// ONNX Runtime shared library (otherwise ORT_DYLIB_PATH, the Python wheel, the system).
@@ -99,7 +100,7 @@ enum Command {
         /// `all` (every backend that opens here) or a comma-separated list.
         #[arg(long, default_value = "all")]
         backend: String,
-        /// Seconds of timed runs per backend and batch size, after a warm-up.
+        /// Seconds of timed runs per backend and batch size, after a warm-up, in turns taken by the backends in rotation.
         #[arg(long, default_value_t = 5.0, value_parser = within(0.001, 3600.0))]
         seconds: f64,
         /// Print JSON instead of a table.
@@ -131,8 +132,8 @@ enum Command {
         /// Print JSON instead of text.
         #[arg(long)]
         json: bool,
-        /// tract (default for policies), ort-cpu, ort-cuda, ort, auto.
-        #[arg(long, default_value = "tract")]
+        /// tract (the default where built in, else dense), dense, ort-cpu, ort-cuda, ort, auto.
+        #[arg(long, default_value_t = backend::PORTABLE)]
         backend: BackendChoice,
         #[arg(long, value_name = "PATH")]
         ort_lib: Option<PathBuf>,
@@ -211,22 +212,28 @@ fn run(cli: Cli) -> Result<()> {
                 .filter(|c| matches!(c, BackendChoice::Tract | BackendChoice::OrtCpu | BackendChoice::Dense))
                 .collect();
             let peak = bench::peak(options.threads.unwrap_or_else(backend::cores));
-            let ceiling = bench::ceiling(if cpu.is_empty() { &[BackendChoice::Tract] } else { &cpu }, &options)?;
-            let mut rows = Vec::new();
+            let ceiling = bench::ceiling(if cpu.is_empty() { &[backend::PORTABLE] } else { &cpu }, &options)?;
             let mut skipped = Vec::new();
-            for choice in choices {
-                for &b in &batch {
-                    match bench::measure(&info, choice, &options, b, seconds) {
-                        Ok(m) => rows.push(m),
+            // Backends side by side at each batch size, in turns (bench::compare); a row is kept
+            // with its backend's place in `choices`, the table's order.
+            let mut open: Vec<(usize, BackendChoice)> = choices.iter().copied().enumerate().collect();
+            let mut placed = Vec::new();
+            for &b in &batch {
+                let these: Vec<BackendChoice> = open.iter().map(|(_, c)| *c).collect();
+                for ((at, choice), result) in open.clone().into_iter().zip(bench::compare(&info, &these, &options, b, seconds)) {
+                    match result {
+                        Ok(m) => placed.push((at, m)),
                         // With `all`, a backend that cannot open here is reported, not fatal.
                         Err(e) if all => {
                             skipped.push(format!("{choice}: {e}"));
-                            break;
+                            open.retain(|(_, c)| *c != choice);
                         }
                         Err(e) => return Err(e.into()),
                     }
                 }
             }
+            placed.sort_by_key(|(at, m)| (*at, m.batch));
+            let rows: Vec<bench::Measurement> = placed.into_iter().map(|(_, m)| m).collect();
             if json {
                 let report = serde_json::json!({
                     "model": model, "flops_per_row": info.flops_per_row, "peak": peak, "ceiling": ceiling,

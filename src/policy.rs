@@ -79,9 +79,10 @@ pub struct Policy {
 
 impl Policy {
     /// Loads a policy for a controller: single states on the dense engine if the graph is a
-    /// dense chain, on tract otherwise ([`Policy::engine`] says which and why); batches on tract.
+    /// dense chain, on tract otherwise ([`Policy::engine`] says which and why); batches on tract
+    /// (on the dense engines in a build without the `tract` feature: [`backend::PORTABLE`]).
     pub fn load(path: &Path) -> Result<Policy> {
-        Policy::build(path, BackendChoice::Tract, &BackendOptions { threads: Some(1), ..Default::default() }, true)
+        Policy::build(path, backend::PORTABLE, &BackendOptions { threads: Some(1), ..Default::default() }, true)
     }
 
     /// Loads a policy on the backend `choice`, for single states and batches alike.

@@ -498,19 +498,25 @@ fn auto_takes_the_fastest_engine_that_opens_and_says_why() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("out.mcap");
     let o = out.to_str().unwrap();
+    // The S-CTDG's products are 461 columns wide on average: on a CPU with AVX-512 the batched
+    // dense engine outruns ONNX Runtime's CPU provider on them, elsewhere it comes after it.
+    let avx512 = ctdg_infer::backend::dense::Kernel::detect() == ctdg_infer::backend::dense::Kernel::Avx512;
     // No library at all: the dense engines, since the S-CTDG is a graph of dense layers.
     let run = ctdg(&["augment", MODEL, DEMO, "-o", o, "--ort-lib", "/nonexistent/libonnxruntime.so"]);
     assert!(run.status.success(), "{}", text(&run.stderr));
     let stderr = text(&run.stderr);
     assert!(stderr.contains("backend: dense (CPU, batched"), "{stderr}");
-    assert!(stderr.contains("ort-cuda unavailable: no usable ONNX Runtime library") && stderr.contains("ort-cpu unavailable"), "{stderr}");
+    assert!(stderr.contains("ort-cuda unavailable: no usable ONNX Runtime library"), "{stderr}");
+    assert_eq!(stderr.contains("ort-cpu unavailable"), !avx512, "{stderr}");
     assert!(text(&run.stdout).contains("backend dense"));
-    // A CPU-only library (the `onnxruntime` wheel the test command installs): its CPU provider.
+    // A CPU-only library (the `onnxruntime` wheel the test command installs): its CPU provider,
+    // or with AVX-512 the dense engine, saying why.
     let run = ctdg(&["augment", MODEL, DEMO, "-o", o]);
     if ort_or_skip(&run) {
         let stderr = text(&run.stderr);
         let cuda_here = stderr.contains("backend: ort-cuda");
-        assert!(cuda_here || (stderr.contains("backend: ort-cpu") && stderr.contains("no CUDA execution provider in ONNX Runtime")), "{stderr}");
+        let cpu = if avx512 { "products 461 columns wide on average, at least 256" } else { "backend: ort-cpu" };
+        assert!(cuda_here || (stderr.contains(cpu) && stderr.contains("no CUDA execution provider in ONNX Runtime")), "{stderr}");
     }
     // Asked for explicitly, CUDA is never replaced by the CPU.
     let before = listing(dir.path());
@@ -1391,20 +1397,30 @@ fn mutants_through_the_binary_exit_cleanly() {
 }
 
 // Image states (contract §1.3): the shipped CPU-sized image S-CTDG on the image demo, and
-// image datasets written here from the contract alone, frames encoded by the image crate.
+// image datasets written here from the contract alone, frames encoded here with the png crate
+// (other filter and compression settings than ctdg-infer's own encoder).
 
 const IMAGE_MODEL: &str = "models/acrobot/s-ctdg-image.onnx";
 const IMAGE_DEMO: &str = "models/acrobot/demo-images.mcap";
 
-fn png_of(image: image::DynamicImage) -> Vec<u8> {
-    let mut png = std::io::Cursor::new(Vec::new());
-    image.write_to(&mut png, image::ImageFormat::Png).unwrap();
-    png.into_inner()
+/// A PNG of 8-bit `pixels`, [H, W, C].
+fn png_of(width: u32, height: u32, color: png::ColorType, pixels: &[u8]) -> Vec<u8> {
+    let mut out = Vec::new();
+    let mut encoder = png::Encoder::new(&mut out, width, height);
+    encoder.set_color(color);
+    encoder.set_depth(png::BitDepth::Eight);
+    encoder.set_compression(png::Compression::Balanced);
+    encoder.set_filter(png::Filter::Paeth);
+    let mut writer = encoder.write_header().unwrap();
+    writer.write_image_data(pixels).unwrap();
+    writer.finish().unwrap();
+    out
 }
 
 /// A 64x64 RGB frame whose pixels depend on `id`.
 fn frame_png(id: u64) -> Vec<u8> {
-    png_of(image::RgbImage::from_fn(64, 64, |x, y| image::Rgb([(x * 4) as u8, (y * 4) as u8, (id * 9) as u8])).into())
+    let pixels: Vec<u8> = (0..64u64).flat_map(|y| (0..64u64).flat_map(move |x| [(x * 4) as u8, (y * 4) as u8, (id * 9) as u8])).collect();
+    png_of(64, 64, png::ColorType::Rgb, &pixels)
 }
 
 /// An Acrobot-shaped image dataset of `n` transitions, a stack of 2: frame 0, then per
@@ -1470,8 +1486,8 @@ fn augments_image_states_and_writes_each_frame_before_the_transition_naming_it()
                 "/ctdg/counterfactual_frames" => {
                     let image = ctdg_infer::frames::CompressedImage::decode(data.as_slice()).unwrap();
                     assert_eq!(image.format, "png");
-                    let pixels = image::load_from_memory(&image.data).unwrap();
-                    assert_eq!((pixels.width(), pixels.height(), pixels.color()), (64, 64, image::ColorType::Rgb8));
+                    let info = png::Decoder::new(std::io::Cursor::new(&image.data)).read_info().unwrap().info().clone();
+                    assert_eq!((info.width, info.height, info.color_type, info.bit_depth), (64, 64, png::ColorType::Rgb, png::BitDepth::Eight));
                     generated.insert(image.id().unwrap());
                 }
                 "/ctdg/counterfactuals" => {
@@ -1490,8 +1506,8 @@ fn augments_image_states_and_writes_each_frame_before_the_transition_naming_it()
 #[test]
 fn image_refusals_name_the_frame() {
     let dir = tempfile::tempdir().unwrap();
-    let grey = png_of(image::GrayImage::new(64, 64).into());
-    let small = png_of(image::RgbImage::new(32, 64).into());
+    let grey = png_of(64, 64, png::ColorType::Grayscale, &[0; 64 * 64]);
+    let small = png_of(32, 64, png::ColorType::Rgb, &[0; 32 * 64 * 3]);
     let cases: [(u64, Option<Vec<u8>>, &str); 4] = [
         (5, None, "observed transition 4 names frame 5, which is not among the 1024 frames written last before it"),
         (7, Some(small), "frame 7: 32x64 pixels of 3 channel(s); the dataset's image_shape is 3,64,64"),

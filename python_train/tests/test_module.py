@@ -69,8 +69,14 @@ def dynamics_model(tmp_path_factory, dataset_path):
 
 def check_generate(path, backend: str):
     model = ctdg_infer.Counterfactual(path, backend=backend)
-    # `auto` finds the onnxruntime wheel of this interpreter.
-    assert model.backend in ((backend,) if backend != "auto" else ("ort-cpu", "ort-cuda")), model.backend_reason
+    # `auto` finds the onnxruntime wheel of this interpreter, or, on a CPU with AVX-512, takes the
+    # batched dense engine for a graph of wide products (the backend layer's `auto` rule).
+    if backend != "auto":
+        assert model.backend == backend, model.backend_reason
+    elif model.backend == "dense":
+        assert "columns wide on average, at least 256" in model.backend_reason, model.backend_reason
+    else:
+        assert model.backend in ("ort-cpu", "ort-cuda"), model.backend_reason
     rows = 8 if model.metadata["ctdg.state_kind"] == "image" else 257
     inputs = random_inputs(model, rows, seed=len(str(path)))
     reference = session(path)

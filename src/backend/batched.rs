@@ -80,28 +80,35 @@ enum Op {
 }
 
 /// A weight [k, n] in panels of `nr` columns, each [k][nr] (the last padded with zeros), the
-/// order in which the microkernel reads them.
+/// order in which the microkernel reads them. The panels start on a cache line (64 bytes), so
+/// that no vector load of a row spans two lines.
 #[derive(Debug)]
 struct Packed {
     k: usize,
     n: usize,
     nr: usize,
     data: Vec<f32>,
+    /// Where the panels start in `data`: its first float on a cache line.
+    start: usize,
 }
 
 impl Packed {
     fn new(k: usize, n: usize, nr: usize, w: impl Fn(usize, usize) -> f32) -> Packed {
-        let mut data = Vec::with_capacity(k * n.next_multiple_of(nr));
+        const LINE: usize = 64 / std::mem::size_of::<f32>();
+        let mut data = Vec::<f32>::with_capacity(k * n.next_multiple_of(nr) + LINE);
+        // The buffer never grows past its capacity, so it never moves and `start` stays true.
+        let start = data.as_ptr().align_offset(64).min(LINE);
+        data.resize(start, 0.0);
         for panel in 0..n.div_ceil(nr) {
             for i in 0..k {
                 data.extend((panel * nr..(panel + 1) * nr).map(|j| if j < n { w(i, j) } else { 0.0 }));
             }
         }
-        Packed { k, n, nr, data }
+        Packed { k, n, nr, data, start }
     }
 
     fn panel(&self, p: usize) -> &[f32] {
-        &self.data[p * self.k * self.nr..(p + 1) * self.k * self.nr]
+        &self.data[self.start + p * self.k * self.nr..self.start + (p + 1) * self.k * self.nr]
     }
 }
 
@@ -122,8 +129,9 @@ impl Value {
 /// block's values (a few hundred KB for 512-wide layers) stay in the core's L2 cache.
 const BLOCK_ROWS: usize = 96;
 
-/// Fewer rows than this per thread are run on one thread.
-const MIN_ROWS_PER_THREAD: usize = 192;
+/// Fewer rows than this per thread are run on fewer threads: below it, starting a thread costs
+/// more than its share of the work saves.
+const MIN_ROWS_PER_THREAD: usize = 24;
 
 /// Buffers of one thread, sized at the first run and reused.
 #[derive(Default)]
@@ -245,6 +253,23 @@ impl BatchedEngine {
         }
         let scratch = (0..threads.max(1)).map(|_| Scratch::default()).collect();
         Ok(BatchedEngine { kernel, inputs, ops, widths, needed, outputs, scratch })
+    }
+
+    /// The output width of its matrix products, averaged with their multiply-adds as weights:
+    /// how fully they fill the microkernel's tiles (0 for a graph without one).
+    pub fn product_width(&self) -> f64 {
+        let (work, weighted) = self.ops.iter().fold((0.0, 0.0), |(work, weighted), op| match op {
+            Op::Dense { weight, .. } => {
+                let macs = (weight.k * weight.n) as f64;
+                (work + macs, weighted + macs * weight.n as f64)
+            }
+            _ => (work, weighted),
+        });
+        if work > 0.0 {
+            weighted / work
+        } else {
+            0.0
+        }
     }
 
     pub fn kernel(&self) -> Kernel {
@@ -754,10 +779,13 @@ impl Engine for BatchedEngine {
             output.data.clear();
             output.data.resize(rows * value.width(), 0.0);
         }
-        // Contiguous row ranges, whole tiles each, one per thread.
-        let mr = self.kernel.tile().0;
+        // Blocks of rows, claimed one at a time by whichever worker is free, so that a core the
+        // host slows down (a VM's often is) does fewer blocks instead of holding up the batch:
+        // at most BLOCK_ROWS, whole tiles, and at least one per thread.
         let threads = self.scratch.len().min(rows / MIN_ROWS_PER_THREAD).max(1);
-        let per = rows.div_ceil(threads).next_multiple_of(mr);
+        let mr = self.kernel.tile().0;
+        let block = BLOCK_ROWS.min(rows.div_ceil(threads).next_multiple_of(mr).max(mr));
+        let blocks = rows.div_ceil(block);
         let n_in = self.inputs.len();
         for scratch in &mut self.scratch[..threads] {
             scratch.values.resize_with(self.ops.len(), Vec::new);
@@ -765,46 +793,40 @@ impl Engine for BatchedEngine {
                 buffer.resize(BLOCK_ROWS * width, 0.0);
             }
         }
-        // Each thread's slice of each output.
-        let mut slices: Vec<Vec<&mut [f32]>> = (0..threads).map(|_| Vec::new()).collect();
+        // Each block's slice of each output.
+        let mut slices: Vec<Vec<&mut [f32]>> = (0..blocks).map(|_| Vec::with_capacity(wanted.len())).collect();
         for (output, &at) in outputs.iter_mut().zip(&wanted) {
             let width = self.outputs[at].1.width();
             let mut rest = output.data.as_mut_slice();
             for slice in slices.iter_mut() {
-                let (mine, others) = rest.split_at_mut((per * width).min(rest.len()));
+                let (mine, others) = rest.split_at_mut((block * width).min(rest.len()));
                 slice.push(mine);
                 rest = others;
             }
         }
+        let queue = std::sync::Mutex::new(slices.into_iter().enumerate());
         // The buffers are taken out for the run, so that the workers can share `self`.
         let mut scratch = std::mem::take(&mut self.scratch);
-        let (this, data, wanted) = (&*self, &data, &wanted);
-        let work = |t: usize, scratch: &mut Scratch, mut mine: Vec<&mut [f32]>| {
-            let (start, end) = (t * per, ((t + 1) * per).min(rows));
-            for at in (start..end).step_by(BLOCK_ROWS) {
-                let n = BLOCK_ROWS.min(end - at);
-                this.block(scratch, data, at, n);
-                for (slice, &o) in mine.iter_mut().zip(wanted) {
-                    let value = &this.outputs[o].1;
-                    let w = value.width();
-                    let source: &[f32] = if value.id < n_in {
-                        &data[value.id][at * w..(at + n) * w]
-                    } else {
-                        &scratch.values[value.id - n_in][..n * w]
-                    };
-                    slice[(at - start) * w..(at - start + n) * w].copy_from_slice(source);
-                }
+        let (this, data, wanted, queue) = (&*self, &data, &wanted, &queue);
+        let work = |scratch: &mut Scratch| loop {
+            let Some((b, mut mine)) = queue.lock().expect("no worker panics holding the queue").next() else { break };
+            let (at, n) = (b * block, block.min(rows - b * block));
+            this.block(scratch, data, at, n);
+            for (slice, &o) in mine.iter_mut().zip(wanted) {
+                let value = &this.outputs[o].1;
+                let w = value.width();
+                let source: &[f32] = if value.id < n_in { &data[value.id][at * w..(at + n) * w] } else { &scratch.values[value.id - n_in][..n * w] };
+                slice.copy_from_slice(source);
             }
         };
-        if threads == 1 {
-            work(0, &mut scratch[0], slices.pop().unwrap_or_default());
-        } else {
-            std::thread::scope(|s| {
-                for (t, (scratch, mine)) in scratch.iter_mut().zip(slices).enumerate() {
-                    s.spawn(move || work(t, scratch, mine));
-                }
-            });
-        }
+        // The calling thread is one of the workers.
+        let (first, others) = scratch.split_first_mut().expect("an engine has a scratch per thread");
+        std::thread::scope(|s| {
+            for scratch in others.iter_mut().take(threads - 1) {
+                s.spawn(move || work(scratch));
+            }
+            work(first);
+        });
         self.scratch = scratch;
         Ok(())
     }
@@ -813,6 +835,7 @@ impl Engine for BatchedEngine {
 #[cfg(test)]
 mod tests {
     use super::*;
+    #[cfg(feature = "tract")]
     use crate::backend::{tract::TractEngine, BackendOptions};
 
     fn repo(path: &str) -> std::path::PathBuf {
@@ -821,6 +844,7 @@ mod tests {
 
     /// Every shipped counterfactual model lowers, and on every kernel this CPU runs agrees with
     /// tract on the same inputs, over a batch that is not a whole number of tiles or blocks.
+    #[cfg(feature = "tract")]
     #[test]
     fn every_shipped_counterfactual_model_matches_tract_on_every_kernel() {
         for env in ["acrobot", "halfcheetah", "ant", "diabetes"] {

@@ -585,6 +585,7 @@ impl Engine for DenseEngine {
 #[cfg(test)]
 mod tests {
     use super::*;
+    #[cfg(feature = "tract")]
     use crate::backend::{tract::TractEngine, BackendOptions};
 
     fn tensor(name: &str, dims: &[i64], values: &[f32]) -> pb::TensorProto {
@@ -645,6 +646,7 @@ mod tests {
     /// Every op the lowering accepts, in one graph, against tract on the same file:
     /// [B, 2, 3] -> Flatten -> Gemm(transB, alpha, beta) -> Relu -> MatMul -> Add -> (c - x) -> / c
     /// -> Tanh -> Reshape -> Gemm -> Sigmoid -> x 2.5 -> [B, 4].
+    #[cfg(feature = "tract")]
     #[test]
     fn every_accepted_op_matches_tract() {
         let dir = tempfile::tempdir().unwrap();

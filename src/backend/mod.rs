@@ -1,5 +1,5 @@
 //! The backend layer: one narrow trait, [`Engine`], between a loaded model and whoever feeds
-//! it, with two general implementations: [`tract`] (pure Rust, always built, CPU) and `ort`
+//! it, with two general implementations: `tract` (pure Rust, CPU; feature `tract`) and `ort`
 //! (ONNX Runtime loaded from a shared library at run time, CPU or CUDA; feature `ort`), and two
 //! narrow pure-Rust ones for graphs of fully connected layers: [`dense`], one row at a time
 //! with no allocation (policies in controllers), and [`batched`], large batches of multi-input
@@ -28,7 +28,12 @@ pub mod batched;
 pub mod dense;
 #[cfg(feature = "ort")]
 pub mod ort;
+#[cfg(feature = "tract")]
 pub mod tract;
+
+/// The pure-Rust engine that runs any graph when it is built in (tract), else the dense engines:
+/// what a policy's batches and `eval` run on unless told otherwise.
+pub const PORTABLE: BackendChoice = if cfg!(feature = "tract") { BackendChoice::Tract } else { BackendChoice::Dense };
 
 /// A named, row-major float32 input.
 #[derive(Debug, Clone, Copy)]
@@ -71,8 +76,9 @@ pub trait Engine: Send {
 /// What the user asked for with `--backend`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum BackendChoice {
-    /// The fastest engine that opens: ONNX Runtime on CUDA, its CPU provider, the dense
-    /// engines, tract, in that order (see `auto` in the source for the measurements behind it).
+    /// The fastest engine that opens: ONNX Runtime on CUDA; the dense engines where they
+    /// outrun ONNX Runtime's CPU provider; that provider; the dense engines; tract (see `auto`
+    /// in the source for the rule and the measurements behind it).
     Auto,
     /// ONNX Runtime, on CUDA if it registers, otherwise on its CPU provider.
     Ort,
@@ -177,7 +183,6 @@ pub fn cores() -> usize {
 }
 
 /// An engine failure as a reason, without the `backend ...:` prefix of its display.
-#[cfg(feature = "ort")]
 fn reason(e: crate::Error) -> String {
     match e {
         crate::Error::Backend { why, .. } => why,
@@ -190,57 +195,114 @@ fn reason(e: crate::Error) -> String {
 /// [`batched::BatchedEngine`]; each falls back to the other, and a graph neither can state is
 /// refused with both reasons.
 fn dense_engine(model: &ModelInfo, options: &BackendOptions) -> Result<Selection> {
-    let threads = options.threads.unwrap_or_else(cores);
+    let (first, second): (Lowering, Lowering) =
+        if options.fixed_batch == Some(1) { (chain, batched_engine) } else { (batched_engine, chain) };
+    first(model, options)
+        .or_else(|a| second(model, options).map_err(|b| crate::Error::Backend { backend: "dense", why: format!("{a}; {b}") }))
+}
+
+/// A lowering of a graph onto one of the dense engines, or the reason it does not lower.
+type Lowering = fn(&ModelInfo, &BackendOptions) -> std::result::Result<Selection, String>;
+
+/// [`dense::DenseEngine`] for `model`, or why the graph is not a chain of dense layers.
+fn chain(model: &ModelInfo, options: &BackendOptions) -> std::result::Result<Selection, String> {
+    // The chain ends at one output: the one asked for, or the graph's first float output.
+    let output = match options.outputs.as_slice() {
+        [] => model.outputs.iter().find(|t| t.dtype == "float").map(|t| t.name.as_str()),
+        [one] => Some(one.as_str()),
+        many => return Err(format!("a chain computes one output, and {} were asked for", many.len())),
+    }
+    .ok_or("the graph has no float output")?;
+    let engine = dense::DenseEngine::lower(model, output).map_err(|why| format!("not a dense chain: {why}"))?;
     let kernels = dense::Kernel::detect().name();
-    let chain = || -> std::result::Result<Selection, String> {
-        // The chain ends at one output: the one asked for, or the graph's first float output.
-        let output = match options.outputs.as_slice() {
-            [] => model.outputs.iter().find(|t| t.dtype == "float").map(|t| t.name.as_str()),
-            [one] => Some(one.as_str()),
-            many => return Err(format!("a chain computes one output, and {} were asked for", many.len())),
-        }
-        .ok_or("the graph has no float output")?;
-        let engine = dense::DenseEngine::lower(model, output).map_err(|why| format!("not a dense chain: {why}"))?;
-        let reason = format!("dense (CPU, one row at a time, one thread, {kernels} kernels), computing `{output}`");
-        Ok(Selection { engine: Box::new(engine), reason })
-    };
-    let batched = || -> std::result::Result<Selection, String> {
-        let engine = batched::BatchedEngine::lower(model, &options.outputs, threads).map_err(|why| format!("not a dense graph: {why}"))?;
-        let reason = format!("dense (CPU, batched, {threads} thread(s), {kernels} kernels)");
-        Ok(Selection { engine: Box::new(engine), reason })
-    };
-    let (first, second): (&dyn Fn() -> _, &dyn Fn() -> _) =
-        if options.fixed_batch == Some(1) { (&chain, &batched) } else { (&batched, &chain) };
-    first().or_else(|a| second().map_err(|b| crate::Error::Backend { backend: "dense", why: format!("{a}; {b}") }))
+    let reason = format!("dense (CPU, one row at a time, one thread, {kernels} kernels), computing `{output}`");
+    Ok(Selection { engine: Box::new(engine), reason })
+}
+
+/// [`batched::BatchedEngine`] for `model`, or why the graph is not one of dense layers.
+fn batched_engine(model: &ModelInfo, options: &BackendOptions) -> std::result::Result<Selection, String> {
+    let threads = options.threads.unwrap_or_else(cores);
+    let engine = batched::BatchedEngine::lower(model, &options.outputs, threads).map_err(|why| format!("not a dense graph: {why}"))?;
+    let reason = format!("dense (CPU, batched, {threads} thread(s), {} kernels)", engine.kernel().name());
+    Ok(Selection { engine: Box::new(engine), reason })
 }
 
 /// The `auto` rule: the fastest engine that opens for this graph, in the order the
-/// measurements of `benches/RESULTS.md` rank them on the CPUs measured. ONNX Runtime on CUDA
-/// when its provider registers; otherwise ONNX Runtime's CPU provider when the library is
-/// found; otherwise the pure-Rust dense engines when the graph is one of dense layers;
-/// otherwise tract. Every step passed over is named in the reason.
+/// measurements of `benches/RESULTS.md` rank them on the CPUs measured (a 2-core AVX-512 Xeon,
+/// a 2-core AVX2 EPYC):
+/// 1. ONNX Runtime on CUDA, when its provider registers;
+/// 2. the dense engines, where they outrun ONNX Runtime's CPU provider: one row at a time
+///    through a chain of dense layers (a policy in a controller: 5 to 10 times faster on both
+///    CPUs), and, on a CPU with AVX-512, batches of a graph the batched engine lowers whose
+///    products are wide ([`WIDE_PRODUCTS`]: the counterfactual models' 256- and 512-wide trunks);
+/// 3. ONNX Runtime's CPU provider, when the library is found;
+/// 4. the dense engines, for any graph of dense layers;
+/// 5. tract.
+///
+/// Every step passed over is named in the reason.
 fn auto(model: &ModelInfo, options: &BackendOptions) -> Result<Selection> {
     let mut passed = Vec::new();
     #[cfg(feature = "ort")]
-    {
-        match ort::OrtEngine::load(model, ort::Device::Cuda, options) {
-            Ok(engine) => {
-                let reason = format!("ort-cuda: {}", engine.library());
-                return Ok(Selection { engine: Box::new(engine), reason });
-            }
-            Err(e) => passed.push(format!("ort-cuda unavailable: {}", reason(e))),
+    match ort::OrtEngine::load(model, ort::Device::Cuda, options) {
+        Ok(engine) => {
+            let reason = format!("ort-cuda: {}", engine.library());
+            return Ok(Selection { engine: Box::new(engine), reason });
         }
-        match ort::OrtEngine::load(model, ort::Device::Cpu, options) {
-            Ok(engine) => {
-                let reason = format!("ort-cpu: {} ({})", engine.library(), passed.join("; "));
-                return Ok(Selection { engine: Box::new(engine), reason });
-            }
-            Err(e) => passed.push(format!("ort-cpu unavailable: {}", reason(e))),
+        Err(e) => passed.push(format!("ort-cuda unavailable: {}", reason(e))),
+    }
+    match dense_first(model, options) {
+        Ok(selection) if passed.is_empty() => return Ok(selection),
+        Ok(selection) => return Ok(Selection { reason: format!("{} ({})", selection.reason, passed.join("; ")), ..selection }),
+        Err(why) => passed.push(why),
+    }
+    #[cfg(feature = "ort")]
+    match ort::OrtEngine::load(model, ort::Device::Cpu, options) {
+        Ok(engine) => {
+            let reason = format!("ort-cpu: {} ({})", engine.library(), passed.join("; "));
+            return Ok(Selection { engine: Box::new(engine), reason });
         }
+        Err(e) => passed.push(format!("ort-cpu unavailable: {}", reason(e))),
     }
     #[cfg(not(feature = "ort"))]
     passed.push("this build has no ONNX Runtime support (feature `ort`)".to_string());
     without_onnx_runtime(model, options, passed)
+}
+
+/// The mean output width of a graph's matrix products (weighted by their multiply-adds) from
+/// which the batched dense engine outruns ONNX Runtime's CPU provider with AVX-512: at batch 4096
+/// the shipped S-CTDG models (products about 460 wide) ran 1.2 to 1.4 times as fast, the
+/// policies (about 120) 0.9 times.
+pub const WIDE_PRODUCTS: f64 = 256.0;
+
+/// [`auto`]'s second step: the dense engine for `model` where it outruns ONNX Runtime's CPU
+/// provider, or why it does not.
+fn dense_first(model: &ModelInfo, options: &BackendOptions) -> std::result::Result<Selection, String> {
+    // Contained as every lowering is: a damaged graph is an error, not a crash.
+    if options.fixed_batch == Some(1) {
+        let selection = contain("dense", || chain(model, options).map_err(|why| crate::Error::Backend { backend: "dense", why }))
+            .map_err(|e| format!("dense passed over: {}", reason(e)))?;
+        return Ok(Selection { reason: format!("{}: a chain of dense layers, one row at a time", selection.reason), ..selection });
+    }
+    let kernel = dense::Kernel::detect();
+    if kernel != dense::Kernel::Avx512 {
+        return Err(format!("dense passed over for batches: this CPU's widest kernels are {}, not avx512f", kernel.name()));
+    }
+    let threads = options.threads.unwrap_or_else(cores);
+    let engine = contain("dense", || {
+        batched::BatchedEngine::lower(model, &options.outputs, threads)
+            .map_err(|why| crate::Error::Backend { backend: "dense", why: format!("not a dense graph: {why}") })
+    })
+    .map_err(|e| format!("dense passed over: {}", reason(e)))?;
+    let width = engine.product_width();
+    if width < WIDE_PRODUCTS {
+        return Err(format!(
+            "dense passed over: its products average {width:.0} columns, under the {WIDE_PRODUCTS:.0} from which it outruns ONNX Runtime"
+        ));
+    }
+    let reason = format!(
+        "dense (CPU, batched, {threads} thread(s), avx512f kernels): products {width:.0} columns wide on average, at least {WIDE_PRODUCTS:.0}"
+    );
+    Ok(Selection { engine: Box::new(engine), reason })
 }
 
 /// The pure-Rust end of [`auto`]'s rule, after the steps `passed` over: the dense engines,
@@ -253,23 +315,37 @@ fn without_onnx_runtime(model: &ModelInfo, options: &BackendOptions, mut passed:
         }
         Err(e) => {
             passed.push(e.to_string());
-            let engine = tract::TractEngine::load(model, options.threads.unwrap_or_else(cores), options)?;
-            let reason = format!("tract (CPU) [{} thread(s)] ({})", engine.threads(), passed.join("; "));
-            Ok(Selection { engine: Box::new(engine), reason })
+            #[cfg(feature = "tract")]
+            {
+                let engine = tract::TractEngine::load(model, options.threads.unwrap_or_else(cores), options)?;
+                let reason = format!("tract (CPU) [{} thread(s)] ({})", engine.threads(), passed.join("; "));
+                Ok(Selection { engine: Box::new(engine), reason })
+            }
+            #[cfg(not(feature = "tract"))]
+            Err(crate::Error::Backend {
+                backend: "auto",
+                why: format!("no engine of this build runs the graph: {}; {WITHOUT_TRACT}", passed.join("; ")),
+            })
         }
     }
 }
 
+#[cfg(not(feature = "tract"))]
+const WITHOUT_TRACT: &str = "this ctdg-infer was built without the `tract` feature (scripts/demo.sh leaves it out; \
+                             `cargo build --release` builds it)";
+
 /// Builds the engine for `choice`. `Auto` never fails for want of ONNX Runtime or a GPU: it
 /// takes the fastest engine that opens ([`auto`]'s rule) and says why in [`Selection::reason`].
 pub fn open(choice: BackendChoice, model: &ModelInfo, options: &BackendOptions) -> Result<Selection> {
-    let tract = |why: String| -> Result<Selection> {
-        let engine = tract::TractEngine::load(model, options.threads.unwrap_or_else(cores), options)?;
-        let why = format!("{why} [{} thread(s)]", engine.threads());
-        Ok(Selection { engine: Box::new(engine), reason: why })
-    };
     match choice {
-        BackendChoice::Tract => tract("tract (CPU): asked for with --backend tract".into()),
+        #[cfg(feature = "tract")]
+        BackendChoice::Tract => {
+            let engine = tract::TractEngine::load(model, options.threads.unwrap_or_else(cores), options)?;
+            let reason = format!("tract (CPU): asked for with --backend tract [{} thread(s)]", engine.threads());
+            Ok(Selection { engine: Box::new(engine), reason })
+        }
+        #[cfg(not(feature = "tract"))]
+        BackendChoice::Tract => Err(crate::Error::Backend { backend: "tract", why: WITHOUT_TRACT.into() }),
         BackendChoice::Dense => contain("dense", || dense_engine(model, options)),
         BackendChoice::Auto => auto(model, options),
         #[cfg(feature = "ort")]
@@ -305,8 +381,35 @@ mod tests {
         ModelInfo::read(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(path)).unwrap()
     }
 
+    /// `auto`'s second step on this CPU: a policy one row at a time goes to the dense chain on
+    /// every CPU; batches of a counterfactual model's wide products to the batched engine with
+    /// AVX-512 only; a policy's narrow products and a convolution graph never.
+    #[test]
+    fn auto_puts_the_dense_engines_first_where_they_are_faster() {
+        let one = BackendOptions { fixed_batch: Some(1), outputs: vec!["q_values".into()], ..Default::default() };
+        let policy = dense_first(&model("models/acrobot/cql.onnx"), &one).unwrap();
+        assert!(policy.reason.contains("one row at a time") && policy.reason.ends_with("a chain of dense layers, one row at a time"), "{}", policy.reason);
+        let batches = BackendOptions::default();
+        let avx512 = dense::Kernel::detect() == dense::Kernel::Avx512;
+        for env in ["acrobot", "halfcheetah", "ant"] {
+            let s_ctdg = dense_first(&model(&format!("models/{env}/s-ctdg.onnx")), &batches);
+            match (avx512, s_ctdg) {
+                (true, Ok(s)) => assert!(s.reason.contains("at least 256") && s.engine.name() == "dense", "{}", s.reason),
+                (false, Err(why)) => assert!(why.contains("not avx512f"), "{why}"),
+                (_, other) => panic!("{env}: {:?}", other.map(|s| s.reason)),
+            }
+        }
+        let narrow = dense_first(&model("models/acrobot/cql.onnx"), &batches).map(|s| s.reason).unwrap_err();
+        assert!(narrow.contains(if avx512 { "its products average 120 columns, under the 256" } else { "not avx512f" }), "{narrow}");
+        if avx512 {
+            let image = dense_first(&model("models/acrobot/s-ctdg-image.onnx"), &batches).map(|s| s.reason).unwrap_err();
+            assert!(image.contains("dense passed over: not a dense graph"), "{image}");
+        }
+    }
+
     /// Without ONNX Runtime, `auto` takes the dense engines for a graph of dense layers and
     /// tract for any other, naming what it passed over.
+    #[cfg(feature = "tract")]
     #[test]
     fn auto_without_onnx_runtime_takes_dense_then_tract() {
         let options = BackendOptions::default();
