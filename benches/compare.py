@@ -10,7 +10,7 @@ ops on the file's own weights (checked against onnxruntime before anything is ti
 
 Every pipeline is timed from start to finished file (model loading included, Python imports
 and process start-up excluded for Python; the whole process for `ctdg-infer`), `--repeats`
-times, median taken. Throughput is (observed + counterfactual) transitions written per second,
+times in rounds of one run of each pipeline, median taken. Throughput is (observed + counterfactual) transitions written per second,
 the definition of the `augment` summary line. torch, onnxruntime and ctdg-infer all get as many
 threads as there are cores.
 
@@ -264,39 +264,37 @@ class Row:
         return self.transitions / self.median
 
 
-def time_python(model_class, args, data: Path, work: Path, expected: int) -> Row:
-    seconds = []
-    for _ in range(args.repeats):
-        out = work / "python.augmented.mcap"
-        started = time.perf_counter()
-        observed, generated = python_augment(model_class, args.model, data, out, args.factor, args.batch, args.seed)
-        seconds.append(time.perf_counter() - started)
-        check_output(out, observed, expected, args.factor)
-        out.unlink()
-    return Row(f"Python + {model_class.name}", seconds, observed + generated)
+def run_python(model_class, args, data: Path, work: Path, expected: int) -> tuple[float, int]:
+    """One Python pipeline run: its seconds and the transitions it wrote."""
+    out = work / "python.augmented.mcap"
+    started = time.perf_counter()
+    observed, generated = python_augment(model_class, args.model, data, out, args.factor, args.batch, args.seed)
+    seconds = time.perf_counter() - started
+    check_output(out, observed, expected, args.factor)
+    out.unlink()
+    return seconds, observed + generated
 
 
-def time_ctdg_infer(backend: str, args, data: Path, work: Path, expected: int, commands: list[str]) -> Row | str:
-    """One `ctdg-infer augment` pipeline, or the reason it cannot run here."""
-    out = work / "ctdg-infer.augmented.mcap"
-    command = [str(args.ctdg_infer), "augment", str(args.model), str(data), "-o", str(out),
-               "--factor", str(args.factor), "--seed", str(args.seed), "--batch", str(args.batch),
-               "--backend", backend, "--threads", str(CORES)]
-    commands.append(shlex.join(command))
-    seconds, reported = [], []
-    for _ in range(args.repeats):
-        started = time.perf_counter()
-        result = subprocess.run(command, capture_output=True, text=True, env=child_env())
-        seconds.append(time.perf_counter() - started)
-        if result.returncode != 0:
-            return result.stderr.strip().splitlines()[-1] if result.stderr.strip() else f"exit status {result.returncode}"
-        match = re.search(r"(\d+) observed \+ (\d+) counterfactual .* (\d+) transitions/s", result.stdout)
-        observed, generated = int(match[1]), int(match[2])
-        reported.append(int(match[3]))
-        check_output(out, observed, expected, args.factor)
-        out.unlink()
-    note = f"{statistics.median(reported):,.0f}/s by its own summary line (excludes start-up and the validation pass)"
-    return Row(f"ctdg-infer augment --backend {backend}", seconds, observed + generated, note)
+def ctdg_infer_command(backend: str, args, data: Path, work: Path) -> list[str]:
+    return [str(args.ctdg_infer), "augment", str(args.model), str(data), "-o", str(work / "ctdg-infer.augmented.mcap"),
+            "--factor", str(args.factor), "--seed", str(args.seed), "--batch", str(args.batch),
+            "--backend", backend, "--threads", str(CORES)]
+
+
+def run_ctdg_infer(command: list[str], args, expected: int) -> tuple[float, int, int] | str:
+    """One `ctdg-infer augment` run: its seconds, the transitions it wrote and the rate of its
+    summary line; or the reason it cannot run here."""
+    started = time.perf_counter()
+    result = subprocess.run(command, capture_output=True, text=True, env=child_env())
+    seconds = time.perf_counter() - started
+    if result.returncode != 0:
+        return result.stderr.strip().splitlines()[-1] if result.stderr.strip() else f"exit status {result.returncode}"
+    match = re.search(r"(\d+) observed \+ (\d+) counterfactual .* (\d+) transitions/s", result.stdout)
+    observed, generated = int(match[1]), int(match[2])
+    out = Path(command[command.index("-o") + 1])
+    check_output(out, observed, expected, args.factor)
+    out.unlink()
+    return seconds, observed + generated, int(match[3])
 
 
 def check_output(out: Path, observed: int, expected: int, factor: int) -> None:
@@ -501,22 +499,43 @@ def main() -> None:
                  (("onnxruntime-python (CPUExecutionProvider)", ort_model), ("PyTorch (CPU, inference mode)", torch_model))]
     inference += ctdg_infer_bench(args, batch_rows, commands)
 
-    # The end-to-end pipelines, each --repeats times.
-    rows, unavailable = [], {}
+    # The end-to-end pipelines, each --repeats times, in rounds of one run of each, so that a
+    # machine whose speed drifts (a VM's host) slows every pipeline alike.
+    backends = ("tract", "dense", "ort-cpu")
+    seconds: dict[str, list[float]] = {}
+    written: dict[str, int] = {}
+    reported: dict[str, list[int]] = {backend: [] for backend in backends}
+    unavailable = {}
     with tempfile.TemporaryDirectory(prefix="ctdg-compare-") as work:
         work = Path(work)
-        for model_class in (OrtModel, TorchModel):
-            print(f"timing Python + {model_class.name}", file=sys.stderr)
-            rows.append(time_python(model_class, args, data, work, observed))
-        for backend in ("tract", "dense", "ort-cpu"):
-            print(f"timing ctdg-infer --backend {backend}", file=sys.stderr)
-            result = time_ctdg_infer(backend, args, data, work, observed, commands)
-            if isinstance(result, Row):
-                rows.append(result)
-            elif backend == "tract":
-                raise SystemExit(f"ctdg-infer --backend tract failed: {result}")
-            else:
-                unavailable[f"ctdg-infer augment --backend {backend}"] = result
+        commands_of = {backend: ctdg_infer_command(backend, args, data, work) for backend in backends}
+        commands += [shlex.join(command) for command in commands_of.values()]
+        for round in range(args.repeats):
+            print(f"round {round + 1} of {args.repeats}", file=sys.stderr)
+            for model_class in (OrtModel, TorchModel):
+                name = f"Python + {model_class.name}"
+                took, written[name] = run_python(model_class, args, data, work, observed)
+                seconds.setdefault(name, []).append(took)
+            for backend in backends:
+                name = f"ctdg-infer augment --backend {backend}"
+                if name in unavailable:
+                    continue
+                result = run_ctdg_infer(commands_of[backend], args, observed)
+                if isinstance(result, str):
+                    if backend == "tract":
+                        raise SystemExit(f"ctdg-infer --backend tract failed: {result}")
+                    unavailable[name] = result
+                    seconds.pop(name, None)
+                    continue
+                took, written[name], rate = result
+                seconds.setdefault(name, []).append(took)
+                reported[backend].append(rate)
+    rows = []
+    for name in seconds:
+        backend = name.removeprefix("ctdg-infer augment --backend ")
+        note = (f"{statistics.median(reported[backend]):,.0f}/s by its own summary line (excludes start-up and the "
+                f"validation pass)") if backend in reported else ""
+        rows.append(Row(name, seconds[name], written[name], note))
 
     load.append(os.getloadavg())
     section = report(args, data, observed, rows, unavailable, inference, batch_rows, load, commands)
