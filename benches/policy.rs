@@ -72,11 +72,13 @@ fn golden_states(path: &std::path::Path) -> Vec<f32> {
 /// (`Instant` costs about 20 ns of each), prints their p50, p90, p99 and p99.9, and returns p50.
 fn percentiles(name: &str, mut call: impl FnMut()) -> Duration {
     const CALLS: usize = 200_000;
-    let mut took: Vec<Duration> = Vec::with_capacity(CALLS);
-    for _ in 0..CALLS {
+    // Written before the loop (a value of nonzero bits, so not lazily zeroed pages), so that no
+    // timed call shares its time with a page fault of this buffer.
+    let mut took = vec![Duration::MAX; CALLS];
+    for t in took.iter_mut() {
         let started = Instant::now();
         call();
-        took.push(started.elapsed());
+        *t = started.elapsed();
     }
     took.sort_unstable();
     let at = |q: f64| took[((CALLS as f64 * q) as usize).min(CALLS - 1)];

@@ -137,8 +137,8 @@ const MIN_ROWS_PER_THREAD: usize = 24;
 #[derive(Default)]
 struct Scratch {
     values: Vec<Vec<f32>>,
-    /// One group of rows of the product's left operand, packed [k][mr].
-    group: Vec<f32>,
+    /// A block's rows of the product's left operand, packed in groups of `mr`, each [k][mr].
+    packed: Vec<f32>,
 }
 
 pub struct BatchedEngine {
@@ -497,53 +497,84 @@ impl Kernel {
     }
 }
 
-/// `c[rows, n] = relu?([a_1 ... a_p] · W + bias)`, the parts [rows, k_p] side by side, one
-/// microkernel tile after another: per group of `mr` rows, the group is packed once (gathering
-/// the parts) and every panel of W is streamed past it. Whole tiles are stored by the
-/// microkernel straight from its registers; the edges of `c` go through a tile of scratch.
+/// Rows of the inner dimension a weight panel is cut into when it has more: a panel's slice of
+/// `KC` rows (32 KiB of floats at the AVX-512 tile's 32 columns) stays in a core's 48 KiB L1
+/// cache while every group of a block's rows is multiplied by it.
+const KC: usize = 256;
+
+/// `c[rows, n] = relu?([a_1 ... a_p] · W + bias)`, the parts [rows, k_p] side by side. The
+/// block's rows are packed first, in groups of the microkernel's `mr` (gathering the parts, so
+/// they are never concatenated); then each panel of W, a slice of at most [`KC`] of its rows at
+/// a time, is multiplied by every group while it is in L1, the groups' sums carried in `c`
+/// from one slice to the next (the loop order of BLIS's kernels). `c` holds whole groups of
+/// rows (`rows` rounded up to `mr`: the rows past `rows` are scratch). A layer whose width is
+/// not whole panels (a head of a few outputs) keeps each group's sums in registers across all
+/// of k instead, its last panel's tile stored through a scratch tile.
 #[allow(clippy::too_many_arguments)]
-fn product(kernel: Kernel, parts: &[(&[f32], usize)], rows: usize, w: &Packed, bias: &[f32], relu: bool, c: &mut [f32], group: &mut Vec<f32>) {
+fn product(kernel: Kernel, parts: &[(&[f32], usize)], rows: usize, w: &Packed, bias: &[f32], relu: bool, c: &mut [f32], packed: &mut Vec<f32>) {
     let (mr, nr) = kernel.tile();
     let (k, n) = (w.k, w.n);
-    let mut edge = [0.0f32; 12 * 32];
-    for g in (0..rows).step_by(mr) {
-        let in_group = mr.min(rows - g);
-        group.clear();
-        group.resize(k * mr, 0.0);
+    let groups = rows.div_ceil(mr);
+    packed.clear();
+    packed.resize(groups * k * mr, 0.0);
+    for (g, group) in packed.chunks_exact_mut(k * mr).enumerate() {
+        let in_group = mr.min(rows - g * mr);
         let mut from = 0;
         for (a, width) in parts {
             for r in 0..in_group {
-                for (i, v) in a[(g + r) * width..(g + r + 1) * width].iter().enumerate() {
+                for (i, v) in a[(g * mr + r) * width..(g * mr + r + 1) * width].iter().enumerate() {
                     group[(from + i) * mr + r] = *v;
                 }
             }
             from += width;
         }
+    }
+    if n.is_multiple_of(nr) {
+        for k0 in (0..k).step_by(KC) {
+            let kk = KC.min(k - k0);
+            for p in 0..n / nr {
+                let slice = &w.panel(p)[k0 * nr..(k0 + kk) * nr];
+                let tile = Tile { bias: &bias[p * nr..(p + 1) * nr], relu, first: k0 == 0, last: k0 + kk == k };
+                for (g, group) in packed.chunks_exact(k * mr).enumerate() {
+                    microkernel(kernel, kk, &group[k0 * mr..], slice, &mut c[g * mr * n + p * nr..], n, tile);
+                }
+            }
+        }
+        return;
+    }
+    let mut edge = [0.0f32; 12 * 32];
+    for (g, group) in packed.chunks_exact(k * mr).enumerate() {
+        let in_group = mr.min(rows - g * mr);
         for p in 0..n.div_ceil(nr) {
             let cols = nr.min(n - p * nr);
-            let tile = Tile { bias: &bias[p * nr..(p + 1) * nr], relu };
-            if in_group == mr && cols == nr {
-                microkernel(kernel, k, group, w.panel(p), &mut c[g * n + p * nr..], n, tile);
+            let tile = Tile { bias: &bias[p * nr..(p + 1) * nr], relu, first: true, last: true };
+            if cols == nr {
+                microkernel(kernel, k, group, w.panel(p), &mut c[g * mr * n + p * nr..], n, tile);
             } else {
                 microkernel(kernel, k, group, w.panel(p), &mut edge, nr, tile);
                 for r in 0..in_group {
-                    c[(g + r) * n + p * nr..(g + r) * n + p * nr + cols].copy_from_slice(&edge[r * nr..r * nr + cols]);
+                    let at = (g * mr + r) * n + p * nr;
+                    c[at..at + cols].copy_from_slice(&edge[r * nr..r * nr + cols]);
                 }
             }
         }
     }
 }
 
-/// What a tile adds to its sums before it is stored.
+/// Where a tile's sums start and what is added to them before they are stored.
 #[derive(Clone, Copy)]
 struct Tile<'a> {
     /// The tile's `nr` columns of the bias.
     bias: &'a [f32],
     relu: bool,
+    /// The first slice of k: the sums start at zero, not at what `c` holds.
+    first: bool,
+    /// The last slice of k: the bias and the ReLU are applied on the store.
+    last: bool,
 }
 
-/// One tile: `c[r * ldc + j] = relu?(Σ_i group[i][r] · panel[i][j] + bias[j])` for the kernel's
-/// (mr, nr); `c` holds the whole tile.
+/// One tile: `c[r * ldc + j] = relu?(c? + Σ_i group[i][r] · panel[i][j] + bias?[j])` for the
+/// kernel's (mr, nr), over `k` rows of the panel; `c` holds the whole tile.
 fn microkernel(kernel: Kernel, k: usize, group: &[f32], panel: &[f32], c: &mut [f32], ldc: usize, tile: Tile) {
     let (mr, nr) = kernel.tile();
     assert!(group.len() >= k * mr && panel.len() >= k * nr && tile.bias.len() >= nr && c.len() >= (mr - 1) * ldc + nr);
@@ -574,8 +605,13 @@ mod tiles {
         const MR: usize = 12;
         let (a, b, c) = (group.as_ptr(), panel.as_ptr(), c.as_mut_ptr());
         let mut sums = [[_mm512_setzero_ps(); 2]; MR];
+        if !tile.first {
+            for (r, s) in sums.iter_mut().enumerate() {
+                // SAFETY (all in this function): in bounds, as the caller asserts.
+                unsafe { *s = [_mm512_loadu_ps(c.add(r * ldc)), _mm512_loadu_ps(c.add(r * ldc + 16))] };
+            }
+        }
         for i in 0..k {
-            // SAFETY (all in this function): in bounds, as the caller asserts.
             let (b0, b1) = unsafe { (_mm512_loadu_ps(b.add(i * 32)), _mm512_loadu_ps(b.add(i * 32 + 16))) };
             for (r, s) in sums.iter_mut().enumerate() {
                 let a = _mm512_set1_ps(unsafe { *a.add(i * MR + r) });
@@ -587,6 +623,10 @@ mod tiles {
         let zero = _mm512_setzero_ps();
         for (r, s) in sums.iter().enumerate() {
             for h in 0..2 {
+                if !tile.last {
+                    unsafe { _mm512_storeu_ps(c.add(r * ldc + h * 16), s[h]) };
+                    continue;
+                }
                 let mut v = _mm512_add_ps(s[h], bias[h]);
                 if tile.relu {
                     // Zero where v < 0 only, so that NaN stays NaN.
@@ -603,8 +643,13 @@ mod tiles {
         const MR: usize = 6;
         let (a, b, c) = (group.as_ptr(), panel.as_ptr(), c.as_mut_ptr());
         let mut sums = [[_mm256_setzero_ps(); 2]; MR];
+        if !tile.first {
+            for (r, s) in sums.iter_mut().enumerate() {
+                // SAFETY (all in this function): in bounds, as the caller asserts.
+                unsafe { *s = [_mm256_loadu_ps(c.add(r * ldc)), _mm256_loadu_ps(c.add(r * ldc + 8))] };
+            }
+        }
         for i in 0..k {
-            // SAFETY (all in this function): in bounds, as the caller asserts.
             let (b0, b1) = unsafe { (_mm256_loadu_ps(b.add(i * 16)), _mm256_loadu_ps(b.add(i * 16 + 8))) };
             for (r, s) in sums.iter_mut().enumerate() {
                 let a = _mm256_set1_ps(unsafe { *a.add(i * MR + r) });
@@ -616,6 +661,10 @@ mod tiles {
         let zero = _mm256_setzero_ps();
         for (r, s) in sums.iter().enumerate() {
             for h in 0..2 {
+                if !tile.last {
+                    unsafe { _mm256_storeu_ps(c.add(r * ldc + h * 8), s[h]) };
+                    continue;
+                }
                 let mut v = _mm256_add_ps(s[h], bias[h]);
                 if tile.relu {
                     // Zero where v < 0 only, so that NaN stays NaN.
@@ -631,6 +680,11 @@ mod tiles {
         const MR: usize = 4;
         const NR: usize = 16;
         let mut sums = [[0.0f32; NR]; MR];
+        if !tile.first {
+            for (r, s) in sums.iter_mut().enumerate() {
+                s.copy_from_slice(&c[r * ldc..r * ldc + NR]);
+            }
+        }
         for (a, b) in group.chunks_exact(MR).zip(panel.chunks_exact(NR)).take(k) {
             for (s, a) in sums.iter_mut().zip(a) {
                 for (s, b) in s.iter_mut().zip(b) {
@@ -640,8 +694,11 @@ mod tiles {
         }
         for (r, s) in sums.iter().enumerate() {
             for ((c, s), b) in c[r * ldc..r * ldc + NR].iter_mut().zip(s).zip(tile.bias) {
-                let v = s + b;
-                *c = if tile.relu { super::relu(v) } else { v };
+                *c = match (tile.last, tile.relu) {
+                    (false, _) => *s,
+                    (true, false) => s + b,
+                    (true, true) => super::relu(s + b),
+                };
             }
         }
     }
@@ -656,13 +713,14 @@ impl BatchedEngine {
     /// [`BLOCK_ROWS`] rows.
     fn block(&self, scratch: &mut Scratch, inputs: &[&[f32]], at: usize, rows: usize) {
         let n_in = self.inputs.len();
-        let Scratch { values, group } = scratch;
+        let Scratch { values, packed } = scratch;
         for (i, op) in self.ops.iter().enumerate() {
             if !self.needed[i] {
                 continue;
             }
             let (done, rest) = values.split_at_mut(i);
-            let out = &mut rest[0][..rows * self.widths[n_in + i]];
+            // Whole groups of the product's rows: the rows past `rows` are its scratch.
+            let out = &mut rest[0][..rows.next_multiple_of(self.kernel.tile().0) * self.widths[n_in + i]];
             let get = |id: usize| -> &[f32] {
                 let w = self.widths[id];
                 if id < n_in {
@@ -724,7 +782,7 @@ impl BatchedEngine {
                 }
                 Op::Dense { parts, weight, bias, relu } => {
                     let parts: Vec<(&[f32], usize)> = parts.iter().map(|p| (get(*p), self.widths[*p])).collect();
-                    product(self.kernel, &parts, rows, weight, bias, *relu, out, group);
+                    product(self.kernel, &parts, rows, weight, bias, *relu, out, packed);
                 }
             }
         }
