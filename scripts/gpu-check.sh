@@ -166,8 +166,8 @@ golden_tests() {
 big_transitions="${BIG_TRANSITIONS:-1000000}"
 batches="${BENCH_BATCHES:-1,64,512,4096,16384,65536}"
 seconds="${BENCH_SECONDS:-1}"
-# `all` with the library named: tract, dense (skipped: the S-CTDG graph has four inputs),
-# ort-cpu and ort-cuda, each batch size; a backend that cannot open is listed as skipped.
+# `all` with the library named: tract, dense, ort-cpu and ort-cuda, in turns at each batch size;
+# a backend that cannot open is listed as skipped.
 bench_table() {
     "$bin" bench models/acrobot/s-ctdg.onnx --backend all --batch "$batches" --seconds "$seconds" \
         --ort-lib "$lib" 2>&1 | tee "$out/bench-gpu.txt" || return 1

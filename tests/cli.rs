@@ -706,6 +706,7 @@ fn act_makes_no_allocation_and_agrees_with_tract_and_torch() {
     for (model, golden, output) in [
         (D3QN, "models/acrobot/cql.golden.json", "q_values"),
         ("models/halfcheetah/td3bc.onnx", "models/halfcheetah/td3bc.golden.json", "action"),
+        ("models/ant/td3bc.onnx", "models/ant/td3bc.golden.json", "action"),
     ] {
         let golden: PolicyGolden = serde_json::from_str(&fs::read_to_string(repo(golden)).unwrap()).unwrap();
         let want: Vec<f32> = serde_json::from_value(golden.outputs[output]["data"].clone()).unwrap();
