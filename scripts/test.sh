@@ -7,16 +7,21 @@ cd "$(dirname "$0")/.."
 # The module is built after the workspace's tests, which compile what it shares with them.
 CTDG_MODULE=later source scripts/setup.sh full
 export CTDG_REQUIRE_ORT=1
-# The README's first command, first: its build leaves tract out (scripts/demo.sh), and the
-# workspace's build below puts it back into target/release/ctdg-infer.
+# The README's first command, first: its build leaves tract out (scripts/demo.sh), says so when
+# asked for it, and the workspace's build below puts it back into target/release/ctdg-infer.
 scripts/demo.sh > /dev/null
+bin="${CARGO_TARGET_DIR:-target}/release/ctdg-infer"
+demo="$(mktemp -d)"
+trap 'rm -rf "$demo"' EXIT
+if "$bin" augment models/acrobot/s-ctdg.onnx models/acrobot/demo.mcap -o "$demo/tract.mcap" --backend tract 2> "$demo/err"; then
+    echo "the demo's build ran tract, which it leaves out" >&2
+    exit 1
+fi
+grep -q 'built without the `tract` feature' "$demo/err"
 # The workspace: its dependencies are compiled once, with the features the module needs too, and
 # the module's build below compiles the binding crate alone (whose tests are Python's).
 cargo test --release --locked --workspace
 # The demo's output is the full build's, byte for byte.
-bin="${CARGO_TARGET_DIR:-target}/release/ctdg-infer"
-demo="$(mktemp -d)"
-trap 'rm -rf "$demo"' EXIT
 "$bin" augment models/acrobot/s-ctdg.onnx models/acrobot/demo.mcap -o "$demo/full.mcap" > /dev/null 2>&1
 cmp demo.augmented.mcap "$demo/full.mcap"
 install_ctdg_infer
