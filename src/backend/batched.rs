@@ -515,10 +515,14 @@ fn product(kernel: Kernel, parts: &[(&[f32], usize)], rows: usize, w: &Packed, b
     let (mr, nr) = kernel.tile();
     let (k, n) = (w.k, w.n);
     let groups = rows.div_ceil(mr);
-    packed.clear();
+    // Every value is written below (the last group's missing rows as zeros), so the buffer is
+    // only resized, not cleared.
     packed.resize(groups * k * mr, 0.0);
     for (g, group) in packed.chunks_exact_mut(k * mr).enumerate() {
         let in_group = mr.min(rows - g * mr);
+        for i in 0..k {
+            group[i * mr + in_group..(i + 1) * mr].fill(0.0);
+        }
         let mut from = 0;
         for (a, width) in parts {
             for r in 0..in_group {
@@ -834,7 +838,7 @@ impl Engine for BatchedEngine {
             output.shape.clear();
             output.shape.push(rows);
             output.shape.extend_from_slice(&value.dims);
-            output.data.clear();
+            // Every value is written by a block below: resized, not cleared.
             output.data.resize(rows * value.width(), 0.0);
         }
         // Blocks of rows, claimed one at a time by whichever worker is free, so that a core the
@@ -941,6 +945,38 @@ mod tests {
                             assert!(worst <= 2e-5, "{env} {framework} {} on {kernel:?} x{threads}: relative error {worst}", g.name);
                         }
                     }
+                }
+            }
+        }
+    }
+
+    /// An engine reused on batches of other sizes and values (its buffers resized, never
+    /// cleared) gives what a new engine gives each batch, on every kernel.
+    #[test]
+    fn a_reused_engine_keeps_nothing_of_earlier_batches() {
+        let info = ModelInfo::read(&repo("models/acrobot/s-ctdg.onnx")).unwrap();
+        let batch = |rows: usize, seed: usize| -> (Vec<Vec<usize>>, Vec<Vec<f32>>) {
+            let widths = [12, 6, 3, 3]; // state [2, 6], next_state, action, cf_action
+            let shapes: Vec<Vec<usize>> = widths.iter().map(|w| vec![rows, *w]).collect();
+            let data = widths.iter().enumerate().map(|(k, w)| (0..rows * w).map(|i| ((i * 7919 + k * 31 + seed) % 2000) as f32 / 1000.0 - 1.0).collect()).collect();
+            (shapes, data)
+        };
+        let run = |engine: &mut BatchedEngine, (shapes, data): &(Vec<Vec<usize>>, Vec<Vec<f32>>)| -> Vec<Output> {
+            let names = ["state", "next_state", "action", "cf_action"];
+            let shapes: Vec<Vec<usize>> = shapes.iter().zip(names).map(|(s, n)| if n == "state" { vec![s[0], 2, 6] } else { s.clone() }).collect();
+            let inputs: Vec<Input> = names.iter().zip(&shapes).zip(data).map(|((name, shape), data)| Input { name, shape, data }).collect();
+            let mut out = vec![Output::named("cf_next_state"), Output::named("cf_reward")];
+            engine.run(&inputs, &mut out).unwrap();
+            out
+        };
+        for kernel in Kernel::available() {
+            let mut reused = BatchedEngine::lower_with(&info, &[], 2, kernel).unwrap();
+            for (rows, seed) in [(517, 1), (13, 2), (0, 3), (250, 4), (517, 5)] {
+                let b = batch(rows, seed);
+                let fresh = run(&mut BatchedEngine::lower_with(&info, &[], 2, kernel).unwrap(), &b);
+                let again = run(&mut reused, &b);
+                for (a, f) in again.iter().zip(&fresh) {
+                    assert_eq!((&a.shape, &a.data), (&f.shape, &f.data), "{kernel:?}, {rows} rows: {}", a.name);
                 }
             }
         }
