@@ -13,6 +13,9 @@
 //!   and W [1024, 1024] (8.6 GFLOP a run), is written to a temporary file and run on every
 //!   CPU backend available; each backend's GFLOP/s over [`CEILING_SECONDS`] is kept.
 //!
+//! [`measure`] times one backend; [`compare`] times several at one batch size in turns, which
+//! the command uses, so that the figures it prints side by side were taken alike.
+//!
 //! ```no_run
 //! use ctdg_infer::{backend::{BackendChoice, BackendOptions}, bench, onnx::ModelInfo};
 //!
