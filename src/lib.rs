@@ -10,7 +10,7 @@
 //!   (tract, ONNX Runtime, the dense ones) that run it, named tensors in and out; [`model`]:
 //!   the counterfactual interface on top of an engine. None of them knows MCAP.
 //! - [`augment`]: where datasets and models meet (Algorithms 1 and 2 of the thesis).
-//! - [`inspect`]: reports on a model or a dataset; [`bench`]: inference throughput.
+//! - [`inspect`]: reports on a model or a dataset; [`bench`](mod@bench): inference throughput.
 //! - [`policy`]: exported policies inside controllers, with their frame stack.
 //! - [`envs`]: native ports of the simulators (Acrobot-v1, the diabetes study), batched;
 //!   [`eval`]: policies rolled out in them, or scored on a dataset.

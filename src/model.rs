@@ -59,13 +59,13 @@ pub(crate) fn check_tensor(info: &ModelInfo, tensor: Option<&TensorInfo>, role: 
 /// floats for numeric states, C × H × W pixels in [0, 1] for images.
 #[derive(Debug, Clone)]
 pub struct Batch {
-    /// [B, N_S, D], or [B, N_S * C, H, W]
+    /// `[B, N_S, D]`, or `[B, N_S * C, H, W]`
     pub state: Vec<f32>,
-    /// [B, D], or [B, C, H, W]
+    /// `[B, D]`, or `[B, C, H, W]`
     pub next_state: Vec<f32>,
-    /// [B, A]
+    /// `[B, A]`
     pub action: Vec<f32>,
-    /// [B, A]
+    /// `[B, A]`
     pub cf_action: Vec<f32>,
     stack_len: usize,
     frame_len: usize,
@@ -115,11 +115,11 @@ impl Batch {
 /// reused output buffers.
 #[derive(Debug, Clone, Copy)]
 pub struct Prediction<'a> {
-    /// [B, D]
+    /// `[B, D]`
     pub cf_next_state: &'a [f32],
-    /// [B]
+    /// `[B]`
     pub cf_reward: &'a [f32],
-    /// [B] probabilities, when the model has the optional `cf_terminated` output.
+    /// `[B]` probabilities, when the model has the optional `cf_terminated` output.
     pub cf_terminated: Option<&'a [f32]>,
 }
 

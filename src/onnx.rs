@@ -1,7 +1,7 @@
 //! What an exported ONNX file declares, read without any engine: its metadata, its graph's
 //! inputs and outputs with their shapes ([`ModelInfo`], [`TensorInfo`], [`Dim`]), and the opset.
 //! The layer below [`backend`](crate::backend): engines are opened from a [`ModelInfo`], and
-//! the narrow pure-Rust ones lower the graph from the same protobuf subset ([`pb`]), so a
+//! the narrow pure-Rust ones lower the graph from the same protobuf subset (`pb`), so a
 //! file is described once. It knows nothing of what the contract's tensors mean; the
 //! counterfactual interface on top of an engine is [`model`](crate::model).
 //!
@@ -213,7 +213,7 @@ pub struct ModelInfo {
     pub opset: Option<i64>,
     pub producer: String,
     /// Multiply-adds times two per batch row in the graph's products of a constant weight
-    /// ([`flops_per_row`]): what the throughput figures of `bench` are measured against; 0 when
+    /// (the private `flops_per_row` below): what the throughput figures of `bench` are measured against; 0 when
     /// they cannot all be counted.
     pub flops_per_row: u64,
 }

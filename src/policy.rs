@@ -44,7 +44,7 @@ pub enum Action<'a> {
 /// [`Algo::D3qn`], `td3bc` (TD3+BC) a [`Algo::Td3`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Algo {
-    /// Dueling double DQN: `q_values` [B, n] and the argmax `action` [B] (int64).
+    /// Dueling double DQN: `q_values` `[B, n]` and the argmax `action` `[B]` (int64).
     D3qn,
     /// TD3's actor: `action` [B, A] within the box.
     Td3,

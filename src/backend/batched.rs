@@ -5,7 +5,7 @@
 //! microkernels use AVX-512, AVX2 + FMA or portable code ([`Kernel`]), in parallel over
 //! contiguous row ranges.
 //!
-//! [`BatchedEngine::lower`] translates the graph node by node into [`Op`]s on values laid out
+//! [`BatchedEngine::lower`] translates the graph node by node into `Op`s on values laid out
 //! as [rows, width], accepting only what it can state exactly: `Gemm`/`MatMul` with a constant
 //! weight (over a `Concat`, the weight is split by part, so the concatenation is never
 //! copied), `Relu` (fused into the product before it), `Tanh`, `Sigmoid`, `Add`/`Sub`/`Mul`/

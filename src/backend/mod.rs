@@ -335,7 +335,7 @@ const WITHOUT_TRACT: &str = "this ctdg-infer was built without the `tract` featu
                              `cargo build --release` builds it)";
 
 /// Builds the engine for `choice`. `Auto` never fails for want of ONNX Runtime or a GPU: it
-/// takes the fastest engine that opens ([`auto`]'s rule) and says why in [`Selection::reason`].
+/// takes the fastest engine that opens (`auto`'s rule) and says why in [`Selection::reason`].
 pub fn open(choice: BackendChoice, model: &ModelInfo, options: &BackendOptions) -> Result<Selection> {
     match choice {
         #[cfg(feature = "tract")]

@@ -5,7 +5,7 @@
 //! An [`Env`] is one environment ([`Acrobot`], a port of Gymnasium's `Acrobot-v1`, and
 //! [`Diabetes`], the simulated study of Daniel et al. 2013). A [`VecEnv`] is what a rollout
 //! loop holds: `len()` slots, each running one episode at a time, observed and stepped slot by
-//! slot; [`Batch`] is the one implementation, N copies of an [`Env`], and [`make`] builds one
+//! slot; [`EnvVec`] is the one implementation, N copies of an [`Env`], and [`make`] builds one
 //! by name. Episode k of a run keyed by `seed` is reset from [`Rng::keyed`]`(seed, k)`, so
 //! what an episode does depends on neither the slot that runs it nor the batch size.
 //!
