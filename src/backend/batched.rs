@@ -129,9 +129,10 @@ impl Value {
 /// block's values (a few hundred KB for 512-wide layers) stay in the core's L2 cache.
 const BLOCK_ROWS: usize = 96;
 
-/// Fewer rows than this per thread are run on fewer threads: below it, starting a thread costs
-/// more than its share of the work saves.
-const MIN_ROWS_PER_THREAD: usize = 24;
+/// Multiply-adds a thread must have for a batch to be split across threads: below them (a few
+/// tens of microseconds of one core's products), starting a thread costs more than its share
+/// of the work saves.
+const MIN_MACS_PER_THREAD: usize = 2_000_000;
 
 /// Buffers of one thread, sized at the first run and reused.
 #[derive(Default)]
@@ -152,6 +153,8 @@ pub struct BatchedEngine {
     needed: Vec<bool>,
     /// Outputs by name: value and dims after the batch.
     outputs: Vec<(String, Value)>,
+    /// Multiply-adds of the needed products for one row.
+    macs_per_row: usize,
     scratch: Vec<Scratch>,
 }
 
@@ -252,7 +255,15 @@ impl BatchedEngine {
             }
         }
         let scratch = (0..threads.max(1)).map(|_| Scratch::default()).collect();
-        Ok(BatchedEngine { kernel, inputs, ops, widths, needed, outputs, scratch })
+        let macs_per_row = ops
+            .iter()
+            .zip(&needed)
+            .map(|(op, needed)| match op {
+                Op::Dense { weight, .. } if *needed => weight.k * weight.n,
+                _ => 0,
+            })
+            .sum();
+        Ok(BatchedEngine { kernel, inputs, ops, widths, needed, outputs, macs_per_row, scratch })
     }
 
     /// The output width of its matrix products, averaged with their multiply-adds as weights:
@@ -843,10 +854,12 @@ impl Engine for BatchedEngine {
         }
         // Blocks of rows, claimed one at a time by whichever worker is free, so that a core the
         // host slows down (a VM's often is) does fewer blocks instead of holding up the batch:
-        // at most BLOCK_ROWS, whole tiles, and at least one per thread.
-        let threads = self.scratch.len().min(rows / MIN_ROWS_PER_THREAD).max(1);
+        // at most BLOCK_ROWS, whole tiles, and as many as a multiple of the threads, of nearly
+        // equal size, so that no worker is left with one block more of full size than another.
+        let threads = self.scratch.len().min(rows * self.macs_per_row / MIN_MACS_PER_THREAD).max(1);
         let mr = self.kernel.tile().0;
-        let block = BLOCK_ROWS.min(rows.div_ceil(threads).next_multiple_of(mr).max(mr));
+        let even = rows.div_ceil(BLOCK_ROWS).next_multiple_of(threads).max(threads);
+        let block = rows.div_ceil(even).next_multiple_of(mr).max(mr);
         let blocks = rows.div_ceil(block);
         let n_in = self.inputs.len();
         for scratch in &mut self.scratch[..threads] {
