@@ -498,24 +498,25 @@ fn auto_takes_the_fastest_engine_that_opens_and_says_why() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("out.mcap");
     let o = out.to_str().unwrap();
-    // The S-CTDG's products are 461 columns wide on average: on a CPU with AVX-512 the batched
-    // dense engine outruns ONNX Runtime's CPU provider on them, elsewhere it comes after it.
-    let avx512 = ctdg_infer::backend::dense::Kernel::detect() == ctdg_infer::backend::dense::Kernel::Avx512;
+    // The S-CTDG's products are 461 columns wide on average: on a CPU with AVX2 + FMA or
+    // AVX-512 the batched dense engine keeps up with ONNX Runtime's CPU provider on them, on
+    // others it comes after it.
+    let vector = ctdg_infer::backend::dense::Kernel::detect() != ctdg_infer::backend::dense::Kernel::Portable;
     // No library at all: the dense engines, since the S-CTDG is a graph of dense layers.
     let run = ctdg(&["augment", MODEL, DEMO, "-o", o, "--ort-lib", "/nonexistent/libonnxruntime.so"]);
     assert!(run.status.success(), "{}", text(&run.stderr));
     let stderr = text(&run.stderr);
     assert!(stderr.contains("backend: dense (CPU, batched"), "{stderr}");
     assert!(stderr.contains("ort-cuda unavailable: no usable ONNX Runtime library"), "{stderr}");
-    assert_eq!(stderr.contains("ort-cpu unavailable"), !avx512, "{stderr}");
+    assert_eq!(stderr.contains("ort-cpu unavailable"), !vector, "{stderr}");
     assert!(text(&run.stdout).contains("backend dense"));
     // A CPU-only library (the `onnxruntime` wheel the test command installs): its CPU provider,
-    // or with AVX-512 the dense engine, saying why.
+    // or with AVX2 or AVX-512 the dense engine, saying why.
     let run = ctdg(&["augment", MODEL, DEMO, "-o", o]);
     if ort_or_skip(&run) {
         let stderr = text(&run.stderr);
         let cuda_here = stderr.contains("backend: ort-cuda");
-        let cpu = if avx512 { "products 461 columns wide on average, at least 256" } else { "backend: ort-cpu" };
+        let cpu = if vector { "products 461 columns wide on average, at least 256" } else { "backend: ort-cpu" };
         assert!(cuda_here || (stderr.contains(cpu) && stderr.contains("no CUDA execution provider in ONNX Runtime")), "{stderr}");
     }
     // Asked for explicitly, CUDA is never replaced by the CPU.

@@ -69,8 +69,9 @@ def dynamics_model(tmp_path_factory, dataset_path):
 
 def check_generate(path, backend: str):
     model = ctdg_infer.Counterfactual(path, backend=backend)
-    # `auto` finds the onnxruntime wheel of this interpreter, or, on a CPU with AVX-512, takes the
-    # batched dense engine for a graph of wide products (the backend layer's `auto` rule).
+    # `auto` finds the onnxruntime wheel of this interpreter, or, on a CPU with AVX2 + FMA or
+    # AVX-512, takes the batched dense engine for a graph of wide products (the backend layer's
+    # `auto` rule).
     if backend != "auto":
         assert model.backend == backend, model.backend_reason
     elif model.backend == "dense":

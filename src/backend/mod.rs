@@ -221,10 +221,22 @@ fn chain(model: &ModelInfo, options: &BackendOptions) -> std::result::Result<Sel
 
 /// [`batched::BatchedEngine`] for `model`, or why the graph is not one of dense layers.
 fn batched_engine(model: &ModelInfo, options: &BackendOptions) -> std::result::Result<Selection, String> {
+    let (engine, reason) = lower_batched(model, options)?;
+    Ok(Selection { engine: Box::new(engine), reason })
+}
+
+/// [`batched_engine`]'s engine, as itself, with its reason.
+fn lower_batched(model: &ModelInfo, options: &BackendOptions) -> std::result::Result<(batched::BatchedEngine, String), String> {
     let threads = options.threads.unwrap_or_else(cores);
     let engine = batched::BatchedEngine::lower(model, &options.outputs, threads).map_err(|why| format!("not a dense graph: {why}"))?;
     let reason = format!("dense (CPU, batched, {threads} thread(s), {} kernels)", engine.kernel().name());
-    Ok(Selection { engine: Box::new(engine), reason })
+    Ok((engine, reason))
+}
+
+/// A lowering run under [`contain`], as every lowering is: a panic in it on a damaged graph is
+/// its refusal too, not a crash.
+fn contained<T>(lower: impl FnOnce() -> std::result::Result<T, String>) -> std::result::Result<T, String> {
+    contain("dense", || lower().map_err(|why| crate::Error::Backend { backend: "dense", why })).map_err(reason)
 }
 
 /// The `auto` rule: the fastest engine that opens for this graph, in the order the
@@ -233,8 +245,9 @@ fn batched_engine(model: &ModelInfo, options: &BackendOptions) -> std::result::R
 /// 1. ONNX Runtime on CUDA, when its provider registers;
 /// 2. the dense engines, where they outrun ONNX Runtime's CPU provider: one row at a time
 ///    through a chain of dense layers (a policy in a controller: 5 to 10 times faster on both
-///    CPUs), and, on a CPU with AVX-512, batches of a graph the batched engine lowers whose
-///    products are wide ([`WIDE_PRODUCTS`]: the counterfactual models' 256- and 512-wide trunks);
+///    CPUs), and, on a CPU with AVX2 + FMA or AVX-512, batches of a graph the batched engine
+///    lowers whose products are wide ([`WIDE_PRODUCTS`]: the counterfactual models' 256- and
+///    512-wide trunks);
 /// 3. ONNX Runtime's CPU provider, when the library is found;
 /// 4. the dense engines, for any graph of dense layers;
 /// 5. tract.
@@ -269,39 +282,30 @@ fn auto(model: &ModelInfo, options: &BackendOptions) -> Result<Selection> {
 }
 
 /// The mean output width of a graph's matrix products (weighted by their multiply-adds) from
-/// which the batched dense engine outruns ONNX Runtime's CPU provider with AVX-512: at batch 4096
-/// the shipped S-CTDG models (products about 460 wide) ran 1.2 to 1.4 times as fast, the
-/// policies (about 120) 0.9 times.
+/// which the batched dense engine keeps up with ONNX Runtime's CPU provider at `augment`'s batch
+/// of 4096 rows: there the shipped counterfactual models (products 364 to 461 wide) ran 1.2 to
+/// 1.4 times as fast with AVX-512 and 1.0 to 1.2 times with AVX2, the policies (about 120) 0.8
+/// to 1.5 times from run to run.
 pub const WIDE_PRODUCTS: f64 = 256.0;
 
 /// [`auto`]'s second step: the dense engine for `model` where it outruns ONNX Runtime's CPU
 /// provider, or why it does not.
 fn dense_first(model: &ModelInfo, options: &BackendOptions) -> std::result::Result<Selection, String> {
-    // Contained as every lowering is: a damaged graph is an error, not a crash.
     if options.fixed_batch == Some(1) {
-        let selection = contain("dense", || chain(model, options).map_err(|why| crate::Error::Backend { backend: "dense", why }))
-            .map_err(|e| format!("dense passed over: {}", reason(e)))?;
+        let selection = contained(|| chain(model, options)).map_err(|why| format!("dense passed over: {why}"))?;
         return Ok(Selection { reason: format!("{}: a chain of dense layers, one row at a time", selection.reason), ..selection });
     }
-    let kernel = dense::Kernel::detect();
-    if kernel != dense::Kernel::Avx512 {
-        return Err(format!("dense passed over for batches: this CPU's widest kernels are {}, not avx512f", kernel.name()));
+    if dense::Kernel::detect() == dense::Kernel::Portable {
+        return Err("dense passed over for batches: this CPU has neither AVX2 + FMA nor AVX-512".into());
     }
-    let threads = options.threads.unwrap_or_else(cores);
-    let engine = contain("dense", || {
-        batched::BatchedEngine::lower(model, &options.outputs, threads)
-            .map_err(|why| crate::Error::Backend { backend: "dense", why: format!("not a dense graph: {why}") })
-    })
-    .map_err(|e| format!("dense passed over: {}", reason(e)))?;
+    let (engine, reason) = contained(|| lower_batched(model, options)).map_err(|why| format!("dense passed over: {why}"))?;
     let width = engine.product_width();
     if width < WIDE_PRODUCTS {
         return Err(format!(
             "dense passed over: its products average {width:.0} columns, under the {WIDE_PRODUCTS:.0} from which it outruns ONNX Runtime"
         ));
     }
-    let reason = format!(
-        "dense (CPU, batched, {threads} thread(s), avx512f kernels): products {width:.0} columns wide on average, at least {WIDE_PRODUCTS:.0}"
-    );
+    let reason = format!("{reason}: products {width:.0} columns wide on average, at least {WIDE_PRODUCTS:.0}");
     Ok(Selection { engine: Box::new(engine), reason })
 }
 
@@ -383,25 +387,25 @@ mod tests {
 
     /// `auto`'s second step on this CPU: a policy one row at a time goes to the dense chain on
     /// every CPU; batches of a counterfactual model's wide products to the batched engine with
-    /// AVX-512 only; a policy's narrow products and a convolution graph never.
+    /// AVX2 + FMA or AVX-512; a policy's narrow products and a convolution graph never.
     #[test]
     fn auto_puts_the_dense_engines_first_where_they_are_faster() {
         let one = BackendOptions { fixed_batch: Some(1), outputs: vec!["q_values".into()], ..Default::default() };
         let policy = dense_first(&model("models/acrobot/cql.onnx"), &one).unwrap();
         assert!(policy.reason.contains("one row at a time") && policy.reason.ends_with("a chain of dense layers, one row at a time"), "{}", policy.reason);
         let batches = BackendOptions::default();
-        let avx512 = dense::Kernel::detect() == dense::Kernel::Avx512;
+        let vector = dense::Kernel::detect() != dense::Kernel::Portable;
         for env in ["acrobot", "halfcheetah", "ant"] {
             let s_ctdg = dense_first(&model(&format!("models/{env}/s-ctdg.onnx")), &batches);
-            match (avx512, s_ctdg) {
+            match (vector, s_ctdg) {
                 (true, Ok(s)) => assert!(s.reason.contains("at least 256") && s.engine.name() == "dense", "{}", s.reason),
-                (false, Err(why)) => assert!(why.contains("not avx512f"), "{why}"),
+                (false, Err(why)) => assert!(why.contains("neither AVX2 + FMA nor AVX-512"), "{why}"),
                 (_, other) => panic!("{env}: {:?}", other.map(|s| s.reason)),
             }
         }
         let narrow = dense_first(&model("models/acrobot/cql.onnx"), &batches).map(|s| s.reason).unwrap_err();
-        assert!(narrow.contains(if avx512 { "its products average 120 columns, under the 256" } else { "not avx512f" }), "{narrow}");
-        if avx512 {
+        assert!(narrow.contains(if vector { "its products average 120 columns, under the 256" } else { "neither AVX2" }), "{narrow}");
+        if vector {
             let image = dense_first(&model("models/acrobot/s-ctdg-image.onnx"), &batches).map(|s| s.reason).unwrap_err();
             assert!(image.contains("dense passed over: not a dense graph"), "{image}");
         }
