@@ -214,25 +214,25 @@ fn run(cli: Cli) -> Result<()> {
             let peak = bench::peak(options.threads.unwrap_or_else(backend::cores));
             let ceiling = bench::ceiling(if cpu.is_empty() { &[backend::PORTABLE] } else { &cpu }, &options)?;
             let mut skipped = Vec::new();
-            // Backends side by side at each batch size, in turns (bench::compare); a row is kept
-            // with its backend's place in `choices`, the table's order.
-            let mut open: Vec<(usize, BackendChoice)> = choices.iter().copied().enumerate().collect();
+            // Backends side by side at each batch size, in turns (bench::compare); the table
+            // lists them in the order asked for.
+            let mut open = choices.clone();
             let mut placed = Vec::new();
             for &b in &batch {
-                let these: Vec<BackendChoice> = open.iter().map(|(_, c)| *c).collect();
-                for ((at, choice), result) in open.clone().into_iter().zip(bench::compare(&info, &these, &options, b, seconds)) {
+                let measured = bench::compare(&info, &open, &options, b, seconds);
+                for (choice, result) in open.clone().into_iter().zip(measured) {
                     match result {
-                        Ok(m) => placed.push((at, m)),
+                        Ok(m) => placed.push((choice, m)),
                         // With `all`, a backend that cannot open here is reported, not fatal.
                         Err(e) if all => {
                             skipped.push(format!("{choice}: {e}"));
-                            open.retain(|(_, c)| *c != choice);
+                            open.retain(|c| *c != choice);
                         }
                         Err(e) => return Err(e.into()),
                     }
                 }
             }
-            placed.sort_by_key(|(at, m)| (*at, m.batch));
+            placed.sort_by_key(|(choice, m)| (choices.iter().position(|c| c == choice), m.batch));
             let rows: Vec<bench::Measurement> = placed.into_iter().map(|(_, m)| m).collect();
             if json {
                 let report = serde_json::json!({
