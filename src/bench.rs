@@ -416,8 +416,11 @@ impl Trial {
         Ok(t.elapsed().as_secs_f64())
     }
 
-    /// Runs for about `seconds`, and at least three times.
+    /// Runs for about `seconds`, and at least three times, after one untimed run: a turn's
+    /// first run finds the caches filled by the backend before it, and that backend's threads
+    /// (ONNX Runtime's spin a while after their work) still on the cores.
     fn run_for(&mut self, seconds: f64) -> Result<()> {
+        self.run()?;
         let started = Instant::now();
         let budget = Duration::from_secs_f64(seconds);
         let mut runs = 0;
