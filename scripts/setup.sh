@@ -19,6 +19,10 @@ if [ ! -e "$stamp" ]; then
     fi
     touch "$stamp"
 fi
+# ctdg-infer finds the onnxruntime wheel of the active environment, and maturin's build hook
+# (below) runs the `maturin` of the environment from PATH.
+export VIRTUAL_ENV="$venv"
+export PATH="$venv/bin:$PATH"
 # The Python module ctdg_infer (crates/ctdg-infer-py), which python_train evaluates policies
 # with: installed when missing; scripts/test.sh reinstalls it from the current sources (so can
 # `install_ctdg_infer` after sourcing this). maturin builds it into the Rust build's target
@@ -36,6 +40,3 @@ if [ "$1" = full ] && [ "${CTDG_MODULE:-}" != later ] &&
     echo "building the ctdg_infer module (Rust: minutes the first time)..." >&2
     install_ctdg_infer
 fi
-# ctdg-infer finds the onnxruntime wheel of the active environment.
-export VIRTUAL_ENV="$venv"
-export PATH="$venv/bin:$PATH"
