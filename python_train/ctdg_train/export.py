@@ -49,6 +49,18 @@ IMAGE_ATOL = 1e-3   # pixels in [0, 1] through a deep conv graph: far below one 
 # WRe-CTDG's noise on a CAE's latents is in units of each latent's spread over the data, which
 # divides the convolutions' rounding; it is a diagnostic output that augment does not write.
 LATENT_NOISE_ATOL = 1e-2
+# float32 ulps of a latent that its rounding through the encoder's convolutions may reach.
+LATENT_ULPS = 32
+
+
+def latent_noise_atol(model: wre_ctdg.LatentWReCTDG) -> float:
+    """The noise output's tolerance: LATENT_NOISE_ATOL, or LATENT_ULPS ulps of the largest latent
+    magnitude over its spread where that is more. Abduction reads each latent as (φ - mean) / std,
+    so the rounding of φ reaches the noise divided by std, and a briefly trained CAE's latents
+    barely spread (4e-6 in the tests' models: 1e-2 is then a few ulps, which CPUs differ by)."""
+    w = model.wre
+    ratio = max(float(((mean.abs() + std) / std).max()) for mean, std in ((w.state_mean, w.state_std), (w.next_mean, w.next_std)))
+    return max(LATENT_NOISE_ATOL, LATENT_ULPS * float(np.finfo(np.float32).eps) * ratio)
 # Policies by `ctdg.algo`: the module that loads them; CQL's are D3QN networks, TD3+BC's TD3 actors.
 POLICIES = {"d3qn": d3qn, "cql": cql, "td3": td3, "td3bc": td3bc}
 Q_LEARNERS = ("d3qn", "cql")
@@ -223,7 +235,7 @@ def counterfactual_graph(runs: tuple[str, ...], kind: str) -> Graph:
                  {k: v.numpy() for k, v in ckpt["val_sample"].items()},
                  lambda batch, rng: random_inputs(first, meta["action_space"], batch, rng), props,
                  IMAGE_ATOL if meta["state_kind"] == "image" else ATOL,
-                 {"noise": LATENT_NOISE_ATOL} if isinstance(first, wre_ctdg.LatentWReCTDG) else {})
+                 {"noise": latent_noise_atol(first)} if isinstance(first, wre_ctdg.LatentWReCTDG) else {})
 
 
 def policy_graph(run: str, algo: str) -> Graph:

@@ -8,7 +8,7 @@ import onnxruntime as ort
 import pytest
 import torch
 
-from ctdg_train import cae, wre_ctdg
+from ctdg_train import cae, export, wre_ctdg
 from ctdg_train.__main__ import main as cli
 
 INPUTS = ("state", "next_state", "action", "cf_action")
@@ -68,8 +68,9 @@ def test_export_is_encode_abduct_predict_decode(image_run):
         z_cf = model.wre.generate(u, phi, a_cf)                                                # prediction
         want = model.cae.decode(model.wre.next_mean + model.wre.next_std * z_cf)
     assert noise.shape == (len(s), model.cae.latent_dim)
-    # u is in units of each latent's spread, which divides the convolutions' rounding (export.LATENT_NOISE_ATOL)
-    np.testing.assert_allclose(noise, u.numpy(), rtol=1e-2, atol=1e-2)
+    # u is in units of each latent's spread, which divides the convolutions' rounding
+    tolerance = export.latent_noise_atol(model)
+    np.testing.assert_allclose(noise, u.numpy(), rtol=tolerance, atol=tolerance)
     np.testing.assert_allclose(frame, want.numpy(), atol=1e-3)
     assert reward.shape == (len(s), 1)
 
