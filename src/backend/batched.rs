@@ -531,17 +531,15 @@ fn product(kernel: Kernel, parts: &[(&[f32], usize)], rows: usize, w: &Packed, b
     packed.resize(groups * k * mr, 0.0);
     for (g, group) in packed.chunks_exact_mut(k * mr).enumerate() {
         let in_group = mr.min(rows - g * mr);
-        for i in 0..k {
-            group[i * mr + in_group..(i + 1) * mr].fill(0.0);
-        }
-        let mut from = 0;
+        // Written in order, a column of the group's rows at a time; past the last row, zeros.
+        let mut columns = group.chunks_exact_mut(mr);
         for (a, width) in parts {
-            for r in 0..in_group {
-                for (i, v) in a[(g * mr + r) * width..(g * mr + r + 1) * width].iter().enumerate() {
-                    group[(from + i) * mr + r] = *v;
+            let rows_of = &a[g * mr * width..(g * mr + in_group) * width];
+            for (i, column) in columns.by_ref().take(*width).enumerate() {
+                for (r, value) in column.iter_mut().enumerate() {
+                    *value = rows_of.get(r * width + i).copied().unwrap_or(0.0);
                 }
             }
-            from += width;
         }
     }
     if n.is_multiple_of(nr) {
