@@ -346,14 +346,16 @@ pub const TURNS: usize = 5;
 
 /// [`measure`] of every backend in `choices` at one batch size, their `seconds` each cut into
 /// [`TURNS`] turns taken in rotation, so that a machine whose speed drifts while it runs (a
-/// VM's host does) slows every backend alike and their figures compare. A backend that does
-/// not open is returned as its error, in its place.
+/// VM's host does) slows every backend alike and their figures compare. A turn's first run is
+/// not timed: it finds the caches filled by the backend before it, and that backend's threads
+/// (ONNX Runtime's spin a while after their work) still on the cores. A backend that does not
+/// open is returned as its error, in its place.
 pub fn compare(info: &ModelInfo, choices: &[BackendChoice], options: &BackendOptions, batch: usize, seconds: f64) -> Vec<Result<Measurement>> {
     let mut trials: Vec<Result<Trial>> = choices.iter().map(|&c| Trial::open(info, c, options, batch)).collect();
     for _ in 0..TURNS {
         for slot in trials.iter_mut() {
             if let Ok(trial) = slot {
-                if let Err(e) = trial.run_for(seconds / TURNS as f64) {
+                if let Err(e) = trial.run().and_then(|_| trial.run_for(seconds / TURNS as f64)) {
                     *slot = Err(e);
                 }
             }
@@ -416,11 +418,8 @@ impl Trial {
         Ok(t.elapsed().as_secs_f64())
     }
 
-    /// Runs for about `seconds`, and at least three times, after one untimed run: a turn's
-    /// first run finds the caches filled by the backend before it, and that backend's threads
-    /// (ONNX Runtime's spin a while after their work) still on the cores.
+    /// Runs for about `seconds`, and at least three times.
     fn run_for(&mut self, seconds: f64) -> Result<()> {
-        self.run()?;
         let started = Instant::now();
         let budget = Duration::from_secs_f64(seconds);
         let mut runs = 0;
