@@ -243,9 +243,9 @@ fn contained<T>(lower: impl FnOnce() -> std::result::Result<T, String>) -> std::
 /// measurements of `benches/RESULTS.md` rank them on the CPUs measured (a 2-core AVX-512 Xeon,
 /// a 2-core AVX2 EPYC):
 /// 1. ONNX Runtime on CUDA, when its provider registers;
-/// 2. the dense engines, where they outrun ONNX Runtime's CPU provider: one row at a time
-///    through a chain of dense layers (a policy in a controller: 5 to 10 times faster on both
-///    CPUs), and, on a CPU with AVX2 + FMA or AVX-512, batches of a graph the batched engine
+/// 2. the dense engines, where they keep up with ONNX Runtime's CPU provider or outrun it: one
+///    row at a time through a chain of dense layers (a policy in a controller: 5 to 10 times
+///    faster on both CPUs), and, on a CPU with AVX2 + FMA or AVX-512, batches of a graph the batched engine
 ///    lowers whose products are wide ([`WIDE_PRODUCTS`]: the counterfactual models' 256- and
 ///    512-wide trunks);
 /// 3. ONNX Runtime's CPU provider, when the library is found;
@@ -288,8 +288,8 @@ fn auto(model: &ModelInfo, options: &BackendOptions) -> Result<Selection> {
 /// to 1.5 times from run to run.
 pub const WIDE_PRODUCTS: f64 = 256.0;
 
-/// [`auto`]'s second step: the dense engine for `model` where it outruns ONNX Runtime's CPU
-/// provider, or why it does not.
+/// [`auto`]'s second step: the dense engine for `model` where it keeps up with ONNX Runtime's
+/// CPU provider or outruns it, or why it does not.
 fn dense_first(model: &ModelInfo, options: &BackendOptions) -> std::result::Result<Selection, String> {
     if options.fixed_batch == Some(1) {
         let selection = contained(|| chain(model, options)).map_err(|why| format!("dense passed over: {why}"))?;
