@@ -51,6 +51,9 @@ IMAGE_ATOL = 1e-3   # pixels in [0, 1] through a deep conv graph: far below one 
 LATENT_NOISE_ATOL = 1e-2
 # float32 ulps of a latent that its rounding through the encoder's convolutions may reach.
 LATENT_ULPS = 32
+# Policies by `ctdg.algo`: the module that loads them; CQL's are D3QN networks, TD3+BC's TD3 actors.
+POLICIES = {"d3qn": d3qn, "cql": cql, "td3": td3, "td3bc": td3bc}
+Q_LEARNERS = ("d3qn", "cql")
 
 
 def latent_noise_atol(model: wre_ctdg.LatentWReCTDG) -> float:
@@ -61,9 +64,6 @@ def latent_noise_atol(model: wre_ctdg.LatentWReCTDG) -> float:
     w = model.wre
     ratio = max(float(((mean.abs() + std) / std).max()) for mean, std in ((w.state_mean, w.state_std), (w.next_mean, w.next_std)))
     return max(LATENT_NOISE_ATOL, LATENT_ULPS * float(np.finfo(np.float32).eps) * ratio)
-# Policies by `ctdg.algo`: the module that loads them; CQL's are D3QN networks, TD3+BC's TD3 actors.
-POLICIES = {"d3qn": d3qn, "cql": cql, "td3": td3, "td3bc": td3bc}
-Q_LEARNERS = ("d3qn", "cql")
 
 
 @dataclass
