@@ -2,7 +2,7 @@
 # Tests scripts/gpu-carry.sh without a GPU or a network: a synthetic wheel of a few MB is split
 # with small parts, and the generated device commands run here, each in a fresh copy of the
 # tree holding only what that call carries (as the device tool lays it), with a temporary
-# folder standing in for the device's /tmp/ctdg-gpu. The wheel must come back byte for byte and
+# folder standing in for the device's $CTDG_GPU_DIR. The wheel must come back byte for byte and
 # install; a corrupted, missing, repeated or uncarried part, a cold machine and a damaged
 # assembly must each stop with its message and a non-zero status. gpu-check.sh itself is
 # replaced by a recorder of what it was handed (CTDG_GPU_CHECK).
@@ -76,7 +76,7 @@ cat > "$T/record-check.sh" <<'SH'
 SH
 chmod +x "$T/record-check.sh"
 
-dev=$T/device   # the device's /tmp/ctdg-gpu
+dev=$T/device   # the device's $CTDG_GPU_DIR
 # Device-init's background job (it fails at once on the stand-in mcap) must end before its
 # folder is wiped.
 settle() {
