@@ -213,18 +213,22 @@ def generator_stages(args: Args, row: str, arm: str, out: Path, program: str) ->
                   inputs=[model, subset], outputs=[run / "augmented.mcap"], program=program)]
 
 
-def policy_stages(args: Args, row: str, arm: str, out: Path) -> list[Stage]:
-    env, data, stages = ROWS[row].env, arm_data(out, row, arm), []
+def policy_stages(args: Args, row: str, out: Path) -> list[Stage]:
+    """A row's learner runs a table (learner, budget) at a time, and within a table seed by seed
+    over every arm, so that a study stopped part way leaves whole tables, or tables whose arms
+    have the same seeds, never an arm missing from one."""
+    env, stages = ROWS[row].env, []
     for learner in learners(env):
         for budget in budgets(args, row):
             for seed in range(seeds(args, row)):
-                run = policy_run(out, row, arm, learner, budget, seed)
-                argv = [learner, "--data", str(data), "--out", str(run), "--seed", str(seed),
-                        "--steps", str(steps(args, env, budget)), "--threads", str(args.threads)]
-                argv += ["--eval-every", str(args.eval_every)] if args.eval_every else []
-                argv += ["--eval-episodes", str(args.eval_episodes)] if args.eval_episodes else []
-                stages.append(Stage(f"{row}-{arm}-{learner}-x{budget}-s{seed}", argv, inputs=[data],
-                                    outputs=[run / f"{learner}.pt", run / "log.csv"]))
+                for arm in row_arms(args, row):
+                    data, run = arm_data(out, row, arm), policy_run(out, row, arm, learner, budget, seed)
+                    argv = [learner, "--data", str(data), "--out", str(run), "--seed", str(seed),
+                            "--steps", str(steps(args, env, budget)), "--threads", str(args.threads)]
+                    argv += ["--eval-every", str(args.eval_every)] if args.eval_every else []
+                    argv += ["--eval-episodes", str(args.eval_episodes)] if args.eval_episodes else []
+                    stages.append(Stage(f"{row}-{arm}-{learner}-x{budget}-s{seed}", argv, inputs=[data],
+                                        outputs=[run / f"{learner}.pt", run / "log.csv"]))
     return stages
 
 
@@ -246,7 +250,7 @@ def main(args: Args) -> None:
         for f in [pool.submit(chain, generator_stages(args, row, arm, out, program))
                   for row in args.envs for arm in row_arms(args, row) if arm in GENERATORS]:
             f.result()
-        policies = [s for row in args.envs for arm in row_arms(args, row) for s in policy_stages(args, row, arm, out)]
+        policies = [s for row in args.envs for s in policy_stages(args, row, out)]
         finished = itertools.count(1)
 
         def counted(stage: Stage) -> None:

@@ -84,14 +84,15 @@ def test_rebuilding_the_report_keeps_the_discussion_and_says_the_cuts(tmp_path):
 
 def test_max_steps_cuts_a_budget_for_every_arm(tmp_path):
     args = settle(Args(out=str(tmp_path), envs=("acrobot", "diabetes"), seeds=2, budgets=(1, 10), max_steps=10_000))
-    names = [s.name for row in args.envs for arm in args.arms for s in policy_stages(args, row, arm, tmp_path)]
+    names = [s.name for row in args.envs for s in policy_stages(args, row, tmp_path)]
     assert "acrobot-oracle-cql-x10-s1" in names and "diabetes-none-d3qn-x1-s0" in names
     assert not [n for n in names if n.startswith("diabetes") and "-x10-" in n]
     assert budgets(args, "acrobot") == [1, 10] and budgets(args, "diabetes") == [1]
     ablations = settle(Args(out=str(tmp_path), seeds=3, ablation_seeds=2, budgets=(1, 10), ablation_budgets=(1,)))
     assert budgets(ablations, "acrobot-mixed-n1000") == [1] and budgets(ablations, "acrobot-mixed") == [1, 10]
-    names = [s.name for s in policy_stages(ablations, "acrobot-mixed-n1000", "none", tmp_path)]
-    assert names == [f"acrobot-mixed-n1000-none-{l}-x1-s{s}" for l in ("d3qn", "cql") for s in (0, 1)]
+    names = [s.name for s in policy_stages(ablations, "acrobot-mixed-n1000", tmp_path)]
+    # a table at a time, each seed over every arm: a study stopped part way never lacks an arm
+    assert names == [f"acrobot-mixed-n1000-{a}-{l}-x1-s{s}" for l in ("d3qn", "cql") for s in (0, 1) for a in ARMS]
 
 
 def test_ablation_rows_make_their_data_and_arms(tmp_path):
@@ -106,12 +107,12 @@ def test_ablation_rows_make_their_data_and_arms(tmp_path):
     assert subset[subset.index("--ground-truth-share") + 1] == "0.1"
     assert row_arms(args, "acrobot-mixed-gt10") == ["none", "s-ctdg"] and row_arms(args, "acrobot") == list(ARMS)
     assert (seeds(args, "acrobot-mixed-gt10"), seeds(args, "acrobot-mixed")) == (3, 5)
-    assert len(policy_stages(args, "acrobot-mixed-gt10", "s-ctdg", tmp_path)) == 2 * 2 * 3  # learners x budgets x seeds
+    assert len(policy_stages(args, "acrobot-mixed-gt10", tmp_path)) == 2 * 2 * 3 * 2  # learners x budgets x seeds x arms
     n10 = {s.name: s.argv for s in data_stages(args, "diabetes-n10", tmp_path)}["diabetes-n10-subset"]
     assert n10[n10.index("--transitions") + 1] == "10" and "--ground-truth-share" not in n10
     std = {s.name: s.argv for s in data_stages(args, "acrobot-mixed-std0.1", tmp_path)}["acrobot-mixed-std0.1-collect"]
     assert std[std.index("--noise-std") + 1] == "0.1"
-    learner = policy_stages(args, "halfcheetah", "oracle", tmp_path)
+    learner = [s for s in policy_stages(args, "halfcheetah", tmp_path) if "-oracle-" in s.name]
     assert {s.argv[0] for s in learner} == {"td3", "td3bc"}
     assert {s.argv[s.argv.index("--steps") + 1] for s in learner} == {"2000", "20000"}  # thesis' x1 and x10
     assert all(s.argv[s.argv.index("--data") + 1].endswith("halfcheetah/oracle.mcap") for s in learner)
