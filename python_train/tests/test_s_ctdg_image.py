@@ -85,7 +85,9 @@ def test_ctdg_infer_augments_images_and_matches_onnxruntime(image_run, tmp_path,
     cf, reward = session.run(["cf_next_state", "cf_reward"], inputs)
     generated = np.stack([after.frames[int(i)] for i in g.next_frame_id]).astype(int)
     assert np.abs(generated - frames.from_model(cf).astype(int)).max() <= 1
-    np.testing.assert_allclose(g.reward, reward[:, 0], atol=1e-4)
+    # the engines' parity tolerance, 1e-4 relative beside 1e-4 absolute (tests/cli.rs): tract's
+    # AVX-512 convolutions sum in another order than onnxruntime's
+    np.testing.assert_allclose(g.reward, reward[:, 0], rtol=1e-4, atol=1e-4)
     # strips of the output: every generated transition has its ground truth on Acrobot
     from PIL import Image
 
