@@ -93,6 +93,8 @@ class Args:
     out: str = arg("runs/study", "work directory: datasets, generators, policies, logs and stamps")
     envs: tuple[str, ...] | None = arg(None, "rows; unset: all (with --quick: acrobot)", choices=sorted(ROWS))
     arms: tuple[str, ...] | None = arg(None, "arms; unset: all (with --quick: none and s-ctdg)", choices=ARMS)
+    learners: tuple[str, ...] | None = arg(None, "learners, of those an env's actions take (LEARNERS); unset: "
+                                                 "both", choices=sorted({l for ls in LEARNERS.values() for l in ls}))
     seeds: int | None = arg(None, "training seeds 0..S-1 of every learner; unset: 5 (with --quick: 1)")
     ablation_seeds: int | None = arg(None, "the same for the ablation rows (ROWS); unset: --seeds")
     budgets: tuple[int, ...] = arg((1, 10), "learner budgets, in multiples of the thesis' steps (§5.4.4)")
@@ -124,10 +126,14 @@ def settle(args: Args) -> Args:
     if args.quick:
         defaults = {f.name: f.default for f in dataclasses.fields(Args)}
         args = Args(**{**args.__dict__, **{k: v for k, v in QUICK.items() if getattr(args, k) == defaults[k]}})
-    return Args(**{**args.__dict__,
+    args = Args(**{**args.__dict__,
                    "envs": args.envs or (("acrobot",) if args.quick else tuple(ROWS)),
                    "arms": args.arms or (("none", "s-ctdg") if args.quick else ARMS),
                    "seeds": args.seeds or (1 if args.quick else 5)})
+    for row in args.envs:
+        if not learners(args, ROWS[row].env):
+            raise ValueError(f"--learners {' '.join(args.learners)}: none of them trains on {row}'s actions")
+    return args
 
 
 def ctdg_infer(args: Args) -> str:
@@ -137,8 +143,11 @@ def ctdg_infer(args: Args) -> str:
     return str(Path(path).resolve())
 
 
-def learners(env: str) -> tuple[str, str]:
-    return LEARNERS["box" if env in ("halfcheetah", "ant") else "discrete"]
+def learners(args: Args, env: str) -> list[str]:
+    """The learners an env's policies train with: those of its action space, less any --learners
+    leaves out."""
+    return [l for l in LEARNERS["box" if env in ("halfcheetah", "ant") else "discrete"]
+            if args.learners is None or l in args.learners]
 
 
 def steps(args: Args, env: str, budget: int) -> int:
@@ -218,7 +227,7 @@ def policy_stages(args: Args, row: str, out: Path) -> list[Stage]:
     over every arm, so that a study stopped part way leaves whole tables, or tables whose arms
     have the same seeds, never an arm missing from one."""
     env, stages = ROWS[row].env, []
-    for learner in learners(env):
+    for learner in learners(args, env):
         for budget in budgets(args, row):
             for seed in range(seeds(args, row)):
                 for arm in row_arms(args, row):
@@ -283,7 +292,7 @@ def collect_results(args: Args, out: Path) -> dict:
             data.append({"row": row, "arm": arm, "observed": len(ds), "generated": len(ds.generated),
                          "observed_terminated": int(ds.terminated.sum()),
                          "generated_terminated": int(ds.generated.terminated.sum())})
-            for learner in learners(env):
+            for learner in learners(args, env):
                 for budget in budgets(args, row):
                     for seed in range(seeds(args, row)):
                         run = policy_run(out, row, arm, learner, budget, seed)

@@ -152,11 +152,15 @@ def discussion(path: Path) -> list[str]:
 
 
 def cuts(results: dict, settings: dict) -> list[str]:
-    """What --max-steps left out, said before any table."""
-    if not results.get("cut"):
-        return []
-    rows = ", ".join(f"{c['row']} x{c['budget']} ({c['steps']} steps)" for c in results["cut"])
-    return [f"Cut for compute (`--max-steps {settings['max_steps']}`), every arm alike: {rows}.", ""]
+    """What --max-steps and --learners left out, said before any table."""
+    said = []
+    if results.get("cut"):
+        rows = ", ".join(f"{c['row']} x{c['budget']} ({c['steps']} steps)" for c in results["cut"])
+        said.append(f"Cut for compute (`--max-steps {settings['max_steps']}`), every arm alike: {rows}.")
+    if settings.get("learners"):
+        said.append(f"Learners (`--learners`): {', '.join(settings['learners'])} alone, every arm alike; "
+                    "the others of each action space were not run.")
+    return [line for s in said for line in (s, "")]
 
 
 def write_report(results: dict, out: Path, path: Path) -> None:

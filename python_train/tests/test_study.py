@@ -11,8 +11,8 @@ from ctdg_train.__main__ import main as cli
 from ctdg_train.offline import EvalLog
 from ctdg_train import d3qn
 from ctdg_train.diabetes import DiabetesEnv
-from ctdg_train.study import (ARMS, ROWS, Args, budgets, data_stages, diabetes_figures, policy_stages, row_arms, seeds,
-                              settle)
+from ctdg_train.study import (ARMS, ROWS, Args, budgets, command_line, data_stages, diabetes_figures, policy_stages,
+                              row_arms, seeds, settle)
 from ctdg_train.study_report import DISCUSSION, fmt, write_report
 from ctdg_train.stats import difference
 from conftest import ctdg_infer
@@ -80,6 +80,10 @@ def test_rebuilding_the_report_keeps_the_discussion_and_says_the_cuts(tmp_path):
     top = max(results["runs"], key=lambda r: r["final"])
     assert f"| {top['env']} | acrobot | {top['arm']} | d3qn | x1 | {top['seed']} | {top['final']:.4g} |" in text
     assert "Cut for compute (`--max-steps 5000`), every arm alike: acrobot x10 (10000 steps)." in text
+    assert "Learners (`--learners`)" not in text
+    results["settings"]["learners"] = ["d3qn"]
+    write_report(results, tmp_path / "runs", report)
+    assert "Learners (`--learners`): d3qn alone, every arm alike" in report.read_text()
 
 
 def test_max_steps_cuts_a_budget_for_every_arm(tmp_path):
@@ -93,6 +97,15 @@ def test_max_steps_cuts_a_budget_for_every_arm(tmp_path):
     names = [s.name for s in policy_stages(ablations, "acrobot-mixed-n1000", tmp_path)]
     # a table at a time, each seed over every arm: a study stopped part way never lacks an arm
     assert names == [f"acrobot-mixed-n1000-{a}-{l}-x1-s{s}" for l in ("d3qn", "cql") for s in (0, 1) for a in ARMS]
+
+
+def test_learners_restricts_every_row_and_refuses_a_row_it_leaves_empty(tmp_path):
+    args = settle(Args(out=str(tmp_path), envs=("ant", "halfcheetah"), seeds=2, budgets=(10,), learners=("td3bc",)))
+    stages = [s for row in args.envs for s in policy_stages(args, row, tmp_path)]
+    assert {s.argv[0] for s in stages} == {"td3bc"} and len(stages) == 2 * 2 * len(ARMS)  # rows x seeds x arms
+    assert "--learners td3bc" in command_line(args)
+    with pytest.raises(ValueError, match="none of them trains on acrobot's actions"):
+        settle(Args(out=str(tmp_path), envs=("ant", "acrobot"), learners=("td3bc",)))
 
 
 def test_ablation_rows_make_their_data_and_arms(tmp_path):
