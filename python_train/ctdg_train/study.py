@@ -227,15 +227,15 @@ def policy_stages(args: Args, row: str, out: Path) -> list[Stage]:
     over every arm, so that a study stopped part way leaves whole tables, or tables whose arms
     have the same seeds, never an arm missing from one."""
     env, stages = ROWS[row].env, []
+    evaluation = (["--eval-every", str(args.eval_every)] if args.eval_every else []) + \
+                 (["--eval-episodes", str(args.eval_episodes)] if args.eval_episodes else [])
     for learner in learners(args, env):
         for budget in budgets(args, row):
+            table = ["--steps", str(steps(args, env, budget)), "--threads", str(args.threads), *evaluation]
             for seed in range(seeds(args, row)):
                 for arm in row_arms(args, row):
                     data, run = arm_data(out, row, arm), policy_run(out, row, arm, learner, budget, seed)
-                    argv = [learner, "--data", str(data), "--out", str(run), "--seed", str(seed),
-                            "--steps", str(steps(args, env, budget)), "--threads", str(args.threads)]
-                    argv += ["--eval-every", str(args.eval_every)] if args.eval_every else []
-                    argv += ["--eval-episodes", str(args.eval_episodes)] if args.eval_episodes else []
+                    argv = [learner, "--data", str(data), "--out", str(run), "--seed", str(seed), *table]
                     stages.append(Stage(f"{row}-{arm}-{learner}-x{budget}-s{seed}", argv, inputs=[data],
                                         outputs=[run / f"{learner}.pt", run / "log.csv"]))
     return stages
