@@ -72,6 +72,13 @@ impl AugmentOptions {
     pub fn new(output: PathBuf) -> AugmentOptions {
         AugmentOptions { output, factor: 4, seed: 0, batch: 4096, progress: false, frame_cache: DEFAULT_FRAME_CACHE }
     }
+
+    /// The rows of this job's largest model run on `dataset`: the batch, or every
+    /// counterfactual where they are fewer ([`BackendOptions::rows`](crate::backend::BackendOptions::rows)).
+    pub fn rows(&self, dataset: &Dataset) -> usize {
+        let counterfactuals = dataset.transitions.saturating_mul(u64::from(self.factor.saturating_sub(1)));
+        self.batch.min(usize::try_from(counterfactuals).unwrap_or(usize::MAX))
+    }
 }
 
 /// Frames kept by default: enough for a stack of 4 frames and 200 ground-truth frames per

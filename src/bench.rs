@@ -379,7 +379,7 @@ impl Trial {
     /// Opens the engine, makes the inputs and warms it up.
     fn open(info: &ModelInfo, choice: BackendChoice, options: &BackendOptions, batch: usize) -> Result<Trial> {
         // Batch 1 is served the way a controller is: a plan built for exactly one row.
-        let options = BackendOptions { fixed_batch: (batch == 1).then_some(1), ..options.clone() };
+        let options = BackendOptions { fixed_batch: (batch == 1).then_some(1), rows: Some(batch), ..options.clone() };
         let engine = backend::open(choice, info, &options)?.engine;
         let shapes: Vec<Vec<usize>> = info
             .inputs

@@ -53,8 +53,8 @@ struct Cli {
 
 #[derive(clap::Args)]
 struct BackendFlags {
-    /// auto (the fastest that opens: ort-cuda, then dense where it outruns ort-cpu, ort-cpu,
-    /// dense, tract), ort, ort-cuda, ort-cpu, tract, or dense (pure Rust, for graphs of dense
+    /// auto (the fastest that opens: ort-cuda, then dense where it outruns ort-cpu (wide
+    /// products, batches of at least 2048 rows), ort-cpu, dense, tract), ort, ort-cuda, ort-cpu, tract, or dense (pure Rust, for graphs of dense
     /// layers, as the shipped models are).
     #[arg(long, default_value = "auto")]
     backend: BackendChoice,
@@ -178,7 +178,8 @@ fn run(cli: Cli) -> Result<()> {
             // Refuse a mismatched model before spending time on loading an engine.
             dataset.spec.check_model(&spec)?;
             CounterfactualModel::check(&info, &spec)?;
-            let backend_options = BackendOptions { ort_lib: flags.ort_lib, threads: flags.threads, fixed_batch: None, outputs: Vec::new() };
+            let rows = Some(options.rows(&dataset));
+            let backend_options = BackendOptions { ort_lib: flags.ort_lib, threads: flags.threads, fixed_batch: None, rows, outputs: Vec::new() };
             let selection = backend::open(flags.backend, &info, &backend_options)?;
             note(format_args!("backend: {}", selection.reason));
             let mut model = CounterfactualModel::new(info, spec, selection.engine)?;
@@ -198,7 +199,7 @@ fn run(cli: Cli) -> Result<()> {
             )?;
         }
         Command::Bench { model, batch, backend, seconds, json, ort_lib, threads } => {
-            let options = BackendOptions { ort_lib, threads, fixed_batch: None, outputs: Vec::new() };
+            let options = BackendOptions { ort_lib, threads, fixed_batch: None, rows: None, outputs: Vec::new() };
             let info = ModelInfo::read(&model)?;
             let all = backend == "all";
             let choices: Vec<BackendChoice> = if all {
@@ -281,7 +282,7 @@ fn run(cli: Cli) -> Result<()> {
             }
         }
         Command::Eval { policy, data, env, episodes, parallel, seed, noise, json, backend, ort_lib, threads } => {
-            let options = BackendOptions { ort_lib, threads: threads.or(Some(1)), fixed_batch: None, outputs: Vec::new() };
+            let options = BackendOptions { ort_lib, threads: threads.or(Some(1)), fixed_batch: None, rows: None, outputs: Vec::new() };
             let mut policy = Policy::load_with(&policy, backend, &options)?;
             if let Some(data) = data {
                 let dataset = Dataset::open(&data)?;

@@ -201,6 +201,18 @@ def test_augment_is_byte_identical_to_the_cli(tmp_path, model, data, backend):
     assert report["backend_reason"].startswith(backend)
 
 
+def test_auto_leaves_small_batches_to_onnx_runtime(tmp_path):
+    """`auto` takes the dense engine for the S-CTDG's batches of 4096 rows where the CPU has the
+    kernels for it, and ONNX Runtime's CPU provider for batches under 2048 (backend::DENSE_FROM_ROWS)."""
+    model, data = MODELS / "acrobot/s-ctdg.onnx", MODELS / "acrobot/demo.mcap"
+    large = ctdg_infer.augment(model, data, tmp_path / "large.mcap")
+    if large["backend"] != "dense":
+        pytest.skip(f"auto takes {large['backend']} for batches here: {large['backend_reason']}")
+    small = ctdg_infer.augment(model, data, tmp_path / "small.mcap", batch=512)
+    assert small["backend"] == "ort-cpu", small["backend_reason"]
+    assert "dense passed over: batches of 512 rows, under the 2048" in small["backend_reason"]
+
+
 def test_augment_with_an_opened_model_is_the_same_file_and_keeps_it_open(tmp_path):
     """A Counterfactual shared by several calls (a worker's model loaded once) writes what the
     path opened per call writes; asking it for another engine is refused."""

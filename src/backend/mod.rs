@@ -132,6 +132,10 @@ pub struct BackendOptions {
     /// Build for this batch size only (every run then has exactly that many rows); `None`
     /// keeps the batch symbolic.
     pub fixed_batch: Option<usize>,
+    /// The rows most runs will have (`augment`'s `--batch`); `None`: not known. `auto` reads
+    /// it: the batched dense engine outruns ONNX Runtime's CPU provider on large batches only
+    /// ([`DENSE_FROM_ROWS`]).
+    pub rows: Option<usize>,
     /// Compute only these graph outputs (empty: all of them). tract then drops the nodes that
     /// feed nothing else from its plan, such as D3QN's argmax when the caller takes the
     /// Q-values; ONNX Runtime computes only the outputs a run asks for in any case.
@@ -240,14 +244,14 @@ fn contained<T>(lower: impl FnOnce() -> std::result::Result<T, String>) -> std::
 }
 
 /// The `auto` rule: the fastest engine that opens for this graph, in the order the
-/// measurements of `benches/RESULTS.md` rank them on the CPUs measured (a 2-core AVX-512 Xeon,
-/// a 2-core AVX2 EPYC):
+/// measurements of `benches/RESULTS.md` rank them on the CPUs measured (2-core machines: an
+/// AVX-512 Xeon, an AVX2 EPYC, AVX-512 EPYCs of Zen 4 and Zen 5):
 /// 1. ONNX Runtime on CUDA, when its provider registers;
 /// 2. the dense engines, where they keep up with ONNX Runtime's CPU provider or outrun it: one
 ///    row at a time through a chain of dense layers (a policy in a controller: 5 to 10 times
-///    faster on both CPUs), and, on a CPU with AVX2 + FMA or AVX-512, batches of a graph the batched engine
+///    faster on the Xeon and the AVX2 EPYC), and, on a CPU with AVX2 + FMA or AVX-512, batches of a graph the batched engine
 ///    lowers whose products are wide ([`WIDE_PRODUCTS`]: the counterfactual models' 256- and
-///    512-wide trunks);
+///    512-wide trunks) and whose runs are large ([`DENSE_FROM_ROWS`]) or of a size not known;
 /// 3. ONNX Runtime's CPU provider, when the library is found;
 /// 4. the dense engines, for any graph of dense layers;
 /// 5. tract.
@@ -288,6 +292,13 @@ fn auto(model: &ModelInfo, options: &BackendOptions) -> Result<Selection> {
 /// to 1.5 times from run to run.
 pub const WIDE_PRODUCTS: f64 = 256.0;
 
+/// The rows a run needs from which the batched dense engine keeps up with ONNX Runtime's CPU
+/// provider: at 512 rows the provider led or was level on the shipped counterfactual models on
+/// all four CPU classes measured (dense / provider 0.70 to 1.01), at 2 048 the dense engine was
+/// level or ahead (1.01 to 1.06, on the AVX-512 Zen 5; benches/RESULTS.md), at 4 096 level or
+/// ahead on three of the four.
+pub const DENSE_FROM_ROWS: usize = 2048;
+
 /// [`auto`]'s second step: the dense engine for `model` where it keeps up with ONNX Runtime's
 /// CPU provider or outruns it, or why it does not.
 fn dense_first(model: &ModelInfo, options: &BackendOptions) -> std::result::Result<Selection, String> {
@@ -297,6 +308,11 @@ fn dense_first(model: &ModelInfo, options: &BackendOptions) -> std::result::Resu
     }
     if dense::Kernel::detect() == dense::Kernel::Portable {
         return Err("dense passed over for batches: this CPU has neither AVX2 + FMA nor AVX-512".into());
+    }
+    if let Some(rows) = options.rows.filter(|&rows| rows < DENSE_FROM_ROWS) {
+        return Err(format!(
+            "dense passed over: batches of {rows} rows, under the {DENSE_FROM_ROWS} from which it outruns ONNX Runtime"
+        ));
     }
     let (engine, reason) = contained(|| lower_batched(model, options)).map_err(|why| format!("dense passed over: {why}"))?;
     let width = engine.product_width();
@@ -387,7 +403,8 @@ mod tests {
 
     /// `auto`'s second step on this CPU: a policy one row at a time goes to the dense chain on
     /// every CPU; batches of a counterfactual model's wide products to the batched engine with
-    /// AVX2 + FMA or AVX-512; a policy's narrow products and a convolution graph never.
+    /// AVX2 + FMA or AVX-512, unless they are known to be small; a policy's narrow products and
+    /// a convolution graph never.
     #[test]
     fn auto_puts_the_dense_engines_first_where_they_are_faster() {
         let one = BackendOptions { fixed_batch: Some(1), outputs: vec!["q_values".into()], ..Default::default() };
@@ -402,6 +419,13 @@ mod tests {
                 (false, Err(why)) => assert!(why.contains("neither AVX2 + FMA nor AVX-512"), "{why}"),
                 (_, other) => panic!("{env}: {:?}", other.map(|s| s.reason)),
             }
+        }
+        if vector {
+            let small = BackendOptions { rows: Some(DENSE_FROM_ROWS - 1), ..Default::default() };
+            let why = dense_first(&model("models/acrobot/s-ctdg.onnx"), &small).map(|s| s.reason).unwrap_err();
+            assert!(why.contains("batches of 2047 rows, under the 2048"), "{why}");
+            let large = BackendOptions { rows: Some(DENSE_FROM_ROWS), ..Default::default() };
+            assert_eq!(dense_first(&model("models/acrobot/s-ctdg.onnx"), &large).unwrap().engine.name(), "dense");
         }
         let narrow = dense_first(&model("models/acrobot/cql.onnx"), &batches).map(|s| s.reason).unwrap_err();
         assert!(narrow.contains(if vector { "its products average 120 columns, under the 256" } else { "neither AVX2" }), "{narrow}");

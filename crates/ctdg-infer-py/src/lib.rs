@@ -370,7 +370,7 @@ fn augment<'py>(
         return Ok(done);
     }
     let model: PathBuf = model.extract()?;
-    let (choice, backend_options) = backend_flags(py, backend, ort_lib, threads)?;
+    let (choice, mut backend_options) = backend_flags(py, backend, ort_lib, threads)?;
     let (done, reason) = py
         .detach(|| {
             let info = ModelInfo::read(&model)?;
@@ -379,6 +379,7 @@ fn augment<'py>(
             // As the command line: refuse a mismatched model before spending time on an engine.
             dataset.spec.check_model(&spec)?;
             CounterfactualModel::check(&info, &spec)?;
+            backend_options.rows = Some(options.rows(&dataset));
             let selection = backend::open(choice, &info, &backend_options)?;
             let mut model = CounterfactualModel::new(info, spec, selection.engine)?;
             Ok((ctdg_infer::augment::augment(&dataset, &mut model, &options)?, selection.reason))
