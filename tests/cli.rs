@@ -93,10 +93,11 @@ fn transitions(msgs: &[Msg], topic: &str) -> Vec<proto::Transition> {
 }
 
 /// Where ONNX Runtime tests stand: they run wherever the library is found, and the test
-/// command sets CTDG_REQUIRE_ORT=1 so that CI cannot skip them silently.
+/// command sets CTDG_REQUIRE_ORT=1 so that CI cannot skip them silently. A run without the
+/// library fails saying so, or (`auto`) goes on without it and says so in its reason.
 fn ort_or_skip(out: &Output) -> bool {
     let stderr = text(&out.stderr);
-    if !out.status.success() && stderr.contains("no usable ONNX Runtime library") {
+    if stderr.contains("no usable ONNX Runtime library") {
         assert!(std::env::var_os("CTDG_REQUIRE_ORT").is_none(), "ONNX Runtime required but not found:\n{stderr}");
         eprintln!("skipped: no ONNX Runtime library here");
         return false;

@@ -29,6 +29,7 @@ written from the runs' logs (stats.py, study_report.py).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import itertools
 import json
 import os
@@ -37,9 +38,11 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
+import gymnasium as gym
+
 from .checkpoint import write_atomically
 from .cli import arg
-from .collect import ENVS
+from .collect import ENVS, make_env
 from .dataset import read_dataset
 from .offline import TRAINING_STEPS
 from .stats import run_returns
@@ -143,11 +146,21 @@ def ctdg_infer(args: Args) -> str:
     return str(Path(path).resolve())
 
 
+@functools.cache
+def action_kind(env: str) -> str:
+    """"discrete" or "box", read from the env's own action space (so an env added to collect's
+    ENVS needs no entry here)."""
+    made = make_env(ENVS[env].id)
+    try:
+        return "discrete" if isinstance(made.action_space, gym.spaces.Discrete) else "box"
+    finally:
+        made.close()
+
+
 def learners(args: Args, env: str) -> list[str]:
     """The learners an env's policies train with: those of its action space, less any --learners
     leaves out."""
-    return [l for l in LEARNERS["box" if env in ("halfcheetah", "ant") else "discrete"]
-            if args.learners is None or l in args.learners]
+    return [l for l in LEARNERS[action_kind(env)] if args.learners is None or l in args.learners]
 
 
 def steps(args: Args, env: str, budget: int) -> int:

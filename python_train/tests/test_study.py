@@ -11,8 +11,9 @@ from ctdg_train.__main__ import main as cli
 from ctdg_train.offline import EvalLog
 from ctdg_train import d3qn
 from ctdg_train.diabetes import DiabetesEnv
-from ctdg_train.study import (ARMS, ROWS, Args, budgets, command_line, data_stages, diabetes_figures, policy_stages,
-                              row_arms, seeds, settle)
+from ctdg_train.collect import ENVS
+from ctdg_train.study import (ARMS, ROWS, Args, action_kind, budgets, command_line, data_stages, diabetes_figures,
+                              learners, policy_stages, row_arms, seeds, settle)
 from ctdg_train.study_report import DISCUSSION, fmt, write_report
 from ctdg_train.stats import difference
 from conftest import ctdg_infer
@@ -106,6 +107,13 @@ def test_learners_restricts_every_row_and_refuses_a_row_it_leaves_empty(tmp_path
     assert "--learners td3bc" in command_line(args)
     with pytest.raises(ValueError, match="none of them trains on acrobot's actions"):
         settle(Args(out=str(tmp_path), envs=("ant", "acrobot"), learners=("td3bc",)))
+
+
+def test_a_rows_learners_follow_its_envs_action_space():
+    assert {env: action_kind(env) for env in ENVS} == {
+        "acrobot": "discrete", "diabetes": "discrete", "halfcheetah": "box", "ant": "box"}
+    args = settle(Args(out="unused"))
+    assert learners(args, "diabetes") == ["d3qn", "cql"] and learners(args, "halfcheetah") == ["td3", "td3bc"]
 
 
 def test_ablation_rows_make_their_data_and_arms(tmp_path):
