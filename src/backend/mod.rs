@@ -132,9 +132,10 @@ pub struct BackendOptions {
     /// Build for this batch size only (every run then has exactly that many rows); `None`
     /// keeps the batch symbolic.
     pub fixed_batch: Option<usize>,
-    /// The rows most runs will have (`augment`'s `--batch`); `None`: not known. `auto` reads
-    /// it: the batched dense engine outruns ONNX Runtime's CPU provider on large batches only
-    /// ([`DENSE_FROM_ROWS`]).
+    /// The rows most runs will have (`augment`: its `--batch`, or the counterfactuals the file
+    /// needs where they are fewer, [`AugmentOptions::rows`](crate::augment::AugmentOptions::rows));
+    /// `None`: not known. `auto` reads it: the batched dense engine outruns ONNX Runtime's CPU
+    /// provider on large batches only ([`DENSE_FROM_ROWS`]).
     pub rows: Option<usize>,
     /// Compute only these graph outputs (empty: all of them). tract then drops the nodes that
     /// feed nothing else from its plan, such as D3QN's argmax when the caller takes the
