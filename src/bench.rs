@@ -11,7 +11,10 @@
 //!   that width, rounded to a whole unit. No engine can exceed it.
 //! - [`ceiling`], the best measured: a one-node ONNX graph, `y = x · W` with x [4096, 1024]
 //!   and W [1024, 1024] (8.6 GFLOP a run), is written to a temporary file and run on every
-//!   CPU backend available; each backend's GFLOP/s over [`CEILING_SECONDS`] is kept.
+//!   CPU backend available for [`CEILING_SECONDS`], then once in every turn of the models'
+//!   runs ([`Reference`]); each backend's GFLOP/s in its fastest run is kept. A model's rate
+//!   is its mean over many runs: on a VM whose host's load drifts for seconds at a time, the
+//!   product's mean over one stretch could land in a slow one and put a model above it.
 //!
 //! [`measure`] times one backend; [`compare`] times several at one batch size in turns, which
 //! the command uses, so that the figures it prints side by side were taken alike.
@@ -43,7 +46,7 @@ pub const CEILING_SECONDS: f64 = 1.5;
 const CEILING_M: usize = 4096;
 const CEILING_K: usize = 1024;
 
-/// The measured float32 GEMM ceiling.
+/// The measured float32 GEMM ceiling: the best backend's fastest run of the product.
 #[derive(Debug, Clone, Serialize)]
 pub struct Ceiling {
     pub gflops: f64,
@@ -61,12 +64,21 @@ pub struct Measurement {
     pub runs: usize,
     pub median_us: f64,
     pub p99_us: f64,
+    /// The fastest run.
+    pub fastest_us: f64,
+    /// Rows over the total time of the timed runs.
     pub rows_per_second: f64,
 }
 
 impl Measurement {
+    /// GFLOP/s at the mean rate.
     pub fn gflops(&self, flops_per_row: u64) -> f64 {
         self.rows_per_second * flops_per_row as f64 * 1e-9
+    }
+
+    /// GFLOP/s in the fastest run.
+    pub fn fastest_gflops(&self, flops_per_row: u64) -> f64 {
+        (self.batch as u64 * flops_per_row) as f64 * 1e-3 / self.fastest_us
     }
 }
 
@@ -302,35 +314,70 @@ fn matmul_model() -> Vec<u8> {
     model.encode_to_vec()
 }
 
+/// The ceiling's product, open on each CPU backend that can run it, with the times of its runs
+/// so far: measured for [`CEILING_SECONDS`] first, then once more in every turn of
+/// [`compare`], so that it also sees the machine in the moments the models do.
+pub struct Reference {
+    info: ModelInfo,
+    trials: Vec<Trial>,
+    threads: usize,
+}
+
+impl Reference {
+    /// Opens the product on each of `backends` that can open it (at least one must) and runs
+    /// each for [`CEILING_SECONDS`].
+    pub fn measure(backends: &[BackendChoice], options: &BackendOptions) -> Result<Reference> {
+        /// The graph's file, removed however opening ends: the engines hold the graph once open.
+        struct Scratch(std::path::PathBuf);
+        impl Drop for Scratch {
+            fn drop(&mut self) {
+                let _ = std::fs::remove_file(&self.0);
+            }
+        }
+        let scratch = Scratch(std::env::temp_dir().join(format!("ctdg-gemm-ceiling-{}.onnx", std::process::id())));
+        std::fs::write(&scratch.0, matmul_model()).map_err(Error::io(&scratch.0))?;
+        let info = ModelInfo::read(&scratch.0)?;
+        let mut trials: Vec<Trial> = backends.iter().filter_map(|&choice| Trial::open(&info, choice, options, CEILING_M).ok()).collect();
+        drop(scratch);
+        if trials.is_empty() {
+            return Err(Error::Usage("no backend could run the GEMM ceiling's matrix product".into()));
+        }
+        for trial in &mut trials {
+            trial.run_for(CEILING_SECONDS)?;
+        }
+        Ok(Reference { info, trials, threads: options.threads.unwrap_or_else(backend::cores) })
+    }
+
+    /// One more timed run on every backend.
+    fn sample(&mut self) -> Result<()> {
+        for trial in &mut self.trials {
+            let took = trial.run()?;
+            trial.times.push(took);
+        }
+        Ok(())
+    }
+
+    /// The best backend's fastest run so far.
+    pub fn ceiling(&self) -> Ceiling {
+        let per_backend: Vec<(&'static str, f64)> = self
+            .trials
+            .iter()
+            .map(|t| t.measurement())
+            .map(|m| (m.backend, m.fastest_gflops(self.info.flops_per_row)))
+            .collect();
+        let (best, gflops) = per_backend.iter().copied().max_by(|a, b| a.1.total_cmp(&b.1)).expect("a reference has a backend");
+        let how = format!(
+            "float32 GFLOP/s in the fastest run of {} on y = x·W, x [{CEILING_M}, {CEILING_K}], W [{CEILING_K}, {CEILING_K}], {} thread(s), {CEILING_SECONDS} s each and one run in every turn of the model's",
+            per_backend.iter().map(|(b, g)| format!("{b} {g:.1}")).collect::<Vec<_>>().join(", "),
+            self.threads,
+        );
+        Ceiling { gflops, best, per_backend, how }
+    }
+}
+
 /// Measures the GEMM ceiling on each of `backends` that can be opened (see the module docs).
 pub fn ceiling(backends: &[BackendChoice], options: &BackendOptions) -> Result<Ceiling> {
-    /// The graph's file, removed however this function ends.
-    struct Scratch(std::path::PathBuf);
-    impl Drop for Scratch {
-        fn drop(&mut self) {
-            let _ = std::fs::remove_file(&self.0);
-        }
-    }
-    let scratch = Scratch(std::env::temp_dir().join(format!("ctdg-gemm-ceiling-{}.onnx", std::process::id())));
-    std::fs::write(&scratch.0, matmul_model()).map_err(Error::io(&scratch.0))?;
-    let info = ModelInfo::read(&scratch.0)?;
-    let mut per_backend = Vec::new();
-    for &choice in backends {
-        if let Ok(m) = measure(&info, choice, options, CEILING_M, CEILING_SECONDS) {
-            per_backend.push((m.backend, m.gflops(info.flops_per_row)));
-        }
-    }
-    let (best, gflops) = per_backend
-        .iter()
-        .copied()
-        .max_by(|a, b| a.1.total_cmp(&b.1))
-        .ok_or_else(|| Error::Usage("no backend could run the GEMM ceiling's matrix product".into()))?;
-    let threads = options.threads.unwrap_or_else(backend::cores);
-    let how = format!(
-        "best float32 GFLOP/s of {} on y = x·W, x [{CEILING_M}, {CEILING_K}], W [{CEILING_K}, {CEILING_K}], {threads} thread(s), {CEILING_SECONDS} s each",
-        per_backend.iter().map(|(b, g)| format!("{b} {g:.1}")).collect::<Vec<_>>().join(", ")
-    );
-    Ok(Ceiling { gflops, best, per_backend, how })
+    Ok(Reference::measure(backends, options)?.ceiling())
 }
 
 /// Runs `info`'s model on `choice` at batch size `batch` for about `seconds` after a warm-up,
@@ -349,10 +396,21 @@ pub const TURNS: usize = 5;
 /// VM's host does) slows every backend alike and their figures compare. A turn's first run is
 /// not timed: it finds the caches filled by the backend before it, and that backend's threads
 /// (ONNX Runtime's spin a while after their work) still on the cores. A backend that does not
-/// open is returned as its error, in its place.
-pub fn compare(info: &ModelInfo, choices: &[BackendChoice], options: &BackendOptions, batch: usize, seconds: f64) -> Vec<Result<Measurement>> {
+/// open is returned as its error, in its place. A `reference` given runs once at the start of
+/// every turn; its failure is the error.
+pub fn compare(
+    info: &ModelInfo,
+    choices: &[BackendChoice],
+    options: &BackendOptions,
+    batch: usize,
+    seconds: f64,
+    mut reference: Option<&mut Reference>,
+) -> Result<Vec<Result<Measurement>>> {
     let mut trials: Vec<Result<Trial>> = choices.iter().map(|&c| Trial::open(info, c, options, batch)).collect();
     for _ in 0..TURNS {
+        if let Some(reference) = reference.as_deref_mut() {
+            reference.sample()?;
+        }
         for slot in trials.iter_mut() {
             if let Ok(trial) = slot {
                 if let Err(e) = trial.run().and_then(|_| trial.run_for(seconds / TURNS as f64)) {
@@ -361,7 +419,7 @@ pub fn compare(info: &ModelInfo, choices: &[BackendChoice], options: &BackendOpt
             }
         }
     }
-    trials.into_iter().map(|t| t.map(|t| t.measurement())).collect()
+    Ok(trials.into_iter().map(|t| t.map(|t| t.measurement())).collect())
 }
 
 /// One backend at one batch size: its engine, inputs and the times of its runs so far.
@@ -442,7 +500,32 @@ impl Trial {
             runs: times.len(),
             median_us: at(0.5),
             p99_us: at(0.99),
+            fastest_us: times[0] * 1e6,
             rows_per_second: (self.batch * times.len()) as f64 / total,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The ceiling's product runs once at the start of every turn of a comparison, and the
+    /// ceiling is the fastest of all its runs.
+    #[test]
+    fn the_reference_runs_in_every_turn_and_keeps_its_fastest_run() {
+        let options = BackendOptions { threads: Some(1), ..Default::default() };
+        let mut reference = Reference::measure(&[BackendChoice::Dense], &options).unwrap();
+        let before = reference.trials[0].times.len();
+        let info = ModelInfo::read("models/acrobot/s-ctdg.onnx".as_ref()).unwrap();
+        let measured = compare(&info, &[BackendChoice::Dense], &options, 64, 0.05, Some(&mut reference)).unwrap();
+        assert_eq!(measured[0].as_ref().unwrap().backend, "dense");
+        let times = &reference.trials[0].times;
+        assert_eq!(times.len(), before + TURNS);
+        let fastest = times.iter().copied().fold(f64::INFINITY, f64::min);
+        let ceiling = reference.ceiling();
+        let expected = 2.0 * (CEILING_M * CEILING_K * CEILING_K) as f64 / fastest * 1e-9;
+        assert!((ceiling.gflops - expected).abs() < 1e-9 * expected, "{} against {expected}", ceiling.gflops);
+        assert_eq!(ceiling.best, "dense");
     }
 }

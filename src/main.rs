@@ -54,7 +54,7 @@ struct Cli {
 #[derive(clap::Args)]
 struct BackendFlags {
     /// auto (the fastest that opens: ort-cuda, then dense where it outruns ort-cpu (wide
-    /// products, batches of at least 2048 rows), ort-cpu, dense, tract), ort, ort-cuda, ort-cpu, tract, or dense (pure Rust, for graphs of dense
+    /// products, batches of at least 2048 rows with AVX-512, 4096 with AVX2), ort-cpu, dense, tract), ort, ort-cuda, ort-cpu, tract, or dense (pure Rust, for graphs of dense
     /// layers, as the shipped models are).
     #[arg(long, default_value = "auto")]
     backend: BackendChoice,
@@ -213,14 +213,14 @@ fn run(cli: Cli) -> Result<()> {
                 .filter(|c| matches!(c, BackendChoice::Tract | BackendChoice::OrtCpu | BackendChoice::Dense))
                 .collect();
             let peak = bench::peak(options.threads.unwrap_or_else(backend::cores));
-            let ceiling = bench::ceiling(if cpu.is_empty() { &[backend::PORTABLE] } else { &cpu }, &options)?;
+            let mut reference = bench::Reference::measure(if cpu.is_empty() { &[backend::PORTABLE] } else { &cpu }, &options)?;
             let mut skipped = Vec::new();
             // Backends side by side at each batch size, in turns (bench::compare); the table
             // lists them in the order asked for.
             let mut open = choices.clone();
             let mut placed = Vec::new();
             for &b in &batch {
-                let measured = bench::compare(&info, &open, &options, b, seconds);
+                let measured = bench::compare(&info, &open, &options, b, seconds, Some(&mut reference))?;
                 for (choice, result) in open.clone().into_iter().zip(measured) {
                     match result {
                         Ok(m) => placed.push((choice, m)),
@@ -235,6 +235,7 @@ fn run(cli: Cli) -> Result<()> {
             }
             placed.sort_by_key(|(choice, m)| (choices.iter().position(|c| c == choice), m.batch));
             let rows: Vec<bench::Measurement> = placed.into_iter().map(|(_, m)| m).collect();
+            let ceiling = reference.ceiling();
             if json {
                 let report = serde_json::json!({
                     "model": model, "flops_per_row": info.flops_per_row, "peak": peak, "ceiling": ceiling,

@@ -520,17 +520,19 @@ fn auto_takes_the_fastest_engine_that_opens_and_says_why() {
         let cpu = if vector { "products 461 columns wide on average, at least 256" } else { "backend: ort-cpu" };
         assert!(cuda_here || (stderr.contains(cpu) && stderr.contains("no CUDA execution provider in ONNX Runtime")), "{stderr}");
     }
-    // Batches under 2048 rows, asked for or all the data holds (2000 transitions, one
-    // counterfactual each): ONNX Runtime's CPU provider, which outruns the dense engine there.
+    // Batches under dense_from_rows (2048 rows with AVX-512, 4096 with AVX2), asked for or all
+    // the data holds (2000 transitions, one counterfactual each): ONNX Runtime's CPU provider,
+    // which outruns the dense engine there.
+    let from = ctdg_infer::backend::dense_from_rows(ctdg_infer::backend::dense::Kernel::detect());
     for small in [&["--batch", "512"][..], &["--factor", "2"]] {
         let run = ctdg(&[&["augment", MODEL, DEMO, "-o", o][..], small].concat());
         let stderr = text(&run.stderr);
         assert!(run.status.success(), "{stderr}");
         if vector && !stderr.contains("backend: ort-cuda") {
-            let rows = if small[0] == "--batch" { "batches of 512 rows, under the 2048" } else { "batches of 2000 rows" };
+            let rows = if small[0] == "--batch" { format!("batches of 512 rows, under the {from}") } else { "batches of 2000 rows".into() };
             let without_library = stderr.contains("ort-cpu unavailable") && std::env::var_os("CTDG_REQUIRE_ORT").is_none();
             let engine = if without_library { "backend: dense" } else { "backend: ort-cpu" };
-            assert!(stderr.contains(engine) && stderr.contains(rows), "{small:?}: {stderr}");
+            assert!(stderr.contains(engine) && stderr.contains(&rows), "{small:?}: {stderr}");
         }
     }
     // Asked for explicitly, CUDA is never replaced by the CPU.
@@ -587,7 +589,7 @@ fn bench_reports_throughput_against_the_peak_and_the_measured_ceiling() {
         assert_eq!(m["batch"], batch);
         assert!(m["median_us"].as_f64().unwrap() <= m["p99_us"].as_f64().unwrap());
         let share = r["share_of_ceiling"].as_f64().unwrap();
-        assert!(share > 0.0 && share < 1.5, "{r}");
+        assert!(share > 0.0 && share < 1.0, "{r}");
         let share = r["share_of_peak"].as_f64().unwrap();
         assert!(share > 0.0 && share < 1.0, "{r}");
     }

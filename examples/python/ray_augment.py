@@ -2,11 +2,15 @@
 rows carry paths (every worker reads and writes the files itself, on storage all of them see), and
 ctdg_infer does the work, one core per worker, each worker opening the model once.
 
-    python examples/python/ray_augment.py MODEL.onnx IN_DIR OUT_DIR [--factor 4] [--seed 0] [--workers 2]
+    python examples/python/ray_augment.py MODEL.onnx IN_DIR OUT_DIR [--factor 4] [--seed 0] [--workers 2] [--backend auto]
     python examples/python/ray_augment.py ... --address auto   # on a running Ray cluster
 
 File i of the sorted folder is augmented with seed SEED + i, so its output does not depend on
-which worker takes it, and is byte for byte what `ctdg-infer augment MODEL FILE --seed SEED+i` writes.
+which worker takes it, and is byte for byte what `ctdg-infer augment MODEL FILE --seed SEED+i
+--backend B` writes with the engine B the workers opened. A worker opens its engine once, before
+it sees a file, so `auto` chooses it without a file's size, and for a file of fewer
+counterfactuals than a batch the command line's `auto` may choose another engine
+(backend::dense_from_rows): name the engine for the same bytes.
 Prints one line per file, then the total, e.g. for two files of the shipped demo's shape:
     a.mcap -> OUT_DIR/a.augmented.mcap: 2000 observed + 6000 counterfactual transitions, seed 0
     b.mcap -> OUT_DIR/b.augmented.mcap: 2000 observed + 6000 counterfactual transitions, seed 1
@@ -24,8 +28,8 @@ import ctdg_infer
 class Augmenter:
     """A worker (a Ray actor): opens the model once, then augments each file it is given."""
 
-    def __init__(self, model: str, out_dir: str, factor: int):
-        self.model = ctdg_infer.Counterfactual(model, threads=1)  # one engine thread: one CPU per worker
+    def __init__(self, model: str, out_dir: str, factor: int, backend: str):
+        self.model = ctdg_infer.Counterfactual(model, backend=backend, threads=1)  # one engine thread: one CPU per worker
         self.out_dir, self.factor = Path(out_dir), factor
 
     def __call__(self, row: dict) -> dict:
@@ -45,6 +49,7 @@ def main() -> None:
     parser.add_argument("--factor", type=int, default=4)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--workers", type=int, default=2, help="files augmented at once, one CPU each")
+    parser.add_argument("--backend", default="auto", help="the engine every worker opens (ctdg-infer augment's --backend)")
     parser.add_argument("--address", default=None, help="a Ray cluster's address; unset: a local instance")
     args = parser.parse_args()
     paths = sorted(args.in_dir.glob("*.mcap"))
@@ -61,7 +66,7 @@ def main() -> None:
         # 3. Map the files over a pool of --workers Augmenters, one CPU each, each its model loaded once.
         done = files.map(Augmenter, fn_constructor_kwargs={"model": str(Path(args.model).resolve()),
                                                            "out_dir": str(args.out_dir.resolve()),
-                                                           "factor": args.factor},
+                                                           "factor": args.factor, "backend": args.backend},
                          concurrency=args.workers, num_cpus=1).take_all()
     finally:
         ray.shutdown()

@@ -11,6 +11,7 @@ import ast
 import json
 import os
 import pathlib
+import re
 import subprocess
 import threading
 import time
@@ -203,14 +204,17 @@ def test_augment_is_byte_identical_to_the_cli(tmp_path, model, data, backend):
 
 def test_auto_leaves_small_batches_to_onnx_runtime(tmp_path):
     """`auto` takes the dense engine for the S-CTDG's batches of 4096 rows where the CPU has the
-    kernels for it, and ONNX Runtime's CPU provider for batches under 2048 (backend::DENSE_FROM_ROWS)."""
+    kernels for it, and ONNX Runtime's CPU provider for smaller batches (backend::dense_from_rows:
+    under 2048 rows with AVX-512, 4096 with AVX2)."""
     model, data = MODELS / "acrobot/s-ctdg.onnx", MODELS / "acrobot/demo.mcap"
     large = ctdg_infer.augment(model, data, tmp_path / "large.mcap")
     if large["backend"] != "dense":
         pytest.skip(f"auto takes {large['backend']} for batches here: {large['backend_reason']}")
     small = ctdg_infer.augment(model, data, tmp_path / "small.mcap", batch=512)
     assert small["backend"] == "ort-cpu", small["backend_reason"]
-    assert "dense passed over: batches of 512 rows, under the 2048" in small["backend_reason"]
+    rule = re.search(r"dense passed over: batches of 512 rows, under the (\d+) from which it outruns ONNX Runtime "
+                     r"with ([\w+]+)", small["backend_reason"])
+    assert rule and rule.groups() in {("2048", "avx512f"), ("4096", "avx2+fma")}, small["backend_reason"]
 
 
 def test_augment_with_an_opened_model_is_the_same_file_and_keeps_it_open(tmp_path):

@@ -1,6 +1,6 @@
 """examples/python/ray_augment.py: a folder of MCAP files augmented as a Ray Data job on a local Ray
 instance of two CPUs, each file by a worker's ctdg_infer, each output byte for byte what the
-command line writes for that file and seed."""
+command line writes for that file and seed on the same engine."""
 
 import shutil
 import subprocess
@@ -22,7 +22,8 @@ def test_ray_job_augments_every_file_as_the_command_line_does(tmp_path, dataset_
     shutil.copy(REPO / "models/acrobot/demo.mcap", src / "a.mcap")  # 2 000 transitions
     shutil.copy(dataset_path, src / "b.mcap")  # the collected test dataset: 1 200
     run = subprocess.run([sys.executable, str(REPO / "examples/python/ray_augment.py"), str(MODEL), str(src), str(out),
-                          "--factor", "3", "--seed", "7", "--workers", "2"], capture_output=True, text=True, timeout=600)
+                          "--factor", "3", "--seed", "7", "--workers", "2", "--backend", "dense"],
+                         capture_output=True, text=True, timeout=600)
     assert run.returncode == 0, run.stderr[-4000:]
     assert run.stdout.splitlines()[-3:] == [
         f"a.mcap -> {out / 'a.augmented.mcap'}: 2000 observed + 4000 counterfactual transitions, seed 7",
@@ -32,7 +33,7 @@ def test_ray_job_augments_every_file_as_the_command_line_does(tmp_path, dataset_
     for seed, name in enumerate(("a", "b"), start=7):
         expected = tmp_path / f"{name}.cli.mcap"
         cli = subprocess.run([str(ctdg_infer()), "augment", str(MODEL), str(src / f"{name}.mcap"), "-o", str(expected),
-                              "--factor", "3", "--seed", str(seed)], capture_output=True, text=True)
+                              "--factor", "3", "--seed", str(seed), "--backend", "dense"], capture_output=True, text=True)
         assert cli.returncode == 0, cli.stderr
         assert (out / f"{name}.augmented.mcap").read_bytes() == expected.read_bytes()
     assert sorted(p.name for p in out.iterdir()) == ["a.augmented.mcap", "b.augmented.mcap"]

@@ -135,7 +135,7 @@ pub struct BackendOptions {
     /// The rows most runs will have (`augment`: its `--batch`, or the counterfactuals the file
     /// needs where they are fewer, [`AugmentOptions::rows`](crate::augment::AugmentOptions::rows));
     /// `None`: not known. `auto` reads it: the batched dense engine outruns ONNX Runtime's CPU
-    /// provider on large batches only ([`DENSE_FROM_ROWS`]).
+    /// provider on large batches only ([`dense_from_rows`]).
     pub rows: Option<usize>,
     /// Compute only these graph outputs (empty: all of them). tract then drops the nodes that
     /// feed nothing else from its plan, such as D3QN's argmax when the caller takes the
@@ -252,7 +252,8 @@ fn contained<T>(lower: impl FnOnce() -> std::result::Result<T, String>) -> std::
 ///    row at a time through a chain of dense layers (a policy in a controller: 5 to 10 times
 ///    faster on the Xeon and the AVX2 EPYC), and, on a CPU with AVX2 + FMA or AVX-512, batches of a graph the batched engine
 ///    lowers whose products are wide ([`WIDE_PRODUCTS`]: the counterfactual models' 256- and
-///    512-wide trunks) and whose runs are large ([`DENSE_FROM_ROWS`]) or of a size not known;
+///    512-wide trunks) and whose runs are large ([`dense_from_rows`]: 2 048 rows with AVX-512, 4 096
+///    with AVX2) or of a size not known;
 /// 3. ONNX Runtime's CPU provider, when the library is found;
 /// 4. the dense engines, for any graph of dense layers;
 /// 5. tract.
@@ -294,11 +295,18 @@ fn auto(model: &ModelInfo, options: &BackendOptions) -> Result<Selection> {
 pub const WIDE_PRODUCTS: f64 = 256.0;
 
 /// The rows a run needs from which the batched dense engine keeps up with ONNX Runtime's CPU
-/// provider: at 512 rows the provider led or was level on the shipped counterfactual models on
-/// all four CPU classes measured (dense / provider 0.70 to 1.01), at 2 048 the dense engine was
-/// level or ahead (1.01 to 1.06, on the AVX-512 Zen 5; benches/RESULTS.md), at 4 096 level or
-/// ahead on three of the four.
-pub const DENSE_FROM_ROWS: usize = 2048;
+/// provider, by the kernels the CPU runs (benches/RESULTS.md). At 512 rows the provider led or
+/// was level on the shipped counterfactual models on all four CPU classes measured (dense /
+/// provider 0.70 to 1.01). With AVX-512 the dense engine was level or ahead from 2 048 rows
+/// (1.01 to 1.06 on Zen 5). With AVX2 alone (Zen 3) the provider still led at 2 048 in 12 of
+/// 15 runs (0.92 to 1.14) and the two were level at 3 072 (0.94 to 1.05); at 4 096 the dense
+/// engine led on the S-CTDGs in every run (1.02 to 1.36), the Ant WRe-CTDG level (0.91 to 1.06).
+pub fn dense_from_rows(kernel: dense::Kernel) -> usize {
+    match kernel {
+        dense::Kernel::Avx512 => 2048,
+        _ => 4096,
+    }
+}
 
 /// [`auto`]'s second step: the dense engine for `model` where it keeps up with ONNX Runtime's
 /// CPU provider or outruns it, or why it does not.
@@ -310,9 +318,12 @@ fn dense_first(model: &ModelInfo, options: &BackendOptions) -> std::result::Resu
     if dense::Kernel::detect() == dense::Kernel::Portable {
         return Err("dense passed over for batches: this CPU has neither AVX2 + FMA nor AVX-512".into());
     }
-    if let Some(rows) = options.rows.filter(|&rows| rows < DENSE_FROM_ROWS) {
+    let kernel = dense::Kernel::detect();
+    let from = dense_from_rows(kernel);
+    if let Some(rows) = options.rows.filter(|&rows| rows < from) {
         return Err(format!(
-            "dense passed over: batches of {rows} rows, under the {DENSE_FROM_ROWS} from which it outruns ONNX Runtime"
+            "dense passed over: batches of {rows} rows, under the {from} from which it outruns ONNX Runtime with {}",
+            kernel.name()
         ));
     }
     let (engine, reason) = contained(|| lower_batched(model, options)).map_err(|why| format!("dense passed over: {why}"))?;
@@ -422,10 +433,11 @@ mod tests {
             }
         }
         if vector {
-            let small = BackendOptions { rows: Some(DENSE_FROM_ROWS - 1), ..Default::default() };
+            let from = dense_from_rows(dense::Kernel::detect());
+            let small = BackendOptions { rows: Some(from - 1), ..Default::default() };
             let why = dense_first(&model("models/acrobot/s-ctdg.onnx"), &small).map(|s| s.reason).unwrap_err();
-            assert!(why.contains("batches of 2047 rows, under the 2048"), "{why}");
-            let large = BackendOptions { rows: Some(DENSE_FROM_ROWS), ..Default::default() };
+            assert!(why.contains(&format!("batches of {} rows, under the {from}", from - 1)), "{why}");
+            let large = BackendOptions { rows: Some(from), ..Default::default() };
             assert_eq!(dense_first(&model("models/acrobot/s-ctdg.onnx"), &large).unwrap().engine.name(), "dense");
         }
         let narrow = dense_first(&model("models/acrobot/cql.onnx"), &batches).map(|s| s.reason).unwrap_err();
