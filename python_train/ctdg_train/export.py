@@ -39,6 +39,10 @@ BATCH = "batch"
 # values (a Q-value of -60 is held to float32's 8 ulps there, not to an absolute 1e-5).
 ATOL = 1e-4         # counterfactual models
 POLICY_ATOL = 1e-5  # policies
+# A policy may also differ from torch by this many times torch's own float32 rounding (its distance
+# from the same network in float64): a network trained long on narrow data can have standardised
+# inputs and weights large enough that float32 alone errs by more than POLICY_ATOL.
+ROUNDING_MARGIN = 8
 CHECKPOINTS = {"s-ctdg": s_ctdg.CHECKPOINT, "s-ctdg-image": s_ctdg_image.CHECKPOINT, "wre-ctdg": wre_ctdg.CHECKPOINT,
                "d3qn": d3qn.CHECKPOINT, "td3": td3.CHECKPOINT, "td3bc": td3bc.CHECKPOINT, "cql": cql.CHECKPOINT,
                "dynamics": dynamics.CHECKPOINT}
@@ -89,6 +93,7 @@ class Graph:
     props: dict[str, str]        # metadata_props (contract §2.3)
     atol: float                  # of |onnxruntime - torch| / (1 + |torch|)
     output_atol: dict[str, float] = dataclasses.field(default_factory=dict)  # per output, in place of atol
+    exact: nn.Module | None = None  # `reference` in float64, whose distance from it widens the tolerance (ROUNDING_MARGIN)
 
 
 class Greedy(nn.Module):
@@ -254,27 +259,37 @@ def policy_graph(run: str, algo: str) -> Graph:
     def random_states(batch: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
         return {"state": (mean + std * rng.standard_normal((batch, *mean.shape))).astype(np.float32)}
 
-    return Graph(module, reference, ("state",), outputs, {"state": ckpt["sample"].numpy()}, random_states, props, POLICY_ATOL)
+    return Graph(module, reference, ("state",), outputs, {"state": ckpt["sample"].numpy()}, random_states, props, POLICY_ATOL,
+                 exact=copy.deepcopy(reference).double().eval())
 
 
 @torch.no_grad()
-def torch_outputs(graph: Graph, inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    outs = graph.reference(*(torch.from_numpy(inputs[k]) for k in graph.inputs))
+def torch_outputs(graph: Graph, inputs: dict[str, np.ndarray], exact: bool = False) -> dict[str, np.ndarray]:
+    """`graph.reference`'s outputs, or with `exact` those of `graph.exact` on the inputs in float64."""
+    module = graph.exact if exact else graph.reference
+    outs = module(*(torch.from_numpy(inputs[k]).to(torch.float64 if exact else torch.float32) for k in graph.inputs))
     outs = outs if isinstance(outs, tuple) else (outs,)
     return {k: o.numpy() for k, o in zip(graph.outputs, outs)}
 
 
+def relative_error(got: np.ndarray, expected: np.ndarray) -> float:
+    return float((np.abs(got - expected) / (1 + np.abs(expected))).max())
+
+
 def check_parity(graph: Graph, proto: onnx.ModelProto) -> float:
     """Largest |onnxruntime - torch| / (1 + |torch|) over random and real inputs at batch sizes 1 and 64,
-    each output held to its tolerance.
+    each output held to its tolerance, or where the graph has an `exact` network to ROUNDING_MARGIN
+    times torch's own float32 rounding where that is more.
     Integer outputs (D3QN's argmax) must agree exactly: a flip would need two Q-values within
     rounding of each other, which random and real states do not produce."""
     session = ort.InferenceSession(proto.SerializeToString(), providers=["CPUExecutionProvider"])
     rng = np.random.default_rng(0)
     worst = dict.fromkeys(graph.outputs, 0.0)
+    rounding = dict.fromkeys(graph.outputs, 0.0)
     for batch in (1, 64):
         for inputs in (graph.random_inputs(batch, rng), {k: v[:batch] for k, v in graph.real.items()}):
             expected = torch_outputs(graph, inputs)
+            exact = torch_outputs(graph, inputs, exact=True) if graph.exact is not None else {}
             got = dict(zip(graph.outputs, session.run(list(graph.outputs), inputs)))
             for k in graph.outputs:
                 if got[k].shape != expected[k].shape or got[k].dtype != expected[k].dtype:
@@ -284,12 +299,34 @@ def check_parity(graph: Graph, proto: onnx.ModelProto) -> float:
                     if not np.array_equal(got[k], expected[k]):
                         raise RuntimeError(f"{k}: onnxruntime and torch disagree: not writing the model")
                 else:
-                    worst[k] = max(worst[k], float((np.abs(got[k] - expected[k]) / (1 + np.abs(expected[k]))).max()))
+                    worst[k] = max(worst[k], relative_error(got[k], expected[k]))
+                    if k in exact:
+                        rounding[k] = max(rounding[k], relative_error(expected[k], exact[k]))
     for k, w in worst.items():
-        if w > graph.output_atol.get(k, graph.atol):
-            raise RuntimeError(f"{k}: onnxruntime differs from torch by {w:.3g} > {graph.output_atol.get(k, graph.atol)} "
-                               "(relative to 1 + |torch|): not writing the model")
+        allowed = max(graph.output_atol.get(k, graph.atol), ROUNDING_MARGIN * rounding[k])
+        if w > allowed:
+            own = f"; torch's own float32 rounding {rounding[k]:.3g}" if graph.exact is not None else ""
+            raise RuntimeError(f"{k}: onnxruntime differs from torch by {w:.3g} > {allowed:.3g} (relative to 1 + |torch|"
+                               f"{own}): not writing the model")
     return max(worst.values())
+
+
+def to_onnx(graph: Graph, opset: int) -> onnx.ModelProto:
+    """`graph.module` as a checked ONNX graph with a symbolic batch and `graph.props` as its metadata."""
+    graph.module.eval()
+    graph.reference.eval()
+    example = tuple(torch.from_numpy(graph.real[k][:4]) for k in graph.inputs)
+    batch = torch.export.Dim(BATCH)
+    program = torch.onnx.export(graph.module, example, dynamo=True, opset_version=opset,
+                                input_names=list(graph.inputs), output_names=list(graph.outputs),
+                                dynamic_shapes={k: {0: batch} for k in graph.inputs})
+    proto = program.model_proto
+    name_batch_dim(proto)
+    del proto.metadata_props[:]
+    for k, v in graph.props.items():
+        proto.metadata_props.add(key=k, value=v)
+    onnx.checker.check_model(proto, full_check=True)
+    return proto
 
 
 def main(args: Args) -> None:
@@ -306,20 +343,7 @@ def main(args: Args) -> None:
         raise ValueError(f"only S-CTDG runs export as an ensemble; the runs hold {kinds}")
     graph = (counterfactual_graph(args.run, kind) if kind in GENERATORS
              else policy_graph(args.run[0], kind))
-    graph.module.eval()
-    graph.reference.eval()
-
-    example = tuple(torch.from_numpy(graph.real[k][:4]) for k in graph.inputs)
-    batch = torch.export.Dim(BATCH)
-    program = torch.onnx.export(graph.module, example, dynamo=True, opset_version=args.opset,
-                                input_names=list(graph.inputs), output_names=list(graph.outputs),
-                                dynamic_shapes={k: {0: batch} for k in graph.inputs})
-    proto = program.model_proto
-    name_batch_dim(proto)
-    del proto.metadata_props[:]
-    for k, v in graph.props.items():
-        proto.metadata_props.add(key=k, value=v)
-    onnx.checker.check_model(proto, full_check=True)
+    proto = to_onnx(graph, args.opset)
     worst = check_parity(graph, proto)
 
     out = Path(args.out)

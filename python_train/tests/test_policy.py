@@ -1,7 +1,9 @@
 """Offline D3QN and TD3: experience loading, short training runs, policy export (contract §2.2,
 §2.3), onnxruntime parity, golden files and evaluation of the exported file."""
 
+import copy
 import csv
+import dataclasses
 import json
 
 import numpy as np
@@ -10,7 +12,7 @@ import onnxruntime as ort
 import pytest
 import torch
 
-from ctdg_train import ctdg_pb2, d3qn, td3
+from ctdg_train import ctdg_pb2, d3qn, export, td3
 from ctdg_train.__main__ import main as cli
 from ctdg_train.dataset import COUNTERFACTUALS_TOPIC, DatasetWriter, read_dataset, schema_data
 from ctdg_train.evaluate import returns
@@ -239,3 +241,33 @@ def test_td3_actor_climbs_its_critic(read, mujoco_path, tmp_path):
     with torch.no_grad():
         actions = actor(torch.from_numpy(ds.state)).numpy()
     assert (actions.mean(0) * w > 0.5).all(), actions.mean(0)
+
+
+def test_export_allows_a_policy_torchs_own_rounding_and_no_more():
+    """An actor whose output cancels large terms (two near-equal last hidden units weighted +1e3
+    and -1e3) errs in float32 alone by more than POLICY_ATOL, as actors trained long on narrow
+    data do: export holds it to ROUNDING_MARGIN times torch's own float32 rounding (against the
+    same network in float64) instead, and still refuses a graph whose output bias is off by 0.1."""
+    torch.manual_seed(0)
+    actor = td3.Actor(1, 6, 2, -1.0, 1.0)
+    with torch.no_grad():
+        last = actor.trunk[-2]
+        last.weight[1], last.bias[1] = last.weight[0] * (1 + 1e-3), last.bias[0] * (1 + 1e-3)
+        actor.head.weight.zero_()
+        actor.head.weight[:, 0], actor.head.weight[:, 1] = 1e3, -1e3
+    mean, std = actor.state_mean.numpy(), actor.state_std.numpy()
+
+    def states(batch, rng):
+        return {"state": (mean + std * rng.standard_normal((batch, *mean.shape))).astype(np.float32)}
+
+    graph = export.Graph(export.FoldedActor(actor), actor, ("state",), ("action",), states(64, np.random.default_rng(1)),
+                         states, {}, export.POLICY_ATOL, exact=copy.deepcopy(actor).double().eval())
+    proto = export.to_onnx(graph, 18)
+    assert export.POLICY_ATOL < export.check_parity(graph, proto)
+    with pytest.raises(RuntimeError, match="not writing the model"):
+        export.check_parity(dataclasses.replace(graph, exact=None), proto)
+    bias = next(t for t in proto.graph.initializer if list(t.dims) == [2])  # the head's
+    shifted = onnx.numpy_helper.to_array(bias) + np.array([0.1, 0], np.float32)
+    bias.CopyFrom(onnx.numpy_helper.from_array(shifted, bias.name))
+    with pytest.raises(RuntimeError, match="torch's own float32 rounding"):
+        export.check_parity(graph, proto)
