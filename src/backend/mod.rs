@@ -298,9 +298,9 @@ pub const WIDE_PRODUCTS: f64 = 256.0;
 /// provider, by the kernels the CPU runs (benches/RESULTS.md). At 512 rows the provider led or
 /// was level on the shipped counterfactual models on all four CPU classes measured (dense /
 /// provider 0.70 to 1.01). With AVX-512 the dense engine was level or ahead from 2 048 rows
-/// (1.01 to 1.06 on Zen 5). With AVX2 alone (Zen 3) the provider still led at 2 048 in 12 of
-/// 15 runs (0.92 to 1.14) and the two were level at 3 072 (0.94 to 1.05); at 4 096 the dense
-/// engine led on the S-CTDGs in every run (1.02 to 1.36), the Ant WRe-CTDG level (0.91 to 1.06).
+/// (1.01 to 1.06 on Zen 5). With AVX2 alone (Zen 3) the provider still led at 2 048 in 14 of
+/// 18 runs (0.92 to 1.14) and the two were level at 3 072 (0.94 to 1.05); at 4 096 the dense
+/// engine led on the S-CTDGs in every run (1.02 to 1.36), the Ant WRe-CTDG level (0.91 to 1.19).
 pub fn dense_from_rows(kernel: dense::Kernel) -> usize {
     match kernel {
         dense::Kernel::Avx512 => 2048,
