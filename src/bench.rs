@@ -75,11 +75,6 @@ impl Measurement {
     pub fn gflops(&self, flops_per_row: u64) -> f64 {
         self.rows_per_second * flops_per_row as f64 * 1e-9
     }
-
-    /// GFLOP/s in the fastest run.
-    pub fn fastest_gflops(&self, flops_per_row: u64) -> f64 {
-        (self.batch as u64 * flops_per_row) as f64 * 1e-3 / self.fastest_us
-    }
 }
 
 /// The theoretical float32 peak of the cores an engine runs on (see the module documentation).
@@ -318,7 +313,7 @@ fn matmul_model() -> Vec<u8> {
 /// so far: measured for [`CEILING_SECONDS`] first, then once more in every turn of
 /// [`compare`], so that it also sees the machine in the moments the models do.
 pub struct Reference {
-    info: ModelInfo,
+    flops_per_run: u64,
     trials: Vec<Trial>,
     threads: usize,
 }
@@ -345,16 +340,13 @@ impl Reference {
         for trial in &mut trials {
             trial.run_for(CEILING_SECONDS)?;
         }
-        Ok(Reference { info, trials, threads: options.threads.unwrap_or_else(backend::cores) })
+        let flops_per_run = info.flops_per_row * CEILING_M as u64;
+        Ok(Reference { flops_per_run, trials, threads: options.threads.unwrap_or_else(backend::cores) })
     }
 
     /// One more timed run on every backend.
     fn sample(&mut self) -> Result<()> {
-        for trial in &mut self.trials {
-            let took = trial.run()?;
-            trial.times.push(took);
-        }
-        Ok(())
+        self.trials.iter_mut().try_for_each(Trial::record)
     }
 
     /// The best backend's fastest run so far.
@@ -363,7 +355,7 @@ impl Reference {
             .trials
             .iter()
             .map(|t| t.measurement())
-            .map(|m| (m.backend, m.fastest_gflops(self.info.flops_per_row)))
+            .map(|m| (m.backend, self.flops_per_run as f64 * 1e-3 / m.fastest_us))
             .collect();
         let (best, gflops) = per_backend.iter().copied().max_by(|a, b| a.1.total_cmp(&b.1)).expect("a reference has a backend");
         let how = format!(
@@ -482,10 +474,16 @@ impl Trial {
         let budget = Duration::from_secs_f64(seconds);
         let mut runs = 0;
         while started.elapsed() < budget || runs < 3 {
-            let took = self.run()?;
-            self.times.push(took);
+            self.record()?;
             runs += 1;
         }
+        Ok(())
+    }
+
+    /// One timed run, kept.
+    fn record(&mut self) -> Result<()> {
+        let took = self.run()?;
+        self.times.push(took);
         Ok(())
     }
 
