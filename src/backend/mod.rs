@@ -320,11 +320,16 @@ fn dense_first(model: &ModelInfo, options: &BackendOptions) -> std::result::Resu
     }
     let kernel = dense::Kernel::detect();
     let from = dense_from_rows(kernel);
-    if let Some(rows) = options.rows.filter(|&rows| rows < from) {
-        return Err(format!(
-            "dense passed over: batches of {rows} rows, under the {from} from which it outruns ONNX Runtime with {}",
-            kernel.name()
-        ));
+    match options.rows {
+        // `augment --factor 1`: the model is opened to check it, and runs on nothing.
+        Some(0) => return Err("dense passed over: the run has no rows for the model".into()),
+        Some(rows) if rows < from => {
+            return Err(format!(
+                "dense passed over: batches of {rows} rows, under the {from} from which it outruns ONNX Runtime with {}",
+                kernel.name()
+            ))
+        }
+        _ => {}
     }
     let (engine, reason) = contained(|| lower_batched(model, options)).map_err(|why| format!("dense passed over: {why}"))?;
     let width = engine.product_width();
@@ -437,6 +442,9 @@ mod tests {
             let small = BackendOptions { rows: Some(from - 1), ..Default::default() };
             let why = dense_first(&model("models/acrobot/s-ctdg.onnx"), &small).map(|s| s.reason).unwrap_err();
             assert!(why.contains(&format!("batches of {} rows, under the {from}", from - 1)), "{why}");
+            let none = BackendOptions { rows: Some(0), ..Default::default() };
+            let why = dense_first(&model("models/acrobot/s-ctdg.onnx"), &none).map(|s| s.reason).unwrap_err();
+            assert!(why.ends_with("the run has no rows for the model"), "{why}");
             let large = BackendOptions { rows: Some(from), ..Default::default() };
             assert_eq!(dense_first(&model("models/acrobot/s-ctdg.onnx"), &large).unwrap().engine.name(), "dense");
         }
