@@ -121,7 +121,8 @@ class Args:
     ctdg_infer: str | None = arg(None, "the ctdg-infer binary; unset: $CTDG_INFER, else ctdg-infer on PATH")
     jobs: int = arg(2, "stages run side by side")
     threads: int = arg(1, "torch CPU threads per stage")
-    report: str | None = arg(None, "write the report (Markdown) here, its figures beside it")
+    report: str | None = arg(None, "write the report (Markdown) here, its figures and record (.json) beside it; "
+                                   "the tables of an earlier report there that this run does not make are kept")
 
 
 def settle(args: Args) -> Args:
@@ -317,9 +318,23 @@ def collect_results(args: Args, out: Path) -> dict:
 
     import torch
 
-    machine = {"platform": platform.platform(), "cpus": os.cpu_count(), "torch": torch.__version__}
+    machine = {"platform": platform.platform(), "cpus": os.cpu_count(), "cpu": cpu_name(), "torch": torch.__version__}
     return {"command": command_line(args), "machine": machine, "data": data, "runs": runs, "cut": cut,
             "settings": {k: list(v) if isinstance(v, tuple) else v for k, v in args.__dict__.items()}}
+
+
+def cpu_name() -> str:
+    """The CPU by /proc/cpuinfo's model name, family and model (one name covers several
+    generations: "AMD EPYC" is Zen 3 at family 25 model 1, Zen 5 at 26/2), and its widest vector
+    unit, since the runs' times depend on them; empty where there is no /proc/cpuinfo."""
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return ""
+    field = lambda name: next((line.split(":", 1)[1].strip() for line in text.splitlines()
+                               if line.split(":", 1)[0].strip() == name), "?")
+    vector = "AVX-512" if " avx512f" in text else "AVX2" if " avx2" in text else "no AVX2"
+    return f"{field('model name')}, family {field('cpu family')} model {field('model')}, {vector}"
 
 
 def diabetes_figures(run: Path, learner: str) -> dict[str, float]:

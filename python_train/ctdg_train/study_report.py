@@ -4,13 +4,19 @@ the generated transitions' terminations beside the oracle's, and one reward-tren
 table (mean and std band over seeds per arm, like the thesis' Figures 5.7-5.10); for Diabetes
 also the policies' mean Y, median return and share of treating decisions; and a summary figure
 of every table's differences from `none`. Built from results.json alone (and the logs it names),
-so it can be rebuilt without training anything; the discussion, written by hand between the
-DISCUSSION markers of an existing report, is kept when it is rebuilt. Imported lazily by
+so it can be rebuilt without training anything.
+
+A report gathers work directories: its record (STUDY.json beside STUDY.md) keeps each table's
+rows, differences and top run with the command that made it, so a build from one work
+directory replaces the tables it makes and keeps the others, and the summary covers them all.
+Text written by hand is kept when the report is rebuilt: the discussion, between the DISCUSSION
+markers, and a note on a table, between the NOTE markers under its heading. Imported lazily by
 study.py: matplotlib is needed only here."""
 
 from __future__ import annotations
 
 import io
+import json
 from pathlib import Path
 
 import matplotlib
@@ -29,6 +35,7 @@ THESIS_BEST = {"acrobot": (-57.47, -55.90, -53.35), "halfcheetah": (8.19, 74.13,
 THESIS_LEARNERS = ("d3qn", "td3")
 OPTIMUM_Y = 1.05  # Eq. 4.5: E[Y] when always treating, the lowest of the four treatment sequences
 DISCUSSION = ("<!-- discussion: written by hand, kept when the report is rebuilt -->", "<!-- /discussion -->")
+NOTE = ("<!-- note: written by hand, kept when the report is rebuilt -->", "<!-- /note -->")
 
 
 def reading(d) -> str:
@@ -100,29 +107,26 @@ def plot_trends(runs: list[dict], title: str, path: Path) -> None:
     write_atomically(path, png.getvalue())
 
 
-def plot_summary(runs: list[dict], path: Path) -> None:
-    """Per table (row, learner, budget) a panel: each arm's final return minus none's, with its
-    95% bootstrap interval over seeds, so every comparison of the study reads off one figure."""
-    keys = list(dict.fromkeys((r["row"], r["learner"], r["budget"]) for r in runs))
-    cols = min(3, len(keys))
-    rows = -(-len(keys) // cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 2.6 * rows), constrained_layout=True, squeeze=False)
-    for ax, (row, learner, budget) in zip(axes.flat, keys):
-        group = [r for r in runs if (r["row"], r["learner"], r["budget"]) == (row, learner, budget)]
-        none = [r["final"] for r in group if r["arm"] == "none"]
-        arms = [a for a in dict.fromkeys(r["arm"] for r in group) if a != "none"]
-        for i, arm in enumerate(arms):
-            d = interval([r["final"] for r in group if r["arm"] == arm], none) if none else None
+def plot_summary(tables: list[dict], path: Path) -> None:
+    """Per table a panel: each arm's final return minus none's, with its 95% bootstrap interval
+    over seeds (the record's `finals`), so every comparison of the report reads off one figure."""
+    cols = min(4, len(tables))
+    rows = -(-len(tables) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 2.3 * rows), constrained_layout=True, squeeze=False)
+    for ax, t in zip(axes.flat, tables):
+        arms = list(t["finals"])
+        for i, d in enumerate(t["finals"].values()):
             if d is not None:
-                ax.errorbar([d.mean], [i], xerr=[[d.mean - d.low], [d.high - d.mean]], fmt="o", capsize=3,
-                            color="tab:green" if d.low > 0 else "tab:red" if d.high < 0 else "tab:gray")
+                mean, low, high = d
+                ax.errorbar([mean], [i], xerr=[[mean - low], [high - mean]], fmt="o", capsize=3,
+                            color="tab:green" if low > 0 else "tab:red" if high < 0 else "tab:gray")
         ax.axvline(0, color="black", lw=0.8)
         ax.set_yticks(range(len(arms)), arms, fontsize=8)
         ax.set_ylim(-0.7, len(arms) - 0.3)
-        ax.set_title(f"{row}, {learner}, x{budget}", fontsize=9)
+        ax.set_title(f"{t['row']}, {t['learner']}, x{t['budget']}", fontsize=9)
         ax.tick_params(axis="x", labelsize=8)
         ax.grid(alpha=0.3, axis="x")
-    for ax in list(axes.flat)[len(keys):]:
+    for ax in list(axes.flat)[len(tables):]:
         ax.axis("off")
     fig.supxlabel("final return − none's (95% bootstrap over seeds; grey: holds 0)", fontsize=9)
     png = io.BytesIO()
@@ -131,15 +135,61 @@ def plot_summary(runs: list[dict], path: Path) -> None:
     write_atomically(path, png.getvalue())
 
 
-def best_runs(runs: list[dict]) -> list[dict]:
-    """Per env the run with the highest final return (the last evaluation's mean: the policy a
-    run ends with, which is what export ships), over every row, arm, learner and budget; a
-    re-evaluation on fresh episodes then says how much of that came from the choice itself."""
+def built_table(group: list[dict], made_by: dict, path: Path) -> dict:
+    """One table of the record from its runs: its Markdown rows and trend figure (drawn here,
+    from the runs' logs), each arm's final difference from none, and its top run (the highest
+    final return: the policy a run ends with, which is what export ships)."""
+    row, learner, budget = group[0]["row"], group[0]["learner"], group[0]["budget"]
+    title = f"{row}, {learner}, budget x{budget} ({group[0]['steps']} steps)"
+    figure = path.with_name(f"{path.stem}-{row}-{learner}-x{budget}.png")
+    plot_trends(group, title, figure)
+    none = [r["final"] for r in group if r["arm"] == "none"]
+    finals = {}
+    for arm in (a for a in dict.fromkeys(r["arm"] for r in group) if a != "none"):
+        d = interval([r["final"] for r in group if r["arm"] == arm], none) if none else None
+        finals[arm] = None if d is None else [d.mean, d.low, d.high]
+    top = max(group, key=lambda r: r["final"])
+    return {"row": row, "learner": learner, "budget": budget, "title": title, "made_by": made_by,
+            "lines": table(group, row, learner, budget), "figure": figure.name, "finals": finals,
+            "top": {**{k: top[k] for k in ("env", "arm", "seed", "final", "best")}, "run": str(Path(top["log"]).parent)}}
+
+
+def merged(kept: list[dict], built: list[dict]) -> list[dict]:
+    """The record's tables after a build: a table built again takes its old place, a new one
+    follows the last table of its row (else the end), every other one is kept."""
+    fresh = {t["title"]: t for t in built}
+    tables = [fresh.pop(t["title"], t) for t in kept]
+    for t in fresh.values():
+        same_row = [i for i, k in enumerate(tables) if k["row"] == t["row"]]
+        tables.insert(same_row[-1] + 1 if same_row else len(tables), t)
+    return tables
+
+
+def best_runs(tables: list[dict]) -> list[dict]:
+    """Per env the top run of the record's tables with the highest final return, over every
+    row, arm, learner and budget; a re-evaluation on fresh episodes then says how much of that
+    came from the choice itself."""
     best: dict[str, dict] = {}
-    for r in runs:
-        if r["env"] not in best or r["final"] > best[r["env"]]["final"]:
-            best[r["env"]] = r
+    for t in tables:
+        top = t["top"] and {**t["top"], "row": t["row"], "learner": t["learner"], "budget": t["budget"]}
+        if top and (top["env"] not in best or top["final"] > best[top["env"]]["final"]):
+            best[top["env"]] = top
     return list(best.values())
+
+
+def notes(path: Path) -> dict[str, list[str]]:
+    """Per table title the hand-written note of an existing report at `path`, markers included."""
+    found, title, note = {}, None, None
+    for line in (path.read_text() if path.exists() else "").splitlines():
+        if line.startswith("## ") and note is None:
+            title = line[3:]
+        elif line == NOTE[0]:
+            note = [line]
+        elif note is not None:
+            note.append(line)
+            if line == NOTE[1]:
+                found[title], note = note, None
+    return found
 
 
 def discussion(path: Path) -> list[str]:
@@ -151,59 +201,109 @@ def discussion(path: Path) -> list[str]:
     return text[start:end + len(DISCUSSION[1])].splitlines()
 
 
-def cuts(results: dict, settings: dict) -> list[str]:
-    """What --max-steps and --learners left out, said before any table."""
+def cuts(commands: list[dict], tables: list[dict]) -> list[str]:
+    """What --max-steps and --learners left out, said before any table: a cut budget that
+    another command has run since is said so."""
+    def since(cut: dict) -> str:
+        made = {t["made_by"] for t in tables if (t["row"], t["budget"]) == (cut["row"], cut["budget"])}
+        numbers = [str(i) for i, k in enumerate(commands, 1) if k["command"] in made]
+        return f" (run since by {plural('command', numbers)})" if numbers else ""
+
     said = []
-    if results.get("cut"):
-        rows = ", ".join(f"{c['row']} x{c['budget']} ({c['steps']} steps)" for c in results["cut"])
-        said.append(f"Cut for compute (`--max-steps {settings['max_steps']}`), every arm alike: {rows}.")
-    if settings.get("learners"):
-        said.append(f"Learners (`--learners`): {', '.join(settings['learners'])} alone, every arm alike; "
-                    "the others of each action space were not run.")
+    for number, c in enumerate(commands, 1):
+        by = f"Command {number}: " if len(commands) > 1 else ""
+        if c["cut"]:
+            rows = ", ".join(f"{cut['row']} x{cut['budget']} ({cut['steps']} steps){since(cut)}" for cut in c["cut"])
+            said.append(f"{by}Cut for compute (`--max-steps {c['max_steps']}`), every arm alike: {rows}.")
+        if c["learners"]:
+            said.append(f"{by}Learners (`--learners`): {', '.join(c['learners'])} alone, every arm alike; "
+                        "the others of each action space were not run.")
     return [line for s in said for line in (s, "")]
 
 
+def plural(word: str, numbers: list[str]) -> str:
+    return f"{word}{'s' if len(numbers) > 1 else ''} {', '.join(numbers)}"
+
+
+def machine(m: dict) -> str:
+    """Where a command ran, as far as its record says (a table spliced in by hand may lack a field)."""
+    cpus = f"{m['cpus']} CPUs" + (f" ({m['cpu']})" if m.get("cpu") else "") if m.get("cpus") else m.get("cpu")
+    return ", ".join(part for part in (m.get("platform"), cpus, m.get("torch") and f"torch {m['torch']}") if part)
+
+
+def read_record(path: Path) -> dict:
+    """What an earlier build of the report at `path` holds (its record, `path` with .json):
+    the commands that made it and, per table, its rows, figure, differences and top run."""
+    record = path.with_suffix(".json")
+    return json.loads(record.read_text()) if record.exists() else {"commands": [], "tables": []}
+
+
 def write_report(results: dict, out: Path, path: Path) -> None:
+    """The report at `path` with the tables of `results` (one work directory's) in it: every
+    table of an earlier build that these results do not make again is kept, with the command
+    that made it, so a report can gather work directories run on different machines. The
+    report's record (`path` with .json) says what it holds; Markdown and record are rebuilt
+    together, and the hand-written discussion and notes are kept."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    runs, s = results["runs"], results["settings"]
-    m = results["machine"]
+    s = results["settings"]
+    command = {"command": results["command"], "out": str(out), "machine": results["machine"],
+               "max_steps": s.get("max_steps"), "learners": s.get("learners"), "cut": results.get("cut", []),
+               "data": results["data"]}
+    record = read_record(path)
+    groups = {}
+    for r in results["runs"]:
+        groups.setdefault((r["row"], r["learner"], r["budget"]), []).append(r)
+    tables = merged(record["tables"], [built_table(g, results["command"], path) for g in groups.values()])
+    known = {c["command"]: c for c in record["commands"]} | {results["command"]: command}
+    commands = [known[c] for c in dict.fromkeys(t["made_by"] for t in tables)]
+    number = {c["command"]: i for i, c in enumerate(commands, 1)}
     lines = ["# The study: do counterfactuals make better offline policies?", "",
-             f"Made by `{results['command']}` (work directory `{out}`; every stage's command is in its "
-             f"stamp, `stamps/*.json`, and its output in `logs/`), on {m['platform']}, {m['cpus']} CPUs, "
-             f"torch {m['torch']}.", "",
-             "Every generator was trained on its row's subset alone (the first observed transitions of the "
-             "row's dataset, as many as `none` holds below) and applied to it by `ctdg-infer augment`; "
-             "`oracle` adds the simulator's recorded ground truth of the same transitions. Learners were "
-             "trained from seeds 0, 1, ... (each table gives the count) and evaluated on the same episodes "
-             "(eval seed 10 000). "
-             "`best` is the best evaluation episode of a run (the thesis' Table 5.3 metric), `final` the last "
-             "evaluation's mean over its episodes; the intervals are 95% percentile bootstraps over seeds "
-             "(stats.difference). An interval that holds 0 is within noise. A generated transition "
-             "terminates where the model's cf_terminated says so (S-CTDG with its head, dynamics), else "
-             "where its source does (WRe-CTDG; contract §1.4).", "",
-             *cuts(results, s), "## Data per arm", "",
-             "| row | arm | observed | generated | observed terminating | generated terminating |",
-             "|---|---|---|---|---|---|"]
-    for d in results["data"]:
-        lines.append(f"| {d['row']} | {d['arm']} | {d['observed']} | {d['generated']} | "
-                     f"{d['observed_terminated']} | {d['generated_terminated']} |")
+             "Made by the command" + ("s" if len(commands) > 1 else "") + " below, each with its work directory "
+             "(every stage's command is in its stamp, `stamps/*.json`, and its output in `logs/`)"
+             + ("; a table made by another than the first says which" if len(commands) > 1 else "")
+             + f". The report's record, `{path.with_suffix('.json').name}`, keeps each table with the command that "
+             "made it: a build from one work directory replaces the tables it makes and keeps the others.", ""]
+    for i, c in enumerate(commands, 1):
+        lines.append(f"{i}. `{c['command']}` (work directory `{c['out']}`), on {machine(c['machine'])}.")
+    lines += ["",
+              "Every generator was trained on its row's subset alone (the first observed transitions of the "
+              "row's dataset, as many as `none` holds below) and applied to it by `ctdg-infer augment`; "
+              "`oracle` adds the simulator's recorded ground truth of the same transitions. Learners were "
+              "trained from seeds 0, 1, ... (each table gives the count) and evaluated on the same episodes "
+              "(eval seed 10 000). "
+              "`best` is the best evaluation episode of a run (the thesis' Table 5.3 metric), `final` the last "
+              "evaluation's mean over its episodes; the intervals are 95% percentile bootstraps over seeds "
+              "(stats.difference). An interval that holds 0 is within noise. A generated transition "
+              "terminates where the model's cf_terminated says so (S-CTDG with its head, dynamics), else "
+              "where its source does (WRe-CTDG; contract §1.4).", "",
+              *cuts(commands, tables), "## Data per arm", "",
+              "| row | arm | observed | generated | observed terminating | generated terminating |",
+              "|---|---|---|---|---|---|"]
+    for c in commands:
+        mark = f" ({number[c['command']]})" if number[c["command"]] > 1 else ""
+        for d in c["data"]:
+            lines.append(f"| {d['row']}{mark} | {d['arm']} | {d['observed']} | {d['generated']} | "
+                         f"{d['observed_terminated']} | {d['generated_terminated']} |")
     lines += ["", "## Best policy per env", "",
               "The run with the highest final return per env; `ship` is its export, to be re-evaluated on "
               "fresh episodes before it replaces a shipped policy.", "",
               "| env | row | arm | learner | budget | seed | final | best | ship |", "|---|---|---|---|---|---|---|---|---|"]
-    for r in best_runs(runs):
+    for r in best_runs(tables):
         lines.append(f"| {r['env']} | {r['row']} | {r['arm']} | {r['learner']} | x{r['budget']} | {r['seed']} | "
                      f"{r['final']:.4g} | {r['best']:.4g} | `python -m ctdg_train export --run "
-                     f"{Path(r['log']).parent} --out {r['learner']}.onnx` |")
+                     f"{r['run']} --out {r['learner']}.onnx` |")
+    unsearched = [str(number[c]) for c in number if not any(t["top"] for t in tables if t["made_by"] == c)]
+    if unsearched:
+        lines += ["", f"Not searched: the tables of {plural('command', unsearched)}, whose runs the record does not hold."]
     summary = path.with_name(f"{path.stem}-summary.png")
-    plot_summary(runs, summary)
+    plot_summary(tables, summary)
     lines += ["", "## Summary", "", f"![every table's final return minus none's]({summary.name})", "",
               *discussion(path)]
-    keys = list(dict.fromkeys((r["row"], r["learner"], r["budget"]) for r in runs))
-    for row, learner, budget in keys:
-        group = [r for r in runs if (r["row"], r["learner"], r["budget"]) == (row, learner, budget)]
-        title = f"{row}, {learner}, budget x{budget} ({group[0]['steps']} steps)"
-        figure = path.with_name(f"{path.stem}-{row}-{learner}-x{budget}.png")
-        plot_trends(group, title, figure)
-        lines += ["", f"## {title}", "", *table(group, row, learner, budget), "", f"![{title}]({figure.name})"]
+    kept = notes(path)
+    for t in tables:
+        by = number[t["made_by"]]
+        lines += ["", f"## {t['title']}", "", *([f"Made by command {by} above.", ""] if by > 1 else []),
+                  *([*kept[t["title"]], ""] if t["title"] in kept else []),
+                  *t["lines"], "", f"![{t['title']}]({t['figure']})"]
+    write_atomically(path.with_suffix(".json"), json.dumps({"commands": commands, "tables": tables}, indent=1) + "\n")
     write_atomically(path, "\n".join(lines) + "\n")

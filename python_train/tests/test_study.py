@@ -14,7 +14,7 @@ from ctdg_train.diabetes import DiabetesEnv
 from ctdg_train.collect import ENVS
 from ctdg_train.study import (ARMS, ROWS, Args, action_kind, budgets, command_line, data_stages, diabetes_figures,
                               learners, policy_stages, row_arms, seeds, settle)
-from ctdg_train.study_report import DISCUSSION, fmt, write_report
+from ctdg_train.study_report import DISCUSSION, NOTE, fmt, write_report
 from ctdg_train.stats import difference
 from conftest import ctdg_infer
 
@@ -85,6 +85,51 @@ def test_rebuilding_the_report_keeps_the_discussion_and_says_the_cuts(tmp_path):
     results["settings"]["learners"] = ["d3qn"]
     write_report(results, tmp_path / "runs", report)
     assert "Learners (`--learners`): d3qn alone, every arm alike" in report.read_text()
+
+
+def test_a_build_from_another_work_directory_keeps_the_tables_it_does_not_make(tmp_path):
+    report = tmp_path / "STUDY.md"
+    first = fake_results(tmp_path / "a")
+    first["cut"] = [{"row": "acrobot", "budget": 10, "steps": 10_000}]
+    first["settings"]["max_steps"] = 5_000
+    write_report(first, tmp_path / "a", report)
+    # a later command, another work directory: the cut budget, finals 100 higher
+    later = fake_results(tmp_path / "b")
+    later["command"] = "python -m ctdg_train study --budgets 10"
+    for r in later["runs"]:
+        r.update(budget=10, steps=10_000, final=r["final"] + 100)
+    write_report(later, tmp_path / "b", report)
+    title = "acrobot, d3qn, budget x10 (10000 steps)"
+    start, end = NOTE
+    report.write_text(report.read_text().replace(f"## {title}\n", f"## {title}\n\n{start}\nRun later.\n{end}\n"))
+    # the first work directory again, its s-ctdg now level with none
+    first["runs"] = [{**r, "final": r["final"] - 300 if r["arm"] == "s-ctdg" else r["final"]} for r in first["runs"]]
+    write_report(first, tmp_path / "a", report)
+    text = report.read_text()
+    assert "1. `python -m ctdg_train study --seeds 3` (work directory" in text
+    assert "2. `python -m ctdg_train study --budgets 10` (work directory" in text
+    assert "acrobot x10 (10000 steps) (run since by command 2)." in text
+    assert "| acrobot (2) | s-ctdg | 100 | 300 | 0 | 4 |" in text and "| acrobot | s-ctdg | 100 | 300 | 0 | 4 |" in text
+    x1, x10 = text.index("## acrobot, d3qn, budget x1 "), text.index(f"## {title}")
+    assert x1 < x10 and text.count("## acrobot, d3qn") == 2
+    assert f"## {title}\n\nMade by command 2 above.\n\n{start}\nRun later.\n{end}\n\n| arm |" in text
+    tables = json.loads(report.with_suffix(".json").read_text())["tables"]
+    assert [t["budget"] for t in tables] == [1, 10]
+    none, s_ctdg = (np.array(FINALS[a]) for a in ("none", "s-ctdg"))
+    d = difference(s_ctdg - 300, none)
+    assert tables[0]["finals"]["s-ctdg"] == [d.mean, d.low, d.high] and d.within_noise
+    assert f"| s-ctdg | 3 |" in text and f"| {fmt(d)} | within noise |" in text
+    # the best policy is the later command's top run, 100 above the first's
+    top = max(later["runs"], key=lambda r: r["final"])
+    assert f"| Acrobot-v1 | acrobot | {top['arm']} | d3qn | x10 | {top['seed']} | {top['final']:.4g} |" in text
+    run = tmp_path / "b" / top["arm"] / f"seed-{top['seed']}"
+    assert f"--run {run} --out d3qn.onnx" in text
+    # a command whose tables were all made again is dropped
+    later["command"] = "python -m ctdg_train study --budgets 10 --seeds 3"
+    write_report(later, tmp_path / "b", report)
+    text = report.read_text()
+    assert "--budgets 10`" not in text and "2. `python -m ctdg_train study --budgets 10 --seeds 3`" in text
+    assert f"{start}\nRun later.\n{end}" in text
 
 
 def test_max_steps_cuts_a_budget_for_every_arm(tmp_path):
