@@ -207,7 +207,7 @@ def cuts(commands: list[dict], tables: list[dict]) -> list[str]:
     def since(cut: dict) -> str:
         made = {t["made_by"] for t in tables if (t["row"], t["budget"]) == (cut["row"], cut["budget"])}
         numbers = [str(i) for i, k in enumerate(commands, 1) if k["command"] in made]
-        return f" (run since by {plural('command', numbers)})" if numbers else ""
+        return f" (run since by command{'s' if len(numbers) > 1 else ''} {', '.join(numbers)})" if numbers else ""
 
     said = []
     for number, c in enumerate(commands, 1):
@@ -219,10 +219,6 @@ def cuts(commands: list[dict], tables: list[dict]) -> list[str]:
             said.append(f"{by}Learners (`--learners`): {', '.join(c['learners'])} alone, every arm alike; "
                         "the others of each action space were not run.")
     return [line for s in said for line in (s, "")]
-
-
-def plural(word: str, numbers: list[str]) -> str:
-    return f"{word}{'s' if len(numbers) > 1 else ''} {', '.join(numbers)}"
 
 
 def machine(m: dict) -> str:
@@ -292,9 +288,10 @@ def write_report(results: dict, out: Path, path: Path) -> None:
         lines.append(f"| {r['env']} | {r['row']} | {r['arm']} | {r['learner']} | x{r['budget']} | {r['seed']} | "
                      f"{r['final']:.4g} | {r['best']:.4g} | `python -m ctdg_train export --run "
                      f"{r['run']} --out {r['learner']}.onnx` |")
-    unsearched = [str(number[c]) for c in number if not any(t["top"] for t in tables if t["made_by"] == c)]
-    if unsearched:
-        lines += ["", f"Not searched: the tables of {plural('command', unsearched)}, whose runs the record does not hold."]
+    searched = sum(1 for t in tables if t["top"])
+    if searched < len(tables):
+        lines += ["", f"Searched: {searched} of the {len(tables)} tables, those whose top run the record holds; the "
+                  "others were spliced in before the report kept one."]
     summary = path.with_name(f"{path.stem}-summary.png")
     plot_summary(tables, summary)
     lines += ["", "## Summary", "", f"![every table's final return minus none's]({summary.name})", "",

@@ -129,7 +129,17 @@ def test_a_build_from_another_work_directory_keeps_the_tables_it_does_not_make(t
     write_report(later, tmp_path / "b", report)
     text = report.read_text()
     assert "--budgets 10`" not in text and "2. `python -m ctdg_train study --budgets 10 --seeds 3`" in text
-    assert f"{start}\nRun later.\n{end}" in text
+    assert f"{start}\nRun later.\n{end}" in text and "Searched:" not in text
+    # a table spliced in without its runs is kept, and the best policy is not searched for in it
+    record = json.loads(report.with_suffix(".json").read_text())
+    record["tables"][1]["top"] = None
+    report.with_suffix(".json").write_text(json.dumps(record))
+    write_report(first, tmp_path / "a", report)
+    text = report.read_text()
+    assert "Searched: 1 of the 2 tables, those whose top run the record holds;" in text
+    top = max(first["runs"], key=lambda r: r["final"])
+    assert f"| Acrobot-v1 | acrobot | {top['arm']} | d3qn | x1 | {top['seed']} |" in text
+    assert text.count("## acrobot, d3qn") == 2
 
 
 def test_max_steps_cuts_a_budget_for_every_arm(tmp_path):
