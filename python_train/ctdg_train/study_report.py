@@ -250,8 +250,10 @@ def write_report(results: dict, out: Path, path: Path) -> None:
     for r in results["runs"]:
         groups.setdefault((r["row"], r["learner"], r["budget"]), []).append(r)
     tables = merged(record["tables"], [built_table(g, results["command"], path) for g in groups.values()])
+    # numbered in the order they joined the report, so a note's "command 3" stays true
     known = {c["command"]: c for c in record["commands"]} | {results["command"]: command}
-    commands = [known[c] for c in dict.fromkeys(t["made_by"] for t in tables)]
+    made = {t["made_by"] for t in tables}
+    commands = [known[c] for c in dict.fromkeys([*known, results["command"]]) if c in made]
     number = {c["command"]: i for i, c in enumerate(commands, 1)}
     lines = ["# The study: do counterfactuals make better offline policies?", "",
              "Made by the command" + ("s" if len(commands) > 1 else "") + " below, each with its work directory "
@@ -275,9 +277,10 @@ def write_report(results: dict, out: Path, path: Path) -> None:
               *cuts(commands, tables), "## Data per arm", "",
               "| row | arm | observed | generated | observed terminating | generated terminating |",
               "|---|---|---|---|---|---|"]
+    tabled = {(t["made_by"], t["row"]) for t in tables}
     for c in commands:
         mark = f" ({number[c['command']]})" if number[c["command"]] > 1 else ""
-        for d in c["data"]:
+        for d in (d for d in c["data"] if (c["command"], d["row"]) in tabled):
             lines.append(f"| {d['row']}{mark} | {d['arm']} | {d['observed']} | {d['generated']} | "
                          f"{d['observed_terminated']} | {d['generated_terminated']} |")
     lines += ["", "## Best policy per env", "",

@@ -110,6 +110,15 @@ def test_a_build_from_another_work_directory_keeps_the_tables_it_does_not_make(t
     assert "2. `python -m ctdg_train study --budgets 10` (work directory" in text
     assert "acrobot x10 (10000 steps) (run since by command 2)." in text
     assert "| acrobot (2) | s-ctdg | 100 | 300 | 0 | 4 |" in text and "| acrobot | s-ctdg | 100 | 300 | 0 | 4 |" in text
+    # a command's data of a row whose tables another command made since is no longer said
+    both = fake_results(tmp_path / "c")
+    both["command"] = "python -m ctdg_train study --envs acrobot acrobot-mixed"
+    both["runs"] += [{**r, "row": "acrobot-mixed"} for r in both["runs"]]
+    both["data"] += [{**d, "row": "acrobot-mixed"} for d in both["data"]]
+    write_report(both, tmp_path / "c", tmp_path / "other.md")
+    write_report(first, tmp_path / "a", tmp_path / "other.md")
+    other = (tmp_path / "other.md").read_text()
+    assert "| acrobot-mixed | s-ctdg |" in other and "| acrobot (2) | s-ctdg |" in other and "| acrobot | " not in other
     x1, x10 = text.index("## acrobot, d3qn, budget x1 "), text.index(f"## {title}")
     assert x1 < x10 and text.count("## acrobot, d3qn") == 2
     assert f"## {title}\n\nMade by command 2 above.\n\n{start}\nRun later.\n{end}\n\n| arm |" in text
