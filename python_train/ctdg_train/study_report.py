@@ -135,7 +135,7 @@ def plot_summary(tables: list[dict], path: Path) -> None:
     write_atomically(path, png.getvalue())
 
 
-def built_table(group: list[dict], made_by: dict, path: Path) -> dict:
+def built_table(group: list[dict], made_by: str, path: Path) -> dict:
     """One table of the record from its runs: its Markdown rows and trend figure (drawn here,
     from the runs' logs), each arm's final difference from none, and its top run (the highest
     final return: the policy a run ends with, which is what export ships)."""
@@ -223,7 +223,9 @@ def cuts(commands: list[dict], tables: list[dict]) -> list[str]:
 
 def machine(m: dict) -> str:
     """Where a command ran, as far as its record says (a table spliced in by hand may lack a field)."""
-    cpus = f"{m['cpus']} CPUs" + (f" ({m['cpu']})" if m.get("cpu") else "") if m.get("cpus") else m.get("cpu")
+    cpus = m.get("cpu")
+    if m.get("cpus"):
+        cpus = f"{m['cpus']} CPUs" + (f" ({cpus})" if cpus else "")
     return ", ".join(part for part in (m.get("platform"), cpus, m.get("torch") and f"torch {m['torch']}") if part)
 
 
@@ -253,7 +255,7 @@ def write_report(results: dict, out: Path, path: Path) -> None:
     # numbered in the order they joined the report, so a note's "command 3" stays true
     known = {c["command"]: c for c in record["commands"]} | {results["command"]: command}
     made = {t["made_by"] for t in tables}
-    commands = [known[c] for c in dict.fromkeys([*known, results["command"]]) if c in made]
+    commands = [c for name, c in known.items() if name in made]
     number = {c["command"]: i for i, c in enumerate(commands, 1)}
     lines = ["# The study: do counterfactuals make better offline policies?", "",
              "Made by the command" + ("s" if len(commands) > 1 else "") + " below, each with its work directory "
