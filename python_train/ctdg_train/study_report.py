@@ -233,7 +233,12 @@ def read_record(path: Path) -> dict:
     """What an earlier build of the report at `path` holds (its record, `path` with .json):
     the commands that made it and, per table, its rows, figure, differences and top run."""
     record = path.with_suffix(".json")
-    return json.loads(record.read_text()) if record.exists() else {"commands": [], "tables": []}
+    if not record.exists():
+        return {"commands": [], "tables": []}
+    try:
+        return json.loads(record.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{record}: not the report's record ({e}); restore it or move it and the report away") from e
 
 
 def write_report(results: dict, out: Path, path: Path) -> None:

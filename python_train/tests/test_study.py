@@ -151,6 +151,16 @@ def test_a_build_from_another_work_directory_keeps_the_tables_it_does_not_make(t
     assert text.count("## acrobot, d3qn") == 2
 
 
+def test_a_damaged_record_is_refused_and_the_report_left_as_it_was(tmp_path):
+    report = tmp_path / "STUDY.md"
+    write_report(fake_results(tmp_path / "a"), tmp_path / "a", report)
+    before = report.read_text()
+    report.with_suffix(".json").write_text('{"commands": [')
+    with pytest.raises(ValueError, match="STUDY.json: not the report's record"):
+        write_report(fake_results(tmp_path / "b"), tmp_path / "b", report)
+    assert report.read_text() == before
+
+
 def test_max_steps_cuts_a_budget_for_every_arm(tmp_path):
     args = settle(Args(out=str(tmp_path), envs=("acrobot", "diabetes"), seeds=2, budgets=(1, 10), max_steps=10_000))
     names = [s.name for row in args.envs for s in policy_stages(args, row, tmp_path)]
