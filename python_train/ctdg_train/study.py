@@ -82,6 +82,7 @@ ROWS = {
 }
 GENERATORS = {"wre-ctdg": ("wre-ctdg", "wre_ctdg.pt"), "s-ctdg": ("train", "s_ctdg.pt"),
               "dynamics": ("dynamics", "dynamics.pt")}  # arm: (subcommand, checkpoint)
+THESIS_ITERATIONS = {"s-ctdg": 100_000, "wre-ctdg": 10_000}  # §5.4.3; the dynamics model takes S-CTDG's
 LEARNERS = {"discrete": ("d3qn", "cql"), "box": ("td3", "td3bc")}
 SUBSET, FACTOR = {"diabetes": 20}, {"diabetes": 8}  # thesis §5.4.3; other envs 10 000 and 4
 # --quick: sizes that run the whole pipeline in minutes (3 Acrobot episodes: a validation split
@@ -107,8 +108,8 @@ class Args:
     transitions: int | None = arg(None, "collected transitions per row; unset: the thesis' (§5.4.1)")
     subset: int | None = arg(None, "observed transitions every arm starts from; unset: 10 000, Diabetes 20 (§5.4.3)")
     factor: int | None = arg(None, "augmentation factor; unset: 4, Diabetes 8 (§5.4.3)")
-    s_ctdg_iterations: int = arg(100_000, "S-CTDG steps (thesis §5.4.3)")
-    wre_iterations: int = arg(10_000, "WRe-CTDG generator-encoder steps (thesis §5.4.3)")
+    s_ctdg_iterations: int = arg(THESIS_ITERATIONS["s-ctdg"], "S-CTDG steps (thesis §5.4.3)")
+    wre_iterations: int = arg(THESIS_ITERATIONS["wre-ctdg"], "WRe-CTDG generator-encoder steps (thesis §5.4.3)")
     dynamics_iterations: int | None = arg(None, "dynamics-model steps; unset: S-CTDG's")
     generator_eval_every: int | None = arg(None, "generator steps between validation passes; unset: each one's default")
     terminated_head: bool = arg(True, "S-CTDG learns cf_terminated from its ground truth")
@@ -216,12 +217,16 @@ def data_stages(args: Args, row: str, out: Path) -> list[Stage]:
     return stages
 
 
+def generator_iterations(args: Args) -> dict[str, int]:
+    return {"wre-ctdg": args.wre_iterations, "s-ctdg": args.s_ctdg_iterations,
+            "dynamics": args.dynamics_iterations or args.s_ctdg_iterations}
+
+
 def generator_stages(args: Args, row: str, arm: str, out: Path, program: str) -> list[Stage]:
     """Train on the subset, export, augment the subset through ctdg-infer."""
     command, ckpt = GENERATORS[arm]
     subset, run = out / row / "subset.mcap", out / row / arm
-    iterations = {"s-ctdg": args.s_ctdg_iterations, "wre-ctdg": args.wre_iterations,
-                  "dynamics": args.dynamics_iterations or args.s_ctdg_iterations}[arm]
+    iterations = generator_iterations(args)[arm]
     train = [command, "--data", str(subset), "--out", str(run), "--seed", str(args.seed),
              "--iterations", str(iterations), "--threads", str(args.threads)]
     train += ["--eval-every", str(args.generator_eval_every)] if args.generator_eval_every else []
@@ -319,7 +324,11 @@ def collect_results(args: Args, out: Path) -> dict:
     import torch
 
     machine = {"platform": platform.platform(), "cpus": os.cpu_count(), "cpu": cpu_name(), "torch": torch.__version__}
+    # where they differ from the thesis', the generators' iterations name the tables: tables whose
+    # generators trained for other budgets are other tables
+    generators = generator_iterations(args) if generator_iterations(args) != generator_iterations(Args()) else None
     return {"command": command_line(args), "machine": machine, "data": data, "runs": runs, "cut": cut,
+            "generators": generators,
             "settings": {k: list(v) if isinstance(v, tuple) else v for k, v in args.__dict__.items()}}
 
 

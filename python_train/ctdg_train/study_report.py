@@ -33,6 +33,7 @@ from .stats import difference  # noqa: E402
 THESIS_BEST = {"acrobot": (-57.47, -55.90, -53.35), "halfcheetah": (8.19, 74.13, 256.09),
                "ant": (27.06, 25.28, 168.54), "diabetes": (0.04, 0.06, 0.12)}
 THESIS_LEARNERS = ("d3qn", "td3")
+GENERATOR_NAMES = {"wre-ctdg": "WRe-CTDG", "s-ctdg": "S-CTDG", "dynamics": "dynamics"}
 OPTIMUM_Y = 1.05  # Eq. 4.5: E[Y] when always treating, the lowest of the four treatment sequences
 DISCUSSION = ("<!-- discussion: written by hand, kept when the report is rebuilt -->", "<!-- /discussion -->")
 NOTE = ("<!-- note: written by hand, kept when the report is rebuilt -->", "<!-- /note -->")
@@ -123,33 +124,51 @@ def plot_summary(tables: list[dict], path: Path) -> None:
         ax.axvline(0, color="black", lw=0.8)
         ax.set_yticks(range(len(arms)), arms, fontsize=8)
         ax.set_ylim(-0.7, len(arms) - 0.3)
-        ax.set_title(f"{t['row']}, {t['learner']}, x{t['budget']}", fontsize=9)
+        # the generators' iterations in thousands where the title names them (`names`)
+        cut = t.get("generators") and ", g " + "/".join(f"{n / 1000:g}k" for n in t["generators"].values())
+        ax.set_title(f"{t['row']}, {t['learner']}, x{t['budget']}{cut or ''}", fontsize=8.5)
         ax.tick_params(axis="x", labelsize=8)
         ax.grid(alpha=0.3, axis="x")
     for ax in list(axes.flat)[len(tables):]:
         ax.axis("off")
-    fig.supxlabel("final return − none's (95% bootstrap over seeds; grey: holds 0)", fontsize=9)
+    fig.supxlabel("final return − none's (95% bootstrap over seeds; grey: holds 0); g: the generators' "
+                  "iterations, in their table's order", fontsize=9)
     png = io.BytesIO()
     fig.savefig(png, format="png", dpi=90)
     plt.close(fig)
     write_atomically(path, png.getvalue())
 
 
-def built_table(group: list[dict], made_by: str, path: Path) -> dict:
+def names(row: str, learner: str, budget: int, steps: int, generators: dict[str, int] | None) -> tuple[str, str]:
+    """A table's title, which keys it in the record, and its figure's name, with its generators'
+    iterations where they are not the thesis'."""
+    title, name = f"{row}, {learner}, budget x{budget} ({steps} steps)", f"{row}-{learner}-x{budget}"
+    if generators:
+        said = [f"{GENERATOR_NAMES[a]} {n}" for a, n in generators.items()]
+        title += ", " + " and ".join(filter(None, [", ".join(said[:-1]), said[-1]])) + " iterations"
+        name += "-g" + "-".join(map(str, generators.values()))
+    return title, name
+
+
+def built_table(group: list[dict], made_by: str, generators: dict[str, int] | None, path: Path) -> dict:
     """One table of the record from its runs: its Markdown rows and trend figure (drawn here,
     from the runs' logs), each arm's final difference from none, and its top run (the highest
-    final return: the policy a run ends with, which is what export ships)."""
+    final return: the policy a run ends with, which is what export ships). Title and figure name
+    the iterations of the table's generators where the command's are not the thesis' (`generators`,
+    study.collect_results)."""
     row, learner, budget = group[0]["row"], group[0]["learner"], group[0]["budget"]
-    title = f"{row}, {learner}, budget x{budget} ({group[0]['steps']} steps)"
-    figure = path.with_name(f"{path.stem}-{row}-{learner}-x{budget}.png")
+    arms = dict.fromkeys(r["arm"] for r in group)
+    generators = {a: n for a, n in (generators or {}).items() if a in arms} or None
+    title, name = names(row, learner, budget, group[0]["steps"], generators)
+    figure = path.with_name(f"{path.stem}-{name}.png")
     plot_trends(group, title, figure)
     none = [r["final"] for r in group if r["arm"] == "none"]
     finals = {}
-    for arm in (a for a in dict.fromkeys(r["arm"] for r in group) if a != "none"):
+    for arm in (a for a in arms if a != "none"):
         d = interval([r["final"] for r in group if r["arm"] == arm], none) if none else None
         finals[arm] = None if d is None else [d.mean, d.low, d.high]
     top = max(group, key=lambda r: r["final"])
-    return {"row": row, "learner": learner, "budget": budget, "title": title, "made_by": made_by,
+    return {"row": row, "learner": learner, "budget": budget, "generators": generators, "title": title, "made_by": made_by,
             "lines": table(group, row, learner, budget), "figure": figure.name, "finals": finals,
             "top": {**{k: top[k] for k in ("env", "arm", "seed", "final", "best")}, "run": str(Path(top["log"]).parent)}}
 
@@ -256,7 +275,8 @@ def write_report(results: dict, out: Path, path: Path) -> None:
     groups = {}
     for r in results["runs"]:
         groups.setdefault((r["row"], r["learner"], r["budget"]), []).append(r)
-    tables = merged(record["tables"], [built_table(g, results["command"], path) for g in groups.values()])
+    built = [built_table(g, results["command"], results.get("generators"), path) for g in groups.values()]
+    tables = merged(record["tables"], built)
     # numbered in the order they joined the report, so a note's "command 3" stays true
     known = {c["command"]: c for c in record["commands"]} | {results["command"]: command}
     made = {t["made_by"] for t in tables}
@@ -280,7 +300,9 @@ def write_report(results: dict, out: Path, path: Path) -> None:
               "evaluation's mean over its episodes; the intervals are 95% percentile bootstraps over seeds "
               "(stats.difference). An interval that holds 0 is within noise. A generated transition "
               "terminates where the model's cf_terminated says so (S-CTDG with its head, dynamics), else "
-              "where its source does (WRe-CTDG; contract §1.4).", "",
+              "where its source does (WRe-CTDG; contract §1.4). A table's title names its generators' iterations "
+              "where they are not the thesis' (§5.4.3: WRe-CTDG 10 000, S-CTDG 100 000 and the dynamics model "
+              "S-CTDG's).", "",
               *cuts(commands, tables), "## Data per arm", "",
               "| row | arm | observed | generated | observed terminating | generated terminating |",
               "|---|---|---|---|---|---|"]

@@ -13,7 +13,8 @@ from ctdg_train import d3qn
 from ctdg_train.diabetes import DiabetesEnv
 from ctdg_train.collect import ENVS
 from ctdg_train.study import (ARMS, ROWS, Args, action_kind, budgets, command_line, data_stages, diabetes_figures,
-                              learners, policy_stages, row_arms, seeds, settle)
+                              generator_iterations, generator_stages, learners, policy_stages, row_arms, seeds,
+                              settle)
 from ctdg_train.study_report import DISCUSSION, NOTE, fmt, write_report
 from ctdg_train.stats import difference
 from conftest import ctdg_infer
@@ -161,6 +162,45 @@ def test_a_damaged_record_is_refused_and_the_report_left_as_it_was(tmp_path):
     assert report.read_text() == before
 
 
+def test_tables_whose_generators_trained_for_other_iterations_are_other_tables(tmp_path):
+    report = tmp_path / "STUDY.md"
+    cut = fake_results(tmp_path / "a")
+    cut["generators"] = {"wre-ctdg": 5_000, "s-ctdg": 20_000, "dynamics": 20_000}
+    write_report(cut, tmp_path / "a", report)
+    thesis = fake_results(tmp_path / "b")
+    thesis["command"] = "python -m ctdg_train study --seeds 3 --s-ctdg-iterations 100000"
+    thesis["runs"] = [{**r, "final": r["final"] + 100} for r in thesis["runs"]]
+    write_report(thesis, tmp_path / "b", report)
+    text = report.read_text()
+    # the title names only the generators its arms have (s-ctdg here), the figure the same
+    named = "acrobot, d3qn, budget x1 (1000 steps), S-CTDG 20000 iterations"
+    assert f"## {named}\n" in text and f"![{named}](STUDY-acrobot-d3qn-x1-g20000.png)" in text
+    assert "## acrobot, d3qn, budget x1 (1000 steps)\n" in text and "(STUDY-acrobot-d3qn-x1.png)" in text
+    tables = json.loads(report.with_suffix(".json").read_text())["tables"]
+    assert [(t["title"], t["generators"]) for t in tables] == [
+        (named, {"s-ctdg": 20_000}), ("acrobot, d3qn, budget x1 (1000 steps)", None)]
+    assert all((tmp_path / t["figure"]).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for t in tables)
+    # a build again at the cut iterations replaces its own table, not the thesis' one
+    cut["runs"] = [{**r, "final": r["final"] - 300 if r["arm"] == "s-ctdg" else r["final"]} for r in cut["runs"]]
+    write_report(cut, tmp_path / "a", report)
+    tables = json.loads(report.with_suffix(".json").read_text())["tables"]
+    assert [t["title"] for t in tables] == [named, "acrobot, d3qn, budget x1 (1000 steps)"]
+    s_ctdg, none = (np.array(FINALS[a]) for a in ("s-ctdg", "none"))
+    d, thesis_d = difference(s_ctdg - 300, none), difference(s_ctdg + 100, none + 100)
+    assert tables[0]["finals"]["s-ctdg"] == [d.mean, d.low, d.high]
+    assert tables[1]["finals"]["s-ctdg"] == [thesis_d.mean, thesis_d.low, thesis_d.high]
+
+
+def test_a_command_names_its_generators_iterations_where_they_are_not_the_thesis(tmp_path):
+    assert generator_iterations(settle(Args(out=str(tmp_path)))) == {"wre-ctdg": 10_000, "s-ctdg": 100_000,
+                                                                     "dynamics": 100_000}
+    args = settle(Args(out=str(tmp_path), s_ctdg_iterations=20_000, wre_iterations=5_000))
+    assert generator_iterations(args) == {"wre-ctdg": 5_000, "s-ctdg": 20_000, "dynamics": 20_000}
+    stages = {s.name: s.argv for s in generator_stages(args, "acrobot", "dynamics", tmp_path, "ctdg-infer")}
+    train = stages["acrobot-dynamics-train"]
+    assert train[train.index("--iterations") + 1] == "20000"
+
+
 def test_max_steps_cuts_a_budget_for_every_arm(tmp_path):
     args = settle(Args(out=str(tmp_path), envs=("acrobot", "diabetes"), seeds=2, budgets=(1, 10), max_steps=10_000))
     names = [s.name for row in args.envs for s in policy_stages(args, row, tmp_path)]
@@ -271,8 +311,10 @@ def test_quick_runs_every_stage(quick):
     assert data["none"]["observed"] == data["s-ctdg"]["observed"] == 1100 and data["none"]["generated"] == 0
     assert data["s-ctdg"]["generated"] == 3 * 1100  # factor 4: three generated per observed
     assert "--quick" not in results["command"] and "--subset 1100" in results["command"]
+    assert results["generators"] == {"wre-ctdg": 40, "s-ctdg": 40, "dynamics": 40}  # --quick's, not the thesis'
     text = (root / "STUDY.md").read_text()
-    assert "## acrobot, d3qn, budget x1 (20 steps)" in text and "## acrobot, cql, budget x1 (20 steps)" in text
+    assert "## acrobot, d3qn, budget x1 (20 steps), S-CTDG 40 iterations\n" in text
+    assert "## acrobot, cql, budget x1 (20 steps), S-CTDG 40 iterations\n" in text
     augment = json.loads((root / "runs" / "stamps" / "acrobot-s-ctdg-augment.json").read_text())
     assert augment["program"] == str(ctdg_infer().resolve()) and augment["argv"][0] == "augment"
     # the S-CTDG arm was made from the subset alone, with its termination head
