@@ -218,6 +218,7 @@ def data_stages(args: Args, row: str, out: Path) -> list[Stage]:
 
 
 def generator_iterations(args: Args) -> dict[str, int]:
+    """Each generator arm's training iterations; the dynamics model's default is S-CTDG's, as its size is."""
     return {"wre-ctdg": args.wre_iterations, "s-ctdg": args.s_ctdg_iterations,
             "dynamics": args.dynamics_iterations or args.s_ctdg_iterations}
 
