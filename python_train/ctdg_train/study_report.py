@@ -168,8 +168,8 @@ def built_table(group: list[dict], made_by: str, generators: dict[str, int] | No
         d = interval([r["final"] for r in group if r["arm"] == arm], none) if none else None
         finals[arm] = None if d is None else [d.mean, d.low, d.high]
     top = max(group, key=lambda r: r["final"])
-    return {"row": row, "learner": learner, "budget": budget, "generators": generators, "title": title, "made_by": made_by,
-            "lines": table(group, row, learner, budget), "figure": figure.name, "finals": finals,
+    return {"row": row, "learner": learner, "budget": budget, "generators": generators, "title": title,
+            "made_by": made_by, "lines": table(group, row, learner, budget), "figure": figure.name, "finals": finals,
             "top": {**{k: top[k] for k in ("env", "arm", "seed", "final", "best")}, "run": str(Path(top["log"]).parent)}}
 
 
