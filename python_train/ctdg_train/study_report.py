@@ -56,7 +56,9 @@ def fmt(d) -> str:
     return "n/a" if d is None else f"{d.mean:+.4g} [{d.low:+.4g}, {d.high:+.4g}]"
 
 
-def table(runs: list[dict], row: str, learner: str, budget: int) -> list[str]:
+def table(runs: list[dict], row: str, learner: str, budget: int) -> tuple[list[str], dict]:
+    """A table's Markdown rows, and per arm but none its final difference from none as
+    [mean, low, high] (None with one seed or without none), for the record."""
     arms = list(dict.fromkeys(r["arm"] for r in runs))
     by_arm = {a: [r for r in runs if r["arm"] == a] for a in arms}
     thesis = THESIS_BEST.get(row) if learner in THESIS_LEARNERS and budget == 1 else None
@@ -65,15 +67,18 @@ def table(runs: list[dict], row: str, learner: str, budget: int) -> list[str]:
              "final vs none |" + (" thesis best |" if thesis else "")
              + (f" mean Y (optimum {OPTIMUM_Y}) | median return | decisions that treat |" if diabetes else ""),
              "|---|---|---|---|---|---|---|" + ("---|" if thesis else "") + ("---|---|---|" if diabetes else "")]
-    none = by_arm.get("none")
+    none, finals = by_arm.get("none"), {}
     for arm in arms:
         best, final = (np.array([r[k] for r in by_arm[arm]]) for k in ("best", "final"))
         if none and arm != "none":
             d_best = interval(best, [r["best"] for r in none])
             d_final = interval(final, [r["final"] for r in none])
             diffs = [fmt(d_best), fmt(d_final), reading(d_final)]
+            finals[arm] = None if d_final is None else [d_final.mean, d_final.low, d_final.high]
         else:
             diffs = ["", "", ""]
+            if arm != "none":
+                finals[arm] = None
         cells = [arm, str(len(best)), f"{best.mean():.4g} ± {best.std():.3g}", f"{final.mean():.4g} ± {final.std():.3g}",
                  *diffs]
         if thesis:
@@ -83,7 +88,7 @@ def table(runs: list[dict], row: str, learner: str, budget: int) -> list[str]:
             cells += [f"{y.mean():.4g} ± {y.std():.3g}", f"{median.mean():.4g} ± {median.std():.3g}",
                       f"{treats.mean():.1%}"]
         lines.append("| " + " | ".join(cells) + " |")
-    return lines
+    return lines, finals
 
 
 def plot_trends(runs: list[dict], title: str, path: Path) -> None:
@@ -162,14 +167,10 @@ def built_table(group: list[dict], made_by: str, generators: dict[str, int] | No
     title, name = names(row, learner, budget, group[0]["steps"], generators)
     figure = path.with_name(f"{path.stem}-{name}.png")
     plot_trends(group, title, figure)
-    none = [r["final"] for r in group if r["arm"] == "none"]
-    finals = {}
-    for arm in (a for a in arms if a != "none"):
-        d = interval([r["final"] for r in group if r["arm"] == arm], none) if none else None
-        finals[arm] = None if d is None else [d.mean, d.low, d.high]
+    lines, finals = table(group, row, learner, budget)
     top = max(group, key=lambda r: r["final"])
     return {"row": row, "learner": learner, "budget": budget, "generators": generators, "title": title,
-            "made_by": made_by, "lines": table(group, row, learner, budget), "figure": figure.name, "finals": finals,
+            "made_by": made_by, "lines": lines, "figure": figure.name, "finals": finals,
             "top": {**{k: top[k] for k in ("env", "arm", "seed", "final", "best")}, "run": str(Path(top["log"]).parent)}}
 
 
