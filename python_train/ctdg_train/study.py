@@ -327,9 +327,9 @@ def collect_results(args: Args, out: Path) -> dict:
     machine = {"platform": platform.platform(), "cpus": os.cpu_count(), "cpu": cpu_name(), "torch": torch.__version__}
     # where they differ from the thesis', the generators' iterations name the tables: tables whose
     # generators trained for other budgets are other tables
-    generators = generator_iterations(args) if generator_iterations(args) != generator_iterations(Args()) else None
+    generators = generator_iterations(args)
     return {"command": command_line(args), "machine": machine, "data": data, "runs": runs, "cut": cut,
-            "generators": generators,
+            "generators": None if generators == generator_iterations(Args()) else generators,
             "settings": {k: list(v) if isinstance(v, tuple) else v for k, v in args.__dict__.items()}}
 
 

@@ -130,8 +130,8 @@ def plot_summary(tables: list[dict], path: Path) -> None:
         ax.set_yticks(range(len(arms)), arms, fontsize=8)
         ax.set_ylim(-0.7, len(arms) - 0.3)
         # the generators' iterations in thousands where the title names them (`names`)
-        cut = t.get("generators") and ", g " + "/".join(f"{n / 1000:g}k" for n in t["generators"].values())
-        ax.set_title(f"{t['row']}, {t['learner']}, x{t['budget']}{cut or ''}", fontsize=8.5)
+        iterations = t.get("generators") and ", g " + "/".join(f"{n / 1000:g}k" for n in t["generators"].values())
+        ax.set_title(f"{t['row']}, {t['learner']}, x{t['budget']}{iterations or ''}", fontsize=8.5)
         ax.tick_params(axis="x", labelsize=8)
         ax.grid(alpha=0.3, axis="x")
     for ax in list(axes.flat)[len(tables):]:
