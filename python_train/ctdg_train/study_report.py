@@ -9,6 +9,7 @@ so it can be rebuilt without training anything.
 A report gathers work directories: its record (STUDY.json beside STUDY.md) keeps each table's
 rows, differences and top run with the command that made it, so a build from one work
 directory replaces the tables it makes and keeps the others, and the summary covers them all.
+Commands keep their numbers: one whose tables were all made again stays listed, and says so.
 Text written by hand is kept when the report is rebuilt: the discussion, between the DISCUSSION
 markers, and a note on a table, between the NOTE markers under its heading. Imported lazily by
 study.py: matplotlib is needed only here."""
@@ -56,6 +57,13 @@ def fmt(d) -> str:
     return "n/a" if d is None else f"{d.mean:+.4g} [{d.low:+.4g}, {d.high:+.4g}]"
 
 
+def spread(values: np.ndarray) -> str:
+    """Mean ± std over seeds. Seeds that agree exactly have a std of 0, not the rounding of their mean
+    (np.std of three equal 43.6332 is 7e-15)."""
+    std = 0.0 if np.all(values == values[0]) else values.std()
+    return f"{values.mean():.4g} ± {std:.3g}"
+
+
 def table(runs: list[dict], row: str, learner: str, budget: int) -> tuple[list[str], dict]:
     """A table's Markdown rows, and per arm but none its final difference from none as
     [mean, low, high] (None with one seed or without none), for the record."""
@@ -79,14 +87,12 @@ def table(runs: list[dict], row: str, learner: str, budget: int) -> tuple[list[s
             diffs = ["", "", ""]
             if arm != "none":
                 finals[arm] = None
-        cells = [arm, str(len(best)), f"{best.mean():.4g} ± {best.std():.3g}", f"{final.mean():.4g} ± {final.std():.3g}",
-                 *diffs]
+        cells = [arm, str(len(best)), spread(best), spread(final), *diffs]
         if thesis:
             cells.append({"none": f"{thesis[0]}", "wre-ctdg": f"{thesis[1]}", "s-ctdg": f"{thesis[2]}"}.get(arm, ""))
         if diabetes:
             y, median, treats = (np.array([r[k] for r in by_arm[arm]]) for k in ("mean_y", "median_return", "treats"))
-            cells += [f"{y.mean():.4g} ± {y.std():.3g}", f"{median.mean():.4g} ± {median.std():.3g}",
-                      f"{treats.mean():.1%}"]
+            cells += [spread(y), spread(median), f"{treats.mean():.1%}"]
         lines.append("| " + " | ".join(cells) + " |")
     return lines, finals
 
@@ -278,11 +284,12 @@ def write_report(results: dict, out: Path, path: Path) -> None:
         groups.setdefault((r["row"], r["learner"], r["budget"]), []).append(r)
     built = [built_table(g, results["command"], results.get("generators"), path) for g in groups.values()]
     tables = merged(record["tables"], built)
-    # numbered in the order they joined the report, so a note's "command 3" stays true
-    known = {c["command"]: c for c in record["commands"]} | {results["command"]: command}
-    made = {t["made_by"] for t in tables}
-    commands = [c for name, c in known.items() if name in made]
+    # numbered in the order they joined the report and kept when their tables are made again, so a
+    # note's "command 3" stays true; a build that makes no table (a rebuild from the record) joins none
+    known = {c["command"]: c for c in record["commands"]} | ({results["command"]: command} if built else {})
+    commands = list(known.values())
     number = {c["command"]: i for i, c in enumerate(commands, 1)}
+    made = {t["made_by"] for t in tables}
     lines = ["# The study: do counterfactuals make better offline policies?", "",
              "Made by the command" + ("s" if len(commands) > 1 else "") + " below, each with its work directory "
              "(every stage's command is in its stamp, `stamps/*.json`, and its output in `logs/`)"
@@ -290,7 +297,8 @@ def write_report(results: dict, out: Path, path: Path) -> None:
              + f". The report's record, `{path.with_suffix('.json').name}`, keeps each table with the command that "
              "made it: a build from one work directory replaces the tables it makes and keeps the others.", ""]
     for i, c in enumerate(commands, 1):
-        lines.append(f"{i}. `{c['command']}` (work directory `{c['out']}`), on {machine(c['machine'])}.")
+        lines.append(f"{i}. `{c['command']}` (work directory `{c['out']}`), on {machine(c['machine'])}."
+                     + ("" if c["command"] in made else " Its tables have all been made again since."))
     lines += ["",
               "Every generator was trained on its row's subset alone (the first observed transitions of the "
               "row's dataset, as many as `none` holds below) and applied to it by `ctdg-infer augment`; "

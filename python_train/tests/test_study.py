@@ -15,7 +15,7 @@ from ctdg_train.collect import ENVS
 from ctdg_train.study import (ARMS, ROWS, Args, action_kind, budgets, command_line, data_stages, diabetes_figures,
                               generator_iterations, generator_stages, learners, policy_stages, row_arms, seeds,
                               settle)
-from ctdg_train.study_report import DISCUSSION, NOTE, fmt, write_report
+from ctdg_train.study_report import DISCUSSION, NOTE, fmt, spread, write_report
 from ctdg_train.stats import difference
 from conftest import ctdg_infer
 
@@ -64,6 +64,13 @@ def test_report_from_a_made_up_results_folder(tmp_path):
     figure = report.with_name("STUDY-acrobot-d3qn-x1.png")
     assert f"![acrobot, d3qn, budget x1 (1000 steps)]({figure.name})" in text
     assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_seeds_that_agree_exactly_have_no_spread():
+    same = np.array([43.6332] * 3)
+    assert same.std() > 0  # the mean's rounding, which the table must not show as a spread
+    assert spread(same) == "43.63 ± 0"
+    assert spread(np.array([1.0, 2.0, 4.0])) == f"2.333 ± {np.std([1.0, 2.0, 4.0]):.3g}"
 
 
 def test_rebuilding_the_report_keeps_the_discussion_and_says_the_cuts(tmp_path):
@@ -134,12 +141,18 @@ def test_a_build_from_another_work_directory_keeps_the_tables_it_does_not_make(t
     assert f"| Acrobot-v1 | acrobot | {top['arm']} | d3qn | x10 | {top['seed']} | {top['final']:.4g} |" in text
     run = tmp_path / "b" / top["arm"] / f"seed-{top['seed']}"
     assert f"--run {run} --out d3qn.onnx" in text
-    # a command whose tables were all made again is dropped
+    # a command whose tables were all made again keeps its number, so a note's "command 2" stays true
     later["command"] = "python -m ctdg_train study --budgets 10 --seeds 3"
     write_report(later, tmp_path / "b", report)
     text = report.read_text()
-    assert "--budgets 10`" not in text and "2. `python -m ctdg_train study --budgets 10 --seeds 3`" in text
-    assert f"{start}\nRun later.\n{end}" in text and "Searched:" not in text
+    assert "2. `python -m ctdg_train study --budgets 10` (work directory" in text
+    assert "3. `python -m ctdg_train study --budgets 10 --seeds 3`" in text
+    assert text.count("Its tables have all been made again since.") == 1
+    assert text.index("Its tables have all been made again since.") < text.index("3. `python")
+    assert f"## {title}\n\nMade by command 3 above.\n\n{start}\nRun later.\n{end}" in text and "Searched:" not in text
+    # a rebuild from the record alone, with no runs, lists no command of its own
+    write_report({"command": "rebuild", "machine": {}, "settings": {}, "data": [], "runs": []}, tmp_path, report)
+    assert report.read_text() == text
     # a table spliced in without its runs is kept, and the best policy is not searched for in it
     record = json.loads(report.with_suffix(".json").read_text())
     record["tables"][1]["top"] = None
