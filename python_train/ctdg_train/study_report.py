@@ -29,6 +29,7 @@ import numpy as np  # noqa: E402
 from .checkpoint import write_atomically  # noqa: E402
 from .report import read_log  # noqa: E402
 from .stats import difference  # noqa: E402
+from .study import THESIS_ITERATIONS  # noqa: E402
 
 # Thesis Table 5.3, best reward (none, WRe-CTDG, S-CTDG), the thesis' learner at its step count.
 THESIS_BEST = {"acrobot": (-57.47, -55.90, -53.35), "halfcheetah": (8.19, 74.13, 256.09),
@@ -51,6 +52,11 @@ def reading(d) -> str:
 def interval(values, reference):
     """The bootstrap difference, or None where an arm has one seed."""
     return difference(values, reference) if len(values) > 1 and len(reference) > 1 else None
+
+
+def spaced(n: int) -> str:
+    """An integer the way the thesis prints it: 100 000."""
+    return f"{n:,}".replace(",", " ")
 
 
 def fmt(d) -> str:
@@ -310,8 +316,8 @@ def write_report(results: dict, out: Path, path: Path) -> None:
               "(stats.difference). An interval that holds 0 is within noise. A generated transition "
               "terminates where the model's cf_terminated says so (S-CTDG with its head, dynamics), else "
               "where its source does (WRe-CTDG; contract §1.4). A table's title names its generators' iterations "
-              "where they are not the thesis' (§5.4.3: WRe-CTDG 10 000, S-CTDG 100 000 and the dynamics model "
-              "S-CTDG's).", "",
+              f"where they are not the thesis' (§5.4.3: WRe-CTDG {spaced(THESIS_ITERATIONS['wre-ctdg'])}, "
+              f"S-CTDG {spaced(THESIS_ITERATIONS['s-ctdg'])} and the dynamics model S-CTDG's).", "",
               *cuts(commands, tables), "## Data per arm", "",
               "| row | arm | observed | generated | observed terminating | generated terminating |",
               "|---|---|---|---|---|---|"]
