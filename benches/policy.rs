@@ -1,5 +1,5 @@
 //! One-observation latency of the shipped policies inside a controller: `Policy::act` on one
-//! stacked state (the golden file's dataset states in turn), for the CQL-trained D3QN network (Acrobot) and the TD3+BC
+//! stacked state (the golden file's dataset states in turn), for the CQL-trained D3QN network (Acrobot) and the TD3
 //! actor (HalfCheetah), as `Policy::load` runs it (the dense engine) and on tract's plan
 //! (`Policy::load_with`). The target
 //! (issue "Policies"): p99 at most 20 µs, and at least 10x faster than onnxruntime-python's
@@ -26,7 +26,7 @@ mod common;
 
 fn act(c: &mut Criterion) {
     let mut group = c.benchmark_group("policy_act");
-    let models = [("cql-acrobot", "models/acrobot/cql.onnx"), ("td3bc-halfcheetah", "models/halfcheetah/td3bc.onnx")];
+    let models = [("cql-acrobot", "models/acrobot/cql.onnx"), ("td3-halfcheetah", "models/halfcheetah/td3.onnx")];
     let tract = BackendOptions { threads: Some(1), ..Default::default() };
     for ((model, relative), engine) in models.iter().flat_map(|m| [(m, "dense"), (m, "tract")]) {
         let name = format!("{model}/{engine}");

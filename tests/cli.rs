@@ -711,7 +711,7 @@ unsafe impl std::alloc::GlobalAlloc for CountingAllocator {
 #[global_allocator]
 static ALLOCATOR: CountingAllocator = CountingAllocator;
 
-/// Both shipped policies: `act` runs on the dense engine, allocates nothing after its first
+/// The shipped policies: `act` runs on the dense engine, allocates nothing after its first
 /// call, and agrees with tract's plan and with torch's golden outputs.
 #[test]
 fn act_makes_no_allocation_and_agrees_with_tract_and_torch() {
@@ -722,7 +722,7 @@ fn act_makes_no_allocation_and_agrees_with_tract_and_torch() {
     let tract = BackendOptions { threads: Some(1), ..Default::default() };
     for (model, golden, output) in [
         (D3QN, "models/acrobot/cql.golden.json", "q_values"),
-        ("models/halfcheetah/td3bc.onnx", "models/halfcheetah/td3bc.golden.json", "action"),
+        ("models/halfcheetah/td3.onnx", "models/halfcheetah/td3.golden.json", "action"),
         ("models/ant/td3bc.onnx", "models/ant/td3bc.golden.json", "action"),
     ] {
         let golden: PolicyGolden = serde_json::from_str(&fs::read_to_string(repo(golden)).unwrap()).unwrap();

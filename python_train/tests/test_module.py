@@ -33,7 +33,7 @@ COUNTERFACTUAL_MODELS = sorted(
     str(p.relative_to(MODELS)) for p in MODELS.glob("*/*.onnx")
     if ort.InferenceSession(str(p), providers=["CPUExecutionProvider"]).get_modelmeta()
     .custom_metadata_map["ctdg.kind"] == "counterfactual")
-POLICIES = ["acrobot/cql.onnx", "diabetes/d3qn.onnx", "halfcheetah/td3bc.onnx", "ant/td3bc.onnx"]
+POLICIES = ["acrobot/cql.onnx", "diabetes/d3qn.onnx", "halfcheetah/td3.onnx", "ant/td3bc.onnx"]
 
 
 def session(path) -> ort.InferenceSession:
