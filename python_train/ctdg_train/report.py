@@ -30,6 +30,14 @@ PANELS = {
 }
 
 
+def save_figure(fig: plt.Figure, path: Path) -> None:
+    """Writes fig to path as a PNG, atomically, and closes it."""
+    png = io.BytesIO()
+    fig.savefig(png, format="png", dpi=90)
+    plt.close(fig)
+    write_atomically(path, png.getvalue())
+
+
 def read_log(path: Path) -> dict[str, list[float]]:
     with open(path, newline="") as f:
         rows = list(csv.DictReader(f))
@@ -52,10 +60,7 @@ def plot_run(logs: list[dict[str, list[float]]], framework: str, title: str, pat
         ax.legend(fontsize=7)
         ax.grid(alpha=0.3)
     fig.suptitle(title, fontsize=10)
-    png = io.BytesIO()
-    fig.savefig(png, format="png", dpi=90)
-    plt.close(fig)
-    write_atomically(path, png.getvalue())
+    save_figure(fig, path)
 
 
 def departures(args) -> str:

@@ -16,8 +16,8 @@ study.py: matplotlib is needed only here."""
 
 from __future__ import annotations
 
-import io
 import json
+import textwrap
 from pathlib import Path
 
 import matplotlib
@@ -27,7 +27,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from .checkpoint import write_atomically  # noqa: E402
-from .report import read_log  # noqa: E402
+from .report import read_log, save_figure  # noqa: E402
 from .stats import difference  # noqa: E402
 from .study import THESIS_ITERATIONS  # noqa: E402
 
@@ -103,7 +103,7 @@ def table(runs: list[dict], row: str, learner: str, budget: int) -> tuple[list[s
     return lines, finals
 
 
-def plot_trends(runs: list[dict], title: str, path: Path) -> None:
+def trend_figure(runs: list[dict], title: str) -> plt.Figure:
     """Evaluation return (mean over episodes) against steps: per arm the mean over seeds and a
     band of ± one std over seeds."""
     fig, ax = plt.subplots(figsize=(6.5, 3.8), constrained_layout=True)
@@ -116,13 +116,10 @@ def plot_trends(runs: list[dict], title: str, path: Path) -> None:
         ax.fill_between(step, mean - std, mean + std, alpha=0.2)
     ax.set_xlabel("training step")
     ax.set_ylabel("evaluation return")
-    ax.set_title(title, fontsize=10)
+    ax.set_title(textwrap.fill(title, 72), fontsize=10)  # a title naming the iterations is wider than the axes
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    png = io.BytesIO()
-    fig.savefig(png, format="png", dpi=90)
-    plt.close(fig)
-    write_atomically(path, png.getvalue())
+    return fig
 
 
 def plot_summary(tables: list[dict], path: Path) -> None:
@@ -150,10 +147,7 @@ def plot_summary(tables: list[dict], path: Path) -> None:
         ax.axis("off")
     fig.supxlabel("final return − none's (95% bootstrap over seeds; grey: holds 0); g: the generators' "
                   "iterations, in their table's order", fontsize=9)
-    png = io.BytesIO()
-    fig.savefig(png, format="png", dpi=90)
-    plt.close(fig)
-    write_atomically(path, png.getvalue())
+    save_figure(fig, path)
 
 
 def names(row: str, learner: str, budget: int, steps: int, generators: dict[str, int] | None) -> tuple[str, str]:
@@ -178,7 +172,7 @@ def built_table(group: list[dict], made_by: str, generators: dict[str, int] | No
     generators = {a: n for a, n in (generators or {}).items() if a in arms} or None
     title, name = names(row, learner, budget, group[0]["steps"], generators)
     figure = path.with_name(f"{path.stem}-{name}.png")
-    plot_trends(group, title, figure)
+    save_figure(trend_figure(group, title), figure)
     lines, finals = table(group, row, learner, budget)
     top = max(group, key=lambda r: r["final"])
     return {"row": row, "learner": learner, "budget": budget, "generators": generators, "title": title,

@@ -15,7 +15,7 @@ from ctdg_train.collect import ENVS
 from ctdg_train.study import (ARMS, ROWS, Args, action_kind, budgets, command_line, data_stages, diabetes_figures,
                               generator_iterations, generator_stages, learners, policy_stages, row_arms, seeds,
                               settle)
-from ctdg_train.study_report import DISCUSSION, NOTE, fmt, spread, write_report
+from ctdg_train.study_report import DISCUSSION, NOTE, fmt, spread, trend_figure, write_report
 from ctdg_train.stats import difference
 from conftest import ctdg_infer
 
@@ -64,6 +64,16 @@ def test_report_from_a_made_up_results_folder(tmp_path):
     figure = report.with_name("STUDY-acrobot-d3qn-x1.png")
     assert f"![acrobot, d3qn, budget x1 (1000 steps)]({figure.name})" in text
     assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_a_trend_figures_long_title_stays_inside_it(tmp_path):
+    title = ("ant, td3bc, budget x10 (30000 steps), WRe-CTDG 5000, S-CTDG 20000 and dynamics 20000 "
+             "iterations")
+    fig = trend_figure(fake_results(tmp_path)["runs"], title)
+    fig.canvas.draw()
+    extent = fig.axes[0].title.get_window_extent()
+    assert 0 <= extent.x0 and extent.x1 <= fig.bbox.width
+    assert fig.axes[0].title.get_text().replace("\n", " ") == title
 
 
 def test_seeds_that_agree_exactly_have_no_spread():
