@@ -177,23 +177,19 @@ class EvalLog:
 def plot_log(csv_path: Path, png_path: Path, title: str) -> None:
     """Evaluation return (mean +- std over the episodes, and the best episode, the thesis'
     Table 5.3 figure) and training loss against the training step."""
-    import matplotlib  # imported here: only the end of a run needs it, and it is slow to import
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from .figures import plt, read_log, save_figure  # imported here: only the end of a run needs matplotlib
 
-    rows = list(csv.DictReader(open(csv_path)))
-    col = lambda k: np.array([float(r[k]) for r in rows])
-    step, mean, std = col("step"), col("eval_return_mean"), col("eval_return_std")
+    log = {k: np.array(v) for k, v in read_log(csv_path).items()}
+    step, mean, std = log["step"], log["eval_return_mean"], log["eval_return_std"]
     fig, (top, bottom) = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
     top.plot(step, mean, marker="o", label="mean over episodes")
     top.fill_between(step, mean - std, mean + std, alpha=0.25, label="± std")
-    top.plot(step, col("eval_return_max"), linestyle="--", label="best episode")
+    top.plot(step, log["eval_return_max"], linestyle="--", label="best episode")
     top.set_ylabel("evaluation return")
     top.legend()
     top.set_title(title)
-    bottom.plot(step, col("loss"))
+    bottom.plot(step, log["loss"])
     bottom.set_ylabel("training loss")
     bottom.set_xlabel("training step")
     fig.tight_layout()
-    fig.savefig(png_path, dpi=100)
-    plt.close(fig)
+    save_figure(fig, png_path, dpi=100)

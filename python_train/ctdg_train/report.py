@@ -4,17 +4,11 @@ suite.py: matplotlib is needed only here."""
 
 from __future__ import annotations
 
-import csv
-import io
 from pathlib import Path
 
-import matplotlib
-
-matplotlib.use("Agg")  # files only, no display
-import matplotlib.pyplot as plt  # noqa: E402
-
-from .checkpoint import write_atomically  # noqa: E402
-from .suite import COLLECT_ENV_FLAGS, S_CTDG_ENV_FLAGS, runs, s_ctdg_settings  # noqa: E402
+from .checkpoint import write_atomically
+from .figures import plt, read_log, save_figure
+from .suite import COLLECT_ENV_FLAGS, S_CTDG_ENV_FLAGS, runs, s_ctdg_settings
 
 IMAGE_SECTION = "## Image states"  # from here on RESULTS.md is not the suite's (see write_report)
 
@@ -28,20 +22,6 @@ PANELS = {
                  ("validation MAE, state", ["val_mae_state", "copy_mae_state"]),
                  ("validation MAE, reward", ["val_mae_reward", "copy_mae_reward", "val_factual_mae_reward"])],
 }
-
-
-def save_figure(fig: plt.Figure, path: Path) -> None:
-    """Writes fig to path as a PNG, atomically, and closes it."""
-    png = io.BytesIO()
-    fig.savefig(png, format="png", dpi=90)
-    plt.close(fig)
-    write_atomically(path, png.getvalue())
-
-
-def read_log(path: Path) -> dict[str, list[float]]:
-    with open(path, newline="") as f:
-        rows = list(csv.DictReader(f))
-    return {k: [float(r[k]) for r in rows] for k in rows[0]} if rows else {}
 
 
 def plot_run(logs: list[dict[str, list[float]]], framework: str, title: str, path: Path) -> None:

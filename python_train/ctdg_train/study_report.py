@@ -20,14 +20,10 @@ import json
 import textwrap
 from pathlib import Path
 
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")  # files only, no display
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from .checkpoint import write_atomically  # noqa: E402
-from .report import read_log, save_figure  # noqa: E402
+from .checkpoint import write_atomically
+from .figures import plt, read_log, save_figure
 from .stats import difference  # noqa: E402
 from .study import THESIS_ITERATIONS  # noqa: E402
 
