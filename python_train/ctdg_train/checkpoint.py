@@ -2,10 +2,12 @@
 goes to a hidden temporary name beside its destination and is renamed over it, so a run
 killed mid-write keeps the previous file and never leaves half a new one. Also the checkpoint
 layout every training script shares: the model's weights and config, the run's flags, and
-whatever else the script adds."""
+whatever else the script adds; and a run's CSV log read back as columns, for its figures and
+its returns."""
 
 from __future__ import annotations
 
+import csv
 import dataclasses
 import io
 import os
@@ -19,6 +21,15 @@ def write_atomically(path: str | os.PathLike, data: bytes | str) -> None:
     tmp = path.with_name(f".{path.name}.tmp")
     tmp.write_bytes(data.encode() if isinstance(data, str) else data)
     os.replace(tmp, path)
+
+
+def read_log(path: str | os.PathLike) -> dict[str, list[float]]:
+    """A CSV log as one list of floats per column; a log with a header and no rows yet gives
+    its columns empty, an empty file no columns."""
+    with open(path, newline="") as f:
+        reader = csv.DictReader(f)
+        columns, rows = reader.fieldnames or [], list(reader)  # the header is read on first use
+    return {k: [float(r[k]) for r in rows] for k in columns}
 
 
 def save(path: Path, model: torch.nn.Module, args, **fields) -> None:

@@ -1,8 +1,9 @@
-"""What every figure of the project shares: matplotlib set up to draw into files only, the CSV
-logs the figures are drawn from, and the one PNG writer. A figure is written atomically, so a
-run killed while it plots never leaves half an image in place of the last whole one.
+"""What every figure of the project shares: matplotlib set up to draw into files only, and the
+one PNG writer. A figure is written atomically, so a run killed while it plots never leaves
+half an image in place of the last whole one.
 
-    from .figures import plt, read_log, save_figure
+    from .checkpoint import read_log
+    from .figures import plt, save_figure
     log = read_log(run / "log.csv")                  # {"step": [...], "loss": [...], ...}
     fig, ax = plt.subplots()
     ax.plot(log["step"], log["loss"])
@@ -13,7 +14,6 @@ of a run needs it."""
 
 from __future__ import annotations
 
-import csv
 import io
 from pathlib import Path
 
@@ -24,16 +24,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 from .checkpoint import write_atomically  # noqa: E402
 
-__all__ = ["plt", "read_log", "save_figure"]
-
-
-def read_log(path: Path) -> dict[str, list[float]]:
-    """A CSV log as one list of floats per column; a log with a header and no rows yet gives
-    its columns empty."""
-    with open(path, newline="") as f:
-        reader = csv.DictReader(f)
-        rows = list(reader)
-    return {k: [float(r[k]) for r in rows] for k in reader.fieldnames or []}
+__all__ = ["plt", "save_figure"]
 
 
 def save_figure(fig: plt.Figure, path: Path, dpi: int = 90) -> None:

@@ -21,6 +21,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from .checkpoint import read_log
 from .collect import make_env
 from .dataset import read_dataset
 
@@ -177,7 +178,7 @@ class EvalLog:
 def plot_log(csv_path: Path, png_path: Path, title: str) -> None:
     """Evaluation return (mean +- std over the episodes, and the best episode, the thesis'
     Table 5.3 figure) and training loss against the training step."""
-    from .figures import plt, read_log, save_figure  # imported here: only the end of a run needs matplotlib
+    from .figures import plt, save_figure  # imported here: only the end of a run needs matplotlib
 
     log = {k: np.array(v) for k, v in read_log(csv_path).items()}
     step, mean, std = log["step"], log["eval_return_mean"], log["eval_return_std"]

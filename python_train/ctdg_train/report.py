@@ -1,13 +1,13 @@
 """The suite's report: RESULTS.md with the MAE table beside thesis Table 5.2, and one PNG of
 training curves per (env, framework), drawn from each run's log.csv. Imported lazily by
-suite.py: matplotlib is needed only here."""
+suite.py: matplotlib (figures.py) is needed only here."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
-from .checkpoint import write_atomically
-from .figures import plt, read_log, save_figure
+from .checkpoint import read_log, write_atomically
+from .figures import plt, save_figure
 from .suite import COLLECT_ENV_FLAGS, S_CTDG_ENV_FLAGS, runs, s_ctdg_settings
 
 IMAGE_SECTION = "## Image states"  # from here on RESULTS.md is not the suite's (see write_report)

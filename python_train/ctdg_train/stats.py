@@ -4,12 +4,13 @@ bootstrap interval, so a report can say which differences are within noise."""
 
 from __future__ import annotations
 
-import csv
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
+
+from .checkpoint import read_log
 
 
 def run_returns(log_csv: str | Path) -> dict[str, float]:
@@ -17,12 +18,11 @@ def run_returns(log_csv: str | Path) -> dict[str, float]:
     over the whole run (the thesis' metric, §5.4.4: "the best reward achieved over all
     evaluation episodes"), `best_mean`, the best evaluation's mean, and `final`, the last
     evaluation's mean over its episodes, with its std `final_std`."""
-    rows = list(csv.DictReader(open(log_csv)))
-    if not rows:
+    log = read_log(log_csv)
+    if not log or not next(iter(log.values())):
         raise ValueError(f"{log_csv} has no evaluation rows")
-    col = lambda k: [float(r[k]) for r in rows]
-    return {"best": max(col("eval_return_max")), "best_mean": max(col("eval_return_mean")),
-            "final": col("eval_return_mean")[-1], "final_std": col("eval_return_std")[-1]}
+    return {"best": max(log["eval_return_max"]), "best_mean": max(log["eval_return_mean"]),
+            "final": log["eval_return_mean"][-1], "final_std": log["eval_return_std"][-1]}
 
 
 @dataclass(frozen=True)

@@ -12,7 +12,7 @@ directory replaces the tables it makes and keeps the others, and the summary cov
 Commands keep their numbers: one whose tables were all made again stays listed, and says so.
 Text written by hand is kept when the report is rebuilt: the discussion, between the DISCUSSION
 markers, and a note on a table, between the NOTE markers under its heading. Imported lazily by
-study.py: matplotlib is needed only here."""
+study.py: matplotlib (figures.py) is needed only here."""
 
 from __future__ import annotations
 
@@ -22,10 +22,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .checkpoint import write_atomically
-from .figures import plt, read_log, save_figure
-from .stats import difference  # noqa: E402
-from .study import THESIS_ITERATIONS  # noqa: E402
+from .checkpoint import read_log, write_atomically
+from .figures import plt, save_figure
+from .stats import difference
+from .study import THESIS_ITERATIONS
 
 # Thesis Table 5.3, best reward (none, WRe-CTDG, S-CTDG), the thesis' learner at its step count.
 THESIS_BEST = {"acrobot": (-57.47, -55.90, -53.35), "halfcheetah": (8.19, 74.13, 256.09),

@@ -1,21 +1,25 @@
-"""figures.py, the one PNG writer and log reader of the trainers and the reports."""
+"""figures.py, the one PNG writer of the trainers and the reports, and the log reader they share
+(checkpoint.read_log)."""
 
 import io
 
 import pytest
 from PIL import Image
 
-from ctdg_train.figures import plt, read_log, save_figure
+from ctdg_train.checkpoint import read_log
+from ctdg_train.figures import plt, save_figure
 from ctdg_train.offline import EvalLog
 
 
 def test_read_log_gives_each_column_its_floats(tmp_path):
     (tmp_path / "log.csv").write_text("step,loss\n10,0.5\n20,nan\n")
-    (tmp_path / "empty.csv").write_text("step,loss\n")
+    (tmp_path / "header.csv").write_text("step,loss\n")
+    (tmp_path / "empty.csv").write_text("")
     log = read_log(tmp_path / "log.csv")
     assert log["step"] == [10.0, 20.0] and log["loss"][0] == 0.5 and log["loss"][1] != log["loss"][1]
     # a run killed before its first evaluation still has columns to draw
-    assert read_log(tmp_path / "empty.csv") == {"step": [], "loss": []}
+    assert read_log(tmp_path / "header.csv") == {"step": [], "loss": []}
+    assert read_log(tmp_path / "empty.csv") == {}
 
 
 def test_save_figure_writes_the_figure_at_its_dpi_and_closes_it(tmp_path):

@@ -19,6 +19,13 @@ def test_run_returns_reads_best_and_final(tmp_path):
                                                  "final_std": 20.0}
 
 
+@pytest.mark.parametrize("text", ["", "step,loss,q_mean,eval_return_mean\n"])
+def test_run_returns_refuses_a_log_without_evaluations(tmp_path, text):
+    (tmp_path / "log.csv").write_text(text)
+    with pytest.raises(ValueError, match="has no evaluation rows"):
+        run_returns(tmp_path / "log.csv")
+
+
 def test_a_difference_every_resample_agrees_on_is_not_noise():
     d = difference([3.0, 3.0, 3.0], [1.0, 1.0])
     assert (d.mean, d.low, d.high, d.within_noise) == (2.0, 2.0, 2.0, False)
