@@ -25,11 +25,19 @@ def write_atomically(path: str | os.PathLike, data: bytes | str) -> None:
 
 def read_log(path: str | os.PathLike) -> dict[str, list[float]]:
     """A CSV log as one list of floats per column; a log with a header and no rows yet gives
-    its columns empty, an empty file no columns."""
+    its columns empty, an empty file no columns. A row cut short or holding other than numbers
+    is refused, naming its line."""
     with open(path, newline="") as f:
         reader = csv.DictReader(f)
         columns, rows = reader.fieldnames or [], list(reader)  # the header is read on first use
-    return {k: [float(r[k]) for r in rows] for k in columns}
+    log: dict[str, list[float]] = {k: [] for k in columns}
+    for line, row in enumerate(rows, start=2):
+        try:
+            for k in columns:
+                log[k].append(float(row[k]))
+        except (TypeError, ValueError):  # a missing value is None
+            raise ValueError(f"{path}, line {line}: not a row of {len(columns)} numbers (a log cut short?)") from None
+    return log
 
 
 def save(path: Path, model: torch.nn.Module, args, **fields) -> None:

@@ -22,6 +22,13 @@ def test_read_log_gives_each_column_its_floats(tmp_path):
     assert read_log(tmp_path / "empty.csv") == {}
 
 
+@pytest.mark.parametrize("last", ["30", "30,abc"])
+def test_read_log_refuses_a_row_cut_short_naming_its_line(tmp_path, last):
+    (tmp_path / "log.csv").write_text(f"step,loss\n10,0.5\n20,0.4\n{last}")
+    with pytest.raises(ValueError, match=r"log.csv, line 4: not a row of 2 numbers"):
+        read_log(tmp_path / "log.csv")
+
+
 def test_save_figure_writes_the_figure_at_its_dpi_and_closes_it(tmp_path):
     fig, ax = plt.subplots(figsize=(3, 2))
     ax.plot([0, 1], [1, 0])
