@@ -383,11 +383,16 @@ pub fn measure(info: &ModelInfo, choice: BackendChoice, options: &BackendOptions
 /// Turns each backend's time is cut into by [`compare`].
 pub const TURNS: usize = 5;
 
+/// The untimed start of each of [`compare`]'s turns, or the whole turn's time where that is
+/// shorter.
+pub const SETTLE: Duration = Duration::from_millis(50);
+
 /// [`measure`] of every backend in `choices` at one batch size, their `seconds` each cut into
 /// [`TURNS`] turns taken in rotation, so that a machine whose speed drifts while it runs (a
-/// VM's host does) slows every backend alike and their figures compare. A turn's first run is
-/// not timed: it finds the caches filled by the backend before it, and that backend's threads
-/// (ONNX Runtime's spin a while after their work) still on the cores. A backend that does not
+/// VM's host does) slows every backend alike and their figures compare. A turn's first
+/// [`SETTLE`] (its first run at least) is not timed: it finds the caches filled by the backend
+/// before it, and that backend's threads still on the cores (ONNX Runtime's spin for tens of
+/// milliseconds after their work, and a backend run on its own meets none). A backend that does not
 /// open is returned as its error, in its place. A `reference` given runs once at the start of
 /// every turn; its failure is the error.
 pub fn compare(
@@ -405,7 +410,8 @@ pub fn compare(
         }
         for slot in trials.iter_mut() {
             if let Ok(trial) = slot {
-                if let Err(e) = trial.run().and_then(|_| trial.run_for(seconds / TURNS as f64)) {
+                let turn = seconds / TURNS as f64;
+                if let Err(e) = trial.settle(SETTLE.as_secs_f64().min(turn)).and_then(|_| trial.run_for(turn)) {
                     *slot = Err(e);
                 }
             }
@@ -466,6 +472,16 @@ impl Trial {
         let t = Instant::now();
         self.engine.run(&inputs, &mut self.outputs)?;
         Ok(t.elapsed().as_secs_f64())
+    }
+
+    /// Runs untimed for `seconds`, and at least once.
+    fn settle(&mut self, seconds: f64) -> Result<()> {
+        let started = Instant::now();
+        self.run()?;
+        while started.elapsed().as_secs_f64() < seconds {
+            self.run()?;
+        }
+        Ok(())
     }
 
     /// Runs for about `seconds`, and at least three times.

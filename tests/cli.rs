@@ -588,11 +588,19 @@ fn bench_reports_throughput_against_the_peak_and_the_measured_ceiling() {
         assert_eq!(m["backend"], "tract");
         assert_eq!(m["batch"], batch);
         assert!(m["median_us"].as_f64().unwrap() <= m["p99_us"].as_f64().unwrap());
+        // Only the peak bounds a share: the measured product can land in a stretch the other
+        // tests, run beside this one, slow down, and the model's runs in a faster one.
         let share = r["share_of_ceiling"].as_f64().unwrap();
-        assert!(share > 0.0 && share < 1.0, "{r}");
+        assert!(share > 0.0 && share.is_finite(), "{r}");
         let share = r["share_of_peak"].as_f64().unwrap();
         assert!(share > 0.0 && share < 1.0, "{r}");
     }
+    // `auto` names no CPU engine: its shares are of every engine's product, not of one.
+    let out = ctdg(&["bench", MODEL, "--backend", "auto", "--batch", "8", "--seconds", "0.05", "--json"]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let engines: Vec<&str> = report["ceiling"]["per_backend"].as_array().unwrap().iter().map(|b| b[0].as_str().unwrap()).collect();
+    assert!(engines.contains(&"dense") && engines.contains(&"tract"), "{report}");
     let table = ctdg(&["bench", MODEL, "--backend", "tract", "--batch", "8", "--seconds", "0.1"]);
     let stdout = text(&table.stdout);
     assert!(stdout.contains("peak:") && stdout.contains("best MatMul:") && stdout.contains("%peak"), "{stdout}");

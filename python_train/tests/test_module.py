@@ -3,8 +3,8 @@
 `Counterfactual.generate` against onnxruntime-python on every shipped counterfactual model (numeric
 and image) and on an exported dynamics model (the one with `cf_terminated`); `augment` against
 the command line's output, byte for byte; `Policy` against onnxruntime and `eval` against the
-command line; the exceptions on bad arrays and files; the GIL released during `augment`; the type
-stubs against the module.
+command line; the exceptions on bad arrays and files; the GIL released during `augment`; a model
+used in a child forked after it ran; the type stubs against the module.
 """
 
 import ast
@@ -126,6 +126,30 @@ def test_generate_reads_its_inputs_in_place_and_takes_any_batch():
     np.testing.assert_allclose(one.cf_next_state, first.cf_next_state[:1], rtol=1e-5, atol=1e-6)
     empty = model.generate(**{k: v[:0] for k, v in inputs.items()})
     assert empty.cf_next_state.shape == (0, 6) and empty.cf_reward.shape == (0,)
+
+
+def test_a_model_opened_before_a_fork_runs_in_the_child():
+    """The dense engine's worker threads, started by a run that splits its batch, are not in a
+    child forked after it (as `multiprocessing` forks on Linux): the child starts its own, and its
+    batch gives the parent's outputs instead of waiting on threads it does not have."""
+    model = ctdg_infer.Counterfactual(ACROBOT, backend="dense", threads=2)
+    inputs = random_inputs(model, 512, seed=3)
+    expected = model.generate(**inputs).cf_next_state
+    pid = os.fork()
+    if pid == 0:
+        try:
+            same = np.array_equal(model.generate(**inputs).cf_next_state, expected)
+            os._exit(0 if same else 1)
+        except BaseException:
+            os._exit(2)
+    deadline = time.monotonic() + 60
+    while (done := os.waitpid(pid, os.WNOHANG))[0] == 0 and time.monotonic() < deadline:
+        time.sleep(0.02)
+    if done[0] == 0:
+        os.kill(pid, 9)
+        os.waitpid(pid, 0)
+        pytest.fail("the forked child's batch did not finish in 60 s")
+    assert os.waitstatus_to_exitcode(done[1]) == 0
 
 
 def test_generate_refuses_wrong_dtypes_shapes_and_layouts_naming_both():

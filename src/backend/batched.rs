@@ -3,7 +3,7 @@
 //! trunk of `Gemm` + ReLU, heads, the factual frame added back; an ensemble's median by `Min`
 //! and `Max`), run on blocks of rows with a packed, cache-blocked matrix product whose
 //! microkernels use AVX-512, AVX2 + FMA or portable code ([`Kernel`]), in parallel over
-//! contiguous row ranges.
+//! blocks of rows on worker threads the engine keeps between runs.
 //!
 //! [`BatchedEngine::lower`] translates the graph node by node into `Op`s on values laid out
 //! as [rows, width], accepting only what it can state exactly: `Gemm`/`MatMul` with a constant
@@ -94,7 +94,6 @@ struct Packed {
 
 impl Packed {
     fn new(k: usize, n: usize, nr: usize, w: impl Fn(usize, usize) -> f32) -> Packed {
-        const LINE: usize = 64 / std::mem::size_of::<f32>();
         let mut data = Vec::<f32>::with_capacity(k * n.next_multiple_of(nr) + LINE);
         // The buffer never grows past its capacity, so it never moves and `start` stays true.
         let start = data.as_ptr().align_offset(64).min(LINE);
@@ -111,6 +110,9 @@ impl Packed {
         &self.data[self.start + p * self.k * self.nr..self.start + (p + 1) * self.k * self.nr]
     }
 }
+
+/// Floats in a cache line.
+const LINE: usize = 64 / std::mem::size_of::<f32>();
 
 /// A value as the lowering sees it: which one, and its dims after the batch.
 #[derive(Debug, Clone)]
@@ -130,8 +132,8 @@ impl Value {
 const BLOCK_ROWS: usize = 96;
 
 /// Multiply-adds a thread must have for a batch to be split across threads: below them (a few
-/// tens of microseconds of one core's products), starting a thread costs more than its share
-/// of the work saves.
+/// tens of microseconds of one core's products), handing work to a worker costs more than its
+/// share of the work saves.
 const MIN_MACS_PER_THREAD: usize = 2_000_000;
 
 /// Buffers of one thread, sized at the first run and reused.
@@ -156,6 +158,12 @@ pub struct BatchedEngine {
     /// Multiply-adds of the needed products for one row.
     macs_per_row: usize,
     scratch: Vec<Scratch>,
+    /// The threads that work beside the caller's, kept between runs (a thread started for each
+    /// run costs its start, and after another engine's threads had run, new ones were seen to
+    /// share the caller's core for a while: benches/RESULTS.md), started at the first run that
+    /// splits its batch, with the process they belong to: a child forked from it (Python's
+    /// `multiprocessing` forks) has none of them, and starts its own.
+    workers: Option<(u32, rayon_core::ThreadPool)>,
 }
 
 impl BatchedEngine {
@@ -165,13 +173,17 @@ impl BatchedEngine {
         BatchedEngine::lower_with(info, outputs, threads, Kernel::detect())
     }
 
-    /// [`BatchedEngine::lower`] with a given kernel, which the CPU must run ([`Kernel::available`]).
+    /// [`BatchedEngine::lower`] with a given kernel, refused unless the CPU runs it
+    /// ([`Kernel::available`]): the unsafe kernels rely on that check.
     pub fn lower_with(
         info: &ModelInfo,
         outputs: &[String],
         threads: usize,
         kernel: Kernel,
     ) -> std::result::Result<BatchedEngine, String> {
+        if !Kernel::available().contains(&kernel) {
+            return Err(format!("this CPU does not run the {} kernels", kernel.name()));
+        }
         let bytes = std::fs::read(&info.path).map_err(|e| format!("cannot read the model: {e}"))?;
         let model = pb::ModelProto::decode(bytes.as_slice()).map_err(|e| format!("not an ONNX model: {e}"))?;
         let graph = model.graph.ok_or("the model has no graph")?;
@@ -263,7 +275,7 @@ impl BatchedEngine {
                 _ => 0,
             })
             .sum();
-        Ok(BatchedEngine { kernel, inputs, ops, widths, needed, outputs, macs_per_row, scratch })
+        Ok(BatchedEngine { kernel, inputs, ops, widths, needed, outputs, macs_per_row, scratch, workers: None })
     }
 
     /// The output width of its matrix products, averaged with their multiply-adds as weights:
@@ -531,26 +543,32 @@ fn product(kernel: Kernel, parts: &[(&[f32], usize)], rows: usize, w: &Packed, b
     packed.resize(groups * k * mr, 0.0);
     for (g, group) in packed.chunks_exact_mut(k * mr).enumerate() {
         let in_group = mr.min(rows - g * mr);
-        // Written in order, a column of the group's rows at a time; past the last row, zeros.
-        let mut columns = group.chunks_exact_mut(mr);
+        let mut columns = &mut group[..];
         for (a, width) in parts {
-            let rows_of = &a[g * mr * width..(g * mr + in_group) * width];
-            for (i, column) in columns.by_ref().take(*width).enumerate() {
-                for (r, value) in column.iter_mut().enumerate() {
-                    *value = rows_of.get(r * width + i).copied().unwrap_or(0.0);
-                }
-            }
+            let (these, rest) = columns.split_at_mut(width * mr);
+            pack(kernel, &a[g * mr * width..(g * mr + in_group) * width], *width, these);
+            columns = rest;
         }
     }
     if n.is_multiple_of(nr) {
-        for k0 in (0..k).step_by(KC) {
-            let kk = KC.min(k - k0);
-            for p in 0..n / nr {
-                let slice = &w.panel(p)[k0 * nr..(k0 + kk) * nr];
-                let tile = Tile { bias: &bias[p * nr..(p + 1) * nr], relu, first: k0 == 0, last: k0 + kk == k };
-                for (g, group) in packed.chunks_exact(k * mr).enumerate() {
-                    microkernel(kernel, kk, &group[k0 * mr..], slice, &mut c[g * mr * n + p * nr..], n, tile);
-                }
+        // The slices in the order they are multiplied: panel by panel within a slice of k.
+        let panels = n / nr;
+        let slices = k.div_ceil(KC) * panels;
+        let slice = |s: usize| {
+            let (k0, p) = ((s / panels) * KC, s % panels);
+            (k0, p, &w.panel(p)[k0 * nr..(k0 + KC.min(k - k0)) * nr])
+        };
+        for s in 0..slices {
+            let (k0, p, this) = slice(s);
+            let kk = this.len() / nr;
+            // The next slice is fetched into L2 while this one is multiplied, a share per group:
+            // a layer's weights (1 MB at 512 × 512) outgrow the L2 of most cores, and the first
+            // group would otherwise wait on L3 for every line of every slice.
+            let next = if s + 1 < slices { slice(s + 1).2 } else { &[] };
+            for (g, group) in packed.chunks_exact(k * mr).enumerate() {
+                let fetch = share(next, groups, g);
+                let tile = Tile { bias: &bias[p * nr..(p + 1) * nr], relu, first: k0 == 0, last: k0 + kk == k, fetch };
+                microkernel(kernel, kk, &group[k0 * mr..], this, &mut c[g * mr * n + p * nr..], n, tile);
             }
         }
         return;
@@ -560,7 +578,7 @@ fn product(kernel: Kernel, parts: &[(&[f32], usize)], rows: usize, w: &Packed, b
         let in_group = mr.min(rows - g * mr);
         for p in 0..n.div_ceil(nr) {
             let cols = nr.min(n - p * nr);
-            let tile = Tile { bias: &bias[p * nr..(p + 1) * nr], relu, first: true, last: true };
+            let tile = Tile { bias: &bias[p * nr..(p + 1) * nr], relu, first: true, last: true, fetch: &[] };
             if cols == nr {
                 microkernel(kernel, k, group, w.panel(p), &mut c[g * mr * n + p * nr..], n, tile);
             } else {
@@ -574,6 +592,35 @@ fn product(kernel: Kernel, parts: &[(&[f32], usize)], rows: usize, w: &Packed, b
     }
 }
 
+/// One part's rows of a group, `rows_of` [rows, width], packed as `columns` [width][mr]: a
+/// column of the group's rows at a time, and past the last row zeros.
+fn pack(kernel: Kernel, rows_of: &[f32], width: usize, columns: &mut [f32]) {
+    let mr = kernel.tile().0;
+    assert!(columns.len() == width * mr && rows_of.len() <= width * mr && rows_of.len().is_multiple_of(width.max(1)));
+    #[cfg(target_arch = "x86_64")]
+    if kernel == Kernel::Avx512 {
+        // SAFETY: the engine's kernel is one the CPU runs, and the slices are as asserted.
+        return unsafe { tiles::pack_avx512(rows_of, width, columns) };
+    }
+    pack_columns(rows_of, width, 0, mr, columns);
+}
+
+/// [`pack`]'s columns from `from` on, one value at a time.
+fn pack_columns(rows_of: &[f32], width: usize, from: usize, mr: usize, columns: &mut [f32]) {
+    for (i, column) in columns.chunks_exact_mut(mr).enumerate().skip(from) {
+        for (r, value) in column.iter_mut().enumerate() {
+            *value = rows_of.get(r * width + i).copied().unwrap_or(0.0);
+        }
+    }
+}
+
+/// Group `g`'s part of `next` when `groups` share the fetching of it: whole cache lines, in
+/// order, together all of `next` once.
+fn share(next: &[f32], groups: usize, g: usize) -> &[f32] {
+    let each = next.len().div_ceil(groups).next_multiple_of(LINE);
+    next.get(g * each..next.len().min((g + 1) * each)).unwrap_or(&[])
+}
+
 /// Where a tile's sums start and what is added to them before they are stored.
 #[derive(Clone, Copy)]
 struct Tile<'a> {
@@ -584,6 +631,10 @@ struct Tile<'a> {
     first: bool,
     /// The last slice of k: the bias and the ReLU are applied on the store.
     last: bool,
+    /// Weights to bring into L2 while the tile is computed, a cache line at a time spread over
+    /// its steps of k (none by the portable kernel).
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+    fetch: &'a [f32],
 }
 
 /// One tile: `c[r * ldc + j] = relu?(c? + Σ_i group[i][r] · panel[i][j] + bias?[j])` for the
@@ -610,7 +661,86 @@ mod tiles {
     #[cfg(target_arch = "x86_64")]
     use std::arch::x86_64::*;
 
-    use super::Tile;
+    use super::{Tile, LINE};
+
+    /// [`super::pack`] for the AVX-512 kernel's groups of 12 rows: 16 columns at a time, the
+    /// rows read as vectors and transposed in registers (a 16 × 16 transpose, its last four
+    /// rows zeros), each column's 12 values stored at once; the last `width % 16` columns one
+    /// value at a time, which left the pack a tenth of a counterfactual model's run
+    /// (benches/RESULTS.md).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn pack_avx512(rows_of: &[f32], width: usize, columns: &mut [f32]) {
+        const MR: usize = 12;
+        let rows = rows_of.len() / width.max(1);
+        let (a, out) = (rows_of.as_ptr(), columns.as_mut_ptr());
+        // Rows past `rows` (and the transpose's four past the group's) are never loaded: zeros.
+        let mut r = [_mm512_setzero_ps(); 16];
+        let whole = width / 16 * 16;
+        for i in (0..whole).step_by(16) {
+            for (row, v) in r.iter_mut().enumerate().take(rows) {
+                // SAFETY (all in this function): in bounds, as `pack` asserts.
+                *v = unsafe { _mm512_loadu_ps(a.add(row * width + i)) };
+            }
+            // Within each 128-bit lane L, u[4q + j] holds rows 4q..4q + 4 of column 4L + j.
+            let mut t = [_mm512_setzero_ps(); 16];
+            for p in 0..8 {
+                t[2 * p] = _mm512_unpacklo_ps(r[2 * p], r[2 * p + 1]);
+                t[2 * p + 1] = _mm512_unpackhi_ps(r[2 * p], r[2 * p + 1]);
+            }
+            let mut u = [_mm512_setzero_ps(); 16];
+            for q in 0..4 {
+                u[4 * q] = _mm512_shuffle_ps::<0x44>(t[4 * q], t[4 * q + 2]);
+                u[4 * q + 1] = _mm512_shuffle_ps::<0xEE>(t[4 * q], t[4 * q + 2]);
+                u[4 * q + 2] = _mm512_shuffle_ps::<0x44>(t[4 * q + 1], t[4 * q + 3]);
+                u[4 * q + 3] = _mm512_shuffle_ps::<0xEE>(t[4 * q + 1], t[4 * q + 3]);
+            }
+            // Column 4L + j gathers lane L of u[j], u[4 + j], u[8 + j], u[12 + j].
+            for j in 0..4 {
+                let low = (_mm512_shuffle_f32x4::<0x44>(u[j], u[4 + j]), _mm512_shuffle_f32x4::<0x44>(u[8 + j], u[12 + j]));
+                let high = (_mm512_shuffle_f32x4::<0xEE>(u[j], u[4 + j]), _mm512_shuffle_f32x4::<0xEE>(u[8 + j], u[12 + j]));
+                let column = [
+                    _mm512_shuffle_f32x4::<0x88>(low.0, low.1),
+                    _mm512_shuffle_f32x4::<0xDD>(low.0, low.1),
+                    _mm512_shuffle_f32x4::<0x88>(high.0, high.1),
+                    _mm512_shuffle_f32x4::<0xDD>(high.0, high.1),
+                ];
+                for (l, v) in column.into_iter().enumerate() {
+                    unsafe { _mm512_mask_storeu_ps(out.add((i + 4 * l + j) * MR), 0x0FFF, v) };
+                }
+            }
+        }
+        super::pack_columns(rows_of, width, whole, MR, columns);
+    }
+
+    /// A tile's [`Tile::fetch`]: one line every `every` steps of k, so that the last is asked
+    /// for by the end of the tile and none of them crowd its loads.
+    #[cfg(target_arch = "x86_64")]
+    struct Fetch<'a> {
+        lines: std::slice::ChunksExact<'a, f32>,
+        every: usize,
+        wait: usize,
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    impl<'a> Fetch<'a> {
+        fn new(fetch: &'a [f32], k: usize) -> Fetch<'a> {
+            let every = (k / fetch.len().div_ceil(LINE).max(1)).max(1);
+            Fetch { lines: fetch.chunks_exact(LINE), every, wait: 0 }
+        }
+
+        #[inline(always)]
+        fn step(&mut self) {
+            if self.wait == 0 {
+                self.wait = self.every;
+                if let Some(line) = self.lines.next() {
+                    // SAFETY: a prefetch reads nothing; the address is of a live slice.
+                    unsafe { _mm_prefetch::<_MM_HINT_T1>(line.as_ptr().cast()) };
+                }
+            }
+            self.wait -= 1;
+        }
+    }
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f")]
@@ -624,7 +754,9 @@ mod tiles {
                 unsafe { *s = [_mm512_loadu_ps(c.add(r * ldc)), _mm512_loadu_ps(c.add(r * ldc + 16))] };
             }
         }
+        let mut fetch = Fetch::new(tile.fetch, k);
         for i in 0..k {
+            fetch.step();
             let (b0, b1) = unsafe { (_mm512_loadu_ps(b.add(i * 32)), _mm512_loadu_ps(b.add(i * 32 + 16))) };
             for (r, s) in sums.iter_mut().enumerate() {
                 let a = _mm512_set1_ps(unsafe { *a.add(i * MR + r) });
@@ -662,7 +794,9 @@ mod tiles {
                 unsafe { *s = [_mm256_loadu_ps(c.add(r * ldc)), _mm256_loadu_ps(c.add(r * ldc + 8))] };
             }
         }
+        let mut fetch = Fetch::new(tile.fetch, k);
         for i in 0..k {
+            fetch.step();
             let (b0, b1) = unsafe { (_mm256_loadu_ps(b.add(i * 16)), _mm256_loadu_ps(b.add(i * 16 + 8))) };
             for (r, s) in sums.iter_mut().enumerate() {
                 let a = _mm256_set1_ps(unsafe { *a.add(i * MR + r) });
@@ -878,8 +1012,27 @@ impl Engine for BatchedEngine {
             }
         }
         let queue = std::sync::Mutex::new(slices.into_iter().enumerate());
+        if threads > 1 {
+            let process = std::process::id();
+            match self.workers.take() {
+                Some((of, pool)) if of == process => self.workers = Some((of, pool)),
+                // A forked child's copy of the pool: its threads are the parent's, and its locks
+                // may have been held by them at the fork, so it is neither used nor dropped.
+                stale => {
+                    std::mem::forget(stale);
+                    let n = self.scratch.len() - 1;
+                    let pool = rayon_core::ThreadPoolBuilder::new()
+                        .num_threads(n)
+                        .thread_name(|i| format!("ctdg-dense-{i}"))
+                        .build()
+                        .map_err(|e| failed(format!("cannot start {n} worker thread(s): {e}")))?;
+                    self.workers = Some((process, pool));
+                }
+            }
+        }
         // The buffers are taken out for the run, so that the workers can share `self`.
         let mut scratch = std::mem::take(&mut self.scratch);
+        let workers = self.workers.as_ref().filter(|_| threads > 1).map(|(_, pool)| pool);
         let (this, data, wanted, queue) = (&*self, &data, &wanted, &queue);
         let work = |scratch: &mut Scratch| loop {
             let Some((b, mut mine)) = queue.lock().expect("no worker panics holding the queue").next() else { break };
@@ -894,12 +1047,15 @@ impl Engine for BatchedEngine {
         };
         // The calling thread is one of the workers.
         let (first, others) = scratch.split_first_mut().expect("an engine has a scratch per thread");
-        std::thread::scope(|s| {
-            for scratch in others.iter_mut().take(threads - 1) {
-                s.spawn(move || work(scratch));
-            }
-            work(first);
-        });
+        match workers {
+            Some(workers) => workers.in_place_scope(|s| {
+                for scratch in others.iter_mut().take(threads - 1) {
+                    s.spawn(move |_| work(scratch));
+                }
+                work(first);
+            }),
+            _ => work(first),
+        }
         self.scratch = scratch;
         Ok(())
     }
@@ -958,6 +1114,50 @@ mod tests {
                     }
                 }
             }
+        }
+    }
+
+    /// A kernel this CPU does not run is refused, not run (on a CPU that runs every kernel there
+    /// is none to refuse).
+    #[test]
+    fn a_kernel_the_cpu_lacks_is_refused() {
+        let info = ModelInfo::read(&repo("models/acrobot/s-ctdg.onnx")).unwrap();
+        for kernel in [Kernel::Portable, Kernel::Avx2Fma, Kernel::Avx512] {
+            let lowered = BatchedEngine::lower_with(&info, &[], 1, kernel);
+            match Kernel::available().contains(&kernel) {
+                true => assert!(lowered.is_ok(), "{kernel:?}"),
+                false => assert!(lowered.is_err_and(|why| why.contains("does not run")), "{kernel:?}"),
+            }
+        }
+    }
+
+    /// Every kernel's pack lays a group out as the one-value-at-a-time loop does, whatever the
+    /// width (whole vectors, a remainder, less than one) and however many rows the group has.
+    #[test]
+    fn every_kernel_packs_a_group_as_the_plain_loop_does() {
+        for kernel in Kernel::available() {
+            let mr = kernel.tile().0;
+            for width in [1, 3, 12, 15, 16, 17, 33, 517] {
+                for rows in [1, mr / 2 + 1, mr - 1, mr] {
+                    let rows_of: Vec<f32> = (0..rows * width).map(|i| i as f32 + 0.5).collect();
+                    let (mut packed, mut expected) = (vec![f32::NAN; width * mr], vec![f32::NAN; width * mr]);
+                    pack(kernel, &rows_of, width, &mut packed);
+                    pack_columns(&rows_of, width, 0, mr, &mut expected);
+                    assert_eq!(packed, expected, "{kernel:?}: {rows} rows of {width}");
+                }
+            }
+        }
+    }
+
+    /// The next slice's lines are shared among the groups so that each is fetched once.
+    #[test]
+    fn the_groups_fetch_the_next_slice_once_in_whole_lines() {
+        let next: Vec<f32> = (0..256 * 32).map(|i| i as f32).collect();
+        for (len, groups) in [(256 * 32, 8), (256 * 32, 1), (24 * 16, 16), (16, 3), (0, 4), (7 * 16, 2)] {
+            let parts: Vec<&[f32]> = (0..groups).map(|g| share(&next[..len], groups, g)).collect();
+            assert_eq!(parts.concat(), &next[..len], "{len} floats over {groups} groups");
+            let starts = parts.iter().filter(|p| !p.is_empty()).map(|p| (p.as_ptr() as usize - next.as_ptr() as usize) / 4);
+            assert!(parts.iter().all(|p| p.len() % LINE == 0) && starts.into_iter().all(|at| at % LINE == 0), "{len} over {groups}");
         }
     }
 
