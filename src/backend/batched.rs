@@ -597,12 +597,14 @@ fn product(kernel: Kernel, parts: &[(&[f32], usize)], rows: usize, w: &Packed, b
 fn pack(kernel: Kernel, rows_of: &[f32], width: usize, columns: &mut [f32]) {
     let mr = kernel.tile().0;
     assert!(columns.len() == width * mr && rows_of.len() <= width * mr && rows_of.len().is_multiple_of(width.max(1)));
-    #[cfg(target_arch = "x86_64")]
-    if kernel == Kernel::Avx512 {
-        // SAFETY: the engine's kernel is one the CPU runs, and the slices are as asserted.
-        return unsafe { tiles::pack_avx512(rows_of, width, columns) };
+    match kernel {
+        // SAFETY (both): the engine's kernel is one the CPU runs, and the slices are as asserted.
+        #[cfg(target_arch = "x86_64")]
+        Kernel::Avx512 => unsafe { tiles::pack_avx512(rows_of, width, columns) },
+        #[cfg(target_arch = "x86_64")]
+        Kernel::Avx2Fma => unsafe { tiles::pack_avx2(rows_of, width, columns) },
+        _ => pack_columns(rows_of, width, 0, mr, columns),
     }
-    pack_columns(rows_of, width, 0, mr, columns);
 }
 
 /// [`pack`]'s columns from `from` on, one value at a time.
@@ -707,6 +709,46 @@ mod tiles {
                 ];
                 for (l, v) in column.into_iter().enumerate() {
                     unsafe { _mm512_mask_storeu_ps(out.add((i + 4 * l + j) * MR), 0x0FFF, v) };
+                }
+            }
+        }
+        super::pack_columns(rows_of, width, whole, MR, columns);
+    }
+
+    /// [`super::pack`] for the AVX2 kernel's groups of 6 rows, as [`pack_avx512`] does with 8
+    /// columns at a time (an 8 × 8 transpose, its last two rows zeros).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    pub(super) unsafe fn pack_avx2(rows_of: &[f32], width: usize, columns: &mut [f32]) {
+        const MR: usize = 6;
+        let rows = rows_of.len() / width.max(1);
+        let (a, out) = (rows_of.as_ptr(), columns.as_mut_ptr());
+        let first_six = _mm256_setr_epi32(-1, -1, -1, -1, -1, -1, 0, 0);
+        let mut r = [_mm256_setzero_ps(); 8];
+        let whole = width / 8 * 8;
+        for i in (0..whole).step_by(8) {
+            for (row, v) in r.iter_mut().enumerate().take(rows) {
+                // SAFETY (all in this function): in bounds, as `pack` asserts.
+                *v = unsafe { _mm256_loadu_ps(a.add(row * width + i)) };
+            }
+            // Within each 128-bit lane L, u[4q + j] holds rows 4q..4q + 4 of column 4L + j.
+            let mut t = [_mm256_setzero_ps(); 8];
+            for p in 0..4 {
+                t[2 * p] = _mm256_unpacklo_ps(r[2 * p], r[2 * p + 1]);
+                t[2 * p + 1] = _mm256_unpackhi_ps(r[2 * p], r[2 * p + 1]);
+            }
+            let mut u = [_mm256_setzero_ps(); 8];
+            for q in 0..2 {
+                u[4 * q] = _mm256_shuffle_ps::<0x44>(t[4 * q], t[4 * q + 2]);
+                u[4 * q + 1] = _mm256_shuffle_ps::<0xEE>(t[4 * q], t[4 * q + 2]);
+                u[4 * q + 2] = _mm256_shuffle_ps::<0x44>(t[4 * q + 1], t[4 * q + 3]);
+                u[4 * q + 3] = _mm256_shuffle_ps::<0xEE>(t[4 * q + 1], t[4 * q + 3]);
+            }
+            // Column 4L + j is lane L of u[j] and of u[4 + j].
+            for j in 0..4 {
+                let column = [_mm256_permute2f128_ps::<0x20>(u[j], u[4 + j]), _mm256_permute2f128_ps::<0x31>(u[j], u[4 + j])];
+                for (l, v) in column.into_iter().enumerate() {
+                    unsafe { _mm256_maskstore_ps(out.add((i + 4 * l + j) * MR), first_six, v) };
                 }
             }
         }
