@@ -207,16 +207,12 @@ fn run(cli: Cli) -> Result<()> {
             } else {
                 backend.split(',').map(|b| b.parse().map_err(anyhow::Error::msg)).collect::<Result<_>>()?
             };
-            let cpu: Vec<BackendChoice> = choices
-                .iter()
-                .copied()
-                .filter(|c| matches!(c, BackendChoice::Tract | BackendChoice::OrtCpu | BackendChoice::Dense))
-                .collect();
+            let engines = [BackendChoice::Dense, BackendChoice::OrtCpu, BackendChoice::Tract];
+            let cpu: Vec<BackendChoice> = choices.iter().copied().filter(|c| engines.contains(c)).collect();
             let peak = bench::peak(options.threads.unwrap_or_else(backend::cores));
             // With no CPU engine named (`auto`, `ort-cuda`), the product runs on every one that
             // opens, so that a share of it is of the best this CPU's engines do.
-            let every = [BackendChoice::Dense, BackendChoice::OrtCpu, BackendChoice::Tract];
-            let mut reference = bench::Reference::measure(if cpu.is_empty() { &every } else { &cpu }, &options)?;
+            let mut reference = bench::Reference::measure(if cpu.is_empty() { &engines } else { &cpu }, &options)?;
             let mut skipped = Vec::new();
             // Backends side by side at each batch size, in turns (bench::compare); the table
             // lists them in the order asked for.

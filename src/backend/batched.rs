@@ -898,6 +898,27 @@ fn failed(why: String) -> Error {
 }
 
 impl BatchedEngine {
+    /// Starts [`BatchedEngine::workers`] where this process has none yet.
+    fn start_workers(&mut self) -> Result<()> {
+        let process = std::process::id();
+        match self.workers.take() {
+            Some((of, pool)) if of == process => self.workers = Some((of, pool)),
+            // A forked child's copy of the pool: its threads are the parent's, and its locks may
+            // have been held by them at the fork, so it is neither used nor dropped.
+            stale => {
+                std::mem::forget(stale);
+                let n = self.scratch.len() - 1;
+                let pool = rayon_core::ThreadPoolBuilder::new()
+                    .num_threads(n)
+                    .thread_name(|i| format!("ctdg-dense-{i}"))
+                    .build()
+                    .map_err(|e| failed(format!("cannot start {n} worker thread(s): {e}")))?;
+                self.workers = Some((process, pool));
+            }
+        }
+        Ok(())
+    }
+
     /// Computes rows `[at, at + rows)` of every needed value into `scratch`, whose buffers hold
     /// [`BLOCK_ROWS`] rows.
     fn block(&self, scratch: &mut Scratch, inputs: &[&[f32]], at: usize, rows: usize) {
@@ -1055,22 +1076,7 @@ impl Engine for BatchedEngine {
         }
         let queue = std::sync::Mutex::new(slices.into_iter().enumerate());
         if threads > 1 {
-            let process = std::process::id();
-            match self.workers.take() {
-                Some((of, pool)) if of == process => self.workers = Some((of, pool)),
-                // A forked child's copy of the pool: its threads are the parent's, and its locks
-                // may have been held by them at the fork, so it is neither used nor dropped.
-                stale => {
-                    std::mem::forget(stale);
-                    let n = self.scratch.len() - 1;
-                    let pool = rayon_core::ThreadPoolBuilder::new()
-                        .num_threads(n)
-                        .thread_name(|i| format!("ctdg-dense-{i}"))
-                        .build()
-                        .map_err(|e| failed(format!("cannot start {n} worker thread(s): {e}")))?;
-                    self.workers = Some((process, pool));
-                }
-            }
+            self.start_workers()?;
         }
         // The buffers are taken out for the run, so that the workers can share `self`.
         let mut scratch = std::mem::take(&mut self.scratch);
