@@ -281,20 +281,20 @@ def ctdg_infer_command(backend: str, args, data: Path, work: Path) -> list[str]:
             "--backend", backend, "--threads", str(CORES)]
 
 
-def run_ctdg_infer(command: list[str], args, expected: int) -> tuple[float, int, int] | str:
-    """One `ctdg-infer augment` run: its seconds, the transitions it wrote and the rate of its
-    summary line; or the reason it cannot run here."""
+def run_ctdg_infer(command: list[str], args, expected: int) -> tuple[float, int, int, int] | str:
+    """One `ctdg-infer augment` run: its seconds, the transitions it wrote, the rate of its
+    summary line and the model rows it computed; or the reason it cannot run here."""
     started = time.perf_counter()
     result = subprocess.run(command, capture_output=True, text=True, env=child_env())
     seconds = time.perf_counter() - started
     if result.returncode != 0:
         return result.stderr.strip().splitlines()[-1] if result.stderr.strip() else f"exit status {result.returncode}"
-    match = re.search(r"(\d+) observed \+ (\d+) counterfactual .* (\d+) transitions/s", result.stdout)
+    match = re.search(r"(\d+) observed \+ (\d+) counterfactual .*, (\d+) model rows\) .* (\d+) transitions/s", result.stdout)
     observed, generated = int(match[1]), int(match[2])
     out = Path(command[command.index("-o") + 1])
     check_output(out, observed, expected, args.factor)
     out.unlink()
-    return seconds, observed + generated, int(match[3])
+    return seconds, observed + generated, int(match[4]), int(match[3])
 
 
 def check_output(out: Path, observed: int, expected: int, factor: int) -> None:
@@ -392,7 +392,7 @@ def ctdg_infer_bench(args, rows: int, commands: list[str]) -> list[tuple[str, fl
 
 def report(args, data: Path, observed: int, rows: list[Row], unavailable: dict[str, str],
            inference: list[tuple[str, float | None, str]], batch_rows: int, load: list[tuple[float, float, float]],
-           commands: list[str]) -> str:
+           commands: list[str], reported: dict[str, list[int]], model_rows: dict[str, int]) -> str:
     lines = [
         "## Side-by-side comparison",
         "",
@@ -438,8 +438,21 @@ def report(args, data: Path, observed: int, rows: list[Row], unavailable: dict[s
     floor = observed * (args.factor - 1) / fastest
     bounds = ", ".join(f"{row.median / floor:.1f}x {row.pipeline}" for row in rows if row.pipeline.startswith("Python"))
     lines += ["", f"Inference floor: the {observed * (args.factor - 1):,} model rows of one augment take {floor:.2f} s "
-              f"at the fastest rate above ({fastest:,.0f} rows/s). A pipeline spending no time outside the model "
-              f"would reach at most {bounds}.", "", "### Commands", "", "```sh"]
+              f"at the fastest rate above ({fastest:,.0f} rows/s). A Python pipeline spending no time outside the model "
+              f"would reach at most {bounds}."]
+    # ctdg-infer computes fewer rows where counterfactuals share them: its own floor.
+    rates = {name.removeprefix("ctdg-infer bench --backend "): rate for name, rate, _ in inference if rate is not None}
+    for row in rows:
+        backend = row.pipeline.removeprefix("ctdg-infer augment --backend ")
+        if backend not in model_rows or backend not in rates:
+            continue
+        own = row.transitions / statistics.median(reported[backend])
+        pure = model_rows[backend] / rates[backend]
+        lines.append(f"- `{backend}`: {model_rows[backend]:,} model rows (counterfactuals sharing a row where they drew "
+                     f"the same action), {pure:.3f} s of pure inference at its bench rate; its own time "
+                     f"{own:.3f} s ({100 * (own / pure - 1):+.0f} %), the whole process {row.median:.3f} s "
+                     f"({100 * (row.median / pure - 1):+.0f} %)")
+    lines += ["", "### Commands", "", "```sh"]
     lines += commands
     lines += ["```", ""]
     return "\n".join(lines)
@@ -505,6 +518,7 @@ def main() -> None:
     seconds: dict[str, list[float]] = {}
     written: dict[str, int] = {}
     reported: dict[str, list[int]] = {backend: [] for backend in backends}
+    model_rows: dict[str, int] = {}
     unavailable = {}
     with tempfile.TemporaryDirectory(prefix="ctdg-compare-") as work:
         work = Path(work)
@@ -527,7 +541,7 @@ def main() -> None:
                     unavailable[name] = result
                     seconds.pop(name, None)
                     continue
-                took, written[name], rate = result
+                took, written[name], rate, model_rows[backend] = result
                 seconds.setdefault(name, []).append(took)
                 reported[backend].append(rate)
     rows = []
@@ -538,7 +552,7 @@ def main() -> None:
         rows.append(Row(name, seconds[name], written[name], note))
 
     load.append(os.getloadavg())
-    section = report(args, data, observed, rows, unavailable, inference, batch_rows, load, commands)
+    section = report(args, data, observed, rows, unavailable, inference, batch_rows, load, commands, reported, model_rows)
     print(section)
     if args.write:
         write_results(args.write, section)

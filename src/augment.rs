@@ -13,6 +13,13 @@
 //! Randomness is keyed by `(seed, transition index, draw)`, so the output does not depend on
 //! the batch size or on how the work is split.
 //!
+//! The model computes each distinct row once. Counterfactuals of one transition that drew the
+//! same discrete action have the same inputs, and a graph that draws nothing at random
+//! ([`ModelInfo::random_node`](crate::onnx::ModelInfo::random_node)) gives them the same
+//! outcome, so they share one row of the batch: with 3 actions and factor 4, the 3
+//! counterfactuals of a transition take 1.75 rows on average, and with 2 actions one row. The
+//! output is the same as with a row each.
+//!
 //! ```no_run
 //! use ctdg_infer::{augment::{augment, AugmentOptions}, backend, dataset::Dataset, model, onnx};
 //!
@@ -100,6 +107,9 @@ pub struct AugmentReport {
     pub counterfactuals: u64,
     /// Every record copied through, observed transitions included.
     pub records_copied: u64,
+    /// Rows the model computed: at most one per counterfactual, fewer where they share rows
+    /// (see the module documentation).
+    pub model_rows: u64,
     pub seconds: f64,
     pub backend: &'static str,
 }
@@ -200,8 +210,9 @@ struct Observed {
     /// s_t: the state's values, or for image states the ids of its stacked frames.
     state: Vec<f32>,
     state_frames: Vec<u64>,
-    first_row: usize,
-    rows: usize,
+    /// Its counterfactuals in this slot: `first..first + count` of the slot's `cf_rows`.
+    first: usize,
+    count: usize,
 }
 
 impl Observed {
@@ -215,8 +226,8 @@ impl Observed {
             truncated: false,
             state: Vec::new(),
             state_frames: Vec::new(),
-            first_row: 0,
-            rows: 0,
+            first: 0,
+            count: 0,
         }
     }
 
@@ -225,10 +236,6 @@ impl Observed {
         (self.index, self.episode, self.step, self.terminated, self.truncated) = (t.index, t.episode, t.step, t.terminated, t.truncated);
         self.state.clone_from(&t.state);
         self.state_frames.clone_from(&t.state_frames);
-    }
-
-    fn holds(&self, row: usize) -> bool {
-        (self.first_row..self.first_row + self.rows).contains(&row)
     }
 }
 
@@ -242,7 +249,9 @@ struct Slot {
     used: usize,
     /// Model inputs; its `action` and `cf_action` are filled row by row.
     batch: Batch,
-    /// Discrete counterfactual action per row (empty for box spaces).
+    /// Per counterfactual, in order: its row of `batch`, and its discrete action (empty for
+    /// box spaces).
+    cf_rows: Vec<u32>,
     cf_indices: Vec<u32>,
     cf_next_state: Vec<f32>,
     cf_reward: Vec<f32>,
@@ -258,6 +267,7 @@ impl Slot {
             observed: Vec::new(),
             used: 0,
             batch,
+            cf_rows: Vec::new(),
             cf_indices: Vec::new(),
             cf_next_state: Vec::new(),
             cf_reward: Vec::new(),
@@ -274,37 +284,67 @@ impl Slot {
         }
         self.used = 0;
         self.batch.clear();
+        self.cf_rows.clear();
         self.cf_indices.clear();
+    }
+
+    /// Whether the model's rows reach `target`, or the counterfactuals sharing them reach
+    /// [`SHARED_PER_ROW`] times that.
+    fn full(&self, target: usize) -> bool {
+        self.batch.rows() >= target || self.cf_rows.len() >= SHARED_PER_ROW * target
+    }
+
+    /// The index of the observed transition one of whose counterfactuals was computed on `row`.
+    fn source_of(&self, row: usize) -> Option<u64> {
+        let row = row as u32;
+        self.observed[..self.used].iter().find(|o| self.cf_rows[o.first..o.first + o.count].contains(&row)).map(|o| o.index)
     }
 }
 
 /// A slot is handed on once it holds this many records, even with few model rows (factor 1).
 const MAX_RECORDS_PER_SLOT: usize = 4096;
+/// A slot is handed on once it holds this many counterfactuals per row of its target, even
+/// with few model rows (a factor far above the number of actions): what the writer does and
+/// keeps grows with the counterfactuals.
+const SHARED_PER_ROW: usize = 8;
+/// Discrete spaces of up to this many actions share rows, through a table of a row per action;
+/// in larger ones a repeated draw is rare at any factor that fits a disk.
+const MAX_SHARED_ACTIONS: u32 = 1 << 16;
 
 /// How many model rows the slot being filled is handed on at. At each end of the pipeline one
 /// stage works alone, the reader filling the first slot before the model starts and the
 /// writer writing the last after it stops, so the first slots grow from an eighth of a batch,
 /// doubling, and the last ones shrink to it, halving what is left; the rest are whole batches.
+/// The rows left are estimated from the counterfactuals left, at the rows per counterfactual
+/// so far, as counterfactuals share rows.
 #[derive(Debug, Clone, Copy)]
 struct Pace {
     /// Rows of a whole batch.
     batch: usize,
-    /// Rows of the whole run, and of the slots handed on so far.
+    /// Counterfactuals of the whole run, and of the slots handed on so far with their rows.
     total: u64,
     sent: u64,
+    rows: u64,
     slots: u32,
 }
 
 impl Pace {
+    fn new(batch: usize, total: u64) -> Pace {
+        Pace { batch, total, sent: 0, rows: 0, slots: 0 }
+    }
+
     fn target(&self) -> usize {
         let least = (self.batch / 8).max(1);
         let growing = least.saturating_mul(1 << self.slots.min(16));
-        let shrinking = usize::try_from(self.total.saturating_sub(self.sent).div_ceil(2)).unwrap_or(usize::MAX).max(least);
+        let left = u128::from(self.total.saturating_sub(self.sent));
+        let rows_left = if self.sent == 0 { left } else { left * u128::from(self.rows) / u128::from(self.sent) };
+        let shrinking = usize::try_from(rows_left.div_ceil(2)).unwrap_or(usize::MAX).max(least);
         growing.min(shrinking).min(self.batch)
     }
 
-    fn handed_on(&mut self, rows: usize) {
-        self.sent += rows as u64;
+    fn handed_on(&mut self, rows: usize, counterfactuals: usize) {
+        self.sent += counterfactuals as u64;
+        self.rows += rows as u64;
         self.slots = self.slots.saturating_add(1);
     }
 }
@@ -320,6 +360,15 @@ struct Reader<'a> {
     frames: Option<FrameInput>,
     factor: u32,
     seed: u64,
+    /// Whether counterfactuals of a transition that drew the same discrete action share a row,
+    /// and the table of the rows taken, per action: `(part, row)`, valid where `part` is that
+    /// of the transition's counterfactuals being placed in the slot.
+    share: bool,
+    row_of: Vec<(u64, u32)>,
+    part: u64,
+    /// The counterfactual action being placed: its index (discrete) and its model input.
+    drawn: Vec<u32>,
+    drawn_inputs: Vec<f32>,
     /// Rows per slot; a `Cell`, as [`Reader::hand_over`] counts the slots handed on while the
     /// transition being expanded is borrowed.
     pace: Cell<Pace>,
@@ -377,7 +426,7 @@ impl Reader<'_> {
                     None => return Ok(()), // a later stage stopped; it reports why
                 }
             }
-            if slot.batch.rows() >= self.pace.get().target() || slot.records.len() >= MAX_RECORDS_PER_SLOT {
+            if slot.full(self.pace.get().target()) || slot.records.len() >= MAX_RECORDS_PER_SLOT {
                 match self.hand_over(slot, &mut records, free, full)? {
                     Some(next) => slot = next,
                     None => return Ok(()),
@@ -399,7 +448,7 @@ impl Reader<'_> {
         // Once a slot, not once a transition: the bar redraws a few times a second anyway.
         self.progress.set_position(self.observed);
         let mut pace = self.pace.get();
-        pace.handed_on(slot.batch.rows());
+        pace.handed_on(slot.batch.rows(), slot.cf_rows.len());
         self.pace.set(pace);
         if full.send(Ok(slot)).is_err() {
             return Err(Error::Usage("augmentation stopped".into()));
@@ -410,9 +459,9 @@ impl Reader<'_> {
         }))
     }
 
-    /// Checks the transition in `self.current` and adds its `factor - 1` model rows to `slot`,
-    /// handing full slots on as it goes. Returns the slot to go on with (`None` once the later
-    /// stages are gone).
+    /// Checks the transition in `self.current` and adds its `factor - 1` counterfactuals to
+    /// `slot`, with a model row for each that does not share one, handing full slots on as it
+    /// goes. Returns the slot to go on with (`None` once the later stages are gone).
     fn expand(
         &mut self,
         mut slot: Slot,
@@ -431,32 +480,58 @@ impl Reader<'_> {
             None => (t.state.as_slice(), t.next_frame.as_slice()),
         };
         let mut draws = Rng::keyed(self.seed, t.index);
-        let mut left = (self.factor - 1) as usize;
-        while left > 0 {
-            let rows = left.min(self.pace.get().target().saturating_sub(slot.batch.rows()));
-            if rows == 0 {
+        // The counterfactuals placed, and whether the next one's action is drawn already (it
+        // was when it did not fit in the last slot).
+        let (per, mut placed, mut drawn) = ((self.factor - 1) as usize, 0, false);
+        while placed < per {
+            let target = self.pace.get().target();
+            if slot.full(target) {
                 match self.hand_over(slot, records, free, full)? {
                     Some(next) => slot = next,
                     None => return Ok(None),
                 }
                 continue;
             }
+            // The part of the transition's counterfactuals that fits in this slot; rows are
+            // shared within it.
+            self.part += 1;
             if slot.used == slot.observed.len() {
                 slot.observed.push(Observed::empty());
             }
+            let first = slot.cf_rows.len();
+            while placed < per && slot.cf_rows.len() < SHARED_PER_ROW * target {
+                if !drawn {
+                    self.drawn.clear();
+                    self.drawn_inputs.clear();
+                    draw_actions(self.spec.action_space, &mut draws, t.discrete_action, 1, &mut self.drawn_inputs, &mut self.drawn);
+                    drawn = true;
+                }
+                let action = self.drawn.first().map(|&k| k as usize);
+                let shared = match (self.share, action) {
+                    (true, Some(k)) => Some(self.row_of[k]).filter(|&(part, _)| part == self.part).map(|(_, row)| row),
+                    _ => None,
+                };
+                let row = match shared {
+                    Some(row) => row,
+                    None if slot.batch.rows() < target => {
+                        // The observed inputs repeated, with this counterfactual's a'.
+                        let row = slot.batch.rows() as u32;
+                        slot.batch.push(state, next, &self.action, &self.drawn_inputs);
+                        if let (true, Some(k)) = (self.share, action) {
+                            self.row_of[k] = (self.part, row);
+                        }
+                        row
+                    }
+                    None => break,
+                };
+                slot.cf_rows.push(row);
+                slot.cf_indices.extend(action.map(|k| k as u32));
+                (placed, drawn) = (placed + 1, false);
+            }
             let entry = &mut slot.observed[slot.used];
             entry.copy(&self.header, t);
-            (entry.first_row, entry.rows) = (slot.batch.rows(), rows);
-            // One model row per counterfactual: the observed inputs repeated, a drawn a' each.
-            let batch = &mut slot.batch;
-            for _ in 0..rows {
-                batch.state.extend_from_slice(state);
-                batch.next_state.extend_from_slice(next);
-                batch.action.extend_from_slice(&self.action);
-            }
-            draw_actions(self.spec.action_space, &mut draws, t.discrete_action, rows, &mut batch.cf_action, &mut slot.cf_indices);
+            (entry.first, entry.count) = (first, slot.cf_rows.len() - first);
             slot.used += 1;
-            left -= rows;
         }
         self.observed += 1;
         Ok(Some(slot))
@@ -585,14 +660,15 @@ impl Writer {
         }
         let d = self.frame_len;
         let width = slot.batch.cf_action.len() / slot.batch.rows().max(1);
-        let mut pngs = match self.frames {
+        let pngs = match self.frames {
             Some((_, shape)) => {
                 par_map(slot.batch.rows(), self.threads, |row| frames::encode_png(&slot.cf_next_state[row * d..(row + 1) * d], shape))
             }
             None => Vec::new(),
         };
         for source in &slot.observed[..slot.used] {
-            for row in source.first_row..source.first_row + source.rows {
+            for cf in source.first..source.first + source.count {
+                let row = slot.cf_rows[cf] as usize;
                 let generated = &slot.cf_next_state[row * d..(row + 1) * d];
                 let m = &mut self.message;
                 m.index = self.written;
@@ -604,7 +680,8 @@ impl Writer {
                 if let Some((channel, _)) = self.frames {
                     // The frame goes before the transition that names it (§1.3).
                     let id = GENERATED_FRAME_IDS + self.written;
-                    let image = CompressedImage::png(id, std::mem::take(&mut pngs[row]), source.header.log_time);
+                    // Counterfactuals sharing a row each name a frame of their own (§1.4).
+                    let image = CompressedImage::png(id, pngs[row].clone(), source.header.log_time);
                     self.buffer.clear();
                     image.encode(&mut self.buffer).expect("a Vec grows as needed");
                     let header = MessageHeader {
@@ -622,7 +699,7 @@ impl Writer {
                 }
                 m.action.clear();
                 match self.action_space {
-                    ActionSpace::Discrete(_) => m.discrete_action = slot.cf_indices[row],
+                    ActionSpace::Discrete(_) => m.discrete_action = slot.cf_indices[cf],
                     ActionSpace::Box { .. } => m.action.extend_from_slice(&slot.batch.cf_action[row * width..(row + 1) * width]),
                 }
                 m.reward = slot.cf_reward[row];
@@ -644,7 +721,8 @@ impl Writer {
     }
 }
 
-/// Non-finite values among a slot's outputs: how many, and the first row holding one.
+/// Non-finite values among a slot's outputs, counted once per counterfactual that would carry
+/// them, and the first row holding one.
 #[derive(Debug, Default, Clone, Copy)]
 struct NonFinite {
     count: u64,
@@ -652,7 +730,7 @@ struct NonFinite {
 }
 
 /// Stage 2, on the calling thread: runs the model on a slot, keeps its results there, and
-/// counts the non-finite values among them in the same pass over the rows.
+/// counts the non-finite values among them.
 fn predict(model: &mut CounterfactualModel, slot: &mut Slot) -> Result<NonFinite> {
     let rows = slot.batch.rows();
     if rows == 0 {
@@ -670,15 +748,15 @@ fn predict(model: &mut CounterfactualModel, slot: &mut Slot) -> Result<NonFinite
         None => slot.cf_terminated = None,
     }
     let d = slot.cf_next_state.len() / rows;
-    let mut found = NonFinite::default();
-    for r in 0..rows {
+    let bad = |r: usize| {
         let terminated = slot.cf_terminated.as_ref().map(|p| &p[r]);
         let row = slot.cf_next_state[r * d..(r + 1) * d].iter().chain([&slot.cf_reward[r]]).chain(terminated);
-        let bad = row.filter(|v| !v.is_finite()).count() as u64;
-        if bad > 0 {
-            found.count += bad;
-            found.first_row.get_or_insert(r);
-        }
+        row.filter(|v| !v.is_finite()).count() as u64
+    };
+    let mut found = NonFinite { count: 0, first_row: (0..rows).find(|&r| bad(r) > 0) };
+    if found.first_row.is_some() {
+        // Counted per counterfactual, as they would have been written, shared rows or not.
+        found.count = slot.cf_rows.iter().map(|&r| bad(r as usize)).sum();
     }
     Ok(found)
 }
@@ -836,6 +914,8 @@ pub fn augment(dataset: &Dataset, model: &mut CounterfactualModel, options: &Aug
         }
         _ => None,
     };
+    // Rows are shared only where equal inputs give equal outcomes (the module documentation).
+    let share = matches!(spec.action_space, ActionSpace::Discrete(n) if n <= MAX_SHARED_ACTIONS) && model.info.random_node.is_none();
     let mut reader = Reader {
         dataset,
         spec: spec.clone(),
@@ -843,7 +923,12 @@ pub fn augment(dataset: &Dataset, model: &mut CounterfactualModel, options: &Aug
         frames,
         factor: options.factor,
         seed: options.seed,
-        pace: Cell::new(Pace { batch: rows_per_batch, total: dataset.transitions.saturating_mul(u64::from(options.factor - 1)), sent: 0, slots: 0 }),
+        share,
+        row_of: vec![(0, 0); if share { spec.action_width() } else { 0 }],
+        part: 0,
+        drawn: Vec::new(),
+        drawn_inputs: Vec::new(),
+        pace: Cell::new(Pace::new(rows_per_batch, dataset.transitions.saturating_mul(u64::from(options.factor - 1)))),
         current: proto::Transition::default(),
         header: NO_HEADER,
         action: Vec::new(),
@@ -860,7 +945,7 @@ pub fn augment(dataset: &Dataset, model: &mut CounterfactualModel, options: &Aug
     for _ in 0..SLOTS {
         free_tx.send(Slot::new(model.batch())).expect("the channel holds every slot");
     }
-    let (mut non_finite, mut first_bad) = (0u64, None);
+    let (mut non_finite, mut first_bad, mut model_rows) = (0u64, None, 0u64);
     let (model_result, written) = std::thread::scope(|scope| {
         let reader_thread = scope.spawn(|| reader.run(free_rx, full_tx));
         let writer_free = free_tx.clone();
@@ -874,7 +959,9 @@ pub fn augment(dataset: &Dataset, model: &mut CounterfactualModel, options: &Aug
                     break;
                 }
             };
-            match predict(model, &mut slot) {
+            let result = predict(model, &mut slot);
+            model_rows += slot.batch.rows() as u64;
+            match result {
                 Ok(found) if found.count == 0 && non_finite == 0 => {
                     if done_tx.send(slot).is_err() {
                         break; // the writer failed; its error is reported below
@@ -884,7 +971,7 @@ pub fn augment(dataset: &Dataset, model: &mut CounterfactualModel, options: &Aug
                     // Nothing of this run will be kept: keep counting, stop writing.
                     non_finite += found.count;
                     if let (None, Some(row)) = (first_bad, found.first_row) {
-                        first_bad = slot.observed[..slot.used].iter().find(|o| o.holds(row)).map(|o| o.index);
+                        first_bad = slot.source_of(row);
                     }
                     slot.clear();
                     let _ = free_tx.send(slot);
@@ -928,6 +1015,7 @@ pub fn augment(dataset: &Dataset, model: &mut CounterfactualModel, options: &Aug
         observed: reader.observed,
         counterfactuals,
         records_copied: reader.copied,
+        model_rows,
         seconds: started.elapsed().as_secs_f64(),
         backend,
     })
@@ -948,12 +1036,12 @@ mod tests {
     /// The slots' sizes over a run of `total` rows in batches of `batch`, as the reader hands
     /// them on (the last one holds what is left).
     fn paced(batch: usize, total: u64) -> Vec<usize> {
-        let mut pace = Pace { batch, total, sent: 0, slots: 0 };
+        let mut pace = Pace::new(batch, total);
         let mut sizes = Vec::new();
         while pace.sent < total {
             let rows = pace.target().min((total - pace.sent) as usize);
             sizes.push(rows);
-            pace.handed_on(rows);
+            pace.handed_on(rows, rows);
         }
         sizes
     }
@@ -968,6 +1056,16 @@ mod tests {
         assert_eq!(paced(4096, 5000), [512, 1024, 1732, 866, 512, 354]);
         assert_eq!(paced(1, 3), [1, 1, 1]);
         assert!(paced(64, 0).is_empty());
+        // Counterfactuals sharing rows two to one: the rows left are estimated at that rate, so
+        // the last slots shrink as late as without sharing.
+        let mut pace = Pace::new(4096, 120_000);
+        let mut sizes = Vec::new();
+        while pace.sent < pace.total {
+            let rows = pace.target().min((pace.total - pace.sent) as usize / 2);
+            sizes.push(rows);
+            pace.handed_on(rows, 2 * rows);
+        }
+        assert_eq!(sizes, paced(4096, 60_000));
         for (batch, total) in [(64, 5000), (4096, 1), (100, 12_345), (4096, 1 << 20)] {
             let sizes = paced(batch, total);
             assert_eq!(sizes.iter().sum::<usize>() as u64, total);

@@ -32,6 +32,9 @@ pub enum Report {
         other_metadata: BTreeMap<String, String>,
         inputs: Vec<TensorInfo>,
         outputs: Vec<TensorInfo>,
+        /// The first node whose outputs are not a function of the inputs alone
+        /// ([`ModelInfo::random_node`]).
+        random_node: Option<String>,
     },
     Dataset {
         path: String,
@@ -78,6 +81,7 @@ pub fn inspect(path: &Path) -> Result<Report> {
         other_metadata,
         inputs: info.inputs,
         outputs: info.outputs,
+        random_node: info.random_node,
     })
 }
 
@@ -91,7 +95,7 @@ impl fmt::Display for Report {
             ts.iter().try_for_each(|t| writeln!(f, "  {:14} {:7} {}", t.name, t.dtype, t.shape_text()))
         };
         match self {
-            Report::Model { path, opset, producer, contract, other_metadata, inputs, outputs } => {
+            Report::Model { path, opset, producer, contract, other_metadata, inputs, outputs, random_node } => {
                 writeln!(f, "model {path}")?;
                 writeln!(f, "opset {}, producer {producer}", opset.map_or("?".into(), |o| o.to_string()))?;
                 writeln!(f, "contract metadata:")?;
@@ -103,7 +107,11 @@ impl fmt::Display for Report {
                 writeln!(f, "inputs:")?;
                 tensors(f, inputs)?;
                 writeln!(f, "outputs:")?;
-                tensors(f, outputs)
+                tensors(f, outputs)?;
+                match random_node {
+                    Some(why) => writeln!(f, "not a function of its inputs alone: {why}; augment gives each counterfactual a row of its own"),
+                    None => Ok(()),
+                }
             }
             Report::Dataset { path, profile, dataset, transitions, channels, start_ns, end_ns, metadata, attachments } => {
                 writeln!(f, "dataset {path} (profile `{profile}`)")?;

@@ -192,13 +192,14 @@ fn run(cli: Cli) -> Result<()> {
             let report = augment(&dataset, &mut model, &options)?;
             writeln!(
                 out,
-                "augmented {} -> {}: {} observed + {} counterfactual transitions ({} records copied) in {:.2} s, \
-                 {:.0} transitions/s, backend {}",
+                "augmented {} -> {}: {} observed + {} counterfactual transitions ({} records copied, {} model rows) \
+                 in {:.2} s, {:.0} transitions/s, backend {}",
                 data.display(),
                 report.output.display(),
                 report.observed,
                 report.counterfactuals,
                 report.records_copied,
+                report.model_rows,
                 report.seconds,
                 (report.observed + report.counterfactuals) as f64 / report.seconds.max(1e-9),
                 report.backend

@@ -84,6 +84,8 @@ pub(crate) mod pb {
         pub op_type: String,
         #[prost(message, repeated, tag = "5")]
         pub attribute: Vec<AttributeProto>,
+        #[prost(string, tag = "7")]
+        pub domain: String,
     }
     /// onnx.proto is proto2: `f` and `i` are optional, and absent is not zero (Gemm's alpha).
     #[derive(Clone, PartialEq, prost::Message)]
@@ -216,6 +218,30 @@ pub struct ModelInfo {
     /// (the private `flops_per_row` below): what the throughput figures of `bench` are measured against; 0 when
     /// they cannot all be counted.
     pub flops_per_row: u64,
+    /// The first node that may give two rows with the same inputs different outputs, and why
+    /// ([`random_node`]); `None` when every output is a function of the inputs alone.
+    pub random_node: Option<String>,
+}
+
+/// The first node of `graph` whose outputs may differ between calls or between rows with the
+/// same inputs, described: ONNX's random operators (`RandomNormal`, `RandomUniform`, their
+/// `Like` forms, `Multinomial`, `Bernoulli`), a `Dropout` given its `training_mode` input, a
+/// control-flow node (`If`, `Loop`, `Scan`: their subgraphs are not read here) and any
+/// operator outside the default domain, whose meaning is not known here.
+fn random_node(graph: &pb::GraphProto) -> Option<String> {
+    graph.node.iter().find_map(|n| {
+        let why = match n.op_type.as_str() {
+            _ if !(n.domain.is_empty() || n.domain == "ai.onnx") => "an operator of another domain",
+            "RandomNormal" | "RandomNormalLike" | "RandomUniform" | "RandomUniformLike" | "Multinomial" | "Bernoulli" => {
+                "draws at random"
+            }
+            "Dropout" if n.input.get(2).is_some_and(|m| !m.is_empty()) => "may drop at random (its training_mode input)",
+            "If" | "Loop" | "Scan" => "a subgraph not read here",
+            _ => return None,
+        };
+        let name = n.output.first().map_or("", String::as_str);
+        Some(format!("`{name}` ({}{}{}): {why}", n.domain, if n.domain.is_empty() { "" } else { "." }, n.op_type))
+    })
 }
 
 /// Multiply-adds times two per batch row in the products of a constant weight: `MatMul` and
@@ -296,10 +322,11 @@ impl ModelInfo {
                 })
                 .collect()
         };
-        let flops_per_row = flops_per_row(&graph);
+        let (flops_per_row, random_node) = (flops_per_row(&graph), random_node(&graph));
         Ok(ModelInfo {
             path: path.to_path_buf(),
             flops_per_row,
+            random_node,
             metadata: model.metadata_props.into_iter().map(|e| (e.key, e.value)).collect(),
             inputs: tensors(graph.input),
             outputs: tensors(graph.output),
@@ -416,5 +443,30 @@ mod tests {
         // Without the convolution's declared output no count is given, rather than a partial one.
         graph.value_info.clear();
         assert_eq!(flops_per_row(&graph), 0);
+    }
+
+    #[test]
+    fn random_nodes_are_found_and_deterministic_graphs_pass() {
+        let graph = |nodes: Vec<pb::NodeProto>| pb::GraphProto { node: nodes, ..Default::default() };
+        let dense = vec![node("Gemm", "x", "w", "h"), node("Relu", "h", "", "y")];
+        assert_eq!(random_node(&graph(dense.clone())), None);
+        let op = |op: &str, inputs: &[&str], domain: &str| pb::NodeProto {
+            input: inputs.iter().map(|s| s.to_string()).collect(),
+            output: vec!["u".into()],
+            op_type: op.into(),
+            domain: domain.into(),
+            ..Default::default()
+        };
+        for (extra, why) in [
+            (op("RandomNormalLike", &["x"], ""), "`u` (RandomNormalLike): draws at random"),
+            (op("Bernoulli", &["x"], "ai.onnx"), "`u` (ai.onnx.Bernoulli): draws at random"),
+            (op("Dropout", &["x", "ratio", "training"], ""), "`u` (Dropout): may drop at random (its training_mode input)"),
+            (op("Loop", &["n", ""], ""), "`u` (Loop): a subgraph not read here"),
+            (op("Relu", &["x"], "com.example"), "`u` (com.example.Relu): an operator of another domain"),
+        ] {
+            assert_eq!(random_node(&graph([dense.clone(), vec![extra]].concat())).as_deref(), Some(why));
+        }
+        // Dropout without a training_mode (or with an empty name for it) is the identity.
+        assert_eq!(random_node(&graph(vec![op("Dropout", &["x"], ""), op("Dropout", &["x", "", ""], "")])), None);
     }
 }

@@ -151,6 +151,75 @@ fn augments_the_demo_with_tract() {
     assert_eq!(listing(dir.path()), vec![out], "a temporary file was left");
 }
 
+/// The model rows of `augment`'s summary line.
+fn model_rows(stdout: &str) -> u64 {
+    let before = stdout.split(" model rows)").next().expect("a summary line naming the model rows");
+    before.rsplit(' ').next().unwrap().parse().unwrap()
+}
+
+/// Counterfactuals by (source, action), in file order.
+fn by_source_and_action(generated: &[proto::Transition]) -> BTreeMap<(u64, u32), Vec<&proto::Transition>> {
+    let mut groups: BTreeMap<(u64, u32), Vec<&proto::Transition>> = BTreeMap::new();
+    for cf in generated {
+        groups.entry((cf.source_index, cf.discrete_action)).or_default().push(cf);
+    }
+    groups
+}
+
+#[test]
+fn counterfactuals_that_drew_the_same_action_share_a_row_unless_the_model_draws_at_random() {
+    use ctdg_infer::{backend, model, onnx};
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("aug.mcap");
+    // Batches of 500 rows, so that some transitions' counterfactuals are split between batches.
+    let stdout = augment_ok(&[MODEL, DEMO, "-o", out.to_str().unwrap(), "--backend", "tract", "--batch", "500"]);
+    let generated = check_augmented(&repo(DEMO), &out, 4);
+    let groups = by_source_and_action(&generated);
+    for same in groups.values() {
+        assert!(same.iter().all(|cf| (&cf.next_frame, cf.reward) == (&same[0].next_frame, same[0].reward)), "{same:?}");
+    }
+    // 3 draws among 2 other actions: 1.75 distinct per transition on average, 3500 of 6000.
+    let rows = model_rows(&stdout);
+    assert!((groups.len() as u64..4000).contains(&rows), "{rows} model rows for {} distinct (source, action)", groups.len());
+    assert!((3300..3700).contains(&groups.len()), "{} distinct (source, action)", groups.len());
+    // The shared outcome is the model's on that row alone: each distinct row once, in one batch.
+    let observed: BTreeMap<u64, proto::Transition> =
+        transitions(&messages(&repo(DEMO)), "/ctdg/transitions").into_iter().map(|t| (t.index, t)).collect();
+    let info = onnx::ModelInfo::read(&repo(MODEL)).unwrap();
+    let spec = info.spec().unwrap();
+    let engine = backend::open(backend::BackendChoice::Tract, &info, &Default::default()).unwrap().engine;
+    let mut model = model::CounterfactualModel::new(info, spec, engine).unwrap();
+    let mut batch = model.batch();
+    let one_hot = |k: u32| (0..3).map(|i| if i == k { 1.0 } else { 0.0 }).collect::<Vec<f32>>();
+    for &(source, action) in groups.keys() {
+        let t = &observed[&source];
+        batch.push(&t.state, &t.next_frame, &one_hot(t.discrete_action), &one_hot(action));
+    }
+    let prediction = model.predict(&batch).unwrap();
+    for (row, same) in groups.values().enumerate() {
+        let want = prediction.cf_next_state[row * 6..(row + 1) * 6].iter().chain([&prediction.cf_reward[row]]);
+        for (got, want) in same[0].next_frame.iter().chain([&same[0].reward]).zip(want) {
+            assert!((got - want).abs() <= 1e-5 * (1.0 + want.abs()), "{got} vs {want} alone");
+        }
+    }
+    // A model that draws its noise in the graph: a row each, and repeated draws differ.
+    let inspected = text(&ctdg(&["inspect", "tests/data/noisy-model.onnx"]).stdout);
+    assert!(inspected.contains("not a function of its inputs alone: `u` (RandomNormalLike)"), "{inspected}");
+    assert!(!text(&ctdg(&["inspect", MODEL]).stdout).contains("not a function"));
+    let noisy = dir.path().join("noisy.mcap");
+    let out = ctdg(&["augment", "tests/data/noisy-model.onnx", DEMO, "-o", noisy.to_str().unwrap(), "--backend", "ort-cpu"]);
+    if !ort_or_skip(&out) {
+        return;
+    }
+    assert_eq!(model_rows(&text(&out.stdout)), 6000);
+    let generated = transitions(&messages(&noisy), "/ctdg/counterfactuals");
+    let repeated: Vec<_> = by_source_and_action(&generated).into_values().filter(|same| same.len() > 1).collect();
+    assert!(repeated.len() > 1000, "{} repeated draws", repeated.len());
+    for same in repeated {
+        assert_ne!(same[0].next_frame, same[1].next_frame, "two draws of the noise gave one outcome");
+    }
+}
+
 #[test]
 fn ort_and_tract_agree() {
     let dir = tempfile::tempdir().unwrap();
@@ -446,7 +515,7 @@ fn refuses_an_already_augmented_file_and_the_input_as_output() {
 
 #[test]
 fn non_finite_outputs_are_counted_and_nothing_is_written() {
-    // tests/data/make_nan_model.py: one NaN per predicted row, in the last state dimension.
+    // tests/data/make_models.py: one NaN per predicted row, in the last state dimension.
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("out.mcap");
     refused(
@@ -992,10 +1061,12 @@ fn a_model_whose_constant_disagrees_with_its_shape_is_refused_by_every_command()
 fn a_factor_above_the_batch_keeps_batches_and_memory_bounded() {
     use ctdg_infer::{augment, backend, dataset::Dataset, model, onnx};
     let dir = tempfile::tempdir().unwrap();
-    let input = dir.path().join("five.mcap");
+    let (input, longer) = (dir.path().join("five.mcap"), dir.path().join("two-hundred.mcap"));
     write_contract_dataset(&input, 5, |i| (i as f32 * 0.3).cos(), true);
-    let dataset = Dataset::open(&input).unwrap();
-    let run = |batch: usize, name: &str| {
+    write_contract_dataset(&longer, 200, |i| (i as f32 * 0.3).cos(), true);
+    // The widest batch and the rows of a run, and what it wrote.
+    let run = |input: &Path, factor: u32, batch: usize, name: &str| {
+        let dataset = Dataset::open(input).unwrap();
         let info = onnx::ModelInfo::read(&repo(MODEL)).unwrap();
         let spec = info.spec().unwrap();
         let options = backend::BackendOptions { threads: Some(1), ..Default::default() };
@@ -1004,17 +1075,19 @@ fn a_factor_above_the_batch_keeps_batches_and_memory_bounded() {
         let engine = Box::new(Widest { inner, rows: rows.clone() });
         let mut model = model::CounterfactualModel::new(info, spec, engine).unwrap();
         let output = dir.path().join(name);
-        let options = augment::AugmentOptions { factor: 1001, batch, ..augment::AugmentOptions::new(output.clone()) };
+        let options = augment::AugmentOptions { factor, batch, ..augment::AugmentOptions::new(output.clone()) };
         let report = augment::augment(&dataset, &mut model, &options).unwrap();
-        assert_eq!(report.counterfactuals, 5000);
-        (rows.load(std::sync::atomic::Ordering::Relaxed), transitions(&messages(&output), "/ctdg/counterfactuals"))
+        assert_eq!(report.counterfactuals, dataset.transitions * u64::from(factor - 1));
+        (rows.load(std::sync::atomic::Ordering::Relaxed), report.model_rows, transitions(&messages(&output), "/ctdg/counterfactuals"))
     };
-    let (narrow, split) = run(64, "narrow.mcap");
-    let (wide, whole) = run(4096, "wide.mcap");
-    // The narrow run fills whole batches; the wide one is too short to, as its first slots
-    // grow towards a batch and its last ones shrink (augment's `Pace`).
-    assert_eq!(narrow, 64, "a batch held more rows than --batch, or never a whole batch");
-    assert!(wide <= 4096, "a batch held {wide} rows, more than --batch");
+    // Where the rows bind (about 350 of them in batches of 64), whole batches are reached.
+    assert_eq!(run(&longer, 4, 64, "rows.mcap").0, 64, "a batch held more rows than --batch, or never a whole batch");
+    // 1000 counterfactuals of a transition among 2 other actions share a few rows; a slot
+    // holds at most 8 counterfactuals per row of a batch, so they span slots.
+    let (narrow, narrow_rows, split) = run(&input, 1001, 64, "narrow.mcap");
+    let (wide, wide_rows, whole) = run(&input, 1001, 4096, "wide.mcap");
+    assert!(narrow <= 64 && wide <= 4096, "a batch held {narrow} or {wide} rows, more than --batch");
+    assert!((10..500).contains(&narrow_rows) && (10..500).contains(&wide_rows), "{narrow_rows} and {wide_rows} model rows");
     // Split across batches or not, the same draws and (up to rounding) the same outcomes.
     assert_eq!(split.len(), whole.len());
     for (a, b) in split.iter().zip(&whole) {
@@ -1023,8 +1096,8 @@ fn a_factor_above_the_batch_keeps_batches_and_memory_bounded() {
             assert!((x - y).abs() <= 1e-5 * (1.0 + y.abs()), "{x} vs {y}");
         }
     }
-    // The binary: 40 000 rows of one transition (a batch of them needs several times the
-    // limit) run in the memory of small batches.
+    // The binary: 40 000 counterfactuals of each transition (a row each would need several
+    // times the limit) run in the memory of small slots.
     let out = dir.path().join("many.mcap");
     let (input, out) = (input.to_str().unwrap(), out.to_str().unwrap());
     let args = ["augment", MODEL, input, "-o", out, "--factor", "40001", "--batch", "256", "--backend", "tract"];

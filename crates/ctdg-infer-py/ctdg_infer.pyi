@@ -91,8 +91,9 @@ def augment(model: _Path | Counterfactual, src: _Path, dst: _Path, factor: int =
     loads its model once); its engine is then the one it was opened on, and `backend`,
     `threads` and `ort_lib` must be left unset. Calls sharing one take turns on it.
 
-    Returns a dict: `output`, `observed`, `counterfactuals`, `records_copied`, `seconds`,
-    `backend`, and `backend_reason` (which engine and why).
+    Returns a dict: `output`, `observed`, `counterfactuals`, `records_copied`, `model_rows`
+    (the rows the model computed: counterfactuals of a transition that drew the same discrete
+    action share one), `seconds`, `backend`, and `backend_reason` (which engine and why).
     """
 
 class Policy:

@@ -222,6 +222,8 @@ def test_augment_is_byte_identical_to_the_cli(tmp_path, model, data, backend):
     report = ctdg_infer.augment(model, data, by_module, factor=factor, seed=seed, batch=batch, backend=backend, threads=1)
     assert by_module.read_bytes() == by_cli.read_bytes()
     assert report["counterfactuals"] == (factor - 1) * report["observed"] > 0
+    # Two draws among Acrobot's two other actions repeat one half the time, and share its row.
+    assert (report["model_rows"] < report["counterfactuals"]) == (factor > 2) and report["model_rows"] > 0
     assert report["backend"] == backend and report["output"] == str(by_module)
     assert report["backend_reason"].startswith(backend)
 
@@ -265,10 +267,13 @@ def test_augment_releases_the_gil(tmp_path):
     process may get no second core to run the two calls in less time than one after the other,
     though both run at once (each engine has one thread, `threads=1`, so that they can)."""
     spans = {}
+    # The image U-Net at factor 2: a model row per transition whatever the sharing of rows, a
+    # second or more of work each.
+    model, data = MODELS / "acrobot/s-ctdg-image.onnx", MODELS / "acrobot/demo-images.mcap"
 
     def one(i: int):
         start = time.perf_counter()
-        ctdg_infer.augment(ACROBOT, DEMO, tmp_path / f"out-{i}.mcap", factor=20, backend="tract", threads=1)
+        ctdg_infer.augment(model, data, tmp_path / f"out-{i}.mcap", factor=2, backend="tract", threads=1)
         spans[i] = start, time.perf_counter()
 
     threads = [threading.Thread(target=one, args=(i,)) for i in (0, 1)]

@@ -602,7 +602,7 @@ mod tests {
             })
             .collect();
         let input = inputs.iter().map(|s| s.to_string()).collect();
-        pb::NodeProto { input, output: vec![output.into()], op_type: op.into(), attribute }
+        pb::NodeProto { input, output: vec![output.into()], op_type: op.into(), attribute, ..Default::default() }
     }
 
     fn value(name: &str, dims: &[i64]) -> pb::ValueInfoProto {

@@ -329,8 +329,9 @@ const _: () = assert!(DEFAULT_FRAME_CACHE == 1024);
 /// loads its model once); its engine is then the one it was opened on, and `backend`,
 /// `threads` and `ort_lib` must be left unset. Calls sharing one take turns on it.
 ///
-/// Returns a dict: `output`, `observed`, `counterfactuals`, `records_copied`, `seconds`,
-/// `backend`, and `backend_reason` (which engine and why).
+/// Returns a dict: `output`, `observed`, `counterfactuals`, `records_copied`, `model_rows`
+/// (the rows the model computed: counterfactuals of a transition that drew the same discrete
+/// action share one), `seconds`, `backend`, and `backend_reason` (which engine and why).
 #[pyfunction]
 #[pyo3(signature = (model, src, dst, factor = 4, seed = 0, *, batch = 4096, frame_cache = 1024,
                     backend = "auto", threads = None, ort_lib = None, progress = false))]
