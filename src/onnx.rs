@@ -87,6 +87,12 @@ pub(crate) mod pb {
         #[prost(string, tag = "7")]
         pub domain: String,
     }
+    impl NodeProto {
+        /// Whether the operator is ONNX's own (the default domain), not another's of the same name.
+        pub fn is_onnx(&self) -> bool {
+            self.domain.is_empty() || self.domain == "ai.onnx"
+        }
+    }
     /// onnx.proto is proto2: `f` and `i` are optional, and absent is not zero (Gemm's alpha).
     #[derive(Clone, PartialEq, prost::Message)]
     pub struct AttributeProto {
@@ -231,7 +237,7 @@ pub struct ModelInfo {
 fn random_node(graph: &pb::GraphProto) -> Option<String> {
     graph.node.iter().find_map(|n| {
         let why = match n.op_type.as_str() {
-            _ if !(n.domain.is_empty() || n.domain == "ai.onnx") => "an operator of another domain",
+            _ if !n.is_onnx() => "an operator of another domain",
             "RandomNormal" | "RandomNormalLike" | "RandomUniform" | "RandomUniformLike" | "Multinomial" | "Bernoulli" => {
                 "draws at random"
             }

@@ -217,7 +217,7 @@ impl BatchedEngine {
         // D3QN's argmax beside its Q-values): its reason is kept, and passed on to its readers.
         let mut refused: HashMap<&str, String> = HashMap::new();
         for node in &graph.node {
-            if node.op_type == "Constant" {
+            if node.op_type == "Constant" && node.is_onnx() {
                 continue;
             }
             let name = node.output.first().map_or("", String::as_str);
@@ -333,6 +333,9 @@ impl Lowering<'_> {
         readers: &HashMap<&str, usize>,
     ) -> std::result::Result<Value, String> {
         let c = self.constants;
+        if !node.is_onnx() {
+            return Err(format!("an operator of the domain `{}`, not ONNX's", node.domain));
+        }
         let op = node.op_type.as_str();
         let attr = |name: &str| node.attribute.iter().find(|a| a.name == name);
         let computed: Vec<&Value> = node.input.iter().filter(|i| !i.is_empty()).filter_map(|i| values.get(i.as_str())).collect();

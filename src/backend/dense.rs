@@ -63,7 +63,7 @@ pub(super) struct Constants<'a>(HashMap<&'a str, &'a pb::TensorProto>);
 impl<'a> Constants<'a> {
     pub(super) fn of(graph: &'a pb::GraphProto) -> Constants<'a> {
         let mut constants: HashMap<&str, &pb::TensorProto> = graph.initializer.iter().map(|t| (t.name.as_str(), t)).collect();
-        for node in graph.node.iter().filter(|n| n.op_type == "Constant") {
+        for node in graph.node.iter().filter(|n| n.op_type == "Constant" && n.is_onnx()) {
             if let (Some(out), Some(t)) = (node.output.first(), attribute(node, "value").and_then(|a| a.t.as_ref())) {
                 constants.insert(out, t);
             }
@@ -151,6 +151,10 @@ impl DenseEngine {
         let in_width = dims.iter().product();
         let mut steps = Vec::new();
         for node in chain {
+            if !node.is_onnx() {
+                let name = node.output.first().map_or("", String::as_str);
+                return Err(format!("node `{name}` ({}) is an operator of the domain `{}`, not ONNX's", node.op_type, node.domain));
+            }
             let op = node.op_type.as_str();
             let width: usize = dims.iter().product();
             let constant = |i: usize| node.input.get(i).filter(|n| constants.0.contains_key(n.as_str()));
@@ -708,6 +712,22 @@ mod tests {
         assert!(err.to_string().contains("a row has 6 floats"), "{err}");
         let err = dense.run(&input, &mut [Output::named("f")]).unwrap_err();
         assert!(err.to_string().contains("computes `y` only"), "{err}");
+    }
+
+    /// An operator of another domain is not ONNX's, whatever its name: both dense engines refuse
+    /// it rather than run ONNX's operator of that name.
+    #[test]
+    fn operators_of_other_domains_are_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let relu = pb::NodeProto { domain: "com.example".into(), ..node("Relu", &["h"], "y", &[]) };
+        let nodes = vec![node("Gemm", &["x", "w", "b"], "h", &[]), relu];
+        let initializer = vec![tensor("w", &[3, 4], &values(12, 1)), tensor("b", &[4], &values(4, 2))];
+        let info = model(&dir, nodes, initializer, vec![value("x", &[3])], value("y", &[4]));
+        let why = DenseEngine::lower(&info, "y").err().expect("refused");
+        assert!(why.contains("node `y` (Relu) is an operator of the domain `com.example`, not ONNX's"), "{why}");
+        let why = crate::backend::batched::BatchedEngine::lower(&info, &[], 1).err().expect("refused");
+        assert!(why.contains("`y` (Relu): an operator of the domain `com.example`, not ONNX's"), "{why}");
+        assert_eq!(info.random_node.as_deref(), Some("`y` (com.example.Relu): an operator of another domain"));
     }
 
     /// Every kernel this CPU runs, each forced, against the sum in f64: every block size and
