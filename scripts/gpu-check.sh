@@ -206,8 +206,9 @@ big_augment() {
         rm -f "$work/big.augmented.mcap"
         batches_run+=("$b")
     done
-    # Against pure inference: augment's model rows are its counterfactuals (FACTOR - 1 per
-    # observed transition); bench's rows/s at the same batch size come from step 3's JSON.
+    # Against pure inference: augment's model rows from its summary line (fewer than its
+    # counterfactuals where they share rows); bench's rows/s at the same batch size come from
+    # step 3's JSON.
     python3 - "$out/augment.txt" "$out/bench-gpu.json" "$backend" "${batches_run[@]}" <<'PY' |
 import json, re, sys
 text = open(sys.argv[1]).read()
@@ -216,11 +217,11 @@ try:
              for r in json.load(open(sys.argv[2]))["results"] if r["measurement"]["backend"] == sys.argv[3]}
 except (OSError, ValueError, KeyError):
     bench = {}
-runs = re.findall(r"(\d+) observed \+ (\d+) counterfactual transitions .*? in ([\d.]+) s, (\d+) transitions/s", text)
+runs = re.findall(r"(\d+) observed \+ \d+ counterfactual transitions \(.*?, (\d+) model rows\) in ([\d.]+) s, (\d+) transitions/s", text)
 if len(runs) != len(sys.argv[4:]):
     sys.exit(f"found {len(runs)} augment reports for {len(sys.argv[4:])} runs")
-for (observed, cf, seconds, rate), batch in zip(runs, map(int, sys.argv[4:])):
-    rows = int(cf) / float(seconds)
+for (observed, model_rows, seconds, rate), batch in zip(runs, map(int, sys.argv[4:])):
+    rows = int(model_rows) / float(seconds)
     pure = bench.get(batch)
     share = f", {100 * rows / pure:.0f}% of pure inference ({pure:.0f} rows/s)" if pure else ", no bench row at this batch"
     print(f"augment {sys.argv[3]} batch {batch}: {observed} observed, {rate} transitions/s end to end, "
