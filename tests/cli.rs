@@ -338,6 +338,21 @@ fn every_backend_matches_torch_on_every_shipped_model() {
     }
 }
 
+/// The spec of a dataset written here: an env's states and actions (contract §1.1).
+struct Layout {
+    env: &'static str,
+    state_dim: usize,
+    stack_len: usize,
+    action_space: &'static str,
+    /// Discrete actions: how many; 0 for a box of `box_dim` values in [-1, 1].
+    actions: u32,
+    box_dim: usize,
+}
+
+const ACROBOT: Layout = Layout { env: "Acrobot-v1", state_dim: 6, stack_len: 2, action_space: "discrete:3", actions: 3, box_dim: 0 };
+const HALFCHEETAH: Layout =
+    Layout { env: "HalfCheetah-v5", state_dim: 17, stack_len: 4, action_space: "box:6:-1:1", actions: 0, box_dim: 6 };
+
 /// A dataset written from the contract alone with the mcap crate: lz4 chunks of a few KiB,
 /// the `ctdg.dataset` record after the messages, a foreign channel, an attachment.
 fn write_contract_dataset(path: &Path, n: u64, value: impl Fn(u64) -> f32, with_record: bool) {
@@ -351,6 +366,18 @@ fn write_contract_dataset_with(
     with_record: bool,
     compression: Option<mcap::Compression>,
 ) {
+    write_dataset(path, &ACROBOT, n, value, with_record, compression);
+}
+
+fn write_dataset(
+    path: &Path,
+    layout: &Layout,
+    n: u64,
+    value: impl Fn(u64) -> f32,
+    with_record: bool,
+    compression: Option<mcap::Compression>,
+) {
+    let (d, frames) = (layout.state_dim, layout.stack_len * layout.state_dim);
     let file = std::io::BufWriter::new(fs::File::create(path).unwrap());
     let mut w = mcap::WriteOptions::new()
         .compression(compression)
@@ -367,9 +394,10 @@ fn write_contract_dataset_with(
             index: i,
             episode: i / 50,
             step: (i % 50) as u32,
-            state: (0..12).map(|k| value(i) * ((k as f32 + 1.0) / 12.0)).collect(),
-            next_frame: (0..6).map(|k| value(i + 1) * ((k as f32 + 1.0) / 6.0)).collect(),
-            discrete_action: (i % 3) as u32,
+            state: (0..frames).map(|k| value(i) * ((k as f32 + 1.0) / frames as f32)).collect(),
+            next_frame: (0..d).map(|k| value(i + 1) * ((k as f32 + 1.0) / d as f32)).collect(),
+            discrete_action: (i % u64::from(layout.actions.max(1))) as u32,
+            action: (0..layout.box_dim).map(|k| ((i + k as u64) as f32 * 0.37).sin()).collect(),
             reward: -1.0,
             ..Default::default()
         };
@@ -394,13 +422,14 @@ fn write_contract_dataset_with(
     })
     .unwrap();
     if with_record {
+        let (state_dim, stack_len) = (d.to_string(), layout.stack_len.to_string());
         let record = [
             ("format_version", "1"),
-            ("env", "Acrobot-v1"),
+            ("env", layout.env),
             ("state_kind", "numeric"),
-            ("state_dim", "6"),
-            ("stack_len", "2"),
-            ("action_space", "discrete:3"),
+            ("state_dim", &state_dim),
+            ("stack_len", &stack_len),
+            ("action_space", layout.action_space),
             ("noise", "observation:normal:0.01:1.0"),
             ("dt", "0.2"),
         ];
@@ -1060,48 +1089,63 @@ fn a_model_whose_constant_disagrees_with_its_shape_is_refused_by_every_command()
 #[test]
 fn a_factor_above_the_batch_keeps_batches_and_memory_bounded() {
     use ctdg_infer::{augment, backend, dataset::Dataset, model, onnx};
+    const BOX_MODEL: &str = "models/halfcheetah/s-ctdg.onnx";
     let dir = tempfile::tempdir().unwrap();
-    let (input, longer) = (dir.path().join("five.mcap"), dir.path().join("two-hundred.mcap"));
-    write_contract_dataset(&input, 5, |i| (i as f32 * 0.3).cos(), true);
-    write_contract_dataset(&longer, 200, |i| (i as f32 * 0.3).cos(), true);
+    let path = |name: &str| dir.path().join(name);
+    let value = |i: u64| (i as f32 * 0.3).cos();
+    write_dataset(&path("box.mcap"), &HALFCHEETAH, 5, value, true, Some(mcap::Compression::Lz4));
+    write_contract_dataset(&path("five.mcap"), 5, value, true);
+    write_contract_dataset(&path("two-hundred.mcap"), 200, value, true);
     // The widest batch and the rows of a run, and what it wrote.
-    let run = |input: &Path, factor: u32, batch: usize, name: &str| {
-        let dataset = Dataset::open(input).unwrap();
-        let info = onnx::ModelInfo::read(&repo(MODEL)).unwrap();
+    let run = |model: &str, input: &str, factor: u32, batch: usize, name: &str| {
+        let dataset = Dataset::open(&path(input)).unwrap();
+        let info = onnx::ModelInfo::read(&repo(model)).unwrap();
         let spec = info.spec().unwrap();
         let options = backend::BackendOptions { threads: Some(1), ..Default::default() };
         let inner = backend::open(backend::BackendChoice::Tract, &info, &options).unwrap().engine;
         let rows = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
         let engine = Box::new(Widest { inner, rows: rows.clone() });
         let mut model = model::CounterfactualModel::new(info, spec, engine).unwrap();
-        let output = dir.path().join(name);
-        let options = augment::AugmentOptions { factor, batch, ..augment::AugmentOptions::new(output.clone()) };
+        let options = augment::AugmentOptions { factor, batch, ..augment::AugmentOptions::new(path(name)) };
         let report = augment::augment(&dataset, &mut model, &options).unwrap();
         assert_eq!(report.counterfactuals, dataset.transitions * u64::from(factor - 1));
-        (rows.load(std::sync::atomic::Ordering::Relaxed), report.model_rows, transitions(&messages(&output), "/ctdg/counterfactuals"))
+        (rows.load(std::sync::atomic::Ordering::Relaxed), report.model_rows, transitions(&messages(&path(name)), "/ctdg/counterfactuals"))
     };
-    // Where the rows bind (about 350 of them in batches of 64), whole batches are reached.
-    assert_eq!(run(&longer, 4, 64, "rows.mcap").0, 64, "a batch held more rows than --batch, or never a whole batch");
-    // 1000 counterfactuals of a transition among 2 other actions share a few rows; a slot
-    // holds at most 8 counterfactuals per row of a batch, so they span slots.
-    let (narrow, narrow_rows, split) = run(&input, 1001, 64, "narrow.mcap");
-    let (wide, wide_rows, whole) = run(&input, 1001, 4096, "wide.mcap");
+    // Split across batches or not, the same draws and (up to rounding) the same outcomes.
+    let agree = |split: &[proto::Transition], whole: &[proto::Transition]| {
+        assert_eq!(split.len(), whole.len());
+        for (a, b) in split.iter().zip(whole) {
+            assert_eq!((a.index, a.source_index, a.discrete_action, &a.action), (b.index, b.source_index, b.discrete_action, &b.action));
+            for (x, y) in a.next_frame.iter().chain([&a.reward]).zip(b.next_frame.iter().chain([&b.reward])) {
+                assert!((x - y).abs() <= 1e-5 * (1.0 + y.abs()), "{x} vs {y}");
+            }
+        }
+    };
+    // Box actions: a row per counterfactual, 1000 of each transition spanning batches. The
+    // narrow run fills whole batches; the wide one is too short to, as its first slots grow
+    // towards a batch and its last ones shrink (augment's `Pace`).
+    let (narrow, narrow_rows, split) = run(BOX_MODEL, "box.mcap", 1001, 64, "box-narrow.mcap");
+    let (wide, wide_rows, whole) = run(BOX_MODEL, "box.mcap", 1001, 4096, "box-wide.mcap");
+    assert_eq!(narrow, 64, "a batch held more rows than --batch, or never a whole batch");
+    assert!(wide <= 4096, "a batch held {wide} rows, more than --batch");
+    assert_eq!((narrow_rows, wide_rows), (5000, 5000));
+    agree(&split, &whole);
+    // Discrete actions: where the rows bind (about 350 of them in batches of 64), whole batches
+    // are reached; 1000 counterfactuals of a transition among 2 other actions share a few rows,
+    // and as a slot holds at most 8 counterfactuals per row of a batch, they span slots.
+    assert_eq!(run(MODEL, "two-hundred.mcap", 4, 64, "rows.mcap").0, 64, "a batch held more rows than --batch, or never a whole batch");
+    let (narrow, narrow_rows, split) = run(MODEL, "five.mcap", 1001, 64, "narrow.mcap");
+    let (wide, wide_rows, whole) = run(MODEL, "five.mcap", 1001, 4096, "wide.mcap");
     assert!(narrow <= 64 && wide <= 4096, "a batch held {narrow} or {wide} rows, more than --batch");
     assert!((10..500).contains(&narrow_rows) && (10..500).contains(&wide_rows), "{narrow_rows} and {wide_rows} model rows");
-    // Split across batches or not, the same draws and (up to rounding) the same outcomes.
-    assert_eq!(split.len(), whole.len());
-    for (a, b) in split.iter().zip(&whole) {
-        assert_eq!((a.index, a.source_index, a.discrete_action), (b.index, b.source_index, b.discrete_action));
-        for (x, y) in a.next_frame.iter().chain([&a.reward]).zip(b.next_frame.iter().chain([&b.reward])) {
-            assert!((x - y).abs() <= 1e-5 * (1.0 + y.abs()), "{x} vs {y}");
-        }
+    agree(&split, &whole);
+    // The binary: 40 000 counterfactuals of each transition (a batch of their rows needs
+    // several times the limit) run in the memory of small batches, rows shared or not.
+    for (model, input) in [(BOX_MODEL, "box.mcap"), (MODEL, "five.mcap")] {
+        let (input, out) = (path(input), path("many.mcap"));
+        let args = ["augment", model, input.to_str().unwrap(), "-o", out.to_str().unwrap(), "--factor", "40001", "--batch", "256", "--backend", "tract"];
+        ctdg_limited(&args, None, DATA_LIMIT_MB).succeeded();
     }
-    // The binary: 40 000 counterfactuals of each transition (a row each would need several
-    // times the limit) run in the memory of small slots.
-    let out = dir.path().join("many.mcap");
-    let (input, out) = (input.to_str().unwrap(), out.to_str().unwrap());
-    let args = ["augment", MODEL, input, "-o", out, "--factor", "40001", "--batch", "256", "--backend", "tract"];
-    ctdg_limited(&args, None, DATA_LIMIT_MB).succeeded();
     // A factor whose output no disk could hold is refused before anything is written.
     let demo_out = dir.path().join("huge.mcap");
     let huge = ctdg_limited(&["augment", MODEL, DEMO, "-o", demo_out.to_str().unwrap(), "--factor", "4294967295"], None, DATA_LIMIT_MB);
