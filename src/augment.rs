@@ -360,10 +360,9 @@ struct Reader<'a> {
     frames: Option<FrameInput>,
     factor: u32,
     seed: u64,
-    /// Whether counterfactuals of a transition that drew the same discrete action share a row,
-    /// and the table of the rows taken, per action: `(part, row)`, valid where `part` is that
-    /// of the transition's counterfactuals being placed in the slot.
-    share: bool,
+    /// Where counterfactuals of a transition that drew the same discrete action share a row,
+    /// the rows taken, per action: `(part, row)`, valid where `part` is that of the
+    /// transition's counterfactuals being placed in the slot; empty where rows are not shared.
     row_of: Vec<(u64, u32)>,
     part: u64,
     /// The counterfactual action being placed: its index (discrete) and its model input.
@@ -507,18 +506,15 @@ impl Reader<'_> {
                     drawn = true;
                 }
                 let action = self.drawn.first().map(|&k| k as usize);
-                let shared = match (self.share, action) {
-                    (true, Some(k)) => Some(self.row_of[k]).filter(|&(part, _)| part == self.part).map(|(_, row)| row),
-                    _ => None,
-                };
+                let shared = action.and_then(|k| self.row_of.get(k)).filter(|&&(part, _)| part == self.part).map(|&(_, row)| row);
                 let row = match shared {
                     Some(row) => row,
                     None if slot.batch.rows() < target => {
                         // The observed inputs repeated, with this counterfactual's a'.
                         let row = slot.batch.rows() as u32;
                         slot.batch.push(state, next, &self.action, &self.drawn_inputs);
-                        if let (true, Some(k)) = (self.share, action) {
-                            self.row_of[k] = (self.part, row);
+                        if let Some(taken) = action.and_then(|k| self.row_of.get_mut(k)) {
+                            *taken = (self.part, row);
                         }
                         row
                     }
@@ -923,7 +919,6 @@ pub fn augment(dataset: &Dataset, model: &mut CounterfactualModel, options: &Aug
         frames,
         factor: options.factor,
         seed: options.seed,
-        share,
         row_of: vec![(0, 0); if share { spec.action_width() } else { 0 }],
         part: 0,
         drawn: Vec::new(),

@@ -343,15 +343,13 @@ struct Layout {
     env: &'static str,
     state_dim: usize,
     stack_len: usize,
-    action_space: &'static str,
     /// Discrete actions: how many; 0 for a box of `box_dim` values in [-1, 1].
     actions: u32,
     box_dim: usize,
 }
 
-const ACROBOT: Layout = Layout { env: "Acrobot-v1", state_dim: 6, stack_len: 2, action_space: "discrete:3", actions: 3, box_dim: 0 };
-const HALFCHEETAH: Layout =
-    Layout { env: "HalfCheetah-v5", state_dim: 17, stack_len: 4, action_space: "box:6:-1:1", actions: 0, box_dim: 6 };
+const ACROBOT: Layout = Layout { env: "Acrobot-v1", state_dim: 6, stack_len: 2, actions: 3, box_dim: 0 };
+const HALFCHEETAH: Layout = Layout { env: "HalfCheetah-v5", state_dim: 17, stack_len: 4, actions: 0, box_dim: 6 };
 
 /// A dataset written from the contract alone with the mcap crate: lz4 chunks of a few KiB,
 /// the `ctdg.dataset` record after the messages, a foreign channel, an attachment.
@@ -423,13 +421,17 @@ fn write_dataset(
     .unwrap();
     if with_record {
         let (state_dim, stack_len) = (d.to_string(), layout.stack_len.to_string());
+        let action_space = match layout.actions {
+            0 => format!("box:{}:-1:1", layout.box_dim),
+            n => format!("discrete:{n}"),
+        };
         let record = [
             ("format_version", "1"),
             ("env", layout.env),
             ("state_kind", "numeric"),
             ("state_dim", &state_dim),
             ("stack_len", &stack_len),
-            ("action_space", layout.action_space),
+            ("action_space", &action_space),
             ("noise", "observation:normal:0.01:1.0"),
             ("dt", "0.2"),
         ];
