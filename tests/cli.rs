@@ -1168,7 +1168,8 @@ fn signals_remove_the_partial_output_and_a_later_run_removes_stale_ones() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("out.mcap");
     for signal in [libc::SIGINT, libc::SIGTERM] {
-        // Long enough to be caught in the middle: 400 rows per observed transition.
+        // Long enough to be caught in the middle: 400 counterfactuals per observed transition,
+        // 24 MB written over a few hundred milliseconds.
         let mut child = Command::new(env!("CARGO_BIN_EXE_ctdg-infer"))
             .args(["augment", MODEL, DEMO, "-o", out.to_str().unwrap(), "--factor", "401", "--backend", "tract"])
             .stdout(std::process::Stdio::null())
@@ -1177,11 +1178,12 @@ fn signals_remove_the_partial_output_and_a_later_run_removes_stale_ones() {
             .unwrap();
         let partial = dir.path().join(format!(".out.mcap.{}.partial", child.id()));
         let started = std::time::Instant::now();
-        while !partial.exists() {
-            assert!(started.elapsed().as_secs() < 60, "no partial file appeared");
-            std::thread::sleep(std::time::Duration::from_millis(20));
+        // Signalled once it has written something, not after a fixed delay, which a fast host
+        // outruns: the run then has most of its output still to write.
+        while fs::metadata(&partial).map_or(true, |m| m.len() == 0) {
+            assert!(started.elapsed().as_secs() < 60, "no partial file was written");
+            std::thread::sleep(std::time::Duration::from_millis(2));
         }
-        std::thread::sleep(std::time::Duration::from_millis(300));
         // SAFETY: the child is ours and still running (it has not been waited for).
         unsafe { libc::kill(child.id() as libc::pid_t, signal) };
         let status = child.wait().unwrap();
