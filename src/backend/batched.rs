@@ -570,7 +570,8 @@ fn product(kernel: Kernel, parts: &[(&[f32], usize)], rows: usize, w: &Packed, b
             let next = if s + 1 < slices { slice(s + 1).2 } else { &[] };
             for (g, group) in packed.chunks_exact(k * mr).enumerate() {
                 let fetch = share(next, groups, g);
-                let tile = Tile { bias: &bias[p * nr..(p + 1) * nr], relu, first: k0 == 0, last: k0 + kk == k, fetch };
+                let in_group = mr.min(rows - g * mr);
+                let tile = Tile { rows: in_group, bias: &bias[p * nr..(p + 1) * nr], relu, first: k0 == 0, last: k0 + kk == k, fetch };
                 microkernel(kernel, kk, &group[k0 * mr..], this, &mut c[g * mr * n + p * nr..], n, tile);
             }
         }
@@ -581,7 +582,7 @@ fn product(kernel: Kernel, parts: &[(&[f32], usize)], rows: usize, w: &Packed, b
         let in_group = mr.min(rows - g * mr);
         for p in 0..n.div_ceil(nr) {
             let cols = nr.min(n - p * nr);
-            let tile = Tile { bias: &bias[p * nr..(p + 1) * nr], relu, first: true, last: true, fetch: &[] };
+            let tile = Tile { rows: in_group, bias: &bias[p * nr..(p + 1) * nr], relu, first: true, last: true, fetch: &[] };
             if cols == nr {
                 microkernel(kernel, k, group, w.panel(p), &mut c[g * mr * n + p * nr..], n, tile);
             } else {
@@ -629,6 +630,9 @@ fn share(next: &[f32], groups: usize, g: usize) -> &[f32] {
 /// Where a tile's sums start and what is added to them before they are stored.
 #[derive(Clone, Copy)]
 struct Tile<'a> {
+    /// The group's rows that hold rows of the batch (1 to `mr`): only they are computed and
+    /// stored, so a run of one row does the work of one row, not of a whole group.
+    rows: usize,
     /// The tile's `nr` columns of the bias.
     bias: &'a [f32],
     relu: bool,
@@ -643,25 +647,38 @@ struct Tile<'a> {
 }
 
 /// One tile: `c[r * ldc + j] = relu?(c? + Σ_i group[i][r] · panel[i][j] + bias?[j])` for the
-/// kernel's (mr, nr), over `k` rows of the panel; `c` holds the whole tile.
+/// kernel's nr columns and the tile's rows, over `k` rows of the panel; `c` holds those rows.
+/// Each row's sums are the same whatever the rows beside it, so a row's outputs do not depend
+/// on the batch it came in.
 fn microkernel(kernel: Kernel, k: usize, group: &[f32], panel: &[f32], c: &mut [f32], ldc: usize, tile: Tile) {
     let (mr, nr) = kernel.tile();
-    assert!(group.len() >= k * mr && panel.len() >= k * nr && tile.bias.len() >= nr && c.len() >= (mr - 1) * ldc + nr);
+    assert!((1..=mr).contains(&tile.rows));
+    assert!(group.len() >= k * mr && panel.len() >= k * nr && tile.bias.len() >= nr && c.len() >= (tile.rows - 1) * ldc + nr);
+    /// The kernel instance for the tile's rows, a constant in each, so that its sums stay in
+    /// registers.
+    macro_rules! by_rows {
+        ($kernel:ident: $($m:literal)*) => {
+            match tile.rows {
+                $($m => tiles::$kernel::<$m>(k, group, panel, c, ldc, tile),)*
+                _ => unreachable!("asserted above"),
+            }
+        };
+    }
     match kernel {
         // SAFETY (both): the engine's kernel is one the CPU runs ([`Kernel::available`]), and
         // every slice holds what the kernel reads or writes, as asserted above.
         #[cfg(target_arch = "x86_64")]
-        Kernel::Avx512 => unsafe { tiles::avx512(k, group, panel, c, ldc, tile) },
+        Kernel::Avx512 => unsafe { by_rows!(avx512: 1 2 3 4 5 6 7 8 9 10 11 12) },
         #[cfg(target_arch = "x86_64")]
-        Kernel::Avx2Fma => unsafe { tiles::avx2(k, group, panel, c, ldc, tile) },
+        Kernel::Avx2Fma => unsafe { by_rows!(avx2: 1 2 3 4 5 6) },
         _ => tiles::portable(k, group, panel, c, ldc, tile),
     }
 }
 
 /// The microkernels. Each holds its tile's sums in registers across the whole inner dimension
-/// (12 × 2 and 6 × 2 vector registers), reading one broadcast value of the group and the
-/// panel's row per step, which keeps both FMA units busy at every width. Bounds are the
-/// caller's ([`microkernel`] asserts them).
+/// (up to 12 × 2 and 6 × 2 vector registers, `M` rows of a group packed for `MR`), reading one
+/// broadcast value of the group and the panel's row per step, which keeps both FMA units busy
+/// at every width. Bounds are the caller's ([`microkernel`] asserts them).
 mod tiles {
     #[cfg(target_arch = "x86_64")]
     use std::arch::x86_64::*;
@@ -789,10 +806,10 @@ mod tiles {
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f")]
-    pub(super) unsafe fn avx512(k: usize, group: &[f32], panel: &[f32], c: &mut [f32], ldc: usize, tile: Tile) {
+    pub(super) unsafe fn avx512<const M: usize>(k: usize, group: &[f32], panel: &[f32], c: &mut [f32], ldc: usize, tile: Tile) {
         const MR: usize = 12;
         let (a, b, c) = (group.as_ptr(), panel.as_ptr(), c.as_mut_ptr());
-        let mut sums = [[_mm512_setzero_ps(); 2]; MR];
+        let mut sums = [[_mm512_setzero_ps(); 2]; M];
         if !tile.first {
             for (r, s) in sums.iter_mut().enumerate() {
                 // SAFETY (all in this function): in bounds, as the caller asserts.
@@ -829,10 +846,10 @@ mod tiles {
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
-    pub(super) unsafe fn avx2(k: usize, group: &[f32], panel: &[f32], c: &mut [f32], ldc: usize, tile: Tile) {
+    pub(super) unsafe fn avx2<const M: usize>(k: usize, group: &[f32], panel: &[f32], c: &mut [f32], ldc: usize, tile: Tile) {
         const MR: usize = 6;
         let (a, b, c) = (group.as_ptr(), panel.as_ptr(), c.as_mut_ptr());
-        let mut sums = [[_mm256_setzero_ps(); 2]; MR];
+        let mut sums = [[_mm256_setzero_ps(); 2]; M];
         if !tile.first {
             for (r, s) in sums.iter_mut().enumerate() {
                 // SAFETY (all in this function): in bounds, as the caller asserts.
@@ -872,6 +889,7 @@ mod tiles {
         const MR: usize = 4;
         const NR: usize = 16;
         let mut sums = [[0.0f32; NR]; MR];
+        let sums = &mut sums[..tile.rows];
         if !tile.first {
             for (r, s) in sums.iter_mut().enumerate() {
                 s.copy_from_slice(&c[r * ldc..r * ldc + NR]);
@@ -1239,6 +1257,37 @@ mod tests {
                 let again = run(&mut reused, &b);
                 for (a, f) in again.iter().zip(&fresh) {
                     assert_eq!((&a.shape, &a.data), (&f.shape, &f.data), "{kernel:?}, {rows} rows: {}", a.name);
+                }
+            }
+        }
+    }
+
+    /// A row's outputs are the same, bit for bit, alone and in a batch, wherever in its group
+    /// of the microkernel's rows it falls: the kernels compute a group's live rows only, and
+    /// each row as in a whole group.
+    #[test]
+    fn a_row_gives_the_same_outputs_alone_and_in_any_batch() {
+        let info = ModelInfo::read(&repo("models/acrobot/s-ctdg.onnx")).unwrap();
+        let names = ["state", "next_state", "action", "cf_action"];
+        let widths = [12, 6, 3, 3]; // state [2, 6], next_state, action, cf_action
+        let rows = 29; // two whole groups of the AVX-512 tile and five rows, or four of AVX2's
+        let data: Vec<Vec<f32>> = widths.iter().enumerate().map(|(k, w)| (0..rows * w).map(|i| ((i * 7919 + k * 31) % 2000) as f32 / 1000.0 - 1.0).collect()).collect();
+        let run = |engine: &mut BatchedEngine, from: usize, to: usize| -> Vec<Vec<f32>> {
+            let shapes: Vec<Vec<usize>> = names.iter().zip(widths).map(|(n, w)| if *n == "state" { vec![to - from, 2, 6] } else { vec![to - from, w] }).collect();
+            let inputs: Vec<Input> = names.iter().zip(&shapes).zip(widths.iter().zip(&data)).map(|((name, shape), (w, d))| Input { name, shape, data: &d[from * w..to * w] }).collect();
+            let mut out = vec![Output::named("cf_next_state"), Output::named("cf_reward")];
+            engine.run(&inputs, &mut out).unwrap();
+            out.into_iter().map(|o| o.data).collect()
+        };
+        for kernel in Kernel::available() {
+            for threads in [1, 2] {
+                let mut engine = BatchedEngine::lower_with(&info, &[], threads, kernel).unwrap();
+                let whole = run(&mut engine, 0, rows);
+                for (from, to) in [(0, 1), (28, 29), (5, 6), (3, 17), (11, 29), (0, 13)] {
+                    let part = run(&mut engine, from, to);
+                    for ((p, w), width) in part.iter().zip(&whole).zip([6, 1]) {
+                        assert!(p.iter().zip(&w[from * width..to * width]).all(|(a, b)| a.to_bits() == b.to_bits()), "{kernel:?} x{threads}: rows {from}..{to}");
+                    }
                 }
             }
         }
