@@ -92,6 +92,11 @@ pub(crate) mod pb {
         pub fn is_onnx(&self) -> bool {
             self.domain.is_empty() || self.domain == "ai.onnx"
         }
+
+        /// The name errors give the node: its first output's.
+        pub fn output_name(&self) -> &str {
+            self.output.first().map_or("", String::as_str)
+        }
     }
     /// onnx.proto is proto2: `f` and `i` are optional, and absent is not zero (Gemm's alpha).
     #[derive(Clone, PartialEq, prost::Message)]
@@ -245,8 +250,7 @@ fn random_node(graph: &pb::GraphProto) -> Option<String> {
             "If" | "Loop" | "Scan" => "a subgraph not read here",
             _ => return None,
         };
-        let name = n.output.first().map_or("", String::as_str);
-        Some(format!("`{name}` ({}{}{}): {why}", n.domain, if n.domain.is_empty() { "" } else { "." }, n.op_type))
+        Some(format!("`{}` ({}{}{}): {why}", n.output_name(), n.domain, if n.domain.is_empty() { "" } else { "." }, n.op_type))
     })
 }
 

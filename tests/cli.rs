@@ -351,22 +351,13 @@ struct Layout {
 const ACROBOT: Layout = Layout { env: "Acrobot-v1", state_dim: 6, stack_len: 2, actions: 3, box_dim: 0 };
 const HALFCHEETAH: Layout = Layout { env: "HalfCheetah-v5", state_dim: 17, stack_len: 4, actions: 0, box_dim: 6 };
 
-/// A dataset written from the contract alone with the mcap crate: lz4 chunks of a few KiB,
-/// the `ctdg.dataset` record after the messages, a foreign channel, an attachment.
+/// An Acrobot dataset written by [`write_dataset`] with lz4 chunks.
 fn write_contract_dataset(path: &Path, n: u64, value: impl Fn(u64) -> f32, with_record: bool) {
-    write_contract_dataset_with(path, n, value, with_record, Some(mcap::Compression::Lz4));
+    write_dataset(path, &ACROBOT, n, value, with_record, Some(mcap::Compression::Lz4));
 }
 
-fn write_contract_dataset_with(
-    path: &Path,
-    n: u64,
-    value: impl Fn(u64) -> f32,
-    with_record: bool,
-    compression: Option<mcap::Compression>,
-) {
-    write_dataset(path, &ACROBOT, n, value, with_record, compression);
-}
-
+/// A dataset written from the contract alone with the mcap crate: chunks of a few KiB, the
+/// `ctdg.dataset` record after the messages, a foreign channel, an attachment.
 fn write_dataset(
     path: &Path,
     layout: &Layout,
@@ -1406,7 +1397,7 @@ fn mutants_of_datasets_never_crash_allocate_beyond_the_file_or_leave_output() {
     let dir = tempfile::tempdir().unwrap();
     let rich = |name: &str, compression| {
         let path = dir.path().join(name);
-        write_contract_dataset_with(&path, 120, |i| (i as f32 * 0.2).sin(), true, compression);
+        write_dataset(&path, &ACROBOT, 120, |i| (i as f32 * 0.2).sin(), true, compression);
         fs::read(path).unwrap()
     };
     let files = [

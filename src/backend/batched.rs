@@ -220,7 +220,7 @@ impl BatchedEngine {
             if node.op_type == "Constant" && node.is_onnx() {
                 continue;
             }
-            let name = node.output.first().map_or("", String::as_str);
+            let name = node.output_name();
             let why = match node.input.iter().find_map(|i| refused.get(i.as_str())) {
                 Some(why) => Err(why.clone()),
                 None => lowering.node(node, &values, &readers).map_err(|why| format!("`{name}` ({}): {why}", node.op_type)),
@@ -541,15 +541,16 @@ fn product(kernel: Kernel, parts: &[(&[f32], usize)], rows: usize, w: &Packed, b
     let (mr, nr) = kernel.tile();
     let (k, n) = (w.k, w.n);
     let groups = rows.div_ceil(mr);
+    // Group g's rows of the batch: mr, but for the last group.
+    let in_group = |g: usize| mr.min(rows - g * mr);
     // Every value is written below (the last group's missing rows as zeros), so the buffer is
     // only resized, not cleared.
     packed.resize(groups * k * mr, 0.0);
     for (g, group) in packed.chunks_exact_mut(k * mr).enumerate() {
-        let in_group = mr.min(rows - g * mr);
         let mut columns = &mut group[..];
         for (a, width) in parts {
             let (these, rest) = columns.split_at_mut(width * mr);
-            pack(kernel, &a[g * mr * width..(g * mr + in_group) * width], *width, these);
+            pack(kernel, &a[g * mr * width..(g * mr + in_group(g)) * width], *width, these);
             columns = rest;
         }
     }
@@ -570,8 +571,7 @@ fn product(kernel: Kernel, parts: &[(&[f32], usize)], rows: usize, w: &Packed, b
             let next = if s + 1 < slices { slice(s + 1).2 } else { &[] };
             for (g, group) in packed.chunks_exact(k * mr).enumerate() {
                 let fetch = share(next, groups, g);
-                let in_group = mr.min(rows - g * mr);
-                let tile = Tile { rows: in_group, bias: &bias[p * nr..(p + 1) * nr], relu, first: k0 == 0, last: k0 + kk == k, fetch };
+                let tile = Tile { rows: in_group(g), bias: &bias[p * nr..(p + 1) * nr], relu, first: k0 == 0, last: k0 + kk == k, fetch };
                 microkernel(kernel, kk, &group[k0 * mr..], this, &mut c[g * mr * n + p * nr..], n, tile);
             }
         }
@@ -579,15 +579,14 @@ fn product(kernel: Kernel, parts: &[(&[f32], usize)], rows: usize, w: &Packed, b
     }
     let mut edge = [0.0f32; 12 * 32];
     for (g, group) in packed.chunks_exact(k * mr).enumerate() {
-        let in_group = mr.min(rows - g * mr);
         for p in 0..n.div_ceil(nr) {
             let cols = nr.min(n - p * nr);
-            let tile = Tile { rows: in_group, bias: &bias[p * nr..(p + 1) * nr], relu, first: true, last: true, fetch: &[] };
+            let tile = Tile { rows: in_group(g), bias: &bias[p * nr..(p + 1) * nr], relu, first: true, last: true, fetch: &[] };
             if cols == nr {
                 microkernel(kernel, k, group, w.panel(p), &mut c[g * mr * n + p * nr..], n, tile);
             } else {
                 microkernel(kernel, k, group, w.panel(p), &mut edge, nr, tile);
-                for r in 0..in_group {
+                for r in 0..in_group(g) {
                     let at = (g * mr + r) * n + p * nr;
                     c[at..at + cols].copy_from_slice(&edge[r * nr..r * nr + cols]);
                 }

@@ -152,8 +152,7 @@ impl DenseEngine {
         let mut steps = Vec::new();
         for node in chain {
             if !node.is_onnx() {
-                let name = node.output.first().map_or("", String::as_str);
-                return Err(format!("node `{name}` ({}) is an operator of the domain `{}`, not ONNX's", node.op_type, node.domain));
+                return Err(format!("node `{}` ({}) is an operator of the domain `{}`, not ONNX's", node.output_name(), node.op_type, node.domain));
             }
             let op = node.op_type.as_str();
             let width: usize = dims.iter().product();
@@ -200,10 +199,7 @@ impl DenseEngine {
                     let (scale, shift) = affine(op, c_at, c)?;
                     steps.push(Step::Affine { scale, shift });
                 }
-                other => {
-                    let name = node.output.first().map_or("", String::as_str);
-                    return Err(format!("`{name}` is computed by {other}, which a dense chain does not have"));
-                }
+                other => return Err(format!("`{}` is computed by {other}, which a dense chain does not have", node.output_name())),
             }
         }
         let widest = steps
