@@ -12,7 +12,8 @@
 //! - [`OutputFile`] writes a new MCAP to a temporary file beside its destination and renames it
 //!   over the destination only in [`OutputFile::commit`]; dropped uncommitted, or on a signal
 //!   through [`remove_partials`], it leaves nothing, and the next run removes what a killed
-//!   one left.
+//!   one left. Its bytes are handed to the disk as they are written, so the commit's `fsync`
+//!   waits for little more than the last of them.
 //!
 //! ```no_run
 //! use ctdg_infer::dataset::{Dataset, Record};
@@ -674,7 +675,7 @@ pub struct OutputFile {
     temporary: PathBuf,
     /// The permissions of the file being replaced, kept by the replacement.
     replaces: Option<fs::Permissions>,
-    writer: Option<mcap::Writer<BufWriter<File>>>,
+    writer: Option<mcap::Writer<BufWriter<Writeback>>>,
 }
 
 impl OutputFile {
@@ -732,7 +733,7 @@ impl OutputFile {
             .compression(Some(mcap::Compression::Lz4))
             .profile(profile)
             .library(concat!("ctdg-infer/", env!("CARGO_PKG_VERSION")))
-            .create(BufWriter::with_capacity(1 << 20, file))
+            .create(BufWriter::with_capacity(1 << 20, Writeback::new(file)))
             .map_err(|e| output.write_error(e))?;
         output.writer = Some(writer);
         Ok(output)
@@ -747,7 +748,7 @@ impl OutputFile {
         Error::Io { path: self.given.clone(), error }
     }
 
-    fn writer(&mut self) -> &mut mcap::Writer<BufWriter<File>> {
+    fn writer(&mut self) -> &mut mcap::Writer<BufWriter<Writeback>> {
         self.writer.as_mut().expect("writer exists until commit")
     }
 
@@ -809,7 +810,8 @@ impl OutputFile {
         let file = writer
             .into_inner()
             .into_inner()
-            .map_err(|e| Error::Io { path: self.given.clone(), error: e.into_error() })?;
+            .map_err(|e| Error::Io { path: self.given.clone(), error: e.into_error() })?
+            .file;
         if let Some(permissions) = self.replaces.take() {
             file.set_permissions(permissions).map_err(Error::io(&self.given))?;
         }
@@ -830,6 +832,66 @@ impl OutputFile {
             }
         }
         Ok(())
+    }
+}
+
+/// The output file, whose bytes are handed to the disk as they are written: every
+/// [`WRITEBACK_BYTES`] past the last hand-over, their writeback is started without waiting for
+/// it (Linux's `sync_file_range`). Otherwise they would all wait in the page cache for the
+/// commit's `fsync`, which then does the whole file's writing alone at the end of the run. The
+/// `fsync` still makes the file durable; this only starts the writing earlier.
+struct Writeback {
+    file: File,
+    /// Where the next write goes (the mcap writer seeks back to complete a chunk's header).
+    at: u64,
+    /// The end of what has been written.
+    end: u64,
+    /// The end of what has been handed over.
+    started: u64,
+}
+
+/// Bytes written between two hand-overs to the disk: the `BufWriter`'s buffer, so a hand-over
+/// follows each of its writes once the run is past the first.
+const WRITEBACK_BYTES: u64 = 1 << 20;
+
+impl Writeback {
+    fn new(file: File) -> Writeback {
+        Writeback { file, at: 0, end: 0, started: 0 }
+    }
+
+    fn start_writeback(&mut self) {
+        #[cfg(target_os = "linux")]
+        {
+            use std::os::fd::AsRawFd;
+            let (Ok(from), Ok(len)) = (i64::try_from(self.started), i64::try_from(self.end - self.started)) else { return };
+            // SAFETY: a plain call on an open descriptor. A failure only leaves the pages to
+            // the commit's fsync, which reports any error of the file's writing.
+            unsafe { libc::sync_file_range(self.file.as_raw_fd(), from, len, libc::SYNC_FILE_RANGE_WRITE) };
+        }
+        self.started = self.end;
+    }
+}
+
+impl std::io::Write for Writeback {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        let n = self.file.write(buf)?;
+        self.at += n as u64;
+        self.end = self.end.max(self.at);
+        if self.end - self.started >= WRITEBACK_BYTES {
+            self.start_writeback();
+        }
+        Ok(n)
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.file.flush()
+    }
+}
+
+impl std::io::Seek for Writeback {
+    fn seek(&mut self, to: std::io::SeekFrom) -> std::io::Result<u64> {
+        self.at = self.file.seek(to)?;
+        Ok(self.at)
     }
 }
 
@@ -870,3 +932,35 @@ pub fn encode_into(message: &impl prost::Message, buffer: &mut Vec<u8>) {
     message.encode(buffer).expect("a Vec grows as needed");
 }
 
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::io::{Seek, SeekFrom, Write};
+
+    /// A seek back (the mcap writer's, to complete a chunk header) rewrites bytes in place and
+    /// the next write goes on at the end; the hand-overs follow the end of the file.
+    #[test]
+    fn writeback_keeps_the_bytes_and_hands_them_over_as_the_file_grows() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("out");
+        let mut out = Writeback::new(File::create(&path).unwrap());
+        let piece = vec![7u8; 64 << 10];
+        let mut expected = Vec::new();
+        for _ in 0..40 {
+            out.write_all(&piece).unwrap();
+            expected.extend_from_slice(&piece);
+        }
+        assert_eq!(out.started, 2 * WRITEBACK_BYTES, "a hand-over at every {WRITEBACK_BYTES} bytes");
+        out.seek(SeekFrom::Start(10)).unwrap();
+        out.write_all(b"head").unwrap();
+        expected[10..14].copy_from_slice(b"head");
+        assert_eq!(out.end, expected.len() as u64, "a rewrite inside the file does not move its end");
+        out.seek(SeekFrom::End(0)).unwrap();
+        out.write_all(&piece[..1000]).unwrap();
+        expected.extend_from_slice(&piece[..1000]);
+        assert_eq!((out.at, out.end), (expected.len() as u64, expected.len() as u64));
+        drop(out);
+        assert!(fs::read(&path).unwrap() == expected);
+    }
+}

@@ -230,7 +230,8 @@ pub struct ModelInfo {
     /// they cannot all be counted.
     pub flops_per_row: u64,
     /// The first node that may give two rows with the same inputs different outputs, and why
-    /// ([`random_node`]); `None` when every output is a function of the inputs alone.
+    /// (ONNX's random operators, a `Dropout` in training mode, control flow, other domains);
+    /// `None` when every output is a function of the inputs alone.
     pub random_node: Option<String>,
 }
 
