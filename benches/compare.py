@@ -352,13 +352,27 @@ def dataset(args, commands: list[str]) -> Path:
     path = cache / f"acrobot-{args.transitions}-seed3.mcap"
     command = [sys.executable, "-m", "ctdg_train", "collect", "--env", "acrobot",
                "--transitions", str(args.transitions), "--seed", "3", "--out", str(path)]
-    commands.append(shlex.join(command) + "   # once, then cached")
+    commands.append(shown(command, {str(path): "DATA"}) + "   # once, then cached")
     if not path.exists():
         partial = path.with_suffix(".partial")
         print(f"collecting {args.transitions} transitions into {path}", file=sys.stderr)
         subprocess.run([*command[:-1], str(partial)], check=True, stderr=subprocess.DEVNULL)
         os.replace(partial, path)
     return path
+
+
+def shown_path(path: Path) -> str:
+    """A path as the report shows it: relative to the repository where it lies inside it, else
+    its name alone (a file of this machine's temporary directory, an executable elsewhere)."""
+    path = Path(os.path.abspath(path))
+    return str(path.relative_to(ROOT)) if path.is_relative_to(ROOT) else path.name
+
+
+def shown(command: list[str], placeholders: dict[str, str]) -> str:
+    """A command line as the report shows it, the same on every machine (it runs from the
+    repository's root): the arguments `placeholders` names by their placeholder, other paths
+    as `shown_path` shows them."""
+    return shlex.join(placeholders.get(arg) or (shown_path(Path(arg)) if os.path.isabs(arg) else arg) for arg in command)
 
 
 def cpu_model() -> str:
@@ -376,7 +390,7 @@ def ctdg_infer_bench(args, rows: int, commands: list[str]) -> list[tuple[str, fl
         return [(name, None, f"not measured: `{args.ctdg_infer.name} bench --help` fails (this build has no `bench` command)")]
     command = [str(args.ctdg_infer), "bench", str(args.model), "--batch", str(rows), "--backend", "all",
                "--threads", str(CORES), "--seconds", str(1.0 if args.smoke else 3.0), "--json"]
-    commands.append(shlex.join(command))
+    commands.append(shown(command, {}))
     result = subprocess.run(command, capture_output=True, text=True, env=child_env())
     if result.returncode != 0:
         return [(name, None, f"failed: {result.stderr.strip()}")]
@@ -385,7 +399,8 @@ def ctdg_infer_bench(args, rows: int, commands: list[str]) -> list[tuple[str, fl
                  f"{100 * r['share_of_peak']:.0f}% of the {report['peak']['gflops']:.1f} GFLOP/s peak it computed, "
                  f"{100 * r['share_of_ceiling']:.0f}% of the best MatMul it measured ({report['ceiling']['gflops']:.1f} GFLOP/s)")
                 for r in report["results"]]
-    return measured + [(name, None, f"skipped {why}") for why in report["skipped"]]
+    # A reason may name the ONNX Runtime library by its path: the repository's, as relative.
+    return measured + [(name, None, f"skipped {why.replace(f'{ROOT}/', '')}") for why in report["skipped"]]
 
 
 # --- Report ---------------------------------------------------------------------------------
@@ -404,7 +419,7 @@ def report(args, data: Path, observed: int, rows: list[Row], unavailable: dict[s
         f"torch {torch.__version__}, numpy {np.__version__}",
         f"- Threads: torch.set_num_threads({CORES}), onnxruntime intra_op_num_threads={CORES}, "
         f"ctdg-infer --threads {CORES}",
-        f"- Model: `{args.model}`; data: `{data}` ({observed} observed transitions); factor {args.factor}, "
+        f"- Model: `{shown_path(args.model)}`; data (DATA below): `{shown_path(data)}` ({observed} observed transitions); factor {args.factor}, "
         f"batch {args.batch} rows, median of {args.repeats} run(s)",
         f"- Load average (1, 5, 15 min) before the run: {', '.join(f'{x:.2f}' for x in load[0])}; after: "
         f"{', '.join(f'{x:.2f}' for x in load[1])} (0 before on an idle machine, about {CORES} after from this script alone; "
@@ -452,7 +467,7 @@ def report(args, data: Path, observed: int, rows: list[Row], unavailable: dict[s
                      f"the same action), {pure:.3f} s of pure inference at its bench rate; its own time "
                      f"{own:.3f} s ({100 * (own / pure - 1):+.0f} %), the whole process {row.median:.3f} s "
                      f"({100 * (row.median / pure - 1):+.0f} %)")
-    lines += ["", "### Commands", "", "```sh"]
+    lines += ["", "### Commands", "", "OUT: a file in a temporary directory, removed after each run.", "", "```sh"]
     lines += commands
     lines += ["```", ""]
     return "\n".join(lines)
@@ -494,7 +509,7 @@ def main() -> None:
     if not args.ctdg_infer.exists():
         raise SystemExit(f"{args.ctdg_infer} does not exist: build it with `cargo build --release`, or pass --ctdg-infer")
     load = [os.getloadavg()]
-    commands = [shlex.join([sys.executable, *sys.argv])]
+    commands = [shown([sys.executable, *sys.argv], {})]
     data = dataset(args, commands)
     observed = count_messages(data)[TRANSITIONS_TOPIC]
 
@@ -523,7 +538,8 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="ctdg-compare-") as work:
         work = Path(work)
         commands_of = {backend: ctdg_infer_command(backend, args, data, work) for backend in backends}
-        commands += [shlex.join(command) for command in commands_of.values()]
+        placeholders = {str(data): "DATA", str(work / "ctdg-infer.augmented.mcap"): "OUT"}
+        commands += [shown(command, placeholders) for command in commands_of.values()]
         for round in range(args.repeats):
             print(f"round {round + 1} of {args.repeats}", file=sys.stderr)
             for model_class in (OrtModel, TorchModel):

@@ -1,5 +1,6 @@
 """benches/compare.py's smoke run: every pipeline of the side-by-side comparison runs on a small
-dataset and writes the same augmented transitions, and the report names each one."""
+dataset and writes the same augmented transitions, and the report names each one, with commands
+that name no folder of this machine."""
 
 from __future__ import annotations
 
@@ -21,3 +22,6 @@ def test_compare_smoke_runs_every_pipeline(dataset_path, tmp_path):
                      "ctdg-infer augment --backend dense", "ctdg-infer augment --backend ort-cpu"):
         assert f"| {pipeline} |" in written, written
     assert "torch replay matches onnxruntime" in run.stderr
+    for folder in (REPO, tmp_path, dataset_path.parent, ctdg_infer().parent):
+        assert str(folder) not in written, f"the report names {folder}:\n{written}"
+    assert "augment models/acrobot/s-ctdg.onnx DATA -o OUT" in written, written
