@@ -320,11 +320,10 @@ fn dense_avx2_fma(x: &[f32], weight: &[f32], bias: &[f32], y: &mut Vec<f32>) {
 }
 
 /// The outputs are summed in blocks held in registers across all inputs, so only W is read in
-/// the loop, front to back. Every row of W is read, zero input or not: a ReLU zeroes only 9 % (TD3
-/// actor) to 21 % (D3QN) of the inputs of the shipped policies' 128-wide layers, and skipping
-/// those rows, after a compaction of the nonzero inputs, made the TD3 actor slower: 2.9 µs
-/// against 2.0 µs for this stream, which the prefetcher keeps ahead of and which leaves the call
-/// bound by the FMA unit (benches/RESULTS.md). `FUSED` multiplies and adds in one rounding
+/// the loop, front to back. Every row of W is read, zero input or not: a ReLU zeroes too few of a
+/// policy's inputs for skipping their rows to pay for compacting the nonzero ones, and the whole
+/// stream is what the prefetcher keeps ahead of, leaving the call bound by the FMA unit
+/// (benches/RESULTS.md, "Policies"). `FUSED` multiplies and adds in one rounding
 /// (`mul_add`, one instruction only where FMA is enabled). `WIDE` (16 lanes) keeps twice the
 /// sums of the 64- and 32-output blocks, since each then fills half the registers it does on 8
 /// lanes, and the FMA latency needs as many chains in flight.
@@ -406,8 +405,8 @@ fn block<const B: usize, const C: usize, const FUSED: bool>(x: &[f32], panel: &[
 }
 
 /// tanh as a 13/6 rational function of x on [-7.9, 7.9] (Eigen's `ptanh_float`; beyond, tanh
-/// is ±1 in float32), within 5e-7 of libm's `tanhf` (4 ulp near ±1): `tanhf` goes through
-/// `expm1f` and took about 5 % of a TD3 call for its 6 outputs. NaN stays NaN.
+/// is ±1 in float32), within 5e-7 of libm's `tanhf` (4 ulp near ±1), which goes through
+/// `expm1f` and is a visible part of a TD3 actor's call. NaN stays NaN.
 fn tanh(x: f32) -> f32 {
     const ALPHA: [f32; 7] = [
         4.893_524_6e-3,

@@ -249,11 +249,11 @@ fn contained<T>(lower: impl FnOnce() -> std::result::Result<T, String>) -> std::
 /// AVX-512 Xeon, an AVX2 EPYC, AVX-512 EPYCs of Zen 4 and Zen 5):
 /// 1. ONNX Runtime on CUDA, when its provider registers;
 /// 2. the dense engines, where they keep up with ONNX Runtime's CPU provider or outrun it: one
-///    row at a time through a chain of dense layers (a policy in a controller: 5 to 10 times
-///    faster on the Xeon and the AVX2 EPYC), and, on a CPU with AVX2 + FMA or AVX-512, batches of a graph the batched engine
-///    lowers whose products are wide ([`WIDE_PRODUCTS`]: the counterfactual models' 256- and
-///    512-wide trunks) and whose runs are large ([`dense_from_rows`]: 2 048 rows with AVX-512, 4 096
-///    with AVX2) or of a size not known;
+///    row at a time through a chain of dense layers (a policy in a controller, where the
+///    provider's per-call cost dominates), and, on a CPU with AVX2 + FMA or AVX-512, batches of
+///    a graph the batched engine lowers whose products are wide ([`WIDE_PRODUCTS`]: the
+///    counterfactual models' 256- and 512-wide trunks) and whose runs are large
+///    ([`dense_from_rows`]: 2 048 rows with AVX-512, 4 096 with AVX2) or of a size not known;
 /// 3. ONNX Runtime's CPU provider, when the library is found;
 /// 4. the dense engines, for any graph of dense layers;
 /// 5. tract.
@@ -289,18 +289,16 @@ fn auto(model: &ModelInfo, options: &BackendOptions) -> Result<Selection> {
 
 /// The mean output width of a graph's matrix products (weighted by their multiply-adds) from
 /// which the batched dense engine keeps up with ONNX Runtime's CPU provider at `augment`'s batch
-/// of 4096 rows: there the shipped counterfactual models (products 364 to 461 wide) ran 1.2 to
-/// 1.4 times as fast with AVX-512 and 1.0 to 1.2 times with AVX2, the policies (about 120) 0.8
-/// to 1.5 times from run to run.
+/// of 4096 rows: the counterfactual models' trunks are well above it and ran ahead on every CPU
+/// class measured; the policies' 128-wide layers are below it, where the lead changed from run
+/// to run (benches/RESULTS.md, 2026-12-16, later).
 pub const WIDE_PRODUCTS: f64 = 256.0;
 
 /// The rows a run needs from which the batched dense engine keeps up with ONNX Runtime's CPU
-/// provider, by the kernels the CPU runs (benches/RESULTS.md). At 512 rows the provider led or
-/// was level on the shipped counterfactual models on all four CPU classes measured (dense /
-/// provider 0.70 to 1.01). With AVX-512 the dense engine was level or ahead from 2 048 rows
-/// (1.01 to 1.06 on Zen 5). With AVX2 alone (Zen 3) the provider still led at 2 048 in 14 of
-/// 18 runs (0.92 to 1.14) and the two were level at 3 072 (0.94 to 1.05); at 4 096 the dense
-/// engine led on the S-CTDGs in every run (1.02 to 1.36), the Ant WRe-CTDG level (0.91 to 1.19).
+/// provider, by the kernels the CPU runs. Below them the provider led or was level on the
+/// shipped counterfactual models: its kernels reach their speed on fewer rows. AVX2's half-width
+/// registers need twice the rows for the dense engine to catch up (benches/RESULTS.md:
+/// 2026-12-21 for AVX2, 2026-12-20, later, for AVX-512).
 pub fn dense_from_rows(kernel: dense::Kernel) -> usize {
     match kernel {
         dense::Kernel::Avx512 => 2048,
