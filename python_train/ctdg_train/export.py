@@ -109,7 +109,7 @@ class Greedy(nn.Module):
 
 
 # A controller calls a policy on one state at a time, where each graph node costs an
-# interpreter step (about 1 µs) and the arithmetic almost nothing. The policies are therefore
+# interpreter step and the arithmetic almost nothing. The policies are therefore
 # exported with their affine steps folded into the neighbouring linear layers: the same
 # function, fewer nodes. The torch modules they come from stay the reference of the parity check.
 
