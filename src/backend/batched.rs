@@ -12,6 +12,7 @@
 //! `Div` with a constant or of two computed values, `Min`/`Max`, `Slice` and `Concat` past the
 //! batch axis, and the `Reshape`/`Flatten`/`Unsqueeze`/`Squeeze`/`Identity` that only relabel
 //! a row. Anything else is refused with the reason, and tract runs the graph instead.
+//! Products of the same value, such as a model's heads, are then merged into one.
 //!
 //! ```no_run
 //! use ctdg_infer::backend::{batched::BatchedEngine, Engine, Input, Output};
@@ -104,6 +105,11 @@ impl Packed {
             }
         }
         Packed { k, n, nr, data, start }
+    }
+
+    /// W[i][j].
+    fn at(&self, i: usize, j: usize) -> f32 {
+        self.panel(j / self.nr)[i * self.nr + j % self.nr]
     }
 
     fn panel(&self, p: usize) -> &[f32] {
@@ -251,21 +257,10 @@ impl BatchedEngine {
             return Err("the graph has no float output".into());
         }
         let Lowering { ops, widths, .. } = lowering;
-        // Back from the outputs: only what they need is computed.
         let n_in = inputs.len();
-        let mut needed = vec![false; ops.len()];
-        let mut stack: Vec<usize> = outputs.iter().map(|(_, v)| v.id).collect();
-        while let Some(id) = stack.pop() {
-            if id < n_in || needed[id - n_in] {
-                continue;
-            }
-            needed[id - n_in] = true;
-            match &ops[id - n_in] {
-                Op::Affine { x, .. } | Op::Unary { x, .. } | Op::Gather { x, .. } => stack.push(*x),
-                Op::Binary { a, b, .. } => stack.extend([*a, *b]),
-                Op::Concat { parts } | Op::Dense { parts, .. } => stack.extend(parts),
-            }
-        }
+        let mut outputs = outputs;
+        let (ops, widths) = merge_heads(ops, widths, n_in, kernel.tile().1, &mut outputs);
+        let needed = needed(&ops, n_in, &outputs);
         let scratch = (0..threads.max(1)).map(|_| Scratch::default()).collect();
         let macs_per_row = ops
             .iter()
@@ -509,6 +504,114 @@ impl Lowering<'_> {
             }
             other => Err(format!("{other} is not an op this engine has")),
         }
+    }
+}
+
+/// Which ops the outputs need, back from them: only those are computed.
+fn needed(ops: &[Op], n_in: usize, outputs: &[(String, Value)]) -> Vec<bool> {
+    let mut needed = vec![false; ops.len()];
+    let mut stack: Vec<usize> = outputs.iter().map(|(_, v)| v.id).collect();
+    while let Some(id) = stack.pop() {
+        if id < n_in || needed[id - n_in] {
+            continue;
+        }
+        needed[id - n_in] = true;
+        stack.extend(ops[id - n_in].reads());
+    }
+    needed
+}
+
+/// Products of the same parts merged into one, of which each takes its columns (a `Gather`):
+/// the heads of a counterfactual model (the next state's and the reward's, read off the same
+/// trunk) are a few columns each, and would each fill whole panels of `nr` columns of the
+/// microkernel's tile. Merged only where that takes fewer panels, and only products the
+/// outputs need. Each column's sum is computed as before, so the outputs do not change.
+fn merge_heads(ops: Vec<Op>, widths: Vec<usize>, n_in: usize, nr: usize, outputs: &mut [(String, Value)]) -> (Vec<Op>, Vec<usize>) {
+    let needed = needed(&ops, n_in, outputs);
+    // The needed products, grouped by what they read.
+    let product = |i: usize| match &ops[i] {
+        Op::Dense { parts, relu, .. } if needed[i] => Some((parts, *relu)),
+        _ => None,
+    };
+    let mut groups: Vec<Vec<usize>> = Vec::new();
+    for i in 0..ops.len() {
+        let Some(reads) = product(i) else { continue };
+        match groups.iter_mut().find(|g| product(g[0]) == Some(reads)) {
+            Some(group) => group.push(i),
+            None => groups.push(vec![i]),
+        }
+    }
+    let n = |i: usize| widths[n_in + i];
+    let merged: Vec<Vec<usize>> = groups
+        .into_iter()
+        .filter(|m| m.iter().map(|&i| n(i).div_ceil(nr)).sum::<usize>() > m.iter().map(|&i| n(i)).sum::<usize>().div_ceil(nr))
+        .collect();
+    if merged.is_empty() {
+        return (ops, widths);
+    }
+    // The ops again in order, each merged product where its first member was, and a Gather
+    // of its columns for every member.
+    let (mut new_ops, mut new_widths) = (Vec::with_capacity(ops.len() + merged.len()), widths[..n_in].to_vec());
+    let mut id_of: Vec<usize> = (0..n_in).collect();
+    let mut product_of: Vec<Option<(usize, usize)>> = vec![None; ops.len()];
+    let mut ops: Vec<Option<Op>> = ops.into_iter().map(Some).collect();
+    for i in 0..ops.len() {
+        if let Some(group) = merged.iter().find(|m| m[0] == i) {
+            let members: Vec<Op> = group.iter().map(|&m| ops[m].take().expect("each op is taken once")).collect();
+            let Some(Op::Dense { parts, relu, .. }) = members.first() else { unreachable!("products were grouped") };
+            let (parts, relu) = (parts.iter().map(|&p| id_of[p]).collect(), *relu);
+            let heads: Vec<(&Packed, &[f32])> = members
+                .iter()
+                .map(|op| match op {
+                    Op::Dense { weight, bias, .. } => (weight, &bias[..weight.n]),
+                    _ => unreachable!("products were grouped"),
+                })
+                .collect();
+            let k = heads[0].0.k;
+            let columns: Vec<(usize, usize)> = heads.iter().enumerate().flat_map(|(h, (w, _))| (0..w.n).map(move |j| (h, j))).collect();
+            let weight = Packed::new(k, columns.len(), nr, |i, c| heads[columns[c].0].0.at(i, columns[c].1));
+            let mut bias: Vec<f32> = heads.iter().flat_map(|(_, b)| b.iter().copied()).collect();
+            bias.resize(columns.len().next_multiple_of(nr), 0.0);
+            new_widths.push(columns.len());
+            new_ops.push(Op::Dense { parts, weight, bias, relu });
+            let mut from = 0;
+            for &m in group {
+                product_of[m] = Some((new_widths.len() - 1, from));
+                from += n(m);
+            }
+        }
+        let op = match product_of[i] {
+            Some((product, from)) => Op::Gather { x: product, columns: (from..from + n(i)).collect() },
+            None => ops[i].take().expect("each op is taken once").remapped(&id_of),
+        };
+        new_widths.push(n(i));
+        new_ops.push(op);
+        id_of.push(new_widths.len() - 1);
+    }
+    for (_, value) in outputs.iter_mut() {
+        value.id = id_of[value.id];
+    }
+    (new_ops, new_widths)
+}
+
+impl Op {
+    /// The values it reads.
+    fn reads(&self) -> Vec<usize> {
+        match self {
+            Op::Affine { x, .. } | Op::Unary { x, .. } | Op::Gather { x, .. } => vec![*x],
+            Op::Binary { a, b, .. } => vec![*a, *b],
+            Op::Concat { parts } | Op::Dense { parts, .. } => parts.clone(),
+        }
+    }
+
+    /// The op reading `id_of[v]` wherever it read value `v`.
+    fn remapped(mut self, id_of: &[usize]) -> Op {
+        match &mut self {
+            Op::Affine { x, .. } | Op::Unary { x, .. } | Op::Gather { x, .. } => *x = id_of[*x],
+            Op::Binary { a, b, .. } => (*a, *b) = (id_of[*a], id_of[*b]),
+            Op::Concat { parts } | Op::Dense { parts, .. } => parts.iter_mut().for_each(|p| *p = id_of[*p]),
+        }
+        self
     }
 }
 
@@ -1289,6 +1392,25 @@ mod tests {
                     }
                 }
             }
+        }
+    }
+
+    /// The S-CTDG's two heads (the next state's 6 columns and the reward's 1) read the same
+    /// trunk and become one product of one panel; the trunk's products stay as they were.
+    #[test]
+    fn heads_over_the_same_trunk_are_one_product() {
+        let info = ModelInfo::read(&repo("models/acrobot/s-ctdg.onnx")).unwrap();
+        for kernel in Kernel::available() {
+            let engine = BatchedEngine::lower_with(&info, &[], 1, kernel).unwrap();
+            let products: Vec<usize> = engine
+                .ops
+                .iter()
+                .filter_map(|op| match op {
+                    Op::Dense { weight, .. } => Some(weight.n),
+                    _ => None,
+                })
+                .collect();
+            assert_eq!(products, [512, 512, 512, 256, 7], "{kernel:?}");
         }
     }
 
