@@ -9,12 +9,16 @@
 //!   and FMA), the clock from cpuid leaf 0x16 or, where a hypervisor leaves it empty, the
 //!   kernel's `cpu MHz`, and the FMA units per core from a short probe of independent FMAs at
 //!   that width, rounded to a whole unit. No engine can exceed it.
-//! - [`ceiling`], the best measured: a one-node ONNX graph, `y = x · W` with x [4096, 1024]
-//!   and W [1024, 1024] (8.6 GFLOP a run), is written to a temporary file and run on every
-//!   CPU backend available for [`CEILING_SECONDS`], then once in every turn of the models'
-//!   runs ([`Reference`]); each backend's GFLOP/s in its fastest run is kept. A model's rate
-//!   is its mean over many runs: on a VM whose host's load drifts for seconds at a time, the
-//!   product's mean over one stretch could land in a slow one and put a model above it.
+//! - [`ceiling`], the best measured: an ONNX graph of matrix products, `y = x · W_1 ··· W_8`
+//!   with x [4096, 512] and each W [512, 512] (17.2 GFLOP a run), is written to a temporary
+//!   file and run on every CPU backend available for [`CEILING_SECONDS`], then once in every
+//!   turn of the models' runs ([`Reference`]); each backend's GFLOP/s in its fastest run is
+//!   kept. A model's rate is its mean over many runs: on a VM whose host's load drifts for
+//!   seconds at a time, the product's mean over one stretch could land in a slow one and put a
+//!   model above it. The products are a chain of the counterfactual models' trunk width, not
+//!   one product: an engine that runs a chain block of rows by block keeps the values between
+//!   its products in cache, as it does in a model, where one product alone streams its input
+//!   and output through memory, and a model could outrun it.
 //!
 //! [`measure`] times one backend; [`compare`] times several at one batch size in turns, which
 //! the command uses, so that the figures it prints side by side were taken alike.
@@ -44,7 +48,9 @@ use crate::{
 /// Seconds each backend spends on the ceiling's matrix product.
 pub const CEILING_SECONDS: f64 = 1.5;
 const CEILING_M: usize = 4096;
-const CEILING_K: usize = 1024;
+const CEILING_K: usize = 512;
+/// Products in the ceiling's chain.
+const CEILING_DEPTH: usize = 8;
 
 /// The measured float32 GEMM ceiling: the best backend's fastest run of the product.
 #[derive(Debug, Clone, Serialize)]
@@ -259,8 +265,10 @@ mod probe {
     }
 }
 
-/// The ceiling's graph, `y [batch, K] = x [batch, K] · W [K, K]`, as ONNX bytes; W is fixed
-/// pseudo-random data so no kernel can take a shortcut on zeros.
+/// The ceiling's graph, `y [batch, K] = x [batch, K] · W_1 ··· W_DEPTH`, each W [K, K], as
+/// ONNX bytes. The Ws are distinct, as a model's layers are, and fixed pseudo-random data of
+/// variance 1 / K, so that no kernel can take a shortcut on zeros and the values keep their
+/// scale from product to product.
 fn matmul_model() -> Vec<u8> {
     use crate::onnx::pb;
     let value = |name: &str| pb::ValueInfoProto {
@@ -278,27 +286,39 @@ fn matmul_model() -> Vec<u8> {
         }),
     };
     let mut seed = 0x2545_F491_4F6C_DD1Du64;
-    let raw: Vec<u8> = (0..CEILING_K * CEILING_K)
-        .flat_map(|_| {
-            seed ^= seed << 13;
-            seed ^= seed >> 7;
-            seed ^= seed << 17;
-            ((seed >> 40) as f32 / (1u64 << 24) as f32 - 0.5).to_le_bytes()
-        })
-        .collect();
+    let scale = (12.0 / CEILING_K as f32).sqrt();
+    let mut weight = |name: String| pb::TensorProto {
+        dims: vec![CEILING_K as i64, CEILING_K as i64],
+        data_type: 1,
+        name,
+        raw_data: (0..CEILING_K * CEILING_K)
+            .flat_map(|_| {
+                seed ^= seed << 13;
+                seed ^= seed >> 7;
+                seed ^= seed << 17;
+                (((seed >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * scale).to_le_bytes()
+            })
+            .collect(),
+        ..Default::default()
+    };
+    let name = |i: usize| match i {
+        0 => "x".to_string(),
+        i if i == CEILING_DEPTH => "y".to_string(),
+        i => format!("h{i}"),
+    };
+    let node = |i: usize| pb::NodeProto {
+        input: vec![name(i), format!("w{i}")],
+        output: vec![name(i + 1)],
+        op_type: "MatMul".into(),
+        ..Default::default()
+    };
     let model = pb::ModelProto {
         ir_version: 8,
         producer_name: "ctdg-infer bench".into(),
         graph: Some(pb::GraphProto {
-            node: vec![pb::NodeProto { input: vec!["x".into(), "w".into()], output: vec!["y".into()], op_type: "MatMul".into(), ..Default::default() }],
+            node: (0..CEILING_DEPTH).map(node).collect(),
             name: "gemm-ceiling".into(),
-            initializer: vec![pb::TensorProto {
-                dims: vec![CEILING_K as i64, CEILING_K as i64],
-                data_type: 1,
-                name: "w".into(),
-                raw_data: raw,
-                ..Default::default()
-            }],
+            initializer: (0..CEILING_DEPTH).map(|i| weight(format!("w{i}"))).collect(),
             input: vec![value("x")],
             output: vec![value("y")],
             value_info: Vec::new(),
@@ -359,7 +379,7 @@ impl Reference {
             .collect();
         let (best, gflops) = per_backend.iter().copied().max_by(|a, b| a.1.total_cmp(&b.1)).expect("a reference has a backend");
         let how = format!(
-            "float32 GFLOP/s in the fastest run of {} on y = x·W, x [{CEILING_M}, {CEILING_K}], W [{CEILING_K}, {CEILING_K}], {} thread(s), {CEILING_SECONDS} s each and one run in every turn of the model's",
+            "float32 GFLOP/s in the fastest run of {} on y = x·W_1···W_{CEILING_DEPTH}, x [{CEILING_M}, {CEILING_K}], each W [{CEILING_K}, {CEILING_K}], {} thread(s), {CEILING_SECONDS} s each and one run in every turn of the model's",
             per_backend.iter().map(|(b, g)| format!("{b} {g:.1}")).collect::<Vec<_>>().join(", "),
             self.threads,
         );
@@ -538,7 +558,7 @@ mod tests {
         assert_eq!(times.len(), before + TURNS);
         let fastest = times.iter().copied().fold(f64::INFINITY, f64::min);
         let ceiling = reference.ceiling();
-        let expected = 2.0 * (CEILING_M * CEILING_K * CEILING_K) as f64 / fastest * 1e-9;
+        let expected = 2.0 * (CEILING_DEPTH * CEILING_M * CEILING_K * CEILING_K) as f64 / fastest * 1e-9;
         assert!((ceiling.gflops - expected).abs() < 1e-9 * expected, "{} against {expected}", ceiling.gflops);
         assert_eq!(ceiling.best, "dense");
     }
