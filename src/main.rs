@@ -185,7 +185,14 @@ fn run(cli: Cli) -> Result<()> {
             dataset.spec.check_model(&spec)?;
             CounterfactualModel::check(&info, &spec)?;
             let rows = Some(options.rows(&dataset));
-            let backend_options = BackendOptions { ort_lib: flags.ort_lib, threads: flags.threads, fixed_batch: None, rows, outputs: Vec::new() };
+            let backend_options = BackendOptions {
+                ort_lib: flags.ort_lib,
+                threads: flags.threads,
+                fixed_batch: None,
+                rows,
+                yield_between_runs: true,
+                outputs: Vec::new(),
+            };
             let selection = backend::open(flags.backend, &info, &backend_options)?;
             note(format_args!("backend: {}", selection.reason));
             let mut model = CounterfactualModel::new(info, spec, selection.engine)?;
@@ -206,7 +213,7 @@ fn run(cli: Cli) -> Result<()> {
             )?;
         }
         Command::Bench { model, batch, backend, seconds, json, ort_lib, threads } => {
-            let options = BackendOptions { ort_lib, threads, fixed_batch: None, rows: None, outputs: Vec::new() };
+            let options = BackendOptions { ort_lib, threads, ..BackendOptions::default() };
             let info = ModelInfo::read(&model)?;
             let all = backend == "all";
             let choices: Vec<BackendChoice> = if all {
@@ -289,7 +296,7 @@ fn run(cli: Cli) -> Result<()> {
             }
         }
         Command::Eval { policy, data, env, episodes, parallel, seed, noise, json, backend, ort_lib, threads } => {
-            let options = BackendOptions { ort_lib, threads: threads.or(Some(1)), fixed_batch: None, rows: None, outputs: Vec::new() };
+            let options = BackendOptions { ort_lib, threads: threads.or(Some(1)), ..BackendOptions::default() };
             let mut policy = Policy::load_with(&policy, backend, &options)?;
             if let Some(data) = data {
                 let dataset = Dataset::open(&data)?;

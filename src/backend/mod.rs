@@ -137,6 +137,11 @@ pub struct BackendOptions {
     /// `None`: not known. `auto` reads it: the batched dense engine outruns ONNX Runtime's CPU
     /// provider on large batches only ([`dense_from_rows`]).
     pub rows: Option<usize>,
+    /// Other threads of the process need the cores between the engine's runs (`augment`'s
+    /// reader and writer): ONNX Runtime's workers then sleep as soon as a run is done instead
+    /// of spinning for the next one. Waking them costs a run some microseconds, which a
+    /// controller's runs of a few rows would feel and `augment`'s batches do not.
+    pub yield_between_runs: bool,
     /// Compute only these graph outputs (empty: all of them). tract then drops the nodes that
     /// feed nothing else from its plan, such as D3QN's argmax when the caller takes the
     /// Q-values; ONNX Runtime computes only the outputs a run asks for in any case.

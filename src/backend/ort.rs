@@ -163,6 +163,7 @@ impl OrtEngine {
         // Each step fails on its own, so the reason names what is missing.
         let builder = Session::builder(&runtime.environment)
             .and_then(|b| Ok(b.with_intra_threads(options.threads.unwrap_or_else(super::cores))?))
+            .and_then(|b| Ok(b.with_intra_op_spinning(!options.yield_between_runs)?))
             .and_then(|b| match options.fixed_batch {
                 Some(n) => Ok(b.with_dimension_override("batch", n as i64)?),
                 None => Ok(b),

@@ -381,6 +381,7 @@ fn augment<'py>(
             dataset.spec.check_model(&spec)?;
             CounterfactualModel::check(&info, &spec)?;
             backend_options.rows = Some(options.rows(&dataset));
+            backend_options.yield_between_runs = true;
             let selection = backend::open(choice, &info, &backend_options)?;
             let mut model = CounterfactualModel::new(info, spec, selection.engine)?;
             Ok((ctdg_infer::augment::augment(&dataset, &mut model, &options)?, selection.reason))
