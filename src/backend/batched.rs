@@ -529,14 +529,14 @@ fn needed(ops: &[Op], n_in: usize, outputs: &[(String, Value)]) -> Vec<bool> {
 fn merge_heads(ops: Vec<Op>, widths: Vec<usize>, n_in: usize, nr: usize, outputs: &mut [(String, Value)]) -> (Vec<Op>, Vec<usize>) {
     let needed = needed(&ops, n_in, outputs);
     // The needed products, grouped by what they read.
-    let product = |i: usize| match &ops[i] {
+    let reads = |i: usize| match &ops[i] {
         Op::Dense { parts, relu, .. } if needed[i] => Some((parts, *relu)),
         _ => None,
     };
     let mut groups: Vec<Vec<usize>> = Vec::new();
     for i in 0..ops.len() {
-        let Some(reads) = product(i) else { continue };
-        match groups.iter_mut().find(|g| product(g[0]) == Some(reads)) {
+        let Some(these) = reads(i) else { continue };
+        match groups.iter_mut().find(|g| reads(g[0]) == Some(these)) {
             Some(group) => group.push(i),
             None => groups.push(vec![i]),
         }

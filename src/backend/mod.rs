@@ -301,8 +301,8 @@ pub const WIDE_PRODUCTS: f64 = 256.0;
 
 /// The rows a run needs from which the batched dense engine keeps up with ONNX Runtime's CPU
 /// provider, by the kernels the CPU runs. Below them the provider led or was level on the
-/// shipped counterfactual models: its kernels reach their speed on fewer rows. AVX2's half-width
-/// registers need twice the rows for the dense engine to catch up (benches/RESULTS.md:
+/// shipped counterfactual models: its kernels reach their speed on fewer rows. With AVX2's
+/// half-width registers the dense engine needed twice the rows to catch up (benches/RESULTS.md:
 /// 2026-12-21 for AVX2, 2026-12-20, later, for AVX-512).
 pub fn dense_from_rows(kernel: dense::Kernel) -> usize {
     match kernel {
