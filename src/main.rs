@@ -185,14 +185,8 @@ fn run(cli: Cli) -> Result<()> {
             dataset.spec.check_model(&spec)?;
             CounterfactualModel::check(&info, &spec)?;
             let rows = Some(options.rows(&dataset));
-            let backend_options = BackendOptions {
-                ort_lib: flags.ort_lib,
-                threads: flags.threads,
-                fixed_batch: None,
-                rows,
-                yield_between_runs: true,
-                outputs: Vec::new(),
-            };
+            let backend_options =
+                BackendOptions { ort_lib: flags.ort_lib, threads: flags.threads, rows, yield_between_runs: true, ..BackendOptions::default() };
             let selection = backend::open(flags.backend, &info, &backend_options)?;
             note(format_args!("backend: {}", selection.reason));
             let mut model = CounterfactualModel::new(info, spec, selection.engine)?;
