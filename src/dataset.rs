@@ -733,7 +733,7 @@ impl OutputFile {
             .compression(Some(mcap::Compression::Lz4))
             .profile(profile)
             .library(concat!("ctdg-infer/", env!("CARGO_PKG_VERSION")))
-            .create(BufWriter::with_capacity(1 << 20, Writeback::new(file)))
+            .create(BufWriter::with_capacity(WRITEBACK_BYTES as usize, Writeback::new(file)))
             .map_err(|e| output.write_error(e))?;
         output.writer = Some(writer);
         Ok(output)
@@ -931,7 +931,6 @@ pub fn encode_into(message: &impl prost::Message, buffer: &mut Vec<u8>) {
     buffer.clear();
     message.encode(buffer).expect("a Vec grows as needed");
 }
-
 
 #[cfg(test)]
 mod tests {
