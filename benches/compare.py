@@ -395,9 +395,20 @@ def ctdg_infer_bench(args, rows: int, commands: list[str]) -> list[tuple[str, fl
     if result.returncode != 0:
         return [(name, None, f"failed: {result.stderr.strip()}")]
     report = json.loads(result.stdout)
-    measured = [(f"ctdg-infer bench --backend {r['measurement']['backend']}", r["measurement"]["rows_per_second"],
-                 f"{100 * r['share_of_peak']:.0f}% of the {report['peak']['gflops']:.1f} GFLOP/s peak it computed, "
-                 f"{100 * r['share_of_ceiling']:.0f}% of the best MatMul it measured ({report['ceiling']['gflops']:.1f} GFLOP/s)")
+
+    def shares(r: dict) -> str:
+        # `bench` gives no share where it has none: a GPU's rows, a model whose FLOPs are not
+        # counted, or a peak whose clock is unknown.
+        of_peak, of_ceiling = r["share_of_peak"], r["share_of_ceiling"]
+        if r["measurement"]["backend"] == "ort-cuda":
+            return "on the GPU: no share of the CPU's peak or best MatMul"
+        if of_ceiling is None:
+            return "FLOPs not counted"
+        peak = (f"{100 * of_peak:.0f}% of the {report['peak']['gflops']:.1f} GFLOP/s peak it computed"
+                if of_peak is not None else "no computed peak (the clock is unknown)")
+        return f"{peak}, {100 * of_ceiling:.0f}% of the best MatMul it measured ({report['ceiling']['gflops']:.1f} GFLOP/s)"
+
+    measured = [(f"ctdg-infer bench --backend {r['measurement']['backend']}", r["measurement"]["rows_per_second"], shares(r))
                 for r in report["results"]]
     # A reason may name the ONNX Runtime library by its path: the repository's, as relative.
     return measured + [(name, None, f"skipped {why.replace(f'{ROOT}/', '')}") for why in report["skipped"]]

@@ -81,11 +81,23 @@ impl AugmentOptions {
         AugmentOptions { output, factor: 4, seed: 0, batch: 4096, progress: false, frame_cache: DEFAULT_FRAME_CACHE }
     }
 
-    /// The rows of this job's largest model run on `dataset`: the batch, or every
-    /// counterfactual where they are fewer ([`BackendOptions::rows`](crate::backend::BackendOptions::rows)).
+    /// The rows of this job's largest model run on `dataset`: a batch ([`AugmentOptions::rows_per_batch`]),
+    /// or every counterfactual where they are fewer ([`BackendOptions::rows`](crate::backend::BackendOptions::rows)).
     pub fn rows(&self, dataset: &Dataset) -> usize {
         let counterfactuals = dataset.transitions.saturating_mul(u64::from(self.factor.saturating_sub(1)));
-        self.batch.min(usize::try_from(counterfactuals).unwrap_or(usize::MAX))
+        self.rows_per_batch(&dataset.spec).min(usize::try_from(counterfactuals).unwrap_or(usize::MAX))
+    }
+
+    /// The rows of a whole batch for experience of `spec`: `batch`, fewer where their model
+    /// inputs and outputs would take more than `BATCH_BYTES` (image states).
+    pub fn rows_per_batch(&self, spec: &Spec) -> usize {
+        let frame_len = match spec.state {
+            StateShape::Numeric { dim } => dim,
+            StateShape::Image { channels, height, width } => channels * height * width,
+        };
+        // A row: N_S + 1 frames in, one out, the actions, the reward and termination.
+        let row_bytes = 4 * ((spec.stack_len + 2) * frame_len + 2 * spec.action_width() + 2);
+        self.batch.min((BATCH_BYTES / row_bytes).max(1))
     }
 }
 
@@ -135,9 +147,7 @@ fn draw_actions(
                 let k = draws.below(n - 1);
                 let k = if k >= observed { k + 1 } else { k };
                 indices.push(k);
-                let at = model_input.len();
-                model_input.resize(at + n as usize, 0.0);
-                model_input[at + k as usize] = 1.0;
+                push_one_hot(n, k, model_input);
             }
             ActionSpace::Box { dim, low, high } => {
                 model_input.extend((0..dim).map(|_| low + (high - low) * draws.uniform_f32()));
@@ -146,50 +156,21 @@ fn draw_actions(
     }
 }
 
-/// Checks one observed transition against the dataset's spec, whose numeric frames are `d`
-/// floats, and appends its action as the model sees it (one-hot, or the box values) to `action`.
-fn check_transition(t: &proto::Transition, spec: &Spec, d: usize, action: &mut Vec<f32>) -> Result<()> {
-    let bad = |why: String| Error::Data(format!("observed transition {}: {why}", t.index));
-    if let StateShape::Image { .. } = spec.state {
-        if !t.state.is_empty() || !t.next_frame.is_empty() || t.state_frames.len() != spec.stack_len {
-            return Err(bad(format!(
-                "an image state names stack_len {} frames in `state_frames` and has no numeric `state` or \
-                 `next_frame`; it has {} frame ids and {} and {} floats",
-                spec.stack_len,
-                t.state_frames.len(),
-                t.state.len(),
-                t.next_frame.len()
-            )));
-        }
-    } else if t.state.len() != spec.stack_len * d {
-        return Err(bad(format!(
-            "`state` has {} floats, the dataset declares stack_len {} x state_dim {d} = {}",
-            t.state.len(),
-            spec.stack_len,
-            spec.stack_len * d
-        )));
-    }
-    if spec.state.numeric_dim().is_some() && t.next_frame.len() != d {
-        return Err(bad(format!("`next_frame` has {} floats, state_dim is {d}", t.next_frame.len())));
-    }
-    if let Some(v) = t.state.iter().chain(&t.next_frame).find(|v| !v.is_finite()) {
-        return Err(bad(format!("its state holds the non-finite value {v}")));
-    }
+/// Appends action `k` of `n` as the model sees it: a one-hot vector (§2).
+fn push_one_hot(n: u32, k: u32, out: &mut Vec<f32>) {
+    let at = out.len();
+    out.resize(at + n as usize, 0.0);
+    out[at + k as usize] = 1.0;
+}
+
+/// Checks one observed transition, the file's `position`-th, against the dataset's spec
+/// ([`Spec::check_transition`]) and appends its action as the model sees it (one-hot, or the
+/// box values) to `action`.
+fn check_transition(t: &proto::Transition, spec: &Spec, position: u64, action: &mut Vec<f32>) -> Result<()> {
+    spec.check_transition(t, position)?;
     match spec.action_space {
-        ActionSpace::Discrete(n) => {
-            if t.discrete_action >= n {
-                return Err(bad(format!("`discrete_action` {} is outside discrete:{n}", t.discrete_action)));
-            }
-            let at = action.len();
-            action.resize(at + n as usize, 0.0);
-            action[at + t.discrete_action as usize] = 1.0;
-        }
-        ActionSpace::Box { dim, .. } => {
-            if t.action.len() != dim || t.action.iter().any(|v| !v.is_finite()) {
-                return Err(bad(format!("`action` is {:?}, the box has {dim} finite values", t.action)));
-            }
-            action.extend_from_slice(&t.action);
-        }
+        ActionSpace::Discrete(n) => push_one_hot(n, t.discrete_action, action),
+        ActionSpace::Box { .. } => action.extend_from_slice(&t.action),
     }
     Ok(())
 }
@@ -247,7 +228,7 @@ struct Slot {
     observed: Vec<Observed>,
     /// How many of `observed` are in use (the rest are kept for their buffers).
     used: usize,
-    /// Model inputs; its `action` and `cf_action` are filled row by row.
+    /// Model inputs, filled row by row.
     batch: Batch,
     /// Per counterfactual, in order: its row of `batch`, and its discrete action (empty for
     /// box spaces).
@@ -354,9 +335,8 @@ impl Pace {
 struct Reader<'a> {
     dataset: &'a Dataset,
     spec: Spec,
-    frame_len: usize,
-    /// Image states: the frames channel, the cache, a message to decode into, and the
-    /// transition's state and next frame as model inputs.
+    /// Image states: the frames channel, the cache, and the transition's state and next frame
+    /// as model inputs.
     frames: Option<FrameInput>,
     factor: u32,
     seed: u64,
@@ -469,7 +449,7 @@ impl Reader<'_> {
         full: &SyncSender<Result<Slot>>,
     ) -> Result<Option<Slot>> {
         self.action.clear();
-        check_transition(&self.current, &self.spec, self.frame_len, &mut self.action)?;
+        check_transition(&self.current, &self.spec, self.observed, &mut self.action)?;
         if let Some(frames) = self.frames.as_mut() {
             frames.assemble(&self.current)?;
         }
@@ -678,8 +658,7 @@ impl Writer {
                     let id = GENERATED_FRAME_IDS + self.written;
                     // Counterfactuals sharing a row each name a frame of their own (§1.4).
                     let image = CompressedImage::png(id, pngs[row].clone(), source.header.log_time);
-                    self.buffer.clear();
-                    image.encode(&mut self.buffer).expect("a Vec grows as needed");
+                    encode_into(&image, &mut self.buffer);
                     let header = MessageHeader {
                         channel_id: channel,
                         sequence: self.written as u32,
@@ -789,11 +768,7 @@ fn check_room(dataset: &Dataset, frame_len: usize, options: &AugmentOptions) -> 
     };
     let count = dataset.transitions.checked_mul(per).ok_or_else(too_many)?;
     let bytes = count.checked_mul(4 * floats).ok_or_else(too_many)?;
-    let dir = match options.output.parent() {
-        Some(p) if !p.as_os_str().is_empty() => p,
-        _ => std::path::Path::new("."),
-    };
-    if let Some(free) = free_bytes(dir) {
+    if let Some(free) = free_bytes(&crate::dataset::output_directory(&options.output)) {
         if bytes > free {
             return Err(Error::Usage(format!(
                 "--factor {} asks for {count} counterfactuals, at least {:.1} GB of output, and the filesystem of {} has {:.1} GB free; choose a smaller factor",
@@ -858,13 +833,28 @@ pub fn augment(dataset: &Dataset, model: &mut CounterfactualModel, options: &Aug
         StateShape::Image { channels, height, width } => Some(FrameShape { channels, height, width }),
         StateShape::Numeric { .. } => None,
     };
-    // Rows of model inputs and outputs: N_S + 1 frames in, one out, and the actions.
-    let row_bytes = 4 * ((spec.stack_len + 2) * frame_len + 2 * spec.action_width() + 2);
-    let rows_per_batch = options.batch.min((BATCH_BYTES / row_bytes).max(1));
+    let rows_per_batch = options.rows_per_batch(&spec);
+    let frames = match (shape, dataset.frames_channel) {
+        (Some(shape), Some(channel)) => Some(FrameInput {
+            channel,
+            cache: FrameCache::new(shape, options.frame_cache),
+            threads: backend::cores(),
+            state: Vec::new(),
+            next: Vec::new(),
+        }),
+        (Some(_), None) if dataset.transitions > 0 => {
+            return Err(Error::Contract(format!(
+                "{}: image states, and no `{}` channel holds their frames",
+                dataset.path.display(),
+                frames::FRAMES_TOPIC
+            )))
+        }
+        _ => None,
+    };
+    let ids = dataset.free_ids(if shape.is_some() { 2 } else { 1 })?;
 
     check_room(dataset, frame_len, options)?;
     let mut output = OutputFile::create(&options.output, &[&dataset.path, &model.info.path], &dataset.profile)?;
-    let ids = dataset.free_ids(if shape.is_some() { 2 } else { 1 })?;
     output.add_transition_channel(COUNTERFACTUALS_TOPIC, ids[0])?;
     if shape.is_some() {
         output.add_channel(COUNTERFACTUAL_FRAMES_TOPIC, FRAME_SCHEMA, FRAME_DESCRIPTORS, ids[1])?;
@@ -893,29 +883,11 @@ pub fn augment(dataset: &Dataset, model: &mut CounterfactualModel, options: &Aug
     } else {
         ProgressBar::hidden()
     };
-    let frames = match (shape, dataset.frames_channel) {
-        (Some(shape), Some(channel)) => Some(FrameInput {
-            channel,
-            cache: FrameCache::new(shape, options.frame_cache),
-            threads: backend::cores(),
-            state: Vec::new(),
-            next: Vec::new(),
-        }),
-        (Some(_), None) if dataset.transitions > 0 => {
-            return Err(Error::Contract(format!(
-                "{}: image states, and no `{}` channel holds their frames",
-                dataset.path.display(),
-                frames::FRAMES_TOPIC
-            )))
-        }
-        _ => None,
-    };
     // Rows are shared only where equal inputs give equal outcomes (the module documentation).
     let share = matches!(spec.action_space, ActionSpace::Discrete(n) if n <= MAX_SHARED_ACTIONS) && model.info.random_node.is_none();
     let mut reader = Reader {
         dataset,
         spec: spec.clone(),
-        frame_len,
         frames,
         factor: options.factor,
         seed: options.seed,
@@ -986,8 +958,10 @@ pub fn augment(dataset: &Dataset, model: &mut CounterfactualModel, options: &Aug
     progress.finish_and_clear();
     model_result?;
     let (mut output, counterfactuals) = written?;
-    if let Some(first_index) = first_bad {
-        return Err(Error::NonFinite { count: non_finite, first_index });
+    // Any slot with a non-finite value was left unwritten.
+    if non_finite > 0 {
+        // Each row of a batch is some counterfactual's, so its source is known.
+        return Err(Error::NonFinite { count: non_finite, first_index: first_bad.unwrap_or_default() });
     }
     let record: BTreeMap<String, String> = [
         ("format_version", FORMAT_VERSION.to_string()),

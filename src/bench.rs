@@ -8,8 +8,8 @@
 //!   vector lanes × 2 FLOPs. The lanes come from the instruction set (cpuid: AVX-512F, AVX2
 //!   and FMA), the clock from cpuid leaf 0x16 or, where a hypervisor leaves it empty, the
 //!   kernel's `cpu MHz`, and the FMA units per core from a short probe of independent FMAs at
-//!   that width, rounded to a whole unit. No engine can exceed it.
-//! - [`ceiling`], the best measured: an ONNX graph of matrix products, `y = x · W_1 ··· W_8`
+//!   that width, rounded to a whole unit. No engine on the CPU can exceed it.
+//! - [`Reference::ceiling`], the best measured: an ONNX graph of matrix products, `y = x · W_1 ··· W_8`
 //!   with x [4096, 512] and each W [512, 512] (17.2 GFLOP a run), is written to a temporary
 //!   file and run on every CPU backend available for [`CEILING_SECONDS`], then once in every
 //!   turn of the models' runs ([`Reference`]); each backend's GFLOP/s in its fastest run is
@@ -21,17 +21,20 @@
 //!   and output through memory, and a model could outrun it.
 //!
 //! [`measure`] times one backend; [`compare`] times several at one batch size in turns, which
-//! the command uses, so that the figures it prints side by side were taken alike.
+//! the command uses, so that the figures it prints side by side were taken alike; [`shares`]
+//! puts a figure against both references.
 //!
-//! ```no_run
+//! ```
 //! use ctdg_infer::{backend::{BackendChoice, BackendOptions}, bench, onnx::ModelInfo};
 //!
 //! let info = ModelInfo::read("models/acrobot/s-ctdg.onnx".as_ref())?;
 //! let options = BackendOptions::default();
-//! let ceiling = bench::ceiling(&[BackendChoice::Tract], &options)?;
-//! let row = bench::measure(&info, BackendChoice::Tract, &options, 4096, 2.0)?;
-//! println!("{:.0} rows/s, {:.0}% of {:.1} GFLOP/s", row.rows_per_second,
-//!          100.0 * row.gflops(info.flops_per_row) / ceiling.gflops, ceiling.gflops);
+//! let peak = bench::peak(2);
+//! let ceiling = bench::Reference::measure(&[BackendChoice::Dense], &options)?.ceiling();
+//! let row = bench::measure(&info, BackendChoice::Dense, &options, 512, 0.2)?;
+//! let (of_peak, of_ceiling) = bench::shares(&row, info.flops_per_row, &peak, &ceiling);
+//! // A share of the peak where the clock is known; both none for a GPU's rows.
+//! println!("{:.0} rows/s, {of_peak:?} of the peak, {of_ceiling:?} of the best MatMul", row.rows_per_second);
 //! # Ok::<(), ctdg_infer::Error>(())
 //! ```
 use std::time::{Duration, Instant};
@@ -81,6 +84,22 @@ impl Measurement {
     pub fn gflops(&self, flops_per_row: u64) -> f64 {
         self.rows_per_second * flops_per_row as f64 * 1e-9
     }
+
+    /// Whether the rows ran on a GPU, whose rate is no share of the CPU's references.
+    pub fn on_gpu(&self) -> bool {
+        self.backend == "ort-cuda"
+    }
+}
+
+/// `m`'s GFLOP/s as shares of the peak and of the ceiling, both references of this CPU: none
+/// of the peak where the clock is unknown (the peak is then 0), and none of either for a GPU's
+/// rows or for a model whose FLOPs are not counted (`flops_per_row` 0).
+pub fn shares(m: &Measurement, flops_per_row: u64, peak: &Peak, ceiling: &Ceiling) -> (Option<f64>, Option<f64>) {
+    if m.on_gpu() || flops_per_row == 0 {
+        return (None, None);
+    }
+    let gflops = m.gflops(flops_per_row);
+    ((peak.gflops > 0.0).then(|| gflops / peak.gflops), Some(gflops / ceiling.gflops))
 }
 
 /// The theoretical float32 peak of the cores an engine runs on (see the module documentation).
@@ -123,7 +142,7 @@ pub fn peak(cores: usize) -> Peak {
 }
 
 /// The clock in MHz and where it was read: cpuid leaf 0x16's maximum, else the highest
-/// `cpu MHz` of `/proc/cpuinfo`; 0 when neither says.
+/// `cpu MHz` of `/proc/cpuinfo`; 0 when neither says, and the peak is then unknown.
 fn clock_mhz() -> (f64, &'static str) {
     #[cfg(target_arch = "x86_64")]
     {
@@ -145,7 +164,8 @@ fn clock_mhz() -> (f64, &'static str) {
                 .max_by(f64::total_cmp)
         })
         .unwrap_or(0.0);
-    (mhz, "/proc/cpuinfo (cpuid leaf 0x16 is empty)")
+    let from = if cfg!(target_arch = "x86_64") { "/proc/cpuinfo (cpuid leaf 0x16 is empty)" } else { "/proc/cpuinfo" };
+    (mhz, from)
 }
 
 /// The widest float32 FMA this CPU has, its lanes, and how many of those FMAs one core
@@ -352,16 +372,25 @@ impl Reference {
         let scratch = Scratch(std::env::temp_dir().join(format!("ctdg-gemm-ceiling-{}.onnx", std::process::id())));
         std::fs::write(&scratch.0, matmul_model()).map_err(Error::io(&scratch.0))?;
         let info = ModelInfo::read(&scratch.0)?;
-        let mut trials: Vec<Trial> = backends.iter().filter_map(|&choice| Trial::open(&info, choice, options, CEILING_M).ok()).collect();
+        let (mut trials, mut refusals) = (Vec::new(), Vec::new());
+        for &choice in backends {
+            match Trial::open(&info, choice, options, CEILING_M) {
+                Ok(trial) => trials.push(trial),
+                Err(e) => refusals.push(format!("{choice}: {e}")),
+            }
+        }
         drop(scratch);
         if trials.is_empty() {
-            return Err(Error::Usage("no backend could run the GEMM ceiling's matrix product".into()));
+            return Err(Error::Usage(format!(
+                "no backend could run the GEMM ceiling's matrix product ({})",
+                refusals.join("; ")
+            )));
         }
         for trial in &mut trials {
             trial.run_for(CEILING_SECONDS)?;
         }
         let flops_per_run = info.flops_per_row * CEILING_M as u64;
-        Ok(Reference { flops_per_run, trials, threads: options.threads.unwrap_or_else(backend::cores) })
+        Ok(Reference { flops_per_run, trials, threads: options.threads() })
     }
 
     /// One more timed run on every backend.
@@ -385,11 +414,6 @@ impl Reference {
         );
         Ceiling { gflops, best, per_backend, how }
     }
-}
-
-/// Measures the GEMM ceiling on each of `backends` that can be opened (see the module docs).
-pub fn ceiling(backends: &[BackendChoice], options: &BackendOptions) -> Result<Ceiling> {
-    Ok(Reference::measure(backends, options)?.ceiling())
 }
 
 /// Runs `info`'s model on `choice` at batch size `batch` for about `seconds` after a warm-up,
@@ -464,7 +488,8 @@ impl Trial {
                 let dims = input.shape.as_deref().unwrap_or_default();
                 std::iter::once(Ok(batch))
                     .chain(dims.iter().skip(1).map(|d| match d {
-                        Dim::Fixed(n) => Ok(*n as usize),
+                        Dim::Fixed(n) => usize::try_from(*n)
+                            .map_err(|_| Error::Usage(format!("input `{}` declares a dimension of {n}", input.name))),
                         Dim::Symbol(s) => Err(Error::Usage(format!("input `{}` has a symbolic dimension `{s}` besides the batch", input.name))),
                     }))
                     .collect()
@@ -543,6 +568,23 @@ impl Trial {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Shares are of this CPU's references: none for a GPU's rows, none of the peak where the
+    /// clock is unknown, none for a model whose FLOPs are not counted.
+    #[test]
+    fn shares_are_of_the_cpu_and_only_where_known() {
+        let row = |backend| Measurement { backend, batch: 4, runs: 3, median_us: 4.0, p99_us: 4.0, fastest_us: 4.0, rows_per_second: 1e6 };
+        let peak = |gflops| Peak { gflops, cores: 2, ghz: 1.0, fma_units: 1, lanes: 8, isa: "avx2+fma", how: String::new() };
+        let ceiling = Ceiling { gflops: 400.0, best: "dense", per_backend: vec![("dense", 400.0)], how: String::new() };
+        let near = |got: Option<f64>, want: f64| got.is_some_and(|g| (g - want).abs() < 1e-12);
+        // 1e6 rows/s of 1e5 FLOPs: 100 GFLOP/s.
+        let (of_peak, of_ceiling) = shares(&row("dense"), 100_000, &peak(200.0), &ceiling);
+        assert!(near(of_peak, 0.5) && near(of_ceiling, 0.25), "{of_peak:?} {of_ceiling:?}");
+        let (of_peak, of_ceiling) = shares(&row("dense"), 100_000, &peak(0.0), &ceiling);
+        assert!(of_peak.is_none() && near(of_ceiling, 0.25));
+        assert_eq!(shares(&row("ort-cuda"), 100_000, &peak(200.0), &ceiling), (None, None));
+        assert_eq!(shares(&row("dense"), 0, &peak(200.0), &ceiling), (None, None));
+    }
 
     /// The ceiling's product runs once at the start of every turn of a comparison, and the
     /// ceiling is the fastest of all its runs.

@@ -3,7 +3,8 @@
 //! `ctdg.*` metadata (§2.3) declare them.
 //!
 //! [`Spec`] is parsed from either string map and is what the two halves must agree on;
-//! [`Spec::check_model`] names every disagreeing key with both values.
+//! [`Spec::check_model`] names every disagreeing key with both values, and
+//! [`Spec::check_transition`] holds an observed transition to the dataset's shape.
 //!
 //! ```
 //! use std::collections::BTreeMap;
@@ -22,7 +23,10 @@ use std::{collections::BTreeMap, fmt, str::FromStr};
 
 use serde::Serialize;
 
-use crate::error::{Error, Result};
+use crate::{
+    error::{Error, Result},
+    proto::Transition,
+};
 
 /// The contract version this build reads and writes.
 pub const FORMAT_VERSION: &str = "1";
@@ -269,6 +273,58 @@ impl Spec {
         match self.action_space {
             ActionSpace::Discrete(n) => n as usize,
             ActionSpace::Box { dim, .. } => dim,
+        }
+    }
+
+    /// Refuses an observed transition (§1.2), the file's `position`-th, that does not have
+    /// this dataset's shape: its `index` that position, its state's floats (or frame ids), finite,
+    /// and its action within the action space.
+    pub fn check_transition(&self, t: &Transition, position: u64) -> Result<()> {
+        let bad = |why: String| Error::Data(format!("observed transition {}: {why}", t.index));
+        // Counterfactuals name their source by it, and their draws are keyed by it.
+        if t.index != position {
+            return Err(bad(format!(
+                "it is transition {position} of the file; `index` counts the observed transitions from 0, densely, in order (§1.2)"
+            )));
+        }
+        match self.state {
+            StateShape::Image { .. } => {
+                if !t.state.is_empty() || !t.next_frame.is_empty() || t.state_frames.len() != self.stack_len {
+                    return Err(bad(format!(
+                        "an image state names stack_len {} frames in `state_frames` and has no numeric `state` or \
+                         `next_frame`; it has {} frame ids and {} and {} floats",
+                        self.stack_len,
+                        t.state_frames.len(),
+                        t.state.len(),
+                        t.next_frame.len()
+                    )));
+                }
+            }
+            StateShape::Numeric { dim: d } => {
+                if t.state.len() != self.stack_len * d {
+                    return Err(bad(format!(
+                        "`state` has {} floats, the dataset declares stack_len {} x state_dim {d} = {}",
+                        t.state.len(),
+                        self.stack_len,
+                        self.stack_len * d
+                    )));
+                }
+                if t.next_frame.len() != d {
+                    return Err(bad(format!("`next_frame` has {} floats, state_dim is {d}", t.next_frame.len())));
+                }
+            }
+        }
+        if let Some(v) = t.state.iter().chain(&t.next_frame).find(|v| !v.is_finite()) {
+            return Err(bad(format!("its state holds the non-finite value {v}")));
+        }
+        match self.action_space {
+            ActionSpace::Discrete(n) if t.discrete_action >= n => {
+                Err(bad(format!("`discrete_action` {} is outside discrete:{n}", t.discrete_action)))
+            }
+            ActionSpace::Box { dim, .. } if t.action.len() != dim || t.action.iter().any(|v| !v.is_finite()) => {
+                Err(bad(format!("`action` is {:?}, the box has {dim} finite values", t.action)))
+            }
+            _ => Ok(()),
         }
     }
 

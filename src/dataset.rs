@@ -8,7 +8,7 @@
 //!   the `/ctdg/transitions` channel of the right schema. It also gathers what `inspect` shows.
 //! - [`Records`] streams every record of the data section in file order, decompressing chunks
 //!   as it goes, so memory is bounded by the largest record, not the file; no length field
-//!   is trusted beyond what the file holds.
+//!   is trusted beyond what the file holds, or its chunks declare once decompressed.
 //! - [`OutputFile`] writes a new MCAP to a temporary file beside its destination and renames it
 //!   over the destination only in [`OutputFile::commit`]; dropped uncommitted, or on a signal
 //!   through [`remove_partials`], it leaves nothing, and the next run removes what a killed
@@ -107,6 +107,8 @@ impl Dataset {
         let path = path.as_path();
         let mut schemas: BTreeMap<u16, (String, String)> = BTreeMap::new();
         let mut channels: BTreeMap<u16, ChannelSummary> = BTreeMap::new();
+        // Each channel's schema id: schema names need not be unique, ids are.
+        let mut schema_of: BTreeMap<u16, u16> = BTreeMap::new();
         let mut record = None;
         let mut metadata_names = Vec::new();
         let mut attachments = 0;
@@ -119,6 +121,7 @@ impl Dataset {
                 }
                 Record::Channel(channel) => {
                     let schema = schemas.get(&channel.schema_id).map(|s| s.0.clone());
+                    schema_of.entry(channel.id).or_insert(channel.schema_id);
                     channels.entry(channel.id).or_insert(ChannelSummary {
                         id: channel.id,
                         topic: channel.topic,
@@ -157,6 +160,18 @@ impl Dataset {
             ))
         })?;
         let spec = Spec::from_map(&record, "", &format!("{}: `{DATASET_RECORD}`", path.display()))?;
+        // One channel per topic of the contract's: the tools read one, so the messages of a
+        // second would be copied through unchecked.
+        for topic in [TRANSITIONS_TOPIC, COUNTERFACTUALS_TOPIC, FRAMES_TOPIC, COUNTERFACTUAL_FRAMES_TOPIC] {
+            let ids: Vec<u16> = channels.values().filter(|c| c.topic == topic).map(|c| c.id).collect();
+            if ids.len() > 1 {
+                return Err(Error::Contract(format!(
+                    "{}: {} channels (ids {ids:?}) are on `{topic}`; a ctdg dataset has one channel per topic (contract §1)",
+                    path.display(),
+                    ids.len()
+                )));
+            }
+        }
         let find = |topic: &str| channels.values().find(|c| c.topic == topic);
         let transitions = find(TRANSITIONS_TOPIC).ok_or_else(|| {
             Error::Contract(format!("{}: no `{TRANSITIONS_TOPIC}` channel", path.display()))
@@ -168,7 +183,8 @@ impl Dataset {
             (find(COUNTERFACTUAL_FRAMES_TOPIC), FRAME_SCHEMA),
         ];
         for (channel, wanted) in ours.into_iter().filter_map(|(c, w)| Some((c?, w))) {
-            let schema_encoding = channel_schema_encoding(&channels, &schemas, channel.id);
+            let schema = schema_of.get(&channel.id).and_then(|id| schemas.get(id));
+            let schema_encoding = schema.map_or("", |(_, encoding)| encoding.as_str());
             if channel.schema != wanted || channel.message_encoding != "protobuf" || schema_encoding != "protobuf" {
                 return Err(Error::Contract(format!(
                     "{}: channel `{}` has schema `{}` ({schema_encoding}) with message encoding `{}`; \
@@ -222,18 +238,6 @@ impl Dataset {
     }
 }
 
-fn channel_schema_encoding(
-    channels: &BTreeMap<u16, ChannelSummary>,
-    schemas: &BTreeMap<u16, (String, String)>,
-    id: u16,
-) -> String {
-    channels
-        .get(&id)
-        .and_then(|c| schemas.values().find(|(name, _)| *name == c.schema))
-        .map(|(_, encoding)| encoding.clone())
-        .unwrap_or_default()
-}
-
 /// Decodes one `ctdg.Transition` message.
 pub fn decode_transition(data: &[u8]) -> Result<proto::Transition> {
     let mut transition = proto::Transition::default();
@@ -269,6 +273,8 @@ pub struct Source {
     path: PathBuf,
     file: Arc<File>,
     len: u64,
+    /// The most bytes one record may claim ([`record_limit`]).
+    record_limit: usize,
 }
 
 impl Source {
@@ -279,22 +285,20 @@ impl Source {
             return Err(Error::Usage(format!("{} is a directory, not a dataset file", path.display())));
         }
         if meta.is_file() {
-            return Ok(Source { path: path.to_path_buf(), file: Arc::new(file), len: meta.len() });
+            return Ok(Source::new(path, file, meta.len()));
         }
         let mut spool = tempfile::tempfile().map_err(|e| Error::Io {
             path: std::env::temp_dir(),
             error: std::io::Error::new(e.kind(), format!("cannot make a temporary file to hold the streamed input: {e}")),
         })?;
         let len = std::io::copy(&mut file, &mut spool).map_err(Error::io(path))?;
-        Ok(Source { path: path.to_path_buf(), file: Arc::new(spool), len })
+        Ok(Source::new(path, spool, len))
     }
 
-    pub fn len(&self) -> u64 {
-        self.len
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.len == 0
+    fn new(path: &Path, file: File, len: u64) -> Source {
+        let file = Arc::new(file);
+        let record_limit = record_limit(&file, len);
+        Source { path: path.to_path_buf(), file, len, record_limit }
     }
 
     /// Whether the bytes start with the MCAP magic.
@@ -325,6 +329,59 @@ impl Read for At {
         self.offset += n as u64;
         Ok(n)
     }
+}
+
+/// A seek stops at the length: past it there is nothing to read anyway.
+impl std::io::Seek for At {
+    fn seek(&mut self, to: std::io::SeekFrom) -> std::io::Result<u64> {
+        let target = match to {
+            std::io::SeekFrom::Start(at) => Some(at),
+            std::io::SeekFrom::Current(by) => self.offset.checked_add_signed(by),
+            std::io::SeekFrom::End(by) => self.end.checked_add_signed(by),
+        };
+        let target = target.ok_or_else(|| std::io::Error::from(std::io::ErrorKind::InvalidInput))?;
+        self.offset = target.min(self.end);
+        Ok(self.offset)
+    }
+}
+
+/// The longest record taken from a compressed chunk: a record is held in memory whole, and a
+/// chunk may declare any size.
+const MAX_RECORD_BYTES: u64 = 1 << 30;
+
+/// The most bytes one record of a file of `len` bytes may claim, as the reader reserves a
+/// record's claimed length before reading it: the file's length, or the largest uncompressed
+/// size a chunk declares where that is more (a compressed chunk's records may be longer than the
+/// file), up to [`MAX_RECORD_BYTES`]. The sizes are read from the chunks' headers, walking the
+/// top-level records; a length that leaves the file ends the walk, and the reader reports it.
+fn record_limit(file: &Arc<File>, len: u64) -> usize {
+    let mut walk = BufReader::with_capacity(8 << 10, At { file: file.clone(), offset: 0, end: len });
+    let mut largest = len;
+    let mut magic = [0u8; 8];
+    if !matches!(read_up_to(&mut walk, &mut magic), Ok(8)) || magic != mcap::MAGIC {
+        return usize::try_from(len).unwrap_or(usize::MAX); // not MCAP: no record is read
+    }
+    // A record's opcode and length, then for a chunk its start and end times and uncompressed size.
+    let mut head = [0u8; 9 + 24];
+    while let Ok(9) = read_up_to(&mut walk, &mut head[..9]) {
+        let (opcode, mut skip) = (head[0], u64::from_le_bytes(head[1..9].try_into().expect("8 bytes")));
+        if opcode == op::DATA_END {
+            break; // the summary holds no chunks
+        }
+        if opcode == op::CHUNK && skip >= 24 {
+            if !matches!(read_up_to(&mut walk, &mut head[9..]), Ok(24)) {
+                break;
+            }
+            let uncompressed = u64::from_le_bytes(head[25..33].try_into().expect("8 bytes"));
+            largest = largest.max(uncompressed.min(MAX_RECORD_BYTES));
+            skip -= 24;
+        }
+        let Ok(skip) = i64::try_from(skip) else { break };
+        if walk.seek_relative(skip).is_err() {
+            break;
+        }
+    }
+    usize::try_from(largest).unwrap_or(usize::MAX)
 }
 
 fn read_up_to(source: &mut impl Read, buf: &mut [u8]) -> std::io::Result<usize> {
@@ -368,10 +425,8 @@ impl Records {
                 why: "not an MCAP file (it does not start with the MCAP magic bytes)".into(),
             });
         }
-        // No record, not even one decompressed from a chunk, is longer than the file: the
-        // reader reserves a record's claimed length before reading it.
-        let limit = usize::try_from(source.len).unwrap_or(usize::MAX);
-        let options = LinearReaderOptions::default().with_validate_chunk_crcs(true).with_record_length_limit(limit);
+        let options =
+            LinearReaderOptions::default().with_validate_chunk_crcs(true).with_record_length_limit(source.record_limit);
         Ok(Records {
             path: source.path.clone(),
             source: Box::new(BufReader::with_capacity(READ_PIECE, source.reader())),
@@ -397,7 +452,8 @@ impl Records {
             ),
             McapError::BadMagic => self.damaged("damaged MCAP: bad magic bytes".into()),
             McapError::RecordTooLarge { opcode, len } => self.damaged(format!(
-                "damaged MCAP: a record (opcode 0x{opcode:02x}) claims {len} bytes, more than the whole file holds"
+                "damaged MCAP: a record (opcode 0x{opcode:02x}) claims {len} bytes, more than the file holds, \
+                 or any of its chunks once decompressed"
             )),
             McapError::ChunkTooLarge(len) => {
                 self.damaged(format!("damaged MCAP: a chunk claims {len} bytes, more than the whole file holds"))
@@ -638,8 +694,10 @@ fn partial_name(name: &std::ffi::OsStr, pid: u32) -> std::ffi::OsString {
 }
 
 /// Removes the temporary files that earlier runs, since dead, left for `name` in `dir` (a run
-/// killed with SIGKILL has no chance to).
-fn remove_stale_partials(dir: &Path, name: &std::ffi::OsStr) {
+/// killed with SIGKILL has no chance to). One named with this process's id that is none of
+/// `ours`, the files it is writing, is an earlier run's too: in a container the tool may have
+/// the same id on every run.
+fn remove_stale_partials(dir: &Path, name: &std::ffi::OsStr, ours: &[PathBuf]) {
     let Ok(entries) = fs::read_dir(dir) else { return };
     for entry in entries.flatten() {
         let file = entry.file_name();
@@ -652,7 +710,13 @@ fn remove_stale_partials(dir: &Path, name: &std::ffi::OsStr) {
         else {
             continue;
         };
-        if pid != std::process::id() && !alive(pid) {
+        let stale = if pid == std::process::id() {
+            let Ok(meta) = entry.metadata() else { continue };
+            !ours.iter().any(|p| fs::metadata(p).is_ok_and(|m| m.dev() == meta.dev() && m.ino() == meta.ino()))
+        } else {
+            !alive(pid)
+        };
+        if stale {
             let _ = fs::remove_file(entry.path());
         }
     }
@@ -711,16 +775,14 @@ impl OutputFile {
             Err(e) => return Err(Error::Io { path: given, error: e }),
         };
         let name = destination.file_name().ok_or_else(|| usage("not a file path".into()))?;
-        let dir = match destination.parent() {
-            Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
-            _ => PathBuf::from("."),
-        };
+        let dir = directory_of(&destination);
         if !dir.is_dir() {
             return Err(usage(format!("its directory {} does not exist", dir.display())));
         }
-        remove_stale_partials(&dir, name);
         let temporary = destination.with_file_name(partial_name(name, std::process::id()));
         let mut registry = partials();
+        // Under the registry's lock, so that another thread's output is told from a stale one.
+        remove_stale_partials(&dir, name, &registry);
         let file = fs::OpenOptions::new()
             .write(true)
             .create_new(true)
@@ -826,10 +888,8 @@ impl OutputFile {
         registry.retain(|p| *p != self.temporary);
         drop(registry);
         // The rename itself is durable once the directory is.
-        if let Some(dir) = self.destination.parent().filter(|d| !d.as_os_str().is_empty()) {
-            if let Ok(dir) = File::open(dir) {
-                let _ = dir.sync_all();
-            }
+        if let Ok(dir) = File::open(directory_of(&self.destination)) {
+            let _ = dir.sync_all();
         }
         Ok(())
     }
@@ -895,6 +955,20 @@ impl std::io::Seek for Writeback {
     }
 }
 
+/// The directory that the output for the path `given` is written in, as [`OutputFile::create`]
+/// writes it: beside the file a symbolic link there points to, or beside `given`.
+pub fn output_directory(given: &Path) -> PathBuf {
+    directory_of(&fs::canonicalize(given).unwrap_or_else(|_| given.to_path_buf()))
+}
+
+/// The directory of the file `path`.
+fn directory_of(path: &Path) -> PathBuf {
+    match path.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+        _ => PathBuf::from("."),
+    }
+}
+
 /// What a non-regular file is, in words.
 fn file_kind(kind: &fs::FileType) -> &'static str {
     use std::os::unix::fs::FileTypeExt;
@@ -936,6 +1010,20 @@ pub fn encode_into(message: &impl prost::Message, buffer: &mut Vec<u8>) {
 mod tests {
     use super::*;
     use std::io::{Seek, SeekFrom, Write};
+
+    /// Free space is measured where the output is written: beside the file that a symbolic
+    /// link given as the output points to, which [`OutputFile::create`] replaces.
+    #[test]
+    fn the_output_directory_is_the_one_of_the_file_a_link_points_to() {
+        let (here, there) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+        let target = there.path().join("kept.mcap");
+        fs::write(&target, b"old").unwrap();
+        let link = here.path().join("link.mcap");
+        std::os::unix::fs::symlink(&target, &link).unwrap();
+        assert_eq!(output_directory(&link), fs::canonicalize(there.path()).unwrap());
+        assert_eq!(output_directory(&here.path().join("new.mcap")), here.path());
+        assert_eq!(output_directory(Path::new("new.mcap")), Path::new("."));
+    }
 
     /// A seek back (the mcap writer's, to complete a chunk header) rewrites bytes in place and
     /// the next write goes on at the end; the hand-overs follow the end of the file.

@@ -188,6 +188,9 @@ pub struct OfflineReport {
     pub policy_action_std: Vec<f64>,
 }
 
+/// States per policy call of the command's [`offline`]: as many as `augment`'s default batch.
+pub const OFFLINE_BATCH: usize = 4096;
+
 /// Evaluates `policy` on every observed transition of `dataset`, in batches of `batch`.
 pub fn offline(policy: &mut Policy, dataset: &Dataset, batch: usize) -> Result<OfflineReport> {
     dataset.spec.check_model(policy.spec())?;
@@ -197,6 +200,7 @@ pub fn offline(policy: &mut Policy, dataset: &Dataset, batch: usize) -> Result<O
     let mut logged_discrete: Vec<u32> = Vec::new();
     let mut logged_box: Vec<f32> = Vec::new();
     let mut transition = proto::Transition::default();
+    let mut position = 0;
     let mut acc = Accumulator::new(width);
     let mut flush = |policy: &mut Policy, states: &mut Vec<f32>, logged_d: &mut Vec<u32>, logged_b: &mut Vec<f32>| -> Result<()> {
         if states.is_empty() {
@@ -219,14 +223,9 @@ pub fn offline(policy: &mut Policy, dataset: &Dataset, batch: usize) -> Result<O
                 continue;
             }
             decode_transition_into(&data, &mut transition)?;
-            if transition.state.len() != policy.state_len() {
-                return Err(Error::Data(format!(
-                    "observed transition {}: `state` has {} floats, the policy takes {}",
-                    transition.index,
-                    transition.state.len(),
-                    policy.state_len()
-                )));
-            }
+            // Its shape is the policy's too: the dataset's spec was checked against it.
+            dataset.spec.check_transition(&transition, position)?;
+            position += 1;
             states.extend_from_slice(&transition.state);
             match algo {
                 Algo::D3qn => logged_discrete.push(transition.discrete_action),

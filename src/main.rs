@@ -1,5 +1,6 @@
-//! The `ctdg-infer` command line: a thin layer over the library. Flags are parsed here and
-//! resolved into built objects (dataset, model, engine, options) in one place, `main`.
+//! The `ctdg-infer` command line: a thin layer over the library. Flags are parsed here (clap,
+//! each into its typed value) and resolved into built objects (dataset, model, engine,
+//! options) in one place, [`run`].
 use std::{
     fmt::Display,
     io::{IsTerminal, Write},
@@ -53,17 +54,44 @@ struct Cli {
 
 #[derive(clap::Args)]
 struct BackendFlags {
-    /// auto (the fastest that opens: ort-cuda, then dense where it outruns ort-cpu (wide
-    /// products, batches of at least 2048 rows with AVX-512, 4096 with AVX2), ort-cpu, dense, tract), ort, ort-cuda, ort-cpu, tract, or dense (pure Rust, for graphs of dense
-    /// layers, as the shipped models are).
+    /// auto (the fastest that opens: ort-cuda, then dense where it keeps up with ort-cpu for
+    /// this graph, batch and CPU (the rule is in the README), ort-cpu, dense, tract), ort,
+    /// ort-cuda, ort-cpu, tract, or dense (pure Rust, for graphs of dense layers, as the
+    /// shipped models are).
     #[arg(long, default_value = "auto")]
     backend: BackendChoice,
+    #[command(flatten)]
+    engine: EngineFlags,
+}
+
+/// What every command's engines share.
+#[derive(clap::Args)]
+struct EngineFlags {
     /// ONNX Runtime shared library (otherwise ORT_DYLIB_PATH, the Python wheel, the system).
     #[arg(long, value_name = "PATH")]
     ort_lib: Option<PathBuf>,
-    /// Intra-op threads for ONNX Runtime.
+    /// Threads of the engine: ONNX Runtime's intra-op pool, tract's and the dense engine's
+    /// workers [default: one per core; `eval`: 1, its environments being batched].
     #[arg(long, value_parser = within(1, MAX_THREADS))]
     threads: Option<usize>,
+}
+
+/// `bench --backend`: every backend that opens here, or the ones named.
+#[derive(Clone)]
+enum Backends {
+    All,
+    Named(Vec<BackendChoice>),
+}
+
+impl FromStr for Backends {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Backends, String> {
+        if s == "all" {
+            return Ok(Backends::All);
+        }
+        s.split(',').map(str::parse).collect::<Result<_, _>>().map(Backends::Named)
+    }
 }
 
 #[derive(Subcommand)]
@@ -99,17 +127,15 @@ enum Command {
         batch: Vec<usize>,
         /// `all` (every backend that opens here) or a comma-separated list.
         #[arg(long, default_value = "all")]
-        backend: String,
+        backend: Backends,
         /// Seconds of timed runs per backend and batch size, after a warm-up, in turns taken by the backends in rotation.
         #[arg(long, default_value_t = 5.0, value_parser = within(0.001, 3600.0))]
         seconds: f64,
         /// Print JSON instead of a table.
         #[arg(long)]
         json: bool,
-        #[arg(long, value_name = "PATH")]
-        ort_lib: Option<PathBuf>,
-        #[arg(long, value_parser = within(1, MAX_THREADS))]
-        threads: Option<usize>,
+        #[command(flatten)]
+        engine: EngineFlags,
     },
     /// Evaluate a policy: rollouts in a native environment, or offline on a dataset.
     Eval {
@@ -135,10 +161,8 @@ enum Command {
         /// tract (the default where built in, else dense), dense, ort-cpu, ort-cuda, ort, auto.
         #[arg(long, default_value_t = backend::PORTABLE)]
         backend: BackendChoice,
-        #[arg(long, value_name = "PATH")]
-        ort_lib: Option<PathBuf>,
-        #[arg(long, value_parser = within(1, MAX_THREADS))]
-        threads: Option<usize>,
+        #[command(flatten)]
+        engine: EngineFlags,
     },
     /// Show what a model (.onnx) or a dataset (.mcap) declares.
     Inspect {
@@ -186,7 +210,7 @@ fn run(cli: Cli) -> Result<()> {
             CounterfactualModel::check(&info, &spec)?;
             let rows = Some(options.rows(&dataset));
             let backend_options =
-                BackendOptions { ort_lib: flags.ort_lib, threads: flags.threads, rows, yield_between_runs: true, ..BackendOptions::default() };
+                BackendOptions { ort_lib: flags.engine.ort_lib, threads: flags.engine.threads, rows, yield_between_runs: true, ..BackendOptions::default() };
             let selection = backend::open(flags.backend, &info, &backend_options)?;
             note(format_args!("backend: {}", selection.reason));
             let mut model = CounterfactualModel::new(info, spec, selection.engine)?;
@@ -206,18 +230,17 @@ fn run(cli: Cli) -> Result<()> {
                 report.backend
             )?;
         }
-        Command::Bench { model, batch, backend, seconds, json, ort_lib, threads } => {
-            let options = BackendOptions { ort_lib, threads, ..BackendOptions::default() };
+        Command::Bench { model, batch, backend, seconds, json, engine } => {
+            let options = BackendOptions { ort_lib: engine.ort_lib, threads: engine.threads, ..BackendOptions::default() };
             let info = ModelInfo::read(&model)?;
-            let all = backend == "all";
-            let choices: Vec<BackendChoice> = if all {
-                vec![BackendChoice::Tract, BackendChoice::Dense, BackendChoice::OrtCpu, BackendChoice::OrtCuda]
-            } else {
-                backend.split(',').map(|b| b.parse().map_err(anyhow::Error::msg)).collect::<Result<_>>()?
+            let all = matches!(backend, Backends::All);
+            let choices = match backend {
+                Backends::All => vec![BackendChoice::Tract, BackendChoice::Dense, BackendChoice::OrtCpu, BackendChoice::OrtCuda],
+                Backends::Named(choices) => choices,
             };
             let engines = [BackendChoice::Dense, BackendChoice::OrtCpu, BackendChoice::Tract];
             let cpu: Vec<BackendChoice> = choices.iter().copied().filter(|c| engines.contains(c)).collect();
-            let peak = bench::peak(options.threads.unwrap_or_else(backend::cores));
+            let peak = bench::peak(options.threads());
             // With no CPU engine named (`auto`, `ort-cuda`), the product runs on every one that
             // opens, so that a share of it is of the best this CPU's engines do.
             let mut reference = bench::Reference::measure(if cpu.is_empty() { &engines } else { &cpu }, &options)?;
@@ -247,20 +270,23 @@ fn run(cli: Cli) -> Result<()> {
                 let report = serde_json::json!({
                     "model": model, "flops_per_row": info.flops_per_row, "peak": peak, "ceiling": ceiling,
                     "results": rows.iter().map(|m| {
-                        let gflops = m.gflops(info.flops_per_row);
+                        let (of_peak, of_ceiling) = bench::shares(m, info.flops_per_row, &peak, &ceiling);
                         serde_json::json!({
-                            "measurement": m, "gflops": gflops,
-                            "share_of_peak": gflops / peak.gflops, "share_of_ceiling": gflops / ceiling.gflops,
+                            "measurement": m, "gflops": m.gflops(info.flops_per_row),
+                            "share_of_peak": of_peak, "share_of_ceiling": of_ceiling,
                         })
                     }).collect::<Vec<_>>(),
                     "skipped": skipped,
                 });
                 writeln!(out, "{}", serde_json::to_string_pretty(&report)?)?;
             } else {
-                writeln!(out, "peak: {:.1} GFLOP/s ({})", peak.gflops, peak.how)?;
+                if peak.gflops > 0.0 {
+                    writeln!(out, "peak: {:.1} GFLOP/s ({})", peak.gflops, peak.how)?;
+                } else {
+                    writeln!(out, "peak: unknown, the clock being unknown ({})", peak.how)?;
+                }
                 writeln!(out, "best MatMul: {:.1} GFLOP/s, {} ({})", ceiling.gflops, ceiling.best, ceiling.how)?;
-                let counted = info.flops_per_row > 0;
-                if counted {
+                if info.flops_per_row > 0 {
                     writeln!(out, "model: {} ({:.3} MFLOP per row)", model.display(), info.flops_per_row as f64 * 1e-6)?;
                 } else {
                     // Convolutions' work depends on shapes inside the graph, which are not inferred here.
@@ -271,17 +297,14 @@ fn run(cli: Cli) -> Result<()> {
                     "{:9} {:>6} {:>12} {:>12} {:>12} {:>9} {:>7} {:>7}",
                     "backend", "batch", "median", "p99", "rows/s", "GFLOP/s", "%peak", "%MatMul"
                 )?;
+                let percent = |share: Option<f64>| share.map_or(format!("{:>7}", "-"), |s| format!("{:>6.1}%", 100.0 * s));
                 for m in &rows {
-                    let gflops = m.gflops(info.flops_per_row);
-                    let shares = if counted {
-                        format!("{gflops:>9.2} {:>6.1}% {:>6.1}%", 100.0 * gflops / peak.gflops, 100.0 * gflops / ceiling.gflops)
-                    } else {
-                        format!("{:>9} {:>7} {:>7}", "-", "-", "-")
-                    };
+                    let gflops = if info.flops_per_row > 0 { format!("{:>9.2}", m.gflops(info.flops_per_row)) } else { format!("{:>9}", "-") };
+                    let (of_peak, of_ceiling) = bench::shares(m, info.flops_per_row, &peak, &ceiling);
                     writeln!(
                         out,
-                        "{:9} {:>6} {:>9.1} µs {:>9.1} µs {:>12.0} {shares}",
-                        m.backend, m.batch, m.median_us, m.p99_us, m.rows_per_second,
+                        "{:9} {:>6} {:>9.1} µs {:>9.1} µs {:>12.0} {gflops} {} {}",
+                        m.backend, m.batch, m.median_us, m.p99_us, m.rows_per_second, percent(of_peak), percent(of_ceiling),
                     )?;
                 }
                 for s in skipped {
@@ -289,12 +312,12 @@ fn run(cli: Cli) -> Result<()> {
                 }
             }
         }
-        Command::Eval { policy, data, env, episodes, parallel, seed, noise, json, backend, ort_lib, threads } => {
-            let options = BackendOptions { ort_lib, threads: threads.or(Some(1)), ..BackendOptions::default() };
+        Command::Eval { policy, data, env, episodes, parallel, seed, noise, json, backend, engine } => {
+            let options = BackendOptions { ort_lib: engine.ort_lib, threads: engine.threads.or(Some(1)), ..BackendOptions::default() };
             let mut policy = Policy::load_with(&policy, backend, &options)?;
             if let Some(data) = data {
                 let dataset = Dataset::open(&data)?;
-                let report = eval::offline(&mut policy, &dataset, 4096)?;
+                let report = eval::offline(&mut policy, &dataset, eval::OFFLINE_BATCH)?;
                 if json {
                     writeln!(out, "{}", serde_json::to_string_pretty(&report)?)?;
                 } else {

@@ -48,7 +48,7 @@ pub(crate) fn check_tensor(info: &ModelInfo, tensor: Option<&TensorInfo>, role: 
         });
     if !fits {
         return Err(info.error(format!(
-            "{role} `{name}` has shape {}, the dataset needs {expected} (batch symbolic)",
+            "{role} `{name}` has shape {}, where its `ctdg.*` metadata says {expected} (batch symbolic)",
             tensor.shape_text()
         )));
     }

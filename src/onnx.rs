@@ -30,7 +30,7 @@ use crate::{
 };
 
 /// The subset of `onnx.proto` read here (prost skips every other field); `bench` also writes
-/// its one-node graph with it.
+/// its ceiling's chain of products with it.
 pub(crate) mod pb {
     #[derive(Clone, PartialEq, prost::Message)]
     pub struct ModelProto {
@@ -260,17 +260,21 @@ fn random_node(graph: &pb::GraphProto) -> Option<String> {
 /// output value) and `ConvTranspose` (weight [C_in, C_out / g, kH, kW]: 2 C_out/g kH kW per input
 /// value), the values per row read from the shapes the graph declares (`value_info`). A
 /// convolution whose shape is not declared makes the count 0, "not counted": a partial count
-/// would understate every figure `bench` derives from it.
+/// would understate every figure `bench` derives from it. So does a dimension that is negative
+/// or a count that overflows, which only a damaged file declares.
 fn flops_per_row(graph: &pb::GraphProto) -> u64 {
     let weights: BTreeMap<&str, &[i64]> = graph.initializer.iter().map(|t| (t.name.as_str(), t.dims.as_slice())).collect();
+    // The product of dimensions, none negative (or absent) and no overflow.
+    fn product(dims: impl IntoIterator<Item = Option<i64>>) -> Option<u64> {
+        dims.into_iter().try_fold(1u64, |acc, d| acc.checked_mul(u64::try_from(d?).ok()?))
+    }
     // Values per batch row of each tensor whose dimensions after the first are all fixed.
     let per_row: BTreeMap<&str, u64> = [&graph.input, &graph.output, &graph.value_info]
         .into_iter()
         .flatten()
         .filter_map(|v| {
             let dims = &v.r#type.as_ref()?.tensor_type.as_ref()?.shape.as_ref()?.dim;
-            let fixed: Option<Vec<u64>> = dims.iter().skip(1).map(|d| d.dim_value.and_then(|n| u64::try_from(n).ok())).collect();
-            Some((v.name.as_str(), fixed?.iter().product()))
+            Some((v.name.as_str(), product(dims.iter().skip(1).map(|d| d.dim_value))?))
         })
         .collect();
     let mut total = 0u64;
@@ -278,20 +282,18 @@ fn flops_per_row(graph: &pb::GraphProto) -> u64 {
         let weight = n.input.get(1).and_then(|w| weights.get(w.as_str()));
         let conv = |values: Option<&String>| -> Option<u64> {
             let [_, c, kh, kw] = **weight? else { return None };
-            Some(2 * per_row.get(values?.as_str())? * (c * kh * kw) as u64)
+            product([2, c, kh, kw].map(Some))?.checked_mul(*per_row.get(values?.as_str())?)
         };
-        total += match (n.op_type.as_str(), weight) {
-            ("MatMul" | "Gemm", Some(&&[k, n])) => 2 * (k as u64) * (n as u64),
-            ("Conv", _) => match conv(n.output.first()) {
-                Some(f) => f,
-                None => return 0,
-            },
-            ("ConvTranspose", _) => match conv(n.input.first()) {
-                Some(f) => f,
-                None => return 0,
-            },
-            _ => 0,
+        let flops = match (n.op_type.as_str(), weight) {
+            ("MatMul" | "Gemm", Some(&&[k, n])) => product([2, k, n].map(Some)),
+            ("Conv", _) => conv(n.output.first()),
+            ("ConvTranspose", _) => conv(n.input.first()),
+            _ => Some(0),
         };
+        match flops.and_then(|f| total.checked_add(f)) {
+            Some(sum) => total = sum,
+            None => return 0,
+        }
     }
     total
 }
@@ -454,6 +456,11 @@ mod tests {
         // Without the convolution's declared output no count is given, rather than a partial one.
         graph.value_info.clear();
         assert_eq!(flops_per_row(&graph), 0);
+        // Nor for a damaged file's negative dimension or a count past u64.
+        let product = |dims: &[i64]| pb::GraphProto { node: vec![node("MatMul", "f", "w", "o")], initializer: vec![weight("w", dims)], ..Default::default() };
+        assert_eq!(flops_per_row(&product(&[16, 5])), 160);
+        assert_eq!(flops_per_row(&product(&[-16, 5])), 0);
+        assert_eq!(flops_per_row(&product(&[i64::MAX, 4])), 0);
     }
 
     #[test]

@@ -75,6 +75,8 @@ pub struct Policy {
     /// `q_values` for D3QN, `action` for TD3: both are float32, so one engine call path serves.
     outputs: [Output; 1],
     shape: [usize; 3],
+    /// Values of the output per state: n Q-values or A action components.
+    width: usize,
 }
 
 impl Policy {
@@ -128,7 +130,7 @@ impl Policy {
         let outputs = vec![output.to_string()];
         let one = BackendOptions { fixed_batch: Some(1), outputs: outputs.clone(), ..options.clone() };
         let (single, reason) = match dense.then(|| backend::open(BackendChoice::Dense, &info, &one)) {
-            Some(Ok(selection)) => (selection.engine, "dense: the graph is a chain of dense layers".to_string()),
+            Some(Ok(selection)) => (selection.engine, selection.reason),
             refused => {
                 let engine = backend::open(choice, &info, &one)?.engine;
                 let why = match refused {
@@ -140,7 +142,7 @@ impl Policy {
         };
         let shape = [1, spec.stack_len, dim];
         let options = BackendOptions { fixed_batch: None, outputs, ..options.clone() };
-        Ok(Policy { info, spec, algo, single, reason, batched: None, choice, options, outputs: [Output::named(output)], shape })
+        Ok(Policy { info, spec, algo, single, reason, batched: None, choice, options, outputs: [Output::named(output)], shape, width })
     }
 
     /// An empty stack of this policy's frames, to feed it observations one at a time.
@@ -186,7 +188,18 @@ impl Policy {
             }
         };
         engine.run(&[Input { name: "state", shape: &self.shape, data: states }], &mut self.outputs)?;
-        Ok(self.shape[0])
+        // A graph whose output width the file leaves symbolic is held to the metadata here.
+        let (rows, out) = (self.shape[0], &self.outputs[0]);
+        if out.data.len() != rows * self.width {
+            return Err(Error::Backend {
+                backend: engine.name(),
+                why: format!(
+                    "output `{}` has shape {:?} for {rows} state(s); the policy's action space needs {} values per state",
+                    out.name, out.shape, self.width
+                ),
+            });
+        }
+        Ok(rows)
     }
 
     /// The action for one state (`state_len` floats, oldest frame first).
@@ -202,15 +215,12 @@ impl Policy {
     /// Actions for a batch of states laid end to end. Discrete actions go to `discrete`, box
     /// actions (A floats each) to `boxed`; both are cleared first.
     pub fn act_batch(&mut self, states: &[f32], discrete: &mut Vec<u32>, boxed: &mut Vec<f32>) -> Result<()> {
-        let rows = self.run(states)?;
+        self.run(states)?;
         discrete.clear();
         boxed.clear();
         let out = &self.outputs[0].data;
         match self.algo {
-            Algo::D3qn => {
-                let width = out.len() / rows;
-                discrete.extend(out.chunks_exact(width).map(argmax));
-            }
+            Algo::D3qn => discrete.extend(out.chunks_exact(self.width).map(argmax)),
             Algo::Td3 => boxed.extend_from_slice(out),
         }
         Ok(())
@@ -282,6 +292,40 @@ mod tests {
         assert_eq!(stack.state(), &[1.0, 2.0, 3.0, 4.0, 5.0, 6.0]);
         stack.push(&[7.0, 8.0]);
         assert_eq!(stack.state(), &[3.0, 4.0, 5.0, 6.0, 7.0, 8.0]);
+    }
+
+    /// A Q-network whose file leaves the output's width symbolic is held to its action space
+    /// when it runs: this one computes its three Q-values twice over.
+    #[test]
+    fn an_output_wider_than_the_action_space_is_an_error() {
+        use crate::onnx::pb;
+        use prost::Message;
+        let mut model = pb::ModelProto::decode(&*std::fs::read("models/acrobot/cql.onnx").unwrap()).unwrap();
+        let graph = model.graph.as_mut().unwrap();
+        let last = graph.node.iter_mut().find(|n| n.output.iter().any(|o| o == "q_values")).unwrap();
+        last.output.iter_mut().filter(|o| *o == "q_values").for_each(|o| *o = "q_once".into());
+        let axis = pb::AttributeProto { name: "axis".into(), i: Some(1), r#type: Some(2), ..Default::default() };
+        graph.node.push(pb::NodeProto {
+            input: vec!["q_once".into(), "q_once".into()],
+            output: vec!["q_values".into()],
+            op_type: "Concat".into(),
+            attribute: vec![axis],
+            ..Default::default()
+        });
+        let declared = graph.output.iter_mut().find(|o| o.name == "q_values").unwrap();
+        let shape = declared.r#type.as_mut().unwrap().tensor_type.as_mut().unwrap().shape.as_mut().unwrap();
+        shape.dim[1] = pb::Dimension { dim_value: None, dim_param: Some("n".into()) };
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("wide.onnx");
+        std::fs::write(&path, model.encode_to_vec()).unwrap();
+
+        let mut policy = Policy::load(&path).unwrap();
+        let state = vec![0.5; policy.state_len()];
+        let err = policy.act(&state).expect_err("six values for three actions").to_string();
+        assert!(err.contains("needs 3 values per state"), "{err} ({:?})", policy.engine());
+        let (mut discrete, mut boxed) = (Vec::new(), Vec::new());
+        let err = policy.act_batch(&[state.clone(), state].concat(), &mut discrete, &mut boxed).err().unwrap().to_string();
+        assert!(err.contains("for 2 state(s)"), "{err}");
     }
 
     #[test]

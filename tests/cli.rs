@@ -366,7 +366,6 @@ fn write_dataset(
     with_record: bool,
     compression: Option<mcap::Compression>,
 ) {
-    let (d, frames) = (layout.state_dim, layout.stack_len * layout.state_dim);
     let file = std::io::BufWriter::new(fs::File::create(path).unwrap());
     let mut w = mcap::WriteOptions::new()
         .compression(compression)
@@ -379,24 +378,7 @@ fn write_dataset(
     let json = w.add_schema("Note", "jsonschema", br#"{"type":"object"}"#).unwrap();
     let notes = w.add_channel(json, "/notes", "json", &BTreeMap::new()).unwrap();
     for i in 0..n {
-        let t = proto::Transition {
-            index: i,
-            episode: i / 50,
-            step: (i % 50) as u32,
-            state: (0..frames).map(|k| value(i) * ((k as f32 + 1.0) / frames as f32)).collect(),
-            next_frame: (0..d).map(|k| value(i + 1) * ((k as f32 + 1.0) / d as f32)).collect(),
-            discrete_action: (i % u64::from(layout.actions.max(1))) as u32,
-            action: (0..layout.box_dim).map(|k| ((i + k as u64) as f32 * 0.37).sin()).collect(),
-            reward: -1.0,
-            ..Default::default()
-        };
-        let header = mcap::records::MessageHeader {
-            channel_id: channel,
-            sequence: i as u32,
-            log_time: i * 200_000_000,
-            publish_time: i * 200_000_000 + 1,
-        };
-        w.write_to_known_channel(&header, &t.encode_to_vec()).unwrap();
+        write_transition(&mut w, channel, &contract_transition(layout, i, &value));
         if i % 10 == 0 {
             let note = mcap::records::MessageHeader { channel_id: notes, sequence: i as u32, log_time: i * 200_000_000, publish_time: 0 };
             w.write_to_known_channel(&note, format!("{{\"i\":{i}}}").as_bytes()).unwrap();
@@ -411,27 +393,211 @@ fn write_dataset(
     })
     .unwrap();
     if with_record {
-        let (state_dim, stack_len) = (d.to_string(), layout.stack_len.to_string());
-        let action_space = match layout.actions {
-            0 => format!("box:{}:-1:1", layout.box_dim),
-            n => format!("discrete:{n}"),
-        };
-        let record = [
-            ("format_version", "1"),
-            ("env", layout.env),
-            ("state_kind", "numeric"),
-            ("state_dim", &state_dim),
-            ("stack_len", &stack_len),
-            ("action_space", &action_space),
-            ("noise", "observation:normal:0.01:1.0"),
-            ("dt", "0.2"),
-        ];
-        let metadata = record.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect();
-        w.write_metadata(&mcap::records::Metadata { name: "ctdg.dataset".into(), metadata }).unwrap();
+        w.write_metadata(&dataset_record(layout)).unwrap();
     }
     w.write_metadata(&mcap::records::Metadata { name: "operator".into(), metadata: [("name".into(), "x".into())].into() })
         .unwrap();
     w.finish().unwrap();
+}
+
+/// The `ctdg.dataset` record of a numeric dataset of `layout` (§1.1).
+fn dataset_record(layout: &Layout) -> mcap::records::Metadata {
+    let (state_dim, stack_len) = (layout.state_dim.to_string(), layout.stack_len.to_string());
+    let action_space = match layout.actions {
+        0 => format!("box:{}:-1:1", layout.box_dim),
+        n => format!("discrete:{n}"),
+    };
+    let record = [
+        ("format_version", "1"),
+        ("env", layout.env),
+        ("state_kind", "numeric"),
+        ("state_dim", &state_dim),
+        ("stack_len", &stack_len),
+        ("action_space", &action_space),
+        ("noise", "observation:normal:0.01:1.0"),
+        ("dt", "0.2"),
+    ];
+    let metadata = record.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect();
+    mcap::records::Metadata { name: "ctdg.dataset".into(), metadata }
+}
+
+/// Observed transition `i` of a dataset of `layout`, its states scaled by `value`.
+fn contract_transition(layout: &Layout, i: u64, value: &impl Fn(u64) -> f32) -> proto::Transition {
+    let (d, frames) = (layout.state_dim, layout.stack_len * layout.state_dim);
+    proto::Transition {
+        index: i,
+        episode: i / 50,
+        step: (i % 50) as u32,
+        state: (0..frames).map(|k| value(i) * ((k as f32 + 1.0) / frames as f32)).collect(),
+        next_frame: (0..d).map(|k| value(i + 1) * ((k as f32 + 1.0) / d as f32)).collect(),
+        discrete_action: (i % u64::from(layout.actions.max(1))) as u32,
+        action: (0..layout.box_dim).map(|k| ((i + k as u64) as f32 * 0.37).sin()).collect(),
+        reward: -1.0,
+        ..Default::default()
+    }
+}
+
+/// Writes `t` on `channel` at the time of its step (`dt` 0.2 s).
+fn write_transition<W: std::io::Write + std::io::Seek>(w: &mut mcap::Writer<W>, channel: u16, t: &proto::Transition) {
+    let header = mcap::records::MessageHeader {
+        channel_id: channel,
+        sequence: t.index as u32,
+        log_time: t.index * 200_000_000,
+        publish_time: t.index * 200_000_000 + 1,
+    };
+    w.write_to_known_channel(&header, &t.encode_to_vec()).unwrap();
+}
+
+type FileWriter = mcap::Writer<std::io::BufWriter<fs::File>>;
+
+/// An Acrobot dataset of `n` transitions in zstd chunks of a few KiB, on the channel that
+/// `lay_out` returns: it adds that channel to the writer, and whatever else a case needs.
+fn write_laid_out(path: &Path, n: u64, lay_out: impl FnOnce(&mut FileWriter) -> u16) {
+    let file = std::io::BufWriter::new(fs::File::create(path).unwrap());
+    let mut w = mcap::WriteOptions::new().compression(Some(mcap::Compression::Zstd)).chunk_size(Some(4096)).create(file).unwrap();
+    let channel = lay_out(&mut w);
+    for i in 0..n {
+        write_transition(&mut w, channel, &contract_transition(&ACROBOT, i, &|i| (i as f32 * 0.1).sin()));
+    }
+    w.write_metadata(&dataset_record(&ACROBOT)).unwrap();
+    w.finish().unwrap();
+}
+
+/// The contract's transitions channel, on a schema of its own.
+fn transitions_channel(w: &mut FileWriter) -> u16 {
+    let schema = w.add_schema("ctdg.Transition", "protobuf", ctdg_infer::dataset::TRANSITION_DESCRIPTORS).unwrap();
+    w.add_channel(schema, "/ctdg/transitions", "protobuf", &BTreeMap::new()).unwrap()
+}
+
+#[test]
+fn the_transitions_schema_is_the_one_its_channel_names() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("out.mcap");
+    let json = |w: &mut FileWriter| w.add_schema("ctdg.Transition", "jsonschema", br#"{"type":"object"}"#).unwrap();
+    let proto = |w: &mut FileWriter| w.add_schema("ctdg.Transition", "protobuf", ctdg_infer::dataset::TRANSITION_DESCRIPTORS).unwrap();
+    // A JSON schema of the same name at another id, before the channel's or after it.
+    let valid = dir.path().join("valid.mcap");
+    write_laid_out(&valid, 40, |w| {
+        json(w);
+        let schema = proto(w);
+        w.add_channel(schema, "/ctdg/transitions", "protobuf", &BTreeMap::new()).unwrap()
+    });
+    augment_ok(&[MODEL, valid.to_str().unwrap(), "-o", out.to_str().unwrap(), "--backend", "tract", "--factor", "2"]);
+    check_augmented(&valid, &out, 2);
+    fs::remove_file(&out).unwrap();
+    let on_json = dir.path().join("on-json.mcap");
+    write_laid_out(&on_json, 40, |w| {
+        proto(w);
+        let schema = json(w);
+        w.add_channel(schema, "/ctdg/transitions", "protobuf", &BTreeMap::new()).unwrap()
+    });
+    refused(
+        &["augment", MODEL, on_json.to_str().unwrap(), "-o", out.to_str().unwrap(), "--backend", "tract"],
+        "channel `/ctdg/transitions` has schema `ctdg.Transition` (jsonschema)",
+        dir.path(),
+    );
+}
+
+#[test]
+fn a_record_longer_than_the_file_in_a_compressed_chunk_is_read() {
+    // A foreign message of zeros, which zstd packs into a small part of its length.
+    let dir = tempfile::tempdir().unwrap();
+    let (input, out) = (dir.path().join("packed.mcap"), dir.path().join("out.mcap"));
+    const ZEROS: usize = 4 << 20;
+    write_laid_out(&input, 30, |w| {
+        let channel = transitions_channel(w);
+        let blobs = w.add_channel(0, "/depth", "raw", &BTreeMap::new()).unwrap();
+        let header = mcap::records::MessageHeader { channel_id: blobs, sequence: 0, log_time: 0, publish_time: 0 };
+        w.write_to_known_channel(&header, &vec![0u8; ZEROS]).unwrap();
+        channel
+    });
+    assert!(fs::metadata(&input).unwrap().len() < ZEROS as u64 / 8, "the message was not compressed");
+    augment_ok(&[MODEL, input.to_str().unwrap(), "-o", out.to_str().unwrap(), "--backend", "tract", "--factor", "2"]);
+    check_augmented(&input, &out, 2);
+    assert_eq!(messages(&out).iter().find(|m| m.topic == "/depth").map(|m| m.data.len()), Some(ZEROS));
+}
+
+#[test]
+fn observed_indices_that_are_not_dense_from_0_in_file_order_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("out.mcap");
+    let value = |i: u64| (i as f32 * 0.1).sin();
+    // Transition 5 twice, then 6 onwards: the second 5 is the file's seventh.
+    let input = dir.path().join("repeated.mcap");
+    write_laid_out(&input, 0, |w| {
+        let channel = transitions_channel(w);
+        for i in (0..6).chain(5..20) {
+            write_transition(w, channel, &contract_transition(&ACROBOT, i, &value));
+        }
+        channel
+    });
+    let args = ["augment", MODEL, input.to_str().unwrap(), "-o", out.to_str().unwrap(), "--backend", "tract"];
+    refused(&args, "observed transition 5: it is transition 6 of the file; `index` counts the observed transitions from 0", dir.path());
+}
+
+#[test]
+fn a_partial_left_by_an_earlier_run_of_the_same_process_id_is_removed() {
+    use ctdg_infer::dataset::OutputFile;
+    // In a container the tool may be process 1 on every run: a run killed with SIGKILL leaves
+    // the very name the next run writes to.
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("out.mcap");
+    let ours = dir.path().join(format!(".out.mcap.{}.partial", std::process::id()));
+    fs::write(&ours, b"half a file").unwrap();
+    OutputFile::create(&out, &[], "").unwrap().commit().unwrap();
+    assert_eq!(listing(dir.path()), vec![out.clone()]);
+    assert!(mcap::Summary::read(&fs::read(&out).unwrap()).is_ok());
+    // What this process is writing now is not stale: a second output to the same file waits
+    // for none, and leaves the first one's whole.
+    let first = OutputFile::create(&out, &[], "").unwrap();
+    let second = OutputFile::create(&out, &[], "").err().expect("the first output's partial file is kept");
+    assert!(second.to_string().contains("exists"), "{second}");
+    assert!(ours.exists());
+    first.commit().unwrap();
+    assert_eq!(listing(dir.path()), vec![out]);
+}
+
+#[test]
+fn rows_of_an_image_job_are_its_batches_capped_by_their_memory() {
+    use ctdg_infer::{augment::AugmentOptions, dataset::Dataset};
+    let options = AugmentOptions { factor: 9, ..AugmentOptions::new("unused.mcap".into()) };
+    let images = Dataset::open(&repo(IMAGE_DEMO)).unwrap();
+    let rows = options.rows(&images);
+    assert!(rows < options.batch && rows < images.transitions as usize * 8, "{rows} rows");
+    assert_eq!(rows, options.rows_per_batch(&images.spec));
+    // Numeric batches are far from the cap: `--batch` rows, or every counterfactual.
+    let numeric = Dataset::open(&repo(DEMO)).unwrap();
+    assert_eq!(options.rows(&numeric), options.batch);
+    assert_eq!(AugmentOptions { factor: 2, ..options }.rows(&numeric), 2000);
+}
+
+#[test]
+fn a_second_channel_on_a_contract_topic_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("out.mcap");
+    let input = dir.path().join("two.mcap");
+    // The transitions of a second channel would be copied through unchecked, without counterfactuals.
+    write_laid_out(&input, 20, |w| {
+        let channel = transitions_channel(w);
+        let schema = w.add_schema("ctdg.Transition", "protobuf", ctdg_infer::dataset::TRANSITION_DESCRIPTORS).unwrap();
+        let second = w.add_channel(schema, "/ctdg/transitions", "protobuf", &[("camera".into(), "2".into())].into()).unwrap();
+        write_transition(w, second, &contract_transition(&ACROBOT, 0, &|_| 0.5));
+        channel
+    });
+    let frames = dir.path().join("two-frames.mcap");
+    write_laid_out(&frames, 20, |w| {
+        let schema = w.add_schema("foxglove.CompressedImage", "protobuf", ctdg_infer::frames::FRAME_DESCRIPTORS).unwrap();
+        for camera in ["1", "2"] {
+            w.add_channel(schema, "/ctdg/frames", "protobuf", &[("camera".into(), camera.into())].into()).unwrap();
+        }
+        transitions_channel(w)
+    });
+    for (input, topic) in [(&input, "/ctdg/transitions"), (&frames, "/ctdg/frames")] {
+        let needle = format!("are on `{topic}`; a ctdg dataset has one channel per topic");
+        let input = input.to_str().unwrap();
+        refused(&["augment", MODEL, input, "-o", out.to_str().unwrap(), "--backend", "tract"], &needle, dir.path());
+        refused(&["inspect", input], &needle, dir.path());
+    }
 }
 
 #[test]
@@ -914,6 +1080,26 @@ fn eval_offline_scores_a_policy_on_logged_actions() {
     let policy: Vec<f64> = serde_json::from_value(report["policy_action_mean"].clone()).unwrap();
     assert!((policy.iter().sum::<f64>() - 1.0).abs() < 1e-9);
     assert!(report["mean_max_q"].as_f64().unwrap() >= report["mean_logged_q"].as_f64().unwrap());
+}
+
+/// Offline evaluation holds the logged transitions to the dataset's spec as `augment` does:
+/// an action outside the space would otherwise score as a NaN Q-value.
+#[test]
+fn eval_offline_refuses_a_transition_outside_the_dataset_spec() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("bad_action.mcap");
+    write_laid_out(&input, 0, |w| {
+        let channel = transitions_channel(w);
+        for i in 0..20 {
+            let mut t = contract_transition(&ACROBOT, i, &|i| (i as f32 * 0.1).sin());
+            if i == 7 {
+                t.discrete_action = 3;
+            }
+            write_transition(w, channel, &t);
+        }
+        channel
+    });
+    refused(&["eval", D3QN, input.to_str().unwrap()], "observed transition 7: `discrete_action` 3 is outside discrete:3", dir.path());
 }
 
 #[test]

@@ -34,15 +34,13 @@
 //! ```
 use std::collections::HashMap;
 
-use prost::Message;
-
 use super::{
-    dense::{affine, broadcast_to, Constants, Kernel, Linear},
+    dense::{affine, broadcast_to, failed, graph, relu, row_dims, sigmoid, Constants, Kernel, Linear},
     Engine, Input, Output,
 };
 use crate::{
-    error::{Error, Result},
-    onnx::{pb, Dim, ModelInfo},
+    error::Result,
+    onnx::{pb, ModelInfo},
 };
 
 #[derive(Debug, Clone, Copy)]
@@ -137,9 +135,8 @@ impl Value {
 /// block's values (a few hundred KB for 512-wide layers) stay in the core's L2 cache.
 const BLOCK_ROWS: usize = 96;
 
-/// Multiply-adds a thread must have for a batch to be split across threads: below them (a few
-/// tens of microseconds of one core's products), handing work to a worker costs more than its
-/// share of the work saves.
+/// Multiply-adds a thread must have for a batch to be split across threads: below them, handing
+/// work to a worker costs more than its share of the work saves.
 const MIN_MACS_PER_THREAD: usize = 2_000_000;
 
 /// Buffers of one thread, sized at the first run and reused.
@@ -190,22 +187,13 @@ impl BatchedEngine {
         if !Kernel::available().contains(&kernel) {
             return Err(format!("this CPU does not run the {} kernels", kernel.name()));
         }
-        let bytes = std::fs::read(&info.path).map_err(|e| format!("cannot read the model: {e}"))?;
-        let model = pb::ModelProto::decode(bytes.as_slice()).map_err(|e| format!("not an ONNX model: {e}"))?;
-        let graph = model.graph.ok_or("the model has no graph")?;
+        let graph = graph(info)?;
         let constants = Constants::of(&graph);
         let mut values: HashMap<&str, Value> = HashMap::new();
         let mut inputs = Vec::new();
         for input in graph.input.iter().filter(|i| !constants.has(&i.name)) {
             let dims = match info.input(&input.name).and_then(|t| t.shape.as_ref()) {
-                Some(shape) if !shape.is_empty() => shape[1..]
-                    .iter()
-                    .map(|d| match d {
-                        Dim::Fixed(n) => usize::try_from(*n).ok(),
-                        Dim::Symbol(_) => None,
-                    })
-                    .collect::<Option<Vec<_>>>()
-                    .ok_or(format!("input `{}` has dims after the batch that are not all fixed", input.name))?,
+                Some(shape) if !shape.is_empty() => row_dims(&input.name, shape)?,
                 _ => return Err(format!("input `{}` is not declared as [batch, ...]", input.name)),
             };
             let value = Value { id: inputs.len(), dims };
@@ -213,7 +201,7 @@ impl BatchedEngine {
             values.insert(&input.name, value);
         }
         // How many nodes and graph outputs read each name: a product's ReLU is fused only where
-        // nothing else reads the product.
+        // nothing else reads the product (see the `Relu` arm of `Lowering::node`).
         let mut readers: HashMap<&str, usize> = HashMap::new();
         for name in graph.node.iter().flat_map(|n| &n.input).chain(graph.output.iter().map(|o| &o.name)) {
             *readers.entry(name.as_str()).or_default() += 1;
@@ -276,8 +264,8 @@ impl BatchedEngine {
     /// The output width of its matrix products, averaged with their multiply-adds as weights:
     /// how fully they fill the microkernel's tiles (0 for a graph without one).
     pub fn product_width(&self) -> f64 {
-        let (work, weighted) = self.ops.iter().fold((0.0, 0.0), |(work, weighted), op| match op {
-            Op::Dense { weight, .. } => {
+        let (work, weighted) = self.ops.iter().zip(&self.needed).fold((0.0, 0.0), |(work, weighted), (op, needed)| match op {
+            Op::Dense { weight, .. } if *needed => {
                 let macs = (weight.k * weight.n) as f64;
                 (work + macs, weighted + macs * weight.n as f64)
             }
@@ -292,10 +280,6 @@ impl BatchedEngine {
 
     pub fn kernel(&self) -> Kernel {
         self.kernel
-    }
-
-    pub fn threads(&self) -> usize {
-        self.scratch.len()
     }
 }
 
@@ -359,7 +343,9 @@ impl Lowering<'_> {
                 if !(*batch == -1 || (copy && *batch == 0)) {
                     return Err(format!("Reshape to {shape:?} fixes the batch"));
                 }
-                let known: i64 = rest.iter().filter(|d| **d > 0).product();
+                // Checked: hostile dims must not wrap round to the row's width.
+                let known = rest.iter().filter(|d| **d > 0).try_fold(1i64, |p, d| p.checked_mul(*d));
+                let known = known.ok_or(format!("Reshape to {shape:?}: dims too large"))?;
                 let dims = rest
                     .iter()
                     .map(|d| match d {
@@ -368,14 +354,14 @@ impl Lowering<'_> {
                         _ => Err(format!("Reshape to {shape:?} on a row of {}", x.width())),
                     })
                     .collect::<std::result::Result<Vec<usize>, String>>()?;
-                if dims.iter().product::<usize>() != x.width() || rest.iter().filter(|d| **d == -1).count() > 1 {
+                if dims.iter().try_fold(1usize, |p, d| p.checked_mul(*d)) != Some(x.width()) || rest.iter().filter(|d| **d == -1).count() > 1 {
                     return Err(format!("Reshape to {shape:?} on a row of {}", x.width()));
                 }
                 Ok(Value { id: x.id, dims })
             }
             "Unsqueeze" | "Squeeze" => {
                 let x = first()?;
-                let axes = constant(1).and_then(|n| c.ints(n)).or_else(|| attr("axes").map(|_| Vec::new()));
+                let axes = constant(1).and_then(|n| c.ints(n));
                 let axes = axes.filter(|a| !a.is_empty()).ok_or(format!("{op} without constant axes"))?;
                 let mut dims = x.dims.clone();
                 if op == "Unsqueeze" {
@@ -417,6 +403,10 @@ impl Lowering<'_> {
                     ranges[a] = clamp(*s)..clamp(*e).max(clamp(*s));
                 }
                 let dims: Vec<usize> = ranges.iter().map(|r| r.len()).collect();
+                // The kernels chunk rows by their width, which must not be 0.
+                if dims.contains(&0) {
+                    return Err(format!("a Slice that keeps nothing (dims {dims:?} of {:?})", x.dims));
+                }
                 // Row-major columns of the kept block.
                 let mut columns = vec![0usize];
                 for (r, d) in ranges.iter().zip(&x.dims) {
@@ -457,7 +447,12 @@ impl Lowering<'_> {
             }
             "Relu" | "Tanh" | "Sigmoid" => {
                 let x = first()?;
-                let alone = node.input.first().is_some_and(|i| readers.get(i.as_str()) == Some(&1));
+                // Fused only where the ReLU is the one reader of the product's value under any
+                // name: its input is the only name the value has so far (a relabelling such as
+                // Flatten or Identity gives it another, whose readers would get the ReLU too), and
+                // that name has no other reader (a relabelling still to come would be one).
+                let input = node.input.first().map(String::as_str);
+                let alone = input.is_some_and(|i| readers.get(i) == Some(&1) && values.iter().all(|(n, v)| v.id != x.id || *n == i));
                 if let (true, "Relu", Some(Op::Dense { relu, .. })) = (alone, op, self.op(x.id)) {
                     if !*relu {
                         *relu = true;
@@ -790,8 +785,7 @@ mod tiles {
     /// [`super::pack`] for the AVX-512 kernel's groups of 12 rows: 16 columns at a time, the
     /// rows read as vectors and transposed in registers (a 16 × 16 transpose, its last four
     /// rows zeros), each column's 12 values stored at once; the last `width % 16` columns one
-    /// value at a time, which left the pack a tenth of a counterfactual model's run
-    /// (benches/RESULTS.md).
+    /// value at a time.
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx512f")]
     pub(super) unsafe fn pack_avx512(rows_of: &[f32], width: usize, columns: &mut [f32]) {
@@ -1016,10 +1010,6 @@ mod tiles {
     }
 }
 
-fn failed(why: String) -> Error {
-    Error::Backend { backend: "dense", why }
-}
-
 impl BatchedEngine {
     /// Starts [`BatchedEngine::workers`] where this process has none yet.
     fn start_workers(&mut self) -> Result<()> {
@@ -1089,7 +1079,7 @@ impl BatchedEngine {
                         *o = match op {
                             Unary::Relu => relu(*x),
                             Unary::Tanh => x.tanh(),
-                            Unary::Sigmoid => 1.0 / (1.0 + (-x).exp()),
+                            Unary::Sigmoid => sigmoid(*x),
                         };
                     }
                 }
@@ -1119,15 +1109,6 @@ impl BatchedEngine {
                 }
             }
         }
-    }
-}
-
-/// A select, not `max`, which would turn NaN into 0: a NaN must reach the caller's checks.
-fn relu(v: f32) -> f32 {
-    if v < 0.0 {
-        0.0
-    } else {
-        v
     }
 }
 
@@ -1235,8 +1216,10 @@ impl Engine for BatchedEngine {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::backend::dense::tests::{ints, model, node, tensor, value, values};
     #[cfg(feature = "tract")]
     use crate::backend::{tract::TractEngine, BackendOptions};
+    use crate::onnx::Dim;
 
     fn repo(path: &str) -> std::path::PathBuf {
         std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(path)
@@ -1421,5 +1404,73 @@ mod tests {
         let why = BatchedEngine::lower(&info, &["action".into()], 1).err().expect("refused");
         assert!(why.contains("ArgMax is not an op this engine has"), "{why}");
         assert!(BatchedEngine::lower(&info, &["q_values".into()], 1).is_ok());
+    }
+
+    /// A ReLU read through a relabelling of a product (`Flatten`) is not fused into the product
+    /// when the product's value is read under its own name too (by an `Add`, and as an output):
+    /// those readers get the product, not its ReLU.
+    #[test]
+    fn a_relu_of_a_relabelled_product_leaves_its_other_readers_the_product() {
+        let dir = tempfile::tempdir().unwrap();
+        let nodes = vec![
+            node("Gemm", &["x", "w", "b"], "h", &[]),
+            node("Flatten", &["h"], "h2", &[]),
+            node("Relu", &["h2"], "y", &[]),
+            node("Add", &["h", "half"], "z", &[]),
+        ];
+        let (w, b) = (values(3 * 4, 1), values(4, 2));
+        let initializer = vec![tensor("w", &[3, 4], &w), tensor("b", &[4], &b), tensor("half", &[], &[0.5])];
+        let outputs = vec![value("y", &[4]), value("z", &[4]), value("h", &[4])];
+        let info = model(&dir, nodes, initializer, vec![value("x", &[3])], outputs);
+        let rows = 5;
+        let x = values(rows * 3, 3);
+        let h: Vec<f32> = (0..rows * 4).map(|at| b[at % 4] + (0..3).map(|i| x[at / 4 * 3 + i] * w[i * 4 + at % 4]).sum::<f32>()).collect();
+        assert!(h.iter().any(|v| *v < 0.0), "the test needs negative sums for the ReLU to change");
+        for kernel in Kernel::available() {
+            let mut engine = BatchedEngine::lower_with(&info, &[], 1, kernel).unwrap();
+            let mut got = [Output::named("y"), Output::named("z"), Output::named("h")];
+            engine.run(&[Input { name: "x", shape: &[rows, 3], data: &x }], &mut got).unwrap();
+            let want = [h.iter().map(|v| relu(*v)).collect::<Vec<_>>(), h.iter().map(|v| v + 0.5).collect(), h.clone()];
+            for (g, w) in got.iter().zip(&want) {
+                assert!(g.data.iter().zip(w).all(|(g, w)| (g - w).abs() <= 1e-5), "{kernel:?} `{}`: {:?} vs {w:?}", g.name, g.data);
+            }
+        }
+    }
+
+    /// The mean width that `auto` decides on counts only the products the outputs need: a
+    /// 64-wide product beside the 4-wide one asked for does not widen it.
+    #[test]
+    fn product_width_counts_only_the_products_the_outputs_need() {
+        let dir = tempfile::tempdir().unwrap();
+        let nodes = vec![node("Gemm", &["x", "w4"], "y", &[]), node("Gemm", &["x", "w64"], "z", &[])];
+        let initializer = vec![tensor("w4", &[3, 4], &values(12, 1)), tensor("w64", &[3, 64], &values(192, 2))];
+        let info = model(&dir, nodes, initializer, vec![value("x", &[3])], vec![value("y", &[4]), value("z", &[64])]);
+        assert_eq!(BatchedEngine::lower(&info, &["y".into()], 1).unwrap().product_width(), 4.0);
+    }
+
+    /// A value of no columns, which the kernels could not chunk into rows, is refused at
+    /// lowering, with the reason; and so are a Reshape's dims whose product would wrap round to
+    /// the row's width.
+    #[test]
+    fn values_of_no_columns_are_refused_at_lowering() {
+        let dir = tempfile::tempdir().unwrap();
+        let refusal = |nodes, initializer, x: &[i64]| {
+            let info = model(&dir, nodes, initializer, vec![value("x", x)], vec![value("y", &[1])]);
+            BatchedEngine::lower(&info, &[], 1).err().expect("refused")
+        };
+        let why = refusal(vec![node("Relu", &["x"], "y", &[])], vec![], &[0]);
+        assert!(why.contains("input `x` has rows of no values"), "{why}");
+        let info = model(&dir, vec![node("Relu", &["x"], "y", &[])], vec![], vec![value("x", &[2, 0])], vec![value("y", &[2, 0])]);
+        let why = crate::backend::dense::DenseEngine::lower(&info, "y").err().expect("refused");
+        assert!(why.contains("input `x` has rows of no values"), "{why}");
+        let slice = vec![ints("s", &[1]), ints("e", &[1]), ints("a", &[1])];
+        let why = refusal(vec![node("Slice", &["x", "s", "e", "a"], "y", &[])], slice, &[4]);
+        assert!(why.contains("`y` (Slice): a Slice that keeps nothing"), "{why}");
+        let why = refusal(vec![node("Gemm", &["x", "w"], "y", &[])], vec![tensor("w", &[3, 0], &[])], &[3]);
+        assert!(why.contains("`y` (Gemm): Gemm weight of dims [3, 0]: no outputs"), "{why}");
+        // 3 × 6148914691236517206 is 2 once wrapped round in 64 bits.
+        let shape = vec![ints("shape", &[-1, 3, 6_148_914_691_236_517_206])];
+        let why = refusal(vec![node("Reshape", &["x", "shape"], "y", &[])], shape, &[2]);
+        assert!(why.contains("`y` (Reshape): Reshape to [-1, 3, 6148914691236517206]"), "{why}");
     }
 }

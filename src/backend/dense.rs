@@ -105,13 +105,35 @@ fn attribute<'a>(node: &'a pb::NodeProto, name: &str) -> Option<&'a pb::Attribut
     node.attribute.iter().find(|a| a.name == name)
 }
 
+/// The graph of `info`'s model, read and decoded again: [`ModelInfo`] keeps none.
+pub(super) fn graph(info: &ModelInfo) -> std::result::Result<pb::GraphProto, String> {
+    let bytes = std::fs::read(&info.path).map_err(|e| format!("cannot read the model: {e}"))?;
+    let model = pb::ModelProto::decode(bytes.as_slice()).map_err(|e| format!("not an ONNX model: {e}"))?;
+    model.graph.ok_or_else(|| "the model has no graph".into())
+}
+
+/// The dims after the batch of input `name`, declared `shape` (the batch first): all fixed, and
+/// none 0, since a row of no values would leave the engines chunking rows of width 0.
+pub(super) fn row_dims(name: &str, shape: &[Dim]) -> std::result::Result<Vec<usize>, String> {
+    let dims = shape[1..]
+        .iter()
+        .map(|d| match d {
+            Dim::Fixed(n) => usize::try_from(*n).ok(),
+            Dim::Symbol(_) => None,
+        })
+        .collect::<Option<Vec<_>>>()
+        .ok_or(format!("input `{name}` has dims after the batch that are not all fixed"))?;
+    if dims.contains(&0) {
+        return Err(format!("input `{name}` has rows of no values (dims {dims:?} after the batch)"));
+    }
+    Ok(dims)
+}
+
 impl DenseEngine {
     /// Lowers the part of `info`'s graph that computes `output` into a dense chain, or says in
     /// one sentence why it is not one.
     pub fn lower(info: &ModelInfo, output: &str) -> std::result::Result<DenseEngine, String> {
-        let bytes = std::fs::read(&info.path).map_err(|e| format!("cannot read the model: {e}"))?;
-        let model = pb::ModelProto::decode(bytes.as_slice()).map_err(|e| format!("not an ONNX model: {e}"))?;
-        let graph = model.graph.ok_or("the model has no graph")?;
+        let graph = graph(info)?;
         let constants = Constants::of(&graph);
         let producer: HashMap<&str, &pb::NodeProto> =
             graph.node.iter().flat_map(|n| n.output.iter().map(move |o| (o.as_str(), n))).collect();
@@ -125,6 +147,11 @@ impl DenseEngine {
         let mut chain = Vec::new();
         let mut at = output;
         while at != input.name {
+            // A damaged graph may loop back on itself: a chain that needs more nodes than the graph
+            // has goes round a cycle.
+            if chain.len() == graph.node.len() {
+                return Err("the graph has a cycle".into());
+            }
             let node = producer.get(at).ok_or_else(|| format!("nothing in the graph computes `{at}`"))?;
             let mut variable = node.input.iter().filter(|i| !i.is_empty() && !constants.has(i));
             let (Some(from), None) = (variable.next(), variable.next()) else {
@@ -136,16 +163,8 @@ impl DenseEngine {
         chain.reverse();
 
         // Forward: the row's dims after the batch, and the steps.
-        let declared = info.input(&input.name).and_then(|t| t.shape.as_ref());
-        let mut dims: Vec<usize> = match declared {
-            Some(shape) if shape.len() >= 2 => shape[1..]
-                .iter()
-                .map(|d| match d {
-                    Dim::Fixed(n) => usize::try_from(*n).ok(),
-                    Dim::Symbol(_) => None,
-                })
-                .collect::<Option<_>>()
-                .ok_or("the input's dims after the batch are not all fixed")?,
+        let mut dims = match info.input(&input.name).and_then(|t| t.shape.as_ref()) {
+            Some(shape) if shape.len() >= 2 => row_dims(&input.name, shape)?,
             _ => return Err("the input is not declared as [batch, ...]".into()),
         };
         let in_width = dims.iter().product();
@@ -232,11 +251,9 @@ impl DenseEngine {
                     dense(&self.row, weight, bias, &mut self.next);
                     std::mem::swap(&mut self.row, &mut self.next);
                 }
-                // A select, not a branch (mispredicted half the time), and not `max`, which would
-                // turn NaN into 0: a NaN must reach the caller's checks.
-                Step::Relu => self.row.iter_mut().for_each(|v| *v = if *v < 0.0 { 0.0 } else { *v }),
+                Step::Relu => self.row.iter_mut().for_each(|v| *v = relu(*v)),
                 Step::Tanh => self.row.iter_mut().for_each(|v| *v = tanh(*v)),
-                Step::Sigmoid => self.row.iter_mut().for_each(|v| *v = 1.0 / (1.0 + (-*v).exp())),
+                Step::Sigmoid => self.row.iter_mut().for_each(|v| *v = sigmoid(*v)),
                 Step::Affine { scale, shift } => {
                     for ((v, a), b) in self.row.iter_mut().zip(scale).zip(shift) {
                         *v = *v * a + b;
@@ -245,6 +262,22 @@ impl DenseEngine {
             }
         }
     }
+}
+
+/// ReLU as a select, not a branch (mispredicted half the time), and not `max`, which would turn
+/// NaN into 0: a NaN must reach the caller's checks.
+#[inline]
+pub(super) fn relu(v: f32) -> f32 {
+    if v < 0.0 {
+        0.0
+    } else {
+        v
+    }
+}
+
+#[inline]
+pub(super) fn sigmoid(v: f32) -> f32 {
+    1.0 / (1.0 + (-v).exp())
 }
 
 /// The instruction sets the kernels are compiled for, narrowest first: a CPU that runs one
@@ -260,14 +293,16 @@ pub enum Kernel {
 }
 
 impl Kernel {
-    /// The widest this CPU runs (the check is made once per process and cached by std).
+    /// The widest this CPU runs (the check is made once per process and cached by std). AVX-512F
+    /// counts only with AVX2 and FMA beside it: rustc's `avx512f` enables both in the kernels
+    /// compiled for it, and std checks each flag on its own.
     pub fn detect() -> Kernel {
         #[cfg(target_arch = "x86_64")]
         {
-            if std::arch::is_x86_feature_detected!("avx512f") {
-                return Kernel::Avx512;
-            }
             if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+                if std::arch::is_x86_feature_detected!("avx512f") {
+                    return Kernel::Avx512;
+                }
                 return Kernel::Avx2Fma;
             }
         }
@@ -282,7 +317,8 @@ impl Kernel {
         }
     }
 
-    /// Every kernel this CPU runs, for tests that force each.
+    /// Every kernel this CPU runs: what [`BatchedEngine::lower_with`](super::batched::BatchedEngine::lower_with)
+    /// checks a kernel it is given against before its unsafe kernels may run, and what tests force.
     pub fn available() -> Vec<Kernel> {
         let widest = Kernel::detect();
         [Kernel::Portable, Kernel::Avx2Fma, Kernel::Avx512].into_iter().filter(|k| *k <= widest).collect()
@@ -308,7 +344,7 @@ fn dense_with(kernel: Kernel, x: &[f32], weight: &[f32], bias: &[f32], y: &mut V
 }
 
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx512vl,fma")]
+#[target_feature(enable = "avx512f,fma")]
 fn dense_avx512(x: &[f32], weight: &[f32], bias: &[f32], y: &mut Vec<f32>) {
     dense_body::<true, true>(x, weight, bias, y)
 }
@@ -375,8 +411,9 @@ fn pack(inputs: usize, outputs: usize, w: impl Fn(usize, usize) -> f32) -> Vec<f
 }
 
 /// `y += Σ_i x_i panel_i`, for one panel [in][B] whose first `y.len()` columns are real (the
-/// rest padding), in `C` sums over inputs i mod C: B / 8 registers per sum, so C chains of FMAs
-/// are in flight, enough to hide the FMA's latency (5 cycles on Zen) for every block size.
+/// rest padding), in `C` sums over inputs i mod C, each B / 8 registers on 8 lanes or B / 16 on
+/// 16 (at least one): C times that many chains of FMAs in flight, to hide the FMA's latency (5
+/// cycles on Zen 1 and 2, 4 on Zen 3 and later).
 #[inline(always)]
 fn block<const B: usize, const C: usize, const FUSED: bool>(x: &[f32], panel: &[f32], y: &mut [f32]) {
     let step = |sum: &mut [f32; B], xi: f32, w: &[f32; B]| {
@@ -464,6 +501,10 @@ impl Linear {
         if k != inputs {
             return Err(format!("{op} weight of dims {w_dims:?} on a row of {inputs}"));
         }
+        // Rows of no values would leave the batched engine chunking rows of width 0.
+        if n == 0 {
+            return Err(format!("{op} weight of dims {w_dims:?}: no outputs"));
+        }
         let alpha = if op == "Gemm" { get("alpha").and_then(|a| a.f).unwrap_or(1.0) } else { 1.0 };
         let beta = get("beta").and_then(|a| a.f).unwrap_or(1.0);
         let weight = (0..k * n).map(|at| alpha * if trans_b { w[(at % n) * k + at / n] } else { w[at] }).collect();
@@ -538,7 +579,7 @@ fn broadcast(values: &[f32], width: usize) -> Option<Vec<f32>> {
     }
 }
 
-fn failed(why: String) -> Error {
+pub(super) fn failed(why: String) -> Error {
     Error::Backend { backend: "dense", why }
 }
 
@@ -581,18 +622,24 @@ impl Engine for DenseEngine {
     }
 }
 
+/// Small ONNX graphs built in code, for both dense engines' tests.
 #[cfg(test)]
-mod tests {
+pub(super) mod tests {
     use super::*;
     #[cfg(feature = "tract")]
     use crate::backend::{tract::TractEngine, BackendOptions};
 
-    fn tensor(name: &str, dims: &[i64], values: &[f32]) -> pb::TensorProto {
+    pub(in crate::backend) fn tensor(name: &str, dims: &[i64], values: &[f32]) -> pb::TensorProto {
         let raw_data = values.iter().flat_map(|v| v.to_le_bytes()).collect();
         pb::TensorProto { dims: dims.to_vec(), data_type: 1, name: name.into(), raw_data, ..Default::default() }
     }
 
-    fn node(op: &str, inputs: &[&str], output: &str, attributes: &[(&str, f32)]) -> pb::NodeProto {
+    /// An int64 tensor, such as a `Reshape`'s shape or a `Slice`'s starts.
+    pub(in crate::backend) fn ints(name: &str, values: &[i64]) -> pb::TensorProto {
+        pb::TensorProto { dims: vec![values.len() as i64], data_type: 7, name: name.into(), int64_data: values.to_vec(), ..Default::default() }
+    }
+
+    pub(in crate::backend) fn node(op: &str, inputs: &[&str], output: &str, attributes: &[(&str, f32)]) -> pb::NodeProto {
         let attribute = attributes
             .iter()
             .map(|(name, v)| match *name {
@@ -604,7 +651,7 @@ mod tests {
         pb::NodeProto { input, output: vec![output.into()], op_type: op.into(), attribute, ..Default::default() }
     }
 
-    fn value(name: &str, dims: &[i64]) -> pb::ValueInfoProto {
+    pub(in crate::backend) fn value(name: &str, dims: &[i64]) -> pb::ValueInfoProto {
         let mut dim = vec![pb::Dimension { dim_value: None, dim_param: Some("batch".into()) }];
         dim.extend(dims.iter().map(|d| pb::Dimension { dim_value: Some(*d), dim_param: None }));
         pb::ValueInfoProto {
@@ -616,16 +663,16 @@ mod tests {
     }
 
     /// Writes the graph as an ONNX file and reads its info back.
-    fn model(
+    pub(in crate::backend) fn model(
         dir: &tempfile::TempDir,
         nodes: Vec<pb::NodeProto>,
         initializer: Vec<pb::TensorProto>,
         inputs: Vec<pb::ValueInfoProto>,
-        output: pb::ValueInfoProto,
+        outputs: Vec<pb::ValueInfoProto>,
     ) -> ModelInfo {
         let model = pb::ModelProto {
             ir_version: 8,
-            graph: Some(pb::GraphProto { node: nodes, initializer, input: inputs, output: vec![output], ..Default::default() }),
+            graph: Some(pb::GraphProto { node: nodes, initializer, input: inputs, output: outputs, ..Default::default() }),
             opset_import: vec![pb::OperatorSetIdProto { domain: String::new(), version: 17 }],
             ..Default::default()
         };
@@ -635,7 +682,7 @@ mod tests {
     }
 
     /// Pseudo-random values in [-1, 1), some of them exact zeros (at ReLU's kink).
-    fn values(n: usize, seed: u32) -> Vec<f32> {
+    pub(in crate::backend) fn values(n: usize, seed: u32) -> Vec<f32> {
         (0..n)
             .map(|i| (((i as u32).wrapping_mul(2_654_435_761) ^ seed) % 1000) as f32 / 500.0 - 1.0)
             .map(|v| if v.abs() < 0.1 { 0.0 } else { v })
@@ -683,7 +730,7 @@ mod tests {
             tensor("b3", &[4], &values(4, 6)),
             tensor("two", &[1], &[2.5]),
         ];
-        let info = model(&dir, nodes, initializer, vec![value("x", &[2, 3])], value("y", &[4]));
+        let info = model(&dir, nodes, initializer, vec![value("x", &[2, 3])], vec![value("y", &[4])]);
         let mut dense = DenseEngine::lower(&info, "y").unwrap();
         let mut tract = TractEngine::load(&info, 1, &BackendOptions::default()).unwrap();
         let x = values(3 * 6, 7);
@@ -717,7 +764,7 @@ mod tests {
         let relu = pb::NodeProto { domain: "com.example".into(), ..node("Relu", &["h"], "y", &[]) };
         let nodes = vec![node("Gemm", &["x", "w", "b"], "h", &[]), relu];
         let initializer = vec![tensor("w", &[3, 4], &values(12, 1)), tensor("b", &[4], &values(4, 2))];
-        let info = model(&dir, nodes, initializer, vec![value("x", &[3])], value("y", &[4]));
+        let info = model(&dir, nodes, initializer, vec![value("x", &[3])], vec![value("y", &[4])]);
         let why = DenseEngine::lower(&info, "y").err().expect("refused");
         assert!(why.contains("node `y` (Relu) is an operator of the domain `com.example`, not ONNX's"), "{why}");
         let why = crate::backend::batched::BatchedEngine::lower(&info, &[], 1).err().expect("refused");
@@ -762,7 +809,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let w = || tensor("w", &[3, 3], &values(9, 1));
         let refusal = |nodes, initializer, inputs| {
-            let info = model(&dir, nodes, initializer, inputs, value("y", &[3]));
+            let info = model(&dir, nodes, initializer, inputs, vec![value("y", &[3])]);
             DenseEngine::lower(&info, "y").err().expect("refused")
         };
         // A residual connection: two computed inputs.
@@ -787,5 +834,18 @@ mod tests {
         assert!(why.contains("transA"), "{why}");
         let why = refusal(vec![node("MatMul", &["x", "w"], "y", &[])], vec![w()], vec![value("x", &[4])]);
         assert!(why.contains("on a row of 4"), "{why}");
+    }
+
+    /// A damaged graph whose nodes read each other is refused, not walked round for ever, by
+    /// both engines.
+    #[test]
+    fn a_cyclic_graph_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let nodes = vec![node("Relu", &["b"], "a", &[]), node("Relu", &["a"], "b", &[])];
+        let info = model(&dir, nodes, vec![], vec![value("x", &[3])], vec![value("a", &[3])]);
+        let why = DenseEngine::lower(&info, "a").err().expect("refused");
+        assert!(why.contains("the graph has a cycle"), "{why}");
+        let why = crate::backend::batched::BatchedEngine::lower(&info, &[], 1).err().expect("refused");
+        assert!(why.contains("`a` (Relu): no computed input"), "{why}");
     }
 }

@@ -14,7 +14,7 @@
 //!
 //! let info = ModelInfo::read("model.onnx".as_ref())?;
 //! let mut selection = backend::open(BackendChoice::Auto, &info, &BackendOptions::default())?;
-//! eprintln!("{}", selection.reason); // e.g. "tract (CPU): no CUDA provider in ..."
+//! eprintln!("{}", selection.reason); // e.g. "ort-cpu: ONNX Runtime 1.32.0 from ... (ort-cuda unavailable: ...; dense passed over: ...)"
 //! let x = vec![0.0f32; 4 * 6];
 //! let mut outputs = [Output::named("y")];
 //! selection.engine.run(&[Input { name: "x", shape: &[4, 6], data: &x }], &mut outputs)?;
@@ -56,6 +56,7 @@ impl Output {
         Output { name: name.to_string(), ..Output::default() }
     }
 
+    #[cfg(feature = "ort")]
     pub(crate) fn fill(&mut self, shape: impl IntoIterator<Item = usize>, data: &[f32]) {
         self.shape.clear();
         self.shape.extend(shape);
@@ -66,7 +67,7 @@ impl Output {
 
 /// A model ready to run.
 pub trait Engine: Send {
-    /// `tract`, `ort-cpu` or `ort-cuda`: the backend actually running the graph.
+    /// `tract`, `ort-cpu`, `ort-cuda` or `dense`: the backend actually running the graph.
     fn name(&self) -> &'static str;
 
     /// Runs the graph on `inputs`, filling each of `outputs` by name.
@@ -126,8 +127,9 @@ impl fmt::Display for BackendChoice {
 pub struct BackendOptions {
     /// ONNX Runtime shared library; otherwise `ORT_DYLIB_PATH`, the Python wheel, the system.
     pub ort_lib: Option<PathBuf>,
-    /// Threads for inference: tract's workers, ONNX Runtime's intra-op pool. `None`: one per
-    /// core for both.
+    /// Threads for inference: tract's workers, ONNX Runtime's intra-op pool, the batched dense
+    /// engine's threads (the caller's and its workers; the one-row chain runs on the caller's
+    /// alone). `None`: one per core for each.
     pub threads: Option<usize>,
     /// Build for this batch size only (every run then has exactly that many rows); `None`
     /// keeps the batch symbolic.
@@ -146,6 +148,13 @@ pub struct BackendOptions {
     /// feed nothing else from its plan, such as D3QN's argmax when the caller takes the
     /// Q-values; ONNX Runtime computes only the outputs a run asks for in any case.
     pub outputs: Vec<String>,
+}
+
+impl BackendOptions {
+    /// The threads an engine is given: [`BackendOptions::threads`], or one per core.
+    pub fn threads(&self) -> usize {
+        self.threads.unwrap_or_else(cores)
+    }
 }
 
 /// The engine [`open`] built, and one line saying what it is and why.
@@ -237,7 +246,7 @@ fn batched_engine(model: &ModelInfo, options: &BackendOptions) -> std::result::R
 
 /// [`batched_engine`]'s engine, as itself, with its reason.
 fn lower_batched(model: &ModelInfo, options: &BackendOptions) -> std::result::Result<(batched::BatchedEngine, String), String> {
-    let threads = options.threads.unwrap_or_else(cores);
+    let threads = options.threads();
     let engine = batched::BatchedEngine::lower(model, &options.outputs, threads).map_err(|why| format!("not a dense graph: {why}"))?;
     let reason = format!("dense (CPU, batched, {threads} thread(s), {} kernels)", engine.kernel().name());
     Ok((engine, reason))
@@ -250,8 +259,8 @@ fn contained<T>(lower: impl FnOnce() -> std::result::Result<T, String>) -> std::
 }
 
 /// The `auto` rule: the fastest engine that opens for this graph, in the order the
-/// measurements of `benches/RESULTS.md` rank them on the CPUs measured (2-core machines: an
-/// AVX-512 Xeon, an AVX2 EPYC, AVX-512 EPYCs of Zen 4 and Zen 5):
+/// measurements of `benches/RESULTS.md` rank them (each section names its machine); the rule
+/// tells CPUs apart only by the widest kernels they run ([`dense::Kernel`]):
 /// 1. ONNX Runtime on CUDA, when its provider registers;
 /// 2. the dense engines, where they keep up with ONNX Runtime's CPU provider or outrun it: one
 ///    row at a time through a chain of dense layers (a policy in a controller, where the
@@ -357,7 +366,7 @@ fn without_onnx_runtime(model: &ModelInfo, options: &BackendOptions, mut passed:
             passed.push(e.to_string());
             #[cfg(feature = "tract")]
             {
-                let engine = tract::TractEngine::load(model, options.threads.unwrap_or_else(cores), options)?;
+                let engine = tract::TractEngine::load(model, options.threads(), options)?;
                 let reason = format!("tract (CPU) [{} thread(s)] ({})", engine.threads(), passed.join("; "));
                 Ok(Selection { engine: Box::new(engine), reason })
             }
@@ -380,7 +389,7 @@ pub fn open(choice: BackendChoice, model: &ModelInfo, options: &BackendOptions) 
     match choice {
         #[cfg(feature = "tract")]
         BackendChoice::Tract => {
-            let engine = tract::TractEngine::load(model, options.threads.unwrap_or_else(cores), options)?;
+            let engine = tract::TractEngine::load(model, options.threads(), options)?;
             let reason = format!("tract (CPU): asked for with --backend tract [{} thread(s)]", engine.threads());
             Ok(Selection { engine: Box::new(engine), reason })
         }

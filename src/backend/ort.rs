@@ -3,9 +3,24 @@
 //!
 //! The library is looked for in this order: `--ort-lib`, `ORT_DYLIB_PATH`, the `onnxruntime`
 //! or `onnxruntime-gpu` wheel of the active Python (`$VIRTUAL_ENV`, then `python3` on `PATH`),
-//! then the system's `libonnxruntime.so`. One library per process: the first that loads stays.
-//! CUDA is registered with `error_on_failure`, so a session exists on CUDA or not at all:
-//! ONNX Runtime's silent fallback to its CPU provider is never taken for CUDA.
+//! then the system's `libonnxruntime.so`. One library per process: the first attempt to load
+//! one decides, and a failure stays the answer for the process, as a library cannot be
+//! unloaded and another loaded in its place. CUDA is registered with `error_on_failure`, so a
+//! session exists on CUDA or not at all: ONNX Runtime's silent fallback to its CPU provider is
+//! never taken for CUDA.
+//!
+//! ```no_run
+//! use ctdg_infer::{backend::{ort::{Device, OrtEngine}, BackendOptions, Engine, Input, Output}, onnx::ModelInfo};
+//!
+//! // A D3QN policy on ONNX Runtime's CPU provider: state [B, N_S, 6] -> q_values [B, 3].
+//! let info = ModelInfo::read("models/acrobot/cql.onnx".as_ref())?;
+//! let mut engine = OrtEngine::load(&info, Device::Cpu, &BackendOptions::default())?;
+//! let state = vec![0.0f32; 2 * 6]; // one state of two frames
+//! let mut outputs = [Output::named("q_values")];
+//! engine.run(&[Input { name: "state", shape: &[1, 2, 6], data: &state }], &mut outputs)?;
+//! println!("{} via {:?}", engine.library(), outputs[0].data); // three Q-values
+//! # Ok::<(), ctdg_infer::Error>(())
+//! ```
 use std::{
     borrow::Cow,
     path::{Path, PathBuf},
@@ -162,7 +177,7 @@ impl OrtEngine {
         }
         // Each step fails on its own, so the reason names what is missing.
         let builder = Session::builder(&runtime.environment)
-            .and_then(|b| Ok(b.with_intra_threads(options.threads.unwrap_or_else(super::cores))?))
+            .and_then(|b| Ok(b.with_intra_threads(options.threads())?))
             .and_then(|b| Ok(b.with_intra_op_spinning(!options.yield_between_runs)?))
             .and_then(|b| match options.fixed_batch {
                 Some(n) => Ok(b.with_dimension_override("batch", n as i64)?),

@@ -1,8 +1,22 @@
-//! The tract engine: pure Rust, CPU, no shared library. The model is optimised once for a
-//! symbolic batch, so one plan serves every batch size. With several threads, a batch is cut
+//! The tract engine: pure Rust, CPU, no shared library. The model is optimised once, for a
+//! symbolic batch so that one plan serves every batch size, or for the one batch size
+//! `fixed_batch` names (a controller's single state). With several threads, a batch is cut
 //! into contiguous row ranges run side by side, each on its own state of the shared plan:
 //! tract's kernels are single-threaded, and independent batches scale better than threads
 //! inside one matrix product.
+//!
+//! ```
+//! use ctdg_infer::{backend::{tract::TractEngine, BackendOptions, Engine, Input, Output}, onnx::ModelInfo};
+//!
+//! // A D3QN policy: state [B, N_S, 6] -> q_values [B, 3].
+//! let info = ModelInfo::read("models/acrobot/cql.onnx".as_ref())?;
+//! let mut engine = TractEngine::load(&info, 1, &BackendOptions::default())?;
+//! let state = vec![0.0f32; 2 * 2 * 6]; // two states of two frames
+//! let mut outputs = [Output::named("q_values")];
+//! engine.run(&[Input { name: "state", shape: &[2, 2, 6], data: &state }], &mut outputs)?;
+//! assert_eq!(outputs[0].shape, [2, 3]); // three Q-values per state
+//! # Ok::<(), ctdg_infer::Error>(())
+//! ```
 use std::sync::Arc;
 
 use tract_onnx::prelude::*;
