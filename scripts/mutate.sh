@@ -8,4 +8,8 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/setup.sh runtime
 export CTDG_MUTANTS="${1:-5000}"
-cargo test --release --locked --test cli mutants_ -- --nocapture --test-threads 1 2>&1 | grep -oE "(datasets|models|binary): .* failures|test result.*|panicked.*|FAILED.*"
+# The whole output in a log (a build error would otherwise show nothing), its summary here.
+log="$(mktemp -t ctdg-mutate.XXXXXX.log)"
+echo "full output: $log" >&2
+cargo test --release --locked --test cli mutants_ -- --nocapture --test-threads 1 2>&1 | tee "$log" |
+    grep -oE "(datasets|models|binary): .* failures|test result.*|panicked.*|FAILED.*|^error.*"

@@ -1,23 +1,28 @@
-# Sourced by demo.sh and test.sh: the project's Python environment in .venv, made on first
-# use and refreshed when python_train/pyproject.toml changes. `$1` is `runtime` (ONNX Runtime
-# only, enough for the demo) or `full` (python_train with its dev extras: torch, gymnasium...).
-set -euo pipefail
-root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+# Sourced by demo.sh and test.sh, and by hand: the project's Python environment in .venv, made
+# on first use and refreshed when python_train/pyproject.toml changes. `$1` is `runtime` (ONNX
+# Runtime only, enough for the demo) or `full` (python_train with its dev extras: torch,
+# gymnasium...). It sets no shell options: sourced into an interactive shell, a failed step
+# returns non-zero instead of ending the shell (the scripts that source it run with `set -e`).
+case "${1:-}" in
+    runtime | full) ;;
+    *) echo "usage: source scripts/setup.sh runtime|full" >&2; return 2 ;;
+esac
+root="$(cd "$(dirname "${BASH_SOURCE[0]:-$0}")/.." && pwd)" || return 1
 venv="$root/.venv"
-[ -x "$venv/bin/python" ] || python3 -m venv "$venv"
+[ -x "$venv/bin/python" ] || python3 -m venv "$venv" || return 1
 stamp="$venv/.ctdg-$1-$(sha256sum "$root/python_train/pyproject.toml" | cut -c1-16)"
 if [ ! -e "$stamp" ]; then
     echo "setting up $venv ($1)..." >&2
-    "$venv/bin/python" -m pip install -q --upgrade pip
+    "$venv/bin/python" -m pip install -q --upgrade pip || return 1
     if [ "$1" = full ]; then
-        "$venv/bin/python" -m pip install -q -e "$root/python_train[dev]"
+        "$venv/bin/python" -m pip install -q -e "$root/python_train[dev]" || return 1
         # d3rlpy pins gymnasium 1.0.0, the project runs 1.4: it comes without its pins, its
         # runtime dependencies are in python_train's `ecosystem` extra (docs/ECOSYSTEM.md).
-        "$venv/bin/python" -m pip install -q --no-deps "d3rlpy==2.8.1"
+        "$venv/bin/python" -m pip install -q --no-deps "d3rlpy==2.8.1" || return 1
     else
-        "$venv/bin/python" -m pip install -q "onnxruntime>=1.31"
+        "$venv/bin/python" -m pip install -q "onnxruntime>=1.31" || return 1
     fi
-    touch "$stamp"
+    touch "$stamp" || return 1
 fi
 # ctdg-infer finds the onnxruntime wheel of the active environment, and maturin's build hook
 # (below) runs the `maturin` of the environment from PATH.
@@ -30,7 +35,7 @@ export PATH="$venv/bin:$PATH"
 # `cargo test` is of the workspace too) it compiles the binding crate alone. Select the
 # workspace, not the root package alone, whose dependencies lack features pyo3's macros add to `syn`.
 install_ctdg_infer() {
-    [ -x "$venv/bin/maturin" ] || "$venv/bin/python" -m pip install -q "maturin>=1.16,<2"
+    [ -x "$venv/bin/maturin" ] || "$venv/bin/python" -m pip install -q "maturin>=1.16,<2" || return 1
     CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$root/target}" \
         "$venv/bin/python" -m pip install -q --no-build-isolation "$root/crates/ctdg-infer-py"
 }
@@ -38,5 +43,5 @@ install_ctdg_infer() {
 if [ "$1" = full ] && [ "${CTDG_MODULE:-}" != later ] &&
     ! "$venv/bin/python" -c "import importlib.util as u, sys; sys.exit(not u.find_spec('ctdg_infer'))"; then
     echo "building the ctdg_infer module (Rust: minutes the first time)..." >&2
-    install_ctdg_infer
+    install_ctdg_infer || return 1
 fi

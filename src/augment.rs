@@ -20,6 +20,10 @@
 //! counterfactuals of a transition take 1.75 rows on average, and with 2 actions one row. The
 //! output is the same as with a row each.
 //!
+//! [`Job::open`] builds the pair from paths and flags as the command line and the Python module
+//! do: the dataset checked, the model's interface checked against it, the engine chosen for the
+//! job's batches. Or build them yourself:
+//!
 //! ```no_run
 //! use ctdg_infer::{augment::{augment, AugmentOptions}, backend, dataset::Dataset, model, onnx};
 //!
@@ -36,7 +40,7 @@
 use std::{
     cell::Cell,
     collections::{BTreeMap, VecDeque},
-    path::PathBuf,
+    path::{Path, PathBuf},
     sync::mpsc::{sync_channel, Receiver, SyncSender},
     time::Instant,
 };
@@ -50,12 +54,45 @@ use crate::{
     contract::{ActionSpace, Spec, StateShape, AUGMENTATION_RECORD, COUNTERFACTUALS_TOPIC, FORMAT_VERSION},
     dataset::{decode_transition_into, encode_into, Dataset, OutputFile, Record, Records},
     error::{Error, Result},
-    backend,
+    backend::{self, BackendChoice, BackendOptions},
     frames::{self, CompressedImage, Frame, FrameCache, FrameShape, COUNTERFACTUAL_FRAMES_TOPIC, FRAME_DESCRIPTORS, FRAME_SCHEMA},
     model::{Batch, CounterfactualModel},
+    onnx::ModelInfo,
     proto,
     rng::Rng,
 };
+
+/// A dataset and the model to augment it with, opened from their paths, checked against each
+/// other, the engine chosen for the job's batches.
+pub struct Job {
+    pub dataset: Dataset,
+    pub model: CounterfactualModel,
+    /// Which engine runs the graph and why (the command line's `backend: ...` line).
+    pub reason: String,
+}
+
+impl Job {
+    /// Opens `data` and `model`, refuses a model that disagrees with the dataset before an
+    /// engine is built, and opens `choice` with `backend` for the runs `options` will make.
+    /// The dataset's check, a whole pass over the file, overlaps the model's reading; a bad
+    /// model is still the error reported first.
+    pub fn open(model: &Path, data: &Path, choice: BackendChoice, backend: &BackendOptions, options: &AugmentOptions) -> Result<Job> {
+        let (info, dataset) = std::thread::scope(|s| {
+            let dataset = s.spawn(|| Dataset::open(data));
+            (ModelInfo::read(model), dataset.join().expect("the dataset's check panicked"))
+        });
+        let info = info?;
+        let spec = info.spec()?;
+        let dataset = dataset?;
+        dataset.spec.check_model(&spec)?;
+        CounterfactualModel::check(&info, &spec)?;
+        // The reader and writer share the cores between runs.
+        let backend = BackendOptions { rows: Some(options.rows(&dataset)), yield_between_runs: true, ..backend.clone() };
+        let selection = backend::open(choice, &info, &backend)?;
+        let model = CounterfactualModel::new(info, spec, selection.engine)?;
+        Ok(Job { dataset, model, reason: selection.reason })
+    }
+}
 
 /// How to augment.
 #[derive(Debug, Clone)]
@@ -128,6 +165,9 @@ pub struct AugmentReport {
 
 /// The largest `--batch`: the engines' working memory grows with the rows of a batch.
 pub const MAX_BATCH: usize = 65_536;
+
+/// The largest `--frame-cache`: the frames it holds are memory.
+pub const MAX_FRAME_CACHE: usize = 1 << 20;
 
 /// Draws `count` counterfactual actions from `draws`, the stream of an observed transition
 /// whose action was `observed` (discrete): uniformly among the *other* actions; (box):
@@ -822,8 +862,11 @@ pub fn augment(dataset: &Dataset, model: &mut CounterfactualModel, options: &Aug
             dataset.path.display()
         )));
     }
-    if options.frame_cache == 0 {
-        return Err(Error::Usage("--frame-cache 0: a stack is assembled from at least one cached frame".into()));
+    if !(1..=MAX_FRAME_CACHE).contains(&options.frame_cache) {
+        return Err(Error::Usage(format!(
+            "--frame-cache {}: a stack is assembled from 1 to {MAX_FRAME_CACHE} cached frames",
+            options.frame_cache
+        )));
     }
     let model_id = model.info.get("ctdg.model_id").unwrap_or("").to_string();
     let framework = model.info.get("ctdg.framework").unwrap_or("").to_string();

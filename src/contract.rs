@@ -53,14 +53,6 @@ pub enum StateShape {
 }
 
 impl StateShape {
-    /// The contract's `state_kind`.
-    pub fn kind(&self) -> &'static str {
-        match self {
-            StateShape::Numeric { .. } => "numeric",
-            StateShape::Image { .. } => "image",
-        }
-    }
-
     /// Floats in one numeric frame; `None` for an image.
     pub fn numeric_dim(&self) -> Option<usize> {
         match *self {
@@ -244,12 +236,13 @@ impl Spec {
             "numeric" => StateShape::Numeric { dim: positive("state_dim")? },
             "image" => {
                 let value = require("image_shape")?;
-                let dims: Vec<usize> = value.split(',').filter_map(|d| d.trim().parse().ok()).collect();
-                match dims.as_slice() {
-                    [c, h, w] if *c > 0 && *h > 0 && *w > 0 => {
-                        StateShape::Image { channels: *c, height: *h, width: *w }
+                // Every field a number: `3,x,64,64` is no shape. A frame is a PNG (§1.3): 1 to 4 channels.
+                let dims: Option<Vec<usize>> = value.split(',').map(|d| d.trim().parse().ok()).collect();
+                match dims.as_deref() {
+                    Some(&[c, h, w]) if (1..=4).contains(&c) && h > 0 && w > 0 => {
+                        StateShape::Image { channels: c, height: h, width: w }
                     }
-                    _ => return Err(invalid("image_shape", value, "is not `C,H,W`")),
+                    _ => return Err(invalid("image_shape", value, "is not `C,H,W` with 1 to 4 channels (a PNG's)")),
                 }
             }
             other => return Err(invalid("state_kind", other, "is neither `numeric` nor `image`")),
@@ -278,7 +271,8 @@ impl Spec {
 
     /// Refuses an observed transition (§1.2), the file's `position`-th, that does not have
     /// this dataset's shape: its `index` that position, its state's floats (or frame ids), finite,
-    /// and its action within the action space.
+    /// and its action one of the space's (discrete) or as many finite values as the box has (a
+    /// logged box action outside its bounds is data, not a damaged file).
     pub fn check_transition(&self, t: &Transition, position: u64) -> Result<()> {
         let bad = |why: String| Error::Data(format!("observed transition {}: {why}", t.index));
         // Counterfactuals name their source by it, and their draws are keyed by it.
@@ -431,6 +425,9 @@ mod tests {
         assert!(message.contains("image_shape: model `3,64,64`, dataset `(absent)`"), "{message}");
         for (key, value, why) in [
             ("image_shape", "3,64", "is not `C,H,W`"),
+            ("image_shape", "3,x,64,64", "is not `C,H,W`"),
+            ("image_shape", "3,64,64,", "is not `C,H,W`"),
+            ("image_shape", "5,64,64", "with 1 to 4 channels"),
             ("state_kind", "voxels", "is neither `numeric` nor `image`"),
             ("noise", "observation:uniform:0:1", "is neither `none` nor"),
             ("noise", "observation:normal:0:nan", "MEAN and STD must be finite"),

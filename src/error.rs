@@ -1,5 +1,17 @@
-//! The library's one error type. Every variant says what was wrong and where, so the binary
-//! can print it as is; none of them is ever raised after output was made visible.
+//! The library's one error type, [`Error`], and its [`Result`]. Every variant says what was
+//! wrong and where, so the binary can print it as is; none of them is ever raised after output
+//! was made visible. The variant tells a caller what kind of wrong it was: a file that cannot be
+//! read or written ([`Error::Io`]), damaged MCAP ([`Error::Mcap`]), a dataset or model outside
+//! the contract, an engine's failure, bad data, or arguments that cannot work ([`Error::Usage`]).
+//!
+//! ```
+//! use ctdg_infer::{dataset::Dataset, Error};
+//!
+//! match Dataset::open("no/such/file.mcap".as_ref()) {
+//!     Err(Error::Io { path, error }) => assert_eq!((path.to_str(), error.kind()), (Some("no/such/file.mcap"), std::io::ErrorKind::NotFound)),
+//!     other => panic!("{:?}", other.err()),
+//! }
+//! ```
 use std::{io, path::PathBuf};
 
 pub type Result<T, E = Error> = std::result::Result<T, E>;

@@ -2,8 +2,8 @@
 //! dataset. This is where policies meet environments and datasets.
 //!
 //! [`rollouts`] runs episodes in a [`VecEnv`] of `parallel` slots: every step it stacks each
-//! live slot's observation (with the observation noise the policy's metadata declares, as its
-//! training data had), asks the policy for all live slots in one batch, steps them, and resets
+//! live slot's observation (with the observation noise of [`RolloutOptions::noise`], which the
+//! command line takes from the policy's metadata unless told otherwise, as its training data had), asks the policy for all live slots in one batch, steps them, and resets
 //! finished slots with the next episode until the requested number is done. Episode k's
 //! initial state and noise depend only on (seed, k), so results do not depend on `parallel`.
 //! [`offline`] compares a policy with the actions logged in a dataset.
@@ -18,14 +18,14 @@
 //! println!("return {:.1} ± {:.1}", report.mean, report.std);
 //! # Ok::<(), ctdg_infer::Error>(())
 //! ```
-use std::time::Instant;
+use std::{path::Path, time::Instant};
 
 use serde::Serialize;
 
 use crate::{
     contract::{Noise, NoiseKind, TRANSITIONS_TOPIC},
     dataset::{decode_transition_into, Dataset, Record},
-    envs::{Rng, VecEnv},
+    envs::{self, Rng, VecEnv},
     error::{Error, Result},
     policy::{Algo, FrameStack, Policy},
     proto,
@@ -186,6 +186,40 @@ pub struct OfflineReport {
     pub logged_action_mean: Vec<f64>,
     /// Box: per dimension, the standard deviation of the policy's actions.
     pub policy_action_std: Vec<f64>,
+}
+
+/// `ctdg-infer eval`'s rollouts as the command line asks for them: the environment and the
+/// observation noise default to the policy's `ctdg.env` and `ctdg.noise`.
+#[derive(Debug, Clone)]
+pub struct Online {
+    pub env: Option<String>,
+    /// Environments stepped together, the policy batched across them.
+    pub parallel: usize,
+    pub episodes: u64,
+    pub seed: u64,
+    pub noise: Option<Noise>,
+}
+
+/// What [`evaluate`] measured: rollouts, or the logged transitions of a dataset.
+#[derive(Debug, Clone, Serialize)]
+#[serde(untagged)]
+pub enum Evaluation {
+    Online(RolloutReport),
+    Offline(OfflineReport),
+}
+
+/// `ctdg-infer eval`: [`offline`] on the dataset `data` where one is given, else [`rollouts`]
+/// in the native environment `online` names (or the policy's).
+pub fn evaluate(policy: &mut Policy, data: Option<&Path>, online: &Online) -> Result<Evaluation> {
+    if let Some(data) = data {
+        let dataset = Dataset::open(data)?;
+        return Ok(Evaluation::Offline(offline(policy, &dataset, OFFLINE_BATCH)?));
+    }
+    let env = online.env.clone().unwrap_or_else(|| policy.spec().env.clone());
+    let noise = online.noise.unwrap_or(policy.spec().noise);
+    let mut envs = envs::make(&env, online.parallel)?;
+    let options = RolloutOptions { episodes: online.episodes, seed: online.seed, noise };
+    Ok(Evaluation::Online(rollouts(policy, envs.as_mut(), &options)?))
 }
 
 /// States per policy call of the command's [`offline`]: as many as `augment`'s default batch.

@@ -5,8 +5,8 @@
 //! assembles stacks of recent frames; it knows nothing of models or of MCAP records.
 //!
 //! [`Frame::decode`] refuses, by frame id, a PNG that does not decode or is not of the
-//! dataset's size and channel count; [`FrameCache`] keeps the last [`FrameCache::capacity`]
-//! frames, so memory stays flat however long the file.
+//! dataset's size and channel count; [`FrameCache`] keeps the last frames, as many as it was made
+//! for, so memory stays flat however long the file.
 //!
 //! ```
 //! use ctdg_infer::frames::{self, FrameCache, FrameShape};
@@ -189,11 +189,9 @@ pub struct FrameCache {
 impl FrameCache {
     pub fn new(shape: FrameShape, capacity: usize) -> FrameCache {
         assert!(capacity > 0, "a cache holds at least one frame");
-        FrameCache { shape, capacity, frames: HashMap::with_capacity(capacity), order: VecDeque::with_capacity(capacity) }
-    }
-
-    pub fn capacity(&self) -> usize {
-        self.capacity
+        // Reserved as frames come, not all at once: a cache larger than the file's frames costs
+        // nothing.
+        FrameCache { shape, capacity, frames: HashMap::new(), order: VecDeque::new() }
     }
 
     pub fn len(&self) -> usize {

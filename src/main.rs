@@ -12,14 +12,12 @@ use std::{
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 use ctdg_infer::{
-    augment::{augment, AugmentOptions, DEFAULT_FRAME_CACHE, MAX_BATCH},
-    backend::{self, BackendChoice, BackendOptions},
+    augment::{augment, AugmentOptions, Job, DEFAULT_FRAME_CACHE, MAX_BATCH, MAX_FRAME_CACHE},
+    backend::{self, BackendChoice, BackendOptions, MAX_THREADS},
     bench,
     contract::Noise,
-    dataset::Dataset,
-    envs, eval,
+    eval,
     inspect::inspect,
-    model::CounterfactualModel,
     onnx::ModelInfo,
     policy::Policy,
 };
@@ -41,9 +39,6 @@ where
         }
     }
 }
-
-/// Most threads an engine is given: more than any machine has cores.
-const MAX_THREADS: usize = 1024;
 
 #[derive(Parser)]
 #[command(name = "ctdg-infer", version, about = "Counterfactual data generation for offline RL: run CTDG models on MCAP datasets")]
@@ -113,7 +108,7 @@ enum Command {
         batch: usize,
         /// Image states: decoded frames kept to assemble stacks; a transition may name only
         /// frames among the last FRAMES written before it.
-        #[arg(long, value_name = "FRAMES", default_value_t = DEFAULT_FRAME_CACHE, value_parser = within(1usize, 1 << 20))]
+        #[arg(long, value_name = "FRAMES", default_value_t = DEFAULT_FRAME_CACHE, value_parser = within(1usize, MAX_FRAME_CACHE))]
         frame_cache: usize,
         #[command(flatten)]
         backend: BackendFlags,
@@ -196,25 +191,10 @@ fn run(cli: Cli) -> Result<()> {
             };
             let options =
                 AugmentOptions { output, factor, seed, batch, frame_cache, progress: std::io::stderr().is_terminal() };
-            // The dataset's check, a whole pass over the file, overlaps the model's reading; a
-            // bad model is still the error reported first.
-            let (info, dataset) = std::thread::scope(|s| {
-                let dataset = s.spawn(|| Dataset::open(&data));
-                (ModelInfo::read(&model), dataset.join().expect("the dataset's check panicked"))
-            });
-            let info = info?;
-            let spec = info.spec()?;
-            let dataset = dataset?;
-            // Refuse a mismatched model before spending time on loading an engine.
-            dataset.spec.check_model(&spec)?;
-            CounterfactualModel::check(&info, &spec)?;
-            let rows = Some(options.rows(&dataset));
-            let backend_options =
-                BackendOptions { ort_lib: flags.engine.ort_lib, threads: flags.engine.threads, rows, yield_between_runs: true, ..BackendOptions::default() };
-            let selection = backend::open(flags.backend, &info, &backend_options)?;
-            note(format_args!("backend: {}", selection.reason));
-            let mut model = CounterfactualModel::new(info, spec, selection.engine)?;
-            let report = augment(&dataset, &mut model, &options)?;
+            let backend_options = BackendOptions { ort_lib: flags.engine.ort_lib, threads: flags.engine.threads, ..BackendOptions::default() };
+            let mut job = Job::open(&model, &data, flags.backend, &backend_options, &options)?;
+            note(format_args!("backend: {}", job.reason));
+            let report = augment(&job.dataset, &mut job.model, &options)?;
             writeln!(
                 out,
                 "augmented {} -> {}: {} observed + {} counterfactual transitions ({} records copied, {} model rows) \
@@ -315,17 +295,19 @@ fn run(cli: Cli) -> Result<()> {
         Command::Eval { policy, data, env, episodes, parallel, seed, noise, json, backend, engine } => {
             let options = BackendOptions { ort_lib: engine.ort_lib, threads: engine.threads.or(Some(1)), ..BackendOptions::default() };
             let mut policy = Policy::load_with(&policy, backend, &options)?;
-            if let Some(data) = data {
-                let dataset = Dataset::open(&data)?;
-                let report = eval::offline(&mut policy, &dataset, eval::OFFLINE_BATCH)?;
-                if json {
-                    writeln!(out, "{}", serde_json::to_string_pretty(&report)?)?;
-                } else {
+            let online = eval::Online { env, parallel, episodes, seed, noise };
+            let evaluation = eval::evaluate(&mut policy, data.as_deref(), &online)?;
+            if json {
+                writeln!(out, "{}", serde_json::to_string_pretty(&evaluation)?)?;
+                return Ok(());
+            }
+            match evaluation {
+                eval::Evaluation::Offline(report) => {
                     let f = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.4}"));
                     writeln!(
                         out,
                         "{}: {} transitions, agreement with logged actions {}, mean max Q {}, mean Q of logged actions {}",
-                        data.display(),
+                        data.as_deref().unwrap_or(Path::new("")).display(),
                         report.transitions,
                         f(report.agreement),
                         f(report.mean_max_q),
@@ -334,31 +316,24 @@ fn run(cli: Cli) -> Result<()> {
                     writeln!(out, "policy action mean {:.4?}, std {:.4?}", report.policy_action_mean, report.policy_action_std)?;
                     writeln!(out, "logged action mean {:.4?}", report.logged_action_mean)?;
                 }
-                return Ok(());
-            }
-            let env_name = env.unwrap_or_else(|| policy.spec().env.clone());
-            let noise = noise.unwrap_or(policy.spec().noise);
-            let mut envs = envs::make(&env_name, parallel)?;
-            let report = eval::rollouts(&mut policy, envs.as_mut(), &eval::RolloutOptions { episodes, seed, noise })?;
-            if json {
-                writeln!(out, "{}", serde_json::to_string_pretty(&report)?)?;
-            } else {
-                writeln!(
-                    out,
-                    "{}: {} episodes ({} in parallel), return mean {:.3} std {:.3} min {:.3} max {:.3}; \
-                     {} environment steps in {:.2} s ({:.0} steps/s), noise {}",
-                    report.env,
-                    report.episodes,
-                    report.parallel,
-                    report.mean,
-                    report.std,
-                    report.min,
-                    report.max,
-                    report.env_steps,
-                    report.seconds,
-                    report.steps_per_second,
-                    report.noise
-                )?;
+                eval::Evaluation::Online(report) => {
+                    writeln!(
+                        out,
+                        "{}: {} episodes ({} in parallel), return mean {:.3} std {:.3} min {:.3} max {:.3}; \
+                         {} environment steps in {:.2} s ({:.0} steps/s), noise {}",
+                        report.env,
+                        report.episodes,
+                        report.parallel,
+                        report.mean,
+                        report.std,
+                        report.min,
+                        report.max,
+                        report.env_steps,
+                        report.seconds,
+                        report.steps_per_second,
+                        report.noise
+                    )?;
+                }
             }
         }
         Command::Inspect { file, json } => {

@@ -196,6 +196,12 @@ impl CounterfactualModel {
         self.frame.iter().product()
     }
 
+    /// The shapes of `state` and of `next_state` after the batch: [N_S, D] and [D], or
+    /// [N_S * C, H, W] and [C, H, W] (§2.1).
+    pub fn input_dims(&self) -> (Vec<usize>, Vec<usize>) {
+        (state_dims(self.spec.state, self.spec.stack_len), self.frame.clone())
+    }
+
     /// An empty batch laid out as this model's inputs.
     pub fn batch(&self) -> Batch {
         Batch::new(self.spec.stack_len, self.frame_len(), self.spec.action_width())

@@ -1879,3 +1879,17 @@ fn the_frame_cache_bounds_how_far_back_a_transition_may_name_a_frame() {
     augment_ok(&args("41")[1..]);
     assert!(output.exists());
 }
+
+/// The library holds a caller's options to the command line's bounds (the Python module passes
+/// its arguments on): a frame cache past the bound is refused before anything is written.
+#[test]
+fn the_library_refuses_a_frame_cache_past_the_bound() {
+    use ctdg_infer::augment::{augment, AugmentOptions, Job, MAX_FRAME_CACHE};
+    let dir = tempfile::tempdir().unwrap();
+    let options = AugmentOptions { frame_cache: MAX_FRAME_CACHE + 1, ..AugmentOptions::new(dir.path().join("out.mcap")) };
+    let dense = ctdg_infer::backend::BackendChoice::Dense;
+    let mut job = Job::open(&repo(MODEL), &repo(DEMO), dense, &Default::default(), &options).unwrap();
+    let err = augment(&job.dataset, &mut job.model, &options).expect_err("past the bound").to_string();
+    assert!(err.contains(&format!("1 to {MAX_FRAME_CACHE} cached frames")), "{err}");
+    assert!(listing(dir.path()).is_empty());
+}

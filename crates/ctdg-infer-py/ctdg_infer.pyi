@@ -113,7 +113,9 @@ class Policy:
         actions (the argmax of the Q-values), a float32 array [A] within the box otherwise."""
     def act_batch(self, states: _Floats) -> npt.NDArray[np.int64] | _Floats:
         """Actions for B states, a C-contiguous float32 array [B, N_S, D]: int64 [B] for
-        discrete actions, float32 [B, A] for a box."""
+        discrete actions, float32 [B, A] for a box. The GIL is released while the engine runs
+        (its first batch also builds the batched engine); do not write to `states` from another
+        thread meanwhile."""
     @property
     def metadata(self) -> dict[str, str]:
         """The model's `metadata_props`, all of them (the contract's `ctdg.*` keys among them)."""
@@ -128,7 +130,7 @@ class Policy:
         """Why `act` runs on that engine."""
 
 def eval(policy: _Path, data: _Path | None = None, *, env: str | None = None, episodes: int = 1000,
-         parallel: int = 256, seed: int = 0, noise: str | None = None, backend: str = "tract",
+         parallel: int = 256, seed: int = 0, noise: str | None = None, backend: str | None = None,
          threads: int | None = None, ort_lib: _Path | None = None) -> dict[str, Any]:
     """Evaluates the policy at `policy`, as `ctdg-infer eval` with the same options. Online (no
     `data`): `episodes` rollouts in the native environment `env` (acrobot or diabetes; default

@@ -12,7 +12,8 @@ dataset, beside Table 5.1. The loss is Eq. 4.6's MSE with a weight mask: backgro
 
 Validation frames are those of whole held-out episodes, chosen by `split_by_episode` with the
 run's seed and `val_fraction`, the split WRe-CTDG draws with the same flags: its validation
-episodes' frames are then never seen by the CAE it encodes with.
+episodes' frames are then never seen by the CAE it encodes with (WRe-CTDG refuses a CAE trained
+on its dataset with other flags).
 
     python -m ctdg_train cae --data acrobot.mcap [halfcheetah.mcap ant.mcap] --out cae_run
 """
@@ -215,10 +216,7 @@ def main(args: Args) -> None:
 
 
 def load_checkpoint(run_dir: str | os.PathLike) -> tuple[ConvAutoencoder, dict]:
-    ckpt = checkpoint.load(Path(run_dir) / CHECKPOINT)
-    model = ConvAutoencoder(**ckpt["config"])
-    model.load_state_dict(ckpt["model"])
-    return model.eval(), ckpt
+    return checkpoint.load_model(Path(run_dir) / CHECKPOINT, ConvAutoencoder)
 
 
 @torch.no_grad()

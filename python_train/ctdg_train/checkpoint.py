@@ -50,3 +50,12 @@ def save(path: Path, model: torch.nn.Module, args, **fields) -> None:
 
 def load(path: str | os.PathLike) -> dict:
     return torch.load(path, weights_only=True, map_location="cpu")
+
+
+def load_model(path: str | os.PathLike, cls: type[torch.nn.Module]) -> tuple[torch.nn.Module, dict]:
+    """A checkpoint's model, `cls(**config)` with its weights, in eval mode, and the checkpoint. A
+    config key an older checkpoint lacks keeps the constructor's default."""
+    ckpt = load(path)
+    model = cls(**ckpt["config"])
+    model.load_state_dict(ckpt["model"])
+    return model.eval(), ckpt

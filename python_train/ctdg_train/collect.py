@@ -136,11 +136,11 @@ class Snapshot:
 
     Classic control and Diabetes keep it in `state`. MuJoCo keeps qpos and qvel, which
     `set_state` restores, but a step also reads more of its MjData: the constraint solver's warm
-    start (without it the factual step would depend on which counterfactual was stepped last; on
-    HalfCheetah the trajectories part by several units within 300 steps) and, on Ant, body
-    positions that a plain step leaves from its last substep while `set_state` refreshes them
-    (the reward changes in the 4th digit). So we copy the whole MjData, which restores qpos and
-    qvel with all of it, and the factual run stays exactly the one Gymnasium makes without us.
+    start (without it the factual step would depend on which counterfactual was stepped last)
+    and, on Ant, body positions that a plain step leaves from its last substep while `set_state`
+    refreshes them (python_train/README.md, Design notes, has what each changes). So we copy the
+    whole MjData, which restores qpos and qvel with all of it, and the factual run stays exactly
+    the one Gymnasium makes without us.
     """
 
     def __init__(self, sim):

@@ -27,7 +27,7 @@ from tqdm import tqdm
 from . import checkpoint
 from .cli import arg
 from .dataset import parse_action_space
-from .nets import mean_std, mlp
+from .nets import StateStandardiser, mlp
 from .offline import EvalLog, budget, evaluate, load_experience, state_sample
 
 CHECKPOINT = "d3qn.pt"
@@ -55,7 +55,7 @@ class Args:
     threads: int = arg(1, "torch CPU threads")
 
 
-class QNetwork(nn.Module):
+class QNetwork(StateStandardiser, nn.Module):
     """Dueling Q-network over raw states [B, N_S, D] (thesis §5.3.3: 32, 64, 128, 128 ReLU units,
     output the action count). The stack is flattened; standardisation lives here as buffers,
     so the exported graph takes raw values (contract §2)."""
@@ -69,12 +69,6 @@ class QNetwork(nn.Module):
         self.advantage = nn.Linear(width, n_actions)
         self.register_buffer("state_mean", torch.zeros(stack_len, state_dim))
         self.register_buffer("state_std", torch.ones(stack_len, state_dim))
-
-    def fit_normalisation(self, state: torch.Tensor) -> None:
-        """Per-frame, per-dimension statistics of the training states; a constant column keeps std 1."""
-        mean, std = mean_std(state)
-        self.state_mean.copy_(mean)
-        self.state_std.copy_(std)
 
     def forward(self, state: torch.Tensor) -> torch.Tensor:
         h = self.trunk(((state - self.state_mean) / self.state_std).flatten(1))
@@ -141,8 +135,4 @@ def main(args: Args) -> None:
 
 def load_checkpoint(run_dir: str | os.PathLike, name: str = CHECKPOINT) -> tuple[QNetwork, dict]:
     """The Q-network of a run's checkpoint `name` (CQL's networks are d3qn.QNetwork too)."""
-    ckpt = checkpoint.load(Path(run_dir) / name)
-    c = ckpt["config"]
-    q = QNetwork(c["stack_len"], c["state_dim"], c["n_actions"], tuple(c["hidden"]))
-    q.load_state_dict(ckpt["model"])
-    return q.eval(), ckpt
+    return checkpoint.load_model(Path(run_dir) / name, QNetwork)

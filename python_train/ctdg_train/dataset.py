@@ -64,6 +64,7 @@ class DatasetWriter:
         self._dt_ns = round(float(metadata["dt"]) * 1e9)
         self._next_index = 0
         self._path = Path(path)
+        self._path.parent.mkdir(parents=True, exist_ok=True)
         self._tmp = self._path.with_name(f".{self._path.name}.{os.getpid()}.partial")
         self._file = open(self._tmp, "wb")
         self._mcap = Writer(self._file, compression=compression)

@@ -198,8 +198,4 @@ def main(args: Args) -> None:
 
 
 def load_checkpoint(run_dir: str | os.PathLike) -> tuple[Dynamics, dict]:
-    ckpt = checkpoint.load(Path(run_dir) / CHECKPOINT)
-    c = ckpt["config"]
-    model = Dynamics(c["stack_len"], c["state_dim"], c["action_dim"], tuple(c["hidden"]))
-    model.load_state_dict(ckpt["model"])
-    return model.eval(), ckpt
+    return checkpoint.load_model(Path(run_dir) / CHECKPOINT, Dynamics)

@@ -64,7 +64,7 @@ def latent_noise_atol(model: wre_ctdg.LatentWReCTDG) -> float:
     """The noise output's tolerance: LATENT_NOISE_ATOL, or LATENT_ULPS ulps of the largest latent
     magnitude over its spread where that is more. Abduction reads each latent as (φ - mean) / std,
     so the rounding of φ reaches the noise divided by std, and a briefly trained CAE's latents
-    barely spread (4e-6 in the tests' models: 1e-2 is then a few ulps, which CPUs differ by)."""
+    barely spread, so little that 1e-2 can be a few ulps, which CPUs differ by."""
     w = model.wre
     ratio = max(float(((mean.abs() + std) / std).max()) for mean, std in ((w.state_mean, w.state_std), (w.next_mean, w.next_std)))
     return max(LATENT_NOISE_ATOL, LATENT_ULPS * float(np.finfo(np.float32).eps) * ratio)

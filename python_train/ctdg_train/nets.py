@@ -23,3 +23,14 @@ def mean_std(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     standardising it leaves it at 0 instead of dividing by 0."""
     std = x.std(0)
     return x.mean(0), torch.where(std > 1e-6, std, torch.ones_like(std))
+
+
+class StateStandardiser:
+    """fit_normalisation for a policy's network (d3qn.QNetwork, td3's), which standardises its
+    states [N_S, D] by its buffers `state_mean` and `state_std`."""
+
+    def fit_normalisation(self, state: torch.Tensor) -> None:
+        """Per-frame, per-dimension statistics of the training states; a constant column keeps std 1."""
+        mean, std = mean_std(state)
+        self.state_mean.copy_(mean)
+        self.state_std.copy_(std)

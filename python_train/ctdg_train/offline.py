@@ -28,8 +28,8 @@ from .dataset import read_dataset
 # Thesis §5.4.4: "Number of training steps: 1'000 for Acrobot, 2'000 for Half Cheetah, 3'000 for
 # Ant, 8'000 for Diabetes".
 TRAINING_STEPS = {"Acrobot-v1": 1_000, "HalfCheetah-v5": 2_000, "Ant-v5": 3_000, "Diabetes-Daniel2013": 8_000}
-# A Diabetes episode is one subject's two decisions, and its return 1/Y has a std of about 0.3
-# across subjects: 10 episodes could not tell policies apart.
+# A Diabetes episode is one subject's two decisions, and its return 1/Y varies widely across
+# subjects: 10 episodes cannot tell policies apart (python_train/README.md, Design notes).
 EVAL_EPISODES = {"Diabetes-Daniel2013": 1_000}
 DEFAULT_EVAL_EPISODES = 10
 # Files trained on together must agree on these, or their states and actions do not line up.

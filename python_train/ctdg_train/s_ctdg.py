@@ -115,8 +115,8 @@ class SCTDG(nn.Module):
             getattr(self, f"{prefix}_std").copy_(std)
         # The offset is scaled by one number for all its dimensions, so the state term of Eq. 4.10
         # weighs each dimension in its own units, as MAE does. Per-dimension scales would blow up
-        # the rare offsets of dimensions that are almost always unchanged (Ant's contact forces:
-        # std 0.05, tails 40 times that) until they swamp the joint velocities that the action moves.
+        # the rare offsets of dimensions that are almost always unchanged (Ant's contact forces)
+        # until they swamp the joint velocities that the action moves.
         offset = cf_next_state - next_state
         self.offset_mean.copy_(offset.mean(0))
         self.offset_std.fill_(max(float((offset - self.offset_mean).std()), 1e-6))
@@ -151,8 +151,7 @@ class SCTDG(nn.Module):
         its median does not: on Ant, MSE training left the 78 contact-force dimensions worse than
         copying the factual frame. Absolute errors pull on every output alike however small its
         error, so Eq. 4.10's two equal terms would let the one reward output pull on the shared
-        trunk as hard as all the state dimensions together (on Ant, validation state MAE 0.194
-        after 6 000 steps with the two terms equal, 0.130 with every output weighed alike).
+        trunk as hard as all the state dimensions together (python_train/README.md, Design notes).
 
         With the terminated head, the binary cross-entropy of the ground truth's termination is
         added, whichever the kind."""
@@ -175,12 +174,9 @@ class Ensemble(nn.Module):
     its validation episodes (split_by_episode), so the members err differently and together train
     on every episode.
 
-    Why: on Ant the fit is bounded by variance, not capacity. A 50 000-step generator scored
-    MAE 0.085 on its training pairs against 0.108 on its validation episodes; three of them, from
-    seeds 0, 1 and 2, scored 0.1097, 0.1106 and 0.1101 on the test set, and 0.1047 as one.
-    The median, not the mean: each member trained on absolute errors estimates a conditional
-    median (SCTDG.loss), and one member's outlier moves a median less (those three scored 0.1051
-    by their mean)."""
+    Why: on Ant the fit is bounded by variance, not capacity (python_train/README.md, Design
+    notes). The median, not the mean: each member trained on absolute errors estimates a
+    conditional median (SCTDG.loss), and one member's outlier moves a median less."""
 
     def __init__(self, members: list[SCTDG]):
         super().__init__()
@@ -228,8 +224,8 @@ class Outcomes:
     (observed, counterfactual). That gives (K + 1) K training pairs per transition instead of K,
     sampled here by index rather than stored (on Ant 110 pairs of 44 000 transitions).
 
-    Why: on Ant, 8 000 steps on all pairs reached validation MAE 0.1140 where the observed pairs
-    reached 0.1182, with the same seed, split and schedule."""
+    Why: on Ant the fit is bounded by variance (Ensemble), and more pairs of the same transitions
+    reduce it (python_train/README.md, Design notes)."""
 
     def __init__(self, ds: Dataset, rows: np.ndarray):
         per_row = np.bincount(ds.cf_source, minlength=len(ds))
@@ -371,9 +367,4 @@ def main(args: Args) -> None:
 
 
 def load_checkpoint(run_dir: str | os.PathLike) -> tuple[SCTDG, dict]:
-    ckpt = checkpoint.load(Path(run_dir) / CHECKPOINT)
-    c = ckpt["config"]
-    model = SCTDG(c["stack_len"], c["state_dim"], c["action_dim"], tuple(c["hidden"]), c.get("state_inputs"),
-                  c.get("terminated_head", False))
-    model.load_state_dict(ckpt["model"])
-    return model.eval(), ckpt
+    return checkpoint.load_model(Path(run_dir) / CHECKPOINT, SCTDG)

@@ -235,7 +235,9 @@ def evaluate(model: ImageSCTDG, pairs: Pairs, background: torch.Tensor, chunk: i
 
 
 def background_of(pairs: Pairs, sample: int = 512) -> torch.Tensor:
-    """The frame's background, [C, H, W] in [0, 1]: the per-pixel median of a sample of frames."""
+    """The frame's background, [C, H, W] in [0, 1]: the per-pixel median of a sample of the
+    dataset's frames, all of them (Pairs keeps every frame, validation episodes' too). Its
+    foreground mask scores validation, which picks S-CTDG's checkpoint, shipped ones included."""
     rows = torch.linspace(0, len(pairs.pixels) - 1, min(sample, len(pairs.pixels))).long()
     return pairs.pixels[rows].float().median(dim=0).values / 255.0
 
@@ -293,8 +295,4 @@ def main(args: Args) -> None:
 
 
 def load_checkpoint(run_dir: str | os.PathLike) -> tuple[ImageSCTDG, dict]:
-    ckpt = checkpoint.load(Path(run_dir) / CHECKPOINT)
-    c = ckpt["config"]
-    model = ImageSCTDG(c["stack_len"], c["channels"], c["height"], c["width"], c["action_dim"], c["base"])
-    model.load_state_dict(ckpt["model"])
-    return model.eval(), ckpt
+    return checkpoint.load_model(Path(run_dir) / CHECKPOINT, ImageSCTDG)

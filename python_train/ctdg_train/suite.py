@@ -47,26 +47,22 @@ THESIS_MAE = {
     ("diabetes", "wre-ctdg"): (0.24343, 0.07265), ("diabetes", "s-ctdg"): (0.12710, 0.07582),
 }
 
-# Where an environment departs from the thesis' settings, and why (models/ant/README.md has the
-# figures; the probes that chose these were scored on the seed-1 test set).
+# Where an environment departs from the thesis' settings, and why (the figures are in
+# python_train/README.md, Design notes, and models/ant/README.md; the probes that chose these
+# were scored on the seed-1 test set).
 # Ant-v5: its 78 contact-force dimensions are clipped to [-1, 1], zero most of the time and
 # observed under std-1 noise, so as inputs they are noise the network fits, and as targets they
 # are sparse, so a mean-seeking MSE fit scored worse than copying them; S-CTDG reads dimensions
-# [0, 27) and is trained on absolute errors, at batch 256 and lr 1e-3, which reached in minutes
-# what batch 32 at lr 1e-4 had not after its whole budget. The thesis leaves K, the ground-truth
-# counterfactual actions per transition, open: with one instead of three, a probe overfit the
-# noisy states sooner (state MAE 0.146 against 0.124), so Ant's training set has ten. An absolute
-# error's gradient keeps its size at the optimum, so the lr is annealed (cosine, to 0): after a
-# 6 000-step schedule the validation MAE was 0.1224, where a constant lr had 0.1277 at 6 000 and
-# needed 11 000 to get there. The budget is 50 000 steps, 45 minutes at batch 256 here: with a
-# constant lr the validation MAE was still falling slowly at 24 000 (0.1177). That generator
-# scored MAE 0.085 on its training pairs against 0.108 on validation: an error of variance, which
-# two things reduce. Training on every ordered pair of a transition's K + 1 outcomes
-# (`--pairs all`, s_ctdg.Outcomes: valid because the behaviour policy and the counterfactual
-# actions are both uniform in the box) gives 11 times the pairs; in 8 000 steps it reached
-# validation MAE 0.1140 against 0.1182. And the shipped model is the median of generators from
-# seeds 0 and 1 (s_ctdg.Ensemble), each holding out its own validation episodes: three
-# observed-pair generators scored 0.1101 on average on the test set and 0.1047 as one median.
+# [0, 27) and is trained on absolute errors, at batch 256 and lr 1e-3, which learns far faster
+# than the thesis' batch 32 at lr 1e-4. The thesis leaves K, the ground-truth counterfactual
+# actions per transition, open: with fewer a probe overfit the noisy states sooner, so Ant's
+# training set has ten. An absolute error's gradient keeps its size at the optimum, so the lr is
+# annealed (cosine, to 0). The budget is 50 000 steps: at half of it, with a constant lr, the
+# validation MAE was still falling. What is left is an error of variance (training pairs fit
+# better than validation ones), which two things reduce: training on every ordered pair of a
+# transition's K + 1 outcomes (`--pairs all`, s_ctdg.Outcomes: valid because the behaviour policy
+# and the counterfactual actions are both uniform in the box), and shipping the median of
+# generators from seeds 0 and 1 (s_ctdg.Ensemble), each holding out its own validation episodes.
 COLLECT_ENV_FLAGS = {"ant": ["--counterfactuals", "10"]}
 S_CTDG_ENV_FLAGS = {
     "ant": ["--state-inputs", "0", "27", "--loss", "l1", "--batch-size", "256", "--lr", "1e-3",

@@ -26,7 +26,7 @@ from tqdm import tqdm
 
 from . import checkpoint
 from .cli import arg
-from .nets import mean_std, mlp
+from .nets import StateStandardiser, mlp
 from .offline import EvalLog, budget, evaluate, load_experience, state_sample
 
 CHECKPOINT = "td3.pt"
@@ -64,7 +64,7 @@ def parse_box(spec: str) -> tuple[int, float, float]:
     return int(parts[1]), float(parts[2]), float(parts[3])
 
 
-class Scaled(nn.Module):
+class Scaled(StateStandardiser, nn.Module):
     """Standardised states and actions in [-1, 1] from raw ones; the buffers go with the export."""
 
     def __init__(self, stack_len: int, state_dim: int, action_dim: int, low: float, high: float):
@@ -73,12 +73,6 @@ class Scaled(nn.Module):
         self.register_buffer("state_std", torch.ones(stack_len, state_dim))
         self.register_buffer("action_scale", torch.full((action_dim,), (high - low) / 2))
         self.register_buffer("action_bias", torch.full((action_dim,), (high + low) / 2))
-
-    def fit_normalisation(self, state: torch.Tensor) -> None:
-        """Per-frame, per-dimension statistics of the training states; a constant column keeps std 1."""
-        mean, std = mean_std(state)
-        self.state_mean.copy_(mean)
-        self.state_std.copy_(std)
 
     def features(self, state: torch.Tensor) -> torch.Tensor:
         return ((state - self.state_mean) / self.state_std).flatten(1)
@@ -184,8 +178,4 @@ def main(args: Args) -> None:
 
 def load_checkpoint(run_dir: str | os.PathLike, name: str = CHECKPOINT) -> tuple[Actor, dict]:
     """The actor of a run's checkpoint `name` (TD3+BC's actors are td3.Actor too)."""
-    ckpt = checkpoint.load(Path(run_dir) / name)
-    c = ckpt["config"]
-    actor = Actor(c["stack_len"], c["state_dim"], c["action_dim"], c["low"], c["high"], tuple(c["hidden"]))
-    actor.load_state_dict(ckpt["model"])
-    return actor.eval(), ckpt
+    return checkpoint.load_model(Path(run_dir) / name, Actor)

@@ -67,7 +67,8 @@ class Args:
                                            "abduction then prediction under the factual action must give "
                                            "back the observed frame (not in the thesis; 0 with --no-residual "
                                            "gives its objective exactly). 100 was chosen among 1, 10 and 100 "
-                                           "on Acrobot's validation episodes (training seed)")
+                                           "by the MAE against the ground truth of Acrobot's validation "
+                                           "episodes (training seed), once, for every env")
     noise_dim: int | None = arg(None, "U, dimension of u_{t+1}; unset: the state dimension D (the "
                                       "collectors add one noise value per state component)")
     reward_activation: str = arg("identity", "E_u's reward output (§5.3.1: Tanh/Sigmoid/Identity). identity "
@@ -77,8 +78,9 @@ class Args:
     encoder_hidden: tuple[int, ...] = arg((256, 512, 512, 256), "E_u hidden widths (thesis §5.3.1)")
     generator_hidden: tuple[int, ...] = arg((256, 512, 256, 128), "G_s hidden widths (thesis §5.3.1)")
     critic_hidden: tuple[int, ...] = arg((256, 512, 256, 128), "C hidden widths (thesis §5.3.1)")
-    residual: bool = arg(True, "linear skips from z_{t+1} to u_hat in E_u and from u to the frame in G_s, "
-                               "identity at the start (see WReCTDG; --no-residual: the thesis' plain MLPs)")
+    residual: bool = arg(True, "linear skips from z_{t+1} to u_hat in E_u and from u to the frame in G_s: "
+                               "a fixed identity where U = D, learnt where not (see WReCTDG; --no-residual: "
+                               "the thesis' plain MLPs)")
     cae: str | None = arg(None, "image states: run directory of a CAE trained on the dataset's frames "
                                 "(python -m ctdg_train cae), whose frozen encoder gives the latents "
                                 "WRe-CTDG learns on (thesis Fig. 4.8)")
@@ -104,12 +106,12 @@ class WReCTDG(nn.Module):
 
     Design choice (`residual`): E_u's noise output and G_s's frame each add a bias-free linear
     map of the one input they must carry through, u_hat = MLP(...) + V z_{t+1} and
-    S_hat_{t+1} = MLP(...) + W u, with V and W starting at the identity when U = D. The
-    function class is the same as the plain MLPs' (the MLP can cancel the map), but the
-    starting point is the right kind of map: abduction in the collectors' SCMs is subtracting
-    the part of the frame that (s_t, a_t) explain, and through an 8-layer ReLU network alone
-    the identity is learnt slowly (at lr 1e-4, 10 000 iterations do not bring the
-    reconstruction of Acrobot's frames below a copy of the factual frame's error).
+    S_hat_{t+1} = MLP(...) + W u. Where the dimensions match (U = D) V and W are the identity,
+    fixed: a shortcut as in residual networks, around which the MLPs learn the rest. Where they
+    do not, V and W are learnt projections, trained with E_u and G_s. Abduction in the
+    collectors' SCMs is subtracting the part of the frame that (s_t, a_t) explain, and an
+    8-layer ReLU network alone learns the identity slowly (python_train/README.md, Design
+    notes); the shortcut gives it from the start.
     """
 
     def __init__(self, stack_len: int, state_dim: int, action_dim: int, noise_dim: int,
@@ -131,6 +133,7 @@ class WReCTDG(nn.Module):
             if noise_dim == d:
                 for skip in (self.encoder_skip, self.generator_skip):
                     nn.init.eye_(skip.weight)
+                    skip.requires_grad_(False)
         for name, shape in [("state_mean", (stack_len, state_dim)), ("state_std", (stack_len, state_dim)),
                             ("next_mean", (state_dim,)), ("next_std", (state_dim,)),
                             ("reward_mean", (1,)), ("reward_std", (1,))]:
@@ -306,6 +309,23 @@ def evaluate(model: WReCTDG, pairs: dict[str, torch.Tensor], factual: dict[str, 
     }
 
 
+def same_file(a: str | os.PathLike, b: str | os.PathLike) -> bool:
+    return os.path.samefile(a, b) if Path(a).exists() and Path(b).exists() else Path(a).resolve() == Path(b).resolve()
+
+
+def check_cae_split(cae_args: dict, args: Args) -> None:
+    """A CAE trained on this run's dataset must have held back the same episodes (cae.py): those
+    split_by_episode draws with the same seed and val_fraction. With others, some of this run's
+    validation frames would be frames the CAE was trained on."""
+    if not any(same_file(path, args.data) for path in cae_args["data"]):
+        return
+    theirs, ours = (cae_args["seed"], cae_args["val_fraction"]), (args.seed, args.val_fraction)
+    if theirs != ours:
+        raise ValueError(f"the CAE in {args.cae} was trained on {args.data} with seed {theirs[0]} and val_fraction "
+                         f"{theirs[1]}, this run has {ours[0]} and {ours[1]}: its validation episodes would "
+                         f"include frames the CAE trained on; use the CAE's seed and val_fraction")
+
+
 def main(args: Args) -> None:
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
@@ -324,6 +344,7 @@ def main(args: Args) -> None:
     frames = None  # image states: the CAE, and the validation pairs' pixels with their background
     if image:
         autoencoder, cae_ckpt = cae.load_checkpoint(args.cae)
+        check_cae_split(cae_ckpt["args"], args)
         c = autoencoder.config
         if (c["channels"], c["height"], c["width"]) != ds.image_shape:
             raise ValueError(f"the CAE in {args.cae} encodes frames of {c['channels']}x{c['height']}x{c['width']}, "
@@ -354,7 +375,9 @@ def main(args: Args) -> None:
                     args.residual)
     model.fit_normalisation(train["state"], train["next_state"], train["reward"])
     critic_opt = torch.optim.Adam(model.critic.parameters(), lr=args.lr, betas=args.betas)
-    gen_opt = torch.optim.Adam([*model.generator.parameters(), *model.encoder.parameters()],
+    # G_s and E_u, with their skips where those are learnt (U != D)
+    gen_opt = torch.optim.Adam([p for name, p in model.named_parameters()
+                                if not name.startswith("critic.") and p.requires_grad],
                                lr=args.lr, betas=args.betas)
     noise_dim = model.config["noise_dim"]
 
@@ -416,8 +439,9 @@ def main(args: Args) -> None:
             log_file.flush()
             bar.set_postfix(w=f"{means['w']:.3f}", r_mse=f"{means['reward_mse']:.4f}",
                             mae_s=f"{m['mae_state']:.4f}", copy_s=f"{m['copy_mae_state']:.4f}")
-            # The latest model is kept, not the best on validation: choosing by ground truth
-            # would hand WRe-CTDG the supervision it is meant to do without.
+            # The latest model is kept, not the best on validation: choosing each run's model by
+            # ground truth would hand WRe-CTDG the supervision it is meant to do without (lambda_K's
+            # one choice on Acrobot, above, is the exception, python_train/README.md).
             checkpoint.save(out / CHECKPOINT, model, args, val={**m, "iteration": it}, val_sample=sample, **extra)
     print(f"iteration {it}: val MAE state {m['mae_state']:.5f} reward {m['mae_reward']:.5f}; copy-the-factual "
           f"MAE state {m['copy_mae_state']:.5f} reward {m['copy_mae_reward']:.5f}; checkpoint "
@@ -427,12 +451,7 @@ def main(args: Args) -> None:
 def load_checkpoint(run_dir: str | os.PathLike) -> tuple[WReCTDG | LatentWReCTDG, dict]:
     """The trained model, over raw values, or over frames (LatentWReCTDG) when it learnt on a CAE's
     latents, and the checkpoint."""
-    ckpt = checkpoint.load(Path(run_dir) / CHECKPOINT)
-    c = ckpt["config"]
-    model = WReCTDG(c["stack_len"], c["state_dim"], c["action_dim"], c["noise_dim"], c["reward_activation"],
-                    tuple(c["encoder_hidden"]), tuple(c["generator_hidden"]), tuple(c["critic_hidden"]),
-                    c["residual"])
-    model.load_state_dict(ckpt["model"])
+    model, ckpt = checkpoint.load_model(Path(run_dir) / CHECKPOINT, WReCTDG)
     if "cae" in ckpt:
         autoencoder = cae.ConvAutoencoder(**ckpt["cae"]["config"])
         autoencoder.load_state_dict(ckpt["cae"]["model"])

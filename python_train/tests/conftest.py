@@ -30,6 +30,25 @@ def ctdg_infer() -> pathlib.Path:
     return default
 
 
+def pytest_configure(config):
+    """With CTDG_REQUIRE_ORT set (scripts/test.sh, which installs every optional package), a
+    module that `pytest.importorskip` cannot import fails the test, or its file's collection,
+    instead of skipping it: there a missing module is a broken install. Other skips stay skips."""
+    if not os.environ.get("CTDG_REQUIRE_ORT"):
+        return
+    importorskip = pytest.importorskip
+
+    def import_or_fail(modname, *args, **kwargs):
+        __tracebackhide__ = True
+        try:
+            return importorskip(modname, *args, **kwargs)
+        except pytest.skip.Exception as skipped:
+            pytest.fail(f"CTDG_REQUIRE_ORT is set, and {modname} does not import: {skipped.msg}", pytrace=False)
+
+    pytest.importorskip = import_or_fail
+    config.add_cleanup(lambda: setattr(pytest, "importorskip", importorskip))
+
+
 @pytest.fixture(scope="session", autouse=True)
 def one_thread():
     torch.set_num_threads(1)

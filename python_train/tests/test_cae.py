@@ -94,3 +94,18 @@ def test_wre_ctdg_refuses_a_cae_of_another_frame_size(image_run, tmp_path):
     with pytest.raises(ValueError, match="one frame size"):
         cli(["cae", "--data", str(other), str(image_run / "images.mcap"), "--out", str(tmp_path / "c"),
              "--iterations", "1"])
+
+
+def test_wre_ctdg_refuses_a_cae_that_held_back_other_episodes_of_its_dataset(image_run, tmp_path):
+    """The CAE trained on images.mcap with seed 0 and val_fraction 0.1: WRe-CTDG on the same file
+    with another split would be scored on frames the CAE trained on."""
+    data, run = image_run / "images.mcap", image_run / "cae"
+    for flags in (["--seed", "1"], ["--val-fraction", "0.2"]):
+        with pytest.raises(ValueError, match="was trained on .*images.mcap with seed 0 and val_fraction 0.1"):
+            cli(["wre-ctdg", "--data", str(data), "--cae", str(run), "--out", str(tmp_path / "w"), "--iterations",
+                 "1", *flags])
+    cae_args = cae.load_checkpoint(run)[1]["args"]
+    # the same file by another spelling is the same file; another file may have any split
+    with pytest.raises(ValueError, match="its validation episodes would include frames the CAE trained on"):
+        wre_ctdg.check_cae_split(cae_args, wre_ctdg.Args(data=str(data.parent / "." / data.name), out="", seed=1))
+    wre_ctdg.check_cae_split(cae_args, wre_ctdg.Args(data=str(tmp_path / "other.mcap"), out="", seed=1))

@@ -119,3 +119,12 @@ def test_interrupted_writer_leaves_the_previous_file(tmp_path):
     assert path.read_bytes() == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["d.mcap"]  # no partial file either
     assert len(read_dataset(path)) == 3
+
+
+def test_writer_creates_the_output_folder(tmp_path):
+    """`collect --out runs/images.mcap` on a fresh clone: the folder is made, not a FileNotFoundError."""
+    path = tmp_path / "runs" / "deeper" / "d.mcap"
+    with DatasetWriter(path, META) as w:
+        for t in transitions(3):
+            w.write(t)
+    assert len(read_dataset(path)) == 3

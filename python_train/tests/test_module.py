@@ -13,6 +13,7 @@ import os
 import pathlib
 import re
 import subprocess
+import sys
 import threading
 import time
 import types
@@ -162,6 +163,9 @@ def test_generate_refuses_wrong_dtypes_shapes_and_layouts_naming_both():
         ("action", np.zeros((5, 2), np.float32), ValueError, r"action: expected shape \[B, 3\], got \[5, 2\]"),
         ("cf_action", np.zeros((5, 6), np.float32)[:, ::2], ValueError, r"cf_action: expected a C-contiguous array"),
         ("cf_action", good["cf_action"][:4], ValueError, r"cf_action has 4 rows and state 5"),
+        # A view one byte into a buffer: contiguous, but not where a float32 may be read.
+        ("action", np.frombuffer(bytes(5 * 3 * 4 + 1), np.float32, count=15, offset=1).reshape(5, 3), ValueError,
+         r"action: expected an array aligned for float32"),
     ]
     for name, bad, error, message in cases:
         with pytest.raises(error, match=message):
@@ -188,6 +192,11 @@ def test_errors_are_python_exceptions_with_the_library_message(tmp_path):
         ctdg_infer.augment(MODELS / "halfcheetah/s-ctdg.onnx", DEMO, out)
     with pytest.raises(ValueError, match="--factor 0 is below 1"):
         ctdg_infer.augment(ACROBOT, DEMO, out, factor=0)
+    # The command line's bounds hold for Python's arguments too, before anything is allocated.
+    with pytest.raises(ValueError, match=r"--frame-cache 1099511627776: a stack is assembled from 1 to 1048576"):
+        ctdg_infer.augment(ACROBOT, DEMO, out, frame_cache=2**40)
+    with pytest.raises(ValueError, match="1000000 threads: an engine runs on 1 to 1024"):
+        ctdg_infer.Counterfactual(ACROBOT, threads=10**6)
     with pytest.raises(FileNotFoundError, match="absent.mcap"):
         ctdg_infer.augment(ACROBOT, tmp_path / "absent.mcap", out)
     truncated = tmp_path / "truncated.mcap"
@@ -260,9 +269,11 @@ def test_augment_with_an_opened_model_is_the_same_file_and_keeps_it_open(tmp_pat
 
 def test_augment_releases_the_gil(tmp_path):
     """While two threads augment two files, Python keeps running: the main thread counts its
-    loop turns inside the span where both calls run (trimmed by 0.2 s at each end, far more
-    than the interpreter's switch interval). A call holding the GIL would stop every other
-    thread for its whole length, and the second call could not start before the first ended.
+    loop turns inside the span where both calls run (trimmed at each end by a tenth of it, and
+    by at least two of the interpreter's switch intervals). A call holding the GIL would stop
+    every other thread for its whole length, and the second call could not start before the
+    first ended. The span is measured against the calls' own lengths, so that a faster machine,
+    with shorter calls, passes as well.
     Counting turns, not comparing wall times, is what holds on a loaded 2-core machine: there a
     process may get no second core to run the two calls in less time than one after the other,
     though both run at once (each engine has one thread, `threads=1`, so that they can)."""
@@ -286,8 +297,11 @@ def test_augment_releases_the_gil(tmp_path):
             seen.append(time.perf_counter())
     for t in threads:
         t.join()
-    both_from, both_to = max(s for s, _ in spans.values()) + 0.2, min(e for _, e in spans.values()) - 0.2
-    assert both_to - both_from > 0.5, f"the two calls did not run at the same time: {spans}"
+    both_from, both_to = max(s for s, _ in spans.values()), min(e for _, e in spans.values())
+    shorter = min(e - s for s, e in spans.values())
+    assert both_to - both_from > 0.5 * shorter, f"the two calls did not run at the same time: {spans}"
+    trim = max(0.1 * (both_to - both_from), 2 * sys.getswitchinterval())
+    both_from, both_to = both_from + trim, both_to - trim
     inside = sum(both_from < t < both_to for t in seen)
     assert inside >= 10, f"{inside} thousand Python loop turns while both calls ran ({both_to - both_from:.1f} s)"
     assert (tmp_path / "out-0.mcap").read_bytes() == (tmp_path / "out-1.mcap").read_bytes()

@@ -15,7 +15,7 @@ from ctdg_train.__main__ import main as cli
 from ctdg_train.dataset import read_dataset
 from ctdg_train.export import model_id
 from ctdg_train.s_ctdg import counterfactual_pairs
-from ctdg_train.wre_ctdg import load_checkpoint
+from ctdg_train.wre_ctdg import WReCTDG, load_checkpoint
 from test_interop import ctdg_infer
 
 INPUTS = ["state", "next_state", "action", "cf_action"]
@@ -130,3 +130,23 @@ def test_observations_alone_train_and_score_the_factual_reconstruction(dataset_p
          "--iterations", "20", "--eval-every", "10"])
     val = load_checkpoint(tmp_path / "run")[1]["val"]
     assert val["copy_mae_state"] == 0 and val["copy_mae_reward"] == 0 and val["mae_state"] > 0
+
+
+@pytest.mark.parametrize("noise_dim", [None, 4])
+def test_skips_are_a_fixed_identity_where_the_dimensions_match_and_learnt_where_not(dataset_path, tmp_path,
+                                                                                      noise_dim):
+    """U = D (Acrobot's 6, the default): both skips stay the identity; U = 4: they train with E_u
+    and G_s, a little in two steps."""
+    flags = [] if noise_dim is None else ["--noise-dim", str(noise_dim)]
+    cli(["wre-ctdg", "--data", str(dataset_path), "--out", str(tmp_path), "--val-fraction", "0.3",
+         "--iterations", "2", "--eval-every", "2", "--critic-steps", "1", *flags])
+    model, ckpt = load_checkpoint(tmp_path)
+    torch.manual_seed(0)  # the run's seed: the initialisation it started from
+    start = WReCTDG(**ckpt["config"])
+    for name in ("encoder_skip", "generator_skip"):
+        trained, initial = getattr(model, name).weight, getattr(start, name).weight
+        if noise_dim is None:
+            assert torch.equal(trained, torch.eye(6)) and not trained.requires_grad
+        else:
+            assert trained.shape in {(4, 6), (6, 4)} and trained.requires_grad
+            assert 0 < (trained - initial).abs().max() < 1e-2, name

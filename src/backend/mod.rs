@@ -157,6 +157,10 @@ impl BackendOptions {
     }
 }
 
+/// Most threads an engine is given: more than any machine has cores, as each has a state (or
+/// a worker) of its own.
+pub const MAX_THREADS: usize = 1024;
+
 /// The engine [`open`] built, and one line saying what it is and why.
 pub struct Selection {
     pub engine: Box<dyn Engine>,
@@ -386,6 +390,9 @@ const WITHOUT_TRACT: &str = "this ctdg-infer was built without the `tract` featu
 /// Builds the engine for `choice`. `Auto` never fails for want of ONNX Runtime or a GPU: it
 /// takes the fastest engine that opens (`auto`'s rule) and says why in [`Selection::reason`].
 pub fn open(choice: BackendChoice, model: &ModelInfo, options: &BackendOptions) -> Result<Selection> {
+    if !(1..=MAX_THREADS).contains(&options.threads()) {
+        return Err(crate::Error::Usage(format!("{} threads: an engine runs on 1 to {MAX_THREADS}", options.threads())));
+    }
     match choice {
         #[cfg(feature = "tract")]
         BackendChoice::Tract => {
@@ -428,6 +435,18 @@ mod tests {
 
     fn model(path: &str) -> ModelInfo {
         ModelInfo::read(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(path)).unwrap()
+    }
+
+    /// A library caller's thread count is held to the command line's bound before any engine
+    /// allocates a state (or a worker) per thread.
+    #[test]
+    fn thread_counts_past_the_bound_are_refused() {
+        let info = model("models/acrobot/s-ctdg.onnx");
+        for threads in [0, MAX_THREADS + 1] {
+            let options = BackendOptions { threads: Some(threads), ..Default::default() };
+            let err = open(BackendChoice::Dense, &info, &options).err().expect("refused").to_string();
+            assert!(err.contains(&format!("{threads} threads: an engine runs on 1 to {MAX_THREADS}")), "{err}");
+        }
     }
 
     /// `auto`'s second step on this CPU: a policy one row at a time goes to the dense chain on

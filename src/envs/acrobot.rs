@@ -136,7 +136,7 @@ fn dsdt(s: [f64; 4], a: f64) -> [f64; 4] {
 
 /// `x**2` of a NumPy float64 scalar, as `_dsdt` squares its variables: libm's `pow(x, 2.0)`,
 /// which glibc rounds to within 0.52 ulp and so not always to the correctly rounded `x * x`
-/// (one ulp in about a thousand squares, enough to part chaotic trajectories). The constant
+/// (and one ulp is enough to part chaotic trajectories). The constant
 /// squares (`lc1**2`, ...) are exact either way. The exponent goes through `black_box` because
 /// LLVM rewrites `pow(x, 2.0)` into `x * x`.
 fn pow2(x: f64) -> f64 {

@@ -11,8 +11,9 @@
 //! at visit 2), s2 = [2, A1, Y], reward 1/Y, and the episode terminates. Given a subject,
 //! every action sequence's outcome is determined ([`Subject::l1`], [`Subject::y`]): these are
 //! the exact counterfactuals, with E[Y(a0, a1)] = 2.1 − 0.5·a0 − 0.75·a1 + 0.2·a0·a1.
-//! The datasets' behaviour policy is [`Diabetes::behaviour_p1`]: A0 ~ Bernoulli(0.5),
-//! A1 ~ Bernoulli(0.4 + 0.5·A0 − 0.3·L1 − 0.4·A0·L1).
+//! The behaviour policy that `python_train`'s collector draws the datasets' actions from is
+//! [`Diabetes::behaviour_p1`] here, for a controller or a test that acts as the data did:
+//! A0 ~ Bernoulli(0.5), A1 ~ Bernoulli(0.4 + 0.5·A0 − 0.3·L1 − 0.4·A0·L1).
 //!
 //! ```
 //! use ctdg_infer::envs::{Diabetes, Env, Subject};

@@ -132,11 +132,6 @@ impl<E: Env> EnvVec<E> {
     pub fn new(n: usize) -> EnvVec<E> {
         EnvVec { envs: (0..n).map(|_| E::default()).collect() }
     }
-
-    /// The environments, slot by slot.
-    pub fn envs(&self) -> &[E] {
-        &self.envs
-    }
 }
 
 impl<E: Env> VecEnv for EnvVec<E> {

@@ -9,10 +9,12 @@
 //! `ctdg_infer.Error` for the rest. An array of the wrong type or dtype is a `TypeError`, of the
 //! wrong shape or layout a `ValueError`, naming the argument, what it needs and what it got.
 //!
-//! Locks: a model or policy sits behind a mutex (its engine runs `&mut`). [`Counterfactual`]
-//! takes its lock only with the GIL released, so a thread waiting for it never holds the GIL
-//! the holder needs; [`Policy`] takes its lock only with the GIL held and never releases the
-//! GIL under it (a call is microseconds).
+//! Locks: a model or policy sits behind a mutex (its engine runs `&mut`), and no thread holding
+//! one ever waits for the GIL. [`Counterfactual`] and [`Policy::act_batch`] take it with the GIL
+//! released and let it go before taking the GIL back; [`Policy::act`], one state for a
+//! controller, takes it with the GIL held and runs under both.
+//!
+//! The module's documentation, with an example, is `docs/PYTHON.md`.
 use std::{
     collections::BTreeMap,
     path::PathBuf,
@@ -20,12 +22,11 @@ use std::{
 };
 
 use ctdg_infer::{
-    augment::{AugmentOptions, DEFAULT_FRAME_CACHE, MAX_BATCH},
+    augment::{AugmentOptions, Job, DEFAULT_FRAME_CACHE, MAX_BATCH},
     backend::{self, BackendChoice, BackendOptions},
-    contract::{ActionSpace, Noise, StateShape},
+    contract::{ActionSpace, Noise},
     dataset::Dataset,
-    envs,
-    eval::{self, RolloutOptions},
+    eval,
     model::CounterfactualModel,
     onnx::ModelInfo,
     policy::{self, Action},
@@ -139,6 +140,12 @@ fn input<'py>(name: &str, array: &Bound<'py, PyAny>, dims: &[usize], batched: bo
     if shape.len() != dims.len() + lead || shape[lead..] != *dims {
         return Err(PyValueError::new_err(format!("{name}: expected shape {want}, got {}", dims_text(false, shape))));
     }
+    // Read in place as f32: numpy can hand over a view at an odd byte offset.
+    if !untyped.is_aligned() {
+        return Err(PyValueError::new_err(format!(
+            "{name}: expected an array aligned for float32, got a view at an unaligned address (np.ascontiguousarray makes a copy)"
+        )));
+    }
     if !untyped.is_c_contiguous() {
         return Err(PyValueError::new_err(format!(
             "{name}: expected a C-contiguous array, got strides {:?} (np.ascontiguousarray makes one)",
@@ -194,18 +201,10 @@ impl Counterfactual {
             // Before an engine trusts the declared shapes.
             CounterfactualModel::check(&info, &spec)?;
             let selection = backend::open(choice, &info, &options)?;
-            let frame = match spec.state {
-                StateShape::Numeric { dim } => vec![dim],
-                StateShape::Image { channels, height, width } => vec![channels, height, width],
-            };
-            let mut state = frame.clone();
-            match spec.state {
-                StateShape::Numeric { .. } => state.insert(0, spec.stack_len),
-                StateShape::Image { .. } => state[0] *= spec.stack_len,
-            }
             let (has_terminated, metadata) = (info.output("cf_terminated").is_some(), info.metadata.clone());
             let action_width = spec.action_width();
             let model = CounterfactualModel::new(info, spec, selection.engine)?;
+            let (state, frame) = model.input_dims();
             Ok(Counterfactual {
                 backend: model.engine().name(),
                 model: Mutex::new(model),
@@ -371,20 +370,11 @@ fn augment<'py>(
         return Ok(done);
     }
     let model: PathBuf = model.extract()?;
-    let (choice, mut backend_options) = backend_flags(py, backend, ort_lib, threads)?;
+    let (choice, backend_options) = backend_flags(py, backend, ort_lib, threads)?;
     let (done, reason) = py
         .detach(|| {
-            let info = ModelInfo::read(&model)?;
-            let spec = info.spec()?;
-            let dataset = Dataset::open(&src)?;
-            // As the command line: refuse a mismatched model before spending time on an engine.
-            dataset.spec.check_model(&spec)?;
-            CounterfactualModel::check(&info, &spec)?;
-            backend_options.rows = Some(options.rows(&dataset));
-            backend_options.yield_between_runs = true;
-            let selection = backend::open(choice, &info, &backend_options)?;
-            let mut model = CounterfactualModel::new(info, spec, selection.engine)?;
-            Ok((ctdg_infer::augment::augment(&dataset, &mut model, &options)?, selection.reason))
+            let mut job = Job::open(&model, &src, choice, &backend_options, &options)?;
+            Ok((ctdg_infer::augment::augment(&job.dataset, &mut job.model, &options)?, job.reason))
         })
         .map_err(raise)?;
     let done = report(py, &done)?;
@@ -396,7 +386,8 @@ fn augment<'py>(
 ///
 /// `Policy(path, backend=None, threads=None, ort_lib=None)`. Without `backend`, as in a
 /// controller: a single state runs on the dense engine when the graph is a chain of dense
-/// layers (no allocation per call), on tract otherwise, and batches on tract, one thread. With
+/// layers (no allocation per call), on tract otherwise, and batches on tract (on the dense
+/// engine in a build without tract), one thread. With
 /// `backend` (as `ctdg-infer eval --backend`), both run on that engine, with `threads` (default
 /// one) and `ort_lib` as the command line's flags.
 #[pyclass(module = "ctdg_infer", frozen)]
@@ -470,21 +461,30 @@ impl Policy {
     }
 
     /// Actions for B states, a C-contiguous float32 array [B, N_S, D]: int64 [B] for discrete
-    /// actions, float32 [B, A] for a box.
+    /// actions, float32 [B, A] for a box. The GIL is released while the engine runs (its first
+    /// batch also builds the batched engine); do not write to `states` from another thread
+    /// meanwhile.
     fn act_batch<'py>(&self, py: Python<'py>, states: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyAny>> {
         let states = input("states", states, &self.state, true)?;
         let rows = states.shape()[0];
-        let mut acting = lock(&self.inner);
-        let Acting { policy, discrete, boxed } = &mut *acting;
-        if rows > 0 {
-            policy.act_batch(states.as_slice()?, discrete, boxed).map_err(raise)?;
-        } else {
-            discrete.clear();
-            boxed.clear();
-        }
+        let states = states.as_slice()?;
+        let (discrete, boxed) = py
+            .detach(|| {
+                let mut acting = lock(&self.inner);
+                let Acting { policy, discrete, boxed } = &mut *acting;
+                if rows > 0 {
+                    policy.act_batch(states, discrete, boxed)?;
+                } else {
+                    discrete.clear();
+                    boxed.clear();
+                }
+                // Out of the lock before the GIL is taken back.
+                Ok::<_, ctdg_infer::Error>((discrete.iter().map(|&a| i64::from(a)).collect::<Vec<_>>(), boxed.clone()))
+            })
+            .map_err(raise)?;
         Ok(match self.box_width {
-            None => PyArray1::from_iter(py, discrete.iter().map(|&a| i64::from(a))).into_any(),
-            Some(width) => PyArray1::from_slice(py, boxed).reshape([rows, width])?.into_any(),
+            None => PyArray1::from_vec(py, discrete).into_any(),
+            Some(width) => PyArray1::from_vec(py, boxed).reshape([rows, width])?.into_any(),
         })
     }
 
@@ -528,7 +528,7 @@ impl Policy {
 /// Returns the dict the command line's `--json` prints.
 #[pyfunction]
 #[pyo3(name = "eval", signature = (policy, data = None, *, env = None, episodes = 1000, parallel = 256, seed = 0,
-                                   noise = None, backend = "tract", threads = None, ort_lib = None))]
+                                   noise = None, backend = None, threads = None, ort_lib = None))]
 #[allow(clippy::too_many_arguments)]
 fn evaluate<'py>(
     py: Python<'py>,
@@ -539,39 +539,26 @@ fn evaluate<'py>(
     parallel: usize,
     seed: u64,
     noise: Option<&str>,
-    backend: &str,
+    backend: Option<&str>,
     threads: Option<usize>,
     ort_lib: Option<PathBuf>,
 ) -> PyResult<Bound<'py, PyAny>> {
-    // As the command line: one thread, the batch spanning the environments.
-    let (choice, options) = backend_flags(py, backend, ort_lib, threads.or(Some(1)))?;
+    // As the command line: tract where built in, else dense; one thread, the batch spanning the
+    // environments.
+    let backend = backend.map_or_else(|| backend::PORTABLE.to_string(), str::to_string);
+    let (choice, options) = backend_flags(py, &backend, ort_lib, threads.or(Some(1)))?;
     let noise = noise.map(str::parse::<Noise>).transpose().map_err(|e| PyValueError::new_err(format!("noise: {e}")))?;
     if parallel > MAX_BATCH {
         return Err(PyValueError::new_err(format!("parallel={parallel}: at most {MAX_BATCH} environments at once")));
     }
+    let online = eval::Online { env, parallel, episodes, seed, noise };
     let done = py
         .detach(|| {
             let mut policy = policy::Policy::load_with(&policy, choice, &options)?;
-            if let Some(data) = data {
-                let dataset = Dataset::open(&data)?;
-                return Ok(Evaluation::Offline(eval::offline(&mut policy, &dataset, 4096)?));
-            }
-            let env = env.unwrap_or_else(|| policy.spec().env.clone());
-            let noise = noise.unwrap_or(policy.spec().noise);
-            let mut envs = envs::make(&env, parallel)?;
-            Ok(Evaluation::Online(eval::rollouts(&mut policy, envs.as_mut(), &RolloutOptions { episodes, seed, noise })?))
+            eval::evaluate(&mut policy, data.as_deref(), &online)
         })
         .map_err(raise)?;
-    match done {
-        Evaluation::Online(r) => report(py, &r),
-        Evaluation::Offline(r) => report(py, &r),
-    }
-}
-
-/// What [`evaluate`] measured, online or offline.
-enum Evaluation {
-    Online(eval::RolloutReport),
-    Offline(eval::OfflineReport),
+    report(py, &done)
 }
 
 /// ctdg_infer: counterfactual data generation for offline RL, from Python. The Rust library
