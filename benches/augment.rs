@@ -28,18 +28,21 @@ fn end_to_end(c: &mut Criterion) {
     let dataset = Dataset::open(&common::data_path()).expect("the dataset is valid");
     let info = ModelInfo::read(&common::model_path()).expect("the model loads");
     let spec = info.spec().expect("the model declares its contract");
-    let selection = backend::open(BackendChoice::Tract, &info, &BackendOptions::default()).expect("tract loads the model");
-    let mut model = CounterfactualModel::new(info, spec, selection.engine).expect("a counterfactual model");
     let dir = tempfile::tempdir().expect("a temporary directory");
     let options = AugmentOptions { factor: FACTOR, ..AugmentOptions::new(dir.path().join("augmented.mcap")) };
 
     let mut group = c.benchmark_group("augment");
-    // One run takes a large fraction of a second: one run per sample.
+    // A run is a whole job: one run per sample.
     group.sampling_mode(SamplingMode::Flat);
     group.throughput(Throughput::Elements(dataset.transitions * FACTOR as u64));
-    group.bench_function(format!("tract/factor-{FACTOR}"), |b| {
-        b.iter(|| augment(&dataset, &mut model, &options).expect("augment succeeds"))
-    });
+    // The engine `auto` takes for this model on AVX2 and AVX-512 CPUs, and the pure-Rust one of any graph.
+    for choice in [BackendChoice::Dense, BackendChoice::Tract] {
+        let selection = backend::open(choice, &info, &BackendOptions::default()).expect("the engine loads the model");
+        let mut model = CounterfactualModel::new(info.clone(), spec.clone(), selection.engine).expect("a counterfactual model");
+        group.bench_function(format!("{choice}/factor-{FACTOR}"), |b| {
+            b.iter(|| augment(&dataset, &mut model, &options).expect("augment succeeds"))
+        });
+    }
     group.finish();
 }
 
@@ -54,7 +57,14 @@ fn images(c: &mut Criterion) {
     for framework in ["s-ctdg-image", "wre-ctdg-image"] {
         let info = ModelInfo::read(&common::repo(&format!("models/acrobot/{framework}.onnx"))).expect("the model loads");
         for choice in [BackendChoice::Tract, BackendChoice::OrtCpu] {
-            let Ok(selection) = backend::open(choice, &info, &BackendOptions::default()) else { continue };
+            // ort-cpu only where ONNX Runtime is found; say so when it is not.
+            let selection = match backend::open(choice, &info, &BackendOptions::default()) {
+                Ok(selection) => selection,
+                Err(e) => {
+                    eprintln!("skipping {framework} on {choice}: {e}");
+                    continue;
+                }
+            };
             let spec = info.spec().expect("the model declares its contract");
             let mut model = CounterfactualModel::new(info.clone(), spec, selection.engine).expect("a counterfactual model");
             group.bench_function(format!("{framework}/{choice}/factor-{FACTOR}"), |b| {

@@ -38,7 +38,7 @@ fn inference(c: &mut Criterion) {
     let info = ModelInfo::read(&common::model_path()).expect("the model loads");
     let spec = info.spec().expect("the model declares its contract");
     let mut group = c.benchmark_group("inference");
-    for choice in [BackendChoice::Tract, BackendChoice::OrtCpu] {
+    for choice in [BackendChoice::Dense, BackendChoice::Tract, BackendChoice::OrtCpu] {
         // ort-cpu only where ONNX Runtime is found; say so when it is not.
         let selection = match backend::open(choice, &info, &BackendOptions::default()) {
             Ok(selection) => selection,
@@ -51,7 +51,7 @@ fn inference(c: &mut Criterion) {
         let mut model = CounterfactualModel::new(info.clone(), spec.clone(), selection.engine).expect("a counterfactual model");
         for rows in BATCH_SIZES {
             let input = batch(&model, rows);
-            // Large batches take tens of milliseconds: one call per sample is plenty.
+            // A large batch is a long call: one per sample is plenty.
             group.sampling_mode(if rows >= 1024 { SamplingMode::Flat } else { SamplingMode::Auto });
             group.throughput(Throughput::Elements(rows as u64));
             group.bench_with_input(BenchmarkId::new(choice.to_string(), rows), &input, |b, input| {

@@ -1,6 +1,7 @@
 //! The dataset layer without a model: decoding the observed transitions of the shipped demo
 //! (`models/acrobot/demo.mcap`, or `$CTDG_BENCH_DATA`) by streaming it through `Records` and
-//! `decode_transition`, and encoding them again with `encode_into`. Throughput is in
+//! `decode_transition_into` (into one reused message, as `augment` and `eval` do), and encoding
+//! them again with `encode_into`. Throughput is in
 //! transitions.
 //!
 //! ```sh
@@ -10,19 +11,21 @@ use std::hint::black_box;
 
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use ctdg_infer::{
-    dataset::{decode_transition, encode_into, Dataset, Record},
+    dataset::{decode_transition_into, encode_into, Dataset, Record},
     proto,
 };
 
 mod common;
 
-/// Streams the file once, decoding every observed transition; returns how many there were.
-fn decode_all(dataset: &Dataset, mut each: impl FnMut(proto::Transition)) -> u64 {
-    let mut count = 0;
+/// Streams the file once, decoding every observed transition into one message; returns how many
+/// there were.
+fn decode_all(dataset: &Dataset, mut each: impl FnMut(&proto::Transition)) -> u64 {
+    let (mut count, mut transition) = (0, proto::Transition::default());
     for record in dataset.records().expect("the dataset opens") {
         if let Record::Message { channel_id, data, .. } = record.expect("the dataset reads") {
             if channel_id == dataset.transitions_channel {
-                each(decode_transition(&data).expect("a ctdg.Transition"));
+                decode_transition_into(&data, &mut transition).expect("a ctdg.Transition");
+                each(&transition);
                 count += 1;
             }
         }
@@ -33,12 +36,12 @@ fn decode_all(dataset: &Dataset, mut each: impl FnMut(proto::Transition)) -> u64
 fn mcap(c: &mut Criterion) {
     let dataset = Dataset::open(&common::data_path()).expect("the dataset is valid");
     let mut transitions = Vec::new();
-    decode_all(&dataset, |t| transitions.push(t));
+    decode_all(&dataset, |t| transitions.push(t.clone()));
 
     let mut group = c.benchmark_group("mcap");
     group.throughput(Throughput::Elements(transitions.len() as u64));
     // Read, decompress and decode the whole file.
-    group.bench_function("decode", |b| b.iter(|| decode_all(&dataset, |t| drop(black_box(t)))));
+    group.bench_function("decode", |b| b.iter(|| decode_all(&dataset, |t| { black_box(t); })));
     // Encode every transition into one reused buffer, as `augment` does.
     let mut buffer = Vec::new();
     group.bench_function("encode", |b| {

@@ -30,7 +30,7 @@ fn act(c: &mut Criterion) {
     let tract = BackendOptions { threads: Some(1), ..Default::default() };
     for ((model, relative), engine) in models.iter().flat_map(|m| [(m, "dense"), (m, "tract")]) {
         let name = format!("{model}/{engine}");
-        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(relative);
+        let path = common::repo(relative);
         let loaded = match engine {
             "dense" => Policy::load(&path),
             _ => Policy::load_with(&path, BackendChoice::Tract, &tract),
@@ -69,7 +69,7 @@ fn golden_states(path: &std::path::Path) -> Vec<f32> {
 }
 
 /// Criterion reports means; the target is on the tail. Times 200 000 single calls one by one
-/// (`Instant` costs about 20 ns of each), prints their p50, p90, p99 and p99.9, and returns p50.
+/// (`Instant`'s own cost is in each), prints their p50, p90, p99 and p99.9, and returns p50.
 fn percentiles(name: &str, mut call: impl FnMut()) -> Duration {
     const CALLS: usize = 200_000;
     // Written before the loop (a value of nonzero bits, so not lazily zeroed pages), so that no

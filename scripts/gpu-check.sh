@@ -238,9 +238,10 @@ image_models() {
     for m in models/acrobot/s-ctdg-image.onnx models/acrobot/wre-ctdg-image.onnx; do
         "$bin" bench "$m" --backend "$backend" --batch "${IMAGE_BATCHES:-1,16,64,256}" --seconds "$seconds" \
             --ort-lib "$lib" 2>&1 | tee -a "$out/images.txt" || return 1
+        # This model's summary line, not the file's: the first model's would pass for both.
         "$bin" augment "$m" models/acrobot/demo-images.mcap -o "$work/images.mcap" --backend "$backend" \
-            --ort-lib "$lib" 2>&1 | tee -a "$out/images.txt" || return 1
-        grep -q "backend $backend\$" "$out/images.txt" || return 1
+            --ort-lib "$lib" 2>&1 | tee "$work/image-augment.txt" | tee -a "$out/images.txt" || return 1
+        grep -q "backend $backend\$" "$work/image-augment.txt" || return 1
         rm -f "$work/images.mcap"
     done
 }

@@ -116,8 +116,8 @@ class Args:
     learner_steps: int | None = arg(None, "a learner's steps at budget 1; unset: the thesis' for the env")
     eval_every: int | None = arg(None, "learner steps between evaluations; unset: a tenth of the steps")
     eval_episodes: int | None = arg(None, "episodes per evaluation; unset: the learners' (10, Diabetes 1 000)")
-    quick: bool = arg(False, "tiny sizes, one seed, two arms (see QUICK; flags given still count): the whole "
-                             "pipeline in minutes")
+    quick: bool = arg(False, "tiny sizes, one seed, two arms (see QUICK; a flag set to other than its default "
+                             "still counts): the whole pipeline in minutes")
     seed: int = arg(0, "seed of the collected data, the generators and the augmentation")
     ctdg_infer: str | None = arg(None, "the ctdg-infer binary; unset: $CTDG_INFER, else ctdg-infer on PATH")
     jobs: int = arg(2, "stages run side by side")

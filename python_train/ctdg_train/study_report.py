@@ -60,8 +60,8 @@ def fmt(d) -> str:
 
 
 def spread(values: np.ndarray) -> str:
-    """Mean ± std over seeds. Seeds that agree exactly have a std of 0, not the rounding of their mean
-    (np.std of three equal 43.6332 is 7e-15)."""
+    """Mean ± std over seeds. Seeds that agree exactly have a std of 0, not the rounding error that
+    np.std can leave on equal values."""
     std = 0.0 if np.all(values == values[0]) else values.std()
     return f"{values.mean():.4g} ± {std:.3g}"
 

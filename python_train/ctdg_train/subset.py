@@ -18,6 +18,7 @@ few transitions, augmentation of all).
 
 from __future__ import annotations
 
+import importlib.metadata
 from dataclasses import dataclass
 
 import numpy as np
@@ -119,6 +120,7 @@ def main(args: Args) -> None:
             writer.add_metadata("ctdg.augmentation", {
                 "format_version": FORMAT_VERSION, "model_id": ORACLE, "framework": "oracle",
                 "factor": f"{(len(kept) + generated) / len(kept):g}", "seed": "none", "backend": "none",
-                "observed": str(len(kept)), "counterfactuals": str(generated), "tool": "ctdg_train.subset"})
+                "observed": str(len(kept)), "counterfactuals": str(generated),
+                "tool": f"ctdg_train.subset {importlib.metadata.version('ctdg_train')}"})
     print(f"wrote {args.out}: the first {len(kept)} of {len(observed)} observed transitions"
           + (f" and their {generated} recorded ground-truth counterfactuals" if args.oracle else ""))

@@ -5,7 +5,8 @@ pair of the dataset and prints the MAE of the counterfactual next frame and rewa
 copy-the-factual baseline (s'_{t+1} = S_{t+1}, r'_{t+1} = r_{t+1}). Use a dataset collected with
 a seed the model was not trained on. For image states the pixel MAE (values in [0, 1]) is given
 over the whole frame and over the foreground only (pixels where the true or the factual frame
-differs from the background, the per-pixel median of the dataset's frames): on rendered frames
+differs from the background, the per-pixel median of a sample of the dataset's frames, as
+training's validation takes it: `s_ctdg_image.background_of`): on rendered frames
 the moving parts cover few pixels, so a copy already scores a small whole-frame MAE.
 
     python -m ctdg_train validate MODEL.onnx DATA.mcap
@@ -49,12 +50,13 @@ def check_compatible(model_meta: dict[str, str], data_meta: dict[str, str]) -> N
 def score_images(session: ort.InferenceSession, ds, batch_size: int) -> dict[str, float]:
     import torch
 
-    from .s_ctdg_image import ImageErrors, Pairs
+    from .s_ctdg_image import ImageErrors, Pairs, background_of
 
     pairs = Pairs(ds, np.arange(len(ds)))
     if len(pairs) == 0:
         raise ValueError("the dataset has no ground-truth counterfactuals to score against")
-    errors = ImageErrors(torch.from_numpy((np.median(pairs.pixels.numpy(), axis=0) / 255.0).astype(np.float32)))
+    # The background training's validation scores with, so that the foreground is the same.
+    errors = ImageErrors(background_of(pairs))
     for i in range(0, len(pairs), batch_size):
         b = pairs.batch(torch.arange(i, min(i + batch_size, len(pairs))))
         cf, reward = session.run(["cf_next_state", "cf_reward"], {k: b[k].numpy() for k in INPUTS})
