@@ -187,12 +187,33 @@ if call "" "$(cat "$src/.gpu-carry/calls/rerun.cmd")" && [ -f "$T/recorded" ]; t
 wipe
 (cd "$src" && bash scripts/gpu-carry.sh split "$wheel" .gpu-carry/parts 0 $((1 << 20)))
 load_calls
-if [ "${CALLS[0]}" = ".gpu-carry/first"$'\t'"bash scripts/gpu-carry.sh device-init $name" ]; then
+if [ "${CALLS[0]}" = ".gpu-carry/first,.gpu-carry/extras"$'\t'"bash scripts/gpu-carry.sh device-init $name" ]; then
     ok "with no room beside the bundle, call 1 only starts the assembly"
 else
     bad "call 1 is: ${CALLS[0]}"
 fi
 run_all && check_result "bundle alone"
+
+# 3b. Small wheels that do not fit beside the binaries go alone, in call 2, before the parts
+# after call 1's; the background file is still started.
+for first in 0 $((512 << 10)); do
+    wipe
+    (cd "$src" && bash scripts/gpu-carry.sh split "$wheel" .gpu-carry/parts "$first" $((1 << 20)) alone)
+    load_calls
+    if [ "${CALLS[0]%%$'\t'*}" = ".gpu-carry/first$([ "$first" -eq 0 ] || echo ,.gpu-carry/parts/000)" ] &&
+        [ "${CALLS[1]}" = ".gpu-carry/extras"$'\t'"bash scripts/gpu-carry.sh device-extras" ]; then
+        ok "extras alone (first part $first bytes): call 2 carries the small wheels"
+    else
+        bad "extras alone: calls 1 and 2 are: ${CALLS[0]} / ${CALLS[1]}"
+    fi
+    if run_all; then
+        check_result "extras alone"
+        grep -q "no background file" "$T/log" && ok "extras alone: the background file was tried" || bad "extras alone: $(cat "$T/log")"
+    fi
+done
+wipe
+expect_fail "device-extras: no assembly under $dev (call 1 not run, or the machine went cold): start again from call 1" \
+    ".gpu-carry/extras" "bash scripts/gpu-carry.sh device-extras"
 
 # 4. Failures, each on a fresh device folder with parts of 1 MiB.
 (cd "$src" && bash scripts/gpu-carry.sh split "$wheel" .gpu-carry/parts $((512 << 10)) $((1 << 20)))
