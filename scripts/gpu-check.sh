@@ -107,12 +107,15 @@ machine() {
 }
 
 # Opening a session is what refuses a node that CUDA cannot run (CPU fallback is disabled), so
-# a short bench per model proves the provider takes every node of every shipped model.
+# a short bench per model proves the provider takes every node of every shipped model. ort-cpu
+# is named beside it so that `bench`'s matrix-product ceiling runs on that engine alone, not on
+# every CPU engine, for each model.
 opened=0
 every_model_opens() {
-    local m ok=0
+    local m ok=0 backends=$backend
+    [ "$backend" = ort-cpu ] || backends="$backend,ort-cpu"
     for m in models/*/*.onnx; do
-        if "$bin" bench "$m" --backend "$backend" --batch 1 --seconds 0.05 --ort-lib "$lib" > "$work/open.txt" 2>&1; then
+        if "$bin" bench "$m" --backend "$backends" --batch 1 --seconds 0.05 --ort-lib "$lib" > "$work/open.txt" 2>&1; then
             echo "$backend opens $m: $(grep -E "^$backend " "$work/open.txt" | head -1)" | tee -a "$out/gpu.txt"
         else
             echo "$backend REFUSED $m: $(tail -3 "$work/open.txt" | tr '\n' ' ')" | tee -a "$out/gpu.txt"
