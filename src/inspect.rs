@@ -68,8 +68,13 @@ pub fn inspect(path: &Path) -> Result<Report> {
             attachments: d.attachments,
         });
     }
+    // A pipe that is not MCAP may well be a model: its error says why it cannot be read as one,
+    // not that it is neither.
+    let regular = std::fs::metadata(path).is_ok_and(|m| m.is_file());
     let info = ModelInfo::read(path).map_err(|e| match e {
-        Error::Model { path, why } => Error::Model { path, why: format!("neither an MCAP dataset nor an ONNX model: {why}") },
+        Error::Model { path, why } if regular => {
+            Error::Model { path, why: format!("neither an MCAP dataset nor an ONNX model: {why}") }
+        }
         other => other,
     })?;
     let (contract, other_metadata) = info.metadata.into_iter().partition(|(k, _)| k.starts_with("ctdg."));

@@ -1442,6 +1442,10 @@ fn a_piped_dataset_is_read_once_and_a_piped_model_is_refused() {
     assert!(inspected.stdout.contains("2000"), "{}", inspected.stdout);
     ctdg_limited(&["augment", "/dev/stdin", DEMO, "-o", piped.to_str().unwrap()], Some(cat(MODEL)), DATA_LIMIT_MB)
         .refused("not a regular file");
+    // `inspect` says why a piped model cannot be read, not that it is neither kind of file.
+    let inspected = ctdg_limited(&["inspect", "/dev/stdin"], Some(cat(MODEL)), DATA_LIMIT_MB);
+    inspected.refused("not a regular file: a model is read by path");
+    assert!(!inspected.stderr.contains("neither"), "{}", inspected.stderr);
     for mut cat in cats {
         cat.wait().unwrap();
     }
