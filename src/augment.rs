@@ -115,7 +115,7 @@ impl AugmentOptions {
     /// The defaults of the command line: factor 4, seed 0, batches of 4096 rows, a cache of
     /// 1024 frames.
     pub fn new(output: PathBuf) -> AugmentOptions {
-        AugmentOptions { output, factor: 4, seed: 0, batch: 4096, progress: false, frame_cache: DEFAULT_FRAME_CACHE }
+        AugmentOptions { output, factor: 4, seed: 0, batch: DEFAULT_BATCH, progress: false, frame_cache: DEFAULT_FRAME_CACHE }
     }
 
     /// The rows of this job's largest model run on `dataset`: a batch ([`AugmentOptions::rows_per_batch`]),
@@ -162,6 +162,9 @@ pub struct AugmentReport {
     pub seconds: f64,
     pub backend: &'static str,
 }
+
+/// Model rows per batch by default.
+pub const DEFAULT_BATCH: usize = 4096;
 
 /// The largest `--batch`: the engines' working memory grows with the rows of a batch.
 pub const MAX_BATCH: usize = 65_536;

@@ -3,7 +3,8 @@
 //!
 //! [`rollouts`] runs episodes in a [`VecEnv`] of `parallel` slots: every step it stacks each
 //! live slot's observation (with the observation noise of [`RolloutOptions::noise`], which the
-//! command line takes from the policy's metadata unless told otherwise, as its training data had), asks the policy for all live slots in one batch, steps them, and resets
+//! command line takes from the policy's metadata unless told otherwise, as its training data
+//! had), asks the policy for all live slots in one batch, steps them, and resets
 //! finished slots with the next episode until the requested number is done. Episode k's
 //! initial state and noise depend only on (seed, k), so results do not depend on `parallel`.
 //! [`offline`] compares a policy with the actions logged in a dataset.
@@ -223,7 +224,7 @@ pub fn evaluate(policy: &mut Policy, data: Option<&Path>, online: &Online) -> Re
 }
 
 /// States per policy call of the command's [`offline`]: as many as `augment`'s default batch.
-pub const OFFLINE_BATCH: usize = 4096;
+pub const OFFLINE_BATCH: usize = crate::augment::DEFAULT_BATCH;
 
 /// Evaluates `policy` on every observed transition of `dataset`, in batches of `batch`.
 pub fn offline(policy: &mut Policy, dataset: &Dataset, batch: usize) -> Result<OfflineReport> {

@@ -12,7 +12,7 @@ use std::{
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 use ctdg_infer::{
-    augment::{augment, AugmentOptions, Job, DEFAULT_FRAME_CACHE, MAX_BATCH, MAX_FRAME_CACHE},
+    augment::{augment, AugmentOptions, Job, DEFAULT_BATCH, DEFAULT_FRAME_CACHE, MAX_BATCH, MAX_FRAME_CACHE},
     backend::{self, BackendChoice, BackendOptions, MAX_THREADS},
     bench,
     contract::Noise,
@@ -104,7 +104,7 @@ enum Command {
         #[arg(long, default_value_t = 0)]
         seed: u64,
         /// Model rows per batch (fewer for image states whose frames would take over 64 MiB).
-        #[arg(long, default_value_t = 4096, value_parser = within(1, MAX_BATCH))]
+        #[arg(long, default_value_t = DEFAULT_BATCH, value_parser = within(1, MAX_BATCH))]
         batch: usize,
         /// Image states: decoded frames kept to assemble stacks; a transition may name only
         /// frames among the last FRAMES written before it.

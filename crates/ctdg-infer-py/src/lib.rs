@@ -22,7 +22,7 @@ use std::{
 };
 
 use ctdg_infer::{
-    augment::{AugmentOptions, Job, DEFAULT_FRAME_CACHE, MAX_BATCH},
+    augment::{AugmentOptions, Job, DEFAULT_BATCH, DEFAULT_FRAME_CACHE, MAX_BATCH},
     backend::{self, BackendChoice, BackendOptions},
     contract::{ActionSpace, Noise},
     dataset::Dataset,
@@ -314,8 +314,8 @@ impl Counterfactual {
     }
 }
 
-// The signature's literal, which Python's `inspect` shows, is the library's default.
-const _: () = assert!(DEFAULT_FRAME_CACHE == 1024);
+// The signature's literals, which Python's `inspect` shows, are the library's defaults.
+const _: () = assert!(DEFAULT_FRAME_CACHE == 1024 && DEFAULT_BATCH == 4096);
 
 /// Augments the MCAP dataset `src` with `model` into `dst`, as `ctdg-infer augment MODEL SRC -o DST`
 /// with the same options (thesis Algorithm 2): `factor - 1` counterfactual transitions per
