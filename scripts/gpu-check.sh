@@ -170,16 +170,12 @@ big_transitions="${BIG_TRANSITIONS:-1000000}"
 batches="${BENCH_BATCHES:-1,64,512,4096,16384,65536}"
 seconds="${BENCH_SECONDS:-1}"
 # `all` with the library named: tract, dense, ort-cpu and ort-cuda, in turns at each batch size;
-# a backend that cannot open is listed as skipped.
-bench_table() {
+# a backend that cannot open is listed as skipped. One run gives the table and its JSON.
+bench_gpu() {
     "$bin" bench models/acrobot/s-ctdg.onnx --backend all --batch "$batches" --seconds "$seconds" \
-        --ort-lib "$lib" 2>&1 | tee "$out/bench-gpu.txt" || return 1
-    # The backend under check measured at the largest batch size.
-    grep -qE "^$backend +${batches##*,} " "$out/bench-gpu.txt"
-}
-bench_json() {
-    "$bin" bench models/acrobot/s-ctdg.onnx --backend all --batch "$batches" --seconds "$seconds" \
-        --ort-lib "$lib" --json > "$out/bench-gpu.json" || return 1
+        --ort-lib "$lib" --export-json "$out/bench-gpu.json" 2>&1 | tee "$out/bench-gpu.txt" || return 1
+    # The backend under check measured at the largest batch size, in both.
+    grep -qE "^$backend +${batches##*,} " "$out/bench-gpu.txt" || return 1
     python3 - "$out/bench-gpu.json" "$backend" "${batches##*,}" <<'PY'
 import json, sys
 report = json.load(open(sys.argv[1]))
@@ -253,8 +249,7 @@ step "machine and library" machine
 step "$backend opens every shipped model (no CPU fallback)" every_model_opens
 step "augment --backend $backend on the demo" augment_demo
 step "golden and agreement tests (CTDG_REQUIRE_ORT=1)" golden_tests
-step "bench table, batch up to ${batches##*,}" bench_table
-step "bench JSON" bench_json
+step "bench, batch up to ${batches##*,} (table and JSON)" bench_gpu
 step "augment $big_transitions transitions on $backend" big_augment
 step "image models: bench and augment of the image demo on $backend" image_models
 echo "results in $out: $(ls "$out" | tr '\n' ' ')"

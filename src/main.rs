@@ -129,6 +129,10 @@ enum Command {
         /// Print JSON instead of a table.
         #[arg(long)]
         json: bool,
+        /// Also write the report as JSON to PATH (whole or not at all) beside the table or the
+        /// printed JSON: one run gives both.
+        #[arg(long, value_name = "PATH")]
+        export_json: Option<PathBuf>,
         #[command(flatten)]
         engine: EngineFlags,
     },
@@ -166,6 +170,31 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+}
+
+/// Writes `bytes` to `path` under a temporary name beside it, then renames it: a reader of
+/// `path` sees the whole file or none, and a failed write leaves nothing behind.
+fn write_whole(path: &Path, bytes: &[u8]) -> Result<()> {
+    let name = path.file_name().with_context(|| format!("{}: not a file path", path.display()))?;
+    let temporary = path.with_file_name(format!(".{}.{}.partial", name.to_string_lossy(), std::process::id()));
+    let write = || -> std::io::Result<()> {
+        let mut file = std::fs::OpenOptions::new().write(true).create_new(true).open(&temporary)?;
+        file.write_all(bytes)?;
+        file.sync_all()?;
+        std::fs::rename(&temporary, path)
+    };
+    write()
+        .inspect_err(|_| {
+            let _ = std::fs::remove_file(&temporary);
+        })
+        .with_context(|| format!("writing {}", path.display()))
+}
+
+/// The directory a file at `path` would go to, which must exist before any long work starts.
+fn check_destination(path: &Path) -> Result<()> {
+    let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    anyhow::ensure!(path.file_name().is_some() && dir.is_dir(), "{}: no such directory to write to", path.display());
+    Ok(())
 }
 
 fn default_output(data: &Path) -> PathBuf {
@@ -210,9 +239,12 @@ fn run(cli: Cli) -> Result<()> {
                 report.backend
             )?;
         }
-        Command::Bench { model, batch, backend, seconds, json, engine } => {
+        Command::Bench { model, batch, backend, seconds, json, export_json, engine } => {
             let options = BackendOptions { ort_lib: engine.ort_lib, threads: engine.threads, ..BackendOptions::default() };
             let info = ModelInfo::read(&model)?;
+            if let Some(path) = &export_json {
+                check_destination(path)?;
+            }
             let all = matches!(backend, Backends::All);
             let choices = match backend {
                 Backends::All => vec![BackendChoice::Tract, BackendChoice::Dense, BackendChoice::OrtCpu, BackendChoice::OrtCuda],
@@ -246,19 +278,23 @@ fn run(cli: Cli) -> Result<()> {
             placed.sort_by_key(|(choice, m)| (choices.iter().position(|c| c == choice), m.batch));
             let rows: Vec<bench::Measurement> = placed.into_iter().map(|(_, m)| m).collect();
             let ceiling = reference.ceiling();
+            let report = serde_json::json!({
+                "model": model, "flops_per_row": info.flops_per_row, "peak": peak, "ceiling": ceiling,
+                "results": rows.iter().map(|m| {
+                    let (of_peak, of_ceiling) = bench::shares(m, info.flops_per_row, &peak, &ceiling);
+                    serde_json::json!({
+                        "measurement": m, "gflops": m.gflops(info.flops_per_row),
+                        "share_of_peak": of_peak, "share_of_ceiling": of_ceiling,
+                    })
+                }).collect::<Vec<_>>(),
+                "skipped": skipped,
+            });
+            let report = serde_json::to_string_pretty(&report)?;
+            if let Some(path) = &export_json {
+                write_whole(path, format!("{report}\n").as_bytes())?;
+            }
             if json {
-                let report = serde_json::json!({
-                    "model": model, "flops_per_row": info.flops_per_row, "peak": peak, "ceiling": ceiling,
-                    "results": rows.iter().map(|m| {
-                        let (of_peak, of_ceiling) = bench::shares(m, info.flops_per_row, &peak, &ceiling);
-                        serde_json::json!({
-                            "measurement": m, "gflops": m.gflops(info.flops_per_row),
-                            "share_of_peak": of_peak, "share_of_ceiling": of_ceiling,
-                        })
-                    }).collect::<Vec<_>>(),
-                    "skipped": skipped,
-                });
-                writeln!(out, "{}", serde_json::to_string_pretty(&report)?)?;
+                writeln!(out, "{report}")?;
             } else {
                 if peak.gflops > 0.0 {
                     writeln!(out, "peak: {:.1} GFLOP/s ({})", peak.gflops, peak.how)?;

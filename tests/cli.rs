@@ -860,9 +860,27 @@ fn bench_reports_throughput_against_the_peak_and_the_measured_ceiling() {
     let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     let engines: Vec<&str> = report["ceiling"]["per_backend"].as_array().unwrap().iter().map(|b| b[0].as_str().unwrap()).collect();
     assert!(engines.contains(&"dense") && engines.contains(&"tract"), "{report}");
-    let table = ctdg(&["bench", MODEL, "--backend", "tract", "--batch", "8", "--seconds", "0.1"]);
+    // One run gives the table and, with --export-json, the same figures as JSON.
+    let dir = tempfile::tempdir().unwrap();
+    let exported = dir.path().join("bench.json");
+    let table = ctdg(&["bench", MODEL, "--backend", "tract", "--batch", "8", "--seconds", "0.1", "--export-json", exported.to_str().unwrap()]);
+    assert!(table.status.success(), "{}", text(&table.stderr));
     let stdout = text(&table.stdout);
     assert!(stdout.contains("peak:") && stdout.contains("best MatMul:") && stdout.contains("%peak"), "{stdout}");
+    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(&exported).unwrap()).unwrap();
+    let m = &report["results"][0]["measurement"];
+    let line = format!("{:9} {:>6} {:>9.1} µs", "tract", 8, m["median_us"].as_f64().unwrap());
+    assert!(stdout.contains(&line), "`{line}` not in:\n{stdout}");
+    assert_eq!(listing(dir.path()), std::slice::from_ref(&exported));
+    // A destination that cannot be written is refused before the runs, or leaves nothing.
+    let missing = dir.path().join("no/such/dir/bench.json");
+    let refused = ctdg(&["bench", MODEL, "--backend", "tract", "--batch", "8", "--seconds", "30", "--export-json", missing.to_str().unwrap()]);
+    assert!(!refused.status.success() && text(&refused.stderr).contains("no such directory"), "{}", text(&refused.stderr));
+    std::fs::create_dir(dir.path().join("taken")).unwrap();
+    std::fs::write(dir.path().join("taken/file"), b"").unwrap();
+    let refused = ctdg(&["bench", MODEL, "--backend", "tract", "--batch", "8", "--seconds", "0.05", "--export-json", dir.path().join("taken").to_str().unwrap()]);
+    assert!(!refused.status.success() && text(&refused.stderr).contains("writing"), "{}", text(&refused.stderr));
+    assert_eq!(listing(dir.path()), [exported, dir.path().join("taken")]);
 }
 
 #[test]
@@ -1117,21 +1135,45 @@ fn eval_refuses_what_it_cannot_run() {
 
 #[test]
 fn a_full_disk_is_reported_and_leaves_nothing() {
-    // A 200 KiB tmpfs: the demo's output (about 0.7 MB) cannot fit. Mounting needs root, as
-    // CI and the development machines have; elsewhere the test says so and stops.
+    // A 200 KiB tmpfs: the demo's output (about 0.7 MB) cannot fit. Mounting needs root; where it
+    // is refused, a 200 KiB file-size limit fails the same writes instead (EFBIG in place of
+    // ENOSPC, through the same error path), so that the test never passes without a failed write.
     let dir = tempfile::tempdir().unwrap();
-    let mount = Command::new("mount").args(["-t", "tmpfs", "-o", "size=200k", "tmpfs", dir.path().to_str().unwrap()]).output();
-    if !mount.as_ref().is_ok_and(|m| m.status.success()) {
-        eprintln!("skipped: cannot mount a small tmpfs here ({mount:?})");
-        return;
-    }
     let out = dir.path().join("out.mcap");
-    let run = ctdg(&["augment", MODEL, DEMO, "-o", out.to_str().unwrap(), "--backend", "tract"]);
-    let left = listing(dir.path());
-    Command::new("umount").arg(dir.path()).status().unwrap();
+    let args = ["augment", MODEL, DEMO, "-o", out.to_str().unwrap(), "--backend", "tract"];
+    let mount = Command::new("mount").args(["-t", "tmpfs", "-o", "size=200k", "tmpfs", dir.path().to_str().unwrap()]).output();
+    let (run, left, expected) = if mount.as_ref().is_ok_and(|m| m.status.success()) {
+        let run = ctdg(&args);
+        let left = listing(dir.path());
+        Command::new("umount").arg(dir.path()).status().unwrap();
+        (run, left, "No space left on device")
+    } else {
+        let run = ctdg_with_file_limit(&args, 200 << 10);
+        (run, listing(dir.path()), "File too large")
+    };
     assert!(!run.status.success());
-    assert!(text(&run.stderr).contains("No space left on device"), "{}", text(&run.stderr));
+    assert!(text(&run.stderr).contains(expected), "{}", text(&run.stderr));
     assert!(left.is_empty(), "left behind: {left:?}");
+}
+
+/// Runs the binary unable to write files past `bytes` (`RLIMIT_FSIZE`), a write past it
+/// failing with EFBIG instead of the default SIGXFSZ's kill.
+fn ctdg_with_file_limit(args: &[&str], bytes: u64) -> Output {
+    use std::os::unix::process::CommandExt;
+    let limit = libc::rlimit { rlim_cur: bytes, rlim_max: bytes };
+    let mut command = Command::new(env!("CARGO_BIN_EXE_ctdg-infer"));
+    // SAFETY: setrlimit and signal are async-signal-safe and touch nothing of the parent; an
+    // ignored signal stays ignored across exec.
+    unsafe {
+        command.pre_exec(move || {
+            if libc::setrlimit(libc::RLIMIT_FSIZE, &limit) == 0 && libc::signal(libc::SIGXFSZ, libc::SIG_IGN) != libc::SIG_ERR {
+                Ok(())
+            } else {
+                Err(std::io::Error::last_os_error())
+            }
+        });
+    }
+    command.args(args).output().expect("the binary runs")
 }
 
 // ---------------------------------------------------------------------------------------------

@@ -8,7 +8,8 @@
 //! defaults), straight from the descriptor, decodes it with the Rust type, encodes it again and
 //! compares field by field: a field missing from the Rust type, or with another number or wire
 //! type, changes or loses a value. The field names are compared through the types' `Debug`, and
-//! the generated source's `#[prost(..)]` attributes (type, label, tag) with the descriptor's.
+//! the `#[prost(..)]` attributes (type, label, tag) of the generated source and of the
+//! hand-written frame types with the descriptor's.
 use std::collections::{BTreeMap, BTreeSet, HashMap};
 
 use ctdg_infer::{dataset::TRANSITION_DESCRIPTORS, frames, frames::FRAME_DESCRIPTORS, proto};
@@ -371,39 +372,61 @@ fn prost_attribute(f: &FieldDescriptorProto) -> String {
     format!("{ty}{label}, tag = \"{}\"", f.number)
 }
 
-/// The generated source itself, field by field: the roundtrip above cannot tell apart types
-/// that share a wire encoding (`uint32` and `int32`, `float` and `fixed32`...); the attributes can.
-#[test]
-fn generated_source_matches_the_transition_descriptors() {
-    let source = include_str!("../src/proto/ctdg.rs");
-    let mut generated: BTreeMap<String, Vec<(String, String)>> = BTreeMap::new();
+/// A source file's `#[prost(..)]` field attributes, by struct (those with none left out).
+fn prost_fields(source: &str) -> BTreeMap<String, Vec<(String, String)>> {
+    let mut fields: BTreeMap<String, Vec<(String, String)>> = BTreeMap::new();
     let mut current: Option<String> = None;
     let mut attribute: Option<String> = None;
     for line in source.lines().map(str::trim) {
         if let Some(name) = line.strip_prefix("pub struct ").and_then(|l| l.strip_suffix(" {")) {
             current = Some(name.to_owned());
-            generated.entry(name.to_owned()).or_default();
         } else if let Some(a) = line.strip_prefix("#[prost(").and_then(|l| l.strip_suffix(")]")) {
             attribute = Some(a.to_owned());
         } else if let (Some(field), Some(message)) = (line.strip_prefix("pub "), &current) {
             if let Some(a) = attribute.take() {
                 let name = field.split(':').next().unwrap().trim_start_matches("r#").to_owned();
-                generated.get_mut(message).unwrap().push((name, a));
+                fields.entry(message.clone()).or_default().push((name, a));
             }
         } else if line == "}" {
             current = None;
         }
     }
-    let set = FileDescriptorSet::decode(TRANSITION_DESCRIPTORS).unwrap();
-    let expected: BTreeMap<String, Vec<(String, String)>> = set
-        .file
+    fields
+}
+
+/// The attributes the messages of a descriptor set need, by message.
+fn descriptor_fields(descriptors: &[u8]) -> BTreeMap<String, Vec<(String, String)>> {
+    let set = FileDescriptorSet::decode(descriptors).unwrap();
+    set.file
         .iter()
         .flat_map(|f| &f.message_type)
         .map(|m| (m.name.clone(), m.field.iter().map(|f| (f.name.clone(), prost_attribute(f))).collect()))
-        .collect();
+        .collect()
+}
+
+/// The generated source itself, field by field: the roundtrip above cannot tell apart types
+/// that share a wire encoding (`uint32` and `int32`, `float` and `fixed32`...); the attributes can.
+#[test]
+fn generated_source_matches_the_transition_descriptors() {
     assert_eq!(
-        generated, expected,
+        prost_fields(include_str!("../src/proto/ctdg.rs")),
+        descriptor_fields(TRANSITION_DESCRIPTORS),
         "src/proto/ctdg.rs against src/proto/ctdg.fds: run `cargo run --manifest-path tools/proto-gen/Cargo.toml`"
+    );
+}
+
+/// The frame types are written by hand, not generated: the same check of their attributes, in
+/// any order (the types list their fields by tag, `foxglove/CompressedImage.proto` does not).
+#[test]
+fn frame_source_matches_the_frame_descriptors() {
+    let sorted = |mut fields: BTreeMap<String, Vec<(String, String)>>| {
+        fields.values_mut().for_each(|f| f.sort());
+        fields
+    };
+    assert_eq!(
+        sorted(prost_fields(include_str!("../src/frames.rs"))),
+        sorted(descriptor_fields(FRAME_DESCRIPTORS)),
+        "the prost types of src/frames.rs against src/proto/foxglove.fds"
     );
 }
 
