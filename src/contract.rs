@@ -4,7 +4,8 @@
 //!
 //! [`Spec`] is parsed from either string map and is what the two halves must agree on;
 //! [`Spec::check_model`] names every disagreeing key with both values, and
-//! [`Spec::check_transition`] holds an observed transition to the dataset's shape.
+//! [`Spec::check_transition`] holds an observed transition to the dataset's shape (its `index`
+//! through [`Indices`]).
 //!
 //! ```
 //! use std::collections::BTreeMap;
@@ -27,6 +28,40 @@ use crate::{
     error::{Error, Result},
     proto::Transition,
 };
+
+/// The observed transitions' `index`es a pass over a dataset has met. §1.2 has them count the
+/// transitions from 0, densely; its "in time order" is read as MCAP's, by `log_time`, which a
+/// writer may lay out in any order in the file (§1: "any chunking"), and python_train's reader
+/// accepts such a file. So each index must be below the dataset's count and met once, which
+/// makes them that count's `0..n` in whatever order the file holds them; a bit per transition.
+#[derive(Debug, Clone)]
+pub struct Indices {
+    met: Vec<u64>,
+    count: u64,
+}
+
+impl Indices {
+    /// For a dataset of `count` observed transitions (counted in the file, not declared).
+    pub fn new(count: u64) -> Indices {
+        Indices { met: vec![0; count.div_ceil(64) as usize], count }
+    }
+
+    /// Marks `index` met; says why it cannot be one of the dataset's where it is not.
+    pub fn meet(&mut self, index: u64) -> std::result::Result<(), String> {
+        if index >= self.count {
+            return Err(format!(
+                "the file has {} observed transitions; `index` counts them from 0, densely (§1.2)",
+                self.count
+            ));
+        }
+        let (word, bit) = ((index / 64) as usize, 1u64 << (index % 64));
+        if self.met[word] & bit != 0 {
+            return Err("a second transition has this index; `index` counts the observed transitions from 0, densely, each once (§1.2)".into());
+        }
+        self.met[word] |= bit;
+        Ok(())
+    }
+}
 
 /// The contract version this build reads and writes.
 pub const FORMAT_VERSION: &str = "1";
@@ -269,18 +304,14 @@ impl Spec {
         }
     }
 
-    /// Refuses an observed transition (§1.2), the file's `position`-th, that does not have
-    /// this dataset's shape: its `index` that position, its state's floats (or frame ids), finite,
-    /// and its action one of the space's (discrete) or as many finite values as the box has (a
-    /// logged box action outside its bounds is data, not a damaged file).
-    pub fn check_transition(&self, t: &Transition, position: u64) -> Result<()> {
+    /// Refuses an observed transition (§1.2) that does not have this dataset's shape: an
+    /// `index` new to `indices`, its state's floats (or frame ids), finite, and its action one
+    /// of the space's (discrete) or as many finite values as the box has (a logged box action
+    /// outside its bounds is data, not a damaged file).
+    pub fn check_transition(&self, t: &Transition, indices: &mut Indices) -> Result<()> {
         let bad = |why: String| Error::Data(format!("observed transition {}: {why}", t.index));
         // Counterfactuals name their source by it, and their draws are keyed by it.
-        if t.index != position {
-            return Err(bad(format!(
-                "it is transition {position} of the file; `index` counts the observed transitions from 0, densely, in order (§1.2)"
-            )));
-        }
+        indices.meet(t.index).map_err(bad)?;
         match self.state {
             StateShape::Image { .. } => {
                 if !t.state.is_empty() || !t.next_frame.is_empty() || t.state_frames.len() != self.stack_len {
@@ -358,6 +389,18 @@ impl Spec {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn indices_are_met_once_each_below_the_count_in_any_order() {
+        // 130 crosses two words of the bitset.
+        let mut indices = Indices::new(130);
+        for i in (64..130).rev().chain(0..64) {
+            indices.meet(i).unwrap();
+        }
+        assert!(indices.meet(129).unwrap_err().contains("a second transition has this index"));
+        assert!(indices.meet(130).unwrap_err().contains("the file has 130 observed transitions"));
+        assert!(Indices::new(0).meet(0).is_err());
+    }
 
     fn map(pairs: &[(&str, &str)]) -> BTreeMap<String, String> {
         pairs.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect()

@@ -24,7 +24,7 @@ use std::{path::Path, time::Instant};
 use serde::Serialize;
 
 use crate::{
-    contract::{Noise, NoiseKind, TRANSITIONS_TOPIC},
+    contract::{Indices, Noise, NoiseKind, TRANSITIONS_TOPIC},
     dataset::{decode_transition_into, Dataset, Record},
     envs::{self, Rng, VecEnv},
     error::{Error, Result},
@@ -235,7 +235,7 @@ pub fn offline(policy: &mut Policy, dataset: &Dataset, batch: usize) -> Result<O
     let mut logged_discrete: Vec<u32> = Vec::new();
     let mut logged_box: Vec<f32> = Vec::new();
     let mut transition = proto::Transition::default();
-    let mut position = 0;
+    let mut indices = Indices::new(dataset.transitions);
     let mut acc = Accumulator::new(width);
     let mut flush = |policy: &mut Policy, states: &mut Vec<f32>, logged_d: &mut Vec<u32>, logged_b: &mut Vec<f32>| -> Result<()> {
         if states.is_empty() {
@@ -259,8 +259,7 @@ pub fn offline(policy: &mut Policy, dataset: &Dataset, batch: usize) -> Result<O
             }
             decode_transition_into(&data, &mut transition)?;
             // Its shape is the policy's too: the dataset's spec was checked against it.
-            dataset.spec.check_transition(&transition, position)?;
-            position += 1;
+            dataset.spec.check_transition(&transition, &mut indices)?;
             states.extend_from_slice(&transition.state);
             match algo {
                 Algo::D3qn => logged_discrete.push(transition.discrete_action),

@@ -518,21 +518,48 @@ fn a_record_longer_than_the_file_in_a_compressed_chunk_is_read() {
 }
 
 #[test]
-fn observed_indices_that_are_not_dense_from_0_in_file_order_are_refused() {
+fn observed_indices_that_are_not_dense_from_0_are_refused() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("out.mcap");
     let value = |i: u64| (i as f32 * 0.1).sin();
-    // Transition 5 twice, then 6 onwards: the second 5 is the file's seventh.
-    let input = dir.path().join("repeated.mcap");
+    // Transition 5 twice (so 19 is missing), and transitions 1 to 20 (so 20 is past the count).
+    for (name, indices, why) in [
+        ("repeated", (0..6).chain(5..19).collect::<Vec<u64>>(), "observed transition 5: a second transition has this index"),
+        ("shifted", (1..21).collect(), "observed transition 20: the file has 20 observed transitions"),
+    ] {
+        let input = dir.path().join(format!("{name}.mcap"));
+        write_laid_out(&input, 0, |w| {
+            let channel = transitions_channel(w);
+            for &i in &indices {
+                write_transition(w, channel, &contract_transition(&ACROBOT, i, &value));
+            }
+            channel
+        });
+        let args = ["augment", MODEL, input.to_str().unwrap(), "-o", out.to_str().unwrap(), "--backend", "tract"];
+        refused(&args, why, dir.path());
+    }
+}
+
+#[test]
+fn observed_transitions_in_any_order_of_the_file_are_augmented_as_python_reads_them() {
+    // A third party's layout (python_train's test_foreign_file_other_channels_unchunked_shuffled):
+    // the indices dense from 0, the file holding them out of order.
+    let dir = tempfile::tempdir().unwrap();
+    let (input, out) = (dir.path().join("shuffled.mcap"), dir.path().join("out.mcap"));
+    let value = |i: u64| (i as f32 * 0.1).sin();
     write_laid_out(&input, 0, |w| {
         let channel = transitions_channel(w);
-        for i in (0..6).chain(5..20) {
+        for i in (12..30).chain(0..12) {
             write_transition(w, channel, &contract_transition(&ACROBOT, i, &value));
         }
         channel
     });
-    let args = ["augment", MODEL, input.to_str().unwrap(), "-o", out.to_str().unwrap(), "--backend", "tract"];
-    refused(&args, "observed transition 5: it is transition 6 of the file; `index` counts the observed transitions from 0", dir.path());
+    augment_ok(&[MODEL, input.to_str().unwrap(), "-o", out.to_str().unwrap(), "--backend", "tract", "--factor", "3"]);
+    let generated = check_augmented(&input, &out, 3);
+    // Each observed transition has its two counterfactuals, in the order the file holds them.
+    let sources: Vec<u64> = generated.iter().map(|cf| cf.source_index).collect();
+    let expected: Vec<u64> = (12..30).chain(0..12).flat_map(|i| [i, i]).collect();
+    assert_eq!(sources, expected);
 }
 
 #[test]
