@@ -18,9 +18,11 @@ The ablations (ROWS) vary the subset's size, the share of its transitions whose 
 S-CTDG sees (`subset --ground-truth-share`; augmentation still covers every transition), and the
 observation noise.
 
-Every stage is a subprocess with its log (suite.Runner): re-running resumes, and a changed flag
-redoes the stages it reaches. The results (results.json) and, with --report, the report are
-written from the runs' logs (stats.py, study_report.py).
+Every stage is a subprocess with its log (suite.Runner): re-running resumes, skipping the stages
+whose inputs (and program) have the digests stamped, so a changed flag, input or `ctdg-infer`
+binary redoes the stages it reaches, and a rebuilt binary that writes the same augmented file
+redoes none of the policies trained on it. The results (results.json) and, with --report, the
+report are written from the runs' logs (stats.py, study_report.py).
 
     python -m ctdg_train study --out runs/study --report docs/STUDY.md
     python -m ctdg_train study --quick --out runs/study-quick --report runs/study-quick/STUDY.md   # minutes

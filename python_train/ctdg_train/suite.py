@@ -7,19 +7,23 @@ copy-the-factual baseline (`validate`). Then, optionally, copy the models to `mo
 write the results table and training curves (`docs/RESULTS.md`).
 
 Every stage is a `python -m ctdg_train` command run in a subprocess, its output in
-`OUT/logs/`. A stage leaves a stamp with its command once it succeeds; re-running the suite
-skips every stage whose outputs exist, whose stamp has the same command and whose inputs are
-not newer, so an interrupted suite resumes at the stage it was in (that stage starts over),
-and changing a flag redoes exactly the stages it reaches. Each output is written under a
-temporary name and renamed, so a killed stage never leaves a file that looks finished.
+`OUT/logs/`. A stage leaves a stamp with its command and the SHA-256 of its inputs (and
+program) once it succeeds; re-running the suite skips every stage whose outputs exist, whose
+stamp has the same command and whose inputs (and program) have the digests stamped, so an
+interrupted suite resumes at the stage it was in (that stage starts over), and changing a flag
+or an input's content redoes exactly the stages it reaches, while a file rewritten with the same
+bytes redoes nothing. Each output is written under a temporary name and renamed, so a killed
+stage never leaves a file that looks finished.
 
     python -m ctdg_train suite --out runs/suite --models models --report docs
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
+import shutil
 import subprocess
 import sys
 import threading
@@ -114,26 +118,69 @@ class Runner:
     def __init__(self, out: Path, threads: int, tag: str = "suite"):
         self.out, self.threads, self.tag = out, threads, tag
         self._print_lock = threading.Lock()
+        # SHA-256 by (path, inode, size, mtime, ctime), so that a resume does not rehash a big
+        # dataset for every stage reading it; in memory only, for a file's stat can repeat across
+        # runs. ctime and the inode catch what mtime misses: a file set back with os.utime, or
+        # replaced (renamed over) within one clock tick.
+        self._digests: dict[tuple, str] = {}
         (out / "logs").mkdir(parents=True, exist_ok=True)
         (out / "stamps").mkdir(exist_ok=True)
 
     def stamp(self, stage: Stage) -> Path:
         return self.out / "stamps" / f"{stage.name}.json"
 
+    def sha256(self, path: Path) -> str:
+        """The file's SHA-256, read 1 MiB at a time (datasets are hundreds of MB)."""
+        st = os.stat(path)  # before reading: a file changed while read is keyed by its old stat
+        key = (str(path), st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns)
+        if key not in self._digests:
+            h = hashlib.sha256()
+            with open(path, "rb") as f:
+                while chunk := f.read(1 << 20):
+                    h.update(chunk)
+            self._digests[key] = h.hexdigest()
+        return self._digests[key]
+
+    def digests(self, stage: Stage) -> dict:
+        """What a stamp records of the stage's inputs and program: their SHA-256 (the program
+        found as subprocess finds it). FileNotFoundError where one is missing."""
+        found: dict = {"inputs": {str(p): self.sha256(p) for p in stage.inputs}}
+        if stage.program:
+            path = stage.program if "/" in stage.program else shutil.which(stage.program)
+            if path is None:
+                raise FileNotFoundError(f"{stage.program} is not on PATH")
+            found["program_sha256"] = self.sha256(Path(path))
+        return found
+
     def fresh(self, stage: Stage) -> bool:
-        """Make's rule, plus the command: the stage's stamp must be newer than its inputs."""
+        """The stage is done: its outputs exist and its stamp has its command and the digests its
+        inputs and program have now. Digests, not Make's mtimes, so that a rebuilt ctdg-infer
+        counts as changed, and an augmented file it rewrites with the same bytes does not."""
         stamp = self.stamp(stage)
         if not stamp.exists() or not all(p.exists() for p in stage.outputs):
             return False
         stamped = json.loads(stamp.read_text())
         if (stamped["argv"], stamped.get("program")) != (stage.argv, stage.program):
             return False
-        return all(p.stat().st_mtime <= stamp.stat().st_mtime for p in stage.inputs)
+        if "inputs" not in stamped:
+            # A stamp from before the digests: judged by Make's rule, as it was, so that the
+            # change of format does not redo a work directory of hours.
+            return all(p.exists() and p.stat().st_mtime <= stamp.stat().st_mtime for p in stage.inputs)
+        try:
+            return all(stamped.get(k) == v for k, v in self.digests(stage).items())
+        except FileNotFoundError:  # run() says which
+            return False
 
     def run(self, stage: Stage) -> None:
         if self.fresh(stage):
             self.say(f"{stage.name}: up to date")
             return
+        try:
+            # Taken before the run, so that an input changed while the stage reads it leaves the
+            # stage stale next time.
+            digests = self.digests(stage)
+        except FileNotFoundError as e:
+            raise RuntimeError(f"stage {stage.name} cannot start: {e}") from e
         self.stamp(stage).unlink(missing_ok=True)
         log = self.out / "logs" / f"{stage.name}.log"
         self.say(f"{stage.name}: running, log {log}")
@@ -147,7 +194,8 @@ class Runner:
                                + "\n".join(tail))
         seconds = time.time() - start
         write_atomically(self.stamp(stage), json.dumps({"argv": stage.argv, "seconds": round(seconds, 1),
-                                                        **({"program": stage.program} if stage.program else {})}))
+                                                        **({"program": stage.program} if stage.program else {}),
+                                                        **digests}))
         self.say(f"{stage.name}: done in {seconds:.0f} s")
 
     def say(self, line: str) -> None:

@@ -1,7 +1,10 @@
 """`python -m ctdg_train suite` at a tiny budget: every stage runs, the results, models and report
 come out, a second run does nothing, and a changed flag redoes exactly the stages it reaches."""
 
+import hashlib
 import json
+import os
+import sys
 
 import onnxruntime as ort
 import pytest
@@ -112,3 +115,143 @@ def test_ant_s_ctdg_is_an_ensemble_of_seeds_side_by_side(tmp_path):
     assert export.inputs == [run / "s_ctdg.pt" for run in runs]
     assert validate.inputs[0] == runs[0] / "s-ctdg.onnx"
     assert len(stages("ant", env_flags=False)) == len(stages("halfcheetah")) == 3  # one run each
+
+
+# Runner's rule, on stages of a few lines: a stage is redone when its inputs' or program's bytes
+# change, whatever their mtimes say, and not when a file is rewritten with the same bytes.
+
+COUNT = "import sys; open(sys.argv[1], 'a').write('x'); open(sys.argv[2], 'w').write('done')"
+
+
+def counting(tmp_path, inputs):
+    """A stage that appends to runs.txt, reading nothing: the test changes its inputs."""
+    from ctdg_train.suite import Stage
+
+    return Stage("count", ["-c", COUNT, str(tmp_path / "runs.txt"), str(tmp_path / "out.txt")],
+                 inputs=inputs, outputs=[tmp_path / "out.txt"], program=sys.executable)
+
+
+def ran(tmp_path, name="runs.txt"):
+    return len((tmp_path / name).read_text()) if (tmp_path / name).exists() else 0
+
+
+def runner(tmp_path):
+    from ctdg_train.suite import Runner
+
+    return Runner(tmp_path / "work", 1)
+
+
+def test_an_input_with_new_bytes_is_stale_even_with_an_old_mtime(tmp_path, capsys):
+    data = tmp_path / "in.txt"
+    data.write_text("first")
+    stage, r = counting(tmp_path, [data]), runner(tmp_path)
+    r.run(stage)
+    r.run(stage)
+    assert ran(tmp_path) == 1 and "count: up to date" in capsys.readouterr().out
+    stamp = json.loads(r.stamp(stage).read_text())
+    assert stamp["inputs"] == {str(data): hashlib.sha256(b"first").hexdigest()}
+    old = data.stat().st_mtime_ns
+    data.write_text("other")  # same size
+    os.utime(data, ns=(old, old))  # and the mtime it had, older than the stamp
+    assert not r.fresh(stage)  # the same Runner: its cache of digests is not fooled either
+    r.run(stage)
+    assert ran(tmp_path) == 2 and "count: running" in capsys.readouterr().out
+
+
+def test_an_input_rewritten_with_the_same_bytes_is_still_up_to_date(tmp_path):
+    data = tmp_path / "in.txt"
+    data.write_text("first")
+    stage = counting(tmp_path, [data])
+    runner(tmp_path).run(stage)
+    data.write_text("first")
+    later = runner(tmp_path).stamp(stage).stat().st_mtime_ns + 10**10
+    os.utime(data, ns=(later, later))  # newer than the stamp: Make would redo it
+    runner(tmp_path).run(stage)
+    assert ran(tmp_path) == 1
+
+
+def test_an_input_changed_while_the_stage_runs_leaves_it_stale(tmp_path):
+    from ctdg_train.suite import Stage
+
+    data = tmp_path / "in.txt"
+    data.write_text("first")
+    stage = Stage("grow", ["-c", COUNT, str(data), str(tmp_path / "out.txt")], inputs=[data],  # appends to data
+                  outputs=[tmp_path / "out.txt"], program=sys.executable)
+    r = runner(tmp_path)
+    r.run(stage)
+    assert data.read_text() == "firstx" and not r.fresh(stage)
+
+
+def test_a_rebuilt_program_redoes_its_stage_and_nothing_downstream_of_a_same_output(tmp_path):
+    from ctdg_train.suite import Stage
+
+    tool, augmented = tmp_path / "tool", tmp_path / "augmented.txt"
+    tool.write_text(f"#!/bin/sh\necho x >> {tmp_path / 'tool-runs.txt'}\necho same > {augmented}\n")
+    tool.chmod(0o755)
+    augment = Stage("augment", [], outputs=[augmented], program=str(tool))
+    train = counting(tmp_path, [augmented])
+
+    def resume():
+        r = runner(tmp_path)
+        r.run(augment)
+        r.run(train)
+
+    resume()
+    assert (ran(tmp_path, "tool-runs.txt"), ran(tmp_path)) == (2, 1)  # "x\n" per run of the tool
+    tool.write_text(tool.read_text())  # the same bytes, a new mtime
+    resume()
+    assert (ran(tmp_path, "tool-runs.txt"), ran(tmp_path)) == (2, 1)
+    tool.write_text(tool.read_text() + "# rebuilt\n")
+    resume()  # the tool reruns, and rewrites augmented.txt with the same bytes
+    assert (ran(tmp_path, "tool-runs.txt"), ran(tmp_path)) == (4, 1)
+    stamp = json.loads(runner(tmp_path).stamp(augment).read_text())
+    assert stamp["program_sha256"] == hashlib.sha256(tool.read_bytes()).hexdigest()
+
+
+def test_a_program_on_path_is_digested_where_path_finds_it(tmp_path, monkeypatch):
+    from ctdg_train.suite import Stage
+
+    bin_ = tmp_path / "bin"
+    bin_.mkdir()
+    tool = bin_ / "ctdg-tool"
+    tool.write_text(f"#!/bin/sh\necho x >> {tmp_path / 'runs.txt'}\necho > {tmp_path / 'out.txt'}\n")
+    tool.chmod(0o755)
+    monkeypatch.setenv("PATH", f"{bin_}{os.pathsep}{os.environ['PATH']}")
+    stage = Stage("tool", [], outputs=[tmp_path / "out.txt"], program="ctdg-tool")
+    runner(tmp_path).run(stage)
+    assert runner(tmp_path).fresh(stage)
+    tool.write_text(tool.read_text() + "# rebuilt\n")
+    assert not runner(tmp_path).fresh(stage)
+    runner(tmp_path).run(stage)
+    assert ran(tmp_path) == 4
+
+
+def test_a_stamp_without_digests_is_judged_by_mtime(tmp_path):
+    data = tmp_path / "in.txt"
+    data.write_text("first")
+    stage = counting(tmp_path, [data])
+    runner(tmp_path).run(stage)
+    stamp = runner(tmp_path).stamp(stage)
+    stamp.write_text(json.dumps({"argv": stage.argv, "seconds": 0.1, "program": stage.program}))  # the old format
+    data.write_text("other")
+    old = stamp.stat().st_mtime_ns - 10**9
+    os.utime(data, ns=(old, old))
+    runner(tmp_path).run(stage)
+    assert ran(tmp_path) == 1  # not newer than the stamp: up to date, whatever its bytes
+    new = stamp.stat().st_mtime_ns + 10**9
+    os.utime(data, ns=(new, new))
+    runner(tmp_path).run(stage)
+    assert ran(tmp_path) == 2
+    assert json.loads(stamp.read_text())["inputs"] == {str(data): hashlib.sha256(b"other").hexdigest()}
+
+
+def test_a_missing_input_is_stale_and_the_stage_says_so_without_running(tmp_path):
+    data = tmp_path / "in.txt"
+    data.write_text("first")
+    stage = counting(tmp_path, [data])
+    runner(tmp_path).run(stage)
+    data.unlink()
+    assert not runner(tmp_path).fresh(stage)
+    with pytest.raises(RuntimeError, match=r"stage count cannot start: .*in\.txt"):
+        runner(tmp_path).run(stage)
+    assert ran(tmp_path) == 1
