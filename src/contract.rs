@@ -31,9 +31,11 @@ use crate::{
 
 /// The observed transitions' `index`es a pass over a dataset has met. §1.2 has them count the
 /// transitions from 0, densely; its "in time order" is read as MCAP's, by `log_time`, which a
-/// writer may lay out in any order in the file (§1: "any chunking"), and python_train's reader
-/// accepts such a file. So each index must be below the dataset's count and met once, which
-/// makes them that count's `0..n` in whatever order the file holds them; a bit per transition.
+/// writer may lay out in any order in the file (§1: "any chunking"), as python_train's reader
+/// accepts. So each index must be below the dataset's count and met once, which makes them
+/// that count's `0..n` in whatever order the file holds them; a bit per transition. (Image
+/// states are also bound by §1.3: a frame comes before the transitions naming it, within
+/// `augment`'s frame cache.)
 #[derive(Debug, Clone)]
 pub struct Indices {
     met: Vec<u64>,
@@ -47,7 +49,7 @@ impl Indices {
     }
 
     /// Marks `index` met; says why it cannot be one of the dataset's where it is not.
-    pub fn meet(&mut self, index: u64) -> std::result::Result<(), String> {
+    pub(crate) fn meet(&mut self, index: u64) -> std::result::Result<(), String> {
         if index >= self.count {
             return Err(format!(
                 "the file has {} observed transitions; `index` counts them from 0, densely (§1.2)",

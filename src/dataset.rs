@@ -13,7 +13,8 @@
 //!   over the destination only in [`OutputFile::commit`]; dropped uncommitted, or on a signal
 //!   through [`remove_partials`], it leaves nothing, and the next run removes what a killed
 //!   one left. Its bytes are handed to the disk as they are written, so the commit's `fsync`
-//!   waits for little more than the last of them.
+//!   waits for little more than the last of them. [`write_whole`] writes any small file (a
+//!   report) the same way, and [`check_destination`] refuses a path before the work begins.
 //!
 //! ```no_run
 //! use ctdg_infer::dataset::{Dataset, Record};
@@ -658,14 +659,14 @@ impl Records {
     }
 }
 
-/// Temporary files of uncommitted [`OutputFile`]s, for [`remove_partials`].
+/// Temporary files not yet committed (of [`OutputFile`]s and [`write_whole`]), for [`remove_partials`].
 static PARTIALS: Mutex<Vec<PathBuf>> = Mutex::new(Vec::new());
 
 fn partials() -> MutexGuard<'static, Vec<PathBuf>> {
     PARTIALS.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
 }
 
-/// Removes the temporary file of every uncommitted [`OutputFile`] of this process, and keeps any
+/// Removes the temporary file of every output of this process not yet committed, and keeps any
 /// from being committed afterwards: for a signal handler about to end the process (the
 /// binary's, on SIGINT, SIGTERM and SIGHUP). The returned guard must live until the end.
 pub fn remove_partials() -> MutexGuard<'static, Vec<PathBuf>> {
@@ -729,9 +730,10 @@ fn alive(pid: u32) -> bool {
     unsafe { libc::kill(pid, 0) == 0 || std::io::Error::last_os_error().raw_os_error() != Some(libc::ESRCH) }
 }
 
-/// An MCAP file being written to a temporary path; it appears at its destination only on
-/// [`OutputFile::commit`].
-pub struct OutputFile {
+/// A file being written under a temporary name beside its destination and registered for
+/// [`remove_partials`]: it appears at the destination, whole, only on [`Partial::commit`], and
+/// is removed when dropped uncommitted.
+struct Partial {
     /// Where the file appears: the path given, or the file a symbolic link there points to.
     destination: PathBuf,
     /// The path given, for messages.
@@ -739,58 +741,132 @@ pub struct OutputFile {
     temporary: PathBuf,
     /// The permissions of the file being replaced, kept by the replacement.
     replaces: Option<fs::Permissions>,
-    writer: Option<mcap::Writer<BufWriter<Writeback>>>,
 }
 
-impl OutputFile {
-    /// Refuses a destination that is one of `inputs` (which must stay readable until the output
-    /// is complete, and survive a failure) or that exists and is not a regular file (a device,
-    /// a FIFO, a directory: replacing it by a file would destroy it).
-    pub fn create(destination: &Path, inputs: &[&Path], profile: &str) -> Result<OutputFile> {
-        let given = destination.to_path_buf();
-        let usage = |why: String| Error::Usage(format!("cannot write {}: {why}", given.display()));
-        let (destination, replaces) = match fs::metadata(&given) {
-            Ok(meta) if !meta.is_file() => {
-                return Err(usage(format!(
-                    "it exists and is {}, not a regular file; choose a file path with -o",
-                    file_kind(&meta.file_type())
-                )))
-            }
-            Ok(meta) => {
-                for input in inputs {
-                    if fs::metadata(input).is_ok_and(|m| m.dev() == meta.dev() && m.ino() == meta.ino()) {
-                        return Err(usage(format!("it is the input {}; choose another path with -o", input.display())));
-                    }
-                }
-                // Through a symbolic link, the file it points to is replaced and the link kept.
-                let target = fs::canonicalize(&given).map_err(Error::io(&given))?;
-                (target, Some(meta.permissions()))
-            }
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
-                if fs::symlink_metadata(&given).is_ok() {
-                    return Err(usage("it is a symbolic link to a file that does not exist".into()));
-                }
-                (given.clone(), None)
-            }
-            Err(e) => return Err(Error::Io { path: given, error: e }),
-        };
-        let name = destination.file_name().ok_or_else(|| usage("not a file path".into()))?;
-        let dir = directory_of(&destination);
-        if !dir.is_dir() {
-            return Err(usage(format!("its directory {} does not exist", dir.display())));
+/// Where a file written to `given` goes and the permissions it keeps of the one it replaces.
+/// Refuses a destination that is one of `inputs` (which must stay readable until the output
+/// is complete, and survive a failure), that exists and is not a regular file (a device, a
+/// FIFO, a directory: replacing it by a file would destroy it), or whose directory does not
+/// exist.
+fn resolve(given: &Path, inputs: &[&Path]) -> Result<(PathBuf, Option<fs::Permissions>)> {
+    let usage = |why: String| Error::Usage(format!("cannot write {}: {why}", given.display()));
+    let (destination, replaces) = match fs::metadata(given) {
+        Ok(meta) if !meta.is_file() => {
+            return Err(usage(format!(
+                "it exists and is {}, not a regular file; choose a file path",
+                file_kind(&meta.file_type())
+            )))
         }
+        Ok(meta) => {
+            for input in inputs {
+                if fs::metadata(input).is_ok_and(|m| m.dev() == meta.dev() && m.ino() == meta.ino()) {
+                    return Err(usage(format!("it is the input {}; choose another path", input.display())));
+                }
+            }
+            // Through a symbolic link, the file it points to is replaced and the link kept.
+            let target = fs::canonicalize(given).map_err(Error::io(given))?;
+            (target, Some(meta.permissions()))
+        }
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            if fs::symlink_metadata(given).is_ok() {
+                return Err(usage("it is a symbolic link to a file that does not exist".into()));
+            }
+            (given.to_path_buf(), None)
+        }
+        Err(e) => return Err(Error::Io { path: given.to_path_buf(), error: e }),
+    };
+    if destination.file_name().is_none() {
+        return Err(usage("not a file path".into()));
+    }
+    let dir = directory_of(&destination);
+    if !dir.is_dir() {
+        return Err(usage(format!("its directory {} does not exist", dir.display())));
+    }
+    Ok((destination, replaces))
+}
+
+/// Refuses a destination that a file could not be written to, as [`OutputFile::create`] and
+/// [`write_whole`] would, so that a command can say so before its work rather than after.
+pub fn check_destination(given: &Path) -> Result<()> {
+    resolve(given, &[]).map(drop)
+}
+
+impl Partial {
+    /// The temporary file for `given` (see [`resolve`]), created and registered.
+    fn create(given: &Path, inputs: &[&Path]) -> Result<(Partial, File)> {
+        let (destination, replaces) = resolve(given, inputs)?;
+        let name = destination.file_name().expect("resolve refuses a path without one");
         let temporary = destination.with_file_name(partial_name(name, std::process::id()));
         let mut registry = partials();
         // Under the registry's lock, so that another thread's output is told from a stale one.
-        remove_stale_partials(&dir, name, &registry);
+        remove_stale_partials(&directory_of(&destination), name, &registry);
         let file = fs::OpenOptions::new()
             .write(true)
             .create_new(true)
             .open(&temporary)
-            .map_err(|e| Error::Io { path: given.clone(), error: e })?;
+            .map_err(|e| Error::Io { path: given.to_path_buf(), error: e })?;
         registry.push(temporary.clone());
+        Ok((Partial { destination, given: given.to_path_buf(), temporary, replaces }, file))
+    }
+
+    /// Makes `file`, written to the temporary path, durable, and renames it to its destination.
+    fn commit(mut self, file: File) -> Result<()> {
+        if let Some(permissions) = self.replaces.take() {
+            file.set_permissions(permissions).map_err(Error::io(&self.given))?;
+        }
+        file.sync_all().map_err(Error::io(&self.given))?;
+        // Under the registry's lock, so that a signal's cleanup sees the file either whole at
+        // its destination or still temporary, never half renamed.
+        let mut registry = partials();
+        if !registry.contains(&self.temporary) {
+            return Err(Error::Usage("interrupted: the output was removed".into()));
+        }
+        fs::rename(&self.temporary, &self.destination).map_err(Error::io(&self.given))?;
+        registry.retain(|p| *p != self.temporary);
         drop(registry);
-        let mut output = OutputFile { destination, given, temporary, replaces, writer: None };
+        // The rename itself is durable once the directory is.
+        if let Ok(dir) = File::open(directory_of(&self.destination)) {
+            let _ = dir.sync_all();
+        }
+        Ok(())
+    }
+}
+
+impl Drop for Partial {
+    fn drop(&mut self) {
+        // Not committed: take the temporary file away.
+        let mut registry = partials();
+        if let Some(at) = registry.iter().position(|p| *p == self.temporary) {
+            registry.remove(at);
+            let _ = fs::remove_file(&self.temporary);
+        }
+    }
+}
+
+/// Writes `bytes` to `destination` as [`OutputFile`] writes a dataset: under a temporary name,
+/// made durable, then renamed, so that the destination holds the whole file or what it held
+/// before; for a small file such as `bench`'s JSON report.
+pub fn write_whole(destination: &Path, bytes: &[u8]) -> Result<()> {
+    use std::io::Write as _;
+    let (partial, mut file) = Partial::create(destination, &[])?;
+    file.write_all(bytes).map_err(Error::io(destination))?;
+    partial.commit(file)
+}
+
+/// An MCAP file being written to a temporary path; it appears at its destination only on
+/// [`OutputFile::commit`].
+pub struct OutputFile {
+    /// Declared first, so that it drops first: its descriptor is closed (its own drop may try
+    /// to finish the file, harmlessly) before the partial file is taken away.
+    writer: Option<mcap::Writer<BufWriter<Writeback>>>,
+    partial: Partial,
+}
+
+impl OutputFile {
+    /// Refuses a destination as [`check_destination`] does, and one of `inputs`.
+    pub fn create(destination: &Path, inputs: &[&Path], profile: &str) -> Result<OutputFile> {
+        let (partial, file) = Partial::create(destination, inputs)?;
+        let mut output = OutputFile { writer: None, partial };
         let writer = mcap::WriteOptions::new()
             .compression(Some(mcap::Compression::Lz4))
             .profile(profile)
@@ -807,7 +883,7 @@ impl OutputFile {
             McapError::Io(io) => io,
             other => std::io::Error::other(other.to_string()),
         };
-        Error::Io { path: self.given.clone(), error }
+        Error::Io { path: self.partial.given.clone(), error }
     }
 
     fn writer(&mut self) -> &mut mcap::Writer<BufWriter<Writeback>> {
@@ -872,26 +948,9 @@ impl OutputFile {
         let file = writer
             .into_inner()
             .into_inner()
-            .map_err(|e| Error::Io { path: self.given.clone(), error: e.into_error() })?
+            .map_err(|e| Error::Io { path: self.partial.given.clone(), error: e.into_error() })?
             .file;
-        if let Some(permissions) = self.replaces.take() {
-            file.set_permissions(permissions).map_err(Error::io(&self.given))?;
-        }
-        file.sync_all().map_err(Error::io(&self.given))?;
-        // Under the registry's lock, so that a signal's cleanup sees the file either whole at
-        // its destination or still temporary, never half renamed.
-        let mut registry = partials();
-        if !registry.contains(&self.temporary) {
-            return Err(Error::Usage("interrupted: the output was removed".into()));
-        }
-        fs::rename(&self.temporary, &self.destination).map_err(Error::io(&self.given))?;
-        registry.retain(|p| *p != self.temporary);
-        drop(registry);
-        // The rename itself is durable once the directory is.
-        if let Ok(dir) = File::open(directory_of(&self.destination)) {
-            let _ = dir.sync_all();
-        }
-        Ok(())
+        self.partial.commit(file)
     }
 }
 
@@ -987,19 +1046,6 @@ fn file_kind(kind: &fs::FileType) -> &'static str {
     }
 }
 
-impl Drop for OutputFile {
-    fn drop(&mut self) {
-        // Not committed: take the partial file away. The writer is dropped first so its
-        // descriptor is closed; its own drop may try to finish the file, harmlessly.
-        drop(self.writer.take());
-        let mut registry = partials();
-        if let Some(at) = registry.iter().position(|p| *p == self.temporary) {
-            registry.remove(at);
-            let _ = fs::remove_file(&self.temporary);
-        }
-    }
-}
-
 /// Encodes a message into a reused buffer.
 pub fn encode_into(message: &impl prost::Message, buffer: &mut Vec<u8>) {
     buffer.clear();
@@ -1023,6 +1069,27 @@ mod tests {
         assert_eq!(output_directory(&link), fs::canonicalize(there.path()).unwrap());
         assert_eq!(output_directory(&here.path().join("new.mcap")), here.path());
         assert_eq!(output_directory(Path::new("new.mcap")), Path::new("."));
+    }
+
+    /// A whole file replaces the one a link points to, keeps its permissions and the link, and
+    /// leaves no temporary file; a destination it cannot write is refused before any write.
+    #[test]
+    fn a_whole_file_replaces_through_a_link_and_keeps_the_permissions() {
+        use std::os::unix::fs::PermissionsExt;
+        let dir = tempfile::tempdir().unwrap();
+        let (target, link) = (dir.path().join("report.json"), dir.path().join("link.json"));
+        fs::write(&target, b"old").unwrap();
+        fs::set_permissions(&target, fs::Permissions::from_mode(0o640)).unwrap();
+        std::os::unix::fs::symlink(&target, &link).unwrap();
+        write_whole(&link, b"new").unwrap();
+        assert_eq!(fs::read(&target).unwrap(), b"new");
+        assert!(fs::symlink_metadata(&link).unwrap().file_type().is_symlink());
+        assert_eq!(fs::metadata(&target).unwrap().permissions().mode() & 0o777, 0o640);
+        let mut names: Vec<_> = fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
+        names.sort();
+        assert_eq!(names, ["link.json", "report.json"]);
+        assert!(matches!(check_destination(dir.path()), Err(Error::Usage(why)) if why.contains("is a directory")));
+        assert!(matches!(write_whole(&dir.path().join("no/report.json"), b""), Err(Error::Usage(why)) if why.contains("does not exist")));
     }
 
     /// A seek back (the mcap writer's, to complete a chunk header) rewrites bytes in place and

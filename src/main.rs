@@ -16,7 +16,7 @@ use ctdg_infer::{
     backend::{self, BackendChoice, BackendOptions, MAX_THREADS},
     bench,
     contract::Noise,
-    eval,
+    dataset, eval,
     inspect::inspect,
     onnx::ModelInfo,
     policy::Policy,
@@ -172,31 +172,6 @@ enum Command {
     },
 }
 
-/// Writes `bytes` to `path` under a temporary name beside it, then renames it: a reader of
-/// `path` sees the whole file or none, and a failed write leaves nothing behind.
-fn write_whole(path: &Path, bytes: &[u8]) -> Result<()> {
-    let name = path.file_name().with_context(|| format!("{}: not a file path", path.display()))?;
-    let temporary = path.with_file_name(format!(".{}.{}.partial", name.to_string_lossy(), std::process::id()));
-    let write = || -> std::io::Result<()> {
-        let mut file = std::fs::OpenOptions::new().write(true).create_new(true).open(&temporary)?;
-        file.write_all(bytes)?;
-        file.sync_all()?;
-        std::fs::rename(&temporary, path)
-    };
-    write()
-        .inspect_err(|_| {
-            let _ = std::fs::remove_file(&temporary);
-        })
-        .with_context(|| format!("writing {}", path.display()))
-}
-
-/// The directory a file at `path` would go to, which must exist before any long work starts.
-fn check_destination(path: &Path) -> Result<()> {
-    let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    anyhow::ensure!(path.file_name().is_some() && dir.is_dir(), "{}: no such directory to write to", path.display());
-    Ok(())
-}
-
 fn default_output(data: &Path) -> PathBuf {
     let stem = data.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
     data.with_file_name(format!("{stem}.augmented.mcap"))
@@ -243,7 +218,7 @@ fn run(cli: Cli) -> Result<()> {
             let options = BackendOptions { ort_lib: engine.ort_lib, threads: engine.threads, ..BackendOptions::default() };
             let info = ModelInfo::read(&model)?;
             if let Some(path) = &export_json {
-                check_destination(path)?;
+                dataset::check_destination(path)?;
             }
             let all = matches!(backend, Backends::All);
             let choices = match backend {
@@ -291,7 +266,7 @@ fn run(cli: Cli) -> Result<()> {
             });
             let report = serde_json::to_string_pretty(&report)?;
             if let Some(path) = &export_json {
-                write_whole(path, format!("{report}\n").as_bytes())?;
+                dataset::write_whole(path, format!("{report}\n").as_bytes())?;
             }
             if json {
                 writeln!(out, "{report}")?;
@@ -430,7 +405,7 @@ fn out_of_memory(size: usize) -> ! {
     // SAFETY: writes `len` initialised bytes to standard error, then ends the process at once.
     unsafe {
         libc::write(2, message.as_ptr().cast(), len);
-        if let Some(held) = ctdg_infer::dataset::try_remove_partials() {
+        if let Some(held) = dataset::try_remove_partials() {
             std::mem::forget(held);
         }
         libc::_exit(1)
@@ -445,7 +420,7 @@ fn clean_up_on_signals() {
     std::thread::spawn(move || {
         if let Some(signal) = signals.forever().next() {
             // Held until the end, so that no output is committed after its removal.
-            let _held = ctdg_infer::dataset::remove_partials();
+            let _held = dataset::remove_partials();
             let _ = signal_hook::low_level::emulate_default_handler(signal);
             std::process::exit(128 + signal);
         }

@@ -196,8 +196,8 @@ impl CounterfactualModel {
         self.frame.iter().product()
     }
 
-    /// The shapes of `state` and of `next_state` after the batch: [N_S, D] and [D], or
-    /// [N_S * C, H, W] and [C, H, W] (§2.1).
+    /// The shapes of `state` and of `next_state` after the batch: `[N_S, D]` and `[D]`, or
+    /// `[N_S * C, H, W]` and `[C, H, W]` (§2.1).
     pub fn input_dims(&self) -> (Vec<usize>, Vec<usize>) {
         (state_dims(self.spec.state, self.spec.stack_len), self.frame.clone())
     }

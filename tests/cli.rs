@@ -543,23 +543,33 @@ fn observed_indices_that_are_not_dense_from_0_are_refused() {
 #[test]
 fn observed_transitions_in_any_order_of_the_file_are_augmented_as_python_reads_them() {
     // A third party's layout (python_train's test_foreign_file_other_channels_unchunked_shuffled):
-    // the indices dense from 0, the file holding them out of order.
+    // the indices dense from 0, the file holding them out of order. Its counterfactuals are
+    // those of the same transitions in order, their draws being keyed by the index (the dense
+    // engine gives a row the same outputs in any batch).
     let dir = tempfile::tempdir().unwrap();
-    let (input, out) = (dir.path().join("shuffled.mcap"), dir.path().join("out.mcap"));
     let value = |i: u64| (i as f32 * 0.1).sin();
-    write_laid_out(&input, 0, |w| {
-        let channel = transitions_channel(w);
-        for i in (12..30).chain(0..12) {
-            write_transition(w, channel, &contract_transition(&ACROBOT, i, &value));
-        }
-        channel
-    });
-    augment_ok(&[MODEL, input.to_str().unwrap(), "-o", out.to_str().unwrap(), "--backend", "tract", "--factor", "3"]);
-    let generated = check_augmented(&input, &out, 3);
-    // Each observed transition has its two counterfactuals, in the order the file holds them.
-    let sources: Vec<u64> = generated.iter().map(|cf| cf.source_index).collect();
-    let expected: Vec<u64> = (12..30).chain(0..12).flat_map(|i| [i, i]).collect();
-    assert_eq!(sources, expected);
+    let mut generated = Vec::new();
+    for (name, order) in [("shuffled", (12..30).chain(0..12).collect::<Vec<u64>>()), ("ordered", (0..30).collect())] {
+        let (input, out) = (dir.path().join(format!("{name}.mcap")), dir.path().join(format!("{name}.out.mcap")));
+        write_laid_out(&input, 0, |w| {
+            let channel = transitions_channel(w);
+            for &i in &order {
+                write_transition(w, channel, &contract_transition(&ACROBOT, i, &value));
+            }
+            channel
+        });
+        augment_ok(&[MODEL, input.to_str().unwrap(), "-o", out.to_str().unwrap(), "--backend", "dense", "--factor", "3"]);
+        let cfs = check_augmented(&input, &out, 3);
+        // Each observed transition has its two counterfactuals, in the order the file holds them.
+        let sources: Vec<u64> = cfs.iter().map(|cf| cf.source_index).collect();
+        assert_eq!(sources, order.iter().flat_map(|&i| [i, i]).collect::<Vec<u64>>());
+        let by_source: BTreeMap<u64, Vec<(u32, Vec<f32>, f32)>> = cfs.iter().fold(BTreeMap::new(), |mut m, cf| {
+            m.entry(cf.source_index).or_default().push((cf.discrete_action, cf.next_frame.clone(), cf.reward));
+            m
+        });
+        generated.push(by_source);
+    }
+    assert_eq!(generated[0], generated[1]);
 }
 
 #[test]
@@ -899,15 +909,14 @@ fn bench_reports_throughput_against_the_peak_and_the_measured_ceiling() {
     let line = format!("{:9} {:>6} {:>9.1} µs", "tract", 8, m["median_us"].as_f64().unwrap());
     assert!(stdout.contains(&line), "`{line}` not in:\n{stdout}");
     assert_eq!(listing(dir.path()), std::slice::from_ref(&exported));
-    // A destination that cannot be written is refused before the runs, or leaves nothing.
-    let missing = dir.path().join("no/such/dir/bench.json");
-    let refused = ctdg(&["bench", MODEL, "--backend", "tract", "--batch", "8", "--seconds", "30", "--export-json", missing.to_str().unwrap()]);
-    assert!(!refused.status.success() && text(&refused.stderr).contains("no such directory"), "{}", text(&refused.stderr));
+    // A destination that cannot be written is refused before the runs (30 s each), and
+    // leaves nothing.
     std::fs::create_dir(dir.path().join("taken")).unwrap();
-    std::fs::write(dir.path().join("taken/file"), b"").unwrap();
-    let refused = ctdg(&["bench", MODEL, "--backend", "tract", "--batch", "8", "--seconds", "0.05", "--export-json", dir.path().join("taken").to_str().unwrap()]);
-    assert!(!refused.status.success() && text(&refused.stderr).contains("writing"), "{}", text(&refused.stderr));
-    assert_eq!(listing(dir.path()), [exported, dir.path().join("taken")]);
+    for (destination, why) in [("no/such/dir/bench.json", "does not exist"), ("taken", "it exists and is a directory")] {
+        let path = dir.path().join(destination);
+        let args = ["bench", MODEL, "--backend", "tract", "--batch", "8", "--seconds", "30", "--export-json", path.to_str().unwrap()];
+        refused(&args, why, dir.path());
+    }
 }
 
 #[test]
@@ -1145,6 +1154,16 @@ fn eval_offline_refuses_a_transition_outside_the_dataset_spec() {
         channel
     });
     refused(&["eval", D3QN, input.to_str().unwrap()], "observed transition 7: `discrete_action` 3 is outside discrete:3", dir.path());
+    // An index twice, as augment refuses it.
+    let input = dir.path().join("repeated.mcap");
+    write_laid_out(&input, 0, |w| {
+        let channel = transitions_channel(w);
+        for i in (0..8).chain(7..19) {
+            write_transition(w, channel, &contract_transition(&ACROBOT, i, &|i| (i as f32 * 0.1).sin()));
+        }
+        channel
+    });
+    refused(&["eval", D3QN, input.to_str().unwrap()], "observed transition 7: a second transition has this index", dir.path());
 }
 
 #[test]

@@ -173,6 +173,11 @@ class Runner:
 
     def run(self, stage: Stage) -> None:
         if self.fresh(stage):
+            stamped = json.loads(self.stamp(stage).read_text())
+            if "inputs" not in stamped:
+                # Up to date by Make's rule: the digests it has now are stamped, so that a later
+                # change of an input or of the program is seen.
+                write_atomically(self.stamp(stage), json.dumps({**stamped, **self.digests(stage)}))
             self.say(f"{stage.name}: up to date")
             return
         try:

@@ -238,11 +238,13 @@ def test_a_stamp_without_digests_is_judged_by_mtime(tmp_path):
     os.utime(data, ns=(old, old))
     runner(tmp_path).run(stage)
     assert ran(tmp_path) == 1  # not newer than the stamp: up to date, whatever its bytes
-    new = stamp.stat().st_mtime_ns + 10**9
-    os.utime(data, ns=(new, new))
+    # ...and stamped with the digests it has now, so that the next change of its bytes is seen.
+    assert json.loads(stamp.read_text())["inputs"] == {str(data): hashlib.sha256(b"other").hexdigest()}
+    data.write_text("third")
+    os.utime(data, ns=(old, old))
     runner(tmp_path).run(stage)
     assert ran(tmp_path) == 2
-    assert json.loads(stamp.read_text())["inputs"] == {str(data): hashlib.sha256(b"other").hexdigest()}
+    assert json.loads(stamp.read_text())["inputs"] == {str(data): hashlib.sha256(b"third").hexdigest()}
 
 
 def test_a_missing_input_is_stale_and_the_stage_says_so_without_running(tmp_path):
