@@ -15,7 +15,8 @@
 //!   turn of the models' runs ([`Reference`]); each backend's GFLOP/s in its fastest run is
 //!   kept. A model's rate is its mean over many runs: on a VM whose host's load drifts for
 //!   seconds at a time, the product's mean over one stretch could land in a slow one and put a
-//!   model above it. The products are a chain of the counterfactual models' trunk width, not
+//!   model above it. Where a model's own fastest run is faster still, that run is the ceiling
+//!   (and the report says so), so that no share of it exceeds 100 %. The products are a chain of the counterfactual models' trunk width, not
 //!   one product: an engine that runs a chain block of rows by block keeps the values between
 //!   its products in cache, as it does in a model, where one product alone streams its input
 //!   and output through memory, and a model could outrun it.
@@ -55,14 +56,26 @@ const CEILING_K: usize = 512;
 /// Products in the ceiling's chain.
 const CEILING_DEPTH: usize = 8;
 
-/// The measured float32 GEMM ceiling: the best backend's fastest run of the product.
+/// The measured float32 GEMM ceiling: the best backend's fastest run of the product, or a
+/// model's own fastest run where that was faster still.
 #[derive(Debug, Clone, Serialize)]
 pub struct Ceiling {
     pub gflops: f64,
-    /// The backend that reached it, and every backend's figure.
+    /// The backend that reached it, and every backend's figure on the product.
     pub best: &'static str,
     pub per_backend: Vec<(&'static str, f64)>,
+    /// The fastest run of a model (its matrix products' GFLOP/s) where it beat every run of
+    /// the product; it is then the ceiling.
+    pub model_run: Option<ModelRun>,
     pub how: String,
+}
+
+/// A model's fastest run on one backend at one batch size, as a matrix-product rate.
+#[derive(Debug, Clone, Serialize)]
+pub struct ModelRun {
+    pub backend: &'static str,
+    pub batch: usize,
+    pub gflops: f64,
 }
 
 /// One backend at one batch size.
@@ -83,6 +96,11 @@ impl Measurement {
     /// GFLOP/s at the mean rate.
     pub fn gflops(&self, flops_per_row: u64) -> f64 {
         self.rows_per_second * flops_per_row as f64 * 1e-9
+    }
+
+    /// GFLOP/s in the fastest run, at least [`Measurement::gflops`].
+    pub fn fastest_gflops(&self, flops_per_row: u64) -> f64 {
+        (self.batch as u64 * flops_per_row) as f64 * 1e-3 / self.fastest_us
     }
 
     /// Whether the rows ran on a GPU, whose rate is no share of the CPU's references.
@@ -356,6 +374,8 @@ pub struct Reference {
     flops_per_run: u64,
     trials: Vec<Trial>,
     threads: usize,
+    /// The fastest model run [`compare`] has seen on a CPU backend.
+    model_run: Option<ModelRun>,
 }
 
 impl Reference {
@@ -390,7 +410,7 @@ impl Reference {
             trial.run_for(CEILING_SECONDS)?;
         }
         let flops_per_run = info.flops_per_row * CEILING_M as u64;
-        Ok(Reference { flops_per_run, trials, threads: options.threads() })
+        Ok(Reference { flops_per_run, trials, threads: options.threads(), model_run: None })
     }
 
     /// One more timed run on every backend.
@@ -398,7 +418,22 @@ impl Reference {
         self.trials.iter_mut().try_for_each(Trial::record)
     }
 
-    /// The best backend's fastest run so far.
+    /// Keeps `m`'s fastest run if it is the fastest model run on a CPU backend so far.
+    fn saw(&mut self, m: &Measurement, flops_per_row: u64) {
+        if m.on_gpu() || flops_per_row == 0 {
+            return;
+        }
+        let gflops = m.fastest_gflops(flops_per_row);
+        if self.model_run.as_ref().is_none_or(|r| gflops > r.gflops) {
+            self.model_run = Some(ModelRun { backend: m.backend, batch: m.batch, gflops });
+        }
+    }
+
+    /// The best backend's fastest run so far, or the fastest model run where that was faster:
+    /// a model's rate is its mean over its runs, never above its fastest, so no share of the
+    /// ceiling exceeds 1. A model can outrun the product where its weights fit the caches
+    /// better than the chain's eight matrices, or where its shorter runs miss a noisy host's
+    /// stalls that every one of the product's longer runs meets.
     pub fn ceiling(&self) -> Ceiling {
         let per_backend: Vec<(&'static str, f64)> = self
             .trials
@@ -407,12 +442,18 @@ impl Reference {
             .map(|m| (m.backend, self.flops_per_run as f64 * 1e-3 / m.fastest_us))
             .collect();
         let (best, gflops) = per_backend.iter().copied().max_by(|a, b| a.1.total_cmp(&b.1)).expect("a reference has a backend");
-        let how = format!(
+        let mut how = format!(
             "float32 GFLOP/s in the fastest run of {} on y = x·W_1···W_{CEILING_DEPTH}, x [{CEILING_M}, {CEILING_K}], each W [{CEILING_K}, {CEILING_K}], {} thread(s), {CEILING_SECONDS} s each and one run in every turn of the model's",
             per_backend.iter().map(|(b, g)| format!("{b} {g:.1}")).collect::<Vec<_>>().join(", "),
             self.threads,
         );
-        Ceiling { gflops, best, per_backend, how }
+        match self.model_run.clone().filter(|r| r.gflops > gflops) {
+            Some(run) => {
+                how.push_str(&format!("; the model's fastest run, {} at batch {}, was faster still", run.backend, run.batch));
+                Ceiling { gflops: run.gflops, best: run.backend, per_backend, model_run: Some(run), how }
+            }
+            None => Ceiling { gflops, best, per_backend, model_run: None, how },
+        }
     }
 }
 
@@ -461,7 +502,11 @@ pub fn compare(
             }
         }
     }
-    Ok(trials.into_iter().map(|t| t.map(|t| t.measurement())).collect())
+    let measured: Vec<Result<Measurement>> = trials.into_iter().map(|t| t.map(|t| t.measurement())).collect();
+    if let Some(reference) = reference {
+        measured.iter().flatten().for_each(|m| reference.saw(m, info.flops_per_row));
+    }
+    Ok(measured)
 }
 
 /// One backend at one batch size: its engine, inputs and the times of its runs so far.
@@ -575,7 +620,7 @@ mod tests {
     fn shares_are_of_the_cpu_and_only_where_known() {
         let row = |backend| Measurement { backend, batch: 4, runs: 3, median_us: 4.0, p99_us: 4.0, fastest_us: 4.0, rows_per_second: 1e6 };
         let peak = |gflops| Peak { gflops, cores: 2, ghz: 1.0, fma_units: 1, lanes: 8, isa: "avx2+fma", how: String::new() };
-        let ceiling = Ceiling { gflops: 400.0, best: "dense", per_backend: vec![("dense", 400.0)], how: String::new() };
+        let ceiling = Ceiling { gflops: 400.0, best: "dense", per_backend: vec![("dense", 400.0)], model_run: None, how: String::new() };
         let near = |got: Option<f64>, want: f64| got.is_some_and(|g| (g - want).abs() < 1e-12);
         // 1e6 rows/s of 1e5 FLOPs: 100 GFLOP/s.
         let (of_peak, of_ceiling) = shares(&row("dense"), 100_000, &peak(200.0), &ceiling);
@@ -587,7 +632,7 @@ mod tests {
     }
 
     /// The ceiling's product runs once at the start of every turn of a comparison, and the
-    /// ceiling is the fastest of all its runs.
+    /// ceiling is the fastest of all its runs, or of the model's where one was faster.
     #[test]
     fn the_reference_runs_in_every_turn_and_keeps_its_fastest_run() {
         let options = BackendOptions { threads: Some(1), ..Default::default() };
@@ -601,7 +646,24 @@ mod tests {
         let fastest = times.iter().copied().fold(f64::INFINITY, f64::min);
         let ceiling = reference.ceiling();
         let expected = 2.0 * (CEILING_DEPTH * CEILING_M * CEILING_K * CEILING_K) as f64 / fastest * 1e-9;
-        assert!((ceiling.gflops - expected).abs() < 1e-9 * expected, "{} against {expected}", ceiling.gflops);
+        assert_eq!(ceiling.per_backend.len(), 1);
+        assert!((ceiling.per_backend[0].1 - expected).abs() < 1e-9 * expected, "{:?} against {expected}", ceiling.per_backend);
         assert_eq!(ceiling.best, "dense");
+        // The model's fastest run is kept, and is the ceiling where it beat the product's (as
+        // a small batch on one thread can, its weights staying in the caches).
+        let m = measured[0].as_ref().unwrap();
+        let model = m.fastest_gflops(info.flops_per_row);
+        assert!(model >= m.gflops(info.flops_per_row));
+        assert_eq!(reference.model_run.as_ref().map(|r| (r.backend, r.batch, r.gflops)), Some(("dense", 64, model)));
+        let near = |a: f64, b: f64| (a - b).abs() < 1e-9 * b;
+        assert!(near(ceiling.gflops, expected.max(model)), "{} against {expected} and {model}", ceiling.gflops);
+        assert_eq!(ceiling.model_run.is_some(), ceiling.gflops == model);
+        for (model, above) in [(0.5 * expected, false), (2.0 * expected, true)] {
+            reference.model_run.as_mut().unwrap().gflops = model;
+            let ceiling = reference.ceiling();
+            assert!(near(ceiling.gflops, expected.max(model)));
+            assert_eq!(ceiling.model_run.is_some(), above);
+            assert_eq!(ceiling.how.contains("the model's fastest run, dense at batch 64, was faster still"), above, "{}", ceiling.how);
+        }
     }
 }

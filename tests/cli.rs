@@ -884,10 +884,9 @@ fn bench_reports_throughput_against_the_peak_and_the_measured_ceiling() {
         assert_eq!(m["backend"], "tract");
         assert_eq!(m["batch"], batch);
         assert!(m["median_us"].as_f64().unwrap() <= m["p99_us"].as_f64().unwrap());
-        // Only the peak bounds a share: the measured product can land in a stretch the other
-        // tests, run beside this one, slow down, and the model's runs in a faster one.
+        // The ceiling is at least the model's fastest run, which its mean rate cannot pass.
         let share = r["share_of_ceiling"].as_f64().unwrap();
-        assert!(share > 0.0 && share.is_finite(), "{r}");
+        assert!(share > 0.0 && share <= 1.0 + 1e-9, "{r}");
         let share = r["share_of_peak"].as_f64().unwrap();
         assert!(share > 0.0 && share < 1.0, "{r}");
     }
