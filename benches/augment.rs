@@ -14,7 +14,7 @@
 use criterion::{criterion_group, criterion_main, Criterion, SamplingMode, Throughput};
 use ctdg_infer::{
     augment::{augment, AugmentOptions},
-    backend::{self, BackendChoice, BackendOptions},
+    backend::{BackendChoice, BackendOptions},
     dataset::Dataset,
     model::CounterfactualModel,
     onnx::ModelInfo,
@@ -37,8 +37,8 @@ fn end_to_end(c: &mut Criterion) {
     group.throughput(Throughput::Elements(dataset.transitions * FACTOR as u64));
     // The engine `auto` takes for this model on AVX2 and AVX-512 CPUs, and the pure-Rust one of any graph.
     for choice in [BackendChoice::Dense, BackendChoice::Tract] {
-        let selection = backend::open(choice, &info, &BackendOptions::default()).expect("the engine loads the model");
-        let mut model = CounterfactualModel::new(info.clone(), spec.clone(), selection.engine).expect("a counterfactual model");
+        let (mut model, _) =
+            CounterfactualModel::open(info.clone(), spec.clone(), choice, &BackendOptions::default()).expect("the engine loads the model");
         group.bench_function(format!("{choice}/factor-{FACTOR}"), |b| {
             b.iter(|| augment(&dataset, &mut model, &options).expect("augment succeeds"))
         });
@@ -56,17 +56,16 @@ fn images(c: &mut Criterion) {
     group.throughput(Throughput::Elements(dataset.transitions * FACTOR as u64));
     for framework in ["s-ctdg-image", "wre-ctdg-image"] {
         let info = ModelInfo::read(&common::repo(&format!("models/acrobot/{framework}.onnx"))).expect("the model loads");
+        let spec = info.spec().expect("the model declares its contract");
         for choice in [BackendChoice::Tract, BackendChoice::OrtCpu] {
             // ort-cpu only where ONNX Runtime is found; say so when it is not.
-            let selection = match backend::open(choice, &info, &BackendOptions::default()) {
-                Ok(selection) => selection,
+            let mut model = match CounterfactualModel::open(info.clone(), spec.clone(), choice, &BackendOptions::default()) {
+                Ok((model, _)) => model,
                 Err(e) => {
                     eprintln!("skipping {framework} on {choice}: {e}");
                     continue;
                 }
             };
-            let spec = info.spec().expect("the model declares its contract");
-            let mut model = CounterfactualModel::new(info.clone(), spec, selection.engine).expect("a counterfactual model");
             group.bench_function(format!("{framework}/{choice}/factor-{FACTOR}"), |b| {
                 b.iter(|| augment(&dataset, &mut model, &options).expect("augment succeeds"))
             });

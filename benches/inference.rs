@@ -9,7 +9,7 @@ use std::hint::black_box;
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, SamplingMode, Throughput};
 use ctdg_infer::{
-    backend::{self, BackendChoice, BackendOptions},
+    backend::{BackendChoice, BackendOptions},
     model::{Batch, CounterfactualModel},
     onnx::ModelInfo,
 };
@@ -40,15 +40,16 @@ fn inference(c: &mut Criterion) {
     let mut group = c.benchmark_group("inference");
     for choice in [BackendChoice::Dense, BackendChoice::Tract, BackendChoice::OrtCpu] {
         // ort-cpu only where ONNX Runtime is found; say so when it is not.
-        let selection = match backend::open(choice, &info, &BackendOptions::default()) {
-            Ok(selection) => selection,
+        let mut model = match CounterfactualModel::open(info.clone(), spec.clone(), choice, &BackendOptions::default()) {
+            Ok((model, reason)) => {
+                eprintln!("backend: {reason}");
+                model
+            }
             Err(e) => {
                 eprintln!("skipping {choice}: {e}");
                 continue;
             }
         };
-        eprintln!("backend: {}", selection.reason);
-        let mut model = CounterfactualModel::new(info.clone(), spec.clone(), selection.engine).expect("a counterfactual model");
         for rows in BATCH_SIZES {
             let input = batch(&model, rows);
             // A large batch is a long call: one per sample is plenty.

@@ -85,12 +85,10 @@ impl Job {
         let spec = info.spec()?;
         let dataset = dataset?;
         dataset.spec.check_model(&spec)?;
-        CounterfactualModel::check(&info, &spec)?;
         // The reader and writer share the cores between runs.
         let backend = BackendOptions { rows: Some(options.rows(&dataset)), yield_between_runs: true, ..backend.clone() };
-        let selection = backend::open(choice, &info, &backend)?;
-        let model = CounterfactualModel::new(info, spec, selection.engine)?;
-        Ok(Job { dataset, model, reason: selection.reason })
+        let (model, reason) = CounterfactualModel::open(info, spec, choice, &backend)?;
+        Ok(Job { dataset, model, reason })
     }
 }
 
@@ -128,12 +126,8 @@ impl AugmentOptions {
     /// The rows of a whole batch for experience of `spec`: `batch`, fewer where their model
     /// inputs and outputs would take more than `BATCH_BYTES` (image states).
     pub fn rows_per_batch(&self, spec: &Spec) -> usize {
-        let frame_len = match spec.state {
-            StateShape::Numeric { dim } => dim,
-            StateShape::Image { channels, height, width } => channels * height * width,
-        };
         // A row: N_S + 1 frames in, one out, the actions, the reward and termination.
-        let row_bytes = 4 * ((spec.stack_len + 2) * frame_len + 2 * spec.action_width() + 2);
+        let row_bytes = 4 * ((spec.stack_len + 2) * spec.state.frame_len() + 2 * spec.action_width() + 2);
         self.batch.min((BATCH_BYTES / row_bytes).max(1))
     }
 }

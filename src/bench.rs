@@ -107,13 +107,19 @@ impl Measurement {
     pub fn on_gpu(&self) -> bool {
         self.backend == "ort-cuda"
     }
+
+    /// Whether the rows are a share of the CPU's references: on the CPU, of a model whose
+    /// FLOPs are counted.
+    fn of_the_cpu(&self, flops_per_row: u64) -> bool {
+        !self.on_gpu() && flops_per_row > 0
+    }
 }
 
 /// `m`'s GFLOP/s as shares of the peak and of the ceiling, both references of this CPU: none
 /// of the peak where the clock is unknown (the peak is then 0), and none of either for a GPU's
 /// rows or for a model whose FLOPs are not counted (`flops_per_row` 0).
 pub fn shares(m: &Measurement, flops_per_row: u64, peak: &Peak, ceiling: &Ceiling) -> (Option<f64>, Option<f64>) {
-    if m.on_gpu() || flops_per_row == 0 {
+    if !m.of_the_cpu(flops_per_row) {
         return (None, None);
     }
     let gflops = m.gflops(flops_per_row);
@@ -371,7 +377,8 @@ fn matmul_model() -> Vec<u8> {
 /// so far: measured for [`CEILING_SECONDS`] first, then once more in every turn of
 /// [`compare`], so that it also sees the machine in the moments the models do.
 pub struct Reference {
-    flops_per_run: u64,
+    /// The product's FLOPs per row of x.
+    flops_per_row: u64,
     trials: Vec<Trial>,
     threads: usize,
     /// The fastest model run [`compare`] has seen on a CPU backend.
@@ -409,8 +416,7 @@ impl Reference {
         for trial in &mut trials {
             trial.run_for(CEILING_SECONDS)?;
         }
-        let flops_per_run = info.flops_per_row * CEILING_M as u64;
-        Ok(Reference { flops_per_run, trials, threads: options.threads(), model_run: None })
+        Ok(Reference { flops_per_row: info.flops_per_row, trials, threads: options.threads(), model_run: None })
     }
 
     /// One more timed run on every backend.
@@ -420,7 +426,7 @@ impl Reference {
 
     /// Keeps `m`'s fastest run if it is the fastest model run on a CPU backend so far.
     fn saw(&mut self, m: &Measurement, flops_per_row: u64) {
-        if m.on_gpu() || flops_per_row == 0 {
+        if !m.of_the_cpu(flops_per_row) {
             return;
         }
         let gflops = m.fastest_gflops(flops_per_row);
@@ -439,7 +445,7 @@ impl Reference {
             .trials
             .iter()
             .map(|t| t.measurement())
-            .map(|m| (m.backend, self.flops_per_run as f64 * 1e-3 / m.fastest_us))
+            .map(|m| (m.backend, m.fastest_gflops(self.flops_per_row)))
             .collect();
         let (best, gflops) = per_backend.iter().copied().max_by(|a, b| a.1.total_cmp(&b.1)).expect("a reference has a backend");
         let mut how = format!(

@@ -90,6 +90,14 @@ pub enum StateShape {
 }
 
 impl StateShape {
+    /// Floats in one frame: D, or C x H x W.
+    pub fn frame_len(&self) -> usize {
+        match *self {
+            StateShape::Numeric { dim } => dim,
+            StateShape::Image { channels, height, width } => channels * height * width,
+        }
+    }
+
     /// Floats in one numeric frame; `None` for an image.
     pub fn numeric_dim(&self) -> Option<usize> {
         match *self {

@@ -1016,7 +1016,7 @@ impl std::io::Seek for Writeback {
 
 /// The directory that the output for the path `given` is written in, as [`OutputFile::create`]
 /// writes it: beside the file a symbolic link there points to, or beside `given`.
-pub fn output_directory(given: &Path) -> PathBuf {
+pub(crate) fn output_directory(given: &Path) -> PathBuf {
     directory_of(&fs::canonicalize(given).unwrap_or_else(|_| given.to_path_buf()))
 }
 

@@ -224,7 +224,7 @@ pub fn evaluate(policy: &mut Policy, data: Option<&Path>, online: &Online) -> Re
 }
 
 /// States per policy call of the command's [`offline`]: as many as `augment`'s default batch.
-pub const OFFLINE_BATCH: usize = crate::augment::DEFAULT_BATCH;
+const OFFLINE_BATCH: usize = crate::augment::DEFAULT_BATCH;
 
 /// Evaluates `policy` on every observed transition of `dataset`, in batches of `batch`.
 pub fn offline(policy: &mut Policy, dataset: &Dataset, batch: usize) -> Result<OfflineReport> {

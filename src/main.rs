@@ -71,6 +71,12 @@ struct EngineFlags {
     threads: Option<usize>,
 }
 
+impl EngineFlags {
+    fn options(self) -> BackendOptions {
+        BackendOptions { ort_lib: self.ort_lib, threads: self.threads, ..BackendOptions::default() }
+    }
+}
+
 /// `bench --backend`: every backend that opens here, or the ones named.
 #[derive(Clone)]
 enum Backends {
@@ -195,7 +201,7 @@ fn run(cli: Cli) -> Result<()> {
             };
             let options =
                 AugmentOptions { output, factor, seed, batch, frame_cache, progress: std::io::stderr().is_terminal() };
-            let backend_options = BackendOptions { ort_lib: flags.engine.ort_lib, threads: flags.engine.threads, ..BackendOptions::default() };
+            let backend_options = flags.engine.options();
             let mut job = Job::open(&model, &data, flags.backend, &backend_options, &options)?;
             note(format_args!("backend: {}", job.reason));
             let report = augment(&job.dataset, &mut job.model, &options)?;
@@ -215,7 +221,7 @@ fn run(cli: Cli) -> Result<()> {
             )?;
         }
         Command::Bench { model, batch, backend, seconds, json, export_json, engine } => {
-            let options = BackendOptions { ort_lib: engine.ort_lib, threads: engine.threads, ..BackendOptions::default() };
+            let options = engine.options();
             let info = ModelInfo::read(&model)?;
             if let Some(path) = &export_json {
                 dataset::check_destination(path)?;
@@ -253,24 +259,26 @@ fn run(cli: Cli) -> Result<()> {
             placed.sort_by_key(|(choice, m)| (choices.iter().position(|c| c == choice), m.batch));
             let rows: Vec<bench::Measurement> = placed.into_iter().map(|(_, m)| m).collect();
             let ceiling = reference.ceiling();
-            let report = serde_json::json!({
-                "model": model, "flops_per_row": info.flops_per_row, "peak": peak, "ceiling": ceiling,
-                "results": rows.iter().map(|m| {
-                    let (of_peak, of_ceiling) = bench::shares(m, info.flops_per_row, &peak, &ceiling);
-                    serde_json::json!({
+            let shares: Vec<(Option<f64>, Option<f64>)> =
+                rows.iter().map(|m| bench::shares(m, info.flops_per_row, &peak, &ceiling)).collect();
+            if json || export_json.is_some() {
+                let report = serde_json::json!({
+                    "model": model, "flops_per_row": info.flops_per_row, "peak": peak, "ceiling": ceiling,
+                    "results": rows.iter().zip(&shares).map(|(m, (of_peak, of_ceiling))| serde_json::json!({
                         "measurement": m, "gflops": m.gflops(info.flops_per_row),
                         "share_of_peak": of_peak, "share_of_ceiling": of_ceiling,
-                    })
-                }).collect::<Vec<_>>(),
-                "skipped": skipped,
-            });
-            let report = serde_json::to_string_pretty(&report)?;
-            if let Some(path) = &export_json {
-                dataset::write_whole(path, format!("{report}\n").as_bytes())?;
+                    })).collect::<Vec<_>>(),
+                    "skipped": skipped,
+                });
+                let report = serde_json::to_string_pretty(&report)?;
+                if let Some(path) = &export_json {
+                    dataset::write_whole(path, format!("{report}\n").as_bytes())?;
+                }
+                if json {
+                    writeln!(out, "{report}")?;
+                }
             }
-            if json {
-                writeln!(out, "{report}")?;
-            } else {
+            if !json {
                 if peak.gflops > 0.0 {
                     writeln!(out, "peak: {:.1} GFLOP/s ({})", peak.gflops, peak.how)?;
                 } else {
@@ -289,9 +297,8 @@ fn run(cli: Cli) -> Result<()> {
                     "backend", "batch", "median", "p99", "rows/s", "GFLOP/s", "%peak", "%MatMul"
                 )?;
                 let percent = |share: Option<f64>| share.map_or(format!("{:>7}", "-"), |s| format!("{:>6.1}%", 100.0 * s));
-                for m in &rows {
+                for (m, &(of_peak, of_ceiling)) in rows.iter().zip(&shares) {
                     let gflops = if info.flops_per_row > 0 { format!("{:>9.2}", m.gflops(info.flops_per_row)) } else { format!("{:>9}", "-") };
-                    let (of_peak, of_ceiling) = bench::shares(m, info.flops_per_row, &peak, &ceiling);
                     writeln!(
                         out,
                         "{:9} {:>6} {:>9.1} µs {:>9.1} µs {:>12.0} {gflops} {} {}",
@@ -304,7 +311,7 @@ fn run(cli: Cli) -> Result<()> {
             }
         }
         Command::Eval { policy, data, env, episodes, parallel, seed, noise, json, backend, engine } => {
-            let options = BackendOptions { ort_lib: engine.ort_lib, threads: engine.threads.or(Some(1)), ..BackendOptions::default() };
+            let options = EngineFlags { threads: engine.threads.or(Some(1)), ..engine }.options();
             let mut policy = Policy::load_with(&policy, backend, &options)?;
             let online = eval::Online { env, parallel, episodes, seed, noise };
             let evaluation = eval::evaluate(&mut policy, data.as_deref(), &online)?;

@@ -1,5 +1,5 @@
 //! The counterfactual interface (contract §2.1) on top of any [`Engine`]: what the layers below
-//! know as a file ([`onnx`](crate::onnx)) and as named tensors ([`backend`](crate::backend)),
+//! know as a file ([`onnx`](crate::onnx)) and as named tensors ([`backend`]),
 //! this layer knows as abduction and prediction on rows of the contract's shapes. It knows
 //! nothing of MCAP.
 //!
@@ -7,12 +7,11 @@
 //! engine trusts it, then runs [`Batch`]es through the engine into a borrowed [`Prediction`].
 //!
 //! ```no_run
-//! use ctdg_infer::{backend::{self, BackendChoice, BackendOptions}, onnx::ModelInfo};
+//! use ctdg_infer::{backend::{BackendChoice, BackendOptions}, model::CounterfactualModel, onnx::ModelInfo};
 //!
 //! let info = ModelInfo::read("models/acrobot/s-ctdg.onnx".as_ref())?;
 //! let spec = info.spec()?;
-//! let selection = backend::open(BackendChoice::Tract, &info, &BackendOptions::default())?;
-//! let mut model = ctdg_infer::model::CounterfactualModel::new(info, spec.clone(), selection.engine)?;
+//! let (mut model, _why) = CounterfactualModel::open(info, spec, BackendChoice::Tract, &BackendOptions::default())?;
 //! let mut batch = model.batch(); // [0, N_S, D], [0, D], [0, A], [0, A]
 //! batch.push(&[0.0; 12], &[0.0; 6], &[1.0, 0.0, 0.0], &[0.0, 0.0, 1.0]); // one row
 //! let out = model.predict(&batch)?;
@@ -20,7 +19,7 @@
 //! # Ok::<(), ctdg_infer::Error>(())
 //! ```
 use crate::{
-    backend::{Engine, Input, Output},
+    backend::{self, BackendChoice, BackendOptions, Engine, Input, Output},
     contract::{Spec, StateShape},
     error::{Error, Result},
     onnx::{Dim, ModelInfo, TensorInfo},
@@ -160,6 +159,17 @@ impl CounterfactualModel {
         Ok(CounterfactualModel { info, spec, frame, engine, outputs })
     }
 
+    /// The checks of [`CounterfactualModel::new`], then `choice` opened on the graph with
+    /// `options` (after them: an engine trusts the declared shapes). Returns the model and why
+    /// that engine runs it.
+    pub fn open(info: ModelInfo, spec: Spec, choice: BackendChoice, options: &BackendOptions) -> Result<(CounterfactualModel, String)> {
+        let names = CounterfactualModel::check(&info, &spec)?;
+        let selection = backend::open(choice, &info, options)?;
+        let outputs = names.into_iter().map(Output::named).collect();
+        let frame = frame_dims(spec.state);
+        Ok((CounterfactualModel { info, spec, frame, engine: selection.engine, outputs }, selection.reason))
+    }
+
     /// The checks of [`CounterfactualModel::new`], without an engine: run them before
     /// building one, which trusts the declared shapes. Returns the outputs to compute.
     pub fn check(info: &ModelInfo, spec: &Spec) -> Result<Vec<&'static str>> {
@@ -193,7 +203,7 @@ impl CounterfactualModel {
 
     /// Floats in one frame of this model's states: D, or C × H × W.
     pub fn frame_len(&self) -> usize {
-        self.frame.iter().product()
+        self.spec.state.frame_len()
     }
 
     /// The shapes of `state` and of `next_state` after the batch: `[N_S, D]` and `[D]`, or

@@ -75,8 +75,6 @@ pub struct Policy {
     /// `q_values` for D3QN, `action` for TD3: both are float32, so one engine call path serves.
     outputs: [Output; 1],
     shape: [usize; 3],
-    /// Values of the output per state: n Q-values or A action components.
-    width: usize,
 }
 
 impl Policy {
@@ -120,12 +118,8 @@ impl Policy {
             return Err(bad(format!("a {algo} needs input `state` and output `{output}` (contract §2.2)")));
         }
         // Before an engine trusts the declared shapes.
-        let width = match spec.action_space {
-            ActionSpace::Discrete(n) => n as usize,
-            ActionSpace::Box { dim, .. } => dim,
-        };
         check_tensor(&info, info.input("state"), "input", "state", &[spec.stack_len, dim])?;
-        check_tensor(&info, info.output(output), "output", output, &[width])?;
+        check_tensor(&info, info.output(output), "output", output, &[spec.action_width()])?;
         // Both engines compute the one output the policy reads (D3QN's argmax is taken here).
         let outputs = vec![output.to_string()];
         let one = BackendOptions { fixed_batch: Some(1), outputs: outputs.clone(), ..options.clone() };
@@ -142,7 +136,7 @@ impl Policy {
         };
         let shape = [1, spec.stack_len, dim];
         let options = BackendOptions { fixed_batch: None, outputs, ..options.clone() };
-        Ok(Policy { info, spec, algo, single, reason, batched: None, choice, options, outputs: [Output::named(output)], shape, width })
+        Ok(Policy { info, spec, algo, single, reason, batched: None, choice, options, outputs: [Output::named(output)], shape })
     }
 
     /// An empty stack of this policy's frames, to feed it observations one at a time.
@@ -168,7 +162,7 @@ impl Policy {
         self.shape[1] * self.shape[2]
     }
 
-    fn run(&mut self, states: &[f32]) -> Result<usize> {
+    fn run(&mut self, states: &[f32]) -> Result<()> {
         let n = self.state_len();
         if n == 0 || states.is_empty() || !states.len().is_multiple_of(n) {
             return Err(Error::Data(format!(
@@ -189,17 +183,17 @@ impl Policy {
         };
         engine.run(&[Input { name: "state", shape: &self.shape, data: states }], &mut self.outputs)?;
         // A graph whose output width the file leaves symbolic is held to the metadata here.
-        let (rows, out) = (self.shape[0], &self.outputs[0]);
-        if out.data.len() != rows * self.width {
+        let (rows, out, width) = (self.shape[0], &self.outputs[0], self.spec.action_width());
+        if out.data.len() != rows * width {
             return Err(Error::Backend {
                 backend: engine.name(),
                 why: format!(
-                    "output `{}` has shape {:?} for {rows} state(s); the policy's action space needs {} values per state",
-                    out.name, out.shape, self.width
+                    "output `{}` has shape {:?} for {rows} state(s); the policy's action space needs {width} values per state",
+                    out.name, out.shape
                 ),
             });
         }
-        Ok(rows)
+        Ok(())
     }
 
     /// The action for one state (`state_len` floats, oldest frame first).
@@ -220,7 +214,7 @@ impl Policy {
         boxed.clear();
         let out = &self.outputs[0].data;
         match self.algo {
-            Algo::D3qn => discrete.extend(out.chunks_exact(self.width).map(argmax)),
+            Algo::D3qn => discrete.extend(out.chunks_exact(self.spec.action_width()).map(argmax)),
             Algo::Td3 => boxed.extend_from_slice(out),
         }
         Ok(())

@@ -373,8 +373,7 @@ fn write_dataset(
         .profile("ros2")
         .create(file)
         .unwrap();
-    let schema = w.add_schema("ctdg.Transition", "protobuf", ctdg_infer::dataset::TRANSITION_DESCRIPTORS).unwrap();
-    let channel = w.add_channel(schema, "/ctdg/transitions", "protobuf", &BTreeMap::new()).unwrap();
+    let channel = transitions_channel(&mut w);
     let json = w.add_schema("Note", "jsonschema", br#"{"type":"object"}"#).unwrap();
     let notes = w.add_channel(json, "/notes", "json", &BTreeMap::new()).unwrap();
     for i in 0..n {
@@ -450,22 +449,28 @@ fn write_transition<W: std::io::Write + std::io::Seek>(w: &mut mcap::Writer<W>, 
 
 type FileWriter = mcap::Writer<std::io::BufWriter<fs::File>>;
 
-/// An Acrobot dataset of `n` transitions in zstd chunks of a few KiB, on the channel that
-/// `lay_out` returns: it adds that channel to the writer, and whatever else a case needs.
-fn write_laid_out(path: &Path, n: u64, lay_out: impl FnOnce(&mut FileWriter) -> u16) {
+/// An Acrobot dataset of the transitions `indices`, in that order, in zstd chunks of a few KiB,
+/// on the channel that `lay_out` returns: it adds that channel to the writer, and whatever else
+/// a case needs.
+fn write_laid_out(path: &Path, indices: impl IntoIterator<Item = u64>, lay_out: impl FnOnce(&mut FileWriter) -> u16) {
     let file = std::io::BufWriter::new(fs::File::create(path).unwrap());
     let mut w = mcap::WriteOptions::new().compression(Some(mcap::Compression::Zstd)).chunk_size(Some(4096)).create(file).unwrap();
     let channel = lay_out(&mut w);
-    for i in 0..n {
+    for i in indices {
         write_transition(&mut w, channel, &contract_transition(&ACROBOT, i, &|i| (i as f32 * 0.1).sin()));
     }
     w.write_metadata(&dataset_record(&ACROBOT)).unwrap();
     w.finish().unwrap();
 }
 
+/// The contract's transition schema, at an id of its own.
+fn transitions_schema(w: &mut FileWriter) -> u16 {
+    w.add_schema("ctdg.Transition", "protobuf", ctdg_infer::dataset::TRANSITION_DESCRIPTORS).unwrap()
+}
+
 /// The contract's transitions channel, on a schema of its own.
 fn transitions_channel(w: &mut FileWriter) -> u16 {
-    let schema = w.add_schema("ctdg.Transition", "protobuf", ctdg_infer::dataset::TRANSITION_DESCRIPTORS).unwrap();
+    let schema = transitions_schema(w);
     w.add_channel(schema, "/ctdg/transitions", "protobuf", &BTreeMap::new()).unwrap()
 }
 
@@ -474,20 +479,18 @@ fn the_transitions_schema_is_the_one_its_channel_names() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("out.mcap");
     let json = |w: &mut FileWriter| w.add_schema("ctdg.Transition", "jsonschema", br#"{"type":"object"}"#).unwrap();
-    let proto = |w: &mut FileWriter| w.add_schema("ctdg.Transition", "protobuf", ctdg_infer::dataset::TRANSITION_DESCRIPTORS).unwrap();
     // A JSON schema of the same name at another id, before the channel's or after it.
     let valid = dir.path().join("valid.mcap");
-    write_laid_out(&valid, 40, |w| {
+    write_laid_out(&valid, 0..40, |w| {
         json(w);
-        let schema = proto(w);
-        w.add_channel(schema, "/ctdg/transitions", "protobuf", &BTreeMap::new()).unwrap()
+        transitions_channel(w)
     });
     augment_ok(&[MODEL, valid.to_str().unwrap(), "-o", out.to_str().unwrap(), "--backend", "tract", "--factor", "2"]);
     check_augmented(&valid, &out, 2);
     fs::remove_file(&out).unwrap();
     let on_json = dir.path().join("on-json.mcap");
-    write_laid_out(&on_json, 40, |w| {
-        proto(w);
+    write_laid_out(&on_json, 0..40, |w| {
+        transitions_schema(w);
         let schema = json(w);
         w.add_channel(schema, "/ctdg/transitions", "protobuf", &BTreeMap::new()).unwrap()
     });
@@ -504,7 +507,7 @@ fn a_record_longer_than_the_file_in_a_compressed_chunk_is_read() {
     let dir = tempfile::tempdir().unwrap();
     let (input, out) = (dir.path().join("packed.mcap"), dir.path().join("out.mcap"));
     const ZEROS: usize = 4 << 20;
-    write_laid_out(&input, 30, |w| {
+    write_laid_out(&input, 0..30, |w| {
         let channel = transitions_channel(w);
         let blobs = w.add_channel(0, "/depth", "raw", &BTreeMap::new()).unwrap();
         let header = mcap::records::MessageHeader { channel_id: blobs, sequence: 0, log_time: 0, publish_time: 0 };
@@ -521,20 +524,13 @@ fn a_record_longer_than_the_file_in_a_compressed_chunk_is_read() {
 fn observed_indices_that_are_not_dense_from_0_are_refused() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("out.mcap");
-    let value = |i: u64| (i as f32 * 0.1).sin();
     // Transition 5 twice (so 19 is missing), and transitions 1 to 20 (so 20 is past the count).
     for (name, indices, why) in [
         ("repeated", (0..6).chain(5..19).collect::<Vec<u64>>(), "observed transition 5: a second transition has this index"),
         ("shifted", (1..21).collect(), "observed transition 20: the file has 20 observed transitions"),
     ] {
         let input = dir.path().join(format!("{name}.mcap"));
-        write_laid_out(&input, 0, |w| {
-            let channel = transitions_channel(w);
-            for &i in &indices {
-                write_transition(w, channel, &contract_transition(&ACROBOT, i, &value));
-            }
-            channel
-        });
+        write_laid_out(&input, indices, transitions_channel);
         let args = ["augment", MODEL, input.to_str().unwrap(), "-o", out.to_str().unwrap(), "--backend", "tract"];
         refused(&args, why, dir.path());
     }
@@ -547,17 +543,10 @@ fn observed_transitions_in_any_order_of_the_file_are_augmented_as_python_reads_t
     // those of the same transitions in order, their draws being keyed by the index (the dense
     // engine gives a row the same outputs in any batch).
     let dir = tempfile::tempdir().unwrap();
-    let value = |i: u64| (i as f32 * 0.1).sin();
     let mut generated = Vec::new();
     for (name, order) in [("shuffled", (12..30).chain(0..12).collect::<Vec<u64>>()), ("ordered", (0..30).collect())] {
         let (input, out) = (dir.path().join(format!("{name}.mcap")), dir.path().join(format!("{name}.out.mcap")));
-        write_laid_out(&input, 0, |w| {
-            let channel = transitions_channel(w);
-            for &i in &order {
-                write_transition(w, channel, &contract_transition(&ACROBOT, i, &value));
-            }
-            channel
-        });
+        write_laid_out(&input, order.iter().copied(), transitions_channel);
         augment_ok(&[MODEL, input.to_str().unwrap(), "-o", out.to_str().unwrap(), "--backend", "dense", "--factor", "3"]);
         let cfs = check_augmented(&input, &out, 3);
         // Each observed transition has its two counterfactuals, in the order the file holds them.
@@ -614,15 +603,15 @@ fn a_second_channel_on_a_contract_topic_is_refused() {
     let out = dir.path().join("out.mcap");
     let input = dir.path().join("two.mcap");
     // The transitions of a second channel would be copied through unchecked, without counterfactuals.
-    write_laid_out(&input, 20, |w| {
+    write_laid_out(&input, 0..20, |w| {
         let channel = transitions_channel(w);
-        let schema = w.add_schema("ctdg.Transition", "protobuf", ctdg_infer::dataset::TRANSITION_DESCRIPTORS).unwrap();
+        let schema = transitions_schema(w);
         let second = w.add_channel(schema, "/ctdg/transitions", "protobuf", &[("camera".into(), "2".into())].into()).unwrap();
         write_transition(w, second, &contract_transition(&ACROBOT, 0, &|_| 0.5));
         channel
     });
     let frames = dir.path().join("two-frames.mcap");
-    write_laid_out(&frames, 20, |w| {
+    write_laid_out(&frames, 0..20, |w| {
         let schema = w.add_schema("foxglove.CompressedImage", "protobuf", ctdg_infer::frames::FRAME_DESCRIPTORS).unwrap();
         for camera in ["1", "2"] {
             w.add_channel(schema, "/ctdg/frames", "protobuf", &[("camera".into(), camera.into())].into()).unwrap();
@@ -1141,7 +1130,7 @@ fn eval_offline_scores_a_policy_on_logged_actions() {
 fn eval_offline_refuses_a_transition_outside_the_dataset_spec() {
     let dir = tempfile::tempdir().unwrap();
     let input = dir.path().join("bad_action.mcap");
-    write_laid_out(&input, 0, |w| {
+    write_laid_out(&input, [], |w| {
         let channel = transitions_channel(w);
         for i in 0..20 {
             let mut t = contract_transition(&ACROBOT, i, &|i| (i as f32 * 0.1).sin());
@@ -1155,13 +1144,7 @@ fn eval_offline_refuses_a_transition_outside_the_dataset_spec() {
     refused(&["eval", D3QN, input.to_str().unwrap()], "observed transition 7: `discrete_action` 3 is outside discrete:3", dir.path());
     // An index twice, as augment refuses it.
     let input = dir.path().join("repeated.mcap");
-    write_laid_out(&input, 0, |w| {
-        let channel = transitions_channel(w);
-        for i in (0..8).chain(7..19) {
-            write_transition(w, channel, &contract_transition(&ACROBOT, i, &|i| (i as f32 * 0.1).sin()));
-        }
-        channel
-    });
+    write_laid_out(&input, (0..8).chain(7..19), transitions_channel);
     refused(&["eval", D3QN, input.to_str().unwrap()], "observed transition 7: a second transition has this index", dir.path());
 }
 
@@ -1201,9 +1184,10 @@ fn a_full_disk_is_reported_and_leaves_nothing() {
     assert!(left.is_empty(), "left behind: {left:?}");
 }
 
-/// Runs the binary unable to write files past `bytes` (`RLIMIT_FSIZE`), a write past it
-/// failing with EFBIG instead of the default SIGXFSZ's kill.
-fn ctdg_with_file_limit(args: &[&str], bytes: u64) -> Output {
+/// The binary as a `Command`, `resource` limited to `bytes` in it (`setrlimit` before exec).
+/// Under `RLIMIT_FSIZE`, SIGXFSZ is ignored, so that a write past the limit fails with EFBIG
+/// instead of killing the process.
+fn binary_limited(resource: libc::__rlimit_resource_t, bytes: u64) -> Command {
     use std::os::unix::process::CommandExt;
     let limit = libc::rlimit { rlim_cur: bytes, rlim_max: bytes };
     let mut command = Command::new(env!("CARGO_BIN_EXE_ctdg-infer"));
@@ -1211,14 +1195,20 @@ fn ctdg_with_file_limit(args: &[&str], bytes: u64) -> Output {
     // ignored signal stays ignored across exec.
     unsafe {
         command.pre_exec(move || {
-            if libc::setrlimit(libc::RLIMIT_FSIZE, &limit) == 0 && libc::signal(libc::SIGXFSZ, libc::SIG_IGN) != libc::SIG_ERR {
+            let ignored = resource != libc::RLIMIT_FSIZE || libc::signal(libc::SIGXFSZ, libc::SIG_IGN) != libc::SIG_ERR;
+            if libc::setrlimit(resource, &limit) == 0 && ignored {
                 Ok(())
             } else {
                 Err(std::io::Error::last_os_error())
             }
         });
     }
-    command.args(args).output().expect("the binary runs")
+    command
+}
+
+/// Runs the binary unable to write files past `bytes`.
+fn ctdg_with_file_limit(args: &[&str], bytes: u64) -> Output {
+    binary_limited(libc::RLIMIT_FSIZE, bytes).args(args).output().expect("the binary runs")
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -1255,20 +1245,8 @@ const DATA_LIMIT_MB: u64 = 128;
 
 /// Runs the binary with `stdin` (or none) under `limit_mb` of data memory.
 fn ctdg_limited(args: &[&str], stdin: Option<std::process::Stdio>, limit_mb: u64) -> Limited {
-    use std::{io::Read, os::unix::process::CommandExt};
-    let limit = libc::rlimit { rlim_cur: limit_mb << 20, rlim_max: limit_mb << 20 };
-    let mut command = Command::new(env!("CARGO_BIN_EXE_ctdg-infer"));
-    // SAFETY: setrlimit is async-signal-safe and touches nothing of the parent.
-    unsafe {
-        command.pre_exec(move || {
-            if libc::setrlimit(libc::RLIMIT_DATA, &limit) == 0 {
-                Ok(())
-            } else {
-                Err(std::io::Error::last_os_error())
-            }
-        });
-    }
-    let mut child = command
+    use std::io::Read;
+    let mut child = binary_limited(libc::RLIMIT_DATA, limit_mb << 20)
         .args(args)
         .stdin(stdin.unwrap_or_else(std::process::Stdio::null))
         .stdout(std::process::Stdio::piped())
@@ -1750,10 +1728,8 @@ fn mutants_of_models_never_crash() {
                 let _ = Policy::load(&input);
                 let info = onnx::ModelInfo::read(&input)?;
                 let spec = info.spec()?;
-                model::CounterfactualModel::check(&info, &spec)?;
                 let options = backend::BackendOptions { threads: Some(1), ..Default::default() };
-                let engine = backend::open(backend::BackendChoice::Tract, &info, &options)?.engine;
-                let mut generator = model::CounterfactualModel::new(info, spec, engine)?;
+                let (mut generator, _) = model::CounterfactualModel::open(info, spec, backend::BackendChoice::Tract, &options)?;
                 let options = augment::AugmentOptions { factor: 2, ..augment::AugmentOptions::new(output.clone()) };
                 augment::augment(&dataset, &mut generator, &options).map(drop)
             }));
@@ -1858,8 +1834,7 @@ fn write_image_dataset(path: &Path, n: u64, frames_first: bool, frame: impl Fn(u
     w.write_metadata(&mcap::records::Metadata { name: "ctdg.dataset".into(), metadata }).unwrap();
     let images = w.add_schema("foxglove.CompressedImage", "protobuf", ctdg_infer::frames::FRAME_DESCRIPTORS).unwrap();
     let frames = w.add_channel(images, "/ctdg/frames", "protobuf", &BTreeMap::new()).unwrap();
-    let schema = w.add_schema("ctdg.Transition", "protobuf", ctdg_infer::dataset::TRANSITION_DESCRIPTORS).unwrap();
-    let transitions = w.add_channel(schema, "/ctdg/transitions", "protobuf", &BTreeMap::new()).unwrap();
+    let transitions = transitions_channel(&mut w);
     let write_frame = |w: &mut mcap::Writer<_>, id: u64| {
         if let Some(data) = frame(id, frame_png(id)) {
             let image = ctdg_infer::frames::CompressedImage { data, format: "png".into(), frame_id: id.to_string(), timestamp: None };

@@ -52,10 +52,15 @@ def load(path: str | os.PathLike) -> dict:
     return torch.load(path, weights_only=True, map_location="cpu")
 
 
+def build(cls: type[torch.nn.Module], part: dict) -> torch.nn.Module:
+    """`cls(**part["config"])` with the weights `part["model"]`: a checkpoint's model, or one it
+    embeds. A config key an older checkpoint lacks keeps the constructor's default."""
+    model = cls(**part["config"])
+    model.load_state_dict(part["model"])
+    return model
+
+
 def load_model(path: str | os.PathLike, cls: type[torch.nn.Module]) -> tuple[torch.nn.Module, dict]:
-    """A checkpoint's model, `cls(**config)` with its weights, in eval mode, and the checkpoint. A
-    config key an older checkpoint lacks keeps the constructor's default."""
+    """A checkpoint's model (`build`), in eval mode, and the checkpoint."""
     ckpt = load(path)
-    model = cls(**ckpt["config"])
-    model.load_state_dict(ckpt["model"])
-    return model.eval(), ckpt
+    return build(cls, ckpt).eval(), ckpt

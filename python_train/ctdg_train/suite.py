@@ -156,24 +156,28 @@ class Runner:
         """The stage is done: its outputs exist and its stamp has its command and the digests its
         inputs and program have now. Digests, not Make's mtimes, so that a rebuilt ctdg-infer
         counts as changed, and an augmented file it rewrites with the same bytes does not."""
+        return self._judged(stage)[0]
+
+    def _judged(self, stage: Stage) -> tuple[bool, dict | None]:
+        """`fresh`, and the stamp as read (None where there is none to read)."""
         stamp = self.stamp(stage)
         if not stamp.exists() or not all(p.exists() for p in stage.outputs):
-            return False
+            return False, None
         stamped = json.loads(stamp.read_text())
         if (stamped["argv"], stamped.get("program")) != (stage.argv, stage.program):
-            return False
+            return False, stamped
         if "inputs" not in stamped:
             # A stamp from before the digests: judged by Make's rule, as it was, so that the
             # change of format does not redo a work directory of hours.
-            return all(p.exists() and p.stat().st_mtime <= stamp.stat().st_mtime for p in stage.inputs)
+            return all(p.exists() and p.stat().st_mtime <= stamp.stat().st_mtime for p in stage.inputs), stamped
         try:
-            return all(stamped.get(k) == v for k, v in self.digests(stage).items())
+            return all(stamped.get(k) == v for k, v in self.digests(stage).items()), stamped
         except FileNotFoundError:  # run() says which
-            return False
+            return False, stamped
 
     def run(self, stage: Stage) -> None:
-        if self.fresh(stage):
-            stamped = json.loads(self.stamp(stage).read_text())
+        done, stamped = self._judged(stage)
+        if done:
             if "inputs" not in stamped:
                 # Up to date by Make's rule: the digests it has now are stamped, so that a later
                 # change of an input or of the program is seen.

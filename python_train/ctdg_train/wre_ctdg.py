@@ -453,7 +453,5 @@ def load_checkpoint(run_dir: str | os.PathLike) -> tuple[WReCTDG | LatentWReCTDG
     latents, and the checkpoint."""
     model, ckpt = checkpoint.load_model(Path(run_dir) / CHECKPOINT, WReCTDG)
     if "cae" in ckpt:
-        autoencoder = cae.ConvAutoencoder(**ckpt["cae"]["config"])
-        autoencoder.load_state_dict(ckpt["cae"]["model"])
-        model = LatentWReCTDG(autoencoder, model)
+        model = LatentWReCTDG(checkpoint.build(cae.ConvAutoencoder, ckpt["cae"]), model)
     return model.eval(), ckpt

@@ -264,15 +264,17 @@ impl BatchedEngine {
     /// The output width of its matrix products, averaged with their multiply-adds as weights:
     /// how fully they fill the microkernel's tiles (0 for a graph without one).
     pub fn product_width(&self) -> f64 {
-        let (work, weighted) = self.ops.iter().zip(&self.needed).fold((0.0, 0.0), |(work, weighted), (op, needed)| match op {
-            Op::Dense { weight, .. } if *needed => {
-                let macs = (weight.k * weight.n) as f64;
-                (work + macs, weighted + macs * weight.n as f64)
-            }
-            _ => (work, weighted),
-        });
-        if work > 0.0 {
-            weighted / work
+        let weighted: f64 = self
+            .ops
+            .iter()
+            .zip(&self.needed)
+            .map(|(op, needed)| match op {
+                Op::Dense { weight, .. } if *needed => (weight.k * weight.n) as f64 * weight.n as f64,
+                _ => 0.0,
+            })
+            .sum();
+        if self.macs_per_row > 0 {
+            weighted / self.macs_per_row as f64
         } else {
             0.0
         }
@@ -1219,7 +1221,6 @@ mod tests {
     use crate::backend::dense::tests::{ints, model, node, tensor, value, values};
     #[cfg(feature = "tract")]
     use crate::backend::{tract::TractEngine, BackendOptions};
-    use crate::onnx::Dim;
 
     fn repo(path: &str) -> std::path::PathBuf {
         std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(path)
@@ -1237,14 +1238,7 @@ mod tests {
                 let shapes: Vec<Vec<usize>> = info
                     .inputs
                     .iter()
-                    .map(|t| {
-                        let dims = t.shape.as_ref().unwrap();
-                        std::iter::once(rows).chain(dims[1..].iter().map(|d| match d {
-                            Dim::Fixed(n) => *n as usize,
-                            Dim::Symbol(_) => unreachable!(),
-                        }))
-                        .collect()
-                    })
+                    .map(|t| std::iter::once(rows).chain(row_dims(&t.name, t.shape.as_ref().unwrap()).unwrap()).collect())
                     .collect();
                 let data: Vec<Vec<f32>> = shapes
                     .iter()

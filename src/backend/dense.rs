@@ -710,13 +710,7 @@ pub(super) mod tests {
             node("Sigmoid", &["g3"], "sg", &[]),
             node("Mul", &["sg", "two"], "y", &[]),
         ];
-        let shape = pb::TensorProto {
-            dims: vec![2],
-            data_type: 7,
-            name: "shape".into(),
-            int64_data: vec![-1, 75],
-            ..Default::default()
-        };
+        let shape = ints("shape", &[-1, 75]);
         let initializer = vec![
             tensor("w1", &[8, 6], &values(48, 1)),
             tensor("b1", &[8], &values(8, 2)),

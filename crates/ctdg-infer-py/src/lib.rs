@@ -198,12 +198,9 @@ impl Counterfactual {
         py.detach(|| {
             let info = ModelInfo::read(&path)?;
             let spec = info.spec()?;
-            // Before an engine trusts the declared shapes.
-            CounterfactualModel::check(&info, &spec)?;
-            let selection = backend::open(choice, &info, &options)?;
             let (has_terminated, metadata) = (info.output("cf_terminated").is_some(), info.metadata.clone());
             let action_width = spec.action_width();
-            let model = CounterfactualModel::new(info, spec, selection.engine)?;
+            let (model, reason) = CounterfactualModel::open(info, spec, choice, &options)?;
             let (state, frame) = model.input_dims();
             Ok(Counterfactual {
                 backend: model.engine().name(),
@@ -214,7 +211,7 @@ impl Counterfactual {
                 has_terminated,
                 metadata,
                 path,
-                reason: selection.reason,
+                reason,
             })
         })
         .map_err(raise)
