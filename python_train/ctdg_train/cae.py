@@ -35,7 +35,7 @@ from . import checkpoint
 from .cli import arg
 from .dataset import Dataset, read_dataset
 from .s_ctdg import split_by_episode
-from .s_ctdg_image import LEVELS, block
+from .s_ctdg_image import LEVELS, background, block
 
 CHECKPOINT = "cae.pt"
 
@@ -103,12 +103,6 @@ class ConvAutoencoder(nn.Module):
 
     def forward(self, frames: torch.Tensor) -> torch.Tensor:
         return self.decode(self.encode(frames))
-
-
-def background(pixels: torch.Tensor, sample: int = 512) -> torch.Tensor:
-    """The per-pixel median of a sample of uint8 frames [F, C, H, W], as uint8 [C, H, W]."""
-    rows = torch.linspace(0, len(pixels) - 1, min(sample, len(pixels))).long()
-    return pixels[rows].median(dim=0).values
 
 
 class Frames:

@@ -55,23 +55,21 @@ class Args:
     threads: int = arg(1, "torch CPU threads")
 
 
-class QNetwork(StateStandardiser, nn.Module):
+class QNetwork(StateStandardiser):
     """Dueling Q-network over raw states [B, N_S, D] (thesis §5.3.3: 32, 64, 128, 128 ReLU units,
     output the action count). The stack is flattened; standardisation lives here as buffers,
     so the exported graph takes raw values (contract §2)."""
 
     def __init__(self, stack_len: int, state_dim: int, n_actions: int, hidden=(32, 64, 128, 128)):
-        super().__init__()
+        super().__init__(stack_len, state_dim)
         self.config = {"stack_len": stack_len, "state_dim": state_dim, "n_actions": n_actions,
                        "hidden": list(hidden)}
         self.trunk, width = mlp(stack_len * state_dim, hidden)
         self.value = nn.Linear(width, 1)
         self.advantage = nn.Linear(width, n_actions)
-        self.register_buffer("state_mean", torch.zeros(stack_len, state_dim))
-        self.register_buffer("state_std", torch.ones(stack_len, state_dim))
 
     def forward(self, state: torch.Tensor) -> torch.Tensor:
-        h = self.trunk(((state - self.state_mean) / self.state_std).flatten(1))
+        h = self.trunk(self.standardised(state))
         advantage = self.advantage(h)
         # Wang et al. (2016) Eq. 9: subtracting the mean advantage makes V and A identifiable
         return self.value(h) + advantage - advantage.mean(dim=1, keepdim=True)

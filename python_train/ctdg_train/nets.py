@@ -25,12 +25,22 @@ def mean_std(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return x.mean(0), torch.where(std > 1e-6, std, torch.ones_like(std))
 
 
-class StateStandardiser:
-    """fit_normalisation for a policy's network (d3qn.QNetwork, td3's), which standardises its
-    states [N_S, D] by its buffers `state_mean` and `state_std`."""
+class StateStandardiser(nn.Module):
+    """The state standardisation of a policy's network (d3qn.QNetwork, td3's): buffers
+    `state_mean` and `state_std` [N_S, D], fitted to the training states and folded into the
+    exported graph's first layer (export.fold_standardisation)."""
+
+    def __init__(self, stack_len: int, state_dim: int):
+        super().__init__()
+        self.register_buffer("state_mean", torch.zeros(stack_len, state_dim))
+        self.register_buffer("state_std", torch.ones(stack_len, state_dim))
 
     def fit_normalisation(self, state: torch.Tensor) -> None:
         """Per-frame, per-dimension statistics of the training states; a constant column keeps std 1."""
         mean, std = mean_std(state)
         self.state_mean.copy_(mean)
         self.state_std.copy_(std)
+
+    def standardised(self, state: torch.Tensor) -> torch.Tensor:
+        """Raw states [B, N_S, D] -> standardised, flattened [B, N_S * D]."""
+        return ((state - self.state_mean) / self.state_std).flatten(1)

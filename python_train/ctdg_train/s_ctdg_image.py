@@ -234,12 +234,18 @@ def evaluate(model: ImageSCTDG, pairs: Pairs, background: torch.Tensor, chunk: i
     return errors.figures()
 
 
-def background_of(pairs: Pairs, sample: int = 512) -> torch.Tensor:
-    """The frame's background, [C, H, W] in [0, 1]: the per-pixel median of a sample of the
-    dataset's frames, all of them (Pairs keeps every frame, validation episodes' too). Its
-    foreground mask scores validation, which picks S-CTDG's checkpoint, shipped ones included."""
-    rows = torch.linspace(0, len(pairs.pixels) - 1, min(sample, len(pairs.pixels))).long()
-    return pairs.pixels[rows].float().median(dim=0).values / 255.0
+def background(pixels: torch.Tensor, sample: int = 512) -> torch.Tensor:
+    """The per-pixel median of a sample of uint8 frames [F, C, H, W], as uint8 [C, H, W]: the
+    frame's background, which the CAE's loss weighs down and validation's foreground masks."""
+    rows = torch.linspace(0, len(pixels) - 1, min(sample, len(pixels))).long()
+    return pixels[rows].median(dim=0).values
+
+
+def background_of(pairs: Pairs) -> torch.Tensor:
+    """The background of every frame Pairs keeps (validation episodes' too), [C, H, W] in
+    [0, 1]. Its foreground mask scores validation, which picks S-CTDG's checkpoint, shipped
+    ones included."""
+    return background(pairs.pixels).float() / 255.0
 
 
 def main(args: Args) -> None:

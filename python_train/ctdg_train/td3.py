@@ -64,18 +64,13 @@ def parse_box(spec: str) -> tuple[int, float, float]:
     return int(parts[1]), float(parts[2]), float(parts[3])
 
 
-class Scaled(StateStandardiser, nn.Module):
+class Scaled(StateStandardiser):
     """Standardised states and actions in [-1, 1] from raw ones; the buffers go with the export."""
 
     def __init__(self, stack_len: int, state_dim: int, action_dim: int, low: float, high: float):
-        super().__init__()
-        self.register_buffer("state_mean", torch.zeros(stack_len, state_dim))
-        self.register_buffer("state_std", torch.ones(stack_len, state_dim))
+        super().__init__(stack_len, state_dim)
         self.register_buffer("action_scale", torch.full((action_dim,), (high - low) / 2))
         self.register_buffer("action_bias", torch.full((action_dim,), (high + low) / 2))
-
-    def features(self, state: torch.Tensor) -> torch.Tensor:
-        return ((state - self.state_mean) / self.state_std).flatten(1)
 
 
 class Actor(Scaled):
@@ -91,7 +86,7 @@ class Actor(Scaled):
         self.head = nn.Linear(width, action_dim)
 
     def forward(self, state: torch.Tensor) -> torch.Tensor:
-        return self.action_bias + self.action_scale * torch.tanh(self.head(self.trunk(self.features(state))))
+        return self.action_bias + self.action_scale * torch.tanh(self.head(self.trunk(self.standardised(state))))
 
 
 class Critic(Scaled):
@@ -106,7 +101,7 @@ class Critic(Scaled):
 
     def forward(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         unit_action = (action - self.action_bias) / self.action_scale
-        return self.head(self.trunk(torch.cat([self.features(state), unit_action], dim=1))).squeeze(1)
+        return self.head(self.trunk(torch.cat([self.standardised(state), unit_action], dim=1))).squeeze(1)
 
 
 def main(args: Args) -> None:
