@@ -8,7 +8,10 @@
 //!   the `/ctdg/transitions` channel of the right schema. It also gathers what `inspect` shows.
 //! - [`Records`] streams every record of the data section in file order, decompressing chunks
 //!   as it goes, so memory is bounded by the largest record, not the file; no length field
-//!   is trusted beyond what the file holds, or its chunks declare once decompressed.
+//!   is trusted beyond what the file holds, or its chunks declare once decompressed. Then the
+//!   schemas and channels that only the summary section holds (a channel with no messages is
+//!   written there alone by some writers), so an empty dataset reads and an empty channel is
+//!   copied through.
 //! - [`OutputFile`] writes a new MCAP to a temporary file beside its destination and renames it
 //!   over the destination only in [`OutputFile::commit`]; dropped uncommitted, or on a signal
 //!   through [`remove_partials`], it leaves nothing, and the next run removes what a killed
@@ -411,6 +414,8 @@ pub struct Records {
     /// Schemas and channels seen so far, to refuse records that name unknown ones.
     schemas: Vec<u16>,
     channels: Vec<u16>,
+    /// Past the data section's end: only schemas and channels not seen yet are handed on.
+    in_summary: bool,
     /// The profile of the file's header record, once read.
     pub profile: String,
     /// Message buffers handed back for reuse, so that streaming does not allocate per message.
@@ -434,6 +439,7 @@ impl Records {
             reader: LinearReader::new_with_options(options),
             schemas: Vec::new(),
             channels: Vec::new(),
+            in_summary: false,
             profile: String::new(),
             spare: Vec::new(),
             done: false,
@@ -565,10 +571,17 @@ impl Records {
                 Ok(LinearReadEvent::Record { opcode, data }) => (opcode, data),
             };
             // Indexes, statistics and unknown records are not needed: a rewrite makes its own.
-            if !matches!(
-                opcode,
-                op::HEADER | op::SCHEMA | op::CHANNEL | op::MESSAGE | op::ATTACHMENT | op::METADATA | op::DATA_END
-            ) {
+            // The summary section repeats the data section's schemas and channels, and may hold
+            // ones it lacks; nothing else of it is read.
+            let wanted = if self.in_summary {
+                matches!(opcode, op::SCHEMA | op::CHANNEL)
+            } else {
+                matches!(
+                    opcode,
+                    op::HEADER | op::SCHEMA | op::CHANNEL | op::MESSAGE | op::ATTACHMENT | op::METADATA | op::DATA_END
+                )
+            };
+            if !wanted {
                 continue;
             }
             if let Err(why) = check_layout(opcode, body) {
@@ -581,10 +594,12 @@ impl Records {
             };
             let item = match parsed {
                 records::Record::DataEnd(_) => {
-                    // What follows is the summary section: copies and indexes of what was read.
-                    // Drain it so that a truncated summary or missing end magic is still caught.
-                    return self.drain_summary().err().map(Err);
+                    // Read to the end, so that a truncated summary or missing end magic is still caught.
+                    self.in_summary = true;
+                    continue;
                 }
+                records::Record::Schema { header, .. } if self.in_summary && self.schemas.contains(&header.id) => continue,
+                records::Record::Channel(channel) if self.in_summary && self.channels.contains(&channel.id) => continue,
                 records::Record::Schema { header, data } => {
                     if header.id == 0 {
                         return Some(Err(self.damaged("damaged MCAP: a schema record has id 0".into())));
@@ -645,17 +660,6 @@ impl Records {
     /// Gives a message buffer back; a later message is read into it.
     pub fn recycle(&mut self, buffer: Vec<u8>) {
         self.spare.push(buffer);
-    }
-
-    fn drain_summary(&mut self) -> Result<()> {
-        loop {
-            match self.reader.next_event() {
-                None => return Ok(()),
-                Some(Err(e)) => return Err(self.explain(e)),
-                Some(Ok(LinearReadEvent::ReadRequest(need))) => self.feed(need)?,
-                Some(Ok(LinearReadEvent::Record { .. })) => {}
-            }
-        }
     }
 }
 

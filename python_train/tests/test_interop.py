@@ -110,3 +110,54 @@ def test_policy_trains_on_a_rust_augmented_dataset(dataset_path, tmp_path):
     np.testing.assert_array_equal(data["next_state"][len(ds):, -1].numpy(), g.next_frame)
     cli(["d3qn", "--data", str(out), "--out", str(tmp_path / "run"), "--steps", "5", "--eval-episodes", "1"])
     assert (tmp_path / "run" / "d3qn.pt").exists()
+
+
+
+ACROBOT = {"format_version": "1", "env": "Acrobot-v1", "state_kind": "numeric", "state_dim": "6", "stack_len": "2",
+           "action_space": "discrete:3", "noise": "none", "dt": "0.2"}
+
+
+def test_rust_reads_the_schemas_and_channels_only_the_summary_holds(tmp_path):
+    """The Python mcap writer leaves a channel registered after its last chunk is flushed, and
+    every channel of a file of no messages, to the summary section alone: such a channel is
+    copied through (contract §1), and an empty dataset is read."""
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+    from ctdg_train import ctdg_pb2
+    from ctdg_train.dataset import read_dataset, schema_data
+
+    def write(path, n, extra=False):
+        with open(path, "wb") as f:
+            w = Writer(f, chunk_size=64)  # each message closes its chunk
+            w.start()
+            w.add_metadata("ctdg.dataset", ACROBOT)
+            schema = w.register_schema("ctdg.Transition", "protobuf", schema_data())
+            channel = w.register_channel("/ctdg/transitions", "protobuf", schema)
+            for i in range(n):
+                t = ctdg_pb2.Transition(index=i, step=i, state=[0.1 * i] * 12, next_frame=[0.2] * 6, discrete_action=i % 3)
+                w.add_message(channel, log_time=i + 1, publish_time=i + 1, data=t.SerializeToString(), sequence=i)
+            if extra:
+                w.register_channel("/calib/info", "json", w.register_schema("calib.Info", "jsonschema", b"{}"), {"camera": "K"})
+            w.finish()
+
+    def channels(path, summary):
+        """Topic -> (schema name, channel metadata) of the summary's channels, or the topics of
+        the channel records before the summary."""
+        with open(path, "rb") as f:
+            if summary:
+                s = make_reader(f).get_summary()
+                return {c.topic: (s.schemas[c.schema_id].name, dict(c.metadata)) for c in s.channels.values()}
+            return {c.topic for _, c, _ in make_reader(f).iter_messages()}
+
+    write(tmp_path / "extra.mcap", 3, extra=True)
+    write(tmp_path / "empty.mcap", 0)
+    assert "/calib/info" in channels(tmp_path / "extra.mcap", True)
+    assert "/calib/info" not in channels(tmp_path / "extra.mcap", False)
+    for name, n in (("extra", 3), ("empty", 0)):
+        out = tmp_path / f"{name}.out.mcap"
+        run = subprocess.run([str(ctdg_infer()), "augment", str(MODEL), str(tmp_path / f"{name}.mcap"), "-o", str(out),
+                              "--backend", "tract"], capture_output=True, text=True)
+        assert run.returncode == 0, run.stderr
+        ds = read_dataset(out)
+        assert (len(ds), len(ds.generated)) == (n, 3 * n)
+    assert channels(tmp_path / "extra.out.mcap", True)["/calib/info"] == ("calib.Info", {"camera": "K"})
