@@ -5,7 +5,11 @@
 //! assembles stacks of recent frames; it knows nothing of models or of MCAP records.
 //!
 //! [`Frame::decode`] refuses, by frame id, a PNG that does not decode or is not of the
-//! dataset's size and channel count; [`FrameCache`] keeps the last frames, as many as it was made
+//! dataset's size and channel count. A PNG's channels are its colour type's, 8 bits each: grey
+//! 1, grey and alpha 2, RGB 3, RGBA 4; a palette gives its colours' RGB, RGBA where it has a
+//! transparency chunk; grey of fewer bits is scaled to 8. A transparency chunk on a grey or RGB
+//! PNG (one colour keyed transparent) adds no channel: the frame's colours are its values.
+//! python_train's `frames.decode_png` reads the same pixels; [`FrameCache`] keeps the last frames, as many as it was made
 //! for, so memory stays flat however long the file.
 //!
 //! ```
@@ -131,16 +135,28 @@ impl Frame {
     }
 }
 
-/// The pixels of a PNG, [H, W, C], with its size and colour: palettes and grey levels of fewer
-/// than 8 bits expanded to 8 bits a channel, a transparency chunk to an alpha channel.
+/// The pixels of a PNG, [H, W, C], with its size and colour, by the module's rule: palettes and
+/// grey levels of fewer than 8 bits expanded to 8 bits a channel, a palette's transparency
+/// chunk to an alpha channel, a grey or RGB PNG's dropped.
 fn decode_png(png: &[u8]) -> std::result::Result<(Vec<u8>, png::OutputInfo), png::DecodingError> {
     let mut decoder = png::Decoder::new(Cursor::new(png));
     decoder.set_transformations(png::Transformations::EXPAND);
     let mut reader = decoder.read_info()?;
+    let keyed = matches!(reader.info().color_type, ColorType::Grayscale | ColorType::Rgb);
     let size = reader.output_buffer_size().ok_or(png::DecodingError::LimitsExceeded)?;
     let mut pixels = vec![0u8; size];
-    let info = reader.next_frame(&mut pixels)?;
+    let mut info = reader.next_frame(&mut pixels)?;
     pixels.truncate(info.buffer_size());
+    let colours = match info.color_type {
+        ColorType::GrayscaleAlpha if keyed => Some((1, ColorType::Grayscale)),
+        ColorType::Rgba if keyed => Some((3, ColorType::Rgb)),
+        _ => None,
+    };
+    if let (Some((kept, color)), BitDepth::Eight) = (colours, info.bit_depth) {
+        pixels = pixels.chunks_exact(kept + 1).flat_map(|pixel| &pixel[..kept]).copied().collect();
+        info.color_type = color;
+        info.line_size = info.width as usize * kept;
+    }
     Ok((pixels, info))
 }
 
@@ -274,6 +290,46 @@ mod tests {
         let (hwc, info) = decode_png(&png).unwrap();
         assert_eq!((info.width, info.height, info.color_type, info.bit_depth), (5, 4, ColorType::Rgb, BitDepth::Eight));
         assert_eq!(hwc[(3 * 5 + 4) * 3..][..3], [34, 134, 234]);
+    }
+
+    /// A 2x1 PNG of `color` at `depth` bits, with `palette` and `trns` chunks where given.
+    fn png_of(color: ColorType, depth: BitDepth, data: &[u8], palette: Option<&[u8]>, trns: Option<&[u8]>) -> Vec<u8> {
+        let mut png = Vec::new();
+        let mut encoder = png::Encoder::new(&mut png, 2, 1);
+        encoder.set_color(color);
+        encoder.set_depth(depth);
+        if let Some(palette) = palette {
+            encoder.set_palette(palette.to_vec());
+        }
+        if let Some(trns) = trns {
+            encoder.set_trns(trns.to_vec());
+        }
+        encoder.write_header().unwrap().write_image_data(data).unwrap();
+        png
+    }
+
+    /// python_train's test_frames.py holds its reader to the same cases.
+    #[test]
+    fn every_colour_type_gives_its_colour_channels() {
+        let frame = |png: &[u8], channels| Frame::decode(1, png, FrameShape { channels, height: 1, width: 2 });
+        let palette = [10, 20, 30, 200, 210, 220];
+        // A palette: its colours, as RGB planes; with a transparency chunk, RGBA.
+        let indexed = png_of(ColorType::Indexed, BitDepth::Eight, &[1, 0], Some(&palette), None);
+        assert_eq!(frame(&indexed, 3).unwrap().0, [200, 10, 210, 20, 220, 30]);
+        let transparent = png_of(ColorType::Indexed, BitDepth::Eight, &[1, 0], Some(&palette), Some(&[255, 0]));
+        assert_eq!(frame(&transparent, 4).unwrap().0, [200, 10, 210, 20, 220, 30, 0, 255]);
+        // A colour keyed transparent on RGB or grey adds no channel.
+        let rgb = png_of(ColorType::Rgb, BitDepth::Eight, &[1, 2, 3, 4, 5, 6], None, Some(&[0, 1, 0, 2, 0, 3]));
+        assert_eq!(frame(&rgb, 3).unwrap().0, [1, 4, 2, 5, 3, 6]);
+        let grey = png_of(ColorType::Grayscale, BitDepth::Eight, &[7, 9], None, Some(&[0, 7]));
+        assert_eq!(frame(&grey, 1).unwrap().0, [7, 9]);
+        // One bit of grey, and four, are scaled to 8; 16 bits are refused.
+        let bit = png_of(ColorType::Grayscale, BitDepth::One, &[0b1000_0000], None, None);
+        assert_eq!(frame(&bit, 1).unwrap().0, [255, 0]);
+        let four = png_of(ColorType::Grayscale, BitDepth::Four, &[0xF3], None, None);
+        assert_eq!(frame(&four, 1).unwrap().0, [255, 51]);
+        let deep = png_of(ColorType::Grayscale, BitDepth::Sixteen, &[1, 0, 2, 0], None, None);
+        assert!(frame(&deep, 1).unwrap_err().to_string().contains("of 16 bits"));
     }
 
     #[test]

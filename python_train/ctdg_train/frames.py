@@ -73,7 +73,12 @@ def encode_png(pixels: np.ndarray) -> bytes:
 
 
 def decode_png(data: bytes, frame_id: int, shape: tuple[int, int, int]) -> np.ndarray:
-    """PNG to uint8 [H, W, C], refusing one that does not decode or is not `shape` (C, H, W)."""
+    """PNG to uint8 [H, W, C], refusing one that does not decode or is not `shape` (C, H, W).
+
+    A PNG's channels are its colour type's, 8 bits each (as ctdg-infer's frames module reads
+    them): grey 1, grey and alpha 2, RGB 3, RGBA 4; a palette gives its colours' RGB, RGBA where
+    it has a transparency chunk; grey of fewer bits is scaled to 8. A transparency chunk on a
+    grey or RGB PNG (one colour keyed transparent) adds no channel."""
     from PIL import Image, UnidentifiedImageError
 
     try:
@@ -83,6 +88,10 @@ def decode_png(data: bytes, frame_id: int, shape: tuple[int, int, int]) -> np.nd
         raise ValueError(f"frame {frame_id}: not a decodable PNG ({e})") from None
     if image.format != "PNG":
         raise ValueError(f"frame {frame_id}: format {image.format}, the contract's frames are PNG")
+    if image.mode in ("P", "PA"):  # a palette's indices are not pixels
+        image = image.convert("RGBA" if image.mode == "PA" or "transparency" in image.info else "RGB")
+    elif image.mode == "1":
+        image = image.convert("L")
     pixels = np.asarray(image)
     pixels = pixels[:, :, None] if pixels.ndim == 2 else pixels
     c, h, w = shape

@@ -123,3 +123,39 @@ def test_model_pixels_round_trip_within_one_level():
     np.testing.assert_array_equal(frames.from_model(values), pixels)
     noisy = values + rng.uniform(-0.49, 0.49, size=values.shape).astype(np.float32) / 255
     assert np.abs(frames.from_model(noisy).astype(int) - pixels).max() <= 1
+
+
+def _png(color_type: int, depth: int, rows: bytes, palette: bytes = b"", trns: bytes = b"") -> bytes:
+    """A 2x1 PNG built chunk by chunk, so that each colour type and bit depth is the one named."""
+    import struct
+    import zlib
+
+    def chunk(kind: bytes, body: bytes) -> bytes:
+        return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
+
+    png = b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", 2, 1, depth, color_type, 0, 0, 0))
+    png += (chunk(b"PLTE", palette) if palette else b"") + (chunk(b"tRNS", trns) if trns else b"")
+    return png + chunk(b"IDAT", zlib.compress(b"\x00" + rows)) + chunk(b"IEND", b"")
+
+
+@pytest.mark.parametrize("png, channels, pixels", [
+    # a palette: its colours; with a transparency chunk, RGBA
+    (_png(3, 8, bytes([1, 0]), palette=bytes([10, 20, 30, 200, 210, 220])), 3, [[200, 210, 220], [10, 20, 30]]),
+    (_png(3, 8, bytes([1, 0]), palette=bytes([10, 20, 30, 200, 210, 220]), trns=bytes([255, 0])), 4,
+     [[200, 210, 220, 0], [10, 20, 30, 255]]),
+    # a colour keyed transparent on RGB or grey adds no channel
+    (_png(2, 8, bytes([1, 2, 3, 4, 5, 6]), trns=bytes([0, 1, 0, 2, 0, 3])), 3, [[1, 2, 3], [4, 5, 6]]),
+    (_png(0, 8, bytes([7, 9]), trns=bytes([0, 7])), 1, [[7], [9]]),
+    # one bit of grey, and four, scaled to 8
+    (_png(0, 1, bytes([0b1000_0000])), 1, [[255], [0]]),
+    (_png(0, 4, bytes([0xF3])), 1, [[255], [51]]),
+], ids=["palette", "palette-transparent", "rgb-keyed", "grey-keyed", "grey-1-bit", "grey-4-bit"])
+def test_every_colour_type_gives_its_colour_channels(png, channels, pixels):
+    """The rule ctdg-infer's frames module holds (its test of the same name): both halves read
+    the same pixels from any PNG the contract allows."""
+    np.testing.assert_array_equal(frames.decode_png(png, 1, (channels, 1, 2)), np.array([pixels], np.uint8))
+
+
+def test_sixteen_bit_channels_are_refused():
+    with pytest.raises(ValueError, match="frame 1: "):
+        frames.decode_png(_png(0, 16, bytes([1, 0, 2, 0])), 1, (1, 1, 2))
