@@ -853,9 +853,14 @@ pub fn augment(dataset: &Dataset, model: &mut CounterfactualModel, options: &Aug
             return Err(Error::Usage("the action space is discrete:1: there is no other action to take".into()));
         }
     }
-    if dataset.counterfactuals_channel.is_some() {
+    // Generated experience (§1.4), or generated frames without it: the output's own channels
+    // of those topics would be second ones.
+    if let Some(topic) = [COUNTERFACTUALS_TOPIC, COUNTERFACTUAL_FRAMES_TOPIC]
+        .into_iter()
+        .find(|&topic| dataset.channels.iter().any(|c| c.topic == topic))
+    {
         return Err(Error::Usage(format!(
-            "{} already has a `{COUNTERFACTUALS_TOPIC}` channel; augment the original dataset instead",
+            "{} already has a `{topic}` channel; augment the original dataset instead",
             dataset.path.display()
         )));
     }

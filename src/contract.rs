@@ -138,7 +138,8 @@ pub enum NoiseKind {
 }
 
 /// The noise a dataset was collected under (§1.1 `noise`): `none` (real data), or
-/// `KIND:normal:MEAN:STD`. An absent key reads as `none`.
+/// `KIND:LAW:MEAN:STD`. The contract names no laws; `normal` is the one the collectors draw
+/// and `eval` can replay, any other is kept by name. An absent key reads as `none`.
 ///
 /// ```
 /// use ctdg_infer::contract::{Noise, NoiseKind};
@@ -147,11 +148,15 @@ pub enum NoiseKind {
 /// assert_eq!(noise, Noise::Normal { kind: NoiseKind::Observation, mean: 0.01, std: 1.0 });
 /// assert_eq!(noise.to_string(), "observation:normal:0.01:1");
 /// assert!("observation:normal:0:-1".parse::<Noise>().is_err()); // a negative std
+/// let other: Noise = "process:laplace:0:0.5".parse().unwrap();
+/// assert_eq!(other.to_string(), "process:laplace:0:0.5");
 /// ```
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub enum Noise {
     None,
     Normal { kind: NoiseKind, mean: f32, std: f32 },
+    /// A law other than `normal`, by the name the file gives it.
+    Other { kind: NoiseKind, law: String, mean: f32, std: f32 },
 }
 
 impl FromStr for Noise {
@@ -159,16 +164,17 @@ impl FromStr for Noise {
 
     fn from_str(s: &str) -> std::result::Result<Self, String> {
         let parts: Vec<&str> = s.split(':').collect();
-        let kind = match parts.as_slice() {
+        let (kind, law) = match parts.as_slice() {
             ["none"] => return Ok(Noise::None),
-            ["observation", "normal", _, _] => NoiseKind::Observation,
-            ["process", "normal", _, _] => NoiseKind::Process,
-            _ => return Err(format!("`{s}` is neither `none` nor `observation|process:normal:MEAN:STD`")),
+            ["observation", law, _, _] if !law.is_empty() => (NoiseKind::Observation, *law),
+            ["process", law, _, _] if !law.is_empty() => (NoiseKind::Process, *law),
+            _ => return Err(format!("`{s}` is neither `none` nor `observation|process:LAW:MEAN:STD`")),
         };
         match (parts[2].parse::<f32>(), parts[3].parse::<f32>()) {
-            (Ok(mean), Ok(std)) if mean.is_finite() && std.is_finite() && std >= 0.0 => {
-                Ok(Noise::Normal { kind, mean, std })
-            }
+            (Ok(mean), Ok(std)) if mean.is_finite() && std.is_finite() && std >= 0.0 => Ok(match law {
+                "normal" => Noise::Normal { kind, mean, std },
+                _ => Noise::Other { kind, law: law.to_string(), mean, std },
+            }),
             _ => Err(format!("`{s}`: MEAN and STD must be finite numbers, STD >= 0")),
         }
     }
@@ -177,16 +183,16 @@ impl FromStr for Noise {
 /// The contract's spelling, which [`Noise::from_str`] reads back.
 impl fmt::Display for Noise {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
-            Noise::None => f.write_str("none"),
-            Noise::Normal { kind, mean, std } => {
-                let kind = match kind {
-                    NoiseKind::Observation => "observation",
-                    NoiseKind::Process => "process",
-                };
-                write!(f, "{kind}:normal:{mean}:{std}")
-            }
-        }
+        let (kind, law, mean, std) = match self {
+            Noise::None => return f.write_str("none"),
+            Noise::Normal { kind, mean, std } => (kind, "normal", mean, std),
+            Noise::Other { kind, law, mean, std } => (kind, law.as_str(), mean, std),
+        };
+        let kind = match kind {
+            NoiseKind::Observation => "observation",
+            NoiseKind::Process => "process",
+        };
+        write!(f, "{kind}:{law}:{mean}:{std}")
     }
 }
 
@@ -315,7 +321,7 @@ impl Spec {
     }
 
     /// Refuses an observed transition (§1.2) that does not have this dataset's shape: an
-    /// `index` new to `indices`, its state's floats (or frame ids), finite, and its action one
+    /// `index` new to `indices`, its state's floats (or frame ids), finite, a finite reward, and its action one
     /// of the space's (discrete) or as many finite values as the box has (a logged box action
     /// outside its bounds is data, not a damaged file).
     pub fn check_transition(&self, t: &Transition, indices: &mut Indices) -> Result<()> {
@@ -351,6 +357,9 @@ impl Spec {
         }
         if let Some(v) = t.state.iter().chain(&t.next_frame).find(|v| !v.is_finite()) {
             return Err(bad(format!("its state holds the non-finite value {v}")));
+        }
+        if !t.reward.is_finite() {
+            return Err(bad(format!("its reward is the non-finite value {}", t.reward)));
         }
         match self.action_space {
             ActionSpace::Discrete(n) if t.discrete_action >= n => {
@@ -472,6 +481,11 @@ mod tests {
         let spec = Spec::from_map(&image, "", "dataset").unwrap();
         assert_eq!(spec.state, StateShape::Image { channels: 3, height: 64, width: 64 });
         assert_eq!(spec.noise, Noise::Normal { kind: NoiseKind::Process, mean: 0.0, std: 0.5 });
+        // §1.1 names no laws: another is read, by its name
+        image.insert("noise".into(), "observation:uniform:0:1".into());
+        let law = Spec::from_map(&image, "", "dataset").unwrap().noise;
+        assert_eq!(law, Noise::Other { kind: NoiseKind::Observation, law: "uniform".into(), mean: 0.0, std: 1.0 });
+        image.insert("noise".into(), "process:normal:0:0.5".into());
         let message = data.check_model(&spec).unwrap_err().to_string();
         assert!(message.contains("state_kind: model `image`, dataset `numeric`"), "{message}");
         assert!(message.contains("state_dim: model `(absent)`, dataset `6`"), "{message}");
@@ -482,8 +496,10 @@ mod tests {
             ("image_shape", "3,64,64,", "is not `C,H,W`"),
             ("image_shape", "5,64,64", "with 1 to 4 channels"),
             ("state_kind", "voxels", "is neither `numeric` nor `image`"),
-            ("noise", "observation:uniform:0:1", "is neither `none` nor"),
+            ("noise", "sensor:normal:0:1", "is neither `none` nor"),
+            ("noise", "observation::0:1", "is neither `none` nor"),
             ("noise", "observation:normal:0:nan", "MEAN and STD must be finite"),
+            ("noise", "process:uniform:0:-1", "MEAN and STD must be finite"),
         ] {
             let mut bad = image.clone();
             bad.insert(key.into(), value.into());

@@ -49,6 +49,11 @@ pub enum Error {
     #[error("the model produced {count} non-finite output values (first at observed transition {first_index}); no output was written")]
     NonFinite { count: u64, first_index: u64 },
 
+    /// A policy's output for one of the states it was given is NaN or infinite: no action
+    /// can be taken from it (an argmax over NaN would pick the first action).
+    #[error("the policy's output `{output}` for state {row} of the call is the non-finite value {value}")]
+    NonFiniteAction { output: String, row: usize, value: f32 },
+
     /// Arguments that cannot work together.
     #[error("{0}")]
     Usage(String),

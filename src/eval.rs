@@ -13,7 +13,7 @@
 //! use ctdg_infer::{envs, eval, policy::Policy};
 //!
 //! let mut policy = Policy::load("models/acrobot/cql.onnx".as_ref())?;
-//! let noise = policy.spec().noise; // the contract's `ctdg.noise`, parsed
+//! let noise = policy.spec().noise.clone(); // the contract's `ctdg.noise`, parsed
 //! let mut env = envs::make("acrobot", 256)?;
 //! let report = eval::rollouts(&mut policy, env.as_mut(), &eval::RolloutOptions { episodes: 1000, seed: 0, noise })?;
 //! println!("return {:.1} ± {:.1}", report.mean, report.std);
@@ -33,8 +33,8 @@ use crate::{
 };
 
 /// Adds observation noise to a frame before the policy sees it, as its training data had it.
-fn add_noise(noise: Noise, rng: &mut Rng, frame: &mut [f32]) {
-    if let Noise::Normal { mean, std, .. } = noise {
+fn add_noise(noise: &Noise, rng: &mut Rng, frame: &mut [f32]) {
+    if let Noise::Normal { mean, std, .. } = *noise {
         for x in frame {
             *x += mean + std * rng.normal() as f32;
         }
@@ -97,8 +97,9 @@ pub fn rollouts(policy: &mut Policy, env: &mut dyn VecEnv, options: &RolloutOpti
     if options.episodes == 0 {
         return Err(Error::Usage("--episodes 0: nothing to evaluate".into()));
     }
-    if let Noise::Normal { kind: NoiseKind::Process, .. } = options.noise {
-        // It acts inside the simulator: adding values to observations would not replay it.
+    if !matches!(options.noise, Noise::None | Noise::Normal { kind: NoiseKind::Observation, .. }) {
+        // Process noise acts inside the simulator: adding values to observations would not
+        // replay it. Of the laws, this evaluator draws the normal one.
         return Err(Error::Usage(format!(
             "noise `{}`: this evaluator adds observation noise only (`none` or `observation:normal:MEAN:STD`)",
             options.noise
@@ -112,7 +113,7 @@ pub fn rollouts(policy: &mut Policy, env: &mut dyn VecEnv, options: &RolloutOpti
         env.reset_one(i, options.seed, episode);
         let mut noise = Rng::keyed(options.seed ^ NOISE_SALT, episode);
         env.observe(i, frame);
-        add_noise(options.noise, &mut noise, frame);
+        add_noise(&options.noise, &mut noise, frame);
         let mut stack = policy_stack.clone();
         stack.reset(frame);
         Slot { live: true, stack, noise, ret: 0.0 }
@@ -134,7 +135,7 @@ pub fn rollouts(policy: &mut Policy, env: &mut dyn VecEnv, options: &RolloutOpti
             slot.ret += step.reward;
             if !step.done() {
                 env.observe(i, &mut frame);
-                add_noise(options.noise, &mut slot.noise, &mut frame);
+                add_noise(&options.noise, &mut slot.noise, &mut frame);
                 slot.stack.push(&frame);
                 continue;
             }
@@ -162,7 +163,7 @@ pub fn rollouts(policy: &mut Policy, env: &mut dyn VecEnv, options: &RolloutOpti
         env_steps,
         seconds,
         steps_per_second: env_steps as f64 / seconds.max(1e-9),
-        noise: options.noise,
+        noise: options.noise.clone(),
     })
 }
 
@@ -217,7 +218,7 @@ pub fn evaluate(policy: &mut Policy, data: Option<&Path>, online: &Online) -> Re
         return Ok(Evaluation::Offline(offline(policy, &dataset, OFFLINE_BATCH)?));
     }
     let env = online.env.clone().unwrap_or_else(|| policy.spec().env.clone());
-    let noise = online.noise.unwrap_or(policy.spec().noise);
+    let noise = online.noise.clone().unwrap_or_else(|| policy.spec().noise.clone());
     let mut envs = envs::make(&env, online.parallel)?;
     let options = RolloutOptions { episodes: online.episodes, seed: online.seed, noise };
     Ok(Evaluation::Online(rollouts(policy, envs.as_mut(), &options)?))
@@ -237,12 +238,21 @@ pub fn offline(policy: &mut Policy, dataset: &Dataset, batch: usize) -> Result<O
     let mut transition = proto::Transition::default();
     let mut indices = Indices::new(dataset.transitions);
     let mut acc = Accumulator::new(width);
-    let mut flush = |policy: &mut Policy, states: &mut Vec<f32>, logged_d: &mut Vec<u32>, logged_b: &mut Vec<f32>| -> Result<()> {
+    // The index of each state of the batch, to name the transition whose action cannot be taken.
+    let mut batch_indices: Vec<u64> = Vec::new();
+    let mut flush = |policy: &mut Policy, states: &mut Vec<f32>, logged_d: &mut Vec<u32>, logged_b: &mut Vec<f32>, batch_indices: &mut Vec<u64>| -> Result<()> {
         if states.is_empty() {
             return Ok(());
         }
         let (mut discrete, mut boxed) = (Vec::new(), Vec::new());
-        policy.act_batch(states, &mut discrete, &mut boxed)?;
+        policy.act_batch(states, &mut discrete, &mut boxed).map_err(|e| match e {
+            Error::NonFiniteAction { output, row, value } => Error::Data(format!(
+                "observed transition {}: the policy's output `{output}` is the non-finite value {value}",
+                batch_indices[row]
+            )),
+            other => other,
+        })?;
+        batch_indices.clear();
         match algo {
             Algo::D3qn => acc.discrete(&discrete, logged_d, policy.q_values().unwrap_or_default()),
             Algo::Td3 => acc.boxed(&boxed, logged_b),
@@ -261,16 +271,17 @@ pub fn offline(policy: &mut Policy, dataset: &Dataset, batch: usize) -> Result<O
             // Its shape is the policy's too: the dataset's spec was checked against it.
             dataset.spec.check_transition(&transition, &mut indices)?;
             states.extend_from_slice(&transition.state);
+            batch_indices.push(transition.index);
             match algo {
                 Algo::D3qn => logged_discrete.push(transition.discrete_action),
                 Algo::Td3 => logged_box.extend_from_slice(&transition.action),
             }
             if states.len() >= batch * policy.state_len() {
-                flush(policy, &mut states, &mut logged_discrete, &mut logged_box)?;
+                flush(policy, &mut states, &mut logged_discrete, &mut logged_box, &mut batch_indices)?;
             }
         }
     }
-    flush(policy, &mut states, &mut logged_discrete, &mut logged_box)?;
+    flush(policy, &mut states, &mut logged_discrete, &mut logged_box, &mut batch_indices)?;
     if acc.n == 0 {
         return Err(Error::Data(format!("{}: no `{TRANSITIONS_TOPIC}` messages to evaluate on", dataset.path.display())));
     }
@@ -358,7 +369,7 @@ mod tests {
         let noise = Noise::Normal { kind: NoiseKind::Observation, mean: 0.5, std: 2.0 };
         let mut rng = Rng::keyed(1, 2);
         let mut values = vec![0.0f32; 100_000];
-        add_noise(noise, &mut rng, &mut values);
+        add_noise(&noise, &mut rng, &mut values);
         let mean = values.iter().map(|&v| v as f64).sum::<f64>() / values.len() as f64;
         let std = (values.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>() / values.len() as f64).sqrt();
         assert!((mean - 0.5).abs() < 0.03 && (std - 2.0).abs() < 0.03, "{mean} {std}");

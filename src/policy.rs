@@ -193,6 +193,9 @@ impl Policy {
                 ),
             });
         }
+        if let Some(at) = out.data.iter().position(|v| !v.is_finite()) {
+            return Err(Error::NonFiniteAction { output: out.name.clone(), row: at / width, value: out.data[at] });
+        }
         Ok(())
     }
 

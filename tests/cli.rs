@@ -463,6 +463,19 @@ fn write_laid_out(path: &Path, indices: impl IntoIterator<Item = u64>, lay_out: 
     w.finish().unwrap();
 }
 
+/// An Acrobot dataset of `n` transitions in order, each changed by `edit` (its index, it).
+fn write_edited(path: &Path, n: u64, edit: impl Fn(u64, &mut proto::Transition)) {
+    write_laid_out(path, [], |w| {
+        let channel = transitions_channel(w);
+        for i in 0..n {
+            let mut t = contract_transition(&ACROBOT, i, &|i| (i as f32 * 0.1).sin());
+            edit(i, &mut t);
+            write_transition(w, channel, &t);
+        }
+        channel
+    });
+}
+
 /// The contract's transition schema, at an id of its own.
 fn transitions_schema(w: &mut FileWriter) -> u16 {
     w.add_schema("ctdg.Transition", "protobuf", ctdg_infer::dataset::TRANSITION_DESCRIPTORS).unwrap()
@@ -722,6 +735,14 @@ fn refuses_an_already_augmented_file_and_the_input_as_output() {
     augment_ok(&[MODEL, DEMO, "-o", once.to_str().unwrap(), "--backend", "tract"]);
     let twice = dir.path().join("twice.mcap");
     refused(&["augment", MODEL, once.to_str().unwrap(), "-o", twice.to_str().unwrap()], "already has a `/ctdg/counterfactuals`", dir.path());
+    // Generated frames alone: the output's own channel of that topic would be a second one.
+    let frames = dir.path().join("generated-frames.mcap");
+    write_laid_out(&frames, 0..10, |w| {
+        let images = w.add_schema("foxglove.CompressedImage", "protobuf", ctdg_infer::frames::FRAME_DESCRIPTORS).unwrap();
+        w.add_channel(images, "/ctdg/counterfactual_frames", "protobuf", &BTreeMap::new()).unwrap();
+        transitions_channel(w)
+    });
+    refused(&["augment", MODEL, frames.to_str().unwrap(), "-o", twice.to_str().unwrap()], "already has a `/ctdg/counterfactual_frames`", dir.path());
     let original = dir.path().join("original.mcap");
     fs::copy(repo(DEMO), &original).unwrap();
     refused(&["augment", MODEL, original.to_str().unwrap(), "-o", original.to_str().unwrap()], "it is the input", dir.path());
@@ -1130,22 +1151,50 @@ fn eval_offline_scores_a_policy_on_logged_actions() {
 fn eval_offline_refuses_a_transition_outside_the_dataset_spec() {
     let dir = tempfile::tempdir().unwrap();
     let input = dir.path().join("bad_action.mcap");
-    write_laid_out(&input, [], |w| {
-        let channel = transitions_channel(w);
-        for i in 0..20 {
-            let mut t = contract_transition(&ACROBOT, i, &|i| (i as f32 * 0.1).sin());
-            if i == 7 {
-                t.discrete_action = 3;
-            }
-            write_transition(w, channel, &t);
+    write_edited(&input, 20, |i, t| {
+        if i == 7 {
+            t.discrete_action = 3;
         }
-        channel
     });
     refused(&["eval", D3QN, input.to_str().unwrap()], "observed transition 7: `discrete_action` 3 is outside discrete:3", dir.path());
     // An index twice, as augment refuses it.
     let input = dir.path().join("repeated.mcap");
     write_laid_out(&input, (0..8).chain(7..19), transitions_channel);
     refused(&["eval", D3QN, input.to_str().unwrap()], "observed transition 7: a second transition has this index", dir.path());
+    // A reward no policy learns from, as augment refuses it.
+    let input = dir.path().join("inf_reward.mcap");
+    write_edited(&input, 20, |i, t| {
+        if i == 9 {
+            t.reward = f32::INFINITY;
+        }
+    });
+    let out = dir.path().join("out.mcap");
+    refused(&["eval", D3QN, input.to_str().unwrap()], "observed transition 9: its reward is the non-finite value inf", dir.path());
+    refused(
+        &["augment", MODEL, input.to_str().unwrap(), "-o", out.to_str().unwrap(), "--backend", "dense"],
+        "observed transition 9: its reward is the non-finite value inf",
+        dir.path(),
+    );
+}
+
+/// Finite states far outside the data give the policy infinite or NaN Q-values: no action
+/// follows from them (an argmax over NaN would report the first action), so eval stops there.
+#[test]
+fn eval_offline_refuses_a_policy_output_that_is_not_finite() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("huge.mcap");
+    write_edited(&input, 20, |i, t| {
+        if i >= 12 {
+            t.state.iter_mut().for_each(|v| *v = 3e38);
+        }
+    });
+    for backend in ["dense", "tract"] {
+        refused(
+            &["eval", D3QN, input.to_str().unwrap(), "--backend", backend],
+            "observed transition 12: the policy's output `q_values` is the non-finite value",
+            dir.path(),
+        );
+    }
 }
 
 #[test]
@@ -1157,6 +1206,7 @@ fn eval_refuses_what_it_cannot_run() {
     let out = ctdg(&["eval", D3QN, "--env", "diabetes"]);
     assert!(!text(&out.stderr).contains("Some("), "Rust debug text in a message: {}", text(&out.stderr));
     refused(&["eval", D3QN, "--noise", "process:normal:0:1"], "this evaluator adds observation noise only", dir.path());
+    refused(&["eval", D3QN, "--noise", "observation:laplace:0:1"], "this evaluator adds observation noise only", dir.path());
     refused(&["eval", D3QN, "--noise", "observation:normal:0:-1"], "MEAN and STD must be finite numbers, STD >= 0", dir.path());
     refused(&["eval", D3QN, "--episodes", "0"], "0 is outside 1..=10000000", dir.path());
 }
