@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 from google.protobuf import descriptor_pb2
-from mcap.records import Channel, Message, Metadata, Schema
+from mcap.records import Attachment, Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
@@ -30,6 +30,54 @@ SCHEMA_NAME = "ctdg.Transition"
 REQUIRED_KEYS = ("format_version", "env", "state_kind", "stack_len", "action_space", "noise", "dt")
 
 
+def mcap_records(path, f):
+    """The records of the MCAP file `f` (opened from `path`), every chunk's CRC checked; a
+    truncated or damaged file is refused by name instead of surfacing as a parser's error."""
+    records = StreamReader(f, validate_crcs=True).records
+    while True:
+        try:
+            record = next(records)
+        except StopIteration:
+            return
+        except (OSError, MemoryError):
+            raise
+        except Exception as e:  # the mcap library's, struct's and the decompressors' errors all mean damage here
+            raise ValueError(f"{path}: truncated or damaged MCAP ({str(e) or 'it ends before its footer'})") from e
+        yield record
+
+
+def check_metadata(path, metadata: dict[str, str]) -> None:
+    """The `ctdg.dataset` record's keys and values that shape the arrays (§1.1), each refused by
+    name as ctdg-infer's contract module refuses it."""
+    if metadata.get("format_version") != FORMAT_VERSION:
+        raise ValueError(f"{path}: dataset format_version {metadata.get('format_version')!r}, "
+                         f"this tool reads version {FORMAT_VERSION}")
+    kind = metadata.get("state_kind")
+    missing = [k for k in (*REQUIRED_KEYS, {"numeric": "state_dim", "image": "image_shape"}.get(kind))
+               if k and k not in metadata]
+    if missing:
+        raise ValueError(f"{path}: `{METADATA_NAME}` lacks {missing}")
+
+    def positive(key: str, value: str) -> None:
+        if not value.strip().isdigit() or int(value) == 0:
+            raise ValueError(f"{path}: `{key}` = {value!r} is not a positive integer")
+
+    if kind not in ("numeric", "image"):
+        raise ValueError(f"{path}: `state_kind` = {kind!r} is neither `numeric` nor `image`")
+    positive("stack_len", metadata["stack_len"])
+    if kind == "numeric":
+        positive("state_dim", metadata["state_dim"])
+    else:
+        dims = metadata["image_shape"].split(",")
+        if len(dims) != 3 or not all(d.strip().isdigit() and int(d) > 0 for d in dims) or not 1 <= int(dims[0]) <= 4:
+            raise ValueError(f"{path}: `image_shape` = {metadata['image_shape']!r} is not `C,H,W` with 1 to 4 "
+                             f"channels (a PNG's)")
+    try:
+        parse_action_space(metadata["action_space"])
+    except ValueError as e:
+        raise ValueError(f"{path}: {e}") from None
+
+
 def schema_data() -> bytes:
     """A serialized FileDescriptorSet holding ctdg.proto alone (it imports nothing)."""
     file = descriptor_pb2.FileDescriptorProto()
@@ -40,11 +88,14 @@ def schema_data() -> bytes:
 def parse_action_space(spec: str) -> tuple[str, int]:
     """`discrete:3` -> ("discrete", 3); `box:6:-1:1` -> ("box", 6). The width of one action vector."""
     parts = spec.split(":")
-    if parts[0] == "discrete" and len(parts) == 2:
-        return "discrete", int(parts[1])
-    if parts[0] == "box" and len(parts) == 4:
-        return "box", int(parts[1])
-    raise ValueError(f"action_space {spec!r} is neither `discrete:N` nor `box:DIM:LOW:HIGH`")
+    try:
+        if parts[0] == "discrete" and len(parts) == 2 and int(parts[1]) > 0:
+            return "discrete", int(parts[1])
+        if parts[0] == "box" and len(parts) == 4 and int(parts[1]) > 0 and float(parts[2]) < float(parts[3]):
+            return "box", int(parts[1])
+    except ValueError:
+        pass
+    raise ValueError(f"action_space {spec!r} is neither `discrete:N` nor `box:DIM:LOW:HIGH` (N, DIM > 0, LOW < HIGH)")
 
 
 class DatasetWriter:
@@ -105,6 +156,24 @@ class DatasetWriter:
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         self._mcap.add_metadata(name, data)
+
+    # Another file's records, copied through untouched (§1: a tool that rewrites a file keeps
+    # its other channels, schemas and attachments).
+    def copy_schema(self, schema: Schema) -> int:
+        """Registers `schema` as it is; the id its channels go under here."""
+        return self._mcap.register_schema(schema.name, schema.encoding, schema.data)
+
+    def copy_channel(self, channel: Channel, schema_id: int) -> int:
+        """Registers `channel` as it is under `schema_id` here (0: no schema); the id its messages go under."""
+        return self._mcap.register_channel(channel.topic, channel.message_encoding, schema_id, dict(channel.metadata))
+
+    def copy_message(self, channel_id: int, message: Message) -> None:
+        self._mcap.add_message(channel_id, log_time=message.log_time, publish_time=message.publish_time,
+                               data=message.data, sequence=message.sequence)
+
+    def copy_attachment(self, attachment: Attachment) -> None:
+        self._mcap.add_attachment(attachment.create_time, attachment.log_time, attachment.name,
+                                  attachment.media_type, attachment.data)
 
     def write(self, transition: ctdg_pb2.Transition, log_time: int | None = None) -> None:
         """An observed transition; `log_time` (ns) defaults to the simulated clock below, a copy
@@ -306,7 +375,7 @@ def read_dataset(path: str | os.PathLike, frames: bool = False) -> Dataset:
               **({t: framing.SCHEMA_NAME for t in FRAME_TOPICS} if frames else {})}
     pngs: dict[int, bytes] = {}
     with open(path, "rb") as f:
-        for record in StreamReader(f).records:
+        for record in mcap_records(path, f):
             if isinstance(record, Metadata) and record.name == METADATA_NAME and metadata is None:
                 metadata = dict(record.metadata)
             elif isinstance(record, Schema):
@@ -329,12 +398,7 @@ def read_dataset(path: str | os.PathLike, frames: bool = False) -> Dataset:
                 pngs[int(image.frame_id)] = image.data
     if metadata is None:
         raise ValueError(f"{path}: no `{METADATA_NAME}` metadata record")
-    if metadata.get("format_version") != FORMAT_VERSION:
-        raise ValueError(f"{path}: dataset format_version {metadata.get('format_version')!r}, "
-                         f"this tool reads version {FORMAT_VERSION}")
-    missing = [k for k in REQUIRED_KEYS if k not in metadata]
-    if missing:
-        raise ValueError(f"{path}: `{METADATA_NAME}` lacks {missing}")
+    check_metadata(path, metadata)
 
     observed = _dense(messages[TRANSITIONS_TOPIC], path, "transition")
     generated = _dense(messages[COUNTERFACTUALS_TOPIC], path, "counterfactual")
@@ -355,7 +419,7 @@ def read_dataset(path: str | os.PathLike, frames: bool = False) -> Dataset:
             for i in [*m.state_frames, m.next_frame_id, *(o.next_frame_id for o in m.counterfactuals)]:
                 if i not in decoded:
                     raise ValueError(f"{path}: transition {m.index} names frame {i}, which the file does not hold")
-    return Dataset(
+    ds = Dataset(
         frames=decoded,
         metadata=metadata,
         **_transition_fields(observed, metadata),
@@ -370,3 +434,27 @@ def read_dataset(path: str | os.PathLike, frames: bool = False) -> Dataset:
         generated=Generated(source_index=source_index, generator=[m.generator for m in generated],
                             **_transition_fields(generated, metadata)),
     )
+    _check_finite(path, ds)
+    return ds
+
+
+def _check_finite(path, ds: Dataset) -> None:
+    """Refuses a NaN or infinity anywhere a model or policy would learn from it, naming the
+    transition: training would take it in silently (a NaN loss keeps no checkpoint better)."""
+    g = ds.generated
+    groups = [
+        ("observed transition", ds.index, dict(state=ds.state, next_frame=ds.next_frame, action=ds.action,
+                                               reward=ds.reward, noise=ds.noise)),
+        ("the recorded counterfactual of observed transition", ds.index[ds.cf_source],
+         dict(action=ds.cf_action, next_frame=ds.cf_next_frame, reward=ds.cf_reward)),
+        ("counterfactual", g.index, dict(state=g.state, next_frame=g.next_frame, action=g.action, reward=g.reward)),
+    ]
+    for what, index, fields in groups:
+        for name, values in fields.items():
+            rows = values.reshape(len(values), -1) if len(values) else values
+            bad = ~np.isfinite(rows).all(axis=1) if rows.ndim == 2 else np.zeros(0, bool)
+            if bad.any():
+                row = int(np.argmax(bad))
+                value = rows[row]
+                raise ValueError(f"{path}: {what} {index[row]}: `{name}` holds the non-finite value "
+                                 f"{value[~np.isfinite(value)][0]}")

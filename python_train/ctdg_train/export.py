@@ -295,6 +295,12 @@ def check_parity(graph: Graph, proto: onnx.ModelProto) -> float:
                 if got[k].shape != expected[k].shape or got[k].dtype != expected[k].dtype:
                     raise RuntimeError(f"{k}: onnxruntime {got[k].dtype} {got[k].shape}, "
                                        f"torch {expected[k].dtype} {expected[k].shape}")
+                # A NaN would pass any tolerance (every comparison with it is false): a
+                # non-finite output is a broken checkpoint or graph, never a rounding difference.
+                broken = [who for who, v in (("onnxruntime", got[k]), ("torch", expected[k])) if not np.isfinite(v).all()]
+                if broken:
+                    raise RuntimeError(f"{k}: non-finite values from {' and '.join(broken)} at batch {batch}: "
+                                       f"not writing the model")
                 if np.issubdtype(expected[k].dtype, np.integer):
                     if not np.array_equal(got[k], expected[k]):
                         raise RuntimeError(f"{k}: onnxruntime and torch disagree: not writing the model")

@@ -37,11 +37,10 @@ from types import SimpleNamespace
 import gymnasium as gym
 import numpy as np
 from mcap.records import Metadata
-from mcap.stream_reader import StreamReader
 
 from . import ctdg_pb2
 from .cli import arg
-from .dataset import Dataset, DatasetWriter, parse_action_space, read_dataset
+from .dataset import Dataset, DatasetWriter, mcap_records, parse_action_space, read_dataset
 
 IMPORT_RECORD = "ctdg.minari"  # an import's source: its id, its frame's bounds and its env spec, for the export
 D4RL_SUFFIXES = (".npz", ".hdf5", ".h5")
@@ -235,7 +234,7 @@ def counterfactual_episodes(ds: Dataset) -> list[Episode]:
 def metadata_record(path, name: str) -> dict[str, str] | None:
     """The first metadata record called `name` in an MCAP file, or None."""
     with open(path, "rb") as f:
-        for record in StreamReader(f).records:
+        for record in mcap_records(path, f):
             if isinstance(record, Metadata) and record.name == name:
                 return dict(record.metadata)
     return None

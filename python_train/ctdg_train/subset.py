@@ -11,6 +11,13 @@ and no model. `--ground-truth-share P` keeps the recorded counterfactuals of onl
 the kept transitions, drawn at random (the ablation of S-CTDG's prerequisite: ground truth for
 few transitions, augmentation of all).
 
+Image datasets keep the frames of `/ctdg/frames` that the kept records name, each before the
+first transition that names it (§1.3). Everything outside the contract is copied through
+untouched (§1): every other channel with its schema and all its messages, which go among the
+kept transitions in time order and, past the last of them, at the end; every attachment; and
+schemas no channel uses. Refused: files holding generated experience (`/ctdg/counterfactuals`,
+`/ctdg/counterfactual_frames`), whose sources a subset may cut: subset first, then augment.
+
     python -m ctdg_train subset --data data.mcap --transitions 10000 --out subset.mcap
     python -m ctdg_train subset --data data.mcap --transitions 10000 --oracle --out oracle.mcap
     python -m ctdg_train subset --data data.mcap --transitions 10000 --ground-truth-share 0.1 --out gt10.mcap
@@ -22,14 +29,16 @@ import importlib.metadata
 from dataclasses import dataclass
 
 import numpy as np
-from mcap.records import Attachment, Channel, Message, Metadata
-from mcap.stream_reader import StreamReader
+from mcap.records import Attachment, Channel, Message, Metadata, Schema
 
 from . import FORMAT_VERSION, ctdg_pb2
 from .cli import arg
-from .dataset import METADATA_NAME, TRANSITIONS_TOPIC, DatasetWriter
+from .dataset import COUNTERFACTUALS_TOPIC, METADATA_NAME, TRANSITIONS_TOPIC, DatasetWriter, check_metadata, mcap_records
+from .frames import COUNTERFACTUAL_FRAMES_TOPIC, FRAMES_TOPIC, CompressedImage
 
 ORACLE = "ground-truth"  # the `generator` and model id of the oracle's transitions
+GENERATED_TOPICS = (COUNTERFACTUALS_TOPIC, COUNTERFACTUAL_FRAMES_TOPIC)  # §1.3, §1.4: refused
+CONTRACT_TOPICS = (TRANSITIONS_TOPIC, FRAMES_TOPIC, *GENERATED_TOPICS)  # all other channels are copied
 
 
 @dataclass
@@ -44,33 +53,72 @@ class Args:
     seed: int = arg(0, "seeds the draw of --ground-truth-share")
 
 
-def read_records(path) -> tuple[dict[str, dict[str, str]], list[tuple[Message, ctdg_pb2.Transition]]]:
-    """The file's metadata records by name and its observed messages with their transitions.
-    Refused: files holding anything a subset could not carry over faithfully (generated
-    transitions, whose sources may be cut, other channels, attachments)."""
-    metadata, observed, topics = {}, [], {}
+@dataclass
+class Source:
+    """What a subset takes from its source file."""
+
+    metadata: dict[str, dict[str, str]]  # metadata records by name, the first of each name
+    observed: list[tuple[Message, ctdg_pb2.Transition]]  # /ctdg/transitions, in index order
+    frames: dict[int, tuple[int, bytes]]  # /ctdg/frames: frame id -> (log_time, PNG)
+    schemas: list[Schema]  # to copy: the other channels' and those of no channel, in file order
+    channels: list[Channel]  # to copy: those outside the contract, in file order
+    messages: list[Message]  # theirs, by log_time (file order among equal times)
+    attachments: list[Attachment]
+
+
+def read_records(path) -> Source:
+    """The file's metadata records by name, its observed messages with their transitions, its
+    frames and what it holds outside the contract, to be copied through untouched (§1): the
+    other channels, their schemas and messages, schemas no channel uses, attachments.
+    Refused: files holding generated experience (/ctdg/counterfactuals,
+    /ctdg/counterfactual_frames), which a subset could not carry over faithfully: their sources
+    may be cut."""
+    metadata, observed, frames, messages, attachments = {}, [], {}, [], []
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
     with open(path, "rb") as f:
-        for record in StreamReader(f).records:
+        for record in mcap_records(path, f):
             if isinstance(record, Metadata):
                 metadata.setdefault(record.name, dict(record.metadata))
+            elif isinstance(record, Schema):
+                schemas.setdefault(record.id, record)  # the summary section (and chunks) may repeat them
             elif isinstance(record, Channel):
-                topics[record.id] = record.topic
+                channels.setdefault(record.id, record)
             elif isinstance(record, Attachment):
-                raise ValueError(f"{path} has attachment {record.name!r}; subset copies observed datasets only")
+                attachments.append(record)
             elif isinstance(record, Message):
-                if topics.get(record.channel_id) != TRANSITIONS_TOPIC:
-                    raise ValueError(f"{path} has messages on {topics.get(record.channel_id)!r}; subset copies "
-                                     f"datasets holding {TRANSITIONS_TOPIC} alone (subset first, then augment)")
-                observed.append((record, ctdg_pb2.Transition.FromString(record.data)))
+                if record.channel_id not in channels:
+                    raise ValueError(f"{path}: a message on channel {record.channel_id}, which the file does "
+                                     f"not declare")
+                topic = channels[record.channel_id].topic
+                if topic in GENERATED_TOPICS:
+                    raise ValueError(f"{path} has messages on {topic!r}: generated experience, whose sources a "
+                                     f"subset may cut (subset first, then augment)")
+                if topic == TRANSITIONS_TOPIC:
+                    observed.append((record, ctdg_pb2.Transition.FromString(record.data)))
+                elif topic == FRAMES_TOPIC:
+                    image = CompressedImage.FromString(record.data)
+                    if not image.frame_id.isdigit() or int(image.frame_id) in frames:
+                        raise ValueError(f"{path}: {FRAMES_TOPIC} has a frame whose frame_id {image.frame_id!r} "
+                                         f"is not a new decimal id")
+                    frames[int(image.frame_id)] = (record.log_time, image.data)
+                else:
+                    messages.append(record)
     if METADATA_NAME not in metadata:
         raise ValueError(f"{path}: no `{METADATA_NAME}` metadata record")
-    if metadata[METADATA_NAME].get("format_version") != FORMAT_VERSION:
-        raise ValueError(f"{path}: dataset format_version {metadata[METADATA_NAME].get('format_version')!r}, "
-                         f"this tool writes version {FORMAT_VERSION}")
+    check_metadata(path, metadata[METADATA_NAME])
     observed.sort(key=lambda m: m[1].index)
     if [t.index for _, t in observed] != list(range(len(observed))):
         raise ValueError(f"{path}: transition indices are not dense from 0")
-    return metadata, observed
+    others = [c for c in channels.values() if c.topic not in CONTRACT_TOPICS]
+    unknown = [c.topic for c in others if c.schema_id and c.schema_id not in schemas]
+    if unknown:
+        raise ValueError(f"{path}: channel {unknown[0]!r} names a schema the file does not hold")
+    # the contract channels' schemas are the writer's own; any other schema is copied
+    replaced = {c.schema_id for c in channels.values() if c.topic in CONTRACT_TOPICS} - {c.schema_id for c in others}
+    messages.sort(key=lambda m: m.log_time)  # stable: file order among equal times
+    return Source(metadata, observed, frames, [s for i, s in schemas.items() if i not in replaced], others,
+                  messages, attachments)
 
 
 def oracle_transition(index: int, source: ctdg_pb2.Transition, outcome: ctdg_pb2.Outcome) -> ctdg_pb2.Transition:
@@ -85,7 +133,8 @@ def oracle_transition(index: int, source: ctdg_pb2.Transition, outcome: ctdg_pb2
 
 
 def main(args: Args) -> None:
-    metadata, observed = read_records(args.data)
+    source = read_records(args.data)
+    observed = source.observed
     if not 1 <= args.transitions <= len(observed):
         raise ValueError(f"--transitions {args.transitions}: {args.data} has {len(observed)} observed transitions")
     kept = observed[:args.transitions]
@@ -97,24 +146,48 @@ def main(args: Args) -> None:
     with_truth = np.zeros(len(kept), bool)
     drawn = np.random.default_rng(args.seed).permutation(len(kept))
     with_truth[drawn[:round(args.ground_truth_share * len(kept))]] = True
-    dataset = {k: v for k, v in metadata[METADATA_NAME].items() if k != "format_version"}
-    generated = 0
+    dataset = {k: v for k, v in source.metadata[METADATA_NAME].items() if k != "format_version"}
+    image = dataset["state_kind"] == "image"
+    generated, copied, written_frames = 0, 0, set()
     with DatasetWriter(args.out, dataset) as writer:
-        for name, record in metadata.items():
+        for name, record in source.metadata.items():
             if name != METADATA_NAME:
                 writer.add_metadata(name, record)
         writer.add_metadata("ctdg.subset", {
             "tool": "ctdg_train.subset", "transitions": str(len(kept)), "of": str(len(observed)),
             "ground_truth_share": f"{args.ground_truth_share:g}",
             "transitions_with_ground_truth": str(int(with_truth.sum())), "seed": str(args.seed)})
+        # what lies outside the contract goes through untouched (§1), under this file's ids
+        for attachment in source.attachments:
+            writer.copy_attachment(attachment)
+        schema_ids = {0: 0} | {s.id: writer.copy_schema(s) for s in source.schemas}  # 0: no schema
+        channel_ids = {c.id: writer.copy_channel(c, schema_ids[c.schema_id]) for c in source.channels}
         for (message, transition), truth in zip(kept, with_truth):
             if not truth:
                 transition.ClearField("counterfactuals")
+            # the other channels' messages in time order: those up to this transition go before it
+            while copied < len(source.messages) and source.messages[copied].log_time <= message.log_time:
+                other = source.messages[copied]
+                writer.copy_message(channel_ids[other.channel_id], other)
+                copied += 1
+            if image:  # the frames it names, each before the first transition naming it (§1.3)
+                for frame in [*transition.state_frames, transition.next_frame_id,
+                              *(o.next_frame_id for o in transition.counterfactuals)]:
+                    if frame in written_frames:
+                        continue
+                    if frame not in source.frames:
+                        raise ValueError(f"{args.data}: transition {transition.index} names frame {frame}, "
+                                         f"which the file does not hold")
+                    log_time, png = source.frames[frame]
+                    writer.write_frame(frame, png, log_time)
+                    written_frames.add(frame)
             writer.write(transition, log_time=message.log_time)
             if args.oracle:
                 for outcome in transition.counterfactuals:
                     writer.write_counterfactual(oracle_transition(generated, transition, outcome), message.log_time)
                     generated += 1
+        for other in source.messages[copied:]:  # those past the last kept transition
+            writer.copy_message(channel_ids[other.channel_id], other)
         if args.oracle:
             # the fields of ctdg-infer augment's record (contract §1.4); nothing here is random
             writer.add_metadata("ctdg.augmentation", {
@@ -123,4 +196,6 @@ def main(args: Args) -> None:
                 "observed": str(len(kept)), "counterfactuals": str(generated),
                 "tool": f"ctdg_train.subset {importlib.metadata.version('ctdg_train')}"})
     print(f"wrote {args.out}: the first {len(kept)} of {len(observed)} observed transitions"
-          + (f" and their {generated} recorded ground-truth counterfactuals" if args.oracle else ""))
+          + (f" and their {generated} recorded ground-truth counterfactuals" if args.oracle else "")
+          + (f", {len(written_frames)} frames" if image else "")
+          + (f", {len(source.messages)} messages on {len(source.channels)} other channels" if source.channels else ""))

@@ -128,3 +128,80 @@ def test_writer_creates_the_output_folder(tmp_path):
         for t in transitions(3):
             w.write(t)
     assert len(read_dataset(path)) == 3
+
+
+def write_foreign(path, msgs, meta=None, **options):
+    """`msgs` and a `ctdg.dataset` record (`meta`, default META) by the plain mcap writer."""
+    with open(path, "wb") as f:
+        w = Writer(f, **options)
+        w.start()
+        w.add_metadata("ctdg.dataset", {"format_version": "1", **META} if meta is None else meta)
+        ch = w.register_channel("/ctdg/transitions", "protobuf", w.register_schema("ctdg.Transition", "protobuf", schema_data()))
+        for m in msgs:
+            w.add_message(ch, log_time=m.index, publish_time=m.index, data=m.SerializeToString())
+        w.finish()
+
+
+@pytest.mark.parametrize("key, value, message", [
+    ("state_kind", "numerical", "`state_kind` = 'numerical' is neither `numeric` nor `image`"),
+    ("state_dim", None, r"lacks \['state_dim'\]"),
+    ("stack_len", "two", "`stack_len` = 'two' is not a positive integer"),
+    ("state_dim", "0", "`state_dim` = '0' is not a positive integer"),
+    ("action_space", "discrete:0", "action_space 'discrete:0' is neither"),
+    ("action_space", "box:2:1:-1", "LOW < HIGH"),
+])
+def test_refuses_metadata_that_does_not_shape_the_arrays(tmp_path, key, value, message):
+    """As ctdg-infer's contract module refuses it, by the key, the value and the file."""
+    meta = {"format_version": "1", **META, key: value}
+    write_foreign(tmp_path / "m.mcap", transitions(3), {k: v for k, v in meta.items() if v is not None})
+    with pytest.raises(ValueError, match=f"m.mcap: .*{message}"):
+        read_dataset(tmp_path / "m.mcap")
+
+
+def test_refuses_an_image_shape_that_is_not_a_png_s(tmp_path):
+    meta = {k: v for k, v in META.items() if k != "state_dim"}
+    write_foreign(tmp_path / "i.mcap", [], {"format_version": "1", **meta, "state_kind": "image", "image_shape": "5,8,8"})
+    with pytest.raises(ValueError, match="`image_shape` = '5,8,8' is not `C,H,W` with 1 to 4 channels"):
+        read_dataset(tmp_path / "i.mcap")
+
+
+@pytest.mark.parametrize("field, row", [("state", 2), ("reward", 4), ("noise", 5), ("counterfactuals", 6)])
+def test_refuses_a_non_finite_value_naming_the_transition(tmp_path, field, row):
+    """Training would take a NaN in silently; the reader names where it is."""
+    msgs = transitions(7)
+    m = msgs[row]
+    if field == "state":
+        m.state[3] = float("nan")
+    elif field == "reward":
+        m.reward = float("inf")
+    elif field == "noise":
+        m.noise[0] = float("-inf")
+    else:
+        m.counterfactuals[0].reward = float("nan")
+    write_foreign(tmp_path / "n.mcap", msgs)
+    named = (f"the recorded counterfactual of observed transition {row}: `reward`" if field == "counterfactuals"
+             else f"observed transition {row}: `{field}`")
+    with pytest.raises(ValueError, match=f"n.mcap: {named} holds the non-finite value"):
+        read_dataset(tmp_path / "n.mcap")
+
+
+def test_refuses_a_truncated_or_damaged_file_by_name(tmp_path):
+    path = tmp_path / "d.mcap"
+    write_foreign(path, transitions(7), compression=CompressionType.NONE)
+    data = path.read_bytes()
+    for cut in (20, len(data) // 2, len(data) - 10):
+        (tmp_path / "cut.mcap").write_bytes(data[:cut])
+        with pytest.raises(ValueError, match="cut.mcap: truncated or damaged MCAP"):
+            read_dataset(tmp_path / "cut.mcap")
+    # One bit of a state flipped inside the uncompressed chunk: its CRC no longer matches.
+    state = np.asarray(transitions(7)[3].state, np.float32).tobytes()
+    at = data.index(state) + 1
+    (tmp_path / "flip.mcap").write_bytes(data[:at] + bytes([data[at] ^ 0x40]) + data[at + 1:])
+    with pytest.raises(ValueError, match="flip.mcap: truncated or damaged MCAP .*crc"):
+        read_dataset(tmp_path / "flip.mcap")
+
+
+def test_reads_an_empty_dataset(tmp_path):
+    write_foreign(tmp_path / "e.mcap", [])
+    ds = read_dataset(tmp_path / "e.mcap")
+    assert len(ds) == 0 and ds.state.shape == (0, 2, 3)

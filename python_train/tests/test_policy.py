@@ -271,3 +271,28 @@ def test_export_allows_a_policy_torchs_own_rounding_and_no_more():
     bias.CopyFrom(onnx.numpy_helper.from_array(shifted, bias.name))
     with pytest.raises(RuntimeError, match="torch's own float32 rounding"):
         export.check_parity(graph, proto)
+
+
+def test_export_refuses_a_graph_or_a_checkpoint_that_gives_nan():
+    """A NaN compares false with any tolerance, so parity must refuse it outright: a graph whose
+    output bias is NaN, and a checkpoint whose own output is NaN (a diverged training)."""
+    torch.manual_seed(0)
+    actor = td3.Actor(1, 6, 2, -1.0, 1.0)
+
+    def states(batch, rng):
+        return {"state": rng.standard_normal((batch, 1, 6)).astype(np.float32)}
+
+    graph = export.Graph(export.FoldedActor(actor), actor, ("state",), ("action",), states(64, np.random.default_rng(1)),
+                         states, {}, export.POLICY_ATOL)
+    proto = export.to_onnx(graph, 18)
+    export.check_parity(graph, proto)
+    broken = copy.deepcopy(proto)
+    bias = next(t for t in broken.graph.initializer if list(t.dims) == [2])  # the head's
+    bias.CopyFrom(onnx.numpy_helper.from_array(np.array([np.nan, 0], np.float32), bias.name))
+    with pytest.raises(RuntimeError, match="action: non-finite values from onnxruntime at batch 1"):
+        export.check_parity(graph, broken)
+    with torch.no_grad():
+        actor.head.bias[0] = float("nan")
+    diverged = dataclasses.replace(graph, module=export.FoldedActor(actor))
+    with pytest.raises(RuntimeError, match="non-finite values from onnxruntime and torch"):
+        export.check_parity(diverged, export.to_onnx(diverged, 18))

@@ -1,16 +1,19 @@
-"""`subset`: the first N observed transitions, records whole; `--oracle`: with the recorded
-ground-truth counterfactuals on `/ctdg/counterfactuals`, read from the records and nothing else."""
+"""`subset`: the first N observed transitions, records whole, the frames they name and everything
+outside the contract copied through; `--oracle`: with the recorded ground-truth counterfactuals on
+`/ctdg/counterfactuals`, read from the records and nothing else."""
 
+import json
 import subprocess
 
 import numpy as np
 import pytest
 from mcap.reader import make_reader
+from mcap.writer import Writer
 from mcap_protobuf.decoder import DecoderFactory
 
-from ctdg_train import ctdg_pb2
+from ctdg_train import ctdg_pb2, frames
 from ctdg_train.__main__ import main as cli
-from ctdg_train.dataset import DatasetWriter, read_dataset
+from ctdg_train.dataset import DatasetWriter, read_dataset, schema_data
 from ctdg_train.offline import load_experience
 from conftest import REPO, ctdg_infer
 
@@ -27,6 +30,12 @@ def decoded(path):
 def metadata(path):
     with open(path, "rb") as f:
         return {m.name: dict(m.metadata) for m in make_reader(f).iter_metadata()}
+
+
+def raw_messages(path):
+    """(topic, message record) of every message, in file order."""
+    with open(path, "rb") as f:
+        return [(c.topic, m) for _, c, m in make_reader(f).iter_messages(log_time_order=False)]
 
 
 def made_up_ground_truth(ds, path):
@@ -140,6 +149,102 @@ def test_a_ground_truth_share_keeps_it_for_that_share_of_transitions(read, datas
              "--oracle", "--out", str(tmp_path / "d.mcap")])
 
 
+def test_subset_copies_what_lies_outside_the_contract_through(dataset_path, tmp_path):
+    """Contract §1: a file by a third party's plain MCAP writer, with a channel of its own schema,
+    one with no schema, a schema no channel uses and an attachment; the subset holds them all as
+    they were, its channels' messages among the kept transitions in time order."""
+    transitions = [m for topic, m in raw_messages(dataset_path) if topic == "/ctdg/transitions"][:20]
+    assert [m.log_time for m in transitions] == [(i + 1) * 200_000_000 for i in range(20)]
+    source, out = tmp_path / "third-party.mcap", tmp_path / "subset.mcap"
+    with open(source, "wb") as f:
+        w = Writer(f)
+        w.start(profile="", library="a third party")
+        w.add_metadata("ctdg.dataset", metadata(dataset_path)["ctdg.dataset"])
+        pose = w.register_schema("example.Pose", "jsonschema", b'{"type": "object"}')
+        w.register_schema("example.Unused", "jsonschema", b'{"type": "array"}')
+        channel = w.register_channel("/ctdg/transitions", "protobuf",
+                                     w.register_schema("ctdg.Transition", "protobuf", schema_data()))
+        poses = w.register_channel("/robot/pose", "json", pose, {"frame": "base"})
+        log = w.register_channel("/log", "json", 0)
+        w.add_attachment(create_time=5, log_time=6, name="calibration.yaml", media_type="application/yaml",
+                         data=b"k: 1\n")
+        # in file order, not time order; the kept transitions are 0..9, at 0.2 s .. 2 s
+        for k, (c, t) in enumerate([(log, 3_000_000_000), (poses, 500_000_000), (log, 500_000_000),
+                                    (poses, 200_000_000), (poses, 0), (log, 2_000_000_000),
+                                    (poses, 2_000_000_001)]):
+            w.add_message(c, log_time=t, publish_time=t + 7, sequence=100 + k, data=json.dumps({"k": k}).encode())
+        for m in transitions:
+            w.add_message(channel, log_time=m.log_time, publish_time=m.publish_time, sequence=m.sequence, data=m.data)
+        w.finish()
+    cli(["subset", "--data", str(source), "--transitions", "10", "--out", str(out)])
+    written = raw_messages(out)
+    kept = [("/ctdg/transitions", (i + 1) * 200_000_000) for i in range(10)]
+    assert [(topic, m.log_time) for topic, m in written] == [
+        ("/robot/pose", 0), ("/robot/pose", 200_000_000), *kept[:2], ("/robot/pose", 500_000_000),
+        ("/log", 500_000_000), *kept[2:9], ("/log", 2_000_000_000), kept[9], ("/robot/pose", 2_000_000_001),
+        ("/log", 3_000_000_000)]
+    def others(messages):
+        return [(m.log_time, m.publish_time, m.sequence, m.data)
+                for topic, m in messages if topic != "/ctdg/transitions"]
+    assert others(written) == sorted(others(raw_messages(source)), key=lambda m: m[0])  # stable, as written
+    assert [m.data for topic, m in written if topic == "/ctdg/transitions"] == [m.data for m in transitions[:10]]
+    with open(out, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        attachments = [(a.name, a.media_type, a.create_time, a.log_time, a.data) for a in reader.iter_attachments()]
+    channels = {c.topic: c for c in summary.channels.values()}
+    assert (channels["/robot/pose"].message_encoding, channels["/robot/pose"].metadata) == ("json", {"frame": "base"})
+    schema = summary.schemas[channels["/robot/pose"].schema_id]
+    assert (schema.name, schema.encoding, schema.data) == ("example.Pose", "jsonschema", b'{"type": "object"}')
+    assert (channels["/log"].message_encoding, channels["/log"].schema_id) == ("json", 0)
+    assert sorted(s.name for s in summary.schemas.values()) == ["ctdg.Transition", "example.Pose", "example.Unused"]
+    assert attachments == [("calibration.yaml", "application/yaml", 5, 6, b"k: 1\n")]
+    ds = read_dataset(out)
+    assert len(ds) == 10 and ds.metadata == metadata(dataset_path)["ctdg.dataset"]
+
+
+DEMO_IMAGES = REPO / "models/acrobot/demo-images.mcap"
+
+
+def named_frames(t: ctdg_pb2.Transition) -> set[int]:
+    return {*t.state_frames, t.next_frame_id, *(o.next_frame_id for o in t.counterfactuals)}
+
+
+@pytest.mark.parametrize("share", ["1", "0"])
+def test_an_image_subset_keeps_the_frames_its_transitions_name(share, tmp_path):
+    """Contract §1.3: the frames the kept records name, their ground truth's only where it is
+    kept, each before the first transition that names it, as the source holds them."""
+    assert DEMO_IMAGES.exists()
+    out = tmp_path / "images.mcap"
+    cli(["subset", "--data", str(DEMO_IMAGES), "--transitions", "5", "--ground-truth-share", share,
+         "--out", str(out)])
+    source = read_dataset(DEMO_IMAGES, frames=True)
+    times = {int(frames.CompressedImage.FromString(m.data).frame_id): m.log_time
+             for topic, m in raw_messages(DEMO_IMAGES) if topic == "/ctdg/frames"}
+    written, named = [], set()
+    for topic, m in raw_messages(out):
+        if topic == "/ctdg/frames":
+            frame = int(frames.CompressedImage.FromString(m.data).frame_id)
+            assert m.log_time == times[frame]
+            written.append(frame)
+        else:
+            t = ctdg_pb2.Transition.FromString(m.data)
+            assert named_frames(t) <= set(written), f"transition {t.index} comes before a frame it names"
+            named |= named_frames(t)
+    truth = source.cf_next_frame_id[source.cf_source < 5].tolist() if share == "1" else []
+    assert named == {*source.state_frames[:5].ravel().tolist(), *source.next_frame_id[:5].tolist(), *truth}
+    assert sorted(written) == sorted(named)  # those alone, once each
+    assert len(truth) == (10 if share == "1" else 0)
+    subset = read_dataset(out, frames=True)
+    assert len(subset) == 5 and sorted(subset.frames) == sorted(named)
+    for frame in named:
+        np.testing.assert_array_equal(subset.frames[frame], source.frames[frame])
+
+
+IMAGE_METADATA = {"env": "Acrobot-v1", "state_kind": "image", "image_shape": "3,4,4", "stack_len": "1",
+                  "action_space": "discrete:3", "noise": "none", "dt": "0.2"}
+
+
 def test_subset_refuses_what_it_cannot_copy_faithfully(read, dataset_path, tmp_path):
     with pytest.raises(ValueError, match=f"--transitions 5000: .* has {len(read(dataset_path))} observed"):
         cli(["subset", "--data", str(dataset_path), "--transitions", "5000", "--out", str(tmp_path / "a.mcap")])
@@ -156,7 +261,31 @@ def test_subset_refuses_what_it_cannot_copy_faithfully(read, dataset_path, tmp_p
         w.write(ctdg_pb2.Transition(index=0, state=ds.state[0].ravel(), next_frame=ds.next_frame[0]))
     with pytest.raises(ValueError, match="records no ground-truth counterfactuals"):
         cli(["subset", "--data", str(bare), "--transitions", "1", "--oracle", "--out", str(tmp_path / "c.mcap")])
-    assert not any((tmp_path / f"{x}.mcap").exists() for x in "abc")
+    png = frames.encode_png(np.zeros((4, 4, 3), np.uint8))
+    generated_frames = tmp_path / "generated-frames.mcap"
+    with DatasetWriter(generated_frames, IMAGE_METADATA) as w:
+        w.write_frame(0, png, 0)
+        w.write_frame(1, png, 0, generated=True)
+        w.write(ctdg_pb2.Transition(index=0, state_frames=[0], next_frame_id=0))
+    with pytest.raises(ValueError, match="on '/ctdg/counterfactual_frames'.*subset first, then augment"):
+        cli(["subset", "--data", str(generated_frames), "--transitions", "1", "--out", str(tmp_path / "d.mcap")])
+    # a transition naming a frame that is not there (a plain writer checks nothing)
+    holey = tmp_path / "holey.mcap"
+    with open(holey, "wb") as f:
+        w = Writer(f)
+        w.start()
+        w.add_metadata("ctdg.dataset", {"format_version": "1", **IMAGE_METADATA})
+        image = w.register_channel("/ctdg/frames", "protobuf",
+                                   w.register_schema(frames.SCHEMA_NAME, "protobuf", frames.schema_data()))
+        w.add_message(image, log_time=0, publish_time=0, data=frames.compressed_image(0, png, 0).SerializeToString())
+        observed = w.register_channel("/ctdg/transitions", "protobuf",
+                                      w.register_schema("ctdg.Transition", "protobuf", schema_data()))
+        w.add_message(observed, log_time=1, publish_time=1,
+                      data=ctdg_pb2.Transition(index=0, state_frames=[0], next_frame_id=7).SerializeToString())
+        w.finish()
+    with pytest.raises(ValueError, match="transition 0 names frame 7, which the file does not hold"):
+        cli(["subset", "--data", str(holey), "--transitions", "1", "--out", str(tmp_path / "e.mcap")])
+    assert not any((tmp_path / f"{x}.mcap").exists() for x in "abcde")
 
 
 def test_the_writer_keeps_generated_indices_dense_and_after_their_source(tmp_path):
