@@ -2,14 +2,15 @@
 goes to a hidden temporary name beside its destination and is renamed over it, so a run
 killed mid-write keeps the previous file and never leaves half a new one. Also the checkpoint
 layout every training script shares: the model's weights and config, the run's flags, and
-whatever else the script adds; and a run's CSV log read back as columns, for its figures and
-its returns."""
+whatever else the script adds, and the rule that keeps the best validation pass; and a run's
+CSV log read back as columns, for its figures and its returns."""
 
 from __future__ import annotations
 
 import csv
 import dataclasses
 import io
+import math
 import os
 from pathlib import Path
 
@@ -46,6 +47,20 @@ def save(path: Path, model: torch.nn.Module, args, **fields) -> None:
     torch.save({"model": model.state_dict(), "config": model.config, "args": dataclasses.asdict(args), **fields},
                buffer)
     write_atomically(path, buffer.getvalue())
+
+
+def improves(error: float, best: dict | None, key: str) -> bool:
+    """Whether a validation pass's `error` beats the best pass so far (`best[key]`, None before
+    the first): a non-finite error, a diverged run's, never does, so it is never kept."""
+    return math.isfinite(error) and (best is None or error < best[key])
+
+
+def chosen(best: dict | None) -> dict:
+    """The best validation pass, refusing a run that had none with a finite error."""
+    if best is None:
+        raise RuntimeError("no validation pass had a finite error: training diverged (try a lower learning rate); "
+                           "no checkpoint was written")
+    return best
 
 
 def load(path: str | os.PathLike) -> dict:

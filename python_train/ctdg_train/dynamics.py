@@ -188,10 +188,11 @@ def main(args: Args) -> None:
                             mae_s=f"{m['mae_state']:.5f}")
             # Chosen on the observed validation transitions: choosing on the ground truth would
             # give this baseline supervision it is meant to do without.
-            if best is None or m["obs_mae_state"] < best["obs_mae_state"]:
+            if checkpoint.improves(m["obs_mae_state"], best, "obs_mae_state"):
                 best = {**m, "iteration": it}
                 checkpoint.save(out / CHECKPOINT, model, args, dataset_metadata=ds.metadata, val=best,
                                 val_sample=sample)
+    best = checkpoint.chosen(best)
     print(f"best at iteration {best['iteration']}: observed validation MAE state {best['obs_mae_state']:.5f} "
           f"reward {best['obs_mae_reward']:.5f}; counterfactual MAE state {best['mae_state']:.5f}; "
           f"checkpoint {out / CHECKPOINT}, log {log_path}")

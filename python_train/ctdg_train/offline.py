@@ -12,6 +12,7 @@ observation noise (metadata `noise`) and the same stack of N_S frames.
 from __future__ import annotations
 
 import csv
+import hashlib
 import time
 from collections import deque
 from pathlib import Path
@@ -41,11 +42,16 @@ def load_experience(paths) -> tuple[dict[str, str], dict[str, torch.Tensor], dic
     [N, A] (one-hot for discrete spaces), `discrete_action` [N], `reward` [N], `terminated` [N].
     Also the first file's metadata, and how many transitions were observed and generated.
 
+    An augmented file carries its source's observed transitions (D' = copy(D) plus the
+    counterfactuals, Algorithms 1 and 2), so observed transitions that several files share,
+    a dataset and its augmentation, or two augmentations of one dataset, count once.
+
     Only `terminated` stops bootstrapping: a time-limit truncation is not the end of the task.
     The ground-truth counterfactuals on `/ctdg/transitions` (S-CTDG's training data) are not
     used: an agent trained on them would learn from an oracle, not from the data.
     """
     metadata, parts, counts = None, [], {"observed": 0, "generated": 0}
+    holding: dict[str, str] = {}  # digest of a file's observed transitions -> the first file holding them
     for path in paths:
         ds = read_dataset(path)
         if ds.metadata["state_kind"] != "numeric":
@@ -56,7 +62,14 @@ def load_experience(paths) -> tuple[dict[str, str], dict[str, torch.Tensor], dic
         for key in SHARED_KEYS:
             if ds.metadata.get(key) != metadata.get(key):
                 raise ValueError(f"{path} has {key} {ds.metadata.get(key)!r} but {paths[0]} has {metadata.get(key)!r}")
+        digest = observed_digest(ds)
+        shared = digest in holding
+        if shared:
+            print(f"{path}: its observed transitions are those of {holding[digest]}, counted once")
+        holding.setdefault(digest, path)
         for name, t in (("observed", ds), ("generated", ds.generated)):
+            if name == "observed" and shared:
+                continue
             # s_{t+1} is s_t shifted by one frame plus the new frame (contract §1.2)
             next_state = np.concatenate([t.state[:, 1:], t.next_frame[:, None]], axis=1)
             parts.append({"state": t.state, "next_state": next_state, "action": t.action,
@@ -65,6 +78,15 @@ def load_experience(paths) -> tuple[dict[str, str], dict[str, torch.Tensor], dic
     data = {k: torch.from_numpy(np.concatenate([p[k] for p in parts])) for k in parts[0]}
     data["terminated"] = data["terminated"].float()
     return metadata, data, counts
+
+
+def observed_digest(ds) -> str:
+    """SHA-256 of a dataset's observed transitions, field by field."""
+    h = hashlib.sha256()
+    for field in ("index", "episode", "step", "state", "next_frame", "discrete_action", "action", "reward",
+                  "terminated", "truncated"):
+        h.update(np.ascontiguousarray(getattr(ds, field)).tobytes())
+    return h.hexdigest()
 
 
 def eval_episodes_for(env_id: str) -> int:

@@ -255,9 +255,12 @@ class Outcomes:
 def split_by_episode(ds: Dataset, val_fraction: float, rng: np.random.Generator):
     """Whole episodes go to validation until they hold `val_fraction` of the transitions, so no
     validation frame has a training neighbour that shares its noise draws."""
+    if not 0 < val_fraction < 1:
+        raise ValueError(f"--val-fraction {val_fraction}: a share in (0, 1); validation picks the checkpoint "
+                         f"and reports the run")
     episodes = rng.permutation(np.unique(ds.episode))
     sizes = np.array([(ds.episode == e).sum() for e in episodes])
-    n_val = int(np.searchsorted(np.cumsum(sizes), val_fraction * len(ds)) + 1) if val_fraction > 0 else 0
+    n_val = int(np.searchsorted(np.cumsum(sizes), val_fraction * len(ds)) + 1)
     val = np.isin(ds.episode, episodes[:n_val])
     if val.all():
         raise ValueError(f"validation would take all {len(episodes)} episodes; lower --val-fraction")
@@ -352,7 +355,7 @@ def main(args: Args) -> None:
             log_file.flush()
             bar.set_postfix(loss=f"{train_loss:.4f}", mae_s=f"{m['mae_state']:.5f}",
                             mae_r=f"{m['mae_reward']:.5f}", copy_s=f"{m['copy_mae_state']:.4f}")
-            if best is None or m["mae_state"] < best["mae_state"]:
+            if checkpoint.improves(m["mae_state"], best, "mae_state"):
                 best, stale = {**m, "iteration": it}, 0
                 checkpoint.save(out / CHECKPOINT, model, args, dataset_metadata=ds.metadata, val=best,
                                 val_sample=sample)
@@ -361,6 +364,7 @@ def main(args: Args) -> None:
                 if args.patience and stale >= args.patience:
                     print(f"validation state MAE has not improved for {stale} passes: stopping at {it}")
                     break
+    best = checkpoint.chosen(best)
     print(f"best at iteration {best['iteration']}: val MAE state {best['mae_state']:.5f} "
           f"reward {best['mae_reward']:.5f}; copy-the-factual MAE state {best['copy_mae_state']:.5f} "
           f"reward {best['copy_mae_reward']:.5f}; checkpoint {out / CHECKPOINT}, log {log_path}")

@@ -291,10 +291,11 @@ def main(args: Args) -> None:
                 "mae_state", "copy_mae_state", "mae_state_fg", "copy_mae_state_fg", "mae_reward", "copy_mae_reward")),
                 f"{time.time() - start:.1f}"])
             log_file.flush()
-            if best is None or m["mae_state_fg"] < best["mae_state_fg"]:
+            if checkpoint.improves(m["mae_state_fg"], best, "mae_state_fg"):
                 best = {**m, "iteration": it}
                 checkpoint.save(out / CHECKPOINT, model, args, dataset_metadata=ds.metadata, val=best,
                                 val_sample=sample)
+    best = checkpoint.chosen(best)
     print(f"best at iteration {best['iteration']}: val pixel MAE {best['mae_state']:.5f} (copy "
           f"{best['copy_mae_state']:.5f}), foreground {best['mae_state_fg']:.5f} (copy {best['copy_mae_state_fg']:.5f}), "
           f"reward {best['mae_reward']:.5f}; checkpoint {out / CHECKPOINT}, log {log_path}")

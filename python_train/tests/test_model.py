@@ -205,3 +205,21 @@ def test_all_pairs_need_as_many_counterfactuals_per_transition(dataset_path, rea
     short = dataclasses.replace(ds, cf_source=ds.cf_source[keep])
     with pytest.raises(ValueError, match="the same number of counterfactuals for every transition; the dataset has 1 to 2"):
         Outcomes(short, np.arange(len(ds)))
+
+
+def test_a_diverged_run_keeps_no_checkpoint(dataset_path, tmp_path):
+    """A non-finite validation error never counts as the best pass (every comparison with NaN
+    is false, so the first pass's NaN used to be kept for good): a run that diverges at once
+    writes no checkpoint and says so; a validation split of nothing is refused outright."""
+    from ctdg_train import checkpoint
+
+    assert checkpoint.improves(1.0, None, "e") and checkpoint.improves(0.5, {"e": 1.0}, "e")
+    assert not checkpoint.improves(float("nan"), None, "e") and not checkpoint.improves(float("inf"), {"e": 1.0}, "e")
+    run = tmp_path / "diverged"
+    with pytest.raises(RuntimeError, match="no validation pass had a finite error: training diverged"):
+        cli(["train", "--data", str(dataset_path), "--out", str(run), "--iterations", "20", "--eval-every", "10",
+             "--lr", "1e12", "--val-fraction", "0.3"])
+    assert not (run / "s_ctdg.pt").exists()
+    with pytest.raises(ValueError, match="--val-fraction 0.0: a share in"):
+        cli(["train", "--data", str(dataset_path), "--out", str(tmp_path / "none"), "--iterations", "20",
+             "--val-fraction", "0"])

@@ -57,16 +57,18 @@ def with_generated(src, dst, rows=5):
     return ds
 
 
-def test_experience_from_several_files_with_generated_transitions(dataset_path, tmp_path):
+def test_experience_from_several_files_with_generated_transitions(dataset_path, tmp_path, capsys):
+    """A dataset and its augmentation: the observed transitions they share count once."""
     ds = with_generated(dataset_path, tmp_path / "augmented.mcap")
     metadata, data, counts = load_experience([str(dataset_path), str(tmp_path / "augmented.mcap")])
     n = len(ds)
-    assert counts == {"observed": 2 * n, "generated": 5} and len(data["state"]) == 2 * n + 5
+    assert counts == {"observed": n, "generated": 5} and len(data["state"]) == n + 5
+    assert "augmented.mcap: its observed transitions are those of" in capsys.readouterr().out
     assert metadata == ds.metadata
     # observed: s_{t+1} is s_t shifted by one frame plus the new frame, the next row's s_t within an episode
     same_episode = np.flatnonzero(ds.episode[1:] == ds.episode[:-1])
     np.testing.assert_array_equal(data["next_state"][same_episode].numpy(), ds.state[same_episode + 1])
-    g = slice(2 * n, 2 * n + 5)  # the generated rows come after their file's observed ones
+    g = slice(n, n + 5)  # the generated rows come after the observed ones
     np.testing.assert_array_equal(data["state"][g].numpy(), ds.state[:5])
     np.testing.assert_array_equal(data["next_state"][g][:, 0].numpy(), ds.state[:5, 1])
     np.testing.assert_array_equal(data["next_state"][g][:, 1].numpy(), 100.0 + np.arange(5)[:, None] * np.ones(6))
