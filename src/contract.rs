@@ -355,11 +355,13 @@ impl Spec {
                 }
             }
         }
-        if let Some(v) = t.state.iter().chain(&t.next_frame).find(|v| !v.is_finite()) {
-            return Err(bad(format!("its state holds the non-finite value {v}")));
+        for (field, values) in [("state", &t.state), ("next_frame", &t.next_frame)] {
+            if let Some(v) = values.iter().find(|v| !v.is_finite()) {
+                return Err(bad(format!("`{field}` holds the non-finite value {v}")));
+            }
         }
         if !t.reward.is_finite() {
-            return Err(bad(format!("its reward is the non-finite value {}", t.reward)));
+            return Err(bad(format!("`reward` is the non-finite value {}", t.reward)));
         }
         match self.action_space {
             ActionSpace::Discrete(n) if t.discrete_action >= n => {

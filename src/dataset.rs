@@ -271,7 +271,8 @@ pub enum Record {
 /// Where a dataset's bytes come from, opened once and read by position for every pass. A
 /// regular file is read in place; anything else (a pipe, `/dev/stdin`) can be read only once,
 /// so it is first copied into an unnamed temporary file, which the system deletes with the
-/// last handle, whatever ends the process.
+/// last handle, whatever ends the process; one that does not start as MCAP does, no further
+/// than its first bytes.
 #[derive(Debug, Clone)]
 pub struct Source {
     path: PathBuf,
@@ -295,8 +296,12 @@ impl Source {
             path: std::env::temp_dir(),
             error: std::io::Error::new(e.kind(), format!("cannot make a temporary file to hold the streamed input: {e}")),
         })?;
-        let len = std::io::copy(&mut file, &mut spool).map_err(Error::io(path))?;
-        Ok(Source::new(path, spool, len))
+        // The magic first: a stream that is no MCAP (`/dev/zero`) is not copied on.
+        let mut magic = [0u8; 8];
+        let read = read_up_to(&mut file, &mut magic).map_err(Error::io(path))?;
+        std::io::Write::write_all(&mut spool, &magic[..read]).map_err(Error::io(std::env::temp_dir()))?;
+        let rest = if magic == mcap::MAGIC { std::io::copy(&mut file, &mut spool).map_err(Error::io(path))? } else { 0 };
+        Ok(Source::new(path, spool, read as u64 + rest))
     }
 
     fn new(path: &Path, file: File, len: u64) -> Source {
@@ -754,6 +759,10 @@ struct Partial {
 /// exist.
 fn resolve(given: &Path, inputs: &[&Path]) -> Result<(PathBuf, Option<fs::Permissions>)> {
     let usage = |why: String| Error::Usage(format!("cannot write {}: {why}", given.display()));
+    // `file_name` would drop the slash, and the write would fail only at the end.
+    if given.as_os_str().as_encoded_bytes().ends_with(b"/") {
+        return Err(usage("a path ending in `/` names a directory; choose a file path".into()));
+    }
     let (destination, replaces) = match fs::metadata(given) {
         Ok(meta) if !meta.is_file() => {
             return Err(usage(format!(
@@ -789,10 +798,11 @@ fn resolve(given: &Path, inputs: &[&Path]) -> Result<(PathBuf, Option<fs::Permis
     Ok((destination, replaces))
 }
 
-/// Refuses a destination that a file could not be written to, as [`OutputFile::create`] and
-/// [`write_whole`] would, so that a command can say so before its work rather than after.
-pub fn check_destination(given: &Path) -> Result<()> {
-    resolve(given, &[]).map(drop)
+/// Refuses a destination that a file could not be written to, or one of `inputs`, as
+/// [`OutputFile::create`] and [`write_whole`] would, so that a command can say so before its
+/// work rather than after.
+pub fn check_destination(given: &Path, inputs: &[&Path]) -> Result<()> {
+    resolve(given, inputs).map(drop)
 }
 
 impl Partial {
@@ -850,9 +860,9 @@ impl Drop for Partial {
 /// Writes `bytes` to `destination` as [`OutputFile`] writes a dataset: under a temporary name,
 /// made durable, then renamed, so that the destination holds the whole file or what it held
 /// before; for a small file such as `bench`'s JSON report.
-pub fn write_whole(destination: &Path, bytes: &[u8]) -> Result<()> {
+pub fn write_whole(destination: &Path, inputs: &[&Path], bytes: &[u8]) -> Result<()> {
     use std::io::Write as _;
-    let (partial, mut file) = Partial::create(destination, &[])?;
+    let (partial, mut file) = Partial::create(destination, inputs)?;
     file.write_all(bytes).map_err(Error::io(destination))?;
     partial.commit(file)
 }
@@ -1076,7 +1086,7 @@ mod tests {
     }
 
     /// A whole file replaces the one a link points to, keeps its permissions and the link, and
-    /// leaves no temporary file; a destination it cannot write is refused before any write.
+    /// leaves no temporary file; a destination it cannot write, or an input, is refused before any write.
     #[test]
     fn a_whole_file_replaces_through_a_link_and_keeps_the_permissions() {
         use std::os::unix::fs::PermissionsExt;
@@ -1085,15 +1095,21 @@ mod tests {
         fs::write(&target, b"old").unwrap();
         fs::set_permissions(&target, fs::Permissions::from_mode(0o640)).unwrap();
         std::os::unix::fs::symlink(&target, &link).unwrap();
-        write_whole(&link, b"new").unwrap();
+        write_whole(&link, &[], b"new").unwrap();
         assert_eq!(fs::read(&target).unwrap(), b"new");
         assert!(fs::symlink_metadata(&link).unwrap().file_type().is_symlink());
         assert_eq!(fs::metadata(&target).unwrap().permissions().mode() & 0o777, 0o640);
         let mut names: Vec<_> = fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
         names.sort();
         assert_eq!(names, ["link.json", "report.json"]);
-        assert!(matches!(check_destination(dir.path()), Err(Error::Usage(why)) if why.contains("is a directory")));
-        assert!(matches!(write_whole(&dir.path().join("no/report.json"), b""), Err(Error::Usage(why)) if why.contains("does not exist")));
+        assert!(matches!(check_destination(dir.path(), &[]), Err(Error::Usage(why)) if why.contains("is a directory")));
+        assert!(matches!(write_whole(&dir.path().join("no/report.json"), &[], b""), Err(Error::Usage(why)) if why.contains("does not exist")));
+        let missing = dir.path().join("report.json/");
+        assert!(matches!(check_destination(&missing, &[]), Err(Error::Usage(why)) if why.contains("ending in `/`")));
+        let input = dir.path().join("model.onnx");
+        fs::write(&input, b"model").unwrap();
+        assert!(matches!(write_whole(&input, &[&input], b"report"), Err(Error::Usage(why)) if why.contains("it is the input")));
+        assert_eq!(fs::read(&input).unwrap(), b"model");
     }
 
     /// A seek back (the mcap writer's, to complete a chunk header) rewrites bytes in place and

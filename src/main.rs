@@ -145,20 +145,21 @@ enum Command {
     /// Evaluate a policy: rollouts in a native environment, or offline on a dataset.
     Eval {
         policy: PathBuf,
-        /// Evaluate offline on this dataset's logged transitions instead of by rollouts.
+        /// Evaluate offline on this dataset's logged transitions instead of by rollouts (the
+        /// rollouts' flags, --env to --noise, do not apply).
         data: Option<PathBuf>,
         /// Native environment: acrobot or diabetes [default: the policy's `ctdg.env`].
-        #[arg(long)]
+        #[arg(long, conflicts_with = "data")]
         env: Option<String>,
-        #[arg(long, default_value_t = 1000, value_parser = within(1u64, 10_000_000))]
+        #[arg(long, default_value_t = 1000, value_parser = within(1u64, 10_000_000), conflicts_with = "data")]
         episodes: u64,
         /// Environments stepped together, the policy batched across them.
-        #[arg(long, default_value_t = 256, value_parser = within(1, MAX_BATCH))]
+        #[arg(long, default_value_t = 256, value_parser = within(1, MAX_BATCH), conflicts_with = "data")]
         parallel: usize,
-        #[arg(long, default_value_t = 0)]
+        #[arg(long, default_value_t = 0, conflicts_with = "data")]
         seed: u64,
         /// Observation noise, `none` or `observation:normal:MEAN:STD` [default: the policy's `ctdg.noise`].
-        #[arg(long, value_parser = |s: &str| s.parse::<Noise>())]
+        #[arg(long, value_parser = |s: &str| s.parse::<Noise>(), conflicts_with = "data")]
         noise: Option<Noise>,
         /// Print JSON instead of text.
         #[arg(long)]
@@ -188,8 +189,28 @@ fn note(line: std::fmt::Arguments) {
     let _ = writeln!(std::io::stderr(), "{line}");
 }
 
+/// Standard output, whose errors name it: a full disk under `> report` is then not taken for
+/// an input's or an output file's.
+struct Stdout(std::io::StdoutLock<'static>);
+
+impl Write for Stdout {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        self.0.write(buf).map_err(Stdout::named)
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.0.flush().map_err(Stdout::named)
+    }
+}
+
+impl Stdout {
+    fn named(e: std::io::Error) -> std::io::Error {
+        std::io::Error::new(e.kind(), format!("standard output: {e}"))
+    }
+}
+
 fn run(cli: Cli) -> Result<()> {
-    let mut out = std::io::stdout().lock();
+    let mut out = Stdout(std::io::stdout().lock());
     match cli.command {
         Command::Augment { model, data, output, factor, seed, batch, frame_cache, backend: flags } => {
             let output = match output {
@@ -224,7 +245,7 @@ fn run(cli: Cli) -> Result<()> {
             let options = engine.options();
             let info = ModelInfo::read(&model)?;
             if let Some(path) = &export_json {
-                dataset::check_destination(path)?;
+                dataset::check_destination(path, &[&model])?;
             }
             let all = matches!(backend, Backends::All);
             let choices = match backend {
@@ -272,7 +293,7 @@ fn run(cli: Cli) -> Result<()> {
                 });
                 let report = serde_json::to_string_pretty(&report)?;
                 if let Some(path) = &export_json {
-                    dataset::write_whole(path, format!("{report}\n").as_bytes())?;
+                    dataset::write_whole(path, &[&model], format!("{report}\n").as_bytes())?;
                 }
                 if json {
                     writeln!(out, "{report}")?;
@@ -363,6 +384,8 @@ fn run(cli: Cli) -> Result<()> {
             }
         }
     }
+    // What is still buffered, so that a failed write is reported rather than lost at exit.
+    out.flush()?;
     Ok(())
 }
 

@@ -336,11 +336,22 @@ impl ModelInfo {
                 .collect()
         };
         let (flops_per_row, random_node) = (flops_per_row(&graph), random_node(&graph));
+        // ONNX's checker refuses a key twice; taking either value would read a contract the
+        // file does not state.
+        let mut metadata = BTreeMap::new();
+        for entry in model.metadata_props {
+            if let Some(first) = metadata.insert(entry.key.clone(), entry.value.clone()) {
+                return Err(bad(format!(
+                    "damaged ONNX model: metadata key `{}` appears twice (`{first}`, `{}`)",
+                    entry.key, entry.value
+                )));
+            }
+        }
         Ok(ModelInfo {
             path: path.to_path_buf(),
             flops_per_row,
             random_node,
-            metadata: model.metadata_props.into_iter().map(|e| (e.key, e.value)).collect(),
+            metadata,
             inputs: tensors(graph.input),
             outputs: tensors(graph.output),
             opset: model

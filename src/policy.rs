@@ -172,6 +172,10 @@ impl Policy {
                 states.len()
             )));
         }
+        // Engines differ on NaN (tract's tanh returns a finite value): none is given one.
+        if let Some(at) = states.iter().position(|v| !v.is_finite()) {
+            return Err(Error::Data(format!("state {} of the call holds the non-finite value {}", at / n, states[at])));
+        }
         self.shape[0] = states.len() / n;
         let engine = if self.shape[0] == 1 {
             &mut self.single

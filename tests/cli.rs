@@ -664,9 +664,10 @@ fn default_output_sits_beside_the_input() {
     assert!(generated.is_empty());
 }
 
-/// A copy of the shipped model with a contract key overridden. Appending a field to a
-/// protobuf message adds an entry: the later `metadata_props` entry wins.
-fn model_with(dir: &Path, key: &str, value: &str) -> PathBuf {
+/// A `metadata_props` entry as it lies in a model's bytes: ModelProto field 14,
+/// length-delimited, a StringStringEntryProto (key 1, value 2). Appending a field to a protobuf
+/// message adds an entry.
+fn metadata_entry(key: &str, value: &str) -> Vec<u8> {
     fn field(tag: u8, bytes: &[u8]) -> Vec<u8> {
         let mut out = vec![tag];
         let mut n = bytes.len();
@@ -678,9 +679,19 @@ fn model_with(dir: &Path, key: &str, value: &str) -> PathBuf {
         out.extend_from_slice(bytes);
         out
     }
-    let entry = [field(0x0a, key.as_bytes()), field(0x12, value.as_bytes())].concat();
+    field(0x72, &[field(0x0a, key.as_bytes()), field(0x12, value.as_bytes())].concat())
+}
+
+/// A copy of the shipped model with a contract key set to `value`: its entry, if any, cut out
+/// of the file's bytes and a new one appended (a key twice is refused).
+fn model_with(dir: &Path, key: &str, value: &str) -> PathBuf {
     let mut bytes = fs::read(repo(MODEL)).unwrap();
-    bytes.extend(field(0x72, &entry)); // ModelProto.metadata_props = 14, length-delimited
+    if let Some(old) = ctdg_infer::onnx::ModelInfo::read(&repo(MODEL)).unwrap().metadata.get(key) {
+        let old = metadata_entry(key, old);
+        let at = bytes.windows(old.len()).position(|w| w == old).expect("the entry is in the file");
+        bytes.drain(at..at + old.len());
+    }
+    bytes.extend(metadata_entry(key, value));
     let path = dir.join(format!("{}.onnx", key.replace('.', "_")));
     fs::write(&path, bytes).unwrap();
     path
@@ -696,6 +707,8 @@ fn refuses_bad_input_before_writing_anything() {
     let actions = model_with(d, "ctdg.action_space", "box:6:-1:1");
     let kind = model_with(d, "ctdg.kind", "policy");
     let version = model_with(d, "ctdg.format_version", "2");
+    let twice = d.join("twice.onnx");
+    fs::write(&twice, [fs::read(repo(MODEL)).unwrap(), metadata_entry("ctdg.kind", "policy")].concat()).unwrap();
     let truncated = d.join("truncated.mcap");
     let demo = fs::read(repo(DEMO)).unwrap();
     fs::write(&truncated, &demo[..demo.len() / 2]).unwrap();
@@ -711,6 +724,7 @@ fn refuses_bad_input_before_writing_anything() {
         (vec![actions.to_str().unwrap(), DEMO], "action_space: model `box:6:-1:1`, dataset `discrete:3`"),
         (vec![kind.to_str().unwrap(), DEMO], "not a counterfactual model"),
         (vec![version.to_str().unwrap(), DEMO], "contract version `2`"),
+        (vec![twice.to_str().unwrap(), DEMO], "metadata key `ctdg.kind` appears twice (`counterfactual`, `policy`)"),
         (vec![MODEL, truncated.to_str().unwrap()], "truncated MCAP"),
         (vec![MODEL, cut_footer.to_str().unwrap()], "truncated MCAP"),
         (vec![MODEL, text_file.to_str().unwrap()], "not an MCAP file"),
@@ -769,7 +783,7 @@ fn non_finite_inputs_are_refused_with_their_index() {
     refused(
         &["augment", MODEL, input.to_str().unwrap(), "-o", out.to_str().unwrap(), "--backend", "tract"],
         // Transition 16's next frame is transition 17's frame.
-        "observed transition 16: its state holds the non-finite value NaN",
+        "observed transition 16: `next_frame` holds the non-finite value NaN",
         dir.path(),
     );
 }
@@ -921,11 +935,19 @@ fn bench_reports_throughput_against_the_peak_and_the_measured_ceiling() {
     // A destination that cannot be written is refused before the runs (30 s each), and
     // leaves nothing.
     std::fs::create_dir(dir.path().join("taken")).unwrap();
-    for (destination, why) in [("no/such/dir/bench.json", "does not exist"), ("taken", "it exists and is a directory")] {
+    let model = dir.path().join("model.onnx");
+    std::fs::copy(repo(MODEL), &model).unwrap();
+    for (destination, why) in [
+        ("no/such/dir/bench.json", "does not exist"),
+        ("taken", "it exists and is a directory"),
+        ("bench.json/", "a path ending in `/` names a directory"),
+        ("model.onnx", "it is the input"),
+    ] {
         let path = dir.path().join(destination);
-        let args = ["bench", MODEL, "--backend", "tract", "--batch", "8", "--seconds", "30", "--export-json", path.to_str().unwrap()];
+        let args = ["bench", model.to_str().unwrap(), "--backend", "tract", "--batch", "8", "--seconds", "30", "--export-json", path.to_str().unwrap()];
         refused(&args, why, dir.path());
     }
+    assert_eq!(std::fs::read(&model).unwrap(), std::fs::read(repo(MODEL)).unwrap());
 }
 
 #[test]
@@ -1169,10 +1191,10 @@ fn eval_offline_refuses_a_transition_outside_the_dataset_spec() {
         }
     });
     let out = dir.path().join("out.mcap");
-    refused(&["eval", D3QN, input.to_str().unwrap()], "observed transition 9: its reward is the non-finite value inf", dir.path());
+    refused(&["eval", D3QN, input.to_str().unwrap()], "observed transition 9: `reward` is the non-finite value inf", dir.path());
     refused(
         &["augment", MODEL, input.to_str().unwrap(), "-o", out.to_str().unwrap(), "--backend", "dense"],
-        "observed transition 9: its reward is the non-finite value inf",
+        "observed transition 9: `reward` is the non-finite value inf",
         dir.path(),
     );
 }
@@ -1209,6 +1231,9 @@ fn eval_refuses_what_it_cannot_run() {
     refused(&["eval", D3QN, "--noise", "observation:laplace:0:1"], "this evaluator adds observation noise only", dir.path());
     refused(&["eval", D3QN, "--noise", "observation:normal:0:-1"], "MEAN and STD must be finite numbers, STD >= 0", dir.path());
     refused(&["eval", D3QN, "--episodes", "0"], "0 is outside 1..=10000000", dir.path());
+    // Offline, the rollouts' flags would be ignored: they are refused.
+    refused(&["eval", D3QN, DEMO, "--episodes", "7"], "the argument '[DATA]' cannot be used with '--episodes <EPISODES>'", dir.path());
+    refused(&["eval", D3QN, DEMO, "--env", "acrobot"], "cannot be used with '--env <ENV>'", dir.path());
 }
 
 #[test]
@@ -1264,6 +1289,40 @@ fn ctdg_with_file_limit(args: &[&str], bytes: u64) -> Output {
 // ---------------------------------------------------------------------------------------------
 // Hostile input: damaged files, hostile arguments, signals. Nothing may panic, abort, allocate
 // beyond what the input can hold, leave a file behind, or alter an input.
+
+/// A stream that does not start as MCAP is refused from its first bytes, not copied whole into
+/// a temporary file first (`/dev/zero` would fill its directory): under a file-size limit of
+/// 1 MiB, a copy would fail on the limit instead.
+#[test]
+fn a_stream_that_is_not_mcap_is_refused_from_its_first_bytes() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("out.mcap");
+    for args in [vec!["inspect", "/dev/zero"], vec!["augment", MODEL, "/dev/zero", "-o", out.to_str().unwrap()]] {
+        let run = ctdg_with_file_limit(&args, 1 << 20);
+        let stderr = text(&run.stderr);
+        assert_eq!(run.status.code(), Some(1), "{stderr}");
+        assert!(stderr.contains("/dev/zero: not"), "{stderr}");
+    }
+    assert_eq!(listing(dir.path()), Vec::<PathBuf>::new());
+}
+
+/// A full standard output is named as such, not taken for the output file's disk: the
+/// output, committed before the summary line, is whole.
+#[test]
+fn a_full_standard_output_is_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("out.mcap");
+    let full = fs::OpenOptions::new().write(true).open("/dev/full").unwrap();
+    let run = Command::new(env!("CARGO_BIN_EXE_ctdg-infer"))
+        .args(["augment", MODEL, DEMO, "-o", out.to_str().unwrap(), "--backend", "dense"])
+        .stdout(full)
+        .output()
+        .unwrap();
+    let stderr = text(&run.stderr);
+    assert_eq!(run.status.code(), Some(1), "{stderr}");
+    assert!(stderr.contains("error: standard output: No space left on device"), "{stderr}");
+    assert_eq!(messages(&out).len(), messages(&repo(DEMO)).len() + 3 * 2000);
+}
 
 /// A finished run of the binary under a memory limit.
 struct Limited {

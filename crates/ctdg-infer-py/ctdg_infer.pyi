@@ -61,7 +61,8 @@ class Counterfactual:
         `next_state` [B, D] (images [B, C, H, W]), `action` and `cf_action` [B, A] (discrete
         actions one-hot). The GIL is released while the engine runs; do not write to the inputs
         from another thread meanwhile. Returns a `Prediction` whose arrays are new, each filled
-        once from the engine's output.
+        once from the engine's output. A non-finite input value is refused (ValueError), and so
+        is a non-finite output (ctdg_infer.Error), naming the row.
         """
     @property
     def metadata(self) -> dict[str, str]:

@@ -170,6 +170,14 @@ def test_generate_refuses_wrong_dtypes_shapes_and_layouts_naming_both():
     for name, bad, error, message in cases:
         with pytest.raises(error, match=message):
             model.generate(**(good | {name: bad}))
+    # Non-finite values: engines differ on NaN, so none is given one, and none comes back.
+    nan = good["next_state"].copy()
+    nan[2, 1] = np.nan
+    with pytest.raises(ValueError, match="next_state: row 2 holds the non-finite value NaN"):
+        model.generate(**(good | {"next_state": nan}))
+    huge = {k: np.full_like(good[k], 3e38) for k in ("state", "next_state")}  # finite, past float32 once scaled
+    with pytest.raises(ctdg_infer.Error, match="the model's cf_next_state for row 0 is the non-finite value"):
+        model.generate(**(good | huge))
 
 
 def test_errors_are_python_exceptions_with_the_library_message(tmp_path):
@@ -330,6 +338,12 @@ def test_policy_acts_as_onnxruntime(name, backend):
     with pytest.raises(ValueError, match=r"state: expected shape \[%d, %d\], got \[1, %d, %d\]" % (
             *policy.state_shape, *policy.state_shape)):
         policy.act(states[:1])
+    # tract's tanh returns a finite value for NaN: no engine is given one.
+    states[3, 0, 0] = np.nan
+    with pytest.raises(ctdg_infer.Error, match="state 3 of the call holds the non-finite value NaN"):
+        policy.act_batch(states)
+    with pytest.raises(ctdg_infer.Error, match="state 0 of the call holds the non-finite value NaN"):
+        policy.act(states[3])
 
 
 @pytest.mark.parametrize("name, flags", [

@@ -25,7 +25,7 @@ use std::{
     borrow::Cow,
     path::{Path, PathBuf},
     process::Command,
-    sync::OnceLock,
+    sync::{Mutex, OnceLock, PoisonError},
 };
 
 use ort::{
@@ -54,19 +54,28 @@ struct Runtime {
     environment: Environment,
 }
 
-static RUNTIME: OnceLock<std::result::Result<Runtime, String>> = OnceLock::new();
+/// Loaded once for the process's life (ONNX Runtime cannot be unloaded).
+static RUNTIME: OnceLock<Runtime> = OnceLock::new();
+/// The last failed load: the library named outright (`None`: the search) and why. It is not
+/// tried again, since the search can start Python; another library may be named.
+static FAILED: Mutex<Option<(Option<PathBuf>, String)>> = Mutex::new(None);
 
 fn failed(why: impl std::fmt::Display) -> Error {
     Error::Backend { backend: "ort", why: why.to_string() }
 }
 
+/// The library named outright, by `--ort-lib` or else `ORT_DYLIB_PATH`, with which named it.
+fn named(options: &BackendOptions) -> Option<(PathBuf, String)> {
+    if let Some(path) = &options.ort_lib {
+        return Some((path.clone(), "--ort-lib".into()));
+    }
+    std::env::var_os("ORT_DYLIB_PATH").filter(|p| !p.is_empty()).map(|p| (PathBuf::from(p), "ORT_DYLIB_PATH".into()))
+}
+
 /// Candidate library paths, most specific first, each with where it came from.
 fn candidates(options: &BackendOptions) -> Vec<(PathBuf, String)> {
-    if let Some(path) = &options.ort_lib {
-        return vec![(path.clone(), "--ort-lib".into())];
-    }
-    if let Some(path) = std::env::var_os("ORT_DYLIB_PATH").filter(|p| !p.is_empty()) {
-        return vec![(PathBuf::from(path), "ORT_DYLIB_PATH".into())];
+    if let Some(named) = named(options) {
+        return vec![named];
     }
     // `onnxruntime` and `onnxruntime-gpu` both install the package folder `onnxruntime`.
     let mut found = wheel_libraries();
@@ -119,24 +128,48 @@ pub fn newest_library(capi: &Path) -> Option<PathBuf> {
 }
 
 fn runtime(options: &BackendOptions) -> Result<&'static Runtime> {
-    let loaded = RUNTIME.get_or_init(|| {
-        let mut tried = Vec::new();
-        for (path, source) in candidates(options) {
-            match ort::init_from(&path) {
-                Ok(builder) => {
-                    let version = library_version(&path);
-                    return match builder.with_name("ctdg-infer").build() {
-                        Ok(environment) => Ok(Runtime { library: path, version, environment }),
-                        Err(e) => Err(format!("ONNX Runtime from {} failed to start: {e}", path.display())),
-                    };
-                }
-                // A library of an API too old names both versions in its message.
-                Err(e) => tried.push(format!("{} ({source}): {e}", path.display())),
+    // Held throughout, so that two threads do not both load a library.
+    let mut failed_before = FAILED.lock().unwrap_or_else(PoisonError::into_inner);
+    if let Some(loaded) = RUNTIME.get() {
+        match named(options) {
+            Some((asked, source)) if !same_file(&asked, &loaded.library) => {
+                return Err(failed(format!(
+                    "ONNX Runtime is loaded from {} in this process already; it cannot load {} ({source}) as well",
+                    loaded.library.display(),
+                    asked.display()
+                )))
             }
+            _ => return Ok(loaded),
         }
-        Err(format!("no usable ONNX Runtime library: {}", tried.join("; ")))
-    });
-    loaded.as_ref().map_err(failed)
+    }
+    let asked = named(options).map(|(path, _)| path);
+    if let Some((_, why)) = failed_before.as_ref().filter(|(before, _)| *before == asked) {
+        return Err(failed(why));
+    }
+    let mut tried = Vec::new();
+    for (path, source) in candidates(options) {
+        match ort::init_from(&path) {
+            Ok(builder) => {
+                let version = library_version(&path);
+                let environment = builder.with_name("ctdg-infer").build().map_err(|e| {
+                    failed(format!("ONNX Runtime from {} failed to start: {e}", path.display()))
+                })?;
+                return Ok(RUNTIME.get_or_init(|| Runtime { library: path, version, environment }));
+            }
+            // A library of an API too old names both versions in its message.
+            Err(e) => tried.push(format!("{} ({source}): {e}", path.display())),
+        }
+    }
+    let why = format!("no usable ONNX Runtime library: {}", tried.join("; "));
+    *failed_before = Some((asked, why.clone()));
+    Err(failed(why))
+}
+
+fn same_file(a: &Path, b: &Path) -> bool {
+    match (std::fs::canonicalize(a), std::fs::canonicalize(b)) {
+        (Ok(a), Ok(b)) => a == b,
+        _ => a == b,
+    }
 }
 
 /// The release, from the versioned file name the wheels ship (`libonnxruntime.so.1.32.0`).
@@ -236,5 +269,27 @@ impl Engine for OrtEngine {
             output.fill(shape.iter().map(|&d| d as usize), data);
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A library that fails to load leaves another to be named and loaded. Once one is
+    /// loaded, a library named otherwise is refused rather than silently not loaded.
+    #[test]
+    fn a_failed_load_leaves_another_library_to_load_and_a_loaded_one_is_not_replaced() {
+        let bad = BackendOptions { ort_lib: Some("/nonexistent/libonnxruntime.so".into()), ..Default::default() };
+        assert!(runtime(&bad).is_err());
+        let loaded = match runtime(&BackendOptions::default()) {
+            Ok(loaded) => loaded,
+            // The test command installs the library and requires it (CTDG_REQUIRE_ORT).
+            Err(e) => return assert!(std::env::var_os("CTDG_REQUIRE_ORT").is_none(), "{e}"),
+        };
+        let same = BackendOptions { ort_lib: Some(loaded.library.clone()), ..Default::default() };
+        assert_eq!(runtime(&same).unwrap().library, loaded.library);
+        let message = runtime(&bad).err().unwrap().to_string();
+        assert!(message.contains("is loaded from") && message.contains("it cannot load /nonexistent/libonnxruntime.so"), "{message}");
     }
 }

@@ -226,7 +226,8 @@ impl Counterfactual {
     /// `next_state` [B, D] (images [B, C, H, W]), `action` and `cf_action` [B, A] (discrete
     /// actions one-hot). The GIL is released while the engine runs; do not write to the inputs
     /// from another thread meanwhile. Returns a `Prediction` whose arrays are new, each filled
-    /// once from the engine's output.
+    /// once from the engine's output. A non-finite input value is refused (ValueError), and so
+    /// is a non-finite output (ctdg_infer.Error), naming the row.
     fn generate(
         &self,
         py: Python<'_>,
@@ -256,6 +257,13 @@ impl Counterfactual {
         let cf_terminated = self.has_terminated.then(|| PyArray1::<f32>::zeros(py, rows, false));
         if rows > 0 {
             let slices = inputs.iter().map(|a| a.as_slice()).collect::<Result<Vec<_>, _>>()?;
+            // As augment holds a dataset's transitions: engines differ on NaN, none is given one.
+            for (name, (values, array)) in ["state", "next_state", "action", "cf_action"].into_iter().zip(slices.iter().zip(&inputs)) {
+                if let Some(at) = values.iter().position(|v| !v.is_finite()) {
+                    let row = at / (values.len() / array.shape()[0]);
+                    return Err(PyValueError::new_err(format!("{name}: row {row} holds the non-finite value {}", values[at])));
+                }
+            }
             let (mut next_out, mut reward_out) = (cf_next_state.readwrite(), cf_reward.readwrite());
             let mut terminated_out = cf_terminated.as_ref().map(|t| t.readwrite());
             let (next_out, reward_out) = (next_out.as_slice_mut()?, reward_out.as_slice_mut()?);
@@ -263,6 +271,20 @@ impl Counterfactual {
             py.detach(|| {
                 let mut model = lock(&self.model);
                 let out = model.predict_rows(rows, slices[0], slices[1], slices[2], slices[3])?;
+                let per_row = out.cf_next_state.len() / rows;
+                if let Some(at) = out.cf_next_state.iter().position(|v| !v.is_finite()) {
+                    return Err(ctdg_infer::Error::Data(format!(
+                        "the model's cf_next_state for row {} is the non-finite value {}",
+                        at / per_row,
+                        out.cf_next_state[at]
+                    )));
+                }
+                if let Some(at) = out.cf_reward.iter().position(|v| !v.is_finite()) {
+                    return Err(ctdg_infer::Error::Data(format!(
+                        "the model's cf_reward for row {at} is the non-finite value {}",
+                        out.cf_reward[at]
+                    )));
+                }
                 next_out.copy_from_slice(out.cf_next_state);
                 reward_out.copy_from_slice(out.cf_reward);
                 if let (Some(to), Some(from)) = (terminated_out, out.cf_terminated) {
