@@ -60,6 +60,7 @@ use crate::{
     onnx::ModelInfo,
     proto,
     rng::Rng,
+    stop::Stop,
 };
 
 /// A dataset and the model to augment it with, opened from their paths, checked against each
@@ -107,13 +108,23 @@ pub struct AugmentOptions {
     /// Image states: the decoded frames kept to assemble stacks ([`FrameCache`]); a transition
     /// may name only frames among the last this many written before it.
     pub frame_cache: usize,
+    /// Checked before each batch: once requested, the run ends with nothing written.
+    pub stop: Stop,
 }
 
 impl AugmentOptions {
     /// The defaults of the command line: factor 4, seed 0, batches of 4096 rows, a cache of
     /// 1024 frames.
     pub fn new(output: PathBuf) -> AugmentOptions {
-        AugmentOptions { output, factor: 4, seed: 0, batch: DEFAULT_BATCH, progress: false, frame_cache: DEFAULT_FRAME_CACHE }
+        AugmentOptions {
+            output,
+            factor: 4,
+            seed: 0,
+            batch: DEFAULT_BATCH,
+            progress: false,
+            frame_cache: DEFAULT_FRAME_CACHE,
+            stop: Stop::default(),
+        }
     }
 
     /// The rows of this job's largest model run on `dataset`: a batch ([`AugmentOptions::rows_per_batch`]),
@@ -965,7 +976,7 @@ pub fn augment(dataset: &Dataset, model: &mut CounterfactualModel, options: &Aug
         let writer_thread = scope.spawn(move || writer.run(done_rx, writer_free));
         let mut model_result = Ok(());
         for slot in &full_rx {
-            let mut slot = match slot {
+            let mut slot = match slot.and_then(|slot| options.stop.check().map(|()| slot)) {
                 Ok(slot) => slot,
                 Err(e) => {
                     model_result = Err(e);

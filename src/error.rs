@@ -54,6 +54,10 @@ pub enum Error {
     #[error("the policy's output `{output}` for state {row} of the call is the non-finite value {value}")]
     NonFiniteAction { output: String, row: usize, value: f32 },
 
+    /// A run ended early on request ([`crate::stop::Stop`]); nothing was written.
+    #[error("stopped on request; nothing was written")]
+    Stopped,
+
     /// Arguments that cannot work together.
     #[error("{0}")]
     Usage(String),

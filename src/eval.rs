@@ -15,7 +15,8 @@
 //! let mut policy = Policy::load("models/acrobot/cql.onnx".as_ref())?;
 //! let noise = policy.spec().noise.clone(); // the contract's `ctdg.noise`, parsed
 //! let mut env = envs::make("acrobot", 256)?;
-//! let report = eval::rollouts(&mut policy, env.as_mut(), &eval::RolloutOptions { episodes: 1000, seed: 0, noise })?;
+//! let options = eval::RolloutOptions { episodes: 1000, seed: 0, noise, stop: Default::default() };
+//! let report = eval::rollouts(&mut policy, env.as_mut(), &options)?;
 //! println!("return {:.1} ± {:.1}", report.mean, report.std);
 //! # Ok::<(), ctdg_infer::Error>(())
 //! ```
@@ -30,6 +31,7 @@ use crate::{
     error::{Error, Result},
     policy::{Algo, FrameStack, Policy},
     proto,
+    stop::Stop,
 };
 
 /// Adds observation noise to a frame before the policy sees it, as its training data had it.
@@ -47,6 +49,8 @@ pub struct RolloutOptions {
     pub episodes: u64,
     pub seed: u64,
     pub noise: Noise,
+    /// Checked before each step of the environments.
+    pub stop: Stop,
 }
 
 /// Returns over the episodes, and the speed of the whole loop.
@@ -123,6 +127,7 @@ pub fn rollouts(policy: &mut Policy, env: &mut dyn VecEnv, options: &RolloutOpti
     let (mut returns, mut env_steps) = (Vec::with_capacity(options.episodes.min(1 << 20) as usize), 0u64);
     let (mut states, mut live, mut actions, mut unused) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     while !live_slots(&slots, &mut live).is_empty() {
+        options.stop.check()?;
         states.clear();
         for &i in &live {
             states.extend_from_slice(slots[i].stack.state());
@@ -200,6 +205,8 @@ pub struct Online {
     pub episodes: u64,
     pub seed: u64,
     pub noise: Option<Noise>,
+    /// Checked before each step of the environments, or each batch of a dataset's states.
+    pub stop: Stop,
 }
 
 /// What [`evaluate`] measured: rollouts, or the logged transitions of a dataset.
@@ -215,20 +222,21 @@ pub enum Evaluation {
 pub fn evaluate(policy: &mut Policy, data: Option<&Path>, online: &Online) -> Result<Evaluation> {
     if let Some(data) = data {
         let dataset = Dataset::open(data)?;
-        return Ok(Evaluation::Offline(offline(policy, &dataset, OFFLINE_BATCH)?));
+        return Ok(Evaluation::Offline(offline(policy, &dataset, OFFLINE_BATCH, &online.stop)?));
     }
     let env = online.env.clone().unwrap_or_else(|| policy.spec().env.clone());
     let noise = online.noise.clone().unwrap_or_else(|| policy.spec().noise.clone());
     let mut envs = envs::make(&env, online.parallel)?;
-    let options = RolloutOptions { episodes: online.episodes, seed: online.seed, noise };
+    let options = RolloutOptions { episodes: online.episodes, seed: online.seed, noise, stop: online.stop.clone() };
     Ok(Evaluation::Online(rollouts(policy, envs.as_mut(), &options)?))
 }
 
 /// States per policy call of the command's [`offline`]: as many as `augment`'s default batch.
 const OFFLINE_BATCH: usize = crate::augment::DEFAULT_BATCH;
 
-/// Evaluates `policy` on every observed transition of `dataset`, in batches of `batch`.
-pub fn offline(policy: &mut Policy, dataset: &Dataset, batch: usize) -> Result<OfflineReport> {
+/// Evaluates `policy` on every observed transition of `dataset`, in batches of `batch`;
+/// `stop` is checked before each.
+pub fn offline(policy: &mut Policy, dataset: &Dataset, batch: usize, stop: &Stop) -> Result<OfflineReport> {
     dataset.spec.check_model(policy.spec())?;
     let algo = policy.algo();
     let width = policy.spec().action_width();
@@ -244,6 +252,7 @@ pub fn offline(policy: &mut Policy, dataset: &Dataset, batch: usize) -> Result<O
         if states.is_empty() {
             return Ok(());
         }
+        stop.check()?;
         let (mut discrete, mut boxed) = (Vec::new(), Vec::new());
         policy.act_batch(states, &mut discrete, &mut boxed).map_err(|e| match e {
             Error::NonFiniteAction { output, row, value } => Error::Data(format!(

@@ -14,7 +14,8 @@
 //! - [`policy`]: exported policies inside controllers, with their frame stack.
 //! - [`envs`]: native ports of the simulators (Acrobot-v1, the diabetes study), batched;
 //!   [`eval`]: policies rolled out in them, or scored on a dataset.
-//! - [`rng`]: the keyed generator behind every random draw.
+//! - [`rng`]: the keyed generator behind every random draw; [`stop`](mod@stop): a request from
+//!   another thread that a long run end early.
 pub mod augment;
 pub mod backend;
 pub mod bench;
@@ -29,6 +30,7 @@ pub mod model;
 pub mod onnx;
 pub mod policy;
 pub mod rng;
+pub mod stop;
 
 /// The contract's protobuf messages, generated from `proto/ctdg.proto` by `tools/proto-gen` and
 /// checked in (`tests/proto.rs` keeps them in step with it).

@@ -221,7 +221,7 @@ fn run(cli: Cli) -> Result<()> {
                 None => default_output(&data),
             };
             let options =
-                AugmentOptions { output, factor, seed, batch, frame_cache, progress: std::io::stderr().is_terminal() };
+                AugmentOptions { output, factor, seed, batch, frame_cache, progress: std::io::stderr().is_terminal(), stop: Default::default() };
             let backend_options = flags.engine.options();
             let mut job = Job::open(&model, &data, flags.backend, &backend_options, &options)?;
             note(format_args!("backend: {}", job.reason));
@@ -334,7 +334,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Eval { policy, data, env, episodes, parallel, seed, noise, json, backend, engine } => {
             let options = EngineFlags { threads: engine.threads.or(Some(1)), ..engine }.options();
             let mut policy = Policy::load_with(&policy, backend, &options)?;
-            let online = eval::Online { env, parallel, episodes, seed, noise };
+            let online = eval::Online { env, parallel, episodes, seed, noise, stop: Default::default() };
             let evaluation = eval::evaluate(&mut policy, data.as_deref(), &online)?;
             if json {
                 writeln!(out, "{}", serde_json::to_string_pretty(&evaluation)?)?;

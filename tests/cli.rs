@@ -1306,6 +1306,28 @@ fn a_stream_that_is_not_mcap_is_refused_from_its_first_bytes() {
     assert_eq!(listing(dir.path()), Vec::<PathBuf>::new());
 }
 
+/// A stop requested from another thread (the Python module's Ctrl-C) ends augment and both
+/// kinds of eval at their next batch, with `Error::Stopped` and nothing written.
+#[test]
+fn a_requested_stop_ends_the_run_and_writes_nothing() {
+    use ctdg_infer::{augment, backend::BackendChoice, eval, policy::Policy, stop::Stop, Error};
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("out.mcap");
+    let stop = Stop::default();
+    stop.request();
+    let options = augment::AugmentOptions { stop: stop.clone(), ..augment::AugmentOptions::new(out.clone()) };
+    let mut job = augment::Job::open(&repo(MODEL), &repo(DEMO), BackendChoice::Dense, &Default::default(), &options).unwrap();
+    assert!(matches!(augment::augment(&job.dataset, &mut job.model, &options), Err(Error::Stopped)));
+    assert_eq!(listing(dir.path()), Vec::<PathBuf>::new());
+    let mut policy = Policy::load(&repo(D3QN)).unwrap();
+    let online = eval::Online { env: None, parallel: 8, episodes: 100, seed: 0, noise: None, stop: stop.clone() };
+    assert!(matches!(eval::evaluate(&mut policy, None, &online), Err(Error::Stopped)));
+    assert!(matches!(eval::evaluate(&mut policy, Some(&repo(DEMO)), &online), Err(Error::Stopped)));
+    // Not requested, the same runs complete.
+    let online = eval::Online { stop: Stop::default(), ..online };
+    assert!(eval::evaluate(&mut policy, None, &online).is_ok());
+}
+
 /// A full standard output is named as such, not taken for the output file's disk: the
 /// output, committed before the summary line, is whole.
 #[test]
@@ -1785,7 +1807,7 @@ fn mutants_of_datasets_never_crash_allocate_beyond_the_file_or_leave_output() {
             let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
                 let _ = inspect::inspect(&input);
                 let dataset = Dataset::open(&input)?;
-                let _ = eval::offline(&mut policy, &dataset, 512);
+                let _ = eval::offline(&mut policy, &dataset, 512, &Default::default());
                 let options = augment::AugmentOptions { factor: 2, ..augment::AugmentOptions::new(output.clone()) };
                 augment::augment(&dataset, &mut generator, &options).map(drop)
             }));

@@ -380,3 +380,23 @@ def test_the_stubs_describe_the_module():
             members = {m.name for m in node.body if isinstance(m, ast.FunctionDef)}
             assert public(members) == public(dir(getattr(ctdg_infer, name))), name
         assert getattr(ctdg_infer, name).__doc__, f"{name} has no docstring"
+
+
+def test_a_long_call_stops_on_ctrl_c_and_writes_nothing(tmp_path):
+    """The GIL is released for the whole run, so Python sees a signal only when the call
+    returns: the module checks for one every 50 ms, stops the run at its next batch and raises
+    KeyboardInterrupt, leaving no output. Each call here would run for a minute or more."""
+    import signal
+
+    calls = [
+        lambda: ctdg_infer.eval(MODELS / "acrobot/cql.onnx", episodes=5_000_000),
+        lambda: ctdg_infer.augment(MODELS / "acrobot/s-ctdg-image.onnx", MODELS / "acrobot/demo-images.mcap",
+                                   tmp_path / "out.mcap", factor=40, batch=1, backend="tract", threads=1),
+    ]
+    for call in calls:
+        started = time.monotonic()
+        threading.Timer(0.3, os.kill, (os.getpid(), signal.SIGINT)).start()
+        with pytest.raises(KeyboardInterrupt):
+            call()
+        assert time.monotonic() - started < 5
+    assert list(tmp_path.iterdir()) == []

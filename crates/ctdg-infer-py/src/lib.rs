@@ -19,6 +19,7 @@ use std::{
     collections::BTreeMap,
     path::PathBuf,
     sync::{Mutex, MutexGuard, PoisonError},
+    time::Duration,
 };
 
 use ctdg_infer::{
@@ -30,6 +31,7 @@ use ctdg_infer::{
     model::CounterfactualModel,
     onnx::ModelInfo,
     policy::{self, Action},
+    stop::Stop,
 };
 use numpy::{
     PyArray1, PyArrayDescrMethods, PyArrayDyn, PyArrayMethods, PyReadonlyArrayDyn, PyUntypedArray,
@@ -62,6 +64,38 @@ fn raise(e: ctdg_infer::Error) -> PyErr {
         ctdg_infer::Error::Usage(_) => PyValueError::new_err(message),
         _ => Error::new_err(message),
     }
+}
+
+/// Runs `work` on a thread of its own while this one waits without the GIL, taking it every
+/// 50 ms to check for a signal's exception (Ctrl-C: KeyboardInterrupt), which a run holding no
+/// GIL could not see: then `stop` is requested, `work` ends at its next batch with nothing
+/// written, and the exception is raised.
+fn interruptible<T: Send>(py: Python<'_>, stop: &Stop, work: impl FnOnce() -> ctdg_infer::Result<T> + Send) -> PyResult<T> {
+    std::thread::scope(|scope| {
+        let waiting = std::thread::current();
+        let worker = scope.spawn(move || {
+            let result = work();
+            waiting.unpark();
+            result
+        });
+        let mut interrupt = None;
+        while !worker.is_finished() {
+            // Woken by the worker's end, or after 50 ms (or spuriously) to look again.
+            py.detach(|| std::thread::park_timeout(Duration::from_millis(50)));
+            if interrupt.is_none() {
+                if let Err(e) = py.check_signals() {
+                    // The run ends at its next batch; the exception is raised once it has.
+                    stop.request();
+                    interrupt = Some(e);
+                }
+            }
+        }
+        let result = worker.join().unwrap_or_else(|panic| std::panic::resume_unwind(panic));
+        match interrupt {
+            Some(e) => Err(e),
+            None => result.map_err(raise),
+        }
+    })
 }
 
 /// A report (serde) as the dict the command line's `--json` prints.
@@ -340,7 +374,8 @@ const _: () = assert!(DEFAULT_FRAME_CACHE == 1024 && DEFAULT_BATCH == 4096);
 /// with the same options (thesis Algorithm 2): `factor - 1` counterfactual transitions per
 /// observed one, drawn by `seed`; the output is byte-identical to the command line's for the same
 /// arguments. The GIL is released for the whole run, so several threads augment at once (give
-/// each `threads=1` to keep them off each other's cores). `dst` appears only when complete.
+/// each `threads=1` to keep them off each other's cores). `dst` appears only when complete;
+/// Ctrl-C (KeyboardInterrupt) stops the run at its next batch, and nothing is written.
 ///
 /// `model` is an ONNX file's path, opened for this call on `backend` (with `threads`, `ort_lib`),
 /// or a `Counterfactual` opened already, which many calls share (a worker augmenting many files
@@ -368,7 +403,8 @@ fn augment<'py>(
     ort_lib: Option<PathBuf>,
     progress: bool,
 ) -> PyResult<Bound<'py, PyAny>> {
-    let options = AugmentOptions { output: dst, factor, seed, batch, frame_cache, progress };
+    let stop = Stop::default();
+    let options = AugmentOptions { output: dst, factor, seed, batch, frame_cache, progress, stop: stop.clone() };
     if let Ok(opened) = model.cast::<Counterfactual>() {
         if backend != "auto" || threads.is_some() || ort_lib.is_some() {
             return Err(PyValueError::new_err(format!(
@@ -378,24 +414,20 @@ fn augment<'py>(
             )));
         }
         let opened = opened.get();
-        let done = py
-            .detach(|| {
-                let dataset = Dataset::open(&src)?;
-                ctdg_infer::augment::augment(&dataset, &mut lock(&opened.model), &options)
-            })
-            .map_err(raise)?;
+        let done = interruptible(py, &stop, || {
+            let dataset = Dataset::open(&src)?;
+            ctdg_infer::augment::augment(&dataset, &mut lock(&opened.model), &options)
+        })?;
         let done = report(py, &done)?;
         done.set_item("backend_reason", &opened.reason)?;
         return Ok(done);
     }
     let model: PathBuf = model.extract()?;
     let (choice, backend_options) = backend_flags(py, backend, ort_lib, threads)?;
-    let (done, reason) = py
-        .detach(|| {
-            let mut job = Job::open(&model, &src, choice, &backend_options, &options)?;
-            Ok((ctdg_infer::augment::augment(&job.dataset, &mut job.model, &options)?, job.reason))
-        })
-        .map_err(raise)?;
+    let (done, reason) = interruptible(py, &stop, || {
+        let mut job = Job::open(&model, &src, choice, &backend_options, &options)?;
+        Ok((ctdg_infer::augment::augment(&job.dataset, &mut job.model, &options)?, job.reason))
+    })?;
     let done = report(py, &done)?;
     done.set_item("backend_reason", reason)?;
     Ok(done)
@@ -542,7 +574,8 @@ impl Policy {
 /// observation `noise` (`none` or `observation:normal:MEAN:STD`; default the policy's
 /// `ctdg.noise`); episode k depends only on `seed` and k. Offline (`data`, an MCAP dataset; the
 /// online options are then unused): agreement with the logged actions, mean Q, action
-/// statistics. The GIL is released for the whole run.
+/// statistics. The GIL is released for the whole run; Ctrl-C (KeyboardInterrupt) stops it at its
+/// next batch.
 ///
 /// Returns the dict the command line's `--json` prints.
 #[pyfunction]
@@ -570,13 +603,12 @@ fn evaluate<'py>(
     if parallel > MAX_BATCH {
         return Err(PyValueError::new_err(format!("parallel={parallel}: at most {MAX_BATCH} environments at once")));
     }
-    let online = eval::Online { env, parallel, episodes, seed, noise };
-    let done = py
-        .detach(|| {
-            let mut policy = policy::Policy::load_with(&policy, choice, &options)?;
-            eval::evaluate(&mut policy, data.as_deref(), &online)
-        })
-        .map_err(raise)?;
+    let stop = Stop::default();
+    let online = eval::Online { env, parallel, episodes, seed, noise, stop: stop.clone() };
+    let done = interruptible(py, &stop, || {
+        let mut policy = policy::Policy::load_with(&policy, choice, &options)?;
+        eval::evaluate(&mut policy, data.as_deref(), &online)
+    })?;
     report(py, &done)
 }
 
