@@ -419,21 +419,24 @@ def read_dataset(path: str | os.PathLike, frames: bool = False) -> Dataset:
             for i in [*m.state_frames, m.next_frame_id, *(o.next_frame_id for o in m.counterfactuals)]:
                 if i not in decoded:
                     raise ValueError(f"{path}: transition {m.index} names frame {i}, which the file does not hold")
-    ds = Dataset(
-        frames=decoded,
-        metadata=metadata,
-        **_transition_fields(observed, metadata),
-        noise=_rows(noise, len(noise[0]) if noise else 0, np.float32, "noise"),
-        cf_source=np.array([row for row, _ in outcomes], dtype=np.int64),
-        cf_discrete_action=np.array([o.discrete_action for _, o in outcomes], dtype=np.int64),
-        cf_action=_action_vectors(kind, a, [o.discrete_action for _, o in outcomes], [o.action for _, o in outcomes]),
-        cf_next_frame=_rows([o.next_frame for _, o in outcomes], d, np.float32, "counterfactual next_frame"),
-        cf_next_frame_id=np.array([o.next_frame_id for _, o in outcomes], dtype=np.uint64),
-        cf_reward=np.array([o.reward for _, o in outcomes], dtype=np.float32),
-        cf_terminated=np.array([o.terminated for _, o in outcomes], dtype=bool),
-        generated=Generated(source_index=source_index, generator=[m.generator for m in generated],
-                            **_transition_fields(generated, metadata)),
-    )
+    try:
+        ds = Dataset(
+            frames=decoded,
+            metadata=metadata,
+            **_transition_fields(observed, metadata),
+            noise=_rows(noise, len(noise[0]) if noise else 0, np.float32, "noise"),
+            cf_source=np.array([row for row, _ in outcomes], dtype=np.int64),
+            cf_discrete_action=np.array([o.discrete_action for _, o in outcomes], dtype=np.int64),
+            cf_action=_action_vectors(kind, a, [o.discrete_action for _, o in outcomes], [o.action for _, o in outcomes]),
+            cf_next_frame=_rows([o.next_frame for _, o in outcomes], d, np.float32, "counterfactual next_frame"),
+            cf_next_frame_id=np.array([o.next_frame_id for _, o in outcomes], dtype=np.uint64),
+            cf_reward=np.array([o.reward for _, o in outcomes], dtype=np.float32),
+            cf_terminated=np.array([o.terminated for _, o in outcomes], dtype=bool),
+            generated=Generated(source_index=source_index, generator=[m.generator for m in generated],
+                                **_transition_fields(generated, metadata)),
+        )
+    except ValueError as e:  # a field of the wrong length, which names the field but not the file
+        raise ValueError(f"{path}: {e}") from None
     _check_finite(path, ds)
     return ds
 

@@ -205,3 +205,11 @@ def test_reads_an_empty_dataset(tmp_path):
     write_foreign(tmp_path / "e.mcap", [])
     ds = read_dataset(tmp_path / "e.mcap")
     assert len(ds) == 0 and ds.state.shape == (0, 2, 3)
+
+
+def test_a_field_of_the_wrong_length_is_refused_naming_the_file(tmp_path):
+    msgs = transitions(3)
+    del msgs[1].state[2:]
+    write_foreign(tmp_path / "short.mcap", msgs)
+    with pytest.raises(ValueError, match=r"short.mcap: `state` has differing lengths \[2, 6\]"):
+        read_dataset(tmp_path / "short.mcap")
