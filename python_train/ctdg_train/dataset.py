@@ -383,8 +383,14 @@ def read_dataset(path: str | os.PathLike, frames: bool = False) -> Dataset:
             elif isinstance(record, Channel) and record.topic in wanted:
                 schema, name = schemas.get(record.schema_id), wanted[record.topic]
                 if record.message_encoding != "protobuf" or schema is None or schema.name != name:
-                    raise ValueError(f"{record.topic} must carry protobuf {name}, found "
+                    raise ValueError(f"{path}: {record.topic} must carry protobuf {name}, found "
                                      f"{record.message_encoding} {schema.name if schema else 'no schema'}")
+                # As ctdg-infer reads it: a second channel's messages would be taken unchecked
+                # by tools that read one (the summary section repeats a channel by its id).
+                other = [i for i, t in topics.items() if t == record.topic and i != record.id]
+                if other:
+                    raise ValueError(f"{path}: two channels (ids {other[0]} and {record.id}) are on {record.topic}; "
+                                     f"a ctdg dataset has one channel per topic (contract §1)")
                 topics[record.id] = record.topic
             elif isinstance(record, Message) and record.channel_id in topics:
                 topic = topics[record.channel_id]

@@ -213,3 +213,17 @@ def test_a_field_of_the_wrong_length_is_refused_naming_the_file(tmp_path):
     write_foreign(tmp_path / "short.mcap", msgs)
     with pytest.raises(ValueError, match=r"short.mcap: `state` has differing lengths \[2, 6\]"):
         read_dataset(tmp_path / "short.mcap")
+
+
+def test_refuses_a_second_channel_on_a_contract_topic(tmp_path):
+    """As ctdg-infer refuses it: tools that read one channel would pass the other's unchecked."""
+    with open(tmp_path / "two.mcap", "wb") as f:
+        w = Writer(f)
+        w.start()
+        w.add_metadata("ctdg.dataset", {"format_version": "1", **META})
+        schema = w.register_schema("ctdg.Transition", "protobuf", schema_data())
+        for m, channel in zip(transitions(2), [w.register_channel("/ctdg/transitions", "protobuf", schema) for _ in range(2)]):
+            w.add_message(channel, log_time=m.index, publish_time=m.index, data=m.SerializeToString())
+        w.finish()
+    with pytest.raises(ValueError, match=r"two.mcap: two channels \(ids 1 and 2\) are on /ctdg/transitions"):
+        read_dataset(tmp_path / "two.mcap")
