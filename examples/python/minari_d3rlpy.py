@@ -28,7 +28,8 @@ from ctdg_train import minari_io
 from ctdg_train.__main__ import main as ctdg_train
 
 parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-parser.add_argument("workdir", type=Path)
+# Absolute: Minari's DataCollector joins a relative MINARI_DATASETS_PATH onto itself.
+parser.add_argument("workdir", type=lambda p: Path(p).resolve())
 parser.add_argument("--episodes", type=int, default=4)
 parser.add_argument("--max-steps", type=int, default=100)
 parser.add_argument("--wre-iterations", type=int, default=200)

@@ -204,12 +204,12 @@ def test_export_refuses_what_minari_cannot_hold_and_leaves_nothing(tmp_path):
 
 def test_worked_example_goes_from_minari_through_wre_ctdg_to_d3rlpy(tmp_path):
     """examples/python/minari_d3rlpy.py at tiny budgets: DataCollector, import, WRe-CTDG, ctdg_infer's
-    augment, export, minari.load_dataset, DiscreteCQL."""
+    augment, export, minari.load_dataset, DiscreteCQL. Its folder is given relative, as in the docs."""
     pytest.importorskip("ctdg_infer", reason="the ctdg_infer module is not installed (scripts/setup.sh full builds it)")
     pytest.importorskip("d3rlpy", reason="d3rlpy is not installed (scripts/setup.sh full installs it)")
-    run = subprocess.run([sys.executable, str(REPO / "examples/python/minari_d3rlpy.py"), str(tmp_path),
+    run = subprocess.run([sys.executable, str(REPO / "examples/python/minari_d3rlpy.py"), tmp_path.name,
                           "--episodes", "2", "--max-steps", "50", "--wre-iterations", "20", "--cql-steps", "20"],
-                         capture_output=True, text=True, timeout=600)
+                         capture_output=True, text=True, timeout=600, cwd=tmp_path.parent)
     assert run.returncode == 0, run.stderr[-4000:]
     lines = run.stdout.splitlines()
     for expected in ("recorded 2 Minari episodes of Acrobot-v1, 100 steps",
