@@ -151,7 +151,7 @@ fn state_dims(state: StateShape, stack_len: usize) -> Vec<usize> {
 }
 
 impl CounterfactualModel {
-    /// Checks kind, framework and the interface's names and shapes against `spec`.
+    /// Checks kind, opset, framework and the interface's names and shapes against `spec`.
     pub fn new(info: ModelInfo, spec: Spec, engine: Box<dyn Engine>) -> Result<CounterfactualModel> {
         let names = CounterfactualModel::check(&info, &spec)?;
         let outputs = names.into_iter().map(Output::named).collect();
@@ -182,6 +182,7 @@ impl CounterfactualModel {
                 )))
             }
         }
+        info.check_opset()?;
         let (frame, state, a) = (frame_dims(spec.state), state_dims(spec.state, spec.stack_len), spec.action_width());
         check_tensor(info, info.input("state"), "input", "state", &state)?;
         check_tensor(info, info.input("next_state"), "input", "next_state", &frame)?;

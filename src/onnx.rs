@@ -298,6 +298,9 @@ fn flops_per_row(graph: &pb::GraphProto) -> u64 {
     total
 }
 
+/// The earliest default-domain opset a contract model may use (§2).
+pub const MIN_OPSET: i64 = 17;
+
 impl ModelInfo {
     pub fn read(path: &Path) -> Result<ModelInfo> {
         let bad = |why: String| Error::Model { path: path.to_path_buf(), why };
@@ -369,6 +372,19 @@ impl ModelInfo {
 
     pub fn get(&self, key: &str) -> Option<&str> {
         self.metadata.get(key).map(String::as_str)
+    }
+
+    /// Refuses a graph of an opset before the contract's 17 (§2): operators changed meaning
+    /// across opsets (`Squeeze`'s axes moved from an attribute to an input at 13), and the
+    /// engines read them as the opsets the contract allows define them.
+    pub fn check_opset(&self) -> Result<()> {
+        match self.opset {
+            Some(version) if version >= MIN_OPSET => Ok(()),
+            version => Err(self.error(format!(
+                "opset {}: the contract's models are opset {MIN_OPSET} or later (§2); export again with a later one",
+                version.map_or("absent".to_string(), |v| v.to_string())
+            ))),
+        }
     }
 
     /// The contract metadata (§2.3) as a [`Spec`].

@@ -99,6 +99,7 @@ impl Policy {
                 info.get("ctdg.kind").map_or("absent".to_string(), |k| format!("`{k}`"))
             )));
         }
+        info.check_opset()?;
         let spec = info.spec()?;
         let Some(dim) = spec.state.numeric_dim() else {
             return Err(bad("image-state policies are not supported by this version of ctdg-infer".into()));

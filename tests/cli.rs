@@ -697,6 +697,18 @@ fn model_with(dir: &Path, key: &str, value: &str) -> PathBuf {
     path
 }
 
+/// A copy of `model` (of opset 18) declaring the default domain's opset `version`:
+/// ModelProto.opset_import = 8, an OperatorSetIdProto with domain "" (1) and version (2).
+fn model_of_opset(dir: &Path, model: &str, version: u8) -> PathBuf {
+    let mut bytes = fs::read(repo(model)).unwrap();
+    let import = [0x42, 0x04, 0x0a, 0x00, 0x10, 18];
+    let at = bytes.windows(import.len()).position(|w| w == import).expect("the opset import is in the file");
+    bytes[at + import.len() - 1] = version;
+    let path = dir.join(format!("opset{version}-{}", Path::new(model).file_name().unwrap().to_str().unwrap()));
+    fs::write(&path, bytes).unwrap();
+    path
+}
+
 #[test]
 fn refuses_bad_input_before_writing_anything() {
     let dir = tempfile::tempdir().unwrap();
@@ -707,6 +719,7 @@ fn refuses_bad_input_before_writing_anything() {
     let actions = model_with(d, "ctdg.action_space", "box:6:-1:1");
     let kind = model_with(d, "ctdg.kind", "policy");
     let version = model_with(d, "ctdg.format_version", "2");
+    let old_opset = model_of_opset(d, MODEL, 9);
     let twice = d.join("twice.onnx");
     fs::write(&twice, [fs::read(repo(MODEL)).unwrap(), metadata_entry("ctdg.kind", "policy")].concat()).unwrap();
     let truncated = d.join("truncated.mcap");
@@ -725,6 +738,7 @@ fn refuses_bad_input_before_writing_anything() {
         (vec![kind.to_str().unwrap(), DEMO], "not a counterfactual model"),
         (vec![version.to_str().unwrap(), DEMO], "contract version `2`"),
         (vec![twice.to_str().unwrap(), DEMO], "metadata key `ctdg.kind` appears twice (`counterfactual`, `policy`)"),
+        (vec![old_opset.to_str().unwrap(), DEMO], "opset 9: the contract's models are opset 17 or later"),
         (vec![MODEL, truncated.to_str().unwrap()], "truncated MCAP"),
         (vec![MODEL, cut_footer.to_str().unwrap()], "truncated MCAP"),
         (vec![MODEL, text_file.to_str().unwrap()], "not an MCAP file"),
@@ -1231,6 +1245,9 @@ fn eval_refuses_what_it_cannot_run() {
     refused(&["eval", D3QN, "--noise", "observation:laplace:0:1"], "this evaluator adds observation noise only", dir.path());
     refused(&["eval", D3QN, "--noise", "observation:normal:0:-1"], "MEAN and STD must be finite numbers, STD >= 0", dir.path());
     refused(&["eval", D3QN, "--episodes", "0"], "0 is outside 1..=10000000", dir.path());
+    let old_opset = model_of_opset(dir.path(), D3QN, 13);
+    refused(&["eval", old_opset.to_str().unwrap(), "--episodes", "1"], "opset 13: the contract's models are opset 17 or later", dir.path());
+    fs::remove_file(&old_opset).unwrap();
     // Offline, the rollouts' flags would be ignored: they are refused.
     refused(&["eval", D3QN, DEMO, "--episodes", "7"], "the argument '[DATA]' cannot be used with '--episodes <EPISODES>'", dir.path());
     refused(&["eval", D3QN, DEMO, "--env", "acrobot"], "cannot be used with '--env <ENV>'", dir.path());
