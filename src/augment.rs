@@ -760,6 +760,11 @@ fn predict(model: &mut CounterfactualModel, slot: &mut Slot) -> Result<NonFinite
         return Ok(NonFinite::default());
     }
     let prediction = model.predict(&slot.batch)?;
+    let mut found = NonFinite { count: 0, first_row: (0..rows).find(|&r| prediction.non_finite_in_row(r) > 0) };
+    if found.first_row.is_some() {
+        // Counted per counterfactual, as they would have been written, shared rows or not.
+        found.count = slot.cf_rows.iter().map(|&r| prediction.non_finite_in_row(r as usize) as u64).sum();
+    }
     let copy = |from: &[f32], to: &mut Vec<f32>| {
         to.clear();
         to.extend_from_slice(from);
@@ -769,17 +774,6 @@ fn predict(model: &mut CounterfactualModel, slot: &mut Slot) -> Result<NonFinite
     match prediction.cf_terminated {
         Some(p) => copy(p, slot.cf_terminated.get_or_insert_with(Vec::new)),
         None => slot.cf_terminated = None,
-    }
-    let d = slot.cf_next_state.len() / rows;
-    let bad = |r: usize| {
-        let terminated = slot.cf_terminated.as_ref().map(|p| &p[r]);
-        let row = slot.cf_next_state[r * d..(r + 1) * d].iter().chain([&slot.cf_reward[r]]).chain(terminated);
-        row.filter(|v| !v.is_finite()).count() as u64
-    };
-    let mut found = NonFinite { count: 0, first_row: (0..rows).find(|&r| bad(r) > 0) };
-    if found.first_row.is_some() {
-        // Counted per counterfactual, as they would have been written, shared rows or not.
-        found.count = slot.cf_rows.iter().map(|&r| bad(r as usize)).sum();
     }
     Ok(found)
 }
@@ -1034,6 +1028,8 @@ pub fn augment(dataset: &Dataset, model: &mut CounterfactualModel, options: &Aug
     .into_iter()
     .map(|(k, v)| (k.to_string(), v))
     .collect();
+    // A stop requested while the last batches were written still leaves nothing.
+    options.stop.check()?;
     output.write_metadata(AUGMENTATION_RECORD, record)?;
     output.commit()?;
     Ok(AugmentReport {

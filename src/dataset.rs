@@ -86,8 +86,6 @@ pub struct Dataset {
     pub transitions_channel: u16,
     /// Observed transitions in the file.
     pub transitions: u64,
-    /// Channel id of `/ctdg/counterfactuals`, if the file is already augmented.
-    pub counterfactuals_channel: Option<u16>,
     /// Channel id of `/ctdg/frames`, the image frames of image states (§1.3).
     pub frames_channel: Option<u16>,
     pub channels: Vec<ChannelSummary>,
@@ -208,7 +206,6 @@ impl Dataset {
             spec,
             transitions_channel: transitions.id,
             transitions: transitions.messages,
-            counterfactuals_channel: find(COUNTERFACTUALS_TOPIC).map(|c| c.id),
             frames_channel: find(FRAMES_TOPIC).map(|c| c.id),
             channels: channels.into_values().collect(),
             schema_ids: schemas.keys().copied().collect(),

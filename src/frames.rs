@@ -252,8 +252,8 @@ impl FrameCache {
             Error::Data(format!(
                 "observed transition {transition} names frame {id}, which is not among the {} frames written last \
                  before it: it was never written, or written too long before (frames come before the transitions \
-                 that name them, contract §1.3; a larger frame cache, augment's --frame-cache, reaches further \
-                 back)",
+                 that name them, contract §1.3; a larger frame cache, augment's --frame-cache or frame_cache= in \
+                 Python, reaches further back)",
                 self.capacity
             ))
         })?;

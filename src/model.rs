@@ -122,6 +122,16 @@ pub struct Prediction<'a> {
     pub cf_terminated: Option<&'a [f32]>,
 }
 
+impl Prediction<'_> {
+    /// The non-finite values in row `r`: its next frame, reward and, where present, termination.
+    pub fn non_finite_in_row(&self, r: usize) -> usize {
+        let d = self.cf_next_state.len() / self.cf_reward.len();
+        let terminated = self.cf_terminated.map(|p| &p[r]);
+        let row = self.cf_next_state[r * d..(r + 1) * d].iter().chain([&self.cf_reward[r]]).chain(terminated);
+        row.filter(|v| !v.is_finite()).count()
+    }
+}
+
 /// A counterfactual model (§2.1) of numeric or image states, bound to an engine.
 pub struct CounterfactualModel {
     pub info: ModelInfo,

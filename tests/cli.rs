@@ -2090,7 +2090,7 @@ fn the_frame_cache_bounds_how_far_back_a_transition_may_name_a_frame() {
     let output = dir.path().join("out.mcap");
     let args = |cache: &'static str| ["augment", IMAGE_MODEL, input.to_str().unwrap(), "-o", output.to_str().unwrap(), "--backend", "tract", "--frame-cache", cache];
     refused(&args("16"), "observed transition 0 names frame 0, which is not among the 16 frames written last before it", dir.path());
-    refused(&args("16"), "a larger frame cache, augment's --frame-cache, reaches further back", dir.path());
+    refused(&args("16"), "a larger frame cache, augment's --frame-cache or frame_cache= in Python, reaches further back", dir.path());
     augment_ok(&args("41")[1..]);
     assert!(output.exists());
 }

@@ -85,8 +85,8 @@ def augment(model: _Path | Counterfactual, src: _Path, dst: _Path, factor: int =
     `factor - 1` counterfactual transitions per observed one, drawn by `seed`; the output is
     byte-identical to the command line's for the same arguments. The GIL is released for the
     whole run, so several threads augment at once (give each `threads=1` to keep them off each
-    other's cores). `dst` appears only when complete; Ctrl-C (KeyboardInterrupt) stops the run
-    at its next batch, and nothing is written.
+    other's cores). `dst` appears only when complete; Ctrl-C (KeyboardInterrupt, on the main
+    thread) stops the run at its next batch, and nothing is written.
 
     `model` is an ONNX file's path, opened for this call on `backend` (with `threads`, `ort_lib`),
     or a `Counterfactual` opened already, which many calls share (a worker augmenting many files
@@ -140,8 +140,8 @@ def eval(policy: _Path, data: _Path | None = None, *, env: str | None = None, ep
     observation `noise` (`none` or `observation:normal:MEAN:STD`; default the policy's
     `ctdg.noise`); episode k depends only on `seed` and k. Offline (`data`, an MCAP dataset; the
     online options are then unused): agreement with the logged actions, mean Q, action
-    statistics. The GIL is released for the whole run; Ctrl-C (KeyboardInterrupt) stops it at
-    its next batch.
+    statistics. The GIL is released for the whole run; Ctrl-C (KeyboardInterrupt, on the main
+    thread) stops it at its next batch.
 
     Returns the dict the command line's `--json` prints.
     """

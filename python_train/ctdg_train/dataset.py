@@ -10,12 +10,14 @@ of `/ctdg/frames` and `/ctdg/counterfactual_frames` (§1.3, frames.py), and igno
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from google.protobuf import descriptor_pb2
+from mcap.exceptions import InvalidMagic, UnsupportedCompressionError
 from mcap.records import Attachment, Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
@@ -41,9 +43,23 @@ def mcap_records(path, f):
             return
         except (OSError, MemoryError):
             raise
+        except InvalidMagic:
+            raise ValueError(f"{path}: not an MCAP file (it does not start with the MCAP magic bytes)") from None
+        except UnsupportedCompressionError as e:
+            raise ValueError(f"{path}: {e}: this reader cannot decode its chunks") from None
         except Exception as e:  # the mcap library's, struct's and the decompressors' errors all mean damage here
             raise ValueError(f"{path}: truncated or damaged MCAP ({str(e) or 'it ends before its footer'})") from e
         yield record
+
+
+def check_one_channel(path, topics: dict[int, str], channel: Channel) -> None:
+    """Refuses `channel` where another of the channels read so far (id -> topic) has its topic, as
+    ctdg-infer does: a second channel's messages would be taken unchecked by tools that read
+    one. The summary section repeats a channel under its own id."""
+    other = [i for i, t in topics.items() if t == channel.topic and i != channel.id]
+    if other:
+        raise ValueError(f"{path}: two channels (ids {other[0]} and {channel.id}) are on {channel.topic}; "
+                         f"a ctdg dataset has one channel per topic (contract §1)")
 
 
 def check_metadata(path, metadata: dict[str, str]) -> None:
@@ -91,11 +107,13 @@ def parse_action_space(spec: str) -> tuple[str, int]:
     try:
         if parts[0] == "discrete" and len(parts) == 2 and int(parts[1]) > 0:
             return "discrete", int(parts[1])
-        if parts[0] == "box" and len(parts) == 4 and int(parts[1]) > 0 and float(parts[2]) < float(parts[3]):
+        low, high = (float(parts[2]), float(parts[3])) if len(parts) == 4 else (0.0, 0.0)
+        if parts[0] == "box" and len(parts) == 4 and int(parts[1]) > 0 and math.isfinite(low) and math.isfinite(high) and low < high:
             return "box", int(parts[1])
     except ValueError:
         pass
-    raise ValueError(f"action_space {spec!r} is neither `discrete:N` nor `box:DIM:LOW:HIGH` (N, DIM > 0, LOW < HIGH)")
+    raise ValueError(f"action_space {spec!r} is neither `discrete:N` nor `box:DIM:LOW:HIGH` (N, DIM > 0, LOW < HIGH, "
+                     f"both finite)")
 
 
 class DatasetWriter:
@@ -385,12 +403,7 @@ def read_dataset(path: str | os.PathLike, frames: bool = False) -> Dataset:
                 if record.message_encoding != "protobuf" or schema is None or schema.name != name:
                     raise ValueError(f"{path}: {record.topic} must carry protobuf {name}, found "
                                      f"{record.message_encoding} {schema.name if schema else 'no schema'}")
-                # As ctdg-infer reads it: a second channel's messages would be taken unchecked
-                # by tools that read one (the summary section repeats a channel by its id).
-                other = [i for i, t in topics.items() if t == record.topic and i != record.id]
-                if other:
-                    raise ValueError(f"{path}: two channels (ids {other[0]} and {record.id}) are on {record.topic}; "
-                                     f"a ctdg dataset has one channel per topic (contract §1)")
+                check_one_channel(path, topics, record)
                 topics[record.id] = record.topic
             elif isinstance(record, Message) and record.channel_id in topics:
                 topic = topics[record.channel_id]

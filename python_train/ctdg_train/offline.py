@@ -43,8 +43,9 @@ def load_experience(paths) -> tuple[dict[str, str], dict[str, torch.Tensor], dic
     Also the first file's metadata, and how many transitions were observed and generated.
 
     An augmented file carries its source's observed transitions (D' = copy(D) plus the
-    counterfactuals, Algorithms 1 and 2), so observed transitions that several files share,
-    a dataset and its augmentation, or two augmentations of one dataset, count once.
+    counterfactuals, Algorithms 1 and 2), so files whose observed transitions are the same (a
+    dataset and its augmentation, or two augmentations of one dataset) contribute them once;
+    files that share only some (a subset and its source) contribute all of theirs.
 
     Only `terminated` stops bootstrapping: a time-limit truncation is not the end of the task.
     The ground-truth counterfactuals on `/ctdg/transitions` (S-CTDG's training data) are not

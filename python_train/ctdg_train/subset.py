@@ -33,7 +33,7 @@ from mcap.records import Attachment, Channel, Message, Metadata, Schema
 
 from . import FORMAT_VERSION, ctdg_pb2
 from .cli import arg
-from .dataset import COUNTERFACTUALS_TOPIC, METADATA_NAME, TRANSITIONS_TOPIC, DatasetWriter, check_metadata, mcap_records
+from .dataset import COUNTERFACTUALS_TOPIC, METADATA_NAME, TRANSITIONS_TOPIC, DatasetWriter, check_metadata, check_one_channel, mcap_records
 from .frames import COUNTERFACTUAL_FRAMES_TOPIC, FRAMES_TOPIC, CompressedImage
 
 ORACLE = "ground-truth"  # the `generator` and model id of the oracle's transitions
@@ -83,6 +83,8 @@ def read_records(path) -> Source:
             elif isinstance(record, Schema):
                 schemas.setdefault(record.id, record)  # the summary section (and chunks) may repeat them
             elif isinstance(record, Channel):
+                if record.topic in CONTRACT_TOPICS:
+                    check_one_channel(path, {i: c.topic for i, c in channels.items()}, record)
                 channels.setdefault(record.id, record)
             elif isinstance(record, Attachment):
                 attachments.append(record)

@@ -149,6 +149,7 @@ def write_foreign(path, msgs, meta=None, **options):
     ("state_dim", "0", "`state_dim` = '0' is not a positive integer"),
     ("action_space", "discrete:0", "action_space 'discrete:0' is neither"),
     ("action_space", "box:2:1:-1", "LOW < HIGH"),
+    ("action_space", "box:6:-inf:inf", "both finite"),
 ])
 def test_refuses_metadata_that_does_not_shape_the_arrays(tmp_path, key, value, message):
     """As ctdg-infer's contract module refuses it, by the key, the value and the file."""
@@ -227,3 +228,9 @@ def test_refuses_a_second_channel_on_a_contract_topic(tmp_path):
         w.finish()
     with pytest.raises(ValueError, match=r"two.mcap: two channels \(ids 1 and 2\) are on /ctdg/transitions"):
         read_dataset(tmp_path / "two.mcap")
+
+
+def test_refuses_a_file_that_is_not_mcap_by_name(tmp_path):
+    (tmp_path / "notes.mcap").write_text("just some text, not MCAP\n")
+    with pytest.raises(ValueError, match="notes.mcap: not an MCAP file"):
+        read_dataset(tmp_path / "notes.mcap")

@@ -121,7 +121,11 @@ def test_rust_reads_the_schemas_and_channels_only_the_summary_holds(tmp_path):
     """The Python mcap writer leaves a channel registered after its last chunk is flushed, and
     every channel of a file of no messages, to the summary section alone: such a channel is
     copied through (contract §1), and an empty dataset is read."""
+    import itertools
+
     from mcap.reader import make_reader
+    from mcap.records import Channel, DataEnd
+    from mcap.stream_reader import StreamReader
     from mcap.writer import Writer
     from ctdg_train import ctdg_pb2
     from ctdg_train.dataset import read_dataset, schema_data
@@ -147,12 +151,15 @@ def test_rust_reads_the_schemas_and_channels_only_the_summary_holds(tmp_path):
             if summary:
                 s = make_reader(f).get_summary()
                 return {c.topic: (s.schemas[c.schema_id].name, dict(c.metadata)) for c in s.channels.values()}
-            return {c.topic for _, c, _ in make_reader(f).iter_messages()}
+            records = StreamReader(f).records
+            return {r.topic for r in itertools.takewhile(lambda r: not isinstance(r, DataEnd), records)
+                    if isinstance(r, Channel)}
 
     write(tmp_path / "extra.mcap", 3, extra=True)
     write(tmp_path / "empty.mcap", 0)
     assert "/calib/info" in channels(tmp_path / "extra.mcap", True)
-    assert "/calib/info" not in channels(tmp_path / "extra.mcap", False)
+    assert "/calib/info" not in channels(tmp_path / "extra.mcap", False)  # the summary alone holds it
+    assert "/ctdg/transitions" in channels(tmp_path / "extra.mcap", False)
     for name, n in (("extra", 3), ("empty", 0)):
         out = tmp_path / f"{name}.out.mcap"
         run = subprocess.run([str(ctdg_infer()), "augment", str(MODEL), str(tmp_path / f"{name}.mcap"), "-o", str(out),

@@ -176,7 +176,7 @@ def test_generate_refuses_wrong_dtypes_shapes_and_layouts_naming_both():
     with pytest.raises(ValueError, match="next_state: row 2 holds the non-finite value NaN"):
         model.generate(**(good | {"next_state": nan}))
     huge = {k: np.full_like(good[k], 3e38) for k in ("state", "next_state")}  # finite, past float32 once scaled
-    with pytest.raises(ctdg_infer.Error, match="the model's cf_next_state for row 0 is the non-finite value"):
+    with pytest.raises(ctdg_infer.Error, match="the model's outputs for row 0 hold a non-finite value"):
         model.generate(**(good | huge))
 
 

@@ -285,7 +285,21 @@ def test_subset_refuses_what_it_cannot_copy_faithfully(read, dataset_path, tmp_p
         w.finish()
     with pytest.raises(ValueError, match="transition 0 names frame 7, which the file does not hold"):
         cli(["subset", "--data", str(holey), "--transitions", "1", "--out", str(tmp_path / "e.mcap")])
-    assert not any((tmp_path / f"{x}.mcap").exists() for x in "abcde")
+    # two channels on /ctdg/transitions, which read_dataset and ctdg-infer refuse too
+    two = tmp_path / "two.mcap"
+    with open(two, "wb") as f:
+        w = Writer(f)
+        w.start()
+        w.add_metadata("ctdg.dataset", {"format_version": "1", **{k: v for k, v in ds.metadata.items() if k != "format_version"}})
+        schema = w.register_schema("ctdg.Transition", "protobuf", schema_data())
+        for i in range(2):
+            channel = w.register_channel("/ctdg/transitions", "protobuf", schema)
+            w.add_message(channel, log_time=i + 1, publish_time=i + 1, data=ctdg_pb2.Transition(
+                index=i, state=ds.state[i].ravel(), next_frame=ds.next_frame[i]).SerializeToString())
+        w.finish()
+    with pytest.raises(ValueError, match=r"two channels \(ids 1 and 2\) are on /ctdg/transitions"):
+        cli(["subset", "--data", str(two), "--transitions", "2", "--out", str(tmp_path / "f.mcap")])
+    assert not any((tmp_path / f"{x}.mcap").exists() for x in "abcdef")
 
 
 def test_the_writer_keeps_generated_indices_dense_and_after_their_source(tmp_path):

@@ -56,9 +56,16 @@ struct Runtime {
 
 /// Loaded once for the process's life (ONNX Runtime cannot be unloaded).
 static RUNTIME: OnceLock<Runtime> = OnceLock::new();
-/// The last failed load: the library named outright (`None`: the search) and why. It is not
-/// tried again, since the search can start Python; another library may be named.
-static FAILED: Mutex<Option<(Option<PathBuf>, String)>> = Mutex::new(None);
+/// The last failed load, which is not tried again (the search can start Python).
+static FAILED: Mutex<Option<Failed>> = Mutex::new(None);
+
+struct Failed {
+    /// The library named outright; `None`: the search. Another may be named after it.
+    asked: Option<PathBuf>,
+    why: String,
+    /// A library loaded but did not start: it stays loaded, so no other can be.
+    for_good: bool,
+}
 
 fn failed(why: impl std::fmt::Display) -> Error {
     Error::Backend { backend: "ort", why: why.to_string() }
@@ -143,25 +150,29 @@ fn runtime(options: &BackendOptions) -> Result<&'static Runtime> {
         }
     }
     let asked = named(options).map(|(path, _)| path);
-    if let Some((_, why)) = failed_before.as_ref().filter(|(before, _)| *before == asked) {
-        return Err(failed(why));
+    if let Some(before) = failed_before.as_ref().filter(|f| f.for_good || f.asked == asked) {
+        return Err(failed(&before.why));
     }
     let mut tried = Vec::new();
     for (path, source) in candidates(options) {
         match ort::init_from(&path) {
             Ok(builder) => {
                 let version = library_version(&path);
-                let environment = builder.with_name("ctdg-infer").build().map_err(|e| {
-                    failed(format!("ONNX Runtime from {} failed to start: {e}", path.display()))
-                })?;
-                return Ok(RUNTIME.get_or_init(|| Runtime { library: path, version, environment }));
+                return match builder.with_name("ctdg-infer").build() {
+                    Ok(environment) => Ok(RUNTIME.get_or_init(|| Runtime { library: path, version, environment })),
+                    Err(e) => {
+                        let why = format!("ONNX Runtime from {} failed to start: {e}", path.display());
+                        *failed_before = Some(Failed { asked, why: why.clone(), for_good: true });
+                        Err(failed(why))
+                    }
+                };
             }
             // A library of an API too old names both versions in its message.
             Err(e) => tried.push(format!("{} ({source}): {e}", path.display())),
         }
     }
     let why = format!("no usable ONNX Runtime library: {}", tried.join("; "));
-    *failed_before = Some((asked, why.clone()));
+    *failed_before = Some(Failed { asked, why: why.clone(), for_good: false });
     Err(failed(why))
 }
 

@@ -18,7 +18,10 @@
 use std::{
     collections::BTreeMap,
     path::PathBuf,
-    sync::{Mutex, MutexGuard, PoisonError},
+    sync::{
+        mpsc::{self, RecvTimeoutError},
+        Mutex, MutexGuard, PoisonError,
+    },
     time::Duration,
 };
 
@@ -67,21 +70,24 @@ fn raise(e: ctdg_infer::Error) -> PyErr {
 }
 
 /// Runs `work` on a thread of its own while this one waits without the GIL, taking it every
-/// 50 ms to check for a signal's exception (Ctrl-C: KeyboardInterrupt), which a run holding no
-/// GIL could not see: then `stop` is requested, `work` ends at its next batch with nothing
-/// written, and the exception is raised.
+/// 50 ms to check for a signal's exception (Ctrl-C: KeyboardInterrupt, which Python raises on
+/// its main thread only), which a run holding no GIL could not see: then `stop` is requested,
+/// `work` ends at its next batch with nothing written, and the exception is raised.
 fn interruptible<T: Send>(py: Python<'_>, stop: &Stop, work: impl FnOnce() -> ctdg_infer::Result<T> + Send) -> PyResult<T> {
     std::thread::scope(|scope| {
-        let waiting = std::thread::current();
-        let worker = scope.spawn(move || {
-            let result = work();
-            waiting.unpark();
-            result
-        });
+        let (done, mut finished) = mpsc::channel();
+        scope.spawn(move || done.send(work()));
         let mut interrupt = None;
-        while !worker.is_finished() {
-            // Woken by the worker's end, or after 50 ms (or spuriously) to look again.
-            py.detach(|| std::thread::park_timeout(Duration::from_millis(50)));
+        let result = loop {
+            // The receiver travels into the wait and back: the wait runs without the GIL.
+            let (waited, receiver) = py.detach(move || (finished.recv_timeout(Duration::from_millis(50)), finished));
+            finished = receiver;
+            match waited {
+                Ok(result) => break result,
+                Err(RecvTimeoutError::Timeout) => {}
+                // The worker panicked; the scope raises its panic when it ends.
+                Err(RecvTimeoutError::Disconnected) => return Err(Error::new_err("the run ended without a result")),
+            }
             if interrupt.is_none() {
                 if let Err(e) = py.check_signals() {
                     // The run ends at its next batch; the exception is raised once it has.
@@ -89,8 +95,7 @@ fn interruptible<T: Send>(py: Python<'_>, stop: &Stop, work: impl FnOnce() -> ct
                     interrupt = Some(e);
                 }
             }
-        }
-        let result = worker.join().unwrap_or_else(|panic| std::panic::resume_unwind(panic));
+        };
         match interrupt {
             Some(e) => Err(e),
             None => result.map_err(raise),
@@ -305,19 +310,8 @@ impl Counterfactual {
             py.detach(|| {
                 let mut model = lock(&self.model);
                 let out = model.predict_rows(rows, slices[0], slices[1], slices[2], slices[3])?;
-                let per_row = out.cf_next_state.len() / rows;
-                if let Some(at) = out.cf_next_state.iter().position(|v| !v.is_finite()) {
-                    return Err(ctdg_infer::Error::Data(format!(
-                        "the model's cf_next_state for row {} is the non-finite value {}",
-                        at / per_row,
-                        out.cf_next_state[at]
-                    )));
-                }
-                if let Some(at) = out.cf_reward.iter().position(|v| !v.is_finite()) {
-                    return Err(ctdg_infer::Error::Data(format!(
-                        "the model's cf_reward for row {at} is the non-finite value {}",
-                        out.cf_reward[at]
-                    )));
+                if let Some(row) = (0..rows).find(|&r| out.non_finite_in_row(r) > 0) {
+                    return Err(ctdg_infer::Error::Data(format!("the model's outputs for row {row} hold a non-finite value")));
                 }
                 next_out.copy_from_slice(out.cf_next_state);
                 reward_out.copy_from_slice(out.cf_reward);
@@ -375,7 +369,8 @@ const _: () = assert!(DEFAULT_FRAME_CACHE == 1024 && DEFAULT_BATCH == 4096);
 /// observed one, drawn by `seed`; the output is byte-identical to the command line's for the same
 /// arguments. The GIL is released for the whole run, so several threads augment at once (give
 /// each `threads=1` to keep them off each other's cores). `dst` appears only when complete;
-/// Ctrl-C (KeyboardInterrupt) stops the run at its next batch, and nothing is written.
+/// Ctrl-C (KeyboardInterrupt, on the main thread) stops the run at its next batch, and nothing
+/// is written.
 ///
 /// `model` is an ONNX file's path, opened for this call on `backend` (with `threads`, `ort_lib`),
 /// or a `Counterfactual` opened already, which many calls share (a worker augmenting many files
@@ -574,8 +569,8 @@ impl Policy {
 /// observation `noise` (`none` or `observation:normal:MEAN:STD`; default the policy's
 /// `ctdg.noise`); episode k depends only on `seed` and k. Offline (`data`, an MCAP dataset; the
 /// online options are then unused): agreement with the logged actions, mean Q, action
-/// statistics. The GIL is released for the whole run; Ctrl-C (KeyboardInterrupt) stops it at its
-/// next batch.
+/// statistics. The GIL is released for the whole run; Ctrl-C (KeyboardInterrupt, on the main
+/// thread) stops it at its next batch.
 ///
 /// Returns the dict the command line's `--json` prints.
 #[pyfunction]
