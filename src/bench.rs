@@ -16,8 +16,9 @@
 //!   kept. A model's rate is its mean over many runs: on a VM whose host's load drifts for
 //!   seconds at a time, the product's mean over one stretch could land in a slow one and put a
 //!   model above it. Where a model's own fastest run is faster still, that run is the ceiling
-//!   (and the report says so), so that no share of it exceeds 100 %. The products are a chain of the counterfactual models' trunk width, not
-//!   one product: an engine that runs a chain block of rows by block keeps the values between
+//!   (and the report says so), so that no share of it exceeds 100 %. The products are a chain
+//!   of the counterfactual models' trunk width, not one product: an engine that runs a chain
+//!   block of rows by block keeps the values between
 //!   its products in cache, as it does in a model, where one product alone streams its input
 //!   and output through memory, and a model could outrun it.
 //!

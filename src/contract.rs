@@ -321,9 +321,9 @@ impl Spec {
     }
 
     /// Refuses an observed transition (§1.2) that does not have this dataset's shape: an
-    /// `index` new to `indices`, its state's floats (or frame ids), finite, a finite reward, and its action one
-    /// of the space's (discrete) or as many finite values as the box has (a logged box action
-    /// outside its bounds is data, not a damaged file).
+    /// `index` new to `indices`, its state's floats (or frame ids), finite, a finite reward, and
+    /// its action one of the space's (discrete) or as many finite values as the box has (a
+    /// logged box action outside its bounds is data, not a damaged file).
     pub fn check_transition(&self, t: &Transition, indices: &mut Indices) -> Result<()> {
         let bad = |why: String| Error::Data(format!("observed transition {}: {why}", t.index));
         // Counterfactuals name their source by it, and their draws are keyed by it.

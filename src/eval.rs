@@ -240,35 +240,28 @@ pub fn offline(policy: &mut Policy, dataset: &Dataset, batch: usize, stop: &Stop
     dataset.spec.check_model(policy.spec())?;
     let algo = policy.algo();
     let width = policy.spec().action_width();
-    let mut states = Vec::new();
-    let mut logged_discrete: Vec<u32> = Vec::new();
-    let mut logged_box: Vec<f32> = Vec::new();
     let mut transition = proto::Transition::default();
     let mut indices = Indices::new(dataset.transitions);
     let mut acc = Accumulator::new(width);
-    // The index of each state of the batch, to name the transition whose action cannot be taken.
-    let mut batch_indices: Vec<u64> = Vec::new();
-    let mut flush = |policy: &mut Policy, states: &mut Vec<f32>, logged_d: &mut Vec<u32>, logged_b: &mut Vec<f32>, batch_indices: &mut Vec<u64>| -> Result<()> {
-        if states.is_empty() {
+    let mut logged = Logged::default();
+    let mut flush = |policy: &mut Policy, logged: &mut Logged| -> Result<()> {
+        if logged.states.is_empty() {
             return Ok(());
         }
         stop.check()?;
         let (mut discrete, mut boxed) = (Vec::new(), Vec::new());
-        policy.act_batch(states, &mut discrete, &mut boxed).map_err(|e| match e {
+        policy.act_batch(&logged.states, &mut discrete, &mut boxed).map_err(|e| match e {
             Error::NonFiniteAction { output, row, value } => Error::Data(format!(
                 "observed transition {}: the policy's output `{output}` is the non-finite value {value}",
-                batch_indices[row]
+                logged.indices[row]
             )),
             other => other,
         })?;
-        batch_indices.clear();
         match algo {
-            Algo::D3qn => acc.discrete(&discrete, logged_d, policy.q_values().unwrap_or_default()),
-            Algo::Td3 => acc.boxed(&boxed, logged_b),
+            Algo::D3qn => acc.discrete(&discrete, &logged.discrete, policy.q_values().unwrap_or_default()),
+            Algo::Td3 => acc.boxed(&boxed, &logged.boxed),
         }
-        states.clear();
-        logged_d.clear();
-        logged_b.clear();
+        logged.clear();
         Ok(())
     };
     for record in dataset.records()? {
@@ -279,22 +272,46 @@ pub fn offline(policy: &mut Policy, dataset: &Dataset, batch: usize, stop: &Stop
             decode_transition_into(&data, &mut transition)?;
             // Its shape is the policy's too: the dataset's spec was checked against it.
             dataset.spec.check_transition(&transition, &mut indices)?;
-            states.extend_from_slice(&transition.state);
-            batch_indices.push(transition.index);
-            match algo {
-                Algo::D3qn => logged_discrete.push(transition.discrete_action),
-                Algo::Td3 => logged_box.extend_from_slice(&transition.action),
-            }
-            if states.len() >= batch * policy.state_len() {
-                flush(policy, &mut states, &mut logged_discrete, &mut logged_box, &mut batch_indices)?;
+            logged.push(&transition, algo);
+            if logged.states.len() >= batch * policy.state_len() {
+                flush(policy, &mut logged)?;
             }
         }
     }
-    flush(policy, &mut states, &mut logged_discrete, &mut logged_box, &mut batch_indices)?;
+    flush(policy, &mut logged)?;
     if acc.n == 0 {
         return Err(Error::Data(format!("{}: no `{TRANSITIONS_TOPIC}` messages to evaluate on", dataset.path.display())));
     }
     Ok(acc.report(algo))
+}
+
+/// A batch of [`offline`]'s logged transitions: their states, their logged actions (indices
+/// for discrete spaces, values for a box) and their indices, to name one whose action cannot
+/// be taken.
+#[derive(Default)]
+struct Logged {
+    states: Vec<f32>,
+    discrete: Vec<u32>,
+    boxed: Vec<f32>,
+    indices: Vec<u64>,
+}
+
+impl Logged {
+    fn push(&mut self, t: &proto::Transition, algo: Algo) {
+        self.states.extend_from_slice(&t.state);
+        self.indices.push(t.index);
+        match algo {
+            Algo::D3qn => self.discrete.push(t.discrete_action),
+            Algo::Td3 => self.boxed.extend_from_slice(&t.action),
+        }
+    }
+
+    fn clear(&mut self) {
+        self.states.clear();
+        self.discrete.clear();
+        self.boxed.clear();
+        self.indices.clear();
+    }
 }
 
 /// Running sums for [`offline`].

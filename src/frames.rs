@@ -9,8 +9,8 @@
 //! 1, grey and alpha 2, RGB 3, RGBA 4; a palette gives its colours' RGB, RGBA where it has a
 //! transparency chunk; grey of fewer bits is scaled to 8. A transparency chunk on a grey or RGB
 //! PNG (one colour keyed transparent) adds no channel: the frame's colours are its values.
-//! python_train's `frames.decode_png` reads the same pixels; [`FrameCache`] keeps the last frames, as many as it was made
-//! for, so memory stays flat however long the file.
+//! python_train's `frames.decode_png` reads the same pixels. [`FrameCache`] keeps the last
+//! frames, as many as it was made for, so memory stays flat however long the file.
 //!
 //! ```
 //! use ctdg_infer::frames::{self, FrameCache, FrameShape};

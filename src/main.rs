@@ -338,40 +338,40 @@ fn run(cli: Cli) -> Result<()> {
             let evaluation = eval::evaluate(&mut policy, data.as_deref(), &online)?;
             if json {
                 writeln!(out, "{}", serde_json::to_string_pretty(&evaluation)?)?;
-                return Ok(());
-            }
-            match evaluation {
-                eval::Evaluation::Offline(report) => {
-                    let f = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.4}"));
-                    writeln!(
-                        out,
-                        "{}: {} transitions, agreement with logged actions {}, mean max Q {}, mean Q of logged actions {}",
-                        data.as_deref().unwrap_or(Path::new("")).display(),
-                        report.transitions,
-                        f(report.agreement),
-                        f(report.mean_max_q),
-                        f(report.mean_logged_q)
-                    )?;
-                    writeln!(out, "policy action mean {:.4?}, std {:.4?}", report.policy_action_mean, report.policy_action_std)?;
-                    writeln!(out, "logged action mean {:.4?}", report.logged_action_mean)?;
-                }
-                eval::Evaluation::Online(report) => {
-                    writeln!(
-                        out,
-                        "{}: {} episodes ({} in parallel), return mean {:.3} std {:.3} min {:.3} max {:.3}; \
-                         {} environment steps in {:.2} s ({:.0} steps/s), noise {}",
-                        report.env,
-                        report.episodes,
-                        report.parallel,
-                        report.mean,
-                        report.std,
-                        report.min,
-                        report.max,
-                        report.env_steps,
-                        report.seconds,
-                        report.steps_per_second,
-                        report.noise
-                    )?;
+            } else {
+                match evaluation {
+                    eval::Evaluation::Offline(report) => {
+                        let f = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.4}"));
+                        writeln!(
+                            out,
+                            "{}: {} transitions, agreement with logged actions {}, mean max Q {}, mean Q of logged actions {}",
+                            data.as_deref().unwrap_or(Path::new("")).display(),
+                            report.transitions,
+                            f(report.agreement),
+                            f(report.mean_max_q),
+                            f(report.mean_logged_q)
+                        )?;
+                        writeln!(out, "policy action mean {:.4?}, std {:.4?}", report.policy_action_mean, report.policy_action_std)?;
+                        writeln!(out, "logged action mean {:.4?}", report.logged_action_mean)?;
+                    }
+                    eval::Evaluation::Online(report) => {
+                        writeln!(
+                            out,
+                            "{}: {} episodes ({} in parallel), return mean {:.3} std {:.3} min {:.3} max {:.3}; \
+                             {} environment steps in {:.2} s ({:.0} steps/s), noise {}",
+                            report.env,
+                            report.episodes,
+                            report.parallel,
+                            report.mean,
+                            report.std,
+                            report.min,
+                            report.max,
+                            report.env_steps,
+                            report.seconds,
+                            report.steps_per_second,
+                            report.noise
+                        )?;
+                    }
                 }
             }
         }

@@ -164,9 +164,7 @@ impl CounterfactualModel {
     /// Checks kind, opset, framework and the interface's names and shapes against `spec`.
     pub fn new(info: ModelInfo, spec: Spec, engine: Box<dyn Engine>) -> Result<CounterfactualModel> {
         let names = CounterfactualModel::check(&info, &spec)?;
-        let outputs = names.into_iter().map(Output::named).collect();
-        let frame = frame_dims(spec.state);
-        Ok(CounterfactualModel { info, spec, frame, engine, outputs })
+        Ok(CounterfactualModel::bound(info, spec, engine, names))
     }
 
     /// The checks of [`CounterfactualModel::new`], then `choice` opened on the graph with
@@ -175,9 +173,14 @@ impl CounterfactualModel {
     pub fn open(info: ModelInfo, spec: Spec, choice: BackendChoice, options: &BackendOptions) -> Result<(CounterfactualModel, String)> {
         let names = CounterfactualModel::check(&info, &spec)?;
         let selection = backend::open(choice, &info, options)?;
+        Ok((CounterfactualModel::bound(info, spec, selection.engine, names), selection.reason))
+    }
+
+    /// The model on `engine`, computing the outputs `names` ([`CounterfactualModel::check`]'s).
+    fn bound(info: ModelInfo, spec: Spec, engine: Box<dyn Engine>, names: Vec<&'static str>) -> CounterfactualModel {
         let outputs = names.into_iter().map(Output::named).collect();
         let frame = frame_dims(spec.state);
-        Ok((CounterfactualModel { info, spec, frame, engine: selection.engine, outputs }, selection.reason))
+        CounterfactualModel { info, spec, frame, engine, outputs }
     }
 
     /// The checks of [`CounterfactualModel::new`], without an engine: run them before

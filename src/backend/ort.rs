@@ -137,8 +137,9 @@ pub fn newest_library(capi: &Path) -> Option<PathBuf> {
 fn runtime(options: &BackendOptions) -> Result<&'static Runtime> {
     // Held throughout, so that two threads do not both load a library.
     let mut failed_before = FAILED.lock().unwrap_or_else(PoisonError::into_inner);
+    let named = named(options);
     if let Some(loaded) = RUNTIME.get() {
-        match named(options) {
+        match named {
             Some((asked, source)) if !same_file(&asked, &loaded.library) => {
                 return Err(failed(format!(
                     "ONNX Runtime is loaded from {} in this process already; it cannot load {} ({source}) as well",
@@ -149,7 +150,7 @@ fn runtime(options: &BackendOptions) -> Result<&'static Runtime> {
             _ => return Ok(loaded),
         }
     }
-    let asked = named(options).map(|(path, _)| path);
+    let asked = named.map(|(path, _)| path);
     if let Some(before) = failed_before.as_ref().filter(|f| f.for_good || f.asked == asked) {
         return Err(failed(&before.why));
     }
