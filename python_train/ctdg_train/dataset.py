@@ -62,6 +62,14 @@ def check_one_channel(path, topics: dict[int, str], channel: Channel) -> None:
                          f"a ctdg dataset has one channel per topic (contract §1)")
 
 
+def new_frame(path, topic: str, message: Message, held) -> tuple[int, framing.CompressedImage]:
+    """A frame message (§1.3) and its id, which must be decimal and not among `held`'s keys."""
+    image = framing.CompressedImage.FromString(message.data)
+    if not image.frame_id.isdigit() or int(image.frame_id) in held:
+        raise ValueError(f"{path}: {topic} has a frame whose frame_id {image.frame_id!r} is not a new decimal id")
+    return int(image.frame_id), image
+
+
 def check_metadata(path, metadata: dict[str, str]) -> None:
     """The `ctdg.dataset` record's keys and values that shape the arrays (§1.1), each refused by
     name as ctdg-infer's contract module refuses it."""
@@ -107,9 +115,10 @@ def parse_action_space(spec: str) -> tuple[str, int]:
     try:
         if parts[0] == "discrete" and len(parts) == 2 and int(parts[1]) > 0:
             return "discrete", int(parts[1])
-        low, high = (float(parts[2]), float(parts[3])) if len(parts) == 4 else (0.0, 0.0)
-        if parts[0] == "box" and len(parts) == 4 and int(parts[1]) > 0 and math.isfinite(low) and math.isfinite(high) and low < high:
-            return "box", int(parts[1])
+        if parts[0] == "box" and len(parts) == 4:
+            low, high = float(parts[2]), float(parts[3])
+            if int(parts[1]) > 0 and math.isfinite(low) and math.isfinite(high) and low < high:
+                return "box", int(parts[1])
     except ValueError:
         pass
     raise ValueError(f"action_space {spec!r} is neither `discrete:N` nor `box:DIM:LOW:HIGH` (N, DIM > 0, LOW < HIGH, "
@@ -410,11 +419,8 @@ def read_dataset(path: str | os.PathLike, frames: bool = False) -> Dataset:
                 if topic in messages:
                     messages[topic].append(ctdg_pb2.Transition.FromString(record.data))
                     continue
-                image = framing.CompressedImage.FromString(record.data)
-                if not image.frame_id.isdigit() or int(image.frame_id) in pngs:
-                    raise ValueError(f"{path}: {topic} has a frame whose frame_id {image.frame_id!r} is not a "
-                                     f"new decimal id")
-                pngs[int(image.frame_id)] = image.data
+                frame_id, image = new_frame(path, topic, record, pngs)
+                pngs[frame_id] = image.data
     if metadata is None:
         raise ValueError(f"{path}: no `{METADATA_NAME}` metadata record")
     check_metadata(path, metadata)
@@ -473,8 +479,10 @@ def _check_finite(path, ds: Dataset) -> None:
     ]
     for what, index, fields in groups:
         for name, values in fields.items():
-            rows = values.reshape(len(values), -1) if len(values) else values
-            bad = ~np.isfinite(rows).all(axis=1) if rows.ndim == 2 else np.zeros(0, bool)
+            if not len(values):
+                continue
+            rows = values.reshape(len(values), -1)
+            bad = ~np.isfinite(rows).all(axis=1)
             if bad.any():
                 row = int(np.argmax(bad))
                 value = rows[row]

@@ -33,8 +33,9 @@ from mcap.records import Attachment, Channel, Message, Metadata, Schema
 
 from . import FORMAT_VERSION, ctdg_pb2
 from .cli import arg
-from .dataset import COUNTERFACTUALS_TOPIC, METADATA_NAME, TRANSITIONS_TOPIC, DatasetWriter, check_metadata, check_one_channel, mcap_records
-from .frames import COUNTERFACTUAL_FRAMES_TOPIC, FRAMES_TOPIC, CompressedImage
+from .dataset import (COUNTERFACTUALS_TOPIC, METADATA_NAME, TRANSITIONS_TOPIC, DatasetWriter, check_metadata,
+                      check_one_channel, mcap_records, new_frame)
+from .frames import COUNTERFACTUAL_FRAMES_TOPIC, FRAMES_TOPIC
 
 ORACLE = "ground-truth"  # the `generator` and model id of the oracle's transitions
 GENERATED_TOPICS = (COUNTERFACTUALS_TOPIC, COUNTERFACTUAL_FRAMES_TOPIC)  # §1.3, §1.4: refused
@@ -99,11 +100,8 @@ def read_records(path) -> Source:
                 if topic == TRANSITIONS_TOPIC:
                     observed.append((record, ctdg_pb2.Transition.FromString(record.data)))
                 elif topic == FRAMES_TOPIC:
-                    image = CompressedImage.FromString(record.data)
-                    if not image.frame_id.isdigit() or int(image.frame_id) in frames:
-                        raise ValueError(f"{path}: {FRAMES_TOPIC} has a frame whose frame_id {image.frame_id!r} "
-                                         f"is not a new decimal id")
-                    frames[int(image.frame_id)] = (record.log_time, image.data)
+                    frame_id, image = new_frame(path, FRAMES_TOPIC, record, frames)
+                    frames[frame_id] = (record.log_time, image.data)
                 else:
                     messages.append(record)
     if METADATA_NAME not in metadata:

@@ -245,6 +245,17 @@ IMAGE_METADATA = {"env": "Acrobot-v1", "state_kind": "image", "image_shape": "3,
                   "action_space": "discrete:3", "noise": "none", "dt": "0.2"}
 
 
+def write_plain(path, dataset_record, records):
+    """A file by the plain mcap writer alone: the `ctdg.dataset` record, then what `records`
+    writes with the writer."""
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start()
+        w.add_metadata("ctdg.dataset", dict(dataset_record))
+        records(w)
+        w.finish()
+
+
 def test_subset_refuses_what_it_cannot_copy_faithfully(read, dataset_path, tmp_path):
     with pytest.raises(ValueError, match=f"--transitions 5000: .* has {len(read(dataset_path))} observed"):
         cli(["subset", "--data", str(dataset_path), "--transitions", "5000", "--out", str(tmp_path / "a.mcap")])
@@ -271,10 +282,8 @@ def test_subset_refuses_what_it_cannot_copy_faithfully(read, dataset_path, tmp_p
         cli(["subset", "--data", str(generated_frames), "--transitions", "1", "--out", str(tmp_path / "d.mcap")])
     # a transition naming a frame that is not there (a plain writer checks nothing)
     holey = tmp_path / "holey.mcap"
-    with open(holey, "wb") as f:
-        w = Writer(f)
-        w.start()
-        w.add_metadata("ctdg.dataset", {"format_version": "1", **IMAGE_METADATA})
+
+    def holey_records(w):
         image = w.register_channel("/ctdg/frames", "protobuf",
                                    w.register_schema(frames.SCHEMA_NAME, "protobuf", frames.schema_data()))
         w.add_message(image, log_time=0, publish_time=0, data=frames.compressed_image(0, png, 0).SerializeToString())
@@ -282,21 +291,21 @@ def test_subset_refuses_what_it_cannot_copy_faithfully(read, dataset_path, tmp_p
                                       w.register_schema("ctdg.Transition", "protobuf", schema_data()))
         w.add_message(observed, log_time=1, publish_time=1,
                       data=ctdg_pb2.Transition(index=0, state_frames=[0], next_frame_id=7).SerializeToString())
-        w.finish()
+
+    write_plain(holey, {"format_version": "1", **IMAGE_METADATA}, holey_records)
     with pytest.raises(ValueError, match="transition 0 names frame 7, which the file does not hold"):
         cli(["subset", "--data", str(holey), "--transitions", "1", "--out", str(tmp_path / "e.mcap")])
     # two channels on /ctdg/transitions, which read_dataset and ctdg-infer refuse too
     two = tmp_path / "two.mcap"
-    with open(two, "wb") as f:
-        w = Writer(f)
-        w.start()
-        w.add_metadata("ctdg.dataset", {"format_version": "1", **{k: v for k, v in ds.metadata.items() if k != "format_version"}})
+
+    def two_channels(w):
         schema = w.register_schema("ctdg.Transition", "protobuf", schema_data())
         for i in range(2):
             channel = w.register_channel("/ctdg/transitions", "protobuf", schema)
             w.add_message(channel, log_time=i + 1, publish_time=i + 1, data=ctdg_pb2.Transition(
                 index=i, state=ds.state[i].ravel(), next_frame=ds.next_frame[i]).SerializeToString())
-        w.finish()
+
+    write_plain(two, ds.metadata, two_channels)
     with pytest.raises(ValueError, match=r"two channels \(ids 1 and 2\) are on /ctdg/transitions"):
         cli(["subset", "--data", str(two), "--transitions", "2", "--out", str(tmp_path / "f.mcap")])
     assert not any((tmp_path / f"{x}.mcap").exists() for x in "abcdef")
