@@ -692,49 +692,78 @@ fn remove_all(mut partials: MutexGuard<'static, Vec<PathBuf>>) -> MutexGuard<'st
     partials
 }
 
-/// The temporary name of `destination` for process `pid`.
-fn partial_name(name: &std::ffi::OsStr, pid: u32) -> std::ffi::OsString {
+/// The temporary name of `destination`: `.NAME.PID.partial`, or `.NAME.PID-K.partial` where
+/// another process of the same id (in another PID namespace, sharing the folder) writes the
+/// first. python_train's `dataset.open_partial` names its files the same way.
+fn partial_name(name: &std::ffi::OsStr, attempt: u32) -> std::ffi::OsString {
     let mut temporary = std::ffi::OsString::from(".");
     temporary.push(name);
-    temporary.push(format!(".{pid}.partial"));
+    match attempt {
+        0 => temporary.push(format!(".{}.partial", std::process::id())),
+        k => temporary.push(format!(".{}-{k}.partial", std::process::id())),
+    }
     temporary
 }
 
+/// Whether `file` is a temporary name of `name` that [`partial_name`] gives, of any process.
+fn is_partial_of(file: &std::ffi::OsStr, name: &std::ffi::OsStr) -> bool {
+    let (Some(file), Some(name)) = (file.to_str(), name.to_str()) else { return false };
+    let Some(token) = file.strip_prefix('.').and_then(|f| f.strip_prefix(name)?.strip_prefix('.')?.strip_suffix(".partial"))
+    else {
+        return false;
+    };
+    let digits = |s: &str| !s.is_empty() && s.bytes().all(|b| b.is_ascii_digit());
+    match token.split_once('-') {
+        Some((pid, attempt)) => digits(pid) && digits(attempt),
+        None => digits(token),
+    }
+}
+
+/// Takes an exclusive `flock` on `file` without waiting: `Ok(false)` where another open file
+/// holds one, an error where the file system has no such locks.
+fn try_lock(file: &File) -> std::io::Result<bool> {
+    use std::os::fd::AsRawFd;
+    // SAFETY: flock on a descriptor that `file` keeps open.
+    if unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) } == 0 {
+        return Ok(true);
+    }
+    match std::io::Error::last_os_error() {
+        e if e.raw_os_error() == Some(libc::EWOULDBLOCK) => Ok(false),
+        e => Err(e),
+    }
+}
+
 /// Removes the temporary files that earlier runs, since dead, left for `name` in `dir` (a run
-/// killed with SIGKILL has no chance to). One named with this process's id that is none of
-/// `ours`, the files it is writing, is an earlier run's too: in a container the tool may have
-/// the same id on every run.
-fn remove_stale_partials(dir: &Path, name: &std::ffi::OsStr, ours: &[PathBuf]) {
+/// killed with SIGKILL has no chance to). A writer holds a lock on its temporary file for as
+/// long as it writes it, and the kernel drops the lock with the process, so a file whose lock
+/// can be taken is stale, whatever id or PID namespace wrote it. A process id would not tell:
+/// in a container the tool may be process 1 on every run, and in two containers sharing a
+/// folder both at once.
+fn remove_stale_partials(dir: &Path, name: &std::ffi::OsStr) {
     let Ok(entries) = fs::read_dir(dir) else { return };
     for entry in entries.flatten() {
-        let file = entry.file_name();
-        // The number before `.partial`, kept only if [`partial_name`] gives this very name.
-        let Some(pid) = file
-            .to_str()
-            .and_then(|f| f.strip_suffix(".partial")?.rsplit_once('.'))
-            .and_then(|(_, pid)| pid.parse::<u32>().ok())
-            .filter(|pid| file == partial_name(name, *pid))
-        else {
+        if !is_partial_of(&entry.file_name(), name) || !entry.file_type().is_ok_and(|t| t.is_file()) {
             continue;
-        };
-        let stale = if pid == std::process::id() {
-            let Ok(meta) = entry.metadata() else { continue };
-            !ours.iter().any(|p| fs::metadata(p).is_ok_and(|m| m.dev() == meta.dev() && m.ino() == meta.ino()))
-        } else {
-            !alive(pid)
-        };
-        if stale {
-            let _ = fs::remove_file(entry.path());
+        }
+        let path = entry.path();
+        let Ok(file) = File::open(&path) else { continue };
+        // Where no lock can be taken (a file system without them), nothing is judged stale.
+        if try_lock(&file).unwrap_or(false) && same_file(&path, &file) {
+            let _ = fs::remove_file(&path);
         }
     }
 }
 
-/// Whether process `pid` exists (signal 0 checks without sending anything).
-fn alive(pid: u32) -> bool {
-    let Ok(pid) = libc::pid_t::try_from(pid) else { return false };
-    // SAFETY: kill with signal 0 only checks for the process.
-    unsafe { libc::kill(pid, 0) == 0 || std::io::Error::last_os_error().raw_os_error() != Some(libc::ESRCH) }
+/// Whether `path` still names the file open as `file`.
+fn same_file(path: &Path, file: &File) -> bool {
+    match (fs::metadata(path), file.metadata()) {
+        (Ok(a), Ok(b)) => a.dev() == b.dev() && a.ino() == b.ino(),
+        _ => false,
+    }
 }
+
+/// Temporary names tried for one output: as many writers of one destination at once.
+const MAX_PARTIAL_ATTEMPTS: u32 = 64;
 
 /// A file being written under a temporary name beside its destination and registered for
 /// [`remove_partials`]: it appears at the destination, whole, only on [`Partial::commit`], and
@@ -803,21 +832,35 @@ pub fn check_destination(given: &Path, inputs: &[&Path]) -> Result<()> {
 }
 
 impl Partial {
-    /// The temporary file for `given` (see [`resolve`]), created and registered.
+    /// The temporary file for `given` (see [`resolve`]), created, locked for as long as it is
+    /// open (see [`remove_stale_partials`]) and registered.
     fn create(given: &Path, inputs: &[&Path]) -> Result<(Partial, File)> {
         let (destination, replaces) = resolve(given, inputs)?;
         let name = destination.file_name().expect("resolve refuses a path without one");
-        let temporary = destination.with_file_name(partial_name(name, std::process::id()));
+        let io = |e| Error::Io { path: given.to_path_buf(), error: e };
         let mut registry = partials();
-        // Under the registry's lock, so that another thread's output is told from a stale one.
-        remove_stale_partials(&directory_of(&destination), name, &registry);
-        let file = fs::OpenOptions::new()
-            .write(true)
-            .create_new(true)
-            .open(&temporary)
-            .map_err(|e| Error::Io { path: given.to_path_buf(), error: e })?;
-        registry.push(temporary.clone());
-        Ok((Partial { destination, given: given.to_path_buf(), temporary, replaces }, file))
+        remove_stale_partials(&directory_of(&destination), name);
+        for attempt in 0..MAX_PARTIAL_ATTEMPTS {
+            let temporary = destination.with_file_name(partial_name(name, attempt));
+            let file = match fs::OpenOptions::new().write(true).create_new(true).open(&temporary) {
+                Ok(file) => file,
+                // A live writer's: this process's own (another output to the same destination),
+                // or one of the same id in another PID namespace.
+                Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => continue,
+                Err(e) => return Err(io(e)),
+            };
+            // Another run may have opened the new file as stale before the lock was taken, and
+            // removed it; a file system without locks leaves the file unlocked, as it leaves
+            // every other writer's, and none is removed.
+            if !try_lock(&file).unwrap_or(true) || !same_file(&temporary, &file) {
+                continue;
+            }
+            registry.push(temporary.clone());
+            return Ok((Partial { destination, given: given.to_path_buf(), temporary, replaces }, file));
+        }
+        Err(io(std::io::Error::other(format!(
+            "{MAX_PARTIAL_ATTEMPTS} other writers hold temporary files for it beside it"
+        ))))
     }
 
     /// Makes `file`, written to the temporary path, durable, and renames it to its destination.
@@ -1133,5 +1176,30 @@ mod tests {
         assert_eq!((out.at, out.end), (expected.len() as u64, expected.len() as u64));
         drop(out);
         assert!(fs::read(&path).unwrap() == expected);
+    }
+
+    /// Only the names [`partial_name`] gives for this destination are candidates, so that a
+    /// stale-file sweep never touches another destination's temporary file.
+    #[test]
+    fn partial_names_of_a_destination_are_told_from_others() {
+        let name = std::ffi::OsStr::new("out.mcap");
+        for attempt in [0, 3] {
+            assert!(is_partial_of(&partial_name(name, attempt), name));
+        }
+        for ours in [".out.mcap.1.partial", ".out.mcap.4242-17.partial"] {
+            assert!(is_partial_of(ours.as_ref(), name), "{ours}");
+        }
+        for other in [
+            ".out.mcap.x.1.partial",
+            ".out.mcap.1.partial.bak",
+            "out.mcap.1.partial",
+            ".out.mcap..partial",
+            ".out.mcap.1-.partial",
+            ".out.mcap.-1.partial",
+            ".out.mcap.1-2-3.partial",
+            ".out.mcapx.1.partial",
+        ] {
+            assert!(!is_partial_of(other.as_ref(), name), "{other}");
+        }
     }
 }

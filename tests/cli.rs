@@ -575,24 +575,41 @@ fn observed_transitions_in_any_order_of_the_file_are_augmented_as_python_reads_t
 }
 
 #[test]
-fn a_partial_left_by_an_earlier_run_of_the_same_process_id_is_removed() {
+fn a_partial_is_stale_when_no_writer_holds_its_lock_whatever_its_process_id() {
     use ctdg_infer::dataset::OutputFile;
-    // In a container the tool may be process 1 on every run: a run killed with SIGKILL leaves
-    // the very name the next run writes to.
+    use std::os::fd::AsRawFd;
+    let sorted = |mut paths: Vec<PathBuf>| {
+        paths.sort();
+        paths
+    };
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("out.mcap");
+    // In a container the tool may be process 1 on every run: a run killed with SIGKILL leaves
+    // the very name the next run writes to.
     let ours = dir.path().join(format!(".out.mcap.{}.partial", std::process::id()));
     fs::write(&ours, b"half a file").unwrap();
+    // A dead process's id on a file still locked: in two containers sharing the folder, a live
+    // writer's id may be nobody's here.
+    let live = dir.path().join(format!(".out.mcap.{}.partial", dead_pid()));
+    fs::write(&live, b"being written").unwrap();
+    let held = fs::File::open(&live).unwrap();
+    // SAFETY: flock on a descriptor `held` keeps open.
+    assert_eq!(unsafe { libc::flock(held.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) }, 0);
     OutputFile::create(&out, &[], "").unwrap().commit().unwrap();
-    assert_eq!(listing(dir.path()), vec![out.clone()]);
+    assert_eq!(listing(dir.path()), sorted(vec![live.clone(), out.clone()]));
     assert!(mcap::Summary::read(&fs::read(&out).unwrap()).is_ok());
-    // What this process is writing now is not stale: a second output to the same file waits
-    // for none, and leaves the first one's whole.
+    // What this process is writing now is not stale either: a second output to the same
+    // destination writes beside the first, and whichever commits last is the file.
     let first = OutputFile::create(&out, &[], "").unwrap();
-    let second = OutputFile::create(&out, &[], "").err().expect("the first output's partial file is kept");
-    assert!(second.to_string().contains("exists"), "{second}");
-    assert!(ours.exists());
+    let second = OutputFile::create(&out, &[], "").unwrap();
+    let beside = dir.path().join(format!(".out.mcap.{}-1.partial", std::process::id()));
+    assert_eq!(listing(dir.path()), sorted(vec![ours, beside, live, out.clone()]));
+    second.commit().unwrap();
     first.commit().unwrap();
+    assert!(mcap::Summary::read(&fs::read(&out).unwrap()).is_ok());
+    // Once its writer is gone, the next run removes it.
+    drop(held);
+    OutputFile::create(&out, &[], "").unwrap().commit().unwrap();
     assert_eq!(listing(dir.path()), vec![out]);
 }
 

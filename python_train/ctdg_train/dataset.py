@@ -10,6 +10,7 @@ of `/ctdg/frames` and `/ctdg/counterfactual_frames` (§1.3, frames.py), and igno
 
 from __future__ import annotations
 
+import fcntl
 import math
 import os
 from dataclasses import dataclass
@@ -125,6 +126,38 @@ def parse_action_space(spec: str) -> tuple[str, int]:
                      f"both finite)")
 
 
+def open_partial(path: Path):
+    """A new temporary file beside `path` and its open handle, locked (`flock`) for as long as
+    the handle is open: `.NAME.PID.partial`, or `.NAME.PID-K.partial` where a writer of the same
+    process id (in another PID namespace sharing the folder) has the first, as ctdg-infer names
+    its own. ctdg-infer removes a temporary file of a destination it writes only when it can
+    take that lock, which the kernel drops with a dead writer; keep the handle open until the
+    file is renamed over `path`."""
+    for attempt in range(64):
+        token = f"{os.getpid()}-{attempt}" if attempt else str(os.getpid())
+        tmp = path.with_name(f".{path.name}.{token}.partial")
+        try:
+            f = open(tmp, "xb")
+        except FileExistsError:  # a live writer's
+            continue
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:  # a sweep opened it as stale before the lock was taken, and removes it
+            f.close()
+            continue
+        except OSError:  # a file system without locks: no sweep judges any file stale there
+            pass
+        try:
+            here = os.stat(tmp)
+        except FileNotFoundError:  # removed by a sweep between the open and the lock
+            here = None
+        held = os.fstat(f.fileno())
+        if here is not None and (here.st_dev, here.st_ino) == (held.st_dev, held.st_ino):
+            return tmp, f
+        f.close()
+    raise FileExistsError(f"{path}: 64 other writers hold temporary files for it beside it")
+
+
 class DatasetWriter:
     """Writes observed transitions in time order (`log_time` derived from `index` and `dt`
     unless given) and, for augmented files, generated ones on `/ctdg/counterfactuals`.
@@ -143,8 +176,7 @@ class DatasetWriter:
         self._next_index = 0
         self._path = Path(path)
         self._path.parent.mkdir(parents=True, exist_ok=True)
-        self._tmp = self._path.with_name(f".{self._path.name}.{os.getpid()}.partial")
-        self._file = open(self._tmp, "wb")
+        self._tmp, self._file = open_partial(self._path)
         self._mcap = Writer(self._file, compression=compression)
         self._mcap.start(profile="", library="ctdg_train")
         self._mcap.add_metadata(METADATA_NAME, {k: str(v) for k, v in metadata.items()})
@@ -238,8 +270,8 @@ class DatasetWriter:
             self._mcap.finish()
             self._file.flush()
             os.fsync(self._file.fileno())
+            os.replace(self._tmp, self._path)  # locked until renamed, so no sweep removes it
             self._file.close()
-            os.replace(self._tmp, self._path)
         except BaseException:
             self.abort()
             raise

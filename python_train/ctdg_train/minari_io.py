@@ -40,7 +40,7 @@ from mcap.records import Metadata
 
 from . import ctdg_pb2
 from .cli import arg
-from .dataset import Dataset, DatasetWriter, mcap_records, parse_action_space, read_dataset
+from .dataset import Dataset, DatasetWriter, mcap_records, open_partial, parse_action_space, read_dataset
 
 IMPORT_RECORD = "ctdg.minari"  # an import's source: its id, its frame's bounds and its env spec, for the export
 D4RL_SUFFIXES = (".npz", ".hdf5", ".h5")
@@ -333,21 +333,25 @@ def export_d4rl(data: str | os.PathLike, out: str | os.PathLike) -> Path:
     if out.suffix not in D4RL_SUFFIXES:
         raise ValueError(f"--out {out}: a D4RL file ends in one of {', '.join(D4RL_SUFFIXES)}")
     arrays = d4rl_arrays(numeric(read_dataset(data), data))
-    tmp = out.with_name(f".{out.name}.{os.getpid()}.partial")
+    tmp, held = open_partial(out)  # held open, and so locked, until renamed
     try:
         if out.suffix == ".npz":
-            with open(tmp, "wb") as f:
-                np.savez(f, **arrays)
+            np.savez(held, **arrays)
+            held.flush()
         else:
             import h5py  # with minari[hdf5]
 
-            with h5py.File(tmp, "w") as f:
+            # HDF5's own flock would conflict with the one `held` has
+            with h5py.File(tmp, "w", locking=False) as f:
                 for key, value in arrays.items():
                     f.create_dataset(key, data=value)
+        os.fsync(held.fileno())
         os.replace(tmp, out)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+    finally:
+        held.close()
     return out
 
 

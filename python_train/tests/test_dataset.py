@@ -1,5 +1,8 @@
 """Dataset layout (contract §1): writer and reader round trip, and files made by other writers."""
 
+import fcntl
+import os
+
 import numpy as np
 import pytest
 from mcap.reader import make_reader
@@ -118,6 +121,25 @@ def test_interrupted_writer_leaves_the_previous_file(tmp_path):
             raise KeyboardInterrupt
     assert path.read_bytes() == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["d.mcap"]  # no partial file either
+    assert len(read_dataset(path)) == 3
+
+
+def test_writers_lock_their_partial_files_and_two_of_one_path_write_beside_each_other(tmp_path):
+    """ctdg-infer removes a partial file beside its destination only when it can lock it, so a
+    writer holds its lock until the rename; a second writer of the same path takes the next name."""
+    path = tmp_path / "d.mcap"
+    first, second = DatasetWriter(path, META), DatasetWriter(path, META)
+    pid = os.getpid()
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([f".d.mcap.{pid}.partial", f".d.mcap.{pid}-1.partial"])
+    for partial in tmp_path.iterdir():
+        with open(partial, "rb") as f, pytest.raises(BlockingIOError):
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    second.write(transitions(1)[0])
+    second.close()
+    for t in transitions(3):
+        first.write(t)
+    first.close()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["d.mcap"]
     assert len(read_dataset(path)) == 3
 
 

@@ -225,6 +225,21 @@ def run_cli(*args: str) -> str:
     return run.stdout
 
 
+def test_augment_keeps_a_python_writers_partial_file_and_removes_a_dead_ones(tmp_path):
+    """One rule for both halves: a partial file is stale when no writer holds its lock."""
+    from ctdg_train.dataset import DatasetWriter, read_dataset
+
+    out = tmp_path / "out.mcap"
+    dead = tmp_path / ".out.mcap.1.partial"  # process 1 lives, but holds no lock on it
+    dead.write_bytes(b"half a file")
+    writer = DatasetWriter(out, read_dataset(DEMO).metadata)
+    live = [p for p in tmp_path.iterdir() if p != dead]
+    ctdg_infer.augment(ACROBOT, DEMO, out, factor=2, backend="tract", threads=1)
+    assert sorted(tmp_path.iterdir()) == sorted([*live, out])
+    writer.close()
+    assert sorted(tmp_path.iterdir()) == [out] and len(read_dataset(out)) == 0
+
+
 @pytest.mark.parametrize("model, data, backend", [
     ("acrobot/s-ctdg.onnx", "acrobot/demo.mcap", "dense"),
     ("acrobot/wre-ctdg.onnx", "acrobot/demo.mcap", "ort-cpu"),
