@@ -195,6 +195,10 @@ pub struct OfflineReport {
     pub policy_action_std: Vec<f64>,
 }
 
+/// Rollouts of an evaluation by default, and environments stepped together.
+pub const DEFAULT_EPISODES: u64 = 1000;
+pub const DEFAULT_PARALLEL: usize = 256;
+
 /// `ctdg-infer eval`'s rollouts as the command line asks for them: the environment and the
 /// observation noise default to the policy's `ctdg.env` and `ctdg.noise`.
 #[derive(Debug, Clone)]

@@ -151,10 +151,10 @@ enum Command {
         /// Native environment: acrobot or diabetes [default: the policy's `ctdg.env`].
         #[arg(long, conflicts_with = "data")]
         env: Option<String>,
-        #[arg(long, default_value_t = 1000, value_parser = within(1u64, 10_000_000), conflicts_with = "data")]
+        #[arg(long, default_value_t = eval::DEFAULT_EPISODES, value_parser = within(1u64, 10_000_000), conflicts_with = "data")]
         episodes: u64,
         /// Environments stepped together, the policy batched across them.
-        #[arg(long, default_value_t = 256, value_parser = within(1, MAX_BATCH), conflicts_with = "data")]
+        #[arg(long, default_value_t = eval::DEFAULT_PARALLEL, value_parser = within(1, MAX_BATCH), conflicts_with = "data")]
         parallel: usize,
         #[arg(long, default_value_t = 0, conflicts_with = "data")]
         seed: u64,

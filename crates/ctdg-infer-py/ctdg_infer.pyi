@@ -131,17 +131,18 @@ class Policy:
     def backend_reason(self) -> str:
         """Why `act` runs on that engine."""
 
-def eval(policy: _Path, data: _Path | None = None, *, env: str | None = None, episodes: int = 1000,
-         parallel: int = 256, seed: int = 0, noise: str | None = None, backend: str | None = None,
+def eval(policy: _Path, data: _Path | None = None, *, env: str | None = None, episodes: int | None = None,
+         parallel: int | None = None, seed: int | None = None, noise: str | None = None, backend: str | None = None,
          threads: int | None = None, ort_lib: _Path | None = None) -> dict[str, Any]:
     """Evaluates the policy at `policy`, as `ctdg-infer eval` with the same options. Online (no
-    `data`): `episodes` rollouts in the native environment `env` (acrobot or diabetes; default
-    the policy's `ctdg.env`), `parallel` at once with the policy batched across them, under
-    observation `noise` (`none` or `observation:normal:MEAN:STD`; default the policy's
-    `ctdg.noise`); episode k depends only on `seed` and k. Offline (`data`, an MCAP dataset; the
-    online options are then unused): agreement with the logged actions, mean Q, action
-    statistics. The GIL is released for the whole run; Ctrl-C (KeyboardInterrupt, on the main
-    thread) stops it at its next batch.
+    `data`): `episodes` rollouts (default 1000) in the native environment `env` (acrobot or
+    diabetes; default the policy's `ctdg.env`), `parallel` at once (default 256) with the policy
+    batched across them, under observation `noise` (`none` or `observation:normal:MEAN:STD`;
+    default the policy's `ctdg.noise`); episode k depends only on `seed` (default 0) and k.
+    Offline (`data`, an MCAP dataset): agreement with the logged actions, mean Q, action
+    statistics; the rollouts' options are refused beside it (ValueError), as the command line
+    refuses its flags. The GIL is released for the whole run; Ctrl-C (KeyboardInterrupt, on the
+    main thread) stops it at its next batch.
 
     Returns the dict the command line's `--json` prints.
     """

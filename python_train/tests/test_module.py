@@ -167,6 +167,9 @@ def test_generate_refuses_wrong_dtypes_shapes_and_layouts_naming_both():
         ("action", np.frombuffer(bytes(5 * 3 * 4 + 1), np.float32, count=15, offset=1).reshape(5, 3), ValueError,
          r"action: expected an array aligned for float32"),
     ]
+    # A mask the engines would not see: the values under it would be computed on as data.
+    masked = np.ma.masked_array(good["state"], mask=np.zeros_like(good["state"], bool))
+    cases.append(("state", masked, TypeError, r"state: expected a plain numpy array, got a masked array"))
     for name, bad, error, message in cases:
         with pytest.raises(error, match=message):
             model.generate(**(good | {name: bad}))
@@ -378,6 +381,9 @@ def test_offline_eval_matches_the_cli():
     got = ctdg_infer.eval(MODELS / "acrobot/cql.onnx", DEMO)
     assert got == json.loads(run_cli("eval", str(MODELS / "acrobot/cql.onnx"), str(DEMO), "--json"))
     assert got["transitions"] == 2000
+    # The rollouts' options do not apply offline: refused, as the command line's flags are.
+    with pytest.raises(ValueError, match=r"episodes, seed given with data=.*demo.mcap: an offline evaluation"):
+        ctdg_infer.eval(MODELS / "acrobot/cql.onnx", DEMO, episodes=10, seed=3)
 
 
 def test_the_stubs_describe_the_module():

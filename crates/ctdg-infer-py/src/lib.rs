@@ -44,6 +44,8 @@ use pyo3::{
     create_exception,
     exceptions::{PyException, PyOSError, PyTypeError, PyValueError},
     prelude::*,
+    sync::PyOnceLock,
+    types::PyType,
 };
 
 create_exception!(
@@ -168,6 +170,13 @@ fn input<'py>(name: &str, array: &Bound<'py, PyAny>, dims: &[usize], batched: bo
         let given = array.get_type().name().map_or_else(|_| "?".to_string(), |n| n.to_string());
         PyTypeError::new_err(format!("{name}: expected a numpy float32 array of shape {want}, got {given}"))
     })?;
+    static MASKED: PyOnceLock<Py<PyType>> = PyOnceLock::new();
+    if array.is_instance(MASKED.import(array.py(), "numpy.ma", "MaskedArray")?)? {
+        return Err(PyTypeError::new_err(format!(
+            "{name}: expected a plain numpy array, got a masked array, whose mask the model would not see \
+             (.filled(value) gives one with the masked entries replaced)"
+        )));
+    }
     let dtype = untyped.dtype();
     if !dtype.is_equiv_to(&numpy::dtype::<f32>(array.py())) {
         return Err(PyTypeError::new_err(format!(
@@ -564,17 +573,18 @@ impl Policy {
 }
 
 /// Evaluates the policy at `policy`, as `ctdg-infer eval` with the same options. Online (no
-/// `data`): `episodes` rollouts in the native environment `env` (acrobot or diabetes; default the
-/// policy's `ctdg.env`), `parallel` at once with the policy batched across them, under
-/// observation `noise` (`none` or `observation:normal:MEAN:STD`; default the policy's
-/// `ctdg.noise`); episode k depends only on `seed` and k. Offline (`data`, an MCAP dataset; the
-/// online options are then unused): agreement with the logged actions, mean Q, action
-/// statistics. The GIL is released for the whole run; Ctrl-C (KeyboardInterrupt, on the main
-/// thread) stops it at its next batch.
+/// `data`): `episodes` rollouts (default 1000) in the native environment `env` (acrobot or
+/// diabetes; default the policy's `ctdg.env`), `parallel` at once (default 256) with the policy
+/// batched across them, under observation `noise` (`none` or `observation:normal:MEAN:STD`;
+/// default the policy's `ctdg.noise`); episode k depends only on `seed` (default 0) and k.
+/// Offline (`data`, an MCAP dataset): agreement with the logged actions, mean Q, action
+/// statistics; the rollouts' options are refused beside it, as the command line refuses its
+/// flags. The GIL is released for the whole run; Ctrl-C (KeyboardInterrupt, on the main thread)
+/// stops it at its next batch.
 ///
 /// Returns the dict the command line's `--json` prints.
 #[pyfunction]
-#[pyo3(name = "eval", signature = (policy, data = None, *, env = None, episodes = 1000, parallel = 256, seed = 0,
+#[pyo3(name = "eval", signature = (policy, data = None, *, env = None, episodes = None, parallel = None, seed = None,
                                    noise = None, backend = None, threads = None, ort_lib = None))]
 #[allow(clippy::too_many_arguments)]
 fn evaluate<'py>(
@@ -582,24 +592,50 @@ fn evaluate<'py>(
     policy: PathBuf,
     data: Option<PathBuf>,
     env: Option<String>,
-    episodes: u64,
-    parallel: usize,
-    seed: u64,
+    episodes: Option<u64>,
+    parallel: Option<usize>,
+    seed: Option<u64>,
     noise: Option<&str>,
     backend: Option<&str>,
     threads: Option<usize>,
     ort_lib: Option<PathBuf>,
 ) -> PyResult<Bound<'py, PyAny>> {
+    if let Some(data) = &data {
+        let given = [
+            ("env", env.is_some()),
+            ("episodes", episodes.is_some()),
+            ("parallel", parallel.is_some()),
+            ("seed", seed.is_some()),
+            ("noise", noise.is_some()),
+        ];
+        let given: Vec<&str> = given.iter().filter(|(_, set)| *set).map(|(name, _)| *name).collect();
+        if !given.is_empty() {
+            return Err(PyValueError::new_err(format!(
+                "{} given with data={}: an offline evaluation replays the dataset's transitions, and the rollouts' \
+                 options do not apply to it",
+                given.join(", "),
+                data.display()
+            )));
+        }
+    }
     // As the command line: tract where built in, else dense; one thread, the batch spanning the
     // environments.
     let backend = backend.map_or_else(|| backend::PORTABLE.to_string(), str::to_string);
     let (choice, options) = backend_flags(py, &backend, ort_lib, threads.or(Some(1)))?;
     let noise = noise.map(str::parse::<Noise>).transpose().map_err(|e| PyValueError::new_err(format!("noise: {e}")))?;
+    let parallel = parallel.unwrap_or(eval::DEFAULT_PARALLEL);
     if parallel > MAX_BATCH {
         return Err(PyValueError::new_err(format!("parallel={parallel}: at most {MAX_BATCH} environments at once")));
     }
     let stop = Stop::default();
-    let online = eval::Online { env, parallel, episodes, seed, noise, stop: stop.clone() };
+    let online = eval::Online {
+        env,
+        parallel,
+        episodes: episodes.unwrap_or(eval::DEFAULT_EPISODES),
+        seed: seed.unwrap_or(0),
+        noise,
+        stop: stop.clone(),
+    };
     let done = interruptible(py, &stop, || {
         let mut policy = policy::Policy::load_with(&policy, choice, &options)?;
         eval::evaluate(&mut policy, data.as_deref(), &online)
