@@ -105,16 +105,17 @@ pub struct AugmentOptions {
     pub batch: usize,
     /// Draw a progress bar on standard error.
     pub progress: bool,
-    /// Image states: the decoded frames kept to assemble stacks ([`FrameCache`]); a transition
-    /// may name only frames among the last this many written before it.
-    pub frame_cache: usize,
+    /// Image states: the decoded frames kept to assemble stacks ([`FrameCache`]); by default
+    /// (`None`) as many as the dataset's transitions reach back ([`FrameReach`](crate::dataset::FrameReach)), and fewer is
+    /// refused before anything is written.
+    pub frame_cache: Option<usize>,
     /// Checked before each batch: once requested, the run ends with nothing written.
     pub stop: Stop,
 }
 
 impl AugmentOptions {
-    /// The defaults of the command line: factor 4, seed 0, batches of 4096 rows, a cache of
-    /// 1024 frames.
+    /// The defaults of the command line: factor 4, seed 0, batches of 4096 rows, a frame cache
+    /// of the dataset's reach.
     pub fn new(output: PathBuf) -> AugmentOptions {
         AugmentOptions {
             output,
@@ -122,7 +123,7 @@ impl AugmentOptions {
             seed: 0,
             batch: DEFAULT_BATCH,
             progress: false,
-            frame_cache: DEFAULT_FRAME_CACHE,
+            frame_cache: None,
             stop: Stop::default(),
         }
     }
@@ -143,9 +144,6 @@ impl AugmentOptions {
     }
 }
 
-/// Frames kept by default: enough for a stack of 4 frames and 200 ground-truth frames per
-/// transition, 48 MiB of 128 x 128 RGB frames.
-pub const DEFAULT_FRAME_CACHE: usize = 1024;
 /// Generated frames take the ids from 2^63 up (2^63 + the counterfactual's index), so they
 /// cannot collide with a dataset's own, which must stay below.
 pub const GENERATED_FRAME_IDS: u64 = 1 << 63;
@@ -842,6 +840,38 @@ fn free_bytes(dir: &std::path::Path) -> Option<u64> {
     Some(blocks.saturating_mul(size))
 }
 
+/// The frames the cache of an image job holds: `asked`, or by default the dataset's reach.
+/// Refused where a transition names a frame never written before it, or one further back
+/// than `asked` or any cache reaches.
+fn cache_capacity(dataset: &Dataset, shape: FrameShape, asked: Option<usize>) -> Result<usize> {
+    let reach = dataset.frame_reach.unwrap_or_default();
+    if let Some((transition, frame)) = reach.unwritten {
+        return Err(Error::Data(format!(
+            "observed transition {transition} names frame {frame}, which is not written before it \
+             (frames come before the transitions that name them, contract §1.3)"
+        )));
+    }
+    let needed = usize::try_from(reach.reach).unwrap_or(usize::MAX).max(1);
+    let too_far = |what: String| {
+        let (transition, frame) = reach.furthest.expect("a reach of more than one frame names its transition");
+        let mib = needed.saturating_mul(shape.len()) >> 20;
+        Error::Usage(format!(
+            "observed transition {transition} names frame {frame}, which is among the last {needed} frames written \
+             before it ({mib} MiB decoded) but not {what}"
+        ))
+    };
+    match asked {
+        Some(frames) if frames < needed => Err(too_far(format!(
+            "the last {frames}: --frame-cache {needed} or more reaches it, as --frame-cache left unset does"
+        ))),
+        Some(frames) => Ok(frames),
+        None if needed > MAX_FRAME_CACHE => Err(too_far(format!(
+            "among the {MAX_FRAME_CACHE} a cache holds at most; write each frame nearer the transitions that name it"
+        ))),
+        None => Ok(needed),
+    }
+}
+
 /// Augments `dataset` with `model` into `options.output` (see the module documentation).
 /// Checks everything it can before writing; on any failure the output does not appear.
 pub fn augment(dataset: &Dataset, model: &mut CounterfactualModel, options: &AugmentOptions) -> Result<AugmentReport> {
@@ -869,10 +899,9 @@ pub fn augment(dataset: &Dataset, model: &mut CounterfactualModel, options: &Aug
             dataset.path.display()
         )));
     }
-    if !(1..=MAX_FRAME_CACHE).contains(&options.frame_cache) {
+    if let Some(frames) = options.frame_cache.filter(|n| !(1..=MAX_FRAME_CACHE).contains(n)) {
         return Err(Error::Usage(format!(
-            "--frame-cache {}: a stack is assembled from 1 to {MAX_FRAME_CACHE} cached frames",
-            options.frame_cache
+            "--frame-cache {frames}: a stack is assembled from 1 to {MAX_FRAME_CACHE} cached frames"
         )));
     }
     let model_id = model.info.get("ctdg.model_id").unwrap_or("").to_string();
@@ -887,7 +916,7 @@ pub fn augment(dataset: &Dataset, model: &mut CounterfactualModel, options: &Aug
     let frames = match (shape, dataset.frames_channel) {
         (Some(shape), Some(channel)) => Some(FrameInput {
             channel,
-            cache: FrameCache::new(shape, options.frame_cache),
+            cache: FrameCache::new(shape, cache_capacity(dataset, shape, options.frame_cache)?),
             threads: backend::cores(),
             state: Vec::new(),
             next: Vec::new(),

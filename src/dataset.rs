@@ -52,7 +52,7 @@ use prost::Message as _;
 use serde::Serialize;
 
 use crate::{
-    contract::{Spec, COUNTERFACTUALS_TOPIC, DATASET_RECORD, TRANSITIONS_TOPIC, TRANSITION_SCHEMA},
+    contract::{Spec, StateShape, COUNTERFACTUALS_TOPIC, DATASET_RECORD, TRANSITIONS_TOPIC, TRANSITION_SCHEMA},
     error::{Error, Result},
     frames::{COUNTERFACTUAL_FRAMES_TOPIC, FRAMES_TOPIC, FRAME_SCHEMA},
     proto,
@@ -88,6 +88,8 @@ pub struct Dataset {
     pub transitions: u64,
     /// Channel id of `/ctdg/frames`, the image frames of image states (§1.3).
     pub frames_channel: Option<u16>,
+    /// Image states: how far back the transitions name their frames.
+    pub frame_reach: Option<FrameReach>,
     pub channels: Vec<ChannelSummary>,
     /// Ids of every schema in the file.
     pub schema_ids: Vec<u16>,
@@ -95,6 +97,69 @@ pub struct Dataset {
     pub time_span: Option<(u64, u64)>,
     pub metadata_names: Vec<String>,
     pub attachments: u64,
+}
+
+/// How far back the observed transitions of an image dataset name their frames (§1.3): the
+/// frames a cache of the most recent ones must hold to assemble every stack and next frame. A
+/// writer that puts each frame near the transitions naming it needs a few; one that writes
+/// every frame first needs them all.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+pub struct FrameReach {
+    /// Frames on `/ctdg/frames`.
+    pub frames: u64,
+    /// The most frames written from one a transition names up to that transition, the named
+    /// frame included; 0 where no transition names a frame.
+    pub reach: u64,
+    /// The observed transition (index) and the frame of that reach.
+    pub furthest: Option<(u64, u64)>,
+    /// The first observed transition (index) naming a frame not written before it, and that
+    /// frame: the file breaks §1.3.
+    pub unwritten: Option<(u64, u64)>,
+}
+
+/// Builds a [`FrameReach`] as the records stream by.
+#[derive(Default)]
+struct ReachScan {
+    /// Each frame's place among the frames written, by id.
+    place: std::collections::HashMap<u64, u64>,
+    reach: FrameReach,
+    transition: proto::Transition,
+}
+
+/// The frame id of a `foxglove.CompressedImage`, read without copying its PNG.
+#[derive(Clone, PartialEq, prost::Message)]
+struct FrameIdOnly {
+    #[prost(string, tag = "4")]
+    frame_id: String,
+}
+
+impl ReachScan {
+    /// A frame message. One that does not decode is left to the reader that decodes frames.
+    fn frame(&mut self, data: &[u8]) {
+        if let Some(id) = FrameIdOnly::decode(data).ok().and_then(|m| m.frame_id.parse().ok()) {
+            self.place.insert(id, self.reach.frames);
+        }
+        self.reach.frames += 1;
+    }
+
+    /// An observed transition. One that does not decode is left to the reader of transitions.
+    fn transition(&mut self, data: &[u8]) {
+        if decode_transition_into(data, &mut self.transition).is_err() {
+            return;
+        }
+        let t = &self.transition;
+        for &id in t.state_frames.iter().chain(std::iter::once(&t.next_frame_id)) {
+            match self.place.get(&id) {
+                Some(&place) if self.reach.frames - place > self.reach.reach => {
+                    self.reach.reach = self.reach.frames - place;
+                    self.reach.furthest = Some((t.index, id));
+                }
+                Some(_) => {}
+                None if self.reach.unwritten.is_none() => self.reach.unwritten = Some((t.index, id)),
+                None => {}
+            }
+        }
+    }
 }
 
 impl Dataset {
@@ -115,6 +180,10 @@ impl Dataset {
         let mut metadata_names = Vec::new();
         let mut attachments = 0;
         let mut time_span: Option<(u64, u64)> = None;
+        // Frames and transitions by channel, for the frames' reach once a frames channel is
+        // seen: a frame comes before the transitions naming it, its channel before it.
+        let (mut frame_channels, mut transition_channels) = (Vec::new(), Vec::new());
+        let mut scan: Option<ReachScan> = None;
         let mut records = Records::open(&source)?;
         for item in records.by_ref() {
             match item? {
@@ -122,6 +191,14 @@ impl Dataset {
                     schemas.insert(header.id, (header.name, header.encoding));
                 }
                 Record::Channel(channel) => {
+                    match channel.topic.as_str() {
+                        FRAMES_TOPIC => {
+                            frame_channels.push(channel.id);
+                            scan.get_or_insert_with(ReachScan::default);
+                        }
+                        TRANSITIONS_TOPIC => transition_channels.push(channel.id),
+                        _ => {}
+                    }
                     let schema = schemas.get(&channel.schema_id).map(|s| s.0.clone());
                     schema_of.entry(channel.id).or_insert(channel.schema_id);
                     channels.entry(channel.id).or_insert(ChannelSummary {
@@ -132,10 +209,17 @@ impl Dataset {
                         messages: 0,
                     });
                 }
-                Record::Message { channel_id, header, .. } => {
+                Record::Message { channel_id, header, data } => {
                     // The reader already refused messages of unknown channels.
                     if let Some(c) = channels.get_mut(&channel_id) {
                         c.messages += 1;
+                    }
+                    if let Some(scan) = scan.as_mut() {
+                        if frame_channels.contains(&channel_id) {
+                            scan.frame(&data);
+                        } else if transition_channels.contains(&channel_id) {
+                            scan.transition(&data);
+                        }
                     }
                     let t = header.log_time;
                     time_span = Some(time_span.map_or((t, t), |(a, b)| (a.min(t), b.max(t))));
@@ -198,6 +282,7 @@ impl Dataset {
                 )));
             }
         }
+        let frame_reach = scan.map(|scan| scan.reach).filter(|_| matches!(spec.state, StateShape::Image { .. }));
         Ok(Dataset {
             path: path.to_path_buf(),
             source,
@@ -207,6 +292,7 @@ impl Dataset {
             transitions_channel: transitions.id,
             transitions: transitions.messages,
             frames_channel: find(FRAMES_TOPIC).map(|c| c.id),
+            frame_reach,
             channels: channels.into_values().collect(),
             schema_ids: schemas.keys().copied().collect(),
             time_span,

@@ -14,7 +14,7 @@ use std::{collections::BTreeMap, fmt, path::Path};
 use serde::Serialize;
 
 use crate::{
-    dataset::{ChannelSummary, Dataset, Source},
+    dataset::{ChannelSummary, Dataset, FrameReach, Source},
     error::{Error, Result},
     onnx::{ModelInfo, TensorInfo},
 };
@@ -42,6 +42,10 @@ pub enum Report {
         /// The `ctdg.dataset` record.
         dataset: BTreeMap<String, String>,
         transitions: u64,
+        /// Image states: how far back the transitions name their frames, the frame cache
+        /// `augment` holds by default.
+        #[serde(skip_serializing_if = "Option::is_none")]
+        frame_reach: Option<FrameReach>,
         channels: Vec<ChannelSummary>,
         /// First and last message log times, nanoseconds.
         start_ns: Option<u64>,
@@ -61,6 +65,7 @@ pub fn inspect(path: &Path) -> Result<Report> {
             profile: d.profile,
             dataset: d.record,
             transitions: d.transitions,
+            frame_reach: d.frame_reach,
             channels: d.channels,
             start_ns: d.time_span.map(|s| s.0),
             end_ns: d.time_span.map(|s| s.1),
@@ -118,11 +123,18 @@ impl fmt::Display for Report {
                     None => Ok(()),
                 }
             }
-            Report::Dataset { path, profile, dataset, transitions, channels, start_ns, end_ns, metadata, attachments } => {
+            Report::Dataset { path, profile, dataset, transitions, frame_reach, channels, start_ns, end_ns, metadata, attachments } => {
                 writeln!(f, "dataset {path} (profile `{profile}`)")?;
                 writeln!(f, "ctdg.dataset:")?;
                 map(f, dataset)?;
                 writeln!(f, "observed transitions: {transitions}")?;
+                if let Some(r) = frame_reach {
+                    write!(f, "frames: {}, named up to {} back (augment's frame cache)", r.frames, r.reach)?;
+                    match r.unwritten {
+                        Some((t, id)) => writeln!(f, "; transition {t} names frame {id}, not written before it")?,
+                        None => writeln!(f)?,
+                    }
+                }
                 writeln!(f, "channels:")?;
                 for c in channels {
                     writeln!(f, "  {:4} {:28} {:22} {:9} {} messages", c.id, c.topic, c.schema, c.message_encoding, c.messages)?;

@@ -12,7 +12,7 @@ use std::{
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 use ctdg_infer::{
-    augment::{augment, AugmentOptions, Job, DEFAULT_BATCH, DEFAULT_FRAME_CACHE, MAX_BATCH, MAX_FRAME_CACHE},
+    augment::{augment, AugmentOptions, Job, DEFAULT_BATCH, MAX_BATCH, MAX_FRAME_CACHE},
     backend::{self, BackendChoice, BackendOptions, MAX_THREADS},
     bench,
     contract::Noise,
@@ -113,9 +113,10 @@ enum Command {
         #[arg(long, default_value_t = DEFAULT_BATCH, value_parser = within(1, MAX_BATCH))]
         batch: usize,
         /// Image states: decoded frames kept to assemble stacks; a transition may name only
-        /// frames among the last FRAMES written before it.
-        #[arg(long, value_name = "FRAMES", default_value_t = DEFAULT_FRAME_CACHE, value_parser = within(1usize, MAX_FRAME_CACHE))]
-        frame_cache: usize,
+        /// frames among the last FRAMES written before it [default: as many as the dataset's
+        /// transitions reach back, a few where each frame is written near them].
+        #[arg(long, value_name = "FRAMES", value_parser = within(1usize, MAX_FRAME_CACHE))]
+        frame_cache: Option<usize>,
         #[command(flatten)]
         backend: BackendFlags,
     },

@@ -835,6 +835,29 @@ fn inspect_reports_models_and_datasets() {
     let observed = messages(&repo(DEMO)).iter().filter(|m| m.topic == "/ctdg/transitions").count();
     assert_eq!(report["transitions"], observed as u64);
     assert!(report["end_ns"].as_u64() > report["start_ns"].as_u64());
+    assert!(report.get("frame_reach").is_none(), "numeric states have no frames");
+    // Image states: the frames, and how far back the transitions name them, counted by hand.
+    let frames = messages(&repo(IMAGE_DEMO));
+    let mut place = std::collections::HashMap::new();
+    let mut reach = 0;
+    for m in &frames {
+        match m.topic.as_str() {
+            "/ctdg/frames" => {
+                let id: u64 = ctdg_infer::frames::CompressedImage::decode(&m.data[..]).unwrap().frame_id.parse().unwrap();
+                place.insert(id, place.len());
+            }
+            _ => {
+                let t = proto::Transition::decode(&m.data[..]).unwrap();
+                for id in t.state_frames.iter().chain([&t.next_frame_id]) {
+                    reach = reach.max(place.len() - place[id]);
+                }
+            }
+        }
+    }
+    let out = ctdg(&["inspect", IMAGE_DEMO, "--json"]);
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!((report["frame_reach"]["frames"].as_u64(), report["frame_reach"]["reach"].as_u64()), (Some(place.len() as u64), Some(reach as u64)));
+    assert!(text(&ctdg(&["inspect", IMAGE_DEMO]).stdout).contains(&format!("frames: {}, named up to {reach} back", place.len())));
     let out = ctdg(&["inspect", MODEL, "--json"]);
     let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(report["contract"]["ctdg.kind"], "counterfactual");
@@ -2069,7 +2092,7 @@ fn image_refusals_name_the_frame() {
     let grey = png_of(64, 64, png::ColorType::Grayscale, &[0; 64 * 64]);
     let small = png_of(32, 64, png::ColorType::Rgb, &[0; 32 * 64 * 3]);
     let cases: [(u64, Option<Vec<u8>>, &str); 4] = [
-        (5, None, "observed transition 4 names frame 5, which is not among the 1024 frames written last before it"),
+        (5, None, "observed transition 4 names frame 5, which is not written before it (frames come before the transitions that name them"),
         (7, Some(small), "frame 7: 32x64 pixels of 3 channel(s); the dataset's image_shape is 3,64,64"),
         (9, Some(grey), "frame 9: 64x64 pixels of 1 channel(s)"),
         (3, Some(b"\x89PNG\r\n\x1a\n truncated".to_vec()), "frame 3: not a decodable PNG"),
@@ -2099,17 +2122,31 @@ fn frames_decoded_ahead_in_parallel_meet_their_refusals_in_file_order() {
 }
 
 #[test]
-fn the_frame_cache_bounds_how_far_back_a_transition_may_name_a_frame() {
+fn the_frame_cache_holds_by_default_what_the_transitions_reach_and_a_smaller_one_is_refused() {
     let dir = tempfile::tempdir().unwrap();
-    // 41 frames before the first transition, which names frames 0 and 1.
+    // 41 frames before the first transition, which names frames 0 and 1: a writer may put
+    // every frame first (§1.3), and all 41 are then held.
     let input = dir.path().join("frames-first.mcap");
     write_image_dataset(&input, 40, true, |_, png| Some(png));
+    let reach = ctdg_infer::dataset::Dataset::open(&input).unwrap().frame_reach.unwrap();
+    assert_eq!((reach.frames, reach.reach, reach.furthest, reach.unwritten), (41, 41, Some((0, 0)), None));
     let output = dir.path().join("out.mcap");
     let args = |cache: &'static str| ["augment", IMAGE_MODEL, input.to_str().unwrap(), "-o", output.to_str().unwrap(), "--backend", "tract", "--frame-cache", cache];
-    refused(&args("16"), "observed transition 0 names frame 0, which is not among the 16 frames written last before it", dir.path());
-    refused(&args("16"), "a larger frame cache, augment's --frame-cache or frame_cache= in Python, reaches further back", dir.path());
+    refused(
+        &args("16"),
+        "observed transition 0 names frame 0, which is among the last 41 frames written before it (0 MiB decoded) but not the last 16: \
+         --frame-cache 41 or more reaches it, as --frame-cache left unset does",
+        dir.path(),
+    );
     augment_ok(&args("41")[1..]);
-    assert!(output.exists());
+    let with_41 = fs::read(&output).unwrap();
+    augment_ok(&args("41")[1..7]);
+    assert!(fs::read(&output).unwrap() == with_41, "the cache's size changes nothing written");
+    // Each frame written just before the transition that first names it: three are held.
+    let input = dir.path().join("interleaved.mcap");
+    write_image_dataset(&input, 40, false, |_, png| Some(png));
+    let reach = ctdg_infer::dataset::Dataset::open(&input).unwrap().frame_reach.unwrap();
+    assert_eq!((reach.frames, reach.reach, reach.furthest, reach.unwritten), (41, 3, Some((1, 0)), None));
 }
 
 /// The library holds a caller's options to the command line's bounds (the Python module passes
@@ -2118,7 +2155,7 @@ fn the_frame_cache_bounds_how_far_back_a_transition_may_name_a_frame() {
 fn the_library_refuses_a_frame_cache_past_the_bound() {
     use ctdg_infer::augment::{augment, AugmentOptions, Job, MAX_FRAME_CACHE};
     let dir = tempfile::tempdir().unwrap();
-    let options = AugmentOptions { frame_cache: MAX_FRAME_CACHE + 1, ..AugmentOptions::new(dir.path().join("out.mcap")) };
+    let options = AugmentOptions { frame_cache: Some(MAX_FRAME_CACHE + 1), ..AugmentOptions::new(dir.path().join("out.mcap")) };
     let dense = ctdg_infer::backend::BackendChoice::Dense;
     let mut job = Job::open(&repo(MODEL), &repo(DEMO), dense, &Default::default(), &options).unwrap();
     let err = augment(&job.dataset, &mut job.model, &options).expect_err("past the bound").to_string();

@@ -78,7 +78,7 @@ class Counterfactual:
         """Which engine runs the graph and why, naming every engine `auto` passed over."""
 
 def augment(model: _Path | Counterfactual, src: _Path, dst: _Path, factor: int = 4, seed: int = 0, *, batch: int = 4096,
-            frame_cache: int = 1024, backend: str = "auto", threads: int | None = None,
+            frame_cache: int | None = None, backend: str = "auto", threads: int | None = None,
             ort_lib: _Path | None = None, progress: bool = False) -> dict[str, Any]:
     """Augments the MCAP dataset `src` with `model` into `dst`, as
     `ctdg-infer augment MODEL SRC -o DST` with the same options (thesis Algorithm 2):

@@ -243,6 +243,49 @@ def test_augment_keeps_a_python_writers_partial_file_and_removes_a_dead_ones(tmp
     assert sorted(tmp_path.iterdir()) == [out] and len(read_dataset(out)) == 0
 
 
+def test_augment_takes_an_image_dataset_written_frames_first(tmp_path):
+    """§1.3 asks only that a frame come before the transitions naming it: a writer may put every
+    frame first, here followed by 500 frames no transition names. The default frame cache holds what
+    the transitions reach, and the counterfactuals are those of the demo as shipped."""
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    from ctdg_train.frames import compressed_image, encode_png
+
+    model, shipped = MODELS / "acrobot/s-ctdg-image.onnx", MODELS / "acrobot/demo-images.mcap"
+    frames_first = tmp_path / "frames-first.mcap"
+    with open(shipped, "rb") as f, open(frames_first, "wb") as out:
+        reader, writer = make_reader(f), Writer(out)
+        writer.start()
+        for m in reader.iter_metadata():
+            writer.add_metadata(m.name, m.metadata)
+        messages = list(reader.iter_messages(log_time_order=False))
+        schemas, channels = {}, {}
+        for schema, channel, _ in messages:
+            if channel.id not in channels:
+                if schema.id not in schemas:
+                    schemas[schema.id] = writer.register_schema(schema.name, schema.encoding, schema.data)
+                channels[channel.id] = writer.register_channel(channel.topic, channel.message_encoding, schemas[schema.id])
+        frames_channel = next(channels[c.id] for _, c, _ in messages if c.topic == "/ctdg/frames")
+        unnamed = encode_png(np.zeros((64, 64, 3), np.uint8))
+        for frames in (True, False):
+            for _, channel, m in messages:
+                if (channel.topic == "/ctdg/frames") == frames:
+                    writer.add_message(channels[channel.id], m.log_time, m.data, m.publish_time, m.sequence)
+            for k in range(500 if frames else 0):
+                writer.add_message(frames_channel, 0, compressed_image(10_000 + k, unnamed, 0).SerializeToString(), 0, k)
+        writer.finish()
+    reach = json.loads(run_cli("inspect", "--json", str(frames_first)))["frame_reach"]
+    assert reach["frames"] == reach["reach"] == 1101
+    generated = []
+    for data in (shipped, frames_first):
+        ctdg_infer.augment(model, data, tmp_path / "out.mcap", factor=2, backend="tract", threads=1)
+        with open(tmp_path / "out.mcap", "rb") as f:
+            generated.append([m.data for _, c, m in make_reader(f).iter_messages(log_time_order=False)
+                              if c.topic.startswith("/ctdg/counterfactual")])
+    assert len(generated[0]) == 2 * 200 and generated[0] == generated[1]
+
+
 @pytest.mark.parametrize("model, data, backend", [
     ("acrobot/s-ctdg.onnx", "acrobot/demo.mcap", "dense"),
     ("acrobot/wre-ctdg.onnx", "acrobot/demo.mcap", "ort-cpu"),

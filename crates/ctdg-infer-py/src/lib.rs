@@ -26,7 +26,7 @@ use std::{
 };
 
 use ctdg_infer::{
-    augment::{AugmentOptions, Job, DEFAULT_BATCH, DEFAULT_FRAME_CACHE, MAX_BATCH},
+    augment::{AugmentOptions, Job, DEFAULT_BATCH, MAX_BATCH},
     backend::{self, BackendChoice, BackendOptions},
     contract::{ActionSpace, Noise},
     dataset::Dataset,
@@ -371,7 +371,7 @@ impl Counterfactual {
 }
 
 // The signature's literals, which Python's `inspect` shows, are the library's defaults.
-const _: () = assert!(DEFAULT_FRAME_CACHE == 1024 && DEFAULT_BATCH == 4096);
+const _: () = assert!(DEFAULT_BATCH == 4096);
 
 /// Augments the MCAP dataset `src` with `model` into `dst`, as `ctdg-infer augment MODEL SRC -o DST`
 /// with the same options (thesis Algorithm 2): `factor - 1` counterfactual transitions per
@@ -390,7 +390,7 @@ const _: () = assert!(DEFAULT_FRAME_CACHE == 1024 && DEFAULT_BATCH == 4096);
 /// (the rows the model computed: counterfactuals of a transition that drew the same discrete
 /// action share one), `seconds`, `backend`, and `backend_reason` (which engine and why).
 #[pyfunction]
-#[pyo3(signature = (model, src, dst, factor = 4, seed = 0, *, batch = 4096, frame_cache = 1024,
+#[pyo3(signature = (model, src, dst, factor = 4, seed = 0, *, batch = 4096, frame_cache = None,
                     backend = "auto", threads = None, ort_lib = None, progress = false))]
 #[allow(clippy::too_many_arguments)]
 fn augment<'py>(
@@ -401,7 +401,7 @@ fn augment<'py>(
     factor: u32,
     seed: u64,
     batch: usize,
-    frame_cache: usize,
+    frame_cache: Option<usize>,
     backend: &str,
     threads: Option<usize>,
     ort_lib: Option<PathBuf>,
