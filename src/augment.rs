@@ -437,8 +437,8 @@ impl Reader<'_> {
                     true
                 }
                 Record::Message { .. } if frame.is_some() => {
-                    let (id, frame) = frame.expect("matched")?;
-                    self.frames.as_mut().expect("frames are decoded for image states").cache.insert_frame(id, frame)?;
+                    let (id, frame, png) = frame.expect("matched")?;
+                    self.frames.as_mut().expect("frames are decoded for image states").cache.insert_frame(id, frame, png)?;
                     false
                 }
                 _ => false,
@@ -571,8 +571,8 @@ struct FrameInput {
     next: Vec<f32>,
 }
 
-/// A record read ahead, with its frame decoded when it is one, or the error that stopped the read.
-type AheadRecord = Result<(Record, Option<Result<(u64, Frame)>>)>;
+/// A record read ahead, with its frame decoded (id, pixels, PNG) when it is one, or the error that stopped the read.
+type AheadRecord = Result<(Record, Option<Result<(u64, Frame, Vec<u8>)>>)>;
 
 /// Frames decoded per read-ahead: a few per thread, so threads start rarely (12 MiB at 128 x 128 RGB).
 const FRAMES_AHEAD: usize = 256;
@@ -619,8 +619,8 @@ impl FrameInput {
     }
 }
 
-/// One `/ctdg/frames` message: its frame id and pixels.
-fn decode_frame(data: &[u8], shape: FrameShape) -> Result<(u64, Frame)> {
+/// One `/ctdg/frames` message: its frame id, pixels and PNG.
+fn decode_frame(data: &[u8], shape: FrameShape) -> Result<(u64, Frame, Vec<u8>)> {
     let message = CompressedImage::decode(data).map_err(|e| Error::Data(format!("a frame message does not decode: {e}")))?;
     let id = message.id()?;
     if id >= GENERATED_FRAME_IDS {
@@ -628,7 +628,7 @@ fn decode_frame(data: &[u8], shape: FrameShape) -> Result<(u64, Frame)> {
             "frame {id}: ids from 2^63 up are where augment writes its generated frames; renumber the dataset's frames"
         )));
     }
-    Ok((id, Frame::decode(id, &message.data, shape)?))
+    Ok((id, Frame::decode(id, &message.data, shape)?, message.data))
 }
 
 /// `f` over `0..n` on up to `threads` scoped threads, a contiguous share each; the results in order.

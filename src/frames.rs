@@ -10,7 +10,8 @@
 //! transparency chunk; grey of fewer bits is scaled to 8. A transparency chunk on a grey or RGB
 //! PNG (one colour keyed transparent) adds no channel: the frame's colours are its values.
 //! python_train's `frames.decode_png` reads the same pixels. [`FrameCache`] keeps the last
-//! frames, as many as it was made for, so memory stays flat however long the file.
+//! frames, as many as it was made for, so memory stays flat however long the file; past
+//! [`DECODED_FRAMES`] of them it keeps their PNGs and the pixels of those used last.
 //!
 //! ```
 //! use ctdg_infer::frames::{self, FrameCache, FrameShape};
@@ -195,11 +196,34 @@ pub fn encode_png(chw: &[f32], shape: FrameShape) -> Vec<u8> {
 /// and next frame are assembled from. A frame is written before the first transition that
 /// names it (§1.3), and a transition names frames of its recent past, so a bound on their
 /// count keeps memory flat on any file; a transition naming a frame older than that is refused.
+/// A cache of more than [`DECODED_FRAMES`] frames (a file that writes its frames long before
+/// the transitions naming them) keeps every frame as its PNG and the pixels of the last
+/// [`DECODED_FRAMES`] used, decoding again a frame whose pixels it let go: a PNG takes a
+/// fraction of its pixels' memory.
 pub struct FrameCache {
     shape: FrameShape,
     capacity: usize,
-    frames: HashMap<u64, Frame>,
+    frames: HashMap<u64, Held>,
+    /// Every frame held, oldest first.
     order: VecDeque<u64>,
+    /// Where PNGs are kept: frames given pixels, least recently first, with the stamp they
+    /// were given them under (a frame let go and decoded again is listed twice, its first
+    /// entry stale); and how many frames hold pixels.
+    decoded: VecDeque<(u64, u64)>,
+    with_pixels: usize,
+    stamp: u64,
+}
+
+/// The most frames a [`FrameCache`] holds as pixels where it keeps their PNGs: 48 MiB of
+/// 128 x 128 RGB frames.
+pub const DECODED_FRAMES: usize = 1024;
+
+/// A frame in a [`FrameCache`]: its pixels, its PNG, or both.
+struct Held {
+    pixels: Option<Frame>,
+    png: Option<Vec<u8>>,
+    /// When its pixels were last decoded, to tell its current entry in `decoded`.
+    stamp: u64,
 }
 
 impl FrameCache {
@@ -207,7 +231,15 @@ impl FrameCache {
         assert!(capacity > 0, "a cache holds at least one frame");
         // Reserved as frames come, not all at once: a cache larger than the file's frames costs
         // nothing.
-        FrameCache { shape, capacity, frames: HashMap::new(), order: VecDeque::new() }
+        FrameCache {
+            shape,
+            capacity,
+            frames: HashMap::new(),
+            order: VecDeque::new(),
+            decoded: VecDeque::new(),
+            with_pixels: 0,
+            stamp: 0,
+        }
     }
 
     pub fn len(&self) -> usize {
@@ -223,32 +255,61 @@ impl FrameCache {
         self.shape
     }
 
+    /// Whether it keeps frames' PNGs, letting their pixels go (see the type's documentation).
+    pub fn keeps_pngs(&self) -> bool {
+        self.capacity > DECODED_FRAMES
+    }
+
     /// Decodes frame `id` and keeps it, dropping the oldest frame beyond the capacity. An id
     /// seen before is refused while the cache still holds it.
     pub fn insert(&mut self, id: u64, png: &[u8]) -> Result<()> {
         let frame = Frame::decode(id, png, self.shape)?;
-        self.insert_frame(id, frame)
+        self.insert_frame(id, frame, png.to_vec())
     }
 
-    /// [`FrameCache::insert`] of a frame decoded already (by [`Frame::decode`] with this
-    /// cache's shape), such as one decoded on another thread.
-    pub fn insert_frame(&mut self, id: u64, frame: Frame) -> Result<()> {
+    /// [`FrameCache::insert`] of a frame decoded already from `png` (by [`Frame::decode`] with
+    /// this cache's shape), such as one decoded on another thread; `png` is dropped unless the
+    /// cache keeps PNGs.
+    pub fn insert_frame(&mut self, id: u64, frame: Frame, png: Vec<u8>) -> Result<()> {
         if self.frames.contains_key(&id) {
             return Err(Error::Data(format!("frame {id} is written twice")));
         }
         if self.order.len() == self.capacity {
             let oldest = self.order.pop_front().expect("a full cache has an oldest frame");
-            self.frames.remove(&oldest);
+            if self.frames.remove(&oldest).is_some_and(|held| held.pixels.is_some()) {
+                self.with_pixels -= 1;
+            }
         }
         self.order.push_back(id);
-        self.frames.insert(id, frame);
+        let png = self.keeps_pngs().then_some(png);
+        self.frames.insert(id, Held { pixels: Some(frame), png, stamp: 0 });
+        self.with_pixels += 1;
+        self.given_pixels(id);
         Ok(())
+    }
+
+    /// Notes that frame `id` was given its pixels, and lets the pixels of the least recently
+    /// decoded go beyond [`DECODED_FRAMES`] where PNGs are kept.
+    fn given_pixels(&mut self, id: u64) {
+        if !self.keeps_pngs() {
+            return;
+        }
+        self.stamp += 1;
+        self.frames.get_mut(&id).expect("the frame is held").stamp = self.stamp;
+        self.decoded.push_back((id, self.stamp));
+        while self.with_pixels > DECODED_FRAMES {
+            let (old, stamp) = self.decoded.pop_front().expect("frames with pixels are listed");
+            if let Some(held) = self.frames.get_mut(&old).filter(|h| h.stamp == stamp && h.pixels.is_some()) {
+                held.pixels = None;
+                self.with_pixels -= 1;
+            }
+        }
     }
 
     /// Appends frame `id`'s values, [C, H, W] in [0, 1], to `out`; `transition` names the
     /// observed transition in the error when the frame is not held.
-    pub fn append_pixels(&self, id: u64, out: &mut Vec<f32>, transition: u64) -> Result<()> {
-        let frame = self.frames.get(&id).ok_or_else(|| {
+    pub fn append_pixels(&mut self, id: u64, out: &mut Vec<f32>, transition: u64) -> Result<()> {
+        let held = self.frames.get_mut(&id).ok_or_else(|| {
             Error::Data(format!(
                 "observed transition {transition} names frame {id}, which is not among the {} frames written last \
                  before it: it was never written, or written too long before (frames come before the transitions \
@@ -257,6 +318,13 @@ impl FrameCache {
                 self.capacity
             ))
         })?;
+        if held.pixels.is_none() {
+            let png = held.png.as_deref().expect("a frame whose pixels were let go keeps its PNG");
+            held.pixels = Some(Frame::decode(id, png, self.shape)?);
+            self.with_pixels += 1;
+            self.given_pixels(id);
+        }
+        let frame = self.frames[&id].pixels.as_ref().expect("decoded above, and the newest are kept");
         out.extend(frame.0.iter().map(|&v| f32::from(v) / 255.0));
         Ok(())
     }
@@ -357,5 +425,28 @@ mod tests {
         cache.append_pixels(13, &mut out, 5).unwrap();
         assert_eq!(out.len(), 60);
         assert!(cache.insert(12, &png).unwrap_err().to_string().contains("frame 12 is written twice"));
+    }
+
+    /// Past [`DECODED_FRAMES`], pixels are let go and decoded again from the PNG kept, so a
+    /// frame long since written reads as it was inserted.
+    #[test]
+    fn a_large_cache_keeps_pngs_and_decodes_old_frames_again() {
+        let n = DECODED_FRAMES as u64 + 500;
+        let mut cache = FrameCache::new(SHAPE, 2 * DECODED_FRAMES);
+        assert!(cache.keeps_pngs() && !FrameCache::new(SHAPE, DECODED_FRAMES).keeps_pngs());
+        let level = |id: u64| (id % 251) as f32 / 255.0;
+        for id in 0..n {
+            cache.insert(id, &encode_png(&vec![level(id); SHAPE.len()], SHAPE)).unwrap();
+        }
+        assert_eq!((cache.len(), cache.with_pixels), (n as usize, DECODED_FRAMES));
+        assert!(cache.frames[&0].pixels.is_none() && cache.frames[&(n - 1)].pixels.is_some());
+        for id in [0, 3, n - 1, 0] {
+            let mut out = Vec::new();
+            cache.append_pixels(id, &mut out, 7).unwrap();
+            assert_eq!(out, vec![level(id); SHAPE.len()], "frame {id}");
+            assert!(cache.with_pixels <= DECODED_FRAMES);
+        }
+        // Frame 0, decoded again last, is among the most recent to keep their pixels.
+        assert!(cache.frames[&0].pixels.is_some() && cache.frames[&1].pixels.is_none());
     }
 }
