@@ -841,9 +841,10 @@ fn free_bytes(dir: &std::path::Path) -> Option<u64> {
 }
 
 /// The frames the cache of an image job holds: `asked`, or by default the dataset's reach.
-/// Refused where a transition names a frame never written before it, or one further back
-/// than `asked` or any cache reaches.
-fn cache_capacity(dataset: &Dataset, shape: FrameShape, asked: Option<usize>) -> Result<usize> {
+/// Refused where a transition names a frame never written before it, where a frame id is
+/// written twice, or where a transition names a frame further back than `asked` or any cache
+/// reaches.
+fn cache_capacity(dataset: &Dataset, asked: Option<usize>) -> Result<usize> {
     let reach = dataset.frame_reach.unwrap_or_default();
     if let Some((transition, frame)) = reach.unwritten {
         return Err(Error::Data(format!(
@@ -851,23 +852,25 @@ fn cache_capacity(dataset: &Dataset, shape: FrameShape, asked: Option<usize>) ->
              (frames come before the transitions that name them, contract §1.3)"
         )));
     }
+    if let Some(frame) = reach.duplicate {
+        return Err(Error::Data(format!("frame {frame} is written twice (a frame id names one frame, contract §1.3)")));
+    }
     let needed = usize::try_from(reach.reach).unwrap_or(usize::MAX).max(1);
     let too_far = |what: String| {
         let (transition, frame) = reach.furthest.expect("a reach of more than one frame names its transition");
-        let mib = needed.saturating_mul(shape.len()) >> 20;
         Error::Usage(format!(
             "observed transition {transition} names frame {frame}, which is among the last {needed} frames written \
-             before it ({mib} MiB decoded) but not {what}"
+             before it but not {what}"
         ))
     };
     match asked {
+        _ if needed > MAX_FRAME_CACHE => Err(too_far(format!(
+            "among the {MAX_FRAME_CACHE} a cache holds at most; write each frame nearer the transitions that name it"
+        ))),
         Some(frames) if frames < needed => Err(too_far(format!(
             "the last {frames}: --frame-cache {needed} or more reaches it, as --frame-cache left unset does"
         ))),
         Some(frames) => Ok(frames),
-        None if needed > MAX_FRAME_CACHE => Err(too_far(format!(
-            "among the {MAX_FRAME_CACHE} a cache holds at most; write each frame nearer the transitions that name it"
-        ))),
         None => Ok(needed),
     }
 }
@@ -916,7 +919,7 @@ pub fn augment(dataset: &Dataset, model: &mut CounterfactualModel, options: &Aug
     let frames = match (shape, dataset.frames_channel) {
         (Some(shape), Some(channel)) => Some(FrameInput {
             channel,
-            cache: FrameCache::new(shape, cache_capacity(dataset, shape, options.frame_cache)?),
+            cache: FrameCache::new(shape, cache_capacity(dataset, options.frame_cache)?),
             threads: backend::cores(),
             state: Vec::new(),
             next: Vec::new(),

@@ -115,15 +115,20 @@ pub struct FrameReach {
     /// The first observed transition (index) naming a frame not written before it, and that
     /// frame: the file breaks §1.3.
     pub unwritten: Option<(u64, u64)>,
+    /// The first frame id written a second time: the file breaks §1.3, whose ids name one frame.
+    pub duplicate: Option<u64>,
 }
 
 /// Builds a [`FrameReach`] as the records stream by.
 #[derive(Default)]
 struct ReachScan {
+    /// A `/ctdg/frames` channel was seen: no frame can come before its channel, so a transition
+    /// before it names only frames not written yet.
+    started: bool,
     /// Each frame's place among the frames written, by id.
     place: std::collections::HashMap<u64, u64>,
     reach: FrameReach,
-    transition: proto::Transition,
+    transition: FramesNamed,
 }
 
 /// The frame id of a `foxglove.CompressedImage`, read without copying its PNG.
@@ -133,18 +138,37 @@ struct FrameIdOnly {
     frame_id: String,
 }
 
+/// The fields of a `ctdg.Transition` that name frames, read without the rest.
+#[derive(Clone, PartialEq, prost::Message)]
+struct FramesNamed {
+    #[prost(uint64, tag = "1")]
+    index: u64,
+    #[prost(uint64, repeated, tag = "6")]
+    state_frames: Vec<u64>,
+    #[prost(uint64, tag = "7")]
+    next_frame_id: u64,
+}
+
 impl ReachScan {
     /// A frame message. One that does not decode is left to the reader that decodes frames.
     fn frame(&mut self, data: &[u8]) {
         if let Some(id) = FrameIdOnly::decode(data).ok().and_then(|m| m.frame_id.parse().ok()) {
-            self.place.insert(id, self.reach.frames);
+            if self.place.insert(id, self.reach.frames).is_some() && self.reach.duplicate.is_none() {
+                self.reach.duplicate = Some(id);
+            }
         }
         self.reach.frames += 1;
     }
 
-    /// An observed transition. One that does not decode is left to the reader of transitions.
+    /// An observed transition. One that does not decode is left to the reader of transitions;
+    /// before any frames channel only the first is read, as it names frames not written yet
+    /// (or the states are numeric, and the reach is not wanted).
     fn transition(&mut self, data: &[u8]) {
-        if decode_transition_into(data, &mut self.transition).is_err() {
+        if !self.started && self.reach.unwritten.is_some() {
+            return;
+        }
+        self.transition.clear();
+        if self.transition.merge(data).is_err() {
             return;
         }
         let t = &self.transition;
@@ -180,10 +204,9 @@ impl Dataset {
         let mut metadata_names = Vec::new();
         let mut attachments = 0;
         let mut time_span: Option<(u64, u64)> = None;
-        // Frames and transitions by channel, for the frames' reach once a frames channel is
-        // seen: a frame comes before the transitions naming it, its channel before it.
+        // Frames and transitions by channel, for the frames' reach.
         let (mut frame_channels, mut transition_channels) = (Vec::new(), Vec::new());
-        let mut scan: Option<ReachScan> = None;
+        let mut scan = ReachScan::default();
         let mut records = Records::open(&source)?;
         for item in records.by_ref() {
             match item? {
@@ -194,7 +217,7 @@ impl Dataset {
                     match channel.topic.as_str() {
                         FRAMES_TOPIC => {
                             frame_channels.push(channel.id);
-                            scan.get_or_insert_with(ReachScan::default);
+                            scan.started = true;
                         }
                         TRANSITIONS_TOPIC => transition_channels.push(channel.id),
                         _ => {}
@@ -214,12 +237,10 @@ impl Dataset {
                     if let Some(c) = channels.get_mut(&channel_id) {
                         c.messages += 1;
                     }
-                    if let Some(scan) = scan.as_mut() {
-                        if frame_channels.contains(&channel_id) {
-                            scan.frame(&data);
-                        } else if transition_channels.contains(&channel_id) {
-                            scan.transition(&data);
-                        }
+                    if frame_channels.contains(&channel_id) {
+                        scan.frame(&data);
+                    } else if transition_channels.contains(&channel_id) {
+                        scan.transition(&data);
                     }
                     let t = header.log_time;
                     time_span = Some(time_span.map_or((t, t), |(a, b)| (a.min(t), b.max(t))));
@@ -282,7 +303,7 @@ impl Dataset {
                 )));
             }
         }
-        let frame_reach = scan.map(|scan| scan.reach).filter(|_| matches!(spec.state, StateShape::Image { .. }));
+        let frame_reach = matches!(spec.state, StateShape::Image { .. }).then_some(scan.reach);
         Ok(Dataset {
             path: path.to_path_buf(),
             source,
@@ -832,7 +853,8 @@ fn remove_stale_partials(dir: &Path, name: &std::ffi::OsStr) {
             continue;
         }
         let path = entry.path();
-        let Ok(file) = File::open(&path) else { continue };
+        // Opened for writing, as NFS takes an exclusive lock only on such a file.
+        let Ok(file) = fs::OpenOptions::new().write(true).open(&path) else { continue };
         // Where no lock can be taken (a file system without them), nothing is judged stale.
         if try_lock(&file).unwrap_or(false) && same_file(&path, &file) {
             let _ = fs::remove_file(&path);
@@ -862,6 +884,9 @@ struct Partial {
     temporary: PathBuf,
     /// The permissions of the file being replaced, kept by the replacement.
     replaces: Option<fs::Permissions>,
+    /// The temporary file's lock (see [`remove_stale_partials`]), held by this descriptor of
+    /// it until the file is renamed or removed: the writer's own may close first.
+    _lock: File,
 }
 
 /// Where a file written to `given` goes and the permissions it keeps of the one it replaces.
@@ -941,8 +966,9 @@ impl Partial {
             if !try_lock(&file).unwrap_or(true) || !same_file(&temporary, &file) {
                 continue;
             }
+            let lock = file.try_clone().map_err(io)?;
             registry.push(temporary.clone());
-            return Ok((Partial { destination, given: given.to_path_buf(), temporary, replaces }, file));
+            return Ok((Partial { destination, given: given.to_path_buf(), temporary, replaces, _lock: lock }, file));
         }
         Err(io(std::io::Error::other(format!(
             "{MAX_PARTIAL_ATTEMPTS} other writers hold temporary files for it beside it"
@@ -1287,5 +1313,20 @@ mod tests {
         ] {
             assert!(!is_partial_of(other.as_ref(), name), "{other}");
         }
+    }
+
+    /// The lock outlives the writer's descriptor, which [`OutputFile`] closes first: a sweep in
+    /// between would take a live file for a stale one.
+    #[test]
+    fn a_partial_stays_locked_until_it_is_renamed_or_removed() {
+        let dir = tempfile::tempdir().unwrap();
+        let (partial, file) = Partial::create(&dir.path().join("out"), &[]).unwrap();
+        let temporary = partial.temporary.clone();
+        drop(file);
+        let other = fs::OpenOptions::new().write(true).open(&temporary).unwrap();
+        assert!(!try_lock(&other).unwrap(), "the temporary file is unlocked before its removal");
+        drop(partial);
+        assert!(!temporary.exists());
+        assert!(try_lock(&other).unwrap());
     }
 }

@@ -130,10 +130,13 @@ impl fmt::Display for Report {
                 writeln!(f, "observed transitions: {transitions}")?;
                 if let Some(r) = frame_reach {
                     write!(f, "frames: {}, named up to {} back (augment's frame cache)", r.frames, r.reach)?;
-                    match r.unwritten {
-                        Some((t, id)) => writeln!(f, "; transition {t} names frame {id}, not written before it")?,
-                        None => writeln!(f)?,
+                    if let Some((t, id)) = r.unwritten {
+                        write!(f, "; transition {t} names frame {id}, not written before it")?;
                     }
+                    if let Some(id) = r.duplicate {
+                        write!(f, "; frame {id} is written twice")?;
+                    }
+                    writeln!(f)?;
                 }
                 writeln!(f, "channels:")?;
                 for c in channels {

@@ -2010,8 +2010,8 @@ fn frame_png(id: u64) -> Vec<u8> {
 /// An Acrobot-shaped image dataset of `n` transitions, a stack of 2: frame 0, then per
 /// transition i its new frame i + 1; transition i names frames [i - 1, i] (frame 0 twice at
 /// the start) and i + 1. `frame(id, png)` may replace a frame's PNG or drop it (`None`).
-/// With `frames_first`, every frame is written before the first transition.
-fn write_image_dataset(path: &Path, n: u64, frames_first: bool, frame: impl Fn(u64, Vec<u8>) -> Option<Vec<u8>>) {
+/// `layout` says where the frames go.
+fn write_image_dataset(path: &Path, n: u64, layout: FrameLayout, frame: impl Fn(u64, Vec<u8>) -> Option<Vec<u8>>) {
     let file = std::io::BufWriter::new(fs::File::create(path).unwrap());
     let mut w = mcap::WriteOptions::new().compression(None).create(file).unwrap();
     let record = [
@@ -2021,20 +2021,24 @@ fn write_image_dataset(path: &Path, n: u64, frames_first: bool, frame: impl Fn(u
     let metadata = record.iter().map(|(k, v)| (k.to_string(), v.to_string())).collect();
     w.write_metadata(&mcap::records::Metadata { name: "ctdg.dataset".into(), metadata }).unwrap();
     let images = w.add_schema("foxglove.CompressedImage", "protobuf", ctdg_infer::frames::FRAME_DESCRIPTORS).unwrap();
-    let frames = w.add_channel(images, "/ctdg/frames", "protobuf", &BTreeMap::new()).unwrap();
     let transitions = transitions_channel(&mut w);
-    let write_frame = |w: &mut mcap::Writer<_>, id: u64| {
+    let frames_channel = |w: &mut FileWriter| w.add_channel(images, "/ctdg/frames", "protobuf", &BTreeMap::new()).unwrap();
+    let frames = (layout != FrameLayout::ChannelLast).then(|| frames_channel(&mut w));
+    let write_frame = |w: &mut FileWriter, channel_id: u16, id: u64| {
         if let Some(data) = frame(id, frame_png(id)) {
             let image = ctdg_infer::frames::CompressedImage { data, format: "png".into(), frame_id: id.to_string(), timestamp: None };
-            let header = mcap::records::MessageHeader { channel_id: frames, sequence: id as u32, log_time: id, publish_time: id };
+            let header = mcap::records::MessageHeader { channel_id, sequence: id as u32, log_time: id, publish_time: id };
             w.write_to_known_channel(&header, &image.encode_to_vec()).unwrap();
         }
     };
-    let ids = if frames_first { 0..=n } else { 0..=0 };
-    ids.for_each(|id| write_frame(&mut w, id));
+    match (layout, frames) {
+        (FrameLayout::FramesFirst, Some(c)) => (0..=n).for_each(|id| write_frame(&mut w, c, id)),
+        (_, Some(c)) => write_frame(&mut w, c, 0),
+        (_, None) => {}
+    }
     for i in 0..n {
-        if !frames_first {
-            write_frame(&mut w, i + 1);
+        if let (FrameLayout::Interleaved | FrameLayout::Repeated(_), Some(c)) = (layout, frames) {
+            write_frame(&mut w, c, i + 1);
         }
         let t = proto::Transition {
             index: i,
@@ -2048,14 +2052,35 @@ fn write_image_dataset(path: &Path, n: u64, frames_first: bool, frame: impl Fn(u
         let header = mcap::records::MessageHeader { channel_id: transitions, sequence: i as u32, log_time: i + 1, publish_time: i + 1 };
         w.write_to_known_channel(&header, &t.encode_to_vec()).unwrap();
     }
+    match (layout, frames) {
+        (FrameLayout::Repeated(id), Some(c)) => write_frame(&mut w, c, id),
+        (FrameLayout::ChannelLast, None) => {
+            let c = frames_channel(&mut w);
+            (0..=n).for_each(|id| write_frame(&mut w, c, id));
+        }
+        _ => {}
+    }
     w.finish().unwrap();
+}
+
+/// Where [`write_image_dataset`] writes the frames.
+#[derive(Clone, Copy, PartialEq)]
+enum FrameLayout {
+    /// Each just before the first transition that names it.
+    Interleaved,
+    /// Every frame before the first transition.
+    FramesFirst,
+    /// Every frame after the last transition, on a channel declared after it.
+    ChannelLast,
+    /// Interleaved, and this frame written once more at the end.
+    Repeated(u64),
 }
 
 #[test]
 fn augments_image_states_and_writes_each_frame_before_the_transition_naming_it() {
     let dir = tempfile::tempdir().unwrap();
     let third = dir.path().join("third.mcap");
-    write_image_dataset(&third, 30, false, |_, png| Some(png));
+    write_image_dataset(&third, 30, FrameLayout::Interleaved, |_, png| Some(png));
     for (input, observed) in [(repo(IMAGE_DEMO), 200), (third, 30)] {
         let output = dir.path().join("out.mcap");
         augment_ok(&[IMAGE_MODEL, input.to_str().unwrap(), "-o", output.to_str().unwrap(), "--backend", "tract", "--factor", "3"]);
@@ -2099,7 +2124,7 @@ fn image_refusals_name_the_frame() {
     ];
     for (bad, replacement, needle) in cases {
         let input = dir.path().join(format!("bad-{bad}.mcap"));
-        write_image_dataset(&input, 12, false, |id, png| if id == bad { replacement.clone() } else { Some(png) });
+        write_image_dataset(&input, 12, FrameLayout::Interleaved, |id, png| if id == bad { replacement.clone() } else { Some(png) });
         let output = dir.path().join("out.mcap");
         refused(&["augment", IMAGE_MODEL, input.to_str().unwrap(), "-o", output.to_str().unwrap(), "--backend", "tract"], needle, dir.path());
     }
@@ -2114,10 +2139,10 @@ fn frames_decoded_ahead_in_parallel_meet_their_refusals_in_file_order() {
     let output = dir.path().join("out.mcap");
     let bad = b"\x89PNG\r\n\x1a\n truncated".to_vec();
     let input = dir.path().join("late-bad.mcap");
-    write_image_dataset(&input, 600, false, |id, png| Some(if id == 530 || id == 580 { bad.clone() } else { png }));
+    write_image_dataset(&input, 600, FrameLayout::Interleaved, |id, png| Some(if id == 530 || id == 580 { bad.clone() } else { png }));
     refused(&["augment", IMAGE_MODEL, input.to_str().unwrap(), "-o", output.to_str().unwrap(), "--backend", "tract", "--factor", "1"], "frame 530: not a decodable PNG", dir.path());
     let input = dir.path().join("late-missing.mcap");
-    write_image_dataset(&input, 600, true, |id, png| (id != 300).then_some(png));
+    write_image_dataset(&input, 600, FrameLayout::FramesFirst, |id, png| (id != 300).then_some(png));
     refused(&["augment", IMAGE_MODEL, input.to_str().unwrap(), "-o", output.to_str().unwrap(), "--backend", "tract", "--factor", "1"], "observed transition 299 names frame 300", dir.path());
 }
 
@@ -2127,14 +2152,14 @@ fn the_frame_cache_holds_by_default_what_the_transitions_reach_and_a_smaller_one
     // 41 frames before the first transition, which names frames 0 and 1: a writer may put
     // every frame first (§1.3), and all 41 are then held.
     let input = dir.path().join("frames-first.mcap");
-    write_image_dataset(&input, 40, true, |_, png| Some(png));
+    write_image_dataset(&input, 40, FrameLayout::FramesFirst, |_, png| Some(png));
     let reach = ctdg_infer::dataset::Dataset::open(&input).unwrap().frame_reach.unwrap();
     assert_eq!((reach.frames, reach.reach, reach.furthest, reach.unwritten), (41, 41, Some((0, 0)), None));
     let output = dir.path().join("out.mcap");
     let args = |cache: &'static str| ["augment", IMAGE_MODEL, input.to_str().unwrap(), "-o", output.to_str().unwrap(), "--backend", "tract", "--frame-cache", cache];
     refused(
         &args("16"),
-        "observed transition 0 names frame 0, which is among the last 41 frames written before it (0 MiB decoded) but not the last 16: \
+        "observed transition 0 names frame 0, which is among the last 41 frames written before it but not the last 16: \
          --frame-cache 41 or more reaches it, as --frame-cache left unset does",
         dir.path(),
     );
@@ -2144,9 +2169,28 @@ fn the_frame_cache_holds_by_default_what_the_transitions_reach_and_a_smaller_one
     assert!(fs::read(&output).unwrap() == with_41, "the cache's size changes nothing written");
     // Each frame written just before the transition that first names it: three are held.
     let input = dir.path().join("interleaved.mcap");
-    write_image_dataset(&input, 40, false, |_, png| Some(png));
+    write_image_dataset(&input, 40, FrameLayout::Interleaved, |_, png| Some(png));
     let reach = ctdg_infer::dataset::Dataset::open(&input).unwrap().frame_reach.unwrap();
     assert_eq!((reach.frames, reach.reach, reach.furthest, reach.unwritten), (41, 3, Some((1, 0)), None));
+}
+
+#[test]
+fn frames_that_break_the_contract_are_refused_before_the_work() {
+    // A frame on a channel declared after the transitions naming it, and a frame id written
+    // twice: both seen by the check of the file, and refused before any output.
+    let dir = tempfile::tempdir().unwrap();
+    let output = dir.path().join("out.mcap");
+    for (layout, needle, shown) in [
+        (FrameLayout::ChannelLast, "observed transition 0 names frame 0, which is not written before it", "transition 0 names frame 0, not written before it"),
+        (FrameLayout::Repeated(4), "frame 4 is written twice (a frame id names one frame, contract §1.3)", "frame 4 is written twice"),
+    ] {
+        let input = dir.path().join("bad.mcap");
+        write_image_dataset(&input, 12, layout, |_, png| Some(png));
+        refused(&["augment", IMAGE_MODEL, input.to_str().unwrap(), "-o", output.to_str().unwrap(), "--backend", "tract", "--frame-cache", "100"], needle, dir.path());
+        let inspected = text(&ctdg(&["inspect", input.to_str().unwrap()]).stdout);
+        assert!(inspected.contains(shown), "{inspected}");
+        fs::remove_file(&input).unwrap();
+    }
 }
 
 /// The library holds a caller's options to the command line's bounds (the Python module passes

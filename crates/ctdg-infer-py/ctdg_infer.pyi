@@ -56,8 +56,8 @@ class Counterfactual:
         row, the outcome had `cf_action` been taken in `state` instead of `action`, which led to
         `next_state`.
 
-        All four are C-contiguous float32 numpy arrays with the same B, read in place (not
-        copied): `state` [B, N_S, D] (images [B, N_S * C, H, W], pixels in [0, 1]),
+        All four are C-contiguous float32 numpy arrays (not masked ones) with the same B, read
+        in place (not copied): `state` [B, N_S, D] (images [B, N_S * C, H, W], pixels in [0, 1]),
         `next_state` [B, D] (images [B, C, H, W]), `action` and `cf_action` [B, A] (discrete
         actions one-hot). The GIL is released while the engine runs; do not write to the inputs
         from another thread meanwhile. Returns a `Prediction` whose arrays are new, each filled

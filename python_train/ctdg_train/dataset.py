@@ -13,6 +13,7 @@ from __future__ import annotations
 import fcntl
 import math
 import os
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -126,13 +127,55 @@ def parse_action_space(spec: str) -> tuple[str, int]:
                      f"both finite)")
 
 
+def _partial_names(path: Path) -> re.Pattern:
+    """The temporary names of `path` that `open_partial` (and ctdg-infer) give, of any process."""
+    return re.compile(rf"\.{re.escape(path.name)}\.\d+(-\d+)?\.partial")
+
+
+def _locked(f) -> bool | None:
+    """Takes an exclusive `flock` on `f` without waiting: False where another open file holds
+    one, None where the file system has no such locks."""
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        return True
+    except BlockingIOError:
+        return False
+    except OSError:
+        return None
+
+
+def _same_file(path: Path, f) -> bool:
+    try:
+        here, held = os.stat(path), os.fstat(f.fileno())
+    except FileNotFoundError:
+        return False
+    return (here.st_dev, here.st_ino) == (held.st_dev, held.st_ino)
+
+
+def remove_stale_partials(path: Path) -> None:
+    """Removes the temporary files that dead writers left for `path`: a writer holds the lock
+    on its file until the rename, and the kernel drops it with the writer, so a file whose lock
+    can be taken is stale, whichever process id or PID namespace wrote it (ctdg-infer's rule)."""
+    names = _partial_names(path)
+    for entry in os.scandir(path.parent):
+        if not names.fullmatch(entry.name) or not entry.is_file(follow_symlinks=False):
+            continue
+        try:
+            f = open(entry.path, "r+b")  # for writing, as NFS takes an exclusive lock only on such a file
+        except OSError:
+            continue
+        with f:
+            if _locked(f) and _same_file(Path(entry.path), f):
+                os.unlink(entry.path)  # still locked, so no writer takes the name meanwhile
+
+
 def open_partial(path: Path):
     """A new temporary file beside `path` and its open handle, locked (`flock`) for as long as
     the handle is open: `.NAME.PID.partial`, or `.NAME.PID-K.partial` where a writer of the same
     process id (in another PID namespace sharing the folder) has the first, as ctdg-infer names
-    its own. ctdg-infer removes a temporary file of a destination it writes only when it can
-    take that lock, which the kernel drops with a dead writer; keep the handle open until the
-    file is renamed over `path`."""
+    its own. Stale ones of dead writers are removed first (`remove_stale_partials`). Keep the
+    handle open until the file is renamed over `path` or removed."""
+    remove_stale_partials(path)
     for attempt in range(64):
         token = f"{os.getpid()}-{attempt}" if attempt else str(os.getpid())
         tmp = path.with_name(f".{path.name}.{token}.partial")
@@ -140,19 +183,9 @@ def open_partial(path: Path):
             f = open(tmp, "xb")
         except FileExistsError:  # a live writer's
             continue
-        try:
-            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:  # a sweep opened it as stale before the lock was taken, and removes it
-            f.close()
-            continue
-        except OSError:  # a file system without locks: no sweep judges any file stale there
-            pass
-        try:
-            here = os.stat(tmp)
-        except FileNotFoundError:  # removed by a sweep between the open and the lock
-            here = None
-        held = os.fstat(f.fileno())
-        if here is not None and (here.st_dev, here.st_ino) == (held.st_dev, held.st_ino):
+        # A sweep may have opened the new file as stale before the lock was taken, and removed
+        # it; a file system without locks leaves it unlocked, and no sweep removes any there.
+        if _locked(f) is not False and _same_file(tmp, f):
             return tmp, f
         f.close()
     raise FileExistsError(f"{path}: 64 other writers hold temporary files for it beside it")
@@ -278,8 +311,8 @@ class DatasetWriter:
 
     def abort(self) -> None:
         """Drops the file being written; `path` is left as it was."""
+        self._tmp.unlink(missing_ok=True)  # before the lock goes with the handle
         self._file.close()
-        self._tmp.unlink(missing_ok=True)
 
     def __enter__(self):
         return self

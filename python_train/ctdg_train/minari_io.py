@@ -28,6 +28,7 @@ when complete: each is built under a hidden temporary name beside its destinatio
 
 from __future__ import annotations
 
+import math
 import os
 import shutil
 from dataclasses import dataclass
@@ -174,7 +175,7 @@ class Episode:
 
 def flat(state: np.ndarray) -> np.ndarray:
     """[N, N_S, D] states -> [N, N_S * D] observations, oldest frame first."""
-    return state.reshape(len(state), -1)
+    return state.reshape(len(state), math.prod(state.shape[1:]))  # -1 cannot be solved for no rows
 
 
 def advanced(state: np.ndarray, next_frame: np.ndarray) -> np.ndarray:

@@ -143,6 +143,29 @@ def test_writers_lock_their_partial_files_and_two_of_one_path_write_beside_each_
     assert len(read_dataset(path)) == 3
 
 
+def test_a_writer_removes_the_partial_files_dead_writers_left_and_keeps_live_ones(tmp_path):
+    """A killed run leaves its partial file unlocked, under the name the next run of the same
+    process id (PID 1 in a container) would take: it is removed, as ctdg-infer removes it, while
+    a file another writer holds locked stays, whatever its id."""
+    path = tmp_path / "d.mcap"
+    pid = os.getpid()
+    dead = [tmp_path / f".d.mcap.{pid}.partial", tmp_path / f".d.mcap.{pid}-1.partial"]
+    for p in dead:
+        p.write_bytes(b"half a file")
+    live = tmp_path / ".d.mcap.1.partial"
+    live.write_bytes(b"being written")
+    other = tmp_path / ".e.mcap.7.partial"
+    other.write_bytes(b"another destination's")
+    with open(live, "r+b") as held:
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        with DatasetWriter(path, META) as w:
+            w.write(transitions(1)[0])
+        assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["d.mcap", live.name, other.name])
+    with DatasetWriter(path, META) as w:
+        w.write(transitions(1)[0])
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["d.mcap", other.name])
+
+
 def test_writer_creates_the_output_folder(tmp_path):
     """`collect --out runs/images.mcap` on a fresh clone: the folder is made, not a FileNotFoundError."""
     path = tmp_path / "runs" / "deeper" / "d.mcap"

@@ -5,6 +5,7 @@ Minari's loader; and the refusals, which leave no output behind."""
 import functools
 import subprocess
 import sys
+from pathlib import Path
 
 import gymnasium as gym
 import h5py
@@ -119,6 +120,15 @@ def test_round_trip_keeps_every_observed_step_and_every_counterfactual_once(mina
         np.testing.assert_array_equal(episode.actions[0], action)
         assert episode.rewards.tolist() == [g.reward[k]]
         assert episode.terminations.tolist() == [g.terminated[k]] and episode.truncations.tolist() == [not g.terminated[k]]
+
+
+def test_d4rl_export_of_a_dataset_without_counterfactuals(tmp_path):
+    """An observed dataset, not augmented, exports its transitions alone."""
+    demo = Path(__file__).resolve().parents[2] / "models/acrobot/demo.mcap"
+    cli(["export-minari", str(demo), "--format", "d4rl", "--out", str(tmp_path / "d4rl.npz")])
+    d4rl, ds = np.load(tmp_path / "d4rl.npz"), read_dataset(demo)
+    assert d4rl["observations"].shape == (len(ds), ds.state.shape[1] * ds.state.shape[2])
+    assert not d4rl["origin"].any()
 
 
 def test_d4rl_layout_has_every_transition_in_npz_and_hdf5(augmented, tmp_path):
