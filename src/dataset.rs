@@ -814,14 +814,17 @@ fn partial_name(name: &std::ffi::OsStr, attempt: u32) -> std::ffi::OsString {
 
 /// Whether `file` is a temporary name of `name` that [`partial_name`] gives, of any process.
 fn is_partial_of(file: &std::ffi::OsStr, name: &std::ffi::OsStr) -> bool {
-    let (Some(file), Some(name)) = (file.to_str(), name.to_str()) else { return false };
-    let Some(token) = file.strip_prefix('.').and_then(|f| f.strip_prefix(name)?.strip_prefix('.')?.strip_suffix(".partial"))
+    // Bytes, not text: a name need not be UTF-8.
+    let Some(token) = file
+        .as_encoded_bytes()
+        .strip_prefix(b".")
+        .and_then(|f| f.strip_prefix(name.as_encoded_bytes())?.strip_prefix(b".")?.strip_suffix(b".partial"))
     else {
         return false;
     };
-    let digits = |s: &str| !s.is_empty() && s.bytes().all(|b| b.is_ascii_digit());
-    match token.split_once('-') {
-        Some((pid, attempt)) => digits(pid) && digits(attempt),
+    let digits = |s: &[u8]| !s.is_empty() && s.iter().all(u8::is_ascii_digit);
+    match token.iter().position(|&b| b == b'-') {
+        Some(at) => digits(&token[..at]) && digits(&token[at + 1..]),
         None => digits(token),
     }
 }
@@ -853,8 +856,9 @@ fn remove_stale_partials(dir: &Path, name: &std::ffi::OsStr) {
             continue;
         }
         let path = entry.path();
-        // Opened for writing, as NFS takes an exclusive lock only on such a file.
-        let Ok(file) = fs::OpenOptions::new().write(true).open(&path) else { continue };
+        // Opened for writing where it may be, as NFS takes an exclusive lock only on such a
+        // file; read-only otherwise (a commit killed after giving the file a read-only mode).
+        let Ok(file) = fs::OpenOptions::new().write(true).open(&path).or_else(|_| File::open(&path)) else { continue };
         // Where no lock can be taken (a file system without them), nothing is judged stale.
         if try_lock(&file).unwrap_or(false) && same_file(&path, &file) {
             let _ = fs::remove_file(&path);
@@ -1301,6 +1305,11 @@ mod tests {
         for ours in [".out.mcap.1.partial", ".out.mcap.4242-17.partial"] {
             assert!(is_partial_of(ours.as_ref(), name), "{ours}");
         }
+        // Names need not be UTF-8; digits are ASCII ones.
+        use std::os::unix::ffi::OsStrExt;
+        let odd = std::ffi::OsStr::from_bytes(b"\xff.mcap");
+        assert!(is_partial_of(std::ffi::OsStr::from_bytes(b".\xff.mcap.12.partial"), odd));
+        assert!(!is_partial_of(".out.mcap.\u{661}\u{662}.partial".as_ref(), name));
         for other in [
             ".out.mcap.x.1.partial",
             ".out.mcap.1.partial.bak",

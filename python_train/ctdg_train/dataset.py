@@ -129,7 +129,7 @@ def parse_action_space(spec: str) -> tuple[str, int]:
 
 def _partial_names(path: Path) -> re.Pattern:
     """The temporary names of `path` that `open_partial` (and ctdg-infer) give, of any process."""
-    return re.compile(rf"\.{re.escape(path.name)}\.\d+(-\d+)?\.partial")
+    return re.compile(rf"\.{re.escape(path.name)}\.[0-9]+(-[0-9]+)?\.partial")  # ASCII digits, as in Rust
 
 
 def _locked(f) -> bool | None:
@@ -157,16 +157,28 @@ def remove_stale_partials(path: Path) -> None:
     on its file until the rename, and the kernel drops it with the writer, so a file whose lock
     can be taken is stale, whichever process id or PID namespace wrote it (ctdg-infer's rule)."""
     names = _partial_names(path)
-    for entry in os.scandir(path.parent):
+    try:
+        entries = list(os.scandir(path.parent))
+    except OSError:  # a folder that cannot be listed: nothing is swept, as in Rust
+        return
+    for entry in entries:
         if not names.fullmatch(entry.name) or not entry.is_file(follow_symlinks=False):
             continue
         try:
-            f = open(entry.path, "r+b")  # for writing, as NFS takes an exclusive lock only on such a file
+            # For writing where it may be, as NFS takes an exclusive lock only on such a file;
+            # read-only otherwise (a commit killed after giving the file a read-only mode).
+            f = open(entry.path, "r+b")
         except OSError:
-            continue
+            try:
+                f = open(entry.path, "rb")
+            except OSError:
+                continue
         with f:
             if _locked(f) and _same_file(Path(entry.path), f):
-                os.unlink(entry.path)  # still locked, so no writer takes the name meanwhile
+                try:
+                    os.unlink(entry.path)  # still locked, so no writer takes the name meanwhile
+                except OSError:  # another user's file in a sticky folder, say: left, as in Rust
+                    pass
 
 
 def open_partial(path: Path):
@@ -311,8 +323,10 @@ class DatasetWriter:
 
     def abort(self) -> None:
         """Drops the file being written; `path` is left as it was."""
-        self._tmp.unlink(missing_ok=True)  # before the lock goes with the handle
-        self._file.close()
+        try:
+            self._tmp.unlink(missing_ok=True)  # before the lock goes with the handle
+        finally:
+            self._file.close()
 
     def __enter__(self):
         return self

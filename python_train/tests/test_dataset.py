@@ -156,14 +156,16 @@ def test_a_writer_removes_the_partial_files_dead_writers_left_and_keeps_live_one
     live.write_bytes(b"being written")
     other = tmp_path / ".e.mcap.7.partial"
     other.write_bytes(b"another destination's")
+    not_ours = tmp_path / ".d.mcap.\u0661\u0662.partial"  # digits, but not ASCII ones: no name ctdg gives
+    not_ours.write_bytes(b"someone else's")
     with open(live, "r+b") as held:
         fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
         with DatasetWriter(path, META) as w:
             w.write(transitions(1)[0])
-        assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["d.mcap", live.name, other.name])
+        assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["d.mcap", live.name, other.name, not_ours.name])
     with DatasetWriter(path, META) as w:
         w.write(transitions(1)[0])
-    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["d.mcap", other.name])
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["d.mcap", other.name, not_ours.name])
 
 
 def test_writer_creates_the_output_folder(tmp_path):
