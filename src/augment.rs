@@ -845,7 +845,10 @@ fn free_bytes(dir: &std::path::Path) -> Option<u64> {
 /// written twice, or where a transition names a frame further back than `asked` or any cache
 /// reaches.
 fn cache_capacity(dataset: &Dataset, asked: Option<usize>) -> Result<usize> {
-    let reach = dataset.frame_reach.unwrap_or_default();
+    let reach = dataset.frame_reach.clone().unwrap_or_default();
+    if let Some(text) = &reach.bad_id {
+        return Err(Error::Data(format!("a frame's `frame_id` is `{text}`, not a decimal frame id (contract §1.3)")));
+    }
     if let Some((transition, frame)) = reach.unwritten {
         return Err(Error::Data(format!(
             "observed transition {transition} names frame {frame}, which is not written before it \

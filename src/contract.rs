@@ -211,6 +211,12 @@ pub enum ActionSpace {
     Box { dim: usize, low: f32, high: f32 },
 }
 
+/// A count of the contract's text: ASCII digits alone, as python_train reads it (Rust's own
+/// parse would take a sign).
+fn count<T: FromStr>(text: &str) -> Option<T> {
+    (!text.is_empty() && text.bytes().all(|b| b.is_ascii_digit())).then(|| text.parse().ok()).flatten()
+}
+
 impl FromStr for ActionSpace {
     type Err = String;
 
@@ -218,13 +224,13 @@ impl FromStr for ActionSpace {
         let parts: Vec<&str> = s.split(':').collect();
         let bad = || format!("`{s}` is neither `discrete:N` nor `box:DIM:LOW:HIGH`");
         match parts.as_slice() {
-            ["discrete", n] => match n.parse::<u32>() {
-                Ok(n) if n >= 1 => Ok(ActionSpace::Discrete(n)),
+            ["discrete", n] => match count::<u32>(n) {
+                Some(n) if n >= 1 => Ok(ActionSpace::Discrete(n)),
                 _ => Err(bad()),
             },
             ["box", dim, low, high] => {
                 let (dim, low, high) = (
-                    dim.parse::<usize>().map_err(|_| bad())?,
+                    count::<usize>(dim).ok_or_else(bad)?,
                     low.parse::<f32>().map_err(|_| bad())?,
                     high.parse::<f32>().map_err(|_| bad())?,
                 );
@@ -278,8 +284,8 @@ impl Spec {
         }
         let positive = |key: &str| -> Result<usize> {
             let value = require(key)?;
-            match value.parse::<usize>() {
-                Ok(n) if n > 0 => Ok(n),
+            match count::<usize>(value) {
+                Some(n) if n > 0 => Ok(n),
                 _ => Err(invalid(key, value, "is not a positive integer")),
             }
         };
@@ -288,7 +294,7 @@ impl Spec {
             "image" => {
                 let value = require("image_shape")?;
                 // Every field a number: `3,x,64,64` is no shape. A frame is a PNG (§1.3): 1 to 4 channels.
-                let dims: Option<Vec<usize>> = value.split(',').map(|d| d.trim().parse().ok()).collect();
+                let dims: Option<Vec<usize>> = value.split(',').map(|d| count(d.trim())).collect();
                 match dims.as_deref() {
                     Some(&[c, h, w]) if (1..=4).contains(&c) && h > 0 && w > 0 => {
                         StateShape::Image { channels: c, height: h, width: w }
@@ -502,6 +508,13 @@ mod tests {
             ("noise", "observation::0:1", "is neither `none` nor"),
             ("noise", "observation:normal:0:nan", "MEAN and STD must be finite"),
             ("noise", "process:uniform:0:-1", "MEAN and STD must be finite"),
+            // Counts are ASCII digits, as python_train reads them: no sign, no other digits.
+            ("stack_len", "+2", "is not a positive integer"),
+            ("stack_len", "\u{662}", "is not a positive integer"),
+            ("image_shape", "3,+64,64", "is not `C,H,W`"),
+            ("action_space", "discrete:+3", "is neither `discrete:N`"),
+            ("action_space", "discrete: 3", "is neither `discrete:N`"),
+            ("action_space", "box:+6:-1:1", "is neither `discrete:N`"),
         ] {
             let mut bad = image.clone();
             bad.insert(key.into(), value.into());

@@ -54,7 +54,7 @@ use serde::Serialize;
 use crate::{
     contract::{Spec, StateShape, COUNTERFACTUALS_TOPIC, DATASET_RECORD, TRANSITIONS_TOPIC, TRANSITION_SCHEMA},
     error::{Error, Result},
-    frames::{COUNTERFACTUAL_FRAMES_TOPIC, FRAMES_TOPIC, FRAME_SCHEMA},
+    frames::{self, COUNTERFACTUAL_FRAMES_TOPIC, FRAMES_TOPIC, FRAME_SCHEMA},
     proto,
 };
 
@@ -103,7 +103,7 @@ pub struct Dataset {
 /// frames a cache of the most recent ones must hold to assemble every stack and next frame. A
 /// writer that puts each frame near the transitions naming it needs a few; one that writes
 /// every frame first needs them all.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize)]
 pub struct FrameReach {
     /// Frames on `/ctdg/frames`.
     pub frames: u64,
@@ -117,6 +117,8 @@ pub struct FrameReach {
     pub unwritten: Option<(u64, u64)>,
     /// The first frame id written a second time: the file breaks §1.3, whose ids name one frame.
     pub duplicate: Option<u64>,
+    /// The first `frame_id` that is not a decimal frame id.
+    pub bad_id: Option<String>,
 }
 
 /// Builds a [`FrameReach`] as the records stream by.
@@ -152,9 +154,15 @@ struct FramesNamed {
 impl ReachScan {
     /// A frame message. One that does not decode is left to the reader that decodes frames.
     fn frame(&mut self, data: &[u8]) {
-        if let Some(id) = FrameIdOnly::decode(data).ok().and_then(|m| m.frame_id.parse().ok()) {
-            if self.place.insert(id, self.reach.frames).is_some() && self.reach.duplicate.is_none() {
-                self.reach.duplicate = Some(id);
+        if let Ok(message) = FrameIdOnly::decode(data) {
+            match frames::frame_id(&message.frame_id) {
+                Ok(id) => {
+                    if self.place.insert(id, self.reach.frames).is_some() && self.reach.duplicate.is_none() {
+                        self.reach.duplicate = Some(id);
+                    }
+                }
+                Err(_) if self.reach.bad_id.is_none() => self.reach.bad_id = Some(message.frame_id),
+                Err(_) => {}
             }
         }
         self.reach.frames += 1;

@@ -68,9 +68,7 @@ pub struct CompressedImage {
 impl CompressedImage {
     /// The frame id it carries, or an error naming the bad `frame_id`.
     pub fn id(&self) -> Result<u64> {
-        self.frame_id
-            .parse()
-            .map_err(|_| Error::Data(format!("a frame's `frame_id` is `{}`, not a decimal frame id", self.frame_id)))
+        frame_id(&self.frame_id)
     }
 
     /// A PNG frame stamped with `log_time` (nanoseconds).
@@ -78,6 +76,15 @@ impl CompressedImage {
         let timestamp = Timestamp { seconds: (log_time / 1_000_000_000) as i64, nanos: (log_time % 1_000_000_000) as i32 };
         CompressedImage { timestamp: Some(timestamp), data, format: "png".into(), frame_id: id.to_string() }
     }
+}
+
+/// The frame id a `frame_id` spells: ASCII digits alone, as python_train reads it.
+pub fn frame_id(text: &str) -> Result<u64> {
+    let decimal = !text.is_empty() && text.bytes().all(|b| b.is_ascii_digit());
+    decimal
+        .then(|| text.parse().ok())
+        .flatten()
+        .ok_or_else(|| Error::Data(format!("a frame's `frame_id` is `{text}`, not a decimal frame id")))
 }
 
 /// C, H, W of one frame (the contract's `image_shape`).
@@ -448,5 +455,16 @@ mod tests {
         }
         // Frame 0, decoded again last, is among the most recent to keep their pixels.
         assert!(cache.frames[&0].pixels.is_some() && cache.frames[&1].pixels.is_none());
+    }
+
+    /// A frame id is ASCII digits, as python_train reads it; zeros in front are digits too.
+    #[test]
+    fn frame_ids_are_decimal_digits() {
+        assert_eq!(frame_id("007").unwrap(), 7);
+        assert_eq!(frame_id("18446744073709551615").unwrap(), u64::MAX);
+        for bad in ["", "+0", "-1", " 1", "\u{660}", "0x1", "18446744073709551616"] {
+            let message = frame_id(bad).unwrap_err().to_string();
+            assert!(message.contains(&format!("`frame_id` is `{bad}`, not a decimal frame id")), "{message}");
+        }
     }
 }

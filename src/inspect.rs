@@ -136,6 +136,9 @@ impl fmt::Display for Report {
                     if let Some(id) = r.duplicate {
                         write!(f, "; frame {id} is written twice")?;
                     }
+                    if let Some(text) = &r.bad_id {
+                        write!(f, "; a frame's frame_id is `{text}`, not a decimal id")?;
+                    }
                     writeln!(f)?;
                 }
                 writeln!(f, "channels:")?;

@@ -64,17 +64,32 @@ def check_one_channel(path, topics: dict[int, str], channel: Channel) -> None:
                          f"a ctdg dataset has one channel per topic (contract §1)")
 
 
+# The numbers of the contract's text fields, read as ctdg-infer reads them: a count is ASCII
+# digits, a real number Rust's float syntax (no spaces or underscores, which Python's allow).
+_COUNT = re.compile(r"[0-9]+")
+_REAL = re.compile(r"[+-]?([0-9]+\.?[0-9]*|\.[0-9]+)([eE][+-]?[0-9]+)?|[+-]?(inf|infinity|nan)", re.IGNORECASE)
+
+
+def _count(text: str) -> int | None:
+    return int(text) if _COUNT.fullmatch(text) else None
+
+
+def _real(text: str) -> float | None:
+    return float(text) if _REAL.fullmatch(text) else None
+
+
 def new_frame(path, topic: str, message: Message, held) -> tuple[int, framing.CompressedImage]:
     """A frame message (§1.3) and its id, which must be decimal and not among `held`'s keys."""
     image = framing.CompressedImage.FromString(message.data)
-    if not image.frame_id.isdigit() or int(image.frame_id) in held:
+    if _count(image.frame_id) is None or int(image.frame_id) in held:
         raise ValueError(f"{path}: {topic} has a frame whose frame_id {image.frame_id!r} is not a new decimal id")
     return int(image.frame_id), image
 
 
-def check_metadata(path, metadata: dict[str, str]) -> None:
-    """The `ctdg.dataset` record's keys and values that shape the arrays (§1.1), each refused by
-    name as ctdg-infer's contract module refuses it."""
+def check_metadata(path, metadata: dict[str, str]) -> dict[str, str]:
+    """The `ctdg.dataset` record's keys and values (§1.1), each refused by name as ctdg-infer's
+    contract module refuses it; returned with each value trimmed, as ctdg-infer reads them."""
+    metadata = {k: v.strip() for k, v in metadata.items()}
     if metadata.get("format_version") != FORMAT_VERSION:
         raise ValueError(f"{path}: dataset format_version {metadata.get('format_version')!r}, "
                          f"this tool reads version {FORMAT_VERSION}")
@@ -85,7 +100,7 @@ def check_metadata(path, metadata: dict[str, str]) -> None:
         raise ValueError(f"{path}: `{METADATA_NAME}` lacks {missing}")
 
     def positive(key: str, value: str) -> None:
-        if not value.strip().isdigit() or int(value) == 0:
+        if not _count(value):
             raise ValueError(f"{path}: `{key}` = {value!r} is not a positive integer")
 
     if kind not in ("numeric", "image"):
@@ -94,14 +109,30 @@ def check_metadata(path, metadata: dict[str, str]) -> None:
     if kind == "numeric":
         positive("state_dim", metadata["state_dim"])
     else:
-        dims = metadata["image_shape"].split(",")
-        if len(dims) != 3 or not all(d.strip().isdigit() and int(d) > 0 for d in dims) or not 1 <= int(dims[0]) <= 4:
+        dims = [_count(d.strip()) for d in metadata["image_shape"].split(",")]
+        if len(dims) != 3 or not all(dims) or not 1 <= dims[0] <= 4:
             raise ValueError(f"{path}: `image_shape` = {metadata['image_shape']!r} is not `C,H,W` with 1 to 4 "
                              f"channels (a PNG's)")
     try:
         parse_action_space(metadata["action_space"])
+        parse_noise(metadata["noise"])
     except ValueError as e:
         raise ValueError(f"{path}: {e}") from None
+    return metadata
+
+
+def parse_noise(spec: str) -> tuple[str, str, float, float] | None:
+    """`observation:normal:0.01:1.0` -> ("observation", "normal", 0.01, 1.0); `none` -> None.
+    Any law is read (§1.1 names none); MEAN and STD finite, STD >= 0, as in ctdg-infer."""
+    if spec == "none":
+        return None
+    parts = spec.split(":")
+    if len(parts) == 4 and parts[0] in ("observation", "process") and parts[1]:
+        mean, std = _real(parts[2]), _real(parts[3])
+        if mean is not None and std is not None and math.isfinite(mean) and math.isfinite(std) and std >= 0:
+            return parts[0], parts[1], mean, std
+    raise ValueError(f"noise {spec!r} is neither `none` nor `observation|process:LAW:MEAN:STD` (MEAN and STD "
+                     f"finite, STD >= 0)")
 
 
 def schema_data() -> bytes:
@@ -113,16 +144,13 @@ def schema_data() -> bytes:
 
 def parse_action_space(spec: str) -> tuple[str, int]:
     """`discrete:3` -> ("discrete", 3); `box:6:-1:1` -> ("box", 6). The width of one action vector."""
-    parts = spec.split(":")
-    try:
-        if parts[0] == "discrete" and len(parts) == 2 and int(parts[1]) > 0:
-            return "discrete", int(parts[1])
-        if parts[0] == "box" and len(parts) == 4:
-            low, high = float(parts[2]), float(parts[3])
-            if int(parts[1]) > 0 and math.isfinite(low) and math.isfinite(high) and low < high:
-                return "box", int(parts[1])
-    except ValueError:
-        pass
+    parts = spec.strip().split(":")
+    if parts[0] == "discrete" and len(parts) == 2 and _count(parts[1]):
+        return "discrete", int(parts[1])
+    if parts[0] == "box" and len(parts) == 4:
+        dim, low, high = _count(parts[1]), _real(parts[2]), _real(parts[3])
+        if dim and low is not None and high is not None and math.isfinite(low) and math.isfinite(high) and low < high:
+            return "box", dim
     raise ValueError(f"action_space {spec!r} is neither `discrete:N` nor `box:DIM:LOW:HIGH` (N, DIM > 0, LOW < HIGH, "
                      f"both finite)")
 
@@ -480,29 +508,40 @@ def read_dataset(path: str | os.PathLike, frames: bool = False) -> Dataset:
     wanted = {TRANSITIONS_TOPIC: SCHEMA_NAME, COUNTERFACTUALS_TOPIC: SCHEMA_NAME,
               **({t: framing.SCHEMA_NAME for t in FRAME_TOPICS} if frames else {})}
     pngs: dict[int, bytes] = {}
+    unwritten = None  # the first (transition, frame) naming a frame not written before it
     with open(path, "rb") as f:
         for record in mcap_records(path, f):
-            if isinstance(record, Metadata) and record.name == METADATA_NAME and metadata is None:
-                metadata = dict(record.metadata)
+            if isinstance(record, Metadata) and record.name == METADATA_NAME:
+                if metadata is not None and dict(record.metadata) != metadata:
+                    raise ValueError(f"{path}: more than one `{METADATA_NAME}` metadata record")
+                metadata = dict(record.metadata)  # the summary section may repeat it
             elif isinstance(record, Schema):
                 schemas[record.id] = record
             elif isinstance(record, Channel) and record.topic in wanted:
                 schema, name = schemas.get(record.schema_id), wanted[record.topic]
-                if record.message_encoding != "protobuf" or schema is None or schema.name != name:
-                    raise ValueError(f"{path}: {record.topic} must carry protobuf {name}, found "
-                                     f"{record.message_encoding} {schema.name if schema else 'no schema'}")
+                if (record.message_encoding != "protobuf" or schema is None or schema.name != name
+                        or schema.encoding != "protobuf"):
+                    found = f"{schema.encoding} {schema.name}" if schema else "no schema"
+                    raise ValueError(f"{path}: {record.topic} must carry protobuf {name} (schema encoding protobuf), "
+                                     f"found {record.message_encoding} messages of {found}")
                 check_one_channel(path, topics, record)
                 topics[record.id] = record.topic
             elif isinstance(record, Message) and record.channel_id in topics:
                 topic = topics[record.channel_id]
                 if topic in messages:
-                    messages[topic].append(ctdg_pb2.Transition.FromString(record.data))
+                    m = ctdg_pb2.Transition.FromString(record.data)
+                    if frames and unwritten is None:  # §1.3: a frame comes before the first transition naming it
+                        named = [*m.state_frames, m.next_frame_id, *(o.next_frame_id for o in m.counterfactuals)]
+                        unwritten = next(((m.index, i) for i in named if i not in pngs), None)
+                    messages[topic].append(m)
                     continue
                 frame_id, image = new_frame(path, topic, record, pngs)
                 pngs[frame_id] = image.data
     if metadata is None:
         raise ValueError(f"{path}: no `{METADATA_NAME}` metadata record")
-    check_metadata(path, metadata)
+    metadata = check_metadata(path, metadata)
+    if TRANSITIONS_TOPIC not in topics.values():
+        raise ValueError(f"{path}: no `{TRANSITIONS_TOPIC}` channel (contract §1.2)")
 
     observed = _dense(messages[TRANSITIONS_TOPIC], path, "transition")
     generated = _dense(messages[COUNTERFACTUALS_TOPIC], path, "counterfactual")
@@ -518,11 +557,10 @@ def read_dataset(path: str | os.PathLike, frames: bool = False) -> Dataset:
     decoded = None
     if frames and not numeric:
         shape = tuple(int(v) for v in metadata["image_shape"].split(","))
+        if unwritten is not None:
+            raise ValueError(f"{path}: transition {unwritten[0]} names frame {unwritten[1]}, which is not written "
+                             f"before it (contract §1.3)")
         decoded = {i: framing.decode_png(data, i, shape) for i, data in pngs.items()}
-        for m in observed + generated:
-            for i in [*m.state_frames, m.next_frame_id, *(o.next_frame_id for o in m.counterfactuals)]:
-                if i not in decoded:
-                    raise ValueError(f"{path}: transition {m.index} names frame {i}, which the file does not hold")
     try:
         ds = Dataset(
             frames=decoded,

@@ -34,7 +34,7 @@ from mcap.records import Attachment, Channel, Message, Metadata, Schema
 from . import FORMAT_VERSION, ctdg_pb2
 from .cli import arg
 from .dataset import (COUNTERFACTUALS_TOPIC, METADATA_NAME, TRANSITIONS_TOPIC, DatasetWriter, check_metadata,
-                      check_one_channel, mcap_records, new_frame)
+                      check_one_channel, mcap_records, new_frame, read_dataset)
 from .frames import COUNTERFACTUAL_FRAMES_TOPIC, FRAMES_TOPIC
 
 ORACLE = "ground-truth"  # the `generator` and model id of the oracle's transitions
@@ -58,7 +58,8 @@ class Args:
 class Source:
     """What a subset takes from its source file."""
 
-    metadata: dict[str, dict[str, str]]  # metadata records by name, the first of each name
+    metadata: list[tuple[str, dict[str, str]]]  # every metadata record (name, map), in file order
+    dataset: dict[str, str]  # the `ctdg.dataset` record
     observed: list[tuple[Message, ctdg_pb2.Transition]]  # /ctdg/transitions, in index order
     frames: dict[int, tuple[int, bytes]]  # /ctdg/frames: frame id -> (log_time, PNG)
     schemas: list[Schema]  # to copy: the other channels' and those of no channel, in file order
@@ -74,13 +75,13 @@ def read_records(path) -> Source:
     Refused: files holding generated experience (/ctdg/counterfactuals,
     /ctdg/counterfactual_frames), which a subset could not carry over faithfully: their sources
     may be cut."""
-    metadata, observed, frames, messages, attachments = {}, [], {}, [], []
+    metadata, observed, frames, messages, attachments = [], [], {}, [], []
     schemas: dict[int, Schema] = {}
     channels: dict[int, Channel] = {}
     with open(path, "rb") as f:
         for record in mcap_records(path, f):
             if isinstance(record, Metadata):
-                metadata.setdefault(record.name, dict(record.metadata))
+                metadata.append((record.name, dict(record.metadata)))
             elif isinstance(record, Schema):
                 schemas.setdefault(record.id, record)  # the summary section (and chunks) may repeat them
             elif isinstance(record, Channel):
@@ -104,9 +105,10 @@ def read_records(path) -> Source:
                     frames[frame_id] = (record.log_time, image.data)
                 else:
                     messages.append(record)
-    if METADATA_NAME not in metadata:
+    dataset = next((m for name, m in metadata if name == METADATA_NAME), None)
+    if dataset is None:
         raise ValueError(f"{path}: no `{METADATA_NAME}` metadata record")
-    check_metadata(path, metadata[METADATA_NAME])
+    check_metadata(path, dataset)
     observed.sort(key=lambda m: m[1].index)
     if [t.index for _, t in observed] != list(range(len(observed))):
         raise ValueError(f"{path}: transition indices are not dense from 0")
@@ -117,7 +119,7 @@ def read_records(path) -> Source:
     # the contract channels' schemas are the writer's own; any other schema is copied
     replaced = {c.schema_id for c in channels.values() if c.topic in CONTRACT_TOPICS} - {c.schema_id for c in others}
     messages.sort(key=lambda m: m.log_time)  # stable: file order among equal times
-    return Source(metadata, observed, frames, [s for i, s in schemas.items() if i not in replaced], others,
+    return Source(metadata, dataset, observed, frames, [s for i, s in schemas.items() if i not in replaced], others,
                   messages, attachments)
 
 
@@ -134,6 +136,9 @@ def oracle_transition(index: int, source: ctdg_pb2.Transition, outcome: ctdg_pb2
 
 def main(args: Args) -> None:
     source = read_records(args.data)
+    # Everything the contract asks of the source (§1), as training would read it: channels'
+    # encodings, every transition's shapes and values, frames before the transitions naming them.
+    read_dataset(args.data, frames=True)
     observed = source.observed
     if not 1 <= args.transitions <= len(observed):
         raise ValueError(f"--transitions {args.transitions}: {args.data} has {len(observed)} observed transitions")
@@ -146,11 +151,11 @@ def main(args: Args) -> None:
     with_truth = np.zeros(len(kept), bool)
     drawn = np.random.default_rng(args.seed).permutation(len(kept))
     with_truth[drawn[:round(args.ground_truth_share * len(kept))]] = True
-    dataset = {k: v for k, v in source.metadata[METADATA_NAME].items() if k != "format_version"}
+    dataset = {k: v for k, v in source.dataset.items() if k != "format_version"}
     image = dataset["state_kind"] == "image"
     generated, copied, written_frames = 0, 0, set()
     with DatasetWriter(args.out, dataset) as writer:
-        for name, record in source.metadata.items():
+        for name, record in source.metadata:
             if name != METADATA_NAME:
                 writer.add_metadata(name, record)
         writer.add_metadata("ctdg.subset", {
@@ -175,10 +180,7 @@ def main(args: Args) -> None:
                               *(o.next_frame_id for o in transition.counterfactuals)]:
                     if frame in written_frames:
                         continue
-                    if frame not in source.frames:
-                        raise ValueError(f"{args.data}: transition {transition.index} names frame {frame}, "
-                                         f"which the file does not hold")
-                    log_time, png = source.frames[frame]
+                    log_time, png = source.frames[frame]  # read_dataset found it written before
                     writer.write_frame(frame, png, log_time)
                     written_frames.add(frame)
             writer.write(transition, log_time=message.log_time)

@@ -197,6 +197,15 @@ def write_foreign(path, msgs, meta=None, **options):
     ("action_space", "discrete:0", "action_space 'discrete:0' is neither"),
     ("action_space", "box:2:1:-1", "LOW < HIGH"),
     ("action_space", "box:6:-inf:inf", "both finite"),
+    # The numbers as ctdg-infer reads them: ASCII digits for counts, no spaces or underscores.
+    ("stack_len", "\u0662", "is not a positive integer"),
+    ("stack_len", "+2", "is not a positive integer"),
+    ("action_space", "discrete:0_3", "is neither"),
+    ("action_space", "discrete: 3", "is neither"),
+    ("action_space", "box:3: -1:1", "is neither"),
+    ("noise", "garbage", "noise 'garbage' is neither `none` nor"),
+    ("noise", "sensor:normal:0:1", "is neither `none` nor"),
+    ("noise", "observation:normal:0:-1", "STD >= 0"),
 ])
 def test_refuses_metadata_that_does_not_shape_the_arrays(tmp_path, key, value, message):
     """As ctdg-infer's contract module refuses it, by the key, the value and the file."""
@@ -204,6 +213,40 @@ def test_refuses_metadata_that_does_not_shape_the_arrays(tmp_path, key, value, m
     write_foreign(tmp_path / "m.mcap", transitions(3), {k: v for k, v in meta.items() if v is not None})
     with pytest.raises(ValueError, match=f"m.mcap: .*{message}"):
         read_dataset(tmp_path / "m.mcap")
+
+
+def test_reads_metadata_values_trimmed_as_ctdg_infer_does(tmp_path):
+    meta = {"format_version": " 1", **META, "state_kind": "numeric ", "action_space": f" {META['action_space']} "}
+    write_foreign(tmp_path / "t.mcap", transitions(3), meta)
+    ds = read_dataset(tmp_path / "t.mcap")
+    assert (ds.metadata["format_version"], ds.metadata["state_kind"], ds.metadata["action_space"]) == ("1", "numeric", META["action_space"])
+
+
+def test_refuses_what_breaks_the_channels_and_records(tmp_path):
+    """As ctdg-infer refuses them: a second `ctdg.dataset` record, a schema of another encoding,
+    no `/ctdg/transitions` channel."""
+    def write(path, records):
+        with open(path, "wb") as f:
+            w = Writer(f)
+            w.start()
+            w.add_metadata("ctdg.dataset", {"format_version": "1", **META})
+            records(w)
+            w.finish()
+
+    def observed(w, encoding="protobuf"):
+        ch = w.register_channel("/ctdg/transitions", "protobuf", w.register_schema("ctdg.Transition", encoding, schema_data()))
+        for m in transitions(2):
+            w.add_message(ch, log_time=m.index, publish_time=m.index, data=m.SerializeToString())
+
+    write(tmp_path / "two.mcap", lambda w: (observed(w), w.add_metadata("ctdg.dataset", {"format_version": "1", **META, "stack_len": "3"})))
+    with pytest.raises(ValueError, match="more than one `ctdg.dataset` metadata record"):
+        read_dataset(tmp_path / "two.mcap")
+    write(tmp_path / "json.mcap", lambda w: observed(w, "jsonschema"))
+    with pytest.raises(ValueError, match="must carry protobuf ctdg.Transition .*found protobuf messages of jsonschema"):
+        read_dataset(tmp_path / "json.mcap")
+    write(tmp_path / "none.mcap", lambda w: None)
+    with pytest.raises(ValueError, match="no `/ctdg/transitions` channel"):
+        read_dataset(tmp_path / "none.mcap")
 
 
 def test_refuses_an_image_shape_that_is_not_a_png_s(tmp_path):

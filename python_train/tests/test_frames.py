@@ -102,7 +102,7 @@ def test_reads_a_file_written_from_the_contract_alone(tmp_path):
 
 
 @pytest.mark.parametrize("frame_data, named, message", [
-    ({0: None, 1: None}, [0, 1, 7], "transition 0 names frame 7, which the file does not hold"),
+    ({0: None, 1: None}, [0, 1, 7], "transition 0 names frame 7, which is not written before it"),
     ({0: np.zeros((4, 5, 3)), 1: None, 2: None}, [0, 1, 2], "frame 0: 5x4 pixels of 3 channel(s), uint8; the dataset's image_shape is 3,4,4"),
     ({1: np.zeros((4, 4)), 0: None, 2: None}, [0, 1, 2], "frame 1: 4x4 pixels of 1 channel(s)"),
     ({0: b"\x89PNG not really", 1: None, 2: None}, [0, 1, 2], "frame 0: not a decodable PNG"),

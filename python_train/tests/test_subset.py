@@ -293,7 +293,7 @@ def test_subset_refuses_what_it_cannot_copy_faithfully(read, dataset_path, tmp_p
                       data=ctdg_pb2.Transition(index=0, state_frames=[0], next_frame_id=7).SerializeToString())
 
     write_plain(holey, {"format_version": "1", **IMAGE_METADATA}, holey_records)
-    with pytest.raises(ValueError, match="transition 0 names frame 7, which the file does not hold"):
+    with pytest.raises(ValueError, match="transition 0 names frame 7, which is not written before it"):
         cli(["subset", "--data", str(holey), "--transitions", "1", "--out", str(tmp_path / "e.mcap")])
     # two channels on /ctdg/transitions, which read_dataset and ctdg-infer refuse too
     two = tmp_path / "two.mcap"
@@ -308,7 +308,45 @@ def test_subset_refuses_what_it_cannot_copy_faithfully(read, dataset_path, tmp_p
     write_plain(two, ds.metadata, two_channels)
     with pytest.raises(ValueError, match=r"two channels \(ids 1 and 2\) are on /ctdg/transitions"):
         cli(["subset", "--data", str(two), "--transitions", "2", "--out", str(tmp_path / "f.mcap")])
-    assert not any((tmp_path / f"{x}.mcap").exists() for x in "abcdef")
+    # what the contract asks of a source, checked as read_dataset checks it: a subset written
+    # from a schemaless /ctdg/transitions, or a state of the wrong length, would pass it on
+    schemaless, short = tmp_path / "schemaless.mcap", tmp_path / "short.mcap"
+
+    def observed(schema_id, states):
+        def records(w):
+            channel = w.register_channel("/ctdg/transitions", "protobuf", schema_id(w))
+            for i, state in enumerate(states):
+                w.add_message(channel, log_time=i + 1, publish_time=i + 1, data=ctdg_pb2.Transition(
+                    index=i, state=state, next_frame=ds.next_frame[i]).SerializeToString())
+        return records
+
+    protobuf = lambda w: w.register_schema("ctdg.Transition", "protobuf", schema_data())  # noqa: E731
+    write_plain(schemaless, ds.metadata, observed(lambda w: 0, [ds.state[0].ravel()]))
+    with pytest.raises(ValueError, match="must carry protobuf ctdg.Transition"):
+        cli(["subset", "--data", str(schemaless), "--transitions", "1", "--out", str(tmp_path / "g.mcap")])
+    write_plain(short, ds.metadata, observed(protobuf, [ds.state[0].ravel(), ds.state[1].ravel()[:-1]]))
+    with pytest.raises(ValueError, match="short.mcap"):
+        cli(["subset", "--data", str(short), "--transitions", "1", "--out", str(tmp_path / "h.mcap")])
+    assert not any((tmp_path / f"{x}.mcap").exists() for x in "abcdefgh")
+
+
+def test_subset_copies_every_metadata_record_of_a_name(read, dataset_path, tmp_path):
+    """§1: other metadata records go through untouched, two of one name included."""
+    ds = read(dataset_path)
+    source, out = tmp_path / "source.mcap", tmp_path / "out.mcap"
+
+    def records(w):
+        w.add_metadata("other", {"a": "b"})
+        w.add_metadata("other", {"c": "d"})
+        channel = w.register_channel("/ctdg/transitions", "protobuf", w.register_schema("ctdg.Transition", "protobuf", schema_data()))
+        w.add_message(channel, log_time=1, publish_time=1, data=ctdg_pb2.Transition(
+            index=0, state=ds.state[0].ravel(), next_frame=ds.next_frame[0]).SerializeToString())
+
+    write_plain(source, ds.metadata, records)
+    cli(["subset", "--data", str(source), "--transitions", "1", "--out", str(out)])
+    with open(out, "rb") as f:
+        others = [dict(m.metadata) for m in make_reader(f).iter_metadata() if m.name == "other"]
+    assert others == [{"a": "b"}, {"c": "d"}]
 
 
 def test_the_writer_keeps_generated_indices_dense_and_after_their_source(tmp_path):
