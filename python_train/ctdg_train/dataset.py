@@ -512,9 +512,9 @@ def read_dataset(path: str | os.PathLike, frames: bool = False) -> Dataset:
     with open(path, "rb") as f:
         for record in mcap_records(path, f):
             if isinstance(record, Metadata) and record.name == METADATA_NAME:
-                if metadata is not None and dict(record.metadata) != metadata:
+                if metadata is not None:
                     raise ValueError(f"{path}: more than one `{METADATA_NAME}` metadata record")
-                metadata = dict(record.metadata)  # the summary section may repeat it
+                metadata = dict(record.metadata)
             elif isinstance(record, Schema):
                 schemas[record.id] = record
             elif isinstance(record, Channel) and record.topic in wanted:
