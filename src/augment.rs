@@ -144,9 +144,24 @@ impl AugmentOptions {
     }
 }
 
-/// Generated frames take the ids from 2^63 up (2^63 + the counterfactual's index), so they
-/// cannot collide with a dataset's own, which must stay below.
+/// Generated frames take the ids from 2^63 up (2^63 + the counterfactual's index), above a
+/// dataset's own, or from just above its largest where that is 2^63 or more.
 pub const GENERATED_FRAME_IDS: u64 = 1 << 63;
+
+/// The first id of `counterfactuals` generated frames, above every frame id of `dataset`
+/// ([`GENERATED_FRAME_IDS`] where its ids stay below); refused where u64 has no room left.
+fn generated_frame_ids(dataset: &Dataset, counterfactuals: u64) -> Result<u64> {
+    let base = match dataset.frame_reach.as_ref().and_then(|r| r.max_id) {
+        Some(max) if max >= GENERATED_FRAME_IDS => max.checked_add(1),
+        _ => Some(GENERATED_FRAME_IDS),
+    };
+    base.filter(|base| base.checked_add(counterfactuals).is_some()).ok_or_else(|| {
+        Error::Data(format!(
+            "the dataset's frame ids leave no room for the ids of {counterfactuals} generated frames above them \
+             (a frame id is a uint64); renumber its frames from 0"
+        ))
+    })
+}
 /// The most bytes of model inputs and outputs one batch may hold: an image batch has fewer
 /// rows than `--batch` where its frames would take more.
 const BATCH_BYTES: usize = 64 << 20;
@@ -623,11 +638,6 @@ impl FrameInput {
 fn decode_frame(data: &[u8], shape: FrameShape) -> Result<(u64, Frame, Vec<u8>)> {
     let message = CompressedImage::decode(data).map_err(|e| Error::Data(format!("a frame message does not decode: {e}")))?;
     let id = message.id()?;
-    if id >= GENERATED_FRAME_IDS {
-        return Err(Error::Data(format!(
-            "frame {id}: ids from 2^63 up are where augment writes its generated frames; renumber the dataset's frames"
-        )));
-    }
     Ok((id, Frame::decode(id, &message.data, shape)?, message.data))
 }
 
@@ -653,8 +663,9 @@ fn par_map<T: Send>(n: usize, threads: usize, f: impl Fn(usize) -> T + Sync) -> 
 struct Writer {
     output: OutputFile,
     channel: u16,
-    /// Image states: the generated frames' channel and shape.
+    /// Image states: the generated frames' channel and shape, and their first id.
     frames: Option<(u16, FrameShape)>,
+    frame_ids: u64,
     /// Threads encoding a slot's generated frames as PNG.
     threads: usize,
     frame_len: usize,
@@ -701,7 +712,7 @@ impl Writer {
                 m.state_frames.clear();
                 if let Some((channel, _)) = self.frames {
                     // The frame goes before the transition that names it (§1.3).
-                    let id = GENERATED_FRAME_IDS + self.written;
+                    let id = self.frame_ids + self.written;
                     // Counterfactuals sharing a row each name a frame of their own (§1.4).
                     let image = CompressedImage::png(id, pngs[row].clone(), source.header.log_time);
                     encode_into(&image, &mut self.buffer);
@@ -937,6 +948,8 @@ pub fn augment(dataset: &Dataset, model: &mut CounterfactualModel, options: &Aug
         _ => None,
     };
     let ids = dataset.free_ids(if shape.is_some() { 2 } else { 1 })?;
+    let counterfactuals = dataset.transitions.saturating_mul(u64::from(options.factor - 1));
+    let frame_ids = if shape.is_some() { generated_frame_ids(dataset, counterfactuals)? } else { GENERATED_FRAME_IDS };
 
     check_room(dataset, frame_len, options)?;
     let mut output = OutputFile::create(&options.output, &[&dataset.path, &model.info.path], &dataset.profile)?;
@@ -950,6 +963,7 @@ pub fn augment(dataset: &Dataset, model: &mut CounterfactualModel, options: &Aug
         output,
         channel: ids[0].1,
         frames: shape.map(|shape| (ids[1].1, shape)),
+        frame_ids,
         threads: backend::cores(),
         frame_len,
         action_space: spec.action_space,

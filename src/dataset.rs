@@ -119,6 +119,8 @@ pub struct FrameReach {
     pub duplicate: Option<u64>,
     /// The first `frame_id` that is not a decimal frame id.
     pub bad_id: Option<String>,
+    /// The largest frame id.
+    pub max_id: Option<u64>,
 }
 
 /// Builds a [`FrameReach`] as the records stream by.
@@ -157,6 +159,7 @@ impl ReachScan {
         if let Ok(message) = FrameIdOnly::decode(data) {
             match frames::frame_id(&message.frame_id) {
                 Ok(id) => {
+                    self.reach.max_id = self.reach.max_id.max(Some(id));
                     if self.place.insert(id, self.reach.frames).is_some() && self.reach.duplicate.is_none() {
                         self.reach.duplicate = Some(id);
                     }

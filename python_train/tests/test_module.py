@@ -286,6 +286,57 @@ def test_augment_takes_an_image_dataset_written_frames_first(tmp_path):
     assert len(generated[0]) == 2 * 200 and generated[0] == generated[1]
 
 
+def test_augment_takes_frame_ids_from_2_63_up(tmp_path):
+    """Frame ids are any uint64 (§1.3): where a dataset's reach 2^63, where augment writes its
+    generated frames by default, those go above its largest instead. The counterfactuals are
+    the shipped demo's, renumbered."""
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    from ctdg_train import ctdg_pb2
+    from ctdg_train.frames import CompressedImage
+
+    model, shipped = MODELS / "acrobot/s-ctdg-image.onnx", MODELS / "acrobot/demo-images.mcap"
+    high, shift = tmp_path / "high.mcap", 2**63 + 5
+    with open(shipped, "rb") as f, open(high, "wb") as out:
+        reader, writer = make_reader(f), Writer(out)
+        writer.start()
+        for m in reader.iter_metadata():
+            writer.add_metadata(m.name, m.metadata)
+        schemas, channels = {}, {}
+        for schema, channel, m in reader.iter_messages(log_time_order=False):
+            if channel.id not in channels:
+                if schema.id not in schemas:
+                    schemas[schema.id] = writer.register_schema(schema.name, schema.encoding, schema.data)
+                channels[channel.id] = writer.register_channel(channel.topic, channel.message_encoding, schemas[schema.id])
+            if channel.topic == "/ctdg/frames":
+                image = CompressedImage.FromString(m.data)
+                image.frame_id = str(int(image.frame_id) + shift)
+                data = image.SerializeToString()
+            else:
+                t = ctdg_pb2.Transition.FromString(m.data)
+                t.state_frames[:] = [i + shift for i in t.state_frames]
+                t.next_frame_id += shift
+                for o in t.counterfactuals:
+                    o.next_frame_id += shift
+                data = t.SerializeToString()
+            writer.add_message(channels[channel.id], m.log_time, data, m.publish_time, m.sequence)
+        writer.finish()
+    outputs = []
+    for data in (shipped, high):
+        ctdg_infer.augment(model, data, tmp_path / "out.mcap", factor=2, backend="tract", threads=1)
+        with open(tmp_path / "out.mcap", "rb") as f:
+            generated = [(c.topic, m.data) for _, c, m in make_reader(f).iter_messages(log_time_order=False)
+                         if c.topic.startswith("/ctdg/counterfactual")]
+        ids = [int(CompressedImage.FromString(d).frame_id) for t, d in generated if t.endswith("frames")]
+        outputs.append((ids, [CompressedImage.FromString(d).data for t, d in generated if t.endswith("frames")],
+                        [ctdg_pb2.Transition.FromString(d).reward for t, d in generated if not t.endswith("frames")]))
+    (low_ids, low_pngs, low_rewards), (high_ids, high_pngs, high_rewards) = outputs
+    assert low_ids == [2**63 + k for k in range(200)]
+    assert high_ids == [shift + 600 + 1 + k for k in range(200)]  # above the largest, 2^63 + 5 + 600
+    assert (low_pngs, low_rewards) == (high_pngs, high_rewards)
+
+
 @pytest.mark.parametrize("model, data, backend", [
     ("acrobot/s-ctdg.onnx", "acrobot/demo.mcap", "dense"),
     ("acrobot/wre-ctdg.onnx", "acrobot/demo.mcap", "ort-cpu"),
