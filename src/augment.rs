@@ -131,8 +131,12 @@ impl AugmentOptions {
     /// The rows of this job's largest model run on `dataset`: a batch ([`AugmentOptions::rows_per_batch`]),
     /// or every counterfactual where they are fewer ([`BackendOptions::rows`](crate::backend::BackendOptions::rows)).
     pub fn rows(&self, dataset: &Dataset) -> usize {
-        let counterfactuals = dataset.transitions.saturating_mul(u64::from(self.factor.saturating_sub(1)));
-        self.rows_per_batch(&dataset.spec).min(usize::try_from(counterfactuals).unwrap_or(usize::MAX))
+        self.rows_per_batch(&dataset.spec).min(usize::try_from(self.counterfactuals(dataset)).unwrap_or(usize::MAX))
+    }
+
+    /// The counterfactuals this job generates on `dataset`: `factor - 1` per observed transition.
+    pub fn counterfactuals(&self, dataset: &Dataset) -> u64 {
+        dataset.transitions.saturating_mul(u64::from(self.factor.saturating_sub(1)))
     }
 
     /// The rows of a whole batch for experience of `spec`: `batch`, fewer where their model
@@ -663,9 +667,8 @@ fn par_map<T: Send>(n: usize, threads: usize, f: impl Fn(usize) -> T + Sync) -> 
 struct Writer {
     output: OutputFile,
     channel: u16,
-    /// Image states: the generated frames' channel and shape, and their first id.
-    frames: Option<(u16, FrameShape)>,
-    frame_ids: u64,
+    /// Image states: the generated frames' channel, shape and first id.
+    frames: Option<(u16, FrameShape, u64)>,
     /// Threads encoding a slot's generated frames as PNG.
     threads: usize,
     frame_len: usize,
@@ -694,7 +697,7 @@ impl Writer {
         let d = self.frame_len;
         let width = slot.batch.cf_action.len() / slot.batch.rows().max(1);
         let pngs = match self.frames {
-            Some((_, shape)) => {
+            Some((_, shape, _)) => {
                 par_map(slot.batch.rows(), self.threads, |row| frames::encode_png(&slot.cf_next_state[row * d..(row + 1) * d], shape))
             }
             None => Vec::new(),
@@ -710,9 +713,9 @@ impl Writer {
                 m.state.clear();
                 m.next_frame.clear();
                 m.state_frames.clear();
-                if let Some((channel, _)) = self.frames {
+                if let Some((channel, _, first_id)) = self.frames {
                     // The frame goes before the transition that names it (§1.3).
-                    let id = self.frame_ids + self.written;
+                    let id = first_id + self.written;
                     // Counterfactuals sharing a row each name a frame of their own (§1.4).
                     let image = CompressedImage::png(id, pngs[row].clone(), source.header.log_time);
                     encode_into(&image, &mut self.buffer);
@@ -769,7 +772,7 @@ fn predict(model: &mut CounterfactualModel, slot: &mut Slot) -> Result<NonFinite
         return Ok(NonFinite::default());
     }
     let prediction = model.predict(&slot.batch)?;
-    let mut found = NonFinite { count: 0, first_row: (0..rows).find(|&r| prediction.non_finite_in_row(r) > 0) };
+    let mut found = NonFinite { count: 0, first_row: prediction.first_non_finite_row() };
     if found.first_row.is_some() {
         // Counted per counterfactual, as they would have been written, shared rows or not.
         found.count = slot.cf_rows.iter().map(|&r| prediction.non_finite_in_row(r as usize) as u64).sum();
@@ -948,8 +951,7 @@ pub fn augment(dataset: &Dataset, model: &mut CounterfactualModel, options: &Aug
         _ => None,
     };
     let ids = dataset.free_ids(if shape.is_some() { 2 } else { 1 })?;
-    let counterfactuals = dataset.transitions.saturating_mul(u64::from(options.factor - 1));
-    let frame_ids = if shape.is_some() { generated_frame_ids(dataset, counterfactuals)? } else { GENERATED_FRAME_IDS };
+    let first_frame_id = shape.map(|_| generated_frame_ids(dataset, options.counterfactuals(dataset))).transpose()?;
 
     check_room(dataset, frame_len, options)?;
     let mut output = OutputFile::create(&options.output, &[&dataset.path, &model.info.path], &dataset.profile)?;
@@ -962,8 +964,7 @@ pub fn augment(dataset: &Dataset, model: &mut CounterfactualModel, options: &Aug
     let writer = Writer {
         output,
         channel: ids[0].1,
-        frames: shape.map(|shape| (ids[1].1, shape)),
-        frame_ids,
+        frames: shape.zip(first_frame_id).map(|(shape, first)| (ids[1].1, shape, first)),
         threads: backend::cores(),
         frame_len,
         action_space: spec.action_space,
@@ -994,7 +995,7 @@ pub fn augment(dataset: &Dataset, model: &mut CounterfactualModel, options: &Aug
         part: 0,
         drawn: Vec::new(),
         drawn_inputs: Vec::new(),
-        pace: Cell::new(Pace::new(rows_per_batch, dataset.transitions.saturating_mul(u64::from(options.factor - 1)))),
+        pace: Cell::new(Pace::new(rows_per_batch, options.counterfactuals(dataset))),
         current: proto::Transition::default(),
         header: NO_HEADER,
         action: Vec::new(),

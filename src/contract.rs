@@ -211,9 +211,15 @@ pub enum ActionSpace {
     Box { dim: usize, low: f32, high: f32 },
 }
 
+/// The first value of `values`, rows of `row_len` each, that is not finite: its row and the
+/// value. Engines differ on NaN, so none is given one, and none is taken from one.
+pub fn first_non_finite(values: &[f32], row_len: usize) -> Option<(usize, f32)> {
+    values.iter().position(|v| !v.is_finite()).map(|at| (at / row_len.max(1), values[at]))
+}
+
 /// A count of the contract's text: ASCII digits alone, as python_train reads it (Rust's own
 /// parse would take a sign).
-fn count<T: FromStr>(text: &str) -> Option<T> {
+pub(crate) fn count<T: FromStr>(text: &str) -> Option<T> {
     (!text.is_empty() && text.bytes().all(|b| b.is_ascii_digit())).then(|| text.parse().ok()).flatten()
 }
 

@@ -215,8 +215,6 @@ impl Dataset {
         let mut metadata_names = Vec::new();
         let mut attachments = 0;
         let mut time_span: Option<(u64, u64)> = None;
-        // Frames and transitions by channel, for the frames' reach.
-        let (mut frame_channels, mut transition_channels) = (Vec::new(), Vec::new());
         let mut scan = ReachScan::default();
         let mut records = Records::open(&source)?;
         for item in records.by_ref() {
@@ -225,14 +223,7 @@ impl Dataset {
                     schemas.insert(header.id, (header.name, header.encoding));
                 }
                 Record::Channel(channel) => {
-                    match channel.topic.as_str() {
-                        FRAMES_TOPIC => {
-                            frame_channels.push(channel.id);
-                            scan.started = true;
-                        }
-                        TRANSITIONS_TOPIC => transition_channels.push(channel.id),
-                        _ => {}
-                    }
+                    scan.started |= channel.topic == FRAMES_TOPIC;
                     let schema = schemas.get(&channel.schema_id).map(|s| s.0.clone());
                     schema_of.entry(channel.id).or_insert(channel.schema_id);
                     channels.entry(channel.id).or_insert(ChannelSummary {
@@ -247,11 +238,11 @@ impl Dataset {
                     // The reader already refused messages of unknown channels.
                     if let Some(c) = channels.get_mut(&channel_id) {
                         c.messages += 1;
-                    }
-                    if frame_channels.contains(&channel_id) {
-                        scan.frame(&data);
-                    } else if transition_channels.contains(&channel_id) {
-                        scan.transition(&data);
+                        match c.topic.as_str() {
+                            FRAMES_TOPIC => scan.frame(&data),
+                            TRANSITIONS_TOPIC => scan.transition(&data),
+                            _ => {}
+                        }
                     }
                     let t = header.log_time;
                     time_span = Some(time_span.map_or((t, t), |(a, b)| (a.min(t), b.max(t))));

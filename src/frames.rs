@@ -80,10 +80,7 @@ impl CompressedImage {
 
 /// The frame id a `frame_id` spells: ASCII digits alone, as python_train reads it.
 pub fn frame_id(text: &str) -> Result<u64> {
-    let decimal = !text.is_empty() && text.bytes().all(|b| b.is_ascii_digit());
-    decimal
-        .then(|| text.parse().ok())
-        .flatten()
+    crate::contract::count(text)
         .ok_or_else(|| Error::Data(format!("a frame's `frame_id` is `{text}`, not a decimal frame id")))
 }
 

@@ -130,6 +130,11 @@ impl Prediction<'_> {
         let row = self.cf_next_state[r * d..(r + 1) * d].iter().chain([&self.cf_reward[r]]).chain(terminated);
         row.filter(|v| !v.is_finite()).count()
     }
+
+    /// The first row holding a non-finite value, if any.
+    pub fn first_non_finite_row(&self) -> Option<usize> {
+        (0..self.cf_reward.len()).find(|&r| self.non_finite_in_row(r) > 0)
+    }
 }
 
 /// A counterfactual model (§2.1) of numeric or image states, bound to an engine.

@@ -343,11 +343,18 @@ impl ModelInfo {
         // file does not state.
         let mut metadata = BTreeMap::new();
         for entry in model.metadata_props {
-            if let Some(first) = metadata.insert(entry.key.clone(), entry.value.clone()) {
-                return Err(bad(format!(
-                    "damaged ONNX model: metadata key `{}` appears twice (`{first}`, `{}`)",
-                    entry.key, entry.value
-                )));
+            match metadata.entry(entry.key) {
+                std::collections::btree_map::Entry::Vacant(key) => {
+                    key.insert(entry.value);
+                }
+                std::collections::btree_map::Entry::Occupied(first) => {
+                    return Err(bad(format!(
+                        "damaged ONNX model: metadata key `{}` appears twice (`{}`, `{}`)",
+                        first.key(),
+                        first.get(),
+                        entry.value
+                    )))
+                }
             }
         }
         Ok(ModelInfo {

@@ -25,7 +25,7 @@ use std::path::Path;
 
 use crate::{
     backend::{self, BackendChoice, BackendOptions, Engine, Input, Output},
-    contract::{ActionSpace, Spec},
+    contract::{first_non_finite, ActionSpace, Spec},
     error::{Error, Result},
     model::check_tensor,
     onnx::ModelInfo,
@@ -174,8 +174,8 @@ impl Policy {
             )));
         }
         // Engines differ on NaN (tract's tanh returns a finite value): none is given one.
-        if let Some(at) = states.iter().position(|v| !v.is_finite()) {
-            return Err(Error::Data(format!("state {} of the call holds the non-finite value {}", at / n, states[at])));
+        if let Some((row, value)) = first_non_finite(states, n) {
+            return Err(Error::Data(format!("state {row} of the call holds the non-finite value {value}")));
         }
         self.shape[0] = states.len() / n;
         let engine = if self.shape[0] == 1 {
@@ -198,8 +198,8 @@ impl Policy {
                 ),
             });
         }
-        if let Some(at) = out.data.iter().position(|v| !v.is_finite()) {
-            return Err(Error::NonFiniteAction { output: out.name.clone(), row: at / width, value: out.data[at] });
+        if let Some((row, value)) = first_non_finite(&out.data, width) {
+            return Err(Error::NonFiniteAction { output: out.name.clone(), row, value });
         }
         Ok(())
     }

@@ -81,9 +81,10 @@ def _real(text: str) -> float | None:
 def new_frame(path, topic: str, message: Message, held) -> tuple[int, framing.CompressedImage]:
     """A frame message (§1.3) and its id, which must be decimal and not among `held`'s keys."""
     image = framing.CompressedImage.FromString(message.data)
-    if _count(image.frame_id) is None or int(image.frame_id) in held:
+    frame_id = _count(image.frame_id)
+    if frame_id is None or frame_id in held:
         raise ValueError(f"{path}: {topic} has a frame whose frame_id {image.frame_id!r} is not a new decimal id")
-    return int(image.frame_id), image
+    return frame_id, image
 
 
 def check_metadata(path, metadata: dict[str, str]) -> dict[str, str]:
@@ -145,8 +146,8 @@ def schema_data() -> bytes:
 def parse_action_space(spec: str) -> tuple[str, int]:
     """`discrete:3` -> ("discrete", 3); `box:6:-1:1` -> ("box", 6). The width of one action vector."""
     parts = spec.strip().split(":")
-    if parts[0] == "discrete" and len(parts) == 2 and _count(parts[1]):
-        return "discrete", int(parts[1])
+    if parts[0] == "discrete" and len(parts) == 2 and (n := _count(parts[1])):
+        return "discrete", n
     if parts[0] == "box" and len(parts) == 4:
         dim, low, high = _count(parts[1]), _real(parts[2]), _real(parts[3])
         if dim and low is not None and high is not None and math.isfinite(low) and math.isfinite(high) and low < high:

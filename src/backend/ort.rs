@@ -79,9 +79,10 @@ fn named(options: &BackendOptions) -> Option<(PathBuf, String)> {
     std::env::var_os("ORT_DYLIB_PATH").filter(|p| !p.is_empty()).map(|p| (PathBuf::from(p), "ORT_DYLIB_PATH".into()))
 }
 
-/// Candidate library paths, most specific first, each with where it came from.
-fn candidates(options: &BackendOptions) -> Vec<(PathBuf, String)> {
-    if let Some(named) = named(options) {
+/// Candidate library paths, most specific first, each with where it came from: the library
+/// named outright ([`named`]) alone, where one is.
+fn candidates(named: Option<(PathBuf, String)>) -> Vec<(PathBuf, String)> {
+    if let Some(named) = named {
         return vec![named];
     }
     // `onnxruntime` and `onnxruntime-gpu` both install the package folder `onnxruntime`.
@@ -139,8 +140,8 @@ fn runtime(options: &BackendOptions) -> Result<&'static Runtime> {
     let mut failed_before = FAILED.lock().unwrap_or_else(PoisonError::into_inner);
     let named = named(options);
     if let Some(loaded) = RUNTIME.get() {
-        match named {
-            Some((asked, source)) if !same_file(&asked, &loaded.library) => {
+        match &named {
+            Some((asked, source)) if !same_file(asked, &loaded.library) => {
                 return Err(failed(format!(
                     "ONNX Runtime is loaded from {} in this process already; it cannot load {} ({source}) as well",
                     loaded.library.display(),
@@ -150,12 +151,12 @@ fn runtime(options: &BackendOptions) -> Result<&'static Runtime> {
             _ => return Ok(loaded),
         }
     }
-    let asked = named.map(|(path, _)| path);
+    let asked = named.as_ref().map(|(path, _)| path.clone());
     if let Some(before) = failed_before.as_ref().filter(|f| f.for_good || f.asked == asked) {
         return Err(failed(&before.why));
     }
     let mut tried = Vec::new();
-    for (path, source) in candidates(options) {
+    for (path, source) in candidates(named) {
         match ort::init_from(&path) {
             Ok(builder) => {
                 let version = library_version(&path);

@@ -28,7 +28,7 @@ use std::{
 use ctdg_infer::{
     augment::{AugmentOptions, Job, DEFAULT_BATCH, MAX_BATCH},
     backend::{self, BackendChoice, BackendOptions},
-    contract::{ActionSpace, Noise},
+    contract::{first_non_finite, ActionSpace, Noise},
     dataset::Dataset,
     eval,
     model::CounterfactualModel,
@@ -307,9 +307,8 @@ impl Counterfactual {
             let slices = inputs.iter().map(|a| a.as_slice()).collect::<Result<Vec<_>, _>>()?;
             // As augment holds a dataset's transitions: engines differ on NaN, none is given one.
             for (name, (values, array)) in ["state", "next_state", "action", "cf_action"].into_iter().zip(slices.iter().zip(&inputs)) {
-                if let Some(at) = values.iter().position(|v| !v.is_finite()) {
-                    let row = at / (values.len() / array.shape()[0]);
-                    return Err(PyValueError::new_err(format!("{name}: row {row} holds the non-finite value {}", values[at])));
+                if let Some((row, value)) = first_non_finite(values, array.shape()[1..].iter().product()) {
+                    return Err(PyValueError::new_err(format!("{name}: row {row} holds the non-finite value {value}")));
                 }
             }
             let (mut next_out, mut reward_out) = (cf_next_state.readwrite(), cf_reward.readwrite());
@@ -319,7 +318,7 @@ impl Counterfactual {
             py.detach(|| {
                 let mut model = lock(&self.model);
                 let out = model.predict_rows(rows, slices[0], slices[1], slices[2], slices[3])?;
-                if let Some(row) = (0..rows).find(|&r| out.non_finite_in_row(r) > 0) {
+                if let Some(row) = out.first_non_finite_row() {
                     return Err(ctdg_infer::Error::Data(format!("the model's outputs for row {row} hold a non-finite value")));
                 }
                 next_out.copy_from_slice(out.cf_next_state);
@@ -407,8 +406,7 @@ fn augment<'py>(
     ort_lib: Option<PathBuf>,
     progress: bool,
 ) -> PyResult<Bound<'py, PyAny>> {
-    let stop = Stop::default();
-    let options = AugmentOptions { output: dst, factor, seed, batch, frame_cache, progress, stop: stop.clone() };
+    let options = AugmentOptions { output: dst, factor, seed, batch, frame_cache, progress, stop: Stop::default() };
     if let Ok(opened) = model.cast::<Counterfactual>() {
         if backend != "auto" || threads.is_some() || ort_lib.is_some() {
             return Err(PyValueError::new_err(format!(
@@ -418,7 +416,7 @@ fn augment<'py>(
             )));
         }
         let opened = opened.get();
-        let done = interruptible(py, &stop, || {
+        let done = interruptible(py, &options.stop, || {
             let dataset = Dataset::open(&src)?;
             ctdg_infer::augment::augment(&dataset, &mut lock(&opened.model), &options)
         })?;
@@ -428,7 +426,7 @@ fn augment<'py>(
     }
     let model: PathBuf = model.extract()?;
     let (choice, backend_options) = backend_flags(py, backend, ort_lib, threads)?;
-    let (done, reason) = interruptible(py, &stop, || {
+    let (done, reason) = interruptible(py, &options.stop, || {
         let mut job = Job::open(&model, &src, choice, &backend_options, &options)?;
         Ok((ctdg_infer::augment::augment(&job.dataset, &mut job.model, &options)?, job.reason))
     })?;
@@ -627,16 +625,15 @@ fn evaluate<'py>(
     if parallel > MAX_BATCH {
         return Err(PyValueError::new_err(format!("parallel={parallel}: at most {MAX_BATCH} environments at once")));
     }
-    let stop = Stop::default();
     let online = eval::Online {
         env,
         parallel,
         episodes: episodes.unwrap_or(eval::DEFAULT_EPISODES),
         seed: seed.unwrap_or(0),
         noise,
-        stop: stop.clone(),
+        stop: Stop::default(),
     };
-    let done = interruptible(py, &stop, || {
+    let done = interruptible(py, &online.stop, || {
         let mut policy = policy::Policy::load_with(&policy, choice, &options)?;
         eval::evaluate(&mut policy, data.as_deref(), &online)
     })?;
