@@ -503,24 +503,31 @@ def test_a_long_call_stops_on_ctrl_c_and_writes_nothing(tmp_path):
     KeyboardInterrupt, leaving no output. Each call here would run for a minute or more."""
     import signal
 
-    calls = {
-        "eval": lambda: ctdg_infer.eval(MODELS / "acrobot/cql.onnx", episodes=5_000_000),
-        "augment": lambda: ctdg_infer.augment(MODELS / "acrobot/s-ctdg-image.onnx", MODELS / "acrobot/demo-images.mcap",
-                                              tmp_path / "out.mcap", factor=40, batch=1, backend="tract", threads=1),
-    }
-    for name, call in calls.items():
-        started, sent = time.monotonic(), []
+    # Ctrl-C as Python handles it by default, whatever handler the libraries of earlier tests
+    # left in this process.
+    found = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        calls = {
+            "eval": lambda: ctdg_infer.eval(MODELS / "acrobot/cql.onnx", episodes=5_000_000),
+            "augment": lambda: ctdg_infer.augment(MODELS / "acrobot/s-ctdg-image.onnx", MODELS / "acrobot/demo-images.mcap",
+                                                  tmp_path / "out.mcap", factor=40, batch=1, backend="tract", threads=1),
+        }
+        for name, call in calls.items():
+            started, sent = time.monotonic(), []
 
-        def ctrl_c():
-            sent.append(round(time.monotonic() - started, 3))
-            os.kill(os.getpid(), signal.SIGINT)
+            def ctrl_c():
+                sent.append(round(time.monotonic() - started, 3))
+                os.kill(os.getpid(), signal.SIGINT)
 
-        threading.Timer(0.3, ctrl_c).start()
-        try:
-            call()
-        except KeyboardInterrupt:
-            pass
-        else:  # the call, and when its signal went
-            pytest.fail(f"{name} ran to its end in {time.monotonic() - started:.1f} s; SIGINT sent at {sent} s")
-        assert time.monotonic() - started < 5, name
+            threading.Timer(0.3, ctrl_c).start()
+            try:
+                call()
+            except KeyboardInterrupt:
+                pass
+            else:  # the call, and when its signal went
+                pytest.fail(f"{name} ran to its end in {time.monotonic() - started:.1f} s; SIGINT sent at {sent} s, "
+                            f"the SIGINT handler found {found!r}")
+            assert time.monotonic() - started < 5, name
+    finally:
+        signal.signal(signal.SIGINT, found)
     assert list(tmp_path.iterdir()) == []
