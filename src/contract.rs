@@ -2,7 +2,8 @@
 //! action look like, as both a dataset's `ctdg.dataset` record (§1.1) and a model's
 //! `ctdg.*` metadata (§2.3) declare them.
 //!
-//! [`Spec`] is parsed from either string map and is what the two halves must agree on;
+//! [`Spec`] is parsed from either string map ([`Spec::from_dataset_record`] holds a dataset's
+//! to the keys only a dataset has) and is what the two halves must agree on;
 //! [`Spec::check_model`] names every disagreeing key with both values, and
 //! [`Spec::check_transition`] holds an observed transition to the dataset's shape (its `index`
 //! through [`Indices`]).
@@ -16,7 +17,7 @@
 //!     ("state_dim", "6"), ("stack_len", "2"), ("action_space", "discrete:3"),
 //!     ("noise", "observation:normal:0.01:1.0"), ("dt", "0.2"),
 //! ].into_iter().map(|(k, v)| (k.to_string(), v.to_string())).collect();
-//! let spec = Spec::from_map(&record, "", "ctdg.dataset").unwrap();
+//! let spec = Spec::from_dataset_record(&record, "ctdg.dataset").unwrap();
 //! assert_eq!(spec.action_space, ActionSpace::Discrete(3));
 //! assert_eq!(spec.action_width(), 3); // one-hot
 //! ```
@@ -26,7 +27,7 @@ use serde::Serialize;
 
 use crate::{
     error::{Error, Result},
-    proto::Transition,
+    proto::{Origin, Transition},
 };
 
 /// The observed transitions' `index`es a pass over a dataset has met. §1.2 has them count the
@@ -324,6 +325,37 @@ impl Spec {
         Ok(Spec { env: get("env").unwrap_or("").to_string(), state, stack_len, action_space, noise })
     }
 
+    /// Parses a dataset's `ctdg.dataset` record (§1.1) as [`Spec::from_map`] does, holding it
+    /// to what §1.1 asks of a dataset alone, as python_train's reader does: every key of the
+    /// table present, `dt` a positive number of seconds, and no shape key of the other kind of
+    /// state (`state_dim` is absent for image states, `image_shape` for numeric ones). A
+    /// model's metadata is read by `from_map` alone: §2.3 gives it no `dt`.
+    pub fn from_dataset_record(record: &BTreeMap<String, String>, source: &str) -> Result<Spec> {
+        let spec = Spec::from_map(record, "", source)?;
+        let missing: Vec<&str> =
+            ["env", "noise", "dt"].into_iter().filter(|key| !record.contains_key(*key)).collect();
+        if !missing.is_empty() {
+            return Err(Error::Contract(format!("{source} has no `{}` (contract §1.1)", missing.join("`, `"))));
+        }
+        let dt = record["dt"].trim();
+        if !dt.parse::<f64>().is_ok_and(|seconds| seconds.is_finite() && seconds > 0.0) {
+            return Err(Error::Contract(format!(
+                "{source}: `dt` = `{dt}` is not a positive number of seconds between steps (contract §1.1)"
+            )));
+        }
+        let (kind, other) = match spec.state {
+            StateShape::Numeric { .. } => ("numeric", "image_shape"),
+            StateShape::Image { .. } => ("image", "state_dim"),
+        };
+        if let Some(value) = record.get(other) {
+            return Err(Error::Contract(format!(
+                "{source}: `{other}` = `{}` on {kind} states, whose record has none (contract §1.1)",
+                value.trim()
+            )));
+        }
+        Ok(spec)
+    }
+
     /// Width of one action as a model input: one-hot for discrete actions (§2).
     pub fn action_width(&self) -> usize {
         match self.action_space {
@@ -333,13 +365,21 @@ impl Spec {
     }
 
     /// Refuses an observed transition (§1.2) that does not have this dataset's shape: an
-    /// `index` new to `indices`, its state's floats (or frame ids), finite, a finite reward, and
-    /// its action one of the space's (discrete) or as many finite values as the box has (a
-    /// logged box action outside its bounds is data, not a damaged file).
+    /// `index` new to `indices`, its `origin` OBSERVED, its state's floats (or frame ids),
+    /// finite, a finite reward, and its action one of the space's (discrete) or as many finite
+    /// values as the box has (a logged box action outside its bounds is data, not a damaged
+    /// file).
     pub fn check_transition(&self, t: &Transition, indices: &mut Indices) -> Result<()> {
         let bad = |why: String| Error::Data(format!("observed transition {}: {why}", t.index));
         // Counterfactuals name their source by it, and their draws are keyed by it.
         indices.meet(t.index).map_err(bad)?;
+        if t.origin != Origin::Observed as i32 {
+            let origin = Origin::try_from(t.origin).map_or_else(|_| t.origin.to_string(), |o| o.as_str_name().to_string());
+            return Err(bad(format!(
+                "`origin` is {origin}, on the channel of observed experience (§1.2); generated experience is \
+                 on `{COUNTERFACTUALS_TOPIC}` (§1.4)"
+            )));
+        }
         match self.state {
             StateShape::Image { .. } => {
                 if !t.state.is_empty() || !t.next_frame.is_empty() || t.state_frames.len() != self.stack_len {
@@ -527,6 +567,34 @@ mod tests {
             let message = Spec::from_map(&bad, "", "dataset").unwrap_err().to_string();
             assert!(message.contains(&format!("`{key}`")) && message.contains(why), "{message}");
         }
+    }
+
+    #[test]
+    fn a_dataset_record_has_every_key_of_its_table_and_one_shape_key() {
+        let mut record = acrobot("");
+        record.extend(map(&[("env", "Acrobot-v1"), ("noise", "none"), ("dt", " 2e-1 ")]));
+        Spec::from_dataset_record(&record, "dataset").unwrap();
+        // A model's metadata has no `dt` (§2.3).
+        Spec::from_map(&acrobot("ctdg."), "ctdg.", "model").unwrap();
+        for key in ["env", "noise", "dt"] {
+            let mut bad = record.clone();
+            bad.remove(key);
+            let message = Spec::from_dataset_record(&bad, "dataset").unwrap_err().to_string();
+            assert!(message.contains(&format!("has no `{key}`")), "{message}");
+        }
+        for dt in ["0", "-0.2", "NaN", "inf", "0.2s", "", "0,2"] {
+            let mut bad = record.clone();
+            bad.insert("dt".into(), dt.into());
+            let message = Spec::from_dataset_record(&bad, "dataset").unwrap_err().to_string();
+            assert!(message.contains("is not a positive number of seconds"), "{dt}: {message}");
+        }
+        let mut both = record.clone();
+        both.insert("image_shape".into(), "3,64,64".into());
+        let message = Spec::from_dataset_record(&both, "dataset").unwrap_err().to_string();
+        assert!(message.contains("`image_shape` = `3,64,64` on numeric states"), "{message}");
+        both.insert("state_kind".into(), "image".into());
+        let message = Spec::from_dataset_record(&both, "dataset").unwrap_err().to_string();
+        assert!(message.contains("`state_dim` = `6` on image states"), "{message}");
     }
 
     #[test]

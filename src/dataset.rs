@@ -5,7 +5,9 @@
 //!   temporary file, so that every pass reads the same bytes.
 //! - [`Dataset::open`] checks a file end to end before anything else happens: MCAP magic at
 //!   both ends, every record and chunk readable, the `ctdg.dataset` record present and valid,
-//!   the `/ctdg/transitions` channel of the right schema. It also gathers what `inspect` shows.
+//!   the `/ctdg/transitions` channel of the right schema, its data a self-contained
+//!   `FileDescriptorSet` that defines it (so are the other contract channels'), each frame's
+//!   `format` `png`. It also gathers what `inspect` shows.
 //! - [`Records`] streams every record of the data section in file order, decompressing chunks
 //!   as it goes, so memory is bounded by the largest record, not the file; no length field
 //!   is trusted beyond what the file holds, or its chunks declare once decompressed. Then the
@@ -119,6 +121,8 @@ pub struct FrameReach {
     pub duplicate: Option<u64>,
     /// The first `frame_id` that is not a decimal frame id.
     pub bad_id: Option<String>,
+    /// The first frame (its `frame_id`) whose `format` is not `png`, and that format.
+    pub bad_format: Option<(String, String)>,
     /// The largest frame id.
     pub max_id: Option<u64>,
 }
@@ -135,9 +139,11 @@ struct ReachScan {
     transition: FramesNamed,
 }
 
-/// The frame id of a `foxglove.CompressedImage`, read without copying its PNG.
+/// The format and frame id of a `foxglove.CompressedImage`, read without copying its PNG.
 #[derive(Clone, PartialEq, prost::Message)]
-struct FrameIdOnly {
+struct FrameLabel {
+    #[prost(string, tag = "3")]
+    format: String,
     #[prost(string, tag = "4")]
     frame_id: String,
 }
@@ -156,7 +162,10 @@ struct FramesNamed {
 impl ReachScan {
     /// A frame message. One that does not decode is left to the reader that decodes frames.
     fn frame(&mut self, data: &[u8]) {
-        if let Ok(message) = FrameIdOnly::decode(data) {
+        if let Ok(message) = FrameLabel::decode(data) {
+            if message.format != "png" && self.reach.bad_format.is_none() {
+                self.reach.bad_format = Some((message.frame_id.clone(), message.format.clone()));
+            }
             match frames::frame_id(&message.frame_id) {
                 Ok(id) => {
                     self.reach.max_id = self.reach.max_id.max(Some(id));
@@ -207,7 +216,7 @@ impl Dataset {
     pub fn from_source(source: Source) -> Result<Dataset> {
         let path = source.path.clone();
         let path = path.as_path();
-        let mut schemas: BTreeMap<u16, (String, String)> = BTreeMap::new();
+        let mut schemas: BTreeMap<u16, SchemaSummary> = BTreeMap::new();
         let mut channels: BTreeMap<u16, ChannelSummary> = BTreeMap::new();
         // Each channel's schema id: schema names need not be unique, ids are.
         let mut schema_of: BTreeMap<u16, u16> = BTreeMap::new();
@@ -219,12 +228,12 @@ impl Dataset {
         let mut records = Records::open(&source)?;
         for item in records.by_ref() {
             match item? {
-                Record::Schema { header, .. } => {
-                    schemas.insert(header.id, (header.name, header.encoding));
+                Record::Schema { header, data } => {
+                    schemas.insert(header.id, SchemaSummary { name: header.name, encoding: header.encoding, data });
                 }
                 Record::Channel(channel) => {
                     scan.started |= channel.topic == FRAMES_TOPIC;
-                    let schema = schemas.get(&channel.schema_id).map(|s| s.0.clone());
+                    let schema = schemas.get(&channel.schema_id).map(|s| s.name.clone());
                     schema_of.entry(channel.id).or_insert(channel.schema_id);
                     channels.entry(channel.id).or_insert(ChannelSummary {
                         id: channel.id,
@@ -268,7 +277,7 @@ impl Dataset {
                 path.display()
             ))
         })?;
-        let spec = Spec::from_map(&record, "", &format!("{}: `{DATASET_RECORD}`", path.display()))?;
+        let spec = Spec::from_dataset_record(&record, &format!("{}: `{DATASET_RECORD}`", path.display()))?;
         // One channel per topic of the contract's: the tools read one, so the messages of a
         // second would be copied through unchecked.
         for topic in [TRANSITIONS_TOPIC, COUNTERFACTUALS_TOPIC, FRAMES_TOPIC, COUNTERFACTUAL_FRAMES_TOPIC] {
@@ -293,7 +302,7 @@ impl Dataset {
         ];
         for (channel, wanted) in ours.into_iter().filter_map(|(c, w)| Some((c?, w))) {
             let schema = schema_of.get(&channel.id).and_then(|id| schemas.get(id));
-            let schema_encoding = schema.map_or("", |(_, encoding)| encoding.as_str());
+            let schema_encoding = schema.map_or("", |s| s.encoding.as_str());
             if channel.schema != wanted || channel.message_encoding != "protobuf" || schema_encoding != "protobuf" {
                 return Err(Error::Contract(format!(
                     "{}: channel `{}` has schema `{}` ({schema_encoding}) with message encoding `{}`; \
@@ -302,6 +311,14 @@ impl Dataset {
                     channel.topic,
                     channel.schema,
                     channel.message_encoding
+                )));
+            }
+            if let Err(why) = schema.map_or(Ok(()), |s| check_descriptors(&s.data, wanted)) {
+                return Err(Error::Contract(format!(
+                    "{}: the schema data of channel `{}` is not a self-contained FileDescriptorSet defining \
+                     `{wanted}` (contract §1.2): {why}",
+                    path.display(),
+                    channel.topic
                 )));
             }
         }
@@ -346,6 +363,59 @@ impl Dataset {
     pub fn records(&self) -> Result<Records> {
         Records::open(&self.source)
     }
+}
+
+/// A schema record as the file check keeps it.
+struct SchemaSummary {
+    name: String,
+    encoding: String,
+    data: Vec<u8>,
+}
+
+/// The parts of a `google.protobuf.FileDescriptorSet` that say which messages it defines and
+/// which files they import.
+#[derive(Clone, PartialEq, prost::Message)]
+struct DescriptorSet {
+    #[prost(message, repeated, tag = "1")]
+    file: Vec<FileDescriptor>,
+}
+
+#[derive(Clone, PartialEq, prost::Message)]
+struct FileDescriptor {
+    #[prost(string, tag = "1")]
+    name: String,
+    #[prost(string, tag = "2")]
+    package: String,
+    #[prost(string, repeated, tag = "3")]
+    dependency: Vec<String>,
+    #[prost(message, repeated, tag = "4")]
+    message_type: Vec<MessageName>,
+}
+
+#[derive(Clone, PartialEq, prost::Message)]
+struct MessageName {
+    #[prost(string, tag = "1")]
+    name: String,
+}
+
+/// Why `data` is not the schema data §1.2 asks for: a `FileDescriptorSet` that defines the
+/// message `full_name` (`package.Message`) and holds every file its files import, so that a
+/// generic decoder (Foxglove's) reads the messages from the file alone.
+fn check_descriptors(data: &[u8], full_name: &str) -> std::result::Result<(), String> {
+    if data.is_empty() {
+        return Err("it is empty".into());
+    }
+    let set = DescriptorSet::decode(data).map_err(|e| format!("it does not decode as one ({e})"))?;
+    let (package, name) = full_name.rsplit_once('.').expect("the contract's schema names have a package");
+    if !set.file.iter().any(|f| f.package == package && f.message_type.iter().any(|m| m.name == name)) {
+        return Err(format!("none of its {} file(s) defines `{name}` in package `{package}`", set.file.len()));
+    }
+    for file in &set.file {
+        if let Some(missing) = file.dependency.iter().find(|d| !set.file.iter().any(|f| &f.name == *d)) {
+            return Err(format!("`{}` imports `{missing}`, which it does not hold", file.name));
+        }
+    }
+    Ok(())
 }
 
 /// Decodes one `ctdg.Transition` message.
@@ -1228,6 +1298,20 @@ pub fn encode_into(message: &impl prost::Message, buffer: &mut Vec<u8>) {
 mod tests {
     use super::*;
     use std::io::{Seek, SeekFrom, Write};
+
+    #[test]
+    fn schema_data_defines_its_message_and_holds_what_it_imports() {
+        check_descriptors(TRANSITION_DESCRIPTORS, TRANSITION_SCHEMA).unwrap();
+        check_descriptors(frames::FRAME_DESCRIPTORS, FRAME_SCHEMA).unwrap();
+        // The frame's schema imports the well-known Timestamp; without that file it is not
+        // self-contained.
+        let mut set = DescriptorSet::decode(frames::FRAME_DESCRIPTORS).unwrap();
+        set.file.retain(|f| f.name != "google/protobuf/timestamp.proto");
+        let why = check_descriptors(&set.encode_to_vec(), FRAME_SCHEMA).unwrap_err();
+        assert!(why.ends_with("imports `google/protobuf/timestamp.proto`, which it does not hold"), "{why}");
+        let why = check_descriptors(TRANSITION_DESCRIPTORS, "ctdg.Outcomes").unwrap_err();
+        assert!(why.contains("defines `Outcomes` in package `ctdg`"), "{why}");
+    }
 
     /// Free space is measured where the output is written: beside the file that a symbolic
     /// link given as the output points to, which [`OutputFile::create`] replaces.

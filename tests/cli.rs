@@ -514,6 +514,82 @@ fn the_transitions_schema_is_the_one_its_channel_names() {
     );
 }
 
+/// An Acrobot dataset of 20 transitions whose `ctdg.dataset` record `edit` changed.
+fn write_with_record(path: &Path, edit: impl FnOnce(&mut BTreeMap<String, String>)) {
+    let file = std::io::BufWriter::new(fs::File::create(path).unwrap());
+    let mut w = mcap::WriteOptions::new().create(file).unwrap();
+    let channel = transitions_channel(&mut w);
+    for i in 0..20 {
+        write_transition(&mut w, channel, &contract_transition(&ACROBOT, i, &|i| (i as f32 * 0.1).sin()));
+    }
+    let mut record = dataset_record(&ACROBOT);
+    edit(&mut record.metadata);
+    w.write_metadata(&record).unwrap();
+    w.finish().unwrap();
+}
+
+/// What §1.1 and §1.2 ask of a dataset beyond its shape, refused as python_train's reader
+/// refuses it (test_dataset.py::test_what_the_contract_asks_beyond_the_shape_is_refused_as_ctdg_infer_refuses_it):
+/// every key of the record, `dt` in seconds, one shape key, observed experience on the
+/// observed channel, and schema data that a generic decoder can read.
+#[test]
+fn a_dataset_breaking_the_contract_beyond_its_shape_is_refused_by_name() {
+    let dir = tempfile::tempdir().unwrap();
+    let schema_data = |path: &Path, data: &[u8]| {
+        write_laid_out(path, 0..20, |w| {
+            let schema = w.add_schema("ctdg.Transition", "protobuf", data).unwrap();
+            w.add_channel(schema, "/ctdg/transitions", "protobuf", &BTreeMap::new()).unwrap()
+        })
+    };
+    let unreadable = "the schema data of channel `/ctdg/transitions` is not a self-contained FileDescriptorSet \
+                      defining `ctdg.Transition` (contract §1.2)";
+    type Case<'a> = (&'a str, &'a dyn Fn(&Path), String);
+    let cases: [Case; 9] = [
+        ("no-dt", &|p| write_with_record(p, |r| drop(r.remove("dt"))), "has no `dt` (contract §1.1)".into()),
+        (
+            "no-env-noise",
+            &|p| {
+                write_with_record(p, |r| {
+                    r.remove("env");
+                    r.remove("noise");
+                })
+            },
+            "has no `env`, `noise` (contract §1.1)".into(),
+        ),
+        (
+            "dt-zero",
+            &|p| write_with_record(p, |r| drop(r.insert("dt".into(), "0".into()))),
+            "`dt` = `0` is not a positive number of seconds between steps".into(),
+        ),
+        (
+            "both-shapes",
+            &|p| write_with_record(p, |r| drop(r.insert("image_shape".into(), "3,64,64".into()))),
+            "`image_shape` = `3,64,64` on numeric states, whose record has none".into(),
+        ),
+        (
+            "counterfactual-origin",
+            &|p| write_edited(p, 20, |i, t| t.origin = if i == 3 { proto::Origin::Counterfactual as i32 } else { 0 }),
+            "observed transition 3: `origin` is COUNTERFACTUAL, on the channel of observed experience (§1.2)".into(),
+        ),
+        ("unknown-origin", &|p| write_edited(p, 20, |i, t| t.origin = if i == 4 { 7 } else { 0 }), "observed transition 4: `origin` is 7".into()),
+        ("empty-schema", &|p| schema_data(p, b""), format!("{unreadable}: it is empty")),
+        ("garbage-schema", &|p| schema_data(p, b"\xff\xff\xff"), format!("{unreadable}: it does not decode as one")),
+        (
+            "frame-schema",
+            &|p| schema_data(p, ctdg_infer::frames::FRAME_DESCRIPTORS),
+            format!("{unreadable}: none of its 2 file(s) defines `Transition` in package `ctdg`"),
+        ),
+    ];
+    let out = dir.path().join("out.mcap");
+    for (name, write, needle) in cases {
+        let input = dir.path().join(format!("{name}.mcap"));
+        write(&input);
+        let input = input.to_str().unwrap();
+        refused(&["augment", MODEL, input, "-o", out.to_str().unwrap(), "--backend", "tract"], &needle, dir.path());
+        refused(&["eval", D3QN, input], &needle, dir.path());
+    }
+}
+
 #[test]
 fn a_record_longer_than_the_file_in_a_compressed_chunk_is_read() {
     // A foreign message of zeros, which zstd packs into a small part of its length.
@@ -2026,7 +2102,11 @@ fn write_image_dataset(path: &Path, n: u64, layout: FrameLayout, frame: impl Fn(
     let frames = (layout != FrameLayout::ChannelLast).then(|| frames_channel(&mut w));
     let write_frame = |w: &mut FileWriter, channel_id: u16, id: u64| {
         if let Some(data) = frame(id, frame_png(id)) {
-            let image = ctdg_infer::frames::CompressedImage { data, format: "png".into(), frame_id: id.to_string(), timestamp: None };
+            let format = match layout {
+                FrameLayout::Formatted(bad, format) if bad == id => format,
+                _ => "png",
+            };
+            let image = ctdg_infer::frames::CompressedImage { data, format: format.into(), frame_id: id.to_string(), timestamp: None };
             let header = mcap::records::MessageHeader { channel_id, sequence: id as u32, log_time: id, publish_time: id };
             w.write_to_known_channel(&header, &image.encode_to_vec()).unwrap();
         }
@@ -2037,7 +2117,7 @@ fn write_image_dataset(path: &Path, n: u64, layout: FrameLayout, frame: impl Fn(
         (_, None) => {}
     }
     for i in 0..n {
-        if let (FrameLayout::Interleaved | FrameLayout::Repeated(_), Some(c)) = (layout, frames) {
+        if let (FrameLayout::Interleaved | FrameLayout::Repeated(_) | FrameLayout::Formatted(..), Some(c)) = (layout, frames) {
             write_frame(&mut w, c, i + 1);
         }
         let t = proto::Transition {
@@ -2074,6 +2154,8 @@ enum FrameLayout {
     ChannelLast,
     /// Interleaved, and this frame written once more at the end.
     Repeated(u64),
+    /// Interleaved, this frame's `format` this one.
+    Formatted(u64, &'static str),
 }
 
 #[test]
@@ -2183,6 +2265,7 @@ fn frames_that_break_the_contract_are_refused_before_the_work() {
     for (layout, needle, shown) in [
         (FrameLayout::ChannelLast, "observed transition 0 names frame 0, which is not written before it", "transition 0 names frame 0, not written before it"),
         (FrameLayout::Repeated(4), "frame 4 is written twice (a frame id names one frame, contract §1.3)", "frame 4 is written twice"),
+        (FrameLayout::Formatted(5, "jpeg"), "frame 5 has `format` `jpeg`; the contract's frames are `png` (§1.3)", "frame 5 has format `jpeg`, not png"),
     ] {
         let input = dir.path().join("bad.mcap");
         write_image_dataset(&input, 12, layout, |_, png| Some(png));

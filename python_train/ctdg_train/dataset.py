@@ -84,7 +84,48 @@ def new_frame(path, topic: str, message: Message, held) -> tuple[int, framing.Co
     frame_id = _count(image.frame_id)
     if frame_id is None or frame_id in held:
         raise ValueError(f"{path}: {topic} has a frame whose frame_id {image.frame_id!r} is not a new decimal id")
+    if image.format != "png":
+        raise ValueError(f"{path}: frame {image.frame_id} has `format` {image.format!r}; the contract's frames are "
+                         f"`png` (§1.3)")
     return frame_id, image
+
+
+def check_origin(path, topic: str, m: ctdg_pb2.Transition) -> None:
+    """Refuses a transition whose `origin` is not its channel's, as ctdg-infer refuses an observed
+    one: OBSERVED on `/ctdg/transitions` (§1.2), COUNTERFACTUAL on `/ctdg/counterfactuals` (§1.4)."""
+    observed = topic == TRANSITIONS_TOPIC
+    if m.origin != (ctdg_pb2.OBSERVED if observed else ctdg_pb2.COUNTERFACTUAL):
+        name = ctdg_pb2.Origin.Name(m.origin) if m.origin in ctdg_pb2.Origin.values() else str(m.origin)
+        if observed:
+            raise ValueError(f"{path}: observed transition {m.index}: `origin` is {name}, on the channel of observed "
+                             f"experience (§1.2); generated experience is on `{COUNTERFACTUALS_TOPIC}` (§1.4)")
+        raise ValueError(f"{path}: counterfactual {m.index}: `origin` is {name}, on the channel of generated "
+                         f"experience (§1.4)")
+
+
+def check_schema_data(path, topic: str, schema: Schema) -> None:
+    """Refuses schema data that is not what §1.2 asks for, as ctdg-infer does: a FileDescriptorSet
+    that defines the message the schema names (`package.Message`) and holds every file its files
+    import, so that a generic decoder (Foxglove's) reads the messages from the file alone."""
+    package, _, name = schema.name.rpartition(".")
+    why = None
+    if not schema.data:
+        why = "it is empty"
+    else:
+        try:
+            files = descriptor_pb2.FileDescriptorSet.FromString(schema.data).file
+        except Exception as e:  # protobuf's DecodeError, and what its C++ parser raises instead
+            why = f"it does not decode as one ({e})"
+        else:
+            held = {f.name for f in files}
+            missing = next(((f.name, d) for f in files for d in f.dependency if d not in held), None)
+            if not any(f.package == package and any(m.name == name for m in f.message_type) for f in files):
+                why = f"none of its {len(files)} file(s) defines `{name}` in package `{package}`"
+            elif missing:
+                why = f"`{missing[0]}` imports `{missing[1]}`, which it does not hold"
+    if why:
+        raise ValueError(f"{path}: the schema data of channel `{topic}` is not a self-contained FileDescriptorSet "
+                         f"defining `{schema.name}` (contract §1.2): {why}")
 
 
 def check_metadata(path, metadata: dict[str, str]) -> dict[str, str]:
@@ -106,6 +147,14 @@ def check_metadata(path, metadata: dict[str, str]) -> dict[str, str]:
 
     if kind not in ("numeric", "image"):
         raise ValueError(f"{path}: `state_kind` = {kind!r} is neither `numeric` nor `image`")
+    other = {"numeric": "image_shape", "image": "state_dim"}[kind]
+    if other in metadata:
+        raise ValueError(f"{path}: `{other}` = {metadata[other]!r} on {kind} states, whose record has none "
+                         f"(contract §1.1)")
+    dt = _real(metadata["dt"])
+    if dt is None or not math.isfinite(dt) or dt <= 0:
+        raise ValueError(f"{path}: `dt` = {metadata['dt']!r} is not a positive number of seconds between steps "
+                         f"(contract §1.1)")
     positive("stack_len", metadata["stack_len"])
     if kind == "numeric":
         positive("state_dim", metadata["state_dim"])
@@ -526,11 +575,13 @@ def read_dataset(path: str | os.PathLike, frames: bool = False) -> Dataset:
                     raise ValueError(f"{path}: {record.topic} must carry protobuf {name} (schema encoding protobuf), "
                                      f"found {record.message_encoding} messages of {found}")
                 check_one_channel(path, topics, record)
+                check_schema_data(path, record.topic, schema)
                 topics[record.id] = record.topic
             elif isinstance(record, Message) and record.channel_id in topics:
                 topic = topics[record.channel_id]
                 if topic in messages:
                     m = ctdg_pb2.Transition.FromString(record.data)
+                    check_origin(path, topic, m)
                     if frames and unwritten is None:  # §1.3: a frame comes before the first transition naming it
                         named = [*m.state_frames, m.next_frame_id, *(o.next_frame_id for o in m.counterfactuals)]
                         unwritten = next(((m.index, i) for i in named if i not in pngs), None)

@@ -121,7 +121,7 @@ def import_minari(source: str, out: str | os.PathLike, stack: int = 1, dt: float
     require_minari()
     from minari.serialization import serialize_space
 
-    if stack < 1 or (dt is not None and not dt > 0):
+    if stack < 1 or (dt is not None and not (math.isfinite(dt) and dt > 0)):
         raise ValueError(f"--stack {stack}, --dt {dt}: a state holds at least one frame, and steps take some time")
     dataset = open_minari(source)
     space = dataset.observation_space

@@ -8,7 +8,7 @@ import pytest
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
-from ctdg_train import ctdg_pb2
+from ctdg_train import ctdg_pb2, frames
 from ctdg_train.dataset import DatasetWriter, read_dataset, schema_data
 
 META = {"env": "Test-v0", "state_kind": "numeric", "state_dim": "3", "stack_len": "2",
@@ -177,13 +177,15 @@ def test_writer_creates_the_output_folder(tmp_path):
     assert len(read_dataset(path)) == 3
 
 
-def write_foreign(path, msgs, meta=None, **options):
-    """`msgs` and a `ctdg.dataset` record (`meta`, default META) by the plain mcap writer."""
+def write_foreign(path, msgs, meta=None, schema=None, **options):
+    """`msgs` and a `ctdg.dataset` record (`meta`, default META) by the plain mcap writer, the
+    transitions' schema data `schema` (default the contract's)."""
     with open(path, "wb") as f:
         w = Writer(f, **options)
         w.start()
         w.add_metadata("ctdg.dataset", {"format_version": "1", **META} if meta is None else meta)
-        ch = w.register_channel("/ctdg/transitions", "protobuf", w.register_schema("ctdg.Transition", "protobuf", schema_data()))
+        schema_id = w.register_schema("ctdg.Transition", "protobuf", schema_data() if schema is None else schema)
+        ch = w.register_channel("/ctdg/transitions", "protobuf", schema_id)
         for m in msgs:
             w.add_message(ch, log_time=m.index, publish_time=m.index, data=m.SerializeToString())
         w.finish()
@@ -206,8 +208,17 @@ def write_foreign(path, msgs, meta=None, **options):
     ("noise", "garbage", "noise 'garbage' is neither `none` nor"),
     ("noise", "sensor:normal:0:1", "is neither `none` nor"),
     ("noise", "observation:normal:0:-1", "STD >= 0"),
+    # What §1.1 asks beyond the arrays' shape, as ctdg-infer refuses it: every key of the table,
+    # `dt` a positive number of seconds, no shape key of the other kind of state.
+    ("dt", None, r"lacks \['dt'\]"),
+    ("env", None, r"lacks \['env'\]"),
+    ("dt", "0", "`dt` = '0' is not a positive number of seconds between steps"),
+    ("dt", "-0.05", "is not a positive number of seconds"),
+    ("dt", "nan", "is not a positive number of seconds"),
+    ("dt", "0.05s", "is not a positive number of seconds"),
+    ("image_shape", "3,8,8", "`image_shape` = '3,8,8' on numeric states, whose record has none"),
 ])
-def test_refuses_metadata_that_does_not_shape_the_arrays(tmp_path, key, value, message):
+def test_refuses_a_dataset_record_that_breaks_section_1_1(tmp_path, key, value, message):
     """As ctdg-infer's contract module refuses it, by the key, the value and the file."""
     meta = {"format_version": "1", **META, key: value}
     write_foreign(tmp_path / "m.mcap", transitions(3), {k: v for k, v in meta.items() if v is not None})
@@ -247,6 +258,44 @@ def test_refuses_what_breaks_the_channels_and_records(tmp_path):
     write(tmp_path / "none.mcap", lambda w: None)
     with pytest.raises(ValueError, match="no `/ctdg/transitions` channel"):
         read_dataset(tmp_path / "none.mcap")
+
+
+def test_what_the_contract_asks_beyond_the_shape_is_refused_as_ctdg_infer_refuses_it(tmp_path):
+    """tests/cli.rs: a_dataset_breaking_the_contract_beyond_its_shape_is_refused_by_name. Observed
+    experience on the observed channel, generated on its own (§1.2, §1.4), and schema data that a
+    generic decoder reads (§1.2)."""
+    msgs = transitions(6)
+    msgs[3].origin = ctdg_pb2.COUNTERFACTUAL
+    write_foreign(tmp_path / "origin.mcap", msgs)
+    with pytest.raises(ValueError, match="observed transition 3: `origin` is COUNTERFACTUAL, on the channel of "
+                                         "observed experience"):
+        read_dataset(tmp_path / "origin.mcap")
+    msgs[3].origin = 7
+    write_foreign(tmp_path / "unknown.mcap", msgs)
+    with pytest.raises(ValueError, match="observed transition 3: `origin` is 7"):
+        read_dataset(tmp_path / "unknown.mcap")
+    source = transitions(2)
+    generated = ctdg_pb2.Transition(index=0, state=source[0].state, next_frame=source[0].next_frame, source_index=0)
+    with open(tmp_path / "generated.mcap", "wb") as f:
+        w = Writer(f)
+        w.start()
+        w.add_metadata("ctdg.dataset", {"format_version": "1", **META})
+        schema = w.register_schema("ctdg.Transition", "protobuf", schema_data())
+        for topic, messages in [("/ctdg/transitions", source), ("/ctdg/counterfactuals", [generated])]:
+            ch = w.register_channel(topic, "protobuf", schema)
+            for m in messages:
+                w.add_message(ch, log_time=m.index, publish_time=m.index, data=m.SerializeToString())
+        w.finish()
+    with pytest.raises(ValueError, match="counterfactual 0: `origin` is OBSERVED, on the channel of generated"):
+        read_dataset(tmp_path / "generated.mcap")
+
+    unreadable = ("the schema data of channel `/ctdg/transitions` is not a self-contained FileDescriptorSet defining "
+                  "`ctdg.Transition` \\(contract §1.2\\): ")
+    for name, data, why in [("empty", b"", "it is empty"), ("garbage", b"\xff\xff\xff", "it does not decode as one"),
+                            ("frame", frames.schema_data(), "none of its 2 file\\(s\\) defines `Transition` in package `ctdg`")]:
+        write_foreign(tmp_path / f"{name}.mcap", transitions(2), schema=data)
+        with pytest.raises(ValueError, match=unreadable + why):
+            read_dataset(tmp_path / f"{name}.mcap")
 
 
 def test_refuses_an_image_shape_that_is_not_a_png_s(tmp_path):

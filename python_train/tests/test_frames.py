@@ -1,12 +1,14 @@
 """Image states (contract §1.3): the collector's rendered frames checked against Gymnasium
 rendering an independent replay, and the reader against files written from the contract alone,
-with every refusal it owes (a missing frame, a frame of the wrong size, an undecodable PNG)."""
+with every refusal it owes (a missing frame, a frame of the wrong size, an undecodable PNG, a
+frame of another format, a frame schema that is not self-contained)."""
 
 import io
 
 import gymnasium as gym
 import numpy as np
 import pytest
+from google.protobuf import descriptor_pb2
 from mcap.writer import Writer
 from PIL import Image
 
@@ -70,19 +72,23 @@ def png(pixels) -> bytes:
     return out.getvalue()
 
 
-def contract_file(path, frame_data: dict[int, bytes], named: list[int]) -> None:
+def contract_file(path, frame_data: dict[int, bytes], named: list[int], formats: dict[int, str] | None = None,
+                  frame_schema: bytes | None = None) -> None:
     """One image transition naming frames `named`, with the frames `frame_data` before it,
-    written with the mcap library from the contract's text alone (not DatasetWriter)."""
+    written with the mcap library from the contract's text alone (not DatasetWriter); a frame's
+    `format` is `png` unless `formats` gives another, and the frames' schema data is
+    `frame_schema` where given."""
     with open(path, "wb") as f:
         w = Writer(f)
         w.start()
         w.add_metadata("ctdg.dataset", {"format_version": "1", "env": "Acrobot-v1", "state_kind": "image",
                                         "image_shape": "3,4,4", "stack_len": "2", "action_space": "discrete:3",
                                         "noise": "none", "dt": "0.2"})
-        image_schema = w.register_schema("foxglove.CompressedImage", "protobuf", frames.schema_data())
+        image_schema = w.register_schema("foxglove.CompressedImage", "protobuf",
+                                         frames.schema_data() if frame_schema is None else frame_schema)
         frame_channel = w.register_channel("/ctdg/frames", "protobuf", image_schema)
         for i, data in frame_data.items():
-            message = frames.CompressedImage(data=data, format="png", frame_id=str(i))
+            message = frames.CompressedImage(data=data, format=(formats or {}).get(i, "png"), frame_id=str(i))
             w.add_message(frame_channel, log_time=0, publish_time=0, data=message.SerializeToString())
         channel = w.register_channel("/ctdg/transitions", "protobuf", w.register_schema(SCHEMA_NAME, "protobuf", schema_data()))
         t = ctdg_pb2.Transition(index=0, state_frames=named[:2], next_frame_id=named[2], discrete_action=1)
@@ -113,6 +119,22 @@ def test_refusals_name_the_frame(tmp_path, frame_data, named, message):
     contract_file(tmp_path / "bad.mcap", data, named)
     with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
         read_dataset(tmp_path / "bad.mcap", frames=True)
+
+
+def test_a_frame_in_another_format_or_a_schema_lacking_an_import_is_refused_as_ctdg_infer_refuses_it(tmp_path):
+    # tests/cli.rs: frames_that_break_the_contract_are_refused_before_the_work
+    data = {i: png(np.zeros((4, 4, 3))) for i in range(3)}
+    contract_file(tmp_path / "jpeg.mcap", data, [0, 1, 2], formats={1: "jpeg"})
+    with pytest.raises(ValueError, match="frame 1 has `format` 'jpeg'; the contract's frames are `png`"):
+        read_dataset(tmp_path / "jpeg.mcap", frames=True)
+    # CompressedImage.proto imports timestamp.proto: a set without it is not self-contained.
+    lacking = descriptor_pb2.FileDescriptorSet.FromString(frames.schema_data())
+    del lacking.file[0]
+    contract_file(tmp_path / "lacking.mcap", data, [0, 1, 2], frame_schema=lacking.SerializeToString())
+    with pytest.raises(ValueError, match="the schema data of channel `/ctdg/frames` is not a self-contained "
+                                         "FileDescriptorSet defining `foxglove.CompressedImage` .*: "
+                                         "`foxglove/CompressedImage.proto` imports `google/protobuf/timestamp.proto`"):
+        read_dataset(tmp_path / "lacking.mcap", frames=True)
 
 
 def test_model_pixels_round_trip_within_one_level():

@@ -185,6 +185,10 @@ def test_import_refuses_an_unsupported_space_or_a_missing_dataset(minari_root, t
         cli(["import-minari", "test/absent-v0", "--out", str(out)])
     with pytest.raises(ValueError, match="not a Minari dataset"):
         cli(["import-minari", str(tmp_path), "--out", str(out)])
+    # A step lasts a positive, finite number of seconds (contract §1.1): readers refuse others.
+    for dt in ["0.0", "-0.1", "inf", "nan"]:
+        with pytest.raises(ValueError, match=f"--dt {dt}: .*steps take some time"):
+            cli(["import-minari", "test/dict-v0", "--out", str(out), "--dt", dt])
     assert list(tmp_path.iterdir()) == []
 
 
