@@ -37,7 +37,7 @@
 //! # Ok::<(), ctdg_infer::Error>(())
 //! ```
 use std::{
-    collections::BTreeMap,
+    collections::{BTreeMap, HashSet},
     fs::{self, File},
     io::{BufReader, BufWriter, Read},
     os::unix::fs::{FileExt, MetadataExt},
@@ -314,9 +314,10 @@ impl Dataset {
                 )));
             }
             if let Err(why) = schema.map_or(Ok(()), |s| check_descriptors(&s.data, wanted)) {
+                let section = if wanted == FRAME_SCHEMA { "§1.3" } else { "§1.2" };
                 return Err(Error::Contract(format!(
                     "{}: the schema data of channel `{}` is not a self-contained FileDescriptorSet defining \
-                     `{wanted}` (contract §1.2): {why}",
+                     `{wanted}` (contract {section}): {why}",
                     path.display(),
                     channel.topic
                 )));
@@ -372,8 +373,8 @@ struct SchemaSummary {
     data: Vec<u8>,
 }
 
-/// The parts of a `google.protobuf.FileDescriptorSet` that say which messages it defines and
-/// which files they import.
+/// The parts of a `google.protobuf.FileDescriptorSet` that say which types it defines, which
+/// types its fields name, and which files it imports.
 #[derive(Clone, PartialEq, prost::Message)]
 struct DescriptorSet {
     #[prost(message, repeated, tag = "1")]
@@ -389,30 +390,105 @@ struct FileDescriptor {
     #[prost(string, repeated, tag = "3")]
     dependency: Vec<String>,
     #[prost(message, repeated, tag = "4")]
-    message_type: Vec<MessageName>,
+    message_type: Vec<MessageDescriptor>,
+    #[prost(message, repeated, tag = "5")]
+    enum_type: Vec<Named>,
 }
 
 #[derive(Clone, PartialEq, prost::Message)]
-struct MessageName {
+struct MessageDescriptor {
+    #[prost(string, tag = "1")]
+    name: String,
+    #[prost(message, repeated, tag = "2")]
+    field: Vec<FieldDescriptor>,
+    #[prost(message, repeated, tag = "3")]
+    nested_type: Vec<MessageDescriptor>,
+    #[prost(message, repeated, tag = "4")]
+    enum_type: Vec<Named>,
+}
+
+#[derive(Clone, PartialEq, prost::Message)]
+struct FieldDescriptor {
+    #[prost(string, tag = "1")]
+    name: String,
+    #[prost(string, tag = "6")]
+    type_name: String,
+}
+
+/// An enum's descriptor, of which only the name matters here.
+#[derive(Clone, PartialEq, prost::Message)]
+struct Named {
     #[prost(string, tag = "1")]
     name: String,
 }
 
 /// Why `data` is not the schema data §1.2 asks for: a `FileDescriptorSet` that defines the
-/// message `full_name` (`package.Message`) and holds every file its files import, so that a
-/// generic decoder (Foxglove's) reads the messages from the file alone.
+/// message `full_name` (`package.Message`), holds every file its files import, and defines
+/// every message or enum type its fields name, so that a generic decoder (Foxglove's) reads
+/// the messages from the file alone. python_train's `check_schema_data` is the same rule.
 fn check_descriptors(data: &[u8], full_name: &str) -> std::result::Result<(), String> {
     if data.is_empty() {
         return Err("it is empty".into());
     }
     let set = DescriptorSet::decode(data).map_err(|e| format!("it does not decode as one ({e})"))?;
-    let (package, name) = full_name.rsplit_once('.').expect("the contract's schema names have a package");
-    if !set.file.iter().any(|f| f.package == package && f.message_type.iter().any(|m| m.name == name)) {
-        return Err(format!("none of its {} file(s) defines `{name}` in package `{package}`", set.file.len()));
+    // Every type by its fully qualified name, `.package.Outer.Inner`.
+    fn define(scope: &str, messages: &[MessageDescriptor], enums: &[Named], types: &mut HashSet<String>) {
+        types.extend(enums.iter().map(|e| format!("{scope}.{}", e.name)));
+        for m in messages {
+            let name = format!("{scope}.{}", m.name);
+            define(&name, &m.nested_type, &m.enum_type, types);
+            types.insert(name);
+        }
+    }
+    let mut types = HashSet::new();
+    for file in &set.file {
+        let scope = if file.package.is_empty() { String::new() } else { format!(".{}", file.package) };
+        define(&scope, &file.message_type, &file.enum_type, &mut types);
+    }
+    if !types.contains(&format!(".{full_name}")) {
+        return Err(format!("none of its {} file(s) defines `{full_name}`", set.file.len()));
     }
     for file in &set.file {
         if let Some(missing) = file.dependency.iter().find(|d| !set.file.iter().any(|f| &f.name == *d)) {
             return Err(format!("`{}` imports `{missing}`, which it does not hold", file.name));
+        }
+    }
+    // A field's type, fully qualified (a leading dot) or relative to its message, looked up
+    // from the innermost scope outwards as protobuf resolves it.
+    fn resolves(scope: &str, type_name: &str, types: &HashSet<String>) -> bool {
+        if type_name.starts_with('.') {
+            return types.contains(type_name);
+        }
+        let mut scope = scope;
+        loop {
+            if types.contains(&format!("{scope}.{type_name}")) {
+                return true;
+            }
+            match scope.rfind('.') {
+                Some(at) => scope = &scope[..at],
+                None => return false,
+            }
+        }
+    }
+    fn unresolved(scope: &str, messages: &[MessageDescriptor], types: &HashSet<String>) -> Option<String> {
+        messages.iter().find_map(|m| {
+            let name = format!("{scope}.{}", m.name);
+            let field = m.field.iter().find(|f| !f.type_name.is_empty() && !resolves(&name, &f.type_name, types));
+            match field {
+                Some(f) => Some(format!(
+                    "field `{}.{}` is of type `{}`, which it does not define",
+                    &name[1..],
+                    f.name,
+                    f.type_name
+                )),
+                None => unresolved(&name, &m.nested_type, types),
+            }
+        })
+    }
+    for file in &set.file {
+        let scope = if file.package.is_empty() { String::new() } else { format!(".{}", file.package) };
+        if let Some(why) = unresolved(&scope, &file.message_type, &types) {
+            return Err(why);
         }
     }
     Ok(())
@@ -1310,7 +1386,28 @@ mod tests {
         let why = check_descriptors(&set.encode_to_vec(), FRAME_SCHEMA).unwrap_err();
         assert!(why.ends_with("imports `google/protobuf/timestamp.proto`, which it does not hold"), "{why}");
         let why = check_descriptors(TRANSITION_DESCRIPTORS, "ctdg.Outcomes").unwrap_err();
-        assert!(why.contains("defines `Outcomes` in package `ctdg`"), "{why}");
+        assert!(why.ends_with("defines `ctdg.Outcomes`"), "{why}");
+        // A field naming a type the set does not define: ctdg.proto without its Outcome.
+        let mut set = DescriptorSet::decode(TRANSITION_DESCRIPTORS).unwrap();
+        set.file[0].message_type.retain(|m| m.name != "Outcome");
+        let why = check_descriptors(&set.encode_to_vec(), TRANSITION_SCHEMA).unwrap_err();
+        assert_eq!(why, "field `ctdg.Transition.counterfactuals` is of type `.ctdg.Outcome`, which it does not define");
+        // Relative type names resolve from the field's message outwards, nested types included.
+        let relative = DescriptorSet {
+            file: vec![FileDescriptor {
+                name: "a.proto".into(),
+                package: "a.b".into(),
+                message_type: vec![MessageDescriptor {
+                    name: "M".into(),
+                    field: ["N", "b.E", "M.N"].map(|t| FieldDescriptor { name: t.into(), type_name: t.into() }).to_vec(),
+                    nested_type: vec![MessageDescriptor { name: "N".into(), ..Default::default() }],
+                    ..Default::default()
+                }],
+                enum_type: vec![Named { name: "E".into() }],
+                ..Default::default()
+            }],
+        };
+        check_descriptors(&relative.encode_to_vec(), "a.b.M").unwrap();
     }
 
     /// Free space is measured where the output is written: beside the file that a symbolic

@@ -577,7 +577,7 @@ fn a_dataset_breaking_the_contract_beyond_its_shape_is_refused_by_name() {
         (
             "frame-schema",
             &|p| schema_data(p, ctdg_infer::frames::FRAME_DESCRIPTORS),
-            format!("{unreadable}: none of its 2 file(s) defines `Transition` in package `ctdg`"),
+            format!("{unreadable}: none of its 2 file(s) defines `ctdg.Transition`"),
         ),
     ];
     let out = dir.path().join("out.mcap");

@@ -1,6 +1,7 @@
 """Run files, written atomically: every output (checkpoint, model, golden file, log summary)
-goes to a hidden temporary name beside its destination and is renamed over it, so a run
-killed mid-write keeps the previous file and never leaves half a new one. Also the checkpoint
+goes to a hidden temporary name beside its destination, made durable, and is renamed over it,
+so a run killed mid-write (or a machine losing power after it) keeps the previous file and
+never leaves half a new one. Also the checkpoint
 layout every training script shares: the model's weights and config, the run's flags, and
 whatever else the script adds, and the rule that keeps the best validation pass; and a run's
 CSV log read back as columns, for its figures and its returns."""
@@ -16,12 +17,25 @@ from pathlib import Path
 
 import torch
 
+from .dataset import open_partial, sync_folder
+
 
 def write_atomically(path: str | os.PathLike, data: bytes | str) -> None:
+    """Writes `data` to `path` as a dataset is written (dataset.DatasetWriter): under a temporary
+    name of this writer's own, locked until it is renamed or removed, so that two writers of one
+    path never share it and the next one removes what a killed one left."""
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_bytes(data.encode() if isinstance(data, str) else data)
-    os.replace(tmp, path)
+    tmp, f = open_partial(path)
+    with f:
+        try:
+            f.write(data.encode() if isinstance(data, str) else data)
+            f.flush()
+            os.fsync(f.fileno())
+            os.replace(tmp, path)  # still locked, so no sweep removes it first
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
+    sync_folder(path.parent)
 
 
 def read_log(path: str | os.PathLike) -> dict[str, list[float]]:

@@ -14,6 +14,7 @@ import fcntl
 import math
 import os
 import re
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -70,6 +71,15 @@ _COUNT = re.compile(r"[0-9]+")
 _REAL = re.compile(r"[+-]?([0-9]+\.?[0-9]*|\.[0-9]+)([eE][+-]?[0-9]+)?|[+-]?(inf|infinity|nan)", re.IGNORECASE)
 
 
+# What Rust's `str::trim` removes (Unicode White_Space), which Python's `str.strip` exceeds by
+# U+001C to U+001F: values are trimmed by this set, as ctdg-infer trims them.
+_WHITESPACE = "\t\n\x0b\x0c\r \x85\xa0\u1680" + "".join(map(chr, range(0x2000, 0x200B))) + "\u2028\u2029\u202f\u205f\u3000"
+
+
+def _trim(text: str) -> str:
+    return text.strip(_WHITESPACE)
+
+
 def _count(text: str) -> int | None:
     return int(text) if _COUNT.fullmatch(text) else None
 
@@ -104,10 +114,11 @@ def check_origin(path, topic: str, m: ctdg_pb2.Transition) -> None:
 
 
 def check_schema_data(path, topic: str, schema: Schema) -> None:
-    """Refuses schema data that is not what §1.2 asks for, as ctdg-infer does: a FileDescriptorSet
-    that defines the message the schema names (`package.Message`) and holds every file its files
-    import, so that a generic decoder (Foxglove's) reads the messages from the file alone."""
-    package, _, name = schema.name.rpartition(".")
+    """Refuses schema data that is not what §1.2 asks for, by ctdg-infer's rule (its
+    `check_descriptors`): a FileDescriptorSet that defines the message the schema names
+    (`package.Message`), holds every file its files import, and defines every message or enum
+    type its fields name, so that a generic decoder (Foxglove's) reads the messages from the
+    file alone."""
     why = None
     if not schema.data:
         why = "it is empty"
@@ -117,21 +128,62 @@ def check_schema_data(path, topic: str, schema: Schema) -> None:
         except Exception as e:  # protobuf's DecodeError, and what its C++ parser raises instead
             why = f"it does not decode as one ({e})"
         else:
-            held = {f.name for f in files}
-            missing = next(((f.name, d) for f in files for d in f.dependency if d not in held), None)
-            if not any(f.package == package and any(m.name == name for m in f.message_type) for f in files):
-                why = f"none of its {len(files)} file(s) defines `{name}` in package `{package}`"
-            elif missing:
-                why = f"`{missing[0]}` imports `{missing[1]}`, which it does not hold"
+            why = _unreadable(files, schema.name)
     if why:
+        section = "§1.2" if topic in (TRANSITIONS_TOPIC, COUNTERFACTUALS_TOPIC) else "§1.3"
         raise ValueError(f"{path}: the schema data of channel `{topic}` is not a self-contained FileDescriptorSet "
-                         f"defining `{schema.name}` (contract §1.2): {why}")
+                         f"defining `{schema.name}` (contract {section}): {why}")
+
+
+def _unreadable(files, full_name: str) -> str | None:
+    """Why the descriptor `files` do not let a decoder read `full_name`, or None."""
+    types: set[str] = set()  # every type by its fully qualified name, `.package.Outer.Inner`
+
+    def define(scope: str, messages, enums) -> None:
+        types.update(f"{scope}.{e.name}" for e in enums)
+        for m in messages:
+            define(f"{scope}.{m.name}", m.nested_type, m.enum_type)
+            types.add(f"{scope}.{m.name}")
+
+    scopes = [f".{f.package}" if f.package else "" for f in files]
+    for f, scope in zip(files, scopes):
+        define(scope, f.message_type, f.enum_type)
+    if f".{full_name}" not in types:
+        return f"none of its {len(files)} file(s) defines `{full_name}`"
+    held = {f.name for f in files}
+    missing = next(((f.name, d) for f in files for d in f.dependency if d not in held), None)
+    if missing:
+        return f"`{missing[0]}` imports `{missing[1]}`, which it does not hold"
+
+    def resolves(scope: str, type_name: str) -> bool:
+        # Fully qualified (a leading dot), or relative to the field's message and looked up
+        # from the innermost scope outwards, as protobuf resolves it.
+        if type_name.startswith("."):
+            return type_name in types
+        while True:
+            if f"{scope}.{type_name}" in types:
+                return True
+            if "." not in scope:
+                return False
+            scope = scope[:scope.rindex(".")]
+
+    def unresolved(scope: str, messages) -> str | None:
+        for m in messages:
+            name = f"{scope}.{m.name}"
+            field = next((f for f in m.field if f.type_name and not resolves(name, f.type_name)), None)
+            if field is not None:
+                return f"field `{name[1:]}.{field.name}` is of type `{field.type_name}`, which it does not define"
+            if why := unresolved(name, m.nested_type):
+                return why
+        return None
+
+    return next((why for f, scope in zip(files, scopes) if (why := unresolved(scope, f.message_type))), None)
 
 
 def check_metadata(path, metadata: dict[str, str]) -> dict[str, str]:
     """The `ctdg.dataset` record's keys and values (§1.1), each refused by name as ctdg-infer's
     contract module refuses it; returned with each value trimmed, as ctdg-infer reads them."""
-    metadata = {k: v.strip() for k, v in metadata.items()}
+    metadata = {k: _trim(v) for k, v in metadata.items()}
     if metadata.get("format_version") != FORMAT_VERSION:
         raise ValueError(f"{path}: dataset format_version {metadata.get('format_version')!r}, "
                          f"this tool reads version {FORMAT_VERSION}")
@@ -159,7 +211,7 @@ def check_metadata(path, metadata: dict[str, str]) -> dict[str, str]:
     if kind == "numeric":
         positive("state_dim", metadata["state_dim"])
     else:
-        dims = [_count(d.strip()) for d in metadata["image_shape"].split(",")]
+        dims = [_count(_trim(d)) for d in metadata["image_shape"].split(",")]
         if len(dims) != 3 or not all(dims) or not 1 <= dims[0] <= 4:
             raise ValueError(f"{path}: `image_shape` = {metadata['image_shape']!r} is not `C,H,W` with 1 to 4 "
                              f"channels (a PNG's)")
@@ -194,7 +246,7 @@ def schema_data() -> bytes:
 
 def parse_action_space(spec: str) -> tuple[str, int]:
     """`discrete:3` -> ("discrete", 3); `box:6:-1:1` -> ("box", 6). The width of one action vector."""
-    parts = spec.strip().split(":")
+    parts = _trim(spec).split(":")
     if parts[0] == "discrete" and len(parts) == 2 and (n := _count(parts[1])):
         return "discrete", n
     if parts[0] == "box" and len(parts) == 4:
@@ -222,6 +274,25 @@ def _locked(f) -> bool | None:
         return None
 
 
+class _Folder:
+    """An open descriptor of a folder, which `flock` locks as it locks a file's."""
+
+    def __init__(self, folder) -> None:
+        self._fd = os.open(folder, os.O_RDONLY | os.O_DIRECTORY)
+
+    def fileno(self) -> int:
+        return self._fd
+
+    def close(self) -> None:
+        os.close(self._fd)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
 def _same_file(path: Path, f) -> bool:
     try:
         here, held = os.stat(path), os.fstat(f.fileno())
@@ -240,7 +311,18 @@ def remove_stale_partials(path: Path) -> None:
     except OSError:  # a folder that cannot be listed: nothing is swept, as in Rust
         return
     for entry in entries:
-        if not names.fullmatch(entry.name) or not entry.is_file(follow_symlinks=False):
+        if not names.fullmatch(entry.name):
+            continue
+        if entry.is_dir(follow_symlinks=False):  # a staged folder (open_partial_folder)
+            try:
+                folder = _Folder(entry.path)
+            except OSError:
+                continue
+            with folder:
+                if _locked(folder) and _same_file(Path(entry.path), folder):
+                    shutil.rmtree(entry.path, ignore_errors=True)
+            continue
+        if not entry.is_file(follow_symlinks=False):
             continue
         try:
             # For writing where it may be, as NFS takes an exclusive lock only on such a file;
@@ -259,25 +341,56 @@ def remove_stale_partials(path: Path) -> None:
                     pass
 
 
+def sync_folder(folder: Path) -> None:
+    """Makes a rename in `folder` durable, as ctdg-infer's commit does. Best effort: a file
+    system that cannot sync a folder has already made the rename what it can."""
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
 def open_partial(path: Path):
     """A new temporary file beside `path` and its open handle, locked (`flock`) for as long as
     the handle is open: `.NAME.PID.partial`, or `.NAME.PID-K.partial` where a writer of the same
     process id (in another PID namespace sharing the folder) has the first, as ctdg-infer names
     its own. Stale ones of dead writers are removed first (`remove_stale_partials`). Keep the
     handle open until the file is renamed over `path` or removed."""
+    return _new_partial(path, lambda tmp: open(tmp, "xb"))
+
+
+def open_partial_folder(path: Path):
+    """A new temporary folder beside `path` and an open descriptor of it (`fileno`, `close`,
+    a context manager), locked for as long as it is open, named and swept as `open_partial`'s
+    files are: a writer that builds a folder (a Minari dataset) stages it there. Keep it open
+    until the folder is renamed over `path` or removed."""
+    def make(tmp: Path) -> _Folder:
+        tmp.mkdir()
+        return _Folder(tmp)
+
+    return _new_partial(path, make)
+
+
+def _new_partial(path: Path, make):
     remove_stale_partials(path)
     for attempt in range(64):
         token = f"{os.getpid()}-{attempt}" if attempt else str(os.getpid())
         tmp = path.with_name(f".{path.name}.{token}.partial")
         try:
-            f = open(tmp, "xb")
+            held = make(tmp)
         except FileExistsError:  # a live writer's
             continue
         # A sweep may have opened the new file as stale before the lock was taken, and removed
         # it; a file system without locks leaves it unlocked, and no sweep removes any there.
-        if _locked(f) is not False and _same_file(tmp, f):
-            return tmp, f
-        f.close()
+        if _locked(held) is not False and _same_file(tmp, held):
+            return tmp, held
+        held.close()
     raise FileExistsError(f"{path}: 64 other writers hold temporary files for it beside it")
 
 
@@ -295,7 +408,15 @@ class DatasetWriter:
         missing = [k for k in REQUIRED_KEYS if k not in metadata]
         if missing:
             raise ValueError(f"dataset metadata lacks {missing}")
-        self._dt_ns = round(float(metadata["dt"]) * 1e9)
+        other = {"numeric": "image_shape", "image": "state_dim"}.get(metadata["state_kind"])
+        if other in metadata:
+            raise ValueError(f"dataset metadata has `{other}` on {metadata['state_kind']} states, whose record has "
+                             f"none (contract §1.1)")
+        dt = _real(_trim(str(metadata["dt"])))
+        if dt is None or not math.isfinite(dt) or dt <= 0:
+            raise ValueError(f"dataset metadata `dt` = {metadata['dt']!r} is not a positive number of seconds between "
+                             f"steps (contract §1.1)")
+        self._dt_ns = round(dt * 1e9)
         self._next_index = 0
         self._path = Path(path)
         self._path.parent.mkdir(parents=True, exist_ok=True)
@@ -362,6 +483,9 @@ class DatasetWriter:
         of a recorded file passes the recorded one."""
         if transition.index != self._next_index:
             raise ValueError(f"transition index {transition.index}, expected {self._next_index} (dense from 0)")
+        if transition.origin != ctdg_pb2.OBSERVED:
+            raise ValueError(f"transition {transition.index} has origin {transition.origin}; observed experience is "
+                             f"OBSERVED (§1.2), generated goes through write_counterfactual")
         if self._image:
             self._check_frames(transition)
         self._next_index += 1
@@ -398,6 +522,7 @@ class DatasetWriter:
         except BaseException:
             self.abort()
             raise
+        sync_folder(self._path.parent)
 
     def abort(self) -> None:
         """Drops the file being written; `path` is left as it was."""
@@ -555,8 +680,9 @@ def read_dataset(path: str | os.PathLike, frames: bool = False) -> Dataset:
     schemas: dict[int, Schema] = {}
     topics: dict[int, str] = {}  # channel id -> one of our topics
     messages: dict[str, list[ctdg_pb2.Transition]] = {TRANSITIONS_TOPIC: [], COUNTERFACTUALS_TOPIC: []}
+    # Every contract channel's schema is checked, as ctdg-infer checks it; frames are read on request.
     wanted = {TRANSITIONS_TOPIC: SCHEMA_NAME, COUNTERFACTUALS_TOPIC: SCHEMA_NAME,
-              **({t: framing.SCHEMA_NAME for t in FRAME_TOPICS} if frames else {})}
+              **{t: framing.SCHEMA_NAME for t in FRAME_TOPICS}}
     pngs: dict[int, bytes] = {}
     unwritten = None  # the first (transition, frame) naming a frame not written before it
     with open(path, "rb") as f:
@@ -586,6 +712,8 @@ def read_dataset(path: str | os.PathLike, frames: bool = False) -> Dataset:
                         named = [*m.state_frames, m.next_frame_id, *(o.next_frame_id for o in m.counterfactuals)]
                         unwritten = next(((m.index, i) for i in named if i not in pngs), None)
                     messages[topic].append(m)
+                    continue
+                if not frames:
                     continue
                 frame_id, image = new_frame(path, topic, record, pngs)
                 pngs[frame_id] = image.data

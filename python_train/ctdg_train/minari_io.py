@@ -41,7 +41,8 @@ from mcap.records import Metadata
 
 from . import ctdg_pb2
 from .cli import arg
-from .dataset import Dataset, DatasetWriter, mcap_records, open_partial, parse_action_space, read_dataset
+from .dataset import (Dataset, DatasetWriter, mcap_records, open_partial, open_partial_folder, parse_action_space,
+                      read_dataset)
 
 IMPORT_RECORD = "ctdg.minari"  # an import's source: its id, its frame's bounds and its env spec, for the export
 D4RL_SUFFIXES = (".npz", ".hdf5", ".h5")
@@ -287,26 +288,28 @@ def export_minari(data: str | os.PathLike, out: str | os.PathLike, dataset_id: s
     observation_space, action_space, env_spec = spaces(ds, data)
     generators = sorted(set(ds.generated.generator))
     final.parent.mkdir(parents=True, exist_ok=True)
-    staging = final.with_name(f".{final.name}.{os.getpid()}.partial")
-    staging.mkdir()
-    try:
-        target = MinariStorage.new(staging / "data", observation_space=observation_space, action_space=action_space,
-                                   env_spec=env_spec, data_format=storage)
-        target.update_metadata({
-            "dataset_id": dataset_id, "minari_version": minari.__version__,
-            "algorithm_name": f"ctdg counterfactual augmentation ({', '.join(generators)})" if generators else "observed",
-            "description": f"{Path(data).name}: {len(ds)} observed transitions in their episodes, then "
-                           f"{len(ds.generated)} counterfactuals as one-step episodes (ctdg_origin in each episode's "
-                           f"metadata); env {ds.metadata['env']}, stack_len {ds.stack_len}, noise {ds.metadata['noise']}",
-        })
-        target.update_episodes(EpisodeBuffer(id=i, observations=e.observations, actions=e.actions, rewards=e.rewards,
-                                             terminations=e.terminations, truncations=e.truncations)
-                               for i, e in enumerate(episodes))
-        target.update_episode_metadata(e.metadata for e in episodes)
-        os.rename(staging, final)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
+    metadata = {
+        "dataset_id": dataset_id, "minari_version": minari.__version__,
+        "algorithm_name": f"ctdg counterfactual augmentation ({', '.join(generators)})" if generators else "observed",
+        "description": f"{Path(data).name}: {len(ds)} observed transitions in their episodes, then "
+                       f"{len(ds.generated)} counterfactuals as one-step episodes (ctdg_origin in each episode's "
+                       f"metadata); env {ds.metadata['env']}, stack_len {ds.stack_len}, noise {ds.metadata['noise']}",
+    }
+    staging, held = open_partial_folder(final)  # locked until renamed or removed
+    with held:
+        try:
+            target = MinariStorage.new(staging / "data", observation_space=observation_space,
+                                       action_space=action_space, env_spec=env_spec, data_format=storage)
+            target.update_metadata(metadata)
+            target.update_episodes(EpisodeBuffer(id=i, observations=e.observations, actions=e.actions,
+                                                 rewards=e.rewards, terminations=e.terminations,
+                                                 truncations=e.truncations)
+                                   for i, e in enumerate(episodes))
+            target.update_episode_metadata(e.metadata for e in episodes)
+            os.rename(staging, final)
+        except BaseException:
+            shutil.rmtree(staging, ignore_errors=True)
+            raise
     return final
 
 

@@ -5,6 +5,7 @@ import os
 
 import numpy as np
 import pytest
+from google.protobuf import descriptor_pb2
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
@@ -107,6 +108,17 @@ def test_rejects_bad_files(tmp_path):
             w.write(transitions(2)[1])
     with pytest.raises(ValueError, match="lacks"):
         DatasetWriter(tmp_path / "x.mcap", {k: v for k, v in META.items() if k != "dt"})
+    # Nothing its reader (or ctdg-infer) would refuse: `dt` in seconds, observed experience OBSERVED.
+    with pytest.raises(ValueError, match="`dt` = '0' is not a positive number of seconds between steps"):
+        DatasetWriter(tmp_path / "x.mcap", {**META, "dt": "0"})
+    with pytest.raises(ValueError, match="has `image_shape` on numeric states"):
+        DatasetWriter(tmp_path / "x.mcap", {**META, "image_shape": "3,8,8"})
+    generated = transitions(1)[0]
+    generated.origin = ctdg_pb2.COUNTERFACTUAL
+    with pytest.raises(ValueError, match="transition 0 has origin 1; observed experience is OBSERVED"):
+        with DatasetWriter(tmp_path / "origin.mcap", META) as w:
+            w.write(generated)
+    assert not (tmp_path / "x.mcap").exists() and not (tmp_path / "origin.mcap").exists()
 
 
 def test_interrupted_writer_leaves_the_previous_file(tmp_path):
@@ -168,6 +180,28 @@ def test_a_writer_removes_the_partial_files_dead_writers_left_and_keeps_live_one
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["d.mcap", other.name, not_ours.name])
 
 
+def test_run_files_are_written_as_datasets_are(tmp_path):
+    """checkpoint.write_atomically (checkpoints, exported models, golden files): a locked
+    temporary name of its own, a dead writer's swept and a live one's kept, and a failed write
+    leaves the previous file and nothing else."""
+    from ctdg_train.checkpoint import write_atomically
+
+    out = tmp_path / "model.onnx"
+    out.write_bytes(b"old")
+    dead = tmp_path / f".model.onnx.{os.getpid()}.partial"
+    dead.write_bytes(b"half a model")
+    live = tmp_path / ".model.onnx.1.partial"
+    live.write_bytes(b"being written")
+    with open(live, "r+b") as held:
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        write_atomically(out, b"new")
+        assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["model.onnx", live.name])
+    live.unlink()
+    with pytest.raises(TypeError):
+        write_atomically(out, 12345)  # fails inside the write, after the temporary file is made
+    assert [p.name for p in tmp_path.iterdir()] == ["model.onnx"] and out.read_bytes() == b"new"
+
+
 def test_writer_creates_the_output_folder(tmp_path):
     """`collect --out runs/images.mcap` on a fresh clone: the folder is made, not a FileNotFoundError."""
     path = tmp_path / "runs" / "deeper" / "d.mcap"
@@ -202,6 +236,7 @@ def write_foreign(path, msgs, meta=None, schema=None, **options):
     # The numbers as ctdg-infer reads them: ASCII digits for counts, no spaces or underscores.
     ("stack_len", "\u0662", "is not a positive integer"),
     ("stack_len", "+2", "is not a positive integer"),
+    ("stack_len", "2\x1f", "is not a positive integer"),  # not whitespace to Rust's trim, though to Python's strip
     ("action_space", "discrete:0_3", "is neither"),
     ("action_space", "discrete: 3", "is neither"),
     ("action_space", "box:3: -1:1", "is neither"),
@@ -289,10 +324,15 @@ def test_what_the_contract_asks_beyond_the_shape_is_refused_as_ctdg_infer_refuse
     with pytest.raises(ValueError, match="counterfactual 0: `origin` is OBSERVED, on the channel of generated"):
         read_dataset(tmp_path / "generated.mcap")
 
+    lacking = descriptor_pb2.FileDescriptorSet.FromString(schema_data())
+    lacking.file[0].message_type.remove(next(m for m in lacking.file[0].message_type if m.name == "Outcome"))
+    without_outcome = lacking.SerializeToString()
     unreadable = ("the schema data of channel `/ctdg/transitions` is not a self-contained FileDescriptorSet defining "
                   "`ctdg.Transition` \\(contract §1.2\\): ")
     for name, data, why in [("empty", b"", "it is empty"), ("garbage", b"\xff\xff\xff", "it does not decode as one"),
-                            ("frame", frames.schema_data(), "none of its 2 file\\(s\\) defines `Transition` in package `ctdg`")]:
+                            ("frame", frames.schema_data(), "none of its 2 file\\(s\\) defines `ctdg.Transition`"),
+                            ("no-outcome", without_outcome, "field `ctdg.Transition.counterfactuals` is of type "
+                                                            "`.ctdg.Outcome`, which it does not define")]:
         write_foreign(tmp_path / f"{name}.mcap", transitions(2), schema=data)
         with pytest.raises(ValueError, match=unreadable + why):
             read_dataset(tmp_path / f"{name}.mcap")

@@ -132,9 +132,11 @@ def test_a_frame_in_another_format_or_a_schema_lacking_an_import_is_refused_as_c
     del lacking.file[0]
     contract_file(tmp_path / "lacking.mcap", data, [0, 1, 2], frame_schema=lacking.SerializeToString())
     with pytest.raises(ValueError, match="the schema data of channel `/ctdg/frames` is not a self-contained "
-                                         "FileDescriptorSet defining `foxglove.CompressedImage` .*: "
+                                         "FileDescriptorSet defining `foxglove.CompressedImage` \\(contract §1.3\\): "
                                          "`foxglove/CompressedImage.proto` imports `google/protobuf/timestamp.proto`"):
         read_dataset(tmp_path / "lacking.mcap", frames=True)
+    with pytest.raises(ValueError, match="the schema data of channel `/ctdg/frames` is not a self-contained"):
+        read_dataset(tmp_path / "lacking.mcap")  # checked without the frames too, as ctdg-infer checks it
 
 
 def test_model_pixels_round_trip_within_one_level():

@@ -131,6 +131,30 @@ def test_d4rl_export_of_a_dataset_without_counterfactuals(tmp_path):
     assert not d4rl["origin"].any()
 
 
+def test_minari_export_stages_in_a_locked_folder_and_removes_a_dead_export_s(tmp_path):
+    """The staging folder is named and swept as the partial files are: a killed export's (its
+    lock gone with it, under the process id the next export in a container would have) is
+    removed, a live one's kept, and the new export stages beside it."""
+    import fcntl
+    import os
+
+    out = tmp_path / "exported"
+    (out / "ctdg").mkdir(parents=True)
+    dead = out / "ctdg" / f".demo-v0.{os.getpid()}.partial"
+    (dead / "data").mkdir(parents=True)
+    (dead / "data" / "main_data.hdf5").write_bytes(b"half a dataset")
+    live = out / "ctdg" / ".demo-v0.1.partial"
+    live.mkdir()
+    held = os.open(live, os.O_RDONLY | os.O_DIRECTORY)
+    try:
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        cli(["export-minari", str(REPO / "models/acrobot/demo.mcap"), "--out", str(out), "--dataset-id", "ctdg/demo-v0"])
+    finally:
+        os.close(held)
+    assert sorted(p.name for p in (out / "ctdg").iterdir()) == [live.name, "demo-v0"]
+    assert minari.MinariDataset(out / "ctdg/demo-v0/data").total_steps == len(read_dataset(REPO / "models/acrobot/demo.mcap"))
+
+
 def test_d4rl_layout_has_every_transition_in_npz_and_hdf5(augmented, tmp_path):
     _, out = augmented("cartpole", 2)
     ds = read_dataset(out)
