@@ -42,7 +42,7 @@ from mcap.records import Metadata
 from . import ctdg_pb2
 from .cli import arg
 from .dataset import (Dataset, DatasetWriter, mcap_records, open_partial, open_partial_folder, parse_action_space,
-                      read_dataset)
+                      read_dataset, sync_folder)
 
 IMPORT_RECORD = "ctdg.minari"  # an import's source: its id, its frame's bounds and its env spec, for the export
 D4RL_SUFFIXES = (".npz", ".hdf5", ".h5")
@@ -306,11 +306,25 @@ def export_minari(data: str | os.PathLike, out: str | os.PathLike, dataset_id: s
                                                  truncations=e.truncations)
                                    for i, e in enumerate(episodes))
             target.update_episode_metadata(e.metadata for e in episodes)
+            sync_tree(staging)  # every file on the disk before the folder takes its name
             os.rename(staging, final)
         except BaseException:
             shutil.rmtree(staging, ignore_errors=True)
             raise
+    sync_folder(final.parent)
     return final
+
+
+def sync_tree(folder: Path) -> None:
+    """Makes every file under `folder`, and the folders themselves, durable."""
+    for root, _, names in os.walk(folder):
+        for name in names:
+            fd = os.open(os.path.join(root, name), os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+        sync_folder(Path(root))
 
 
 def d4rl_arrays(ds: Dataset) -> dict[str, np.ndarray]:
@@ -356,6 +370,7 @@ def export_d4rl(data: str | os.PathLike, out: str | os.PathLike) -> Path:
         raise
     finally:
         held.close()
+    sync_folder(out.parent)
     return out
 
 
