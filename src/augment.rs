@@ -863,9 +863,6 @@ fn cache_capacity(dataset: &Dataset, asked: Option<usize>) -> Result<usize> {
     if let Some(text) = &reach.bad_id {
         return Err(Error::Data(format!("a frame's `frame_id` is `{text}`, not a decimal frame id (contract §1.3)")));
     }
-    if let Some((id, format)) = &reach.bad_format {
-        return Err(Error::Data(format!("frame {id} has `format` `{format}`; the contract's frames are `png` (§1.3)")));
-    }
     if let Some((transition, frame)) = reach.unwritten {
         return Err(Error::Data(format!(
             "observed transition {transition} names frame {frame}, which is not written before it \

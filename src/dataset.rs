@@ -121,8 +121,6 @@ pub struct FrameReach {
     pub duplicate: Option<u64>,
     /// The first `frame_id` that is not a decimal frame id.
     pub bad_id: Option<String>,
-    /// The first frame (its `frame_id`) whose `format` is not `png`, and that format.
-    pub bad_format: Option<(String, String)>,
     /// The largest frame id.
     pub max_id: Option<u64>,
 }
@@ -137,6 +135,9 @@ struct ReachScan {
     place: std::collections::HashMap<u64, u64>,
     reach: FrameReach,
     transition: FramesNamed,
+    /// The first frame on either frame channel whose `format` is not `png`: its topic,
+    /// `frame_id` and format.
+    bad_format: Option<(&'static str, String, String)>,
 }
 
 /// The format and frame id of a `foxglove.CompressedImage`, read without copying its PNG.
@@ -160,24 +161,28 @@ struct FramesNamed {
 }
 
 impl ReachScan {
-    /// A frame message. One that does not decode is left to the reader that decodes frames.
-    fn frame(&mut self, data: &[u8]) {
+    /// A frame message on `topic`, whose format is checked; the observed frames' ids are
+    /// placed. One that does not decode is left to the reader that decodes frames.
+    fn frame(&mut self, topic: &'static str, data: &[u8]) {
+        let observed = topic == FRAMES_TOPIC;
         if let Ok(message) = FrameLabel::decode(data) {
-            if message.format != "png" && self.reach.bad_format.is_none() {
-                self.reach.bad_format = Some((message.frame_id.clone(), message.format.clone()));
+            if message.format != "png" && self.bad_format.is_none() {
+                self.bad_format = Some((topic, message.frame_id.clone(), message.format.clone()));
             }
-            match frames::frame_id(&message.frame_id) {
-                Ok(id) => {
-                    self.reach.max_id = self.reach.max_id.max(Some(id));
-                    if self.place.insert(id, self.reach.frames).is_some() && self.reach.duplicate.is_none() {
-                        self.reach.duplicate = Some(id);
+            if observed {
+                match frames::frame_id(&message.frame_id) {
+                    Ok(id) => {
+                        self.reach.max_id = self.reach.max_id.max(Some(id));
+                        if self.place.insert(id, self.reach.frames).is_some() && self.reach.duplicate.is_none() {
+                            self.reach.duplicate = Some(id);
+                        }
                     }
+                    Err(_) if self.reach.bad_id.is_none() => self.reach.bad_id = Some(message.frame_id),
+                    Err(_) => {}
                 }
-                Err(_) if self.reach.bad_id.is_none() => self.reach.bad_id = Some(message.frame_id),
-                Err(_) => {}
             }
         }
-        self.reach.frames += 1;
+        self.reach.frames += u64::from(observed);
     }
 
     /// An observed transition. One that does not decode is left to the reader of transitions;
@@ -248,7 +253,8 @@ impl Dataset {
                     if let Some(c) = channels.get_mut(&channel_id) {
                         c.messages += 1;
                         match c.topic.as_str() {
-                            FRAMES_TOPIC => scan.frame(&data),
+                            FRAMES_TOPIC => scan.frame(FRAMES_TOPIC, &data),
+                            COUNTERFACTUAL_FRAMES_TOPIC => scan.frame(COUNTERFACTUAL_FRAMES_TOPIC, &data),
                             TRANSITIONS_TOPIC => scan.transition(&data),
                             _ => {}
                         }
@@ -322,6 +328,14 @@ impl Dataset {
                     channel.topic
                 )));
             }
+        }
+        // Whatever the states: a frame of another format is no frame of the contract's, as
+        // python_train's reader refuses it too.
+        if let Some((topic, id, format)) = &scan.bad_format {
+            return Err(Error::Contract(format!(
+                "{}: frame {id} on `{topic}` has `format` `{format}`; the contract's frames are `png` (§1.3)",
+                path.display()
+            )));
         }
         let frame_reach = matches!(spec.state, StateShape::Image { .. }).then_some(scan.reach);
         Ok(Dataset {

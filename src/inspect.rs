@@ -139,9 +139,6 @@ impl fmt::Display for Report {
                     if let Some(text) = &r.bad_id {
                         write!(f, "; a frame's frame_id is `{text}`, not a decimal id")?;
                     }
-                    if let Some((id, format)) = &r.bad_format {
-                        write!(f, "; frame {id} has format `{format}`, not png")?;
-                    }
                     writeln!(f)?;
                 }
                 writeln!(f, "channels:")?;

@@ -2265,7 +2265,6 @@ fn frames_that_break_the_contract_are_refused_before_the_work() {
     for (layout, needle, shown) in [
         (FrameLayout::ChannelLast, "observed transition 0 names frame 0, which is not written before it", "transition 0 names frame 0, not written before it"),
         (FrameLayout::Repeated(4), "frame 4 is written twice (a frame id names one frame, contract §1.3)", "frame 4 is written twice"),
-        (FrameLayout::Formatted(5, "jpeg"), "frame 5 has `format` `jpeg`; the contract's frames are `png` (§1.3)", "frame 5 has format `jpeg`, not png"),
     ] {
         let input = dir.path().join("bad.mcap");
         write_image_dataset(&input, 12, layout, |_, png| Some(png));
@@ -2274,6 +2273,24 @@ fn frames_that_break_the_contract_are_refused_before_the_work() {
         assert!(inspected.contains(shown), "{inspected}");
         fs::remove_file(&input).unwrap();
     }
+    // A frame of another format, on either frame channel and whatever the states, is no frame
+    // of the contract's: every command that opens the file refuses it, as python_train's
+    // reader does (test_frames.py).
+    let input = dir.path().join("jpeg.mcap");
+    write_image_dataset(&input, 12, FrameLayout::Formatted(5, "jpeg"), |_, png| Some(png));
+    let needle = "frame 5 on `/ctdg/frames` has `format` `jpeg`; the contract's frames are `png` (§1.3)";
+    refused(&["augment", IMAGE_MODEL, input.to_str().unwrap(), "-o", output.to_str().unwrap(), "--backend", "tract"], needle, dir.path());
+    refused(&["inspect", input.to_str().unwrap()], needle, dir.path());
+    let numeric = dir.path().join("numeric-webp.mcap");
+    write_laid_out(&numeric, 0..10, |w| {
+        let images = w.add_schema("foxglove.CompressedImage", "protobuf", ctdg_infer::frames::FRAME_DESCRIPTORS).unwrap();
+        let channel_id = w.add_channel(images, "/ctdg/counterfactual_frames", "protobuf", &BTreeMap::new()).unwrap();
+        let image = ctdg_infer::frames::CompressedImage { data: frame_png(3), format: "webp".into(), frame_id: "3".into(), timestamp: None };
+        let header = mcap::records::MessageHeader { channel_id, sequence: 0, log_time: 0, publish_time: 0 };
+        w.write_to_known_channel(&header, &image.encode_to_vec()).unwrap();
+        transitions_channel(w)
+    });
+    refused(&["eval", D3QN, numeric.to_str().unwrap()], "frame 3 on `/ctdg/counterfactual_frames` has `format` `webp`", dir.path());
 }
 
 /// The library holds a caller's options to the command line's bounds (the Python module passes

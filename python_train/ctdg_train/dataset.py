@@ -94,10 +94,16 @@ def new_frame(path, topic: str, message: Message, held) -> tuple[int, framing.Co
     frame_id = _count(image.frame_id)
     if frame_id is None or frame_id in held:
         raise ValueError(f"{path}: {topic} has a frame whose frame_id {image.frame_id!r} is not a new decimal id")
-    if image.format != "png":
-        raise ValueError(f"{path}: frame {image.frame_id} has `format` {image.format!r}; the contract's frames are "
-                         f"`png` (§1.3)")
+    check_format(path, topic, image)
     return frame_id, image
+
+
+def check_format(path, topic: str, image: framing.CompressedImage) -> None:
+    """Refuses a frame of another format than `png`, on either frame channel and whatever the
+    states, as ctdg-infer's check of a file refuses it (§1.3)."""
+    if image.format != "png":
+        raise ValueError(f"{path}: frame {image.frame_id} on `{topic}` has `format` {image.format!r}; the contract's "
+                         f"frames are `png` (§1.3)")
 
 
 def check_origin(path, topic: str, m: ctdg_pb2.Transition) -> None:
@@ -714,6 +720,7 @@ def read_dataset(path: str | os.PathLike, frames: bool = False) -> Dataset:
                     messages[topic].append(m)
                     continue
                 if not frames:
+                    check_format(path, topic, framing.CompressedImage.FromString(record.data))
                     continue
                 frame_id, image = new_frame(path, topic, record, pngs)
                 pngs[frame_id] = image.data
