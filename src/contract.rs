@@ -169,14 +169,14 @@ impl FromStr for Noise {
             ["none"] => return Ok(Noise::None),
             ["observation", law, _, _] if !law.is_empty() => (NoiseKind::Observation, *law),
             ["process", law, _, _] if !law.is_empty() => (NoiseKind::Process, *law),
-            _ => return Err(format!("`{s}` is neither `none` nor `observation|process:LAW:MEAN:STD`")),
+            _ => return Err(format!("`{}` is neither `none` nor `observation|process:LAW:MEAN:STD`", s.escape_debug())),
         };
         match (parts[2].parse::<f32>(), parts[3].parse::<f32>()) {
             (Ok(mean), Ok(std)) if mean.is_finite() && std.is_finite() && std >= 0.0 => Ok(match law {
                 "normal" => Noise::Normal { kind, mean, std },
                 _ => Noise::Other { kind, law: law.to_string(), mean, std },
             }),
-            _ => Err(format!("`{s}`: MEAN and STD must be finite numbers, STD >= 0")),
+            _ => Err(format!("`{}`: MEAN and STD must be finite numbers, STD >= 0", s.escape_debug())),
         }
     }
 }
@@ -229,7 +229,7 @@ impl FromStr for ActionSpace {
 
     fn from_str(s: &str) -> std::result::Result<Self, String> {
         let parts: Vec<&str> = s.split(':').collect();
-        let bad = || format!("`{s}` is neither `discrete:N` nor `box:DIM:LOW:HIGH`");
+        let bad = || format!("`{}` is neither `discrete:N` nor `box:DIM:LOW:HIGH`", s.escape_debug());
         match parts.as_slice() {
             ["discrete", n] => match count::<u32>(n) {
                 Some(n) if n >= 1 => Ok(ActionSpace::Discrete(n)),
@@ -280,13 +280,15 @@ impl Spec {
             get(key).ok_or_else(|| Error::Contract(format!("{source} has no `{prefix}{key}`")))
         };
         let invalid = |key: &str, value: &str, why: &str| {
-            Error::Contract(format!("{source}: `{prefix}{key}` = `{value}` {why}"))
+            // Escaped, as python_train's repr shows them: a control character is named, not printed.
+            Error::Contract(format!("{source}: `{prefix}{key}` = `{}` {why}", value.escape_debug()))
         };
 
         let version = require("format_version")?;
         if version != FORMAT_VERSION {
             return Err(Error::Contract(format!(
-                "{source} is contract version `{version}`, this ctdg-infer reads version `{FORMAT_VERSION}`"
+                "{source} is contract version `{}`, this ctdg-infer reads version `{FORMAT_VERSION}`",
+                version.escape_debug()
             )));
         }
         let positive = |key: &str| -> Result<usize> {
@@ -340,7 +342,8 @@ impl Spec {
         let dt = record["dt"].trim();
         if !dt.parse::<f64>().is_ok_and(|seconds| seconds.is_finite() && seconds > 0.0) {
             return Err(Error::Contract(format!(
-                "{source}: `dt` = `{dt}` is not a positive number of seconds between steps (contract §1.1)"
+                "{source}: `dt` = `{}` is not a positive number of seconds between steps (contract §1.1)",
+                dt.escape_debug()
             )));
         }
         let (kind, other) = match spec.state {
@@ -350,7 +353,7 @@ impl Spec {
         if let Some(value) = record.get(other) {
             return Err(Error::Contract(format!(
                 "{source}: `{other}` = `{}` on {kind} states, whose record has none (contract §1.1)",
-                value.trim()
+                value.trim().escape_debug()
             )));
         }
         Ok(spec)
@@ -557,6 +560,8 @@ mod tests {
             // Counts are ASCII digits, as python_train reads them: no sign, no other digits.
             ("stack_len", "+2", "is not a positive integer"),
             ("stack_len", "\u{662}", "is not a positive integer"),
+            // Shown escaped: U+001F is no whitespace to `trim`, and no digit.
+            ("stack_len", "2\u{1f}", "`stack_len` = `2\\u{1f}` is not a positive integer"),
             ("image_shape", "3,+64,64", "is not `C,H,W`"),
             ("action_space", "discrete:+3", "is neither `discrete:N`"),
             ("action_space", "discrete: 3", "is neither `discrete:N`"),

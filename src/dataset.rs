@@ -234,9 +234,42 @@ impl Dataset {
         for item in records.by_ref() {
             match item? {
                 Record::Schema { header, data } => {
-                    schemas.insert(header.id, SchemaSummary { name: header.name, encoding: header.encoding, data });
+                    let schema = SchemaSummary { name: header.name, encoding: header.encoding, data };
+                    // A chunk may repeat a schema record; one of the same id but other contents
+                    // would leave the channels naming it ambiguous.
+                    if let Some(first) = schemas.get(&header.id).filter(|first| **first != schema) {
+                        return Err(Error::Contract(format!(
+                            "{}: two schema records of id {} differ (`{}` {}, {} bytes of data; `{}` {}, {} bytes): \
+                             an id names one schema",
+                            path.display(),
+                            header.id,
+                            first.name,
+                            first.encoding,
+                            first.data.len(),
+                            schema.name,
+                            schema.encoding,
+                            schema.data.len()
+                        )));
+                    }
+                    schemas.insert(header.id, schema);
                 }
                 Record::Channel(channel) => {
+                    if let Some(first) = channels.get(&channel.id).filter(|first| {
+                        first.topic != channel.topic
+                            || schema_of.get(&channel.id) != Some(&channel.schema_id)
+                            || first.message_encoding != channel.message_encoding
+                    }) {
+                        return Err(Error::Contract(format!(
+                            "{}: two channel records of id {} differ (`{}`, schema {}; `{}`, schema {}): an id names \
+                             one channel",
+                            path.display(),
+                            channel.id,
+                            first.topic,
+                            schema_of[&channel.id],
+                            channel.topic,
+                            channel.schema_id
+                        )));
+                    }
                     scan.started |= channel.topic == FRAMES_TOPIC;
                     let schema = schemas.get(&channel.schema_id).map(|s| s.name.clone());
                     schema_of.entry(channel.id).or_insert(channel.schema_id);
@@ -381,6 +414,7 @@ impl Dataset {
 }
 
 /// A schema record as the file check keeps it.
+#[derive(PartialEq)]
 struct SchemaSummary {
     name: String,
     encoding: String,

@@ -514,6 +514,58 @@ fn the_transitions_schema_is_the_one_its_channel_names() {
     );
 }
 
+/// A schema or channel id given twice, to records of other contents: the mcap crate's writer
+/// refuses to write that, so the file is written with a second id (`define`, given the first
+/// schema and channel ids, returns the id to renumber, the id it becomes, and the bytes that
+/// follow the id in its record), which is then renumbered in place (no chunks, no summary, no
+/// data section CRC to keep true).
+#[test]
+fn a_schema_or_channel_id_given_to_two_different_records_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    type Define<'a> = &'a dyn Fn(&mut FileWriter, u16, u16) -> (u16, u16, Vec<u8>);
+    let twice = |name: &str, define: Define| {
+        let path = dir.path().join(name);
+        let file = std::io::BufWriter::new(fs::File::create(&path).unwrap());
+        let mut w = mcap::WriteOptions::new()
+            .use_chunks(false)
+            .emit_summary_records(false)
+            .emit_summary_offsets(false)
+            .calculate_data_section_crc(false)
+            .create(file)
+            .unwrap();
+        let schema = transitions_schema(&mut w);
+        let channel = w.add_channel(schema, "/ctdg/transitions", "protobuf", &BTreeMap::new()).unwrap();
+        let (second, first, pattern) = define(&mut w, schema, channel);
+        for i in 0..10 {
+            write_transition(&mut w, channel, &contract_transition(&ACROBOT, i, &|i| (i as f32 * 0.1).sin()));
+        }
+        w.write_metadata(&dataset_record(&ACROBOT)).unwrap();
+        w.finish().unwrap();
+        drop(w);
+        let mut bytes = fs::read(&path).unwrap();
+        let start = [&second.to_le_bytes()[..], &pattern].concat();
+        let at = bytes.windows(start.len()).position(|b| b == start).expect("the second record is in the file");
+        bytes[at..at + 2].copy_from_slice(&first.to_le_bytes());
+        fs::write(&path, bytes).unwrap();
+        path
+    };
+    let schema = twice("schema.mcap", &|w, schema, _| {
+        let id = w.add_schema("ctdg.Transition", "jsonschema", b"{}").unwrap();
+        (id, schema, [&15u32.to_le_bytes()[..], b"ctdg.Transition"].concat())
+    });
+    let length = ctdg_infer::dataset::TRANSITION_DESCRIPTORS.len();
+    let needle = format!(
+        "two schema records of id 1 differ (`ctdg.Transition` protobuf, {length} bytes of data; `ctdg.Transition` jsonschema, 2 bytes): an id names one schema"
+    );
+    refused(&["inspect", schema.to_str().unwrap()], &needle, dir.path());
+    let channel = twice("channel.mcap", &|w, schema, channel| {
+        let id = w.add_channel(schema, "/other", "protobuf", &BTreeMap::new()).unwrap();
+        (id, channel, [&schema.to_le_bytes()[..], &6u32.to_le_bytes(), b"/other"].concat())
+    });
+    let needle = "two channel records of id 1 differ (`/ctdg/transitions`, schema 1; `/other`, schema 1): an id names one channel";
+    refused(&["inspect", channel.to_str().unwrap()], needle, dir.path());
+}
+
 /// An Acrobot dataset of 20 transitions whose `ctdg.dataset` record `edit` changed.
 fn write_with_record(path: &Path, edit: impl FnOnce(&mut BTreeMap<String, String>)) {
     let file = std::io::BufWriter::new(fs::File::create(path).unwrap());

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 from google.protobuf import descriptor_pb2
 from mcap.exceptions import InvalidMagic, UnsupportedCompressionError
-from mcap.records import Attachment, Channel, Message, Metadata, Schema
+from mcap.records import Attachment, Channel, DataEnd, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
@@ -53,6 +53,23 @@ def mcap_records(path, f):
         except Exception as e:  # the mcap library's, struct's and the decompressors' errors all mean damage here
             raise ValueError(f"{path}: truncated or damaged MCAP ({str(e) or 'it ends before its footer'})") from e
         yield record
+
+
+def check_one_definition(path, first: Schema | Channel | None, record: Schema | Channel) -> None:
+    """Refuses a schema or channel record whose id an earlier one of other contents has, as
+    ctdg-infer does: a chunk may repeat a record, but an id names one schema or channel. (The
+    summary's copies of records already read are skipped before this, as in ctdg-infer.)"""
+    if first is None:
+        return
+    if isinstance(record, Schema) and (first.name, first.encoding, first.data) != (record.name, record.encoding,
+                                                                                   record.data):
+        raise ValueError(f"{path}: two schema records of id {record.id} differ (`{first.name}` {first.encoding}, "
+                         f"{len(first.data)} bytes of data; `{record.name}` {record.encoding}, {len(record.data)} "
+                         f"bytes): an id names one schema")
+    if isinstance(record, Channel) and (first.topic, first.schema_id, first.message_encoding) != (
+            record.topic, record.schema_id, record.message_encoding):
+        raise ValueError(f"{path}: two channel records of id {record.id} differ (`{first.topic}`, schema "
+                         f"{first.schema_id}; `{record.topic}`, schema {record.schema_id}): an id names one channel")
 
 
 def check_one_channel(path, topics: dict[int, str], channel: Channel) -> None:
@@ -691,14 +708,22 @@ def read_dataset(path: str | os.PathLike, frames: bool = False) -> Dataset:
               **{t: framing.SCHEMA_NAME for t in FRAME_TOPICS}}
     pngs: dict[int, bytes] = {}
     unwritten = None  # the first (transition, frame) naming a frame not written before it
+    channels: dict[int, Channel] = {}
+    summary = False  # past the data section, whose schemas and channels the summary repeats
     with open(path, "rb") as f:
         for record in mcap_records(path, f):
+            if isinstance(record, DataEnd):
+                summary = True
+            elif isinstance(record, (Schema, Channel)):
+                seen = schemas if isinstance(record, Schema) else channels
+                if summary and record.id in seen:
+                    continue
+                check_one_definition(path, seen.get(record.id), record)
+                seen[record.id] = record
             if isinstance(record, Metadata) and record.name == METADATA_NAME:
                 if metadata is not None:
                     raise ValueError(f"{path}: more than one `{METADATA_NAME}` metadata record")
                 metadata = dict(record.metadata)
-            elif isinstance(record, Schema):
-                schemas[record.id] = record
             elif isinstance(record, Channel) and record.topic in wanted:
                 schema, name = schemas.get(record.schema_id), wanted[record.topic]
                 if (record.message_encoding != "protobuf" or schema is None or schema.name != name

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from google.protobuf import descriptor_pb2
 from mcap.reader import make_reader
+from mcap.records import Channel, Schema
 from mcap.writer import CompressionType, Writer
 
 from ctdg_train import ctdg_pb2, frames
@@ -336,6 +337,33 @@ def test_what_the_contract_asks_beyond_the_shape_is_refused_as_ctdg_infer_refuse
         write_foreign(tmp_path / f"{name}.mcap", transitions(2), schema=data)
         with pytest.raises(ValueError, match=unreadable + why):
             read_dataset(tmp_path / f"{name}.mcap")
+
+
+def test_refuses_a_schema_or_channel_id_given_to_two_different_records(tmp_path):
+    """tests/cli.rs: a_schema_or_channel_id_given_to_two_different_records_is_refused. The mcap
+    writer gives each record an id of its own, so the second is written by its record builder."""
+    def twice(path, second):
+        with open(path, "wb") as f:
+            w = Writer(f, use_chunking=False)
+            w.start()
+            w.add_metadata("ctdg.dataset", {"format_version": "1", **META})
+            schema = w.register_schema("ctdg.Transition", "protobuf", schema_data())
+            channel = w.register_channel("/ctdg/transitions", "protobuf", schema)
+            second(schema, channel).write(w._Writer__record_builder)
+            for m in transitions(3):
+                w.add_message(channel, log_time=m.index, publish_time=m.index, data=m.SerializeToString())
+            w.finish()
+
+    twice(tmp_path / "schema.mcap", lambda schema, _: Schema(id=schema, name="ctdg.Transition", encoding="jsonschema",
+                                                               data=b"{}"))
+    with pytest.raises(ValueError, match=f"two schema records of id 1 differ \\(`ctdg.Transition` protobuf, "
+                                         f"{len(schema_data())} bytes of data; `ctdg.Transition` jsonschema, 2 bytes\\)"):
+        read_dataset(tmp_path / "schema.mcap")
+    twice(tmp_path / "channel.mcap", lambda schema, channel: Channel(id=channel, schema_id=schema, topic="/other",
+                                                                      message_encoding="protobuf", metadata={}))
+    with pytest.raises(ValueError, match="two channel records of id 1 differ \\(`/ctdg/transitions`, schema 1; "
+                                         "`/other`, schema 1\\): an id names one channel"):
+        read_dataset(tmp_path / "channel.mcap")
 
 
 def test_refuses_an_image_shape_that_is_not_a_png_s(tmp_path):
