@@ -135,14 +135,17 @@ struct ReachScan {
     place: std::collections::HashMap<u64, u64>,
     reach: FrameReach,
     transition: FramesNamed,
-    /// The first frame on either frame channel whose `format` is not `png`: its topic,
-    /// `frame_id` and format.
-    bad_format: Option<(&'static str, String, String)>,
+    /// Why the first bad message on either frame channel is no frame of the contract's: it
+    /// does not decode, or its `format` is not `png`.
+    bad_frame: Option<String>,
 }
 
-/// The format and frame id of a `foxglove.CompressedImage`, read without copying its PNG.
+/// A `foxglove.CompressedImage` read without copying its PNG: every field but the PNG
+/// decoded, as python_train's reader decodes them.
 #[derive(Clone, PartialEq, prost::Message)]
 struct FrameLabel {
+    #[prost(message, optional, tag = "1")]
+    timestamp: Option<frames::Timestamp>,
     #[prost(string, tag = "3")]
     format: String,
     #[prost(string, tag = "4")]
@@ -161,14 +164,23 @@ struct FramesNamed {
 }
 
 impl ReachScan {
-    /// A frame message on `topic`, whose format is checked; the observed frames' ids are
-    /// placed. One that does not decode is left to the reader that decodes frames.
+    /// A frame message on `topic`, which must decode and be a PNG; the observed frames' ids
+    /// are placed.
     fn frame(&mut self, topic: &'static str, data: &[u8]) {
         let observed = topic == FRAMES_TOPIC;
-        if let Ok(message) = FrameLabel::decode(data) {
-            if message.format != "png" && self.bad_format.is_none() {
-                self.bad_format = Some((topic, message.frame_id.clone(), message.format.clone()));
-            }
+        let decoded = FrameLabel::decode(data);
+        if self.bad_frame.is_none() {
+            self.bad_frame = match &decoded {
+                Err(e) => Some(format!("a message on `{topic}` is not a foxglove.CompressedImage ({e})")),
+                Ok(m) if m.format != "png" => Some(format!(
+                    "frame `{}` on `{topic}` has `format` `{}`; the contract's frames are `png`",
+                    m.frame_id.escape_debug(),
+                    m.format.escape_debug()
+                )),
+                Ok(_) => None,
+            };
+        }
+        if let Ok(message) = decoded {
             if observed {
                 match frames::frame_id(&message.frame_id) {
                     Ok(id) => {
@@ -243,11 +255,11 @@ impl Dataset {
                              an id names one schema",
                             path.display(),
                             header.id,
-                            first.name,
-                            first.encoding,
+                            first.name.escape_debug(),
+                            first.encoding.escape_debug(),
                             first.data.len(),
-                            schema.name,
-                            schema.encoding,
+                            schema.name.escape_debug(),
+                            schema.encoding.escape_debug(),
                             schema.data.len()
                         )));
                     }
@@ -264,9 +276,9 @@ impl Dataset {
                              one channel",
                             path.display(),
                             channel.id,
-                            first.topic,
+                            first.topic.escape_debug(),
                             schema_of[&channel.id],
-                            channel.topic,
+                            channel.topic.escape_debug(),
                             channel.schema_id
                         )));
                     }
@@ -362,13 +374,9 @@ impl Dataset {
                 )));
             }
         }
-        // Whatever the states: a frame of another format is no frame of the contract's, as
-        // python_train's reader refuses it too.
-        if let Some((topic, id, format)) = &scan.bad_format {
-            return Err(Error::Contract(format!(
-                "{}: frame {id} on `{topic}` has `format` `{format}`; the contract's frames are `png` (§1.3)",
-                path.display()
-            )));
+        // Whatever the states, as python_train's reader refuses it too.
+        if let Some(why) = &scan.bad_frame {
+            return Err(Error::Contract(format!("{}: {why} (§1.3)", path.display())));
         }
         let frame_reach = matches!(spec.state, StateShape::Image { .. }).then_some(scan.reach);
         Ok(Dataset {

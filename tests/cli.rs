@@ -2330,19 +2330,26 @@ fn frames_that_break_the_contract_are_refused_before_the_work() {
     // reader does (test_frames.py).
     let input = dir.path().join("jpeg.mcap");
     write_image_dataset(&input, 12, FrameLayout::Formatted(5, "jpeg"), |_, png| Some(png));
-    let needle = "frame 5 on `/ctdg/frames` has `format` `jpeg`; the contract's frames are `png` (§1.3)";
+    let needle = "frame `5` on `/ctdg/frames` has `format` `jpeg`; the contract's frames are `png` (§1.3)";
     refused(&["augment", IMAGE_MODEL, input.to_str().unwrap(), "-o", output.to_str().unwrap(), "--backend", "tract"], needle, dir.path());
     refused(&["inspect", input.to_str().unwrap()], needle, dir.path());
-    let numeric = dir.path().join("numeric-webp.mcap");
-    write_laid_out(&numeric, 0..10, |w| {
-        let images = w.add_schema("foxglove.CompressedImage", "protobuf", ctdg_infer::frames::FRAME_DESCRIPTORS).unwrap();
-        let channel_id = w.add_channel(images, "/ctdg/counterfactual_frames", "protobuf", &BTreeMap::new()).unwrap();
-        let image = ctdg_infer::frames::CompressedImage { data: frame_png(3), format: "webp".into(), frame_id: "3".into(), timestamp: None };
-        let header = mcap::records::MessageHeader { channel_id, sequence: 0, log_time: 0, publish_time: 0 };
-        w.write_to_known_channel(&header, &image.encode_to_vec()).unwrap();
-        transitions_channel(w)
-    });
-    refused(&["eval", D3QN, numeric.to_str().unwrap()], "frame 3 on `/ctdg/counterfactual_frames` has `format` `webp`", dir.path());
+    // A numeric dataset's frame, of another format or no frame at all (a timestamp that does
+    // not decode), which no command of a numeric dataset would otherwise read.
+    let webp = ctdg_infer::frames::CompressedImage { data: frame_png(3), format: "webp".into(), frame_id: "3".into(), timestamp: None };
+    for (name, message, needle) in [
+        ("webp", webp.encode_to_vec(), "frame `3` on `/ctdg/counterfactual_frames` has `format` `webp`"),
+        ("garbage", b"\x0a\x02\xff\xff".to_vec(), "a message on `/ctdg/counterfactual_frames` is not a foxglove.CompressedImage"),
+    ] {
+        let numeric = dir.path().join(format!("numeric-{name}.mcap"));
+        write_laid_out(&numeric, 0..10, |w| {
+            let images = w.add_schema("foxglove.CompressedImage", "protobuf", ctdg_infer::frames::FRAME_DESCRIPTORS).unwrap();
+            let channel_id = w.add_channel(images, "/ctdg/counterfactual_frames", "protobuf", &BTreeMap::new()).unwrap();
+            let header = mcap::records::MessageHeader { channel_id, sequence: 0, log_time: 0, publish_time: 0 };
+            w.write_to_known_channel(&header, &message).unwrap();
+            transitions_channel(w)
+        });
+        refused(&["eval", D3QN, numeric.to_str().unwrap()], needle, dir.path());
+    }
 }
 
 /// The library holds a caller's options to the command line's bounds (the Python module passes

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 from google.protobuf import descriptor_pb2
+from google.protobuf.message import DecodeError
 from mcap.exceptions import InvalidMagic, UnsupportedCompressionError
 from mcap.records import Attachment, Channel, DataEnd, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
@@ -107,20 +108,24 @@ def _real(text: str) -> float | None:
 
 def new_frame(path, topic: str, message: Message, held) -> tuple[int, framing.CompressedImage]:
     """A frame message (§1.3) and its id, which must be decimal and not among `held`'s keys."""
-    image = framing.CompressedImage.FromString(message.data)
+    image = decode_frame(path, topic, message.data)
     frame_id = _count(image.frame_id)
     if frame_id is None or frame_id in held:
         raise ValueError(f"{path}: {topic} has a frame whose frame_id {image.frame_id!r} is not a new decimal id")
-    check_format(path, topic, image)
     return frame_id, image
 
 
-def check_format(path, topic: str, image: framing.CompressedImage) -> None:
-    """Refuses a frame of another format than `png`, on either frame channel and whatever the
-    states, as ctdg-infer's check of a file refuses it (§1.3)."""
+def decode_frame(path, topic: str, data: bytes) -> framing.CompressedImage:
+    """A message on either frame channel, which must decode and be a PNG whatever the states,
+    as ctdg-infer's check of a file requires (§1.3)."""
+    try:
+        image = framing.CompressedImage.FromString(data)
+    except DecodeError as e:
+        raise ValueError(f"{path}: a message on `{topic}` is not a foxglove.CompressedImage ({e}) (§1.3)") from None
     if image.format != "png":
-        raise ValueError(f"{path}: frame {image.frame_id} on `{topic}` has `format` {image.format!r}; the contract's "
-                         f"frames are `png` (§1.3)")
+        raise ValueError(f"{path}: frame {image.frame_id!r} on `{topic}` has `format` {image.format!r}; the "
+                         f"contract's frames are `png` (§1.3)")
+    return image
 
 
 def check_origin(path, topic: str, m: ctdg_pb2.Transition) -> None:
@@ -714,6 +719,8 @@ def read_dataset(path: str | os.PathLike, frames: bool = False) -> Dataset:
         for record in mcap_records(path, f):
             if isinstance(record, DataEnd):
                 summary = True
+            elif summary and not isinstance(record, (Schema, Channel)):
+                continue  # what the summary holds beyond them indexes the data section, as in ctdg-infer
             elif isinstance(record, (Schema, Channel)):
                 seen = schemas if isinstance(record, Schema) else channels
                 if summary and record.id in seen:
@@ -745,7 +752,7 @@ def read_dataset(path: str | os.PathLike, frames: bool = False) -> Dataset:
                     messages[topic].append(m)
                     continue
                 if not frames:
-                    check_format(path, topic, framing.CompressedImage.FromString(record.data))
+                    decode_frame(path, topic, record.data)
                     continue
                 frame_id, image = new_frame(path, topic, record, pngs)
                 pngs[frame_id] = image.data

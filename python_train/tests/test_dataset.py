@@ -212,12 +212,15 @@ def test_writer_creates_the_output_folder(tmp_path):
     assert len(read_dataset(path)) == 3
 
 
-def write_foreign(path, msgs, meta=None, schema=None, **options):
+def write_foreign(path, msgs, meta=None, schema=None, before=None, **options):
     """`msgs` and a `ctdg.dataset` record (`meta`, default META) by the plain mcap writer, the
-    transitions' schema data `schema` (default the contract's)."""
+    transitions' schema data `schema` (default the contract's), after what `before(writer)`
+    writes."""
     with open(path, "wb") as f:
         w = Writer(f, **options)
         w.start()
+        if before:
+            before(w)
         w.add_metadata("ctdg.dataset", {"format_version": "1", **META} if meta is None else meta)
         schema_id = w.register_schema("ctdg.Transition", "protobuf", schema_data() if schema is None else schema)
         ch = w.register_channel("/ctdg/transitions", "protobuf", schema_id)
@@ -336,6 +339,23 @@ def test_what_the_contract_asks_beyond_the_shape_is_refused_as_ctdg_infer_refuse
                                                             "`.ctdg.Outcome`, which it does not define")]:
         write_foreign(tmp_path / f"{name}.mcap", transitions(2), schema=data)
         with pytest.raises(ValueError, match=unreadable + why):
+            read_dataset(tmp_path / f"{name}.mcap")
+
+
+def test_a_numeric_dataset_s_frame_is_held_to_the_contract_as_ctdg_infer_holds_it(tmp_path):
+    """tests/cli.rs: frames_that_break_the_contract_are_refused_before_the_work. A frame that no
+    reader of numeric states would decode is still refused: of another format, or no frame."""
+    webp = frames.CompressedImage(data=b"not read", format="webp", frame_id="3").SerializeToString()
+    for name, data, message in [("webp", webp, "frame '3' on `/ctdg/counterfactual_frames` has `format` 'webp'"),
+                                ("garbage", b"\x0a\x02\xff\xff", "a message on `/ctdg/counterfactual_frames` is not a "
+                                                                 "foxglove.CompressedImage")]:
+        def frame(w, data=data):
+            schema = w.register_schema("foxglove.CompressedImage", "protobuf", frames.schema_data())
+            w.add_message(w.register_channel("/ctdg/counterfactual_frames", "protobuf", schema), log_time=0,
+                          publish_time=0, data=data)
+
+        write_foreign(tmp_path / f"{name}.mcap", transitions(2), before=frame)
+        with pytest.raises(ValueError, match=message):
             read_dataset(tmp_path / f"{name}.mcap")
 
 

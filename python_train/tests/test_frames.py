@@ -126,8 +126,8 @@ def test_a_frame_in_another_format_or_a_schema_lacking_an_import_is_refused_as_c
     data = {i: png(np.zeros((4, 4, 3))) for i in range(3)}
     contract_file(tmp_path / "jpeg.mcap", data, [0, 1, 2], formats={1: "jpeg"})
     for frames_too in (True, False):
-        with pytest.raises(ValueError, match="frame 1 on `/ctdg/frames` has `format` 'jpeg'; the contract's frames "
-                                             "are `png`"):
+        with pytest.raises(ValueError, match="frame '1' on `/ctdg/frames` has `format` 'jpeg'; the contract's "
+                                             "frames are `png`"):
             read_dataset(tmp_path / "jpeg.mcap", frames=frames_too)
     # CompressedImage.proto imports timestamp.proto: a set without it is not self-contained.
     lacking = descriptor_pb2.FileDescriptorSet.FromString(frames.schema_data())
