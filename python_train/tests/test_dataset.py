@@ -2,6 +2,7 @@
 
 import fcntl
 import os
+import subprocess
 
 import numpy as np
 import pytest
@@ -12,6 +13,7 @@ from mcap.writer import CompressionType, Writer
 
 from ctdg_train import ctdg_pb2, frames
 from ctdg_train.dataset import DatasetWriter, read_dataset, schema_data
+from conftest import ctdg_infer
 
 META = {"env": "Test-v0", "state_kind": "numeric", "state_dim": "3", "stack_len": "2",
         "action_space": "discrete:4", "noise": "observation:normal:0.01:1.0", "dt": "0.05"}
@@ -384,6 +386,33 @@ def test_refuses_a_schema_or_channel_id_given_to_two_different_records(tmp_path)
     with pytest.raises(ValueError, match="two channel records of id 1 differ \\(`/ctdg/transitions`, schema 1; "
                                          "`/other`, schema 1\\): an id names one channel"):
         read_dataset(tmp_path / "channel.mcap")
+
+
+def test_the_summary_s_copies_of_records_already_read_are_skipped_by_both_halves(tmp_path):
+    """A differing copy in the summary section alone is no second definition: the summary
+    repeats what the data section defined, and both halves read the data section's. The file
+    is written with a second schema, whose summary copy is then renumbered to the first's id."""
+    path = tmp_path / "summary.mcap"
+    with open(path, "wb") as f:
+        w = Writer(f, use_chunking=False)
+        w.start()
+        w.add_metadata("ctdg.dataset", {"format_version": "1", **META})
+        schema = w.register_schema("ctdg.Transition", "protobuf", schema_data())
+        other = w.register_schema("ctdg.Transition", "jsonschema", b"{}")
+        channel = w.register_channel("/ctdg/transitions", "protobuf", schema)
+        for m in transitions(3):
+            w.add_message(channel, log_time=m.index, publish_time=m.index, data=m.SerializeToString())
+        w.finish()
+    data = bytearray(path.read_bytes())
+    second = other.to_bytes(2, "little") + (15).to_bytes(4, "little") + b"ctdg.Transition"
+    at = data.rindex(second)
+    assert data.index(second) < at, "the summary repeats the schema"
+    data[at:at + 2] = schema.to_bytes(2, "little")
+    data[-12:-8] = bytes(4)  # the footer's summary CRC, 0: not computed
+    path.write_bytes(bytes(data))
+    assert len(read_dataset(path)) == 3
+    run = subprocess.run([ctdg_infer(), "inspect", path], capture_output=True, text=True)
+    assert run.returncode == 0 and "observed transitions: 3" in run.stdout, run.stderr
 
 
 def test_refuses_an_image_shape_that_is_not_a_png_s(tmp_path):
