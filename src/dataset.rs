@@ -497,9 +497,10 @@ fn check_descriptors(data: &[u8], full_name: &str) -> std::result::Result<(), St
         }
     }
     let mut types = HashSet::new();
-    for file in &set.file {
-        let scope = if file.package.is_empty() { String::new() } else { format!(".{}", file.package) };
-        define(&scope, &file.message_type, &file.enum_type, &mut types);
+    let scopes: Vec<String> =
+        set.file.iter().map(|f| if f.package.is_empty() { String::new() } else { format!(".{}", f.package) }).collect();
+    for (file, scope) in set.file.iter().zip(&scopes) {
+        define(scope, &file.message_type, &file.enum_type, &mut types);
     }
     if !types.contains(&format!(".{full_name}")) {
         return Err(format!("none of its {} file(s) defines `{full_name}`", set.file.len()));
@@ -541,13 +542,7 @@ fn check_descriptors(data: &[u8], full_name: &str) -> std::result::Result<(), St
             }
         })
     }
-    for file in &set.file {
-        let scope = if file.package.is_empty() { String::new() } else { format!(".{}", file.package) };
-        if let Some(why) = unresolved(&scope, &file.message_type, &types) {
-            return Err(why);
-        }
-    }
-    Ok(())
+    set.file.iter().zip(&scopes).find_map(|(file, scope)| unresolved(scope, &file.message_type, &types)).map_or(Ok(()), Err)
 }
 
 /// Decodes one `ctdg.Transition` message.

@@ -453,13 +453,25 @@ type FileWriter = mcap::Writer<std::io::BufWriter<fs::File>>;
 /// on the channel that `lay_out` returns: it adds that channel to the writer, and whatever else
 /// a case needs.
 fn write_laid_out(path: &Path, indices: impl IntoIterator<Item = u64>, lay_out: impl FnOnce(&mut FileWriter) -> u16) {
+    write_recorded(path, indices, lay_out, |_| {});
+}
+
+/// As [`write_laid_out`], its `ctdg.dataset` record changed by `edit`.
+fn write_recorded(
+    path: &Path,
+    indices: impl IntoIterator<Item = u64>,
+    lay_out: impl FnOnce(&mut FileWriter) -> u16,
+    edit: impl FnOnce(&mut BTreeMap<String, String>),
+) {
     let file = std::io::BufWriter::new(fs::File::create(path).unwrap());
     let mut w = mcap::WriteOptions::new().compression(Some(mcap::Compression::Zstd)).chunk_size(Some(4096)).create(file).unwrap();
     let channel = lay_out(&mut w);
     for i in indices {
         write_transition(&mut w, channel, &contract_transition(&ACROBOT, i, &|i| (i as f32 * 0.1).sin()));
     }
-    w.write_metadata(&dataset_record(&ACROBOT)).unwrap();
+    let mut record = dataset_record(&ACROBOT);
+    edit(&mut record.metadata);
+    w.write_metadata(&record).unwrap();
     w.finish().unwrap();
 }
 
@@ -566,20 +578,6 @@ fn a_schema_or_channel_id_given_to_two_different_records_is_refused() {
     refused(&["inspect", channel.to_str().unwrap()], needle, dir.path());
 }
 
-/// An Acrobot dataset of 20 transitions whose `ctdg.dataset` record `edit` changed.
-fn write_with_record(path: &Path, edit: impl FnOnce(&mut BTreeMap<String, String>)) {
-    let file = std::io::BufWriter::new(fs::File::create(path).unwrap());
-    let mut w = mcap::WriteOptions::new().create(file).unwrap();
-    let channel = transitions_channel(&mut w);
-    for i in 0..20 {
-        write_transition(&mut w, channel, &contract_transition(&ACROBOT, i, &|i| (i as f32 * 0.1).sin()));
-    }
-    let mut record = dataset_record(&ACROBOT);
-    edit(&mut record.metadata);
-    w.write_metadata(&record).unwrap();
-    w.finish().unwrap();
-}
-
 /// What §1.1 and §1.2 ask of a dataset beyond its shape, refused as python_train's reader
 /// refuses it (test_dataset.py::test_what_the_contract_asks_beyond_the_shape_is_refused_as_ctdg_infer_refuses_it):
 /// every key of the record, `dt` in seconds, one shape key, observed experience on the
@@ -597,11 +595,11 @@ fn a_dataset_breaking_the_contract_beyond_its_shape_is_refused_by_name() {
                       defining `ctdg.Transition` (contract §1.2)";
     type Case<'a> = (&'a str, &'a dyn Fn(&Path), String);
     let cases: [Case; 9] = [
-        ("no-dt", &|p| write_with_record(p, |r| drop(r.remove("dt"))), "has no `dt` (contract §1.1)".into()),
+        ("no-dt", &|p| write_recorded(p, 0..20, transitions_channel, |r| drop(r.remove("dt"))), "has no `dt` (contract §1.1)".into()),
         (
             "no-env-noise",
             &|p| {
-                write_with_record(p, |r| {
+                write_recorded(p, 0..20, transitions_channel, |r| {
                     r.remove("env");
                     r.remove("noise");
                 })
@@ -610,12 +608,12 @@ fn a_dataset_breaking_the_contract_beyond_its_shape_is_refused_by_name() {
         ),
         (
             "dt-zero",
-            &|p| write_with_record(p, |r| drop(r.insert("dt".into(), "0".into()))),
+            &|p| write_recorded(p, 0..20, transitions_channel, |r| drop(r.insert("dt".into(), "0".into()))),
             "`dt` = `0` is not a positive number of seconds between steps".into(),
         ),
         (
             "both-shapes",
-            &|p| write_with_record(p, |r| drop(r.insert("image_shape".into(), "3,64,64".into()))),
+            &|p| write_recorded(p, 0..20, transitions_channel, |r| drop(r.insert("image_shape".into(), "3,64,64".into()))),
             "`image_shape` = `3,64,64` on numeric states, whose record has none".into(),
         ),
         (

@@ -227,14 +227,7 @@ def check_metadata(path, metadata: dict[str, str]) -> dict[str, str]:
 
     if kind not in ("numeric", "image"):
         raise ValueError(f"{path}: `state_kind` = {kind!r} is neither `numeric` nor `image`")
-    other = {"numeric": "image_shape", "image": "state_dim"}[kind]
-    if other in metadata:
-        raise ValueError(f"{path}: `{other}` = {metadata[other]!r} on {kind} states, whose record has none "
-                         f"(contract §1.1)")
-    dt = _real(metadata["dt"])
-    if dt is None or not math.isfinite(dt) or dt <= 0:
-        raise ValueError(f"{path}: `dt` = {metadata['dt']!r} is not a positive number of seconds between steps "
-                         f"(contract §1.1)")
+    step_seconds(metadata, f"{path}: ")
     positive("stack_len", metadata["stack_len"])
     if kind == "numeric":
         positive("state_dim", metadata["state_dim"])
@@ -249,6 +242,22 @@ def check_metadata(path, metadata: dict[str, str]) -> dict[str, str]:
     except ValueError as e:
         raise ValueError(f"{path}: {e}") from None
     return metadata
+
+
+def step_seconds(metadata: dict[str, str], where: str) -> float:
+    """`dt`, in seconds, of a `ctdg.dataset` record whose `state_kind` is known, held to what §1.1
+    asks of a dataset beyond its arrays, as ctdg-infer's `Spec::from_dataset_record` holds it: no
+    shape key of the other kind of state, and `dt` a positive number. `where` begins a refusal."""
+    kind = metadata["state_kind"]
+    other = {"numeric": "image_shape", "image": "state_dim"}.get(kind)
+    if other in metadata:
+        raise ValueError(f"{where}`{other}` = {metadata[other]!r} on {kind} states, whose record has none "
+                         f"(contract §1.1)")
+    dt = _real(_trim(str(metadata["dt"])))
+    if dt is None or not math.isfinite(dt) or dt <= 0:
+        raise ValueError(f"{where}`dt` = {metadata['dt']!r} is not a positive number of seconds between steps "
+                         f"(contract §1.1)")
+    return dt
 
 
 def parse_noise(spec: str) -> tuple[str, str, float, float] | None:
@@ -436,15 +445,7 @@ class DatasetWriter:
         missing = [k for k in REQUIRED_KEYS if k not in metadata]
         if missing:
             raise ValueError(f"dataset metadata lacks {missing}")
-        other = {"numeric": "image_shape", "image": "state_dim"}.get(metadata["state_kind"])
-        if other in metadata:
-            raise ValueError(f"dataset metadata has `{other}` on {metadata['state_kind']} states, whose record has "
-                             f"none (contract §1.1)")
-        dt = _real(_trim(str(metadata["dt"])))
-        if dt is None or not math.isfinite(dt) or dt <= 0:
-            raise ValueError(f"dataset metadata `dt` = {metadata['dt']!r} is not a positive number of seconds between "
-                             f"steps (contract §1.1)")
-        self._dt_ns = round(dt * 1e9)
+        self._dt_ns = round(step_seconds(metadata, "dataset metadata: ") * 1e9)
         self._next_index = 0
         self._path = Path(path)
         self._path.parent.mkdir(parents=True, exist_ok=True)

@@ -114,7 +114,7 @@ def test_rejects_bad_files(tmp_path):
     # Nothing its reader (or ctdg-infer) would refuse: `dt` in seconds, observed experience OBSERVED.
     with pytest.raises(ValueError, match="`dt` = '0' is not a positive number of seconds between steps"):
         DatasetWriter(tmp_path / "x.mcap", {**META, "dt": "0"})
-    with pytest.raises(ValueError, match="has `image_shape` on numeric states"):
+    with pytest.raises(ValueError, match="`image_shape` = '3,8,8' on numeric states, whose record has none"):
         DatasetWriter(tmp_path / "x.mcap", {**META, "image_shape": "3,8,8"})
     generated = transitions(1)[0]
     generated.origin = ctdg_pb2.COUNTERFACTUAL
