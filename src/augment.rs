@@ -51,7 +51,7 @@ use mcap::records::MessageHeader;
 use prost::Message as _;
 
 use crate::{
-    contract::{ActionSpace, Indices, Spec, StateShape, AUGMENTATION_RECORD, COUNTERFACTUALS_TOPIC, FORMAT_VERSION},
+    contract::{ActionSpace, Seen, Spec, StateShape, AUGMENTATION_RECORD, COUNTERFACTUALS_TOPIC, FORMAT_VERSION},
     dataset::{decode_transition_into, encode_into, Dataset, OutputFile, Record, Records},
     error::{Error, Result},
     backend::{self, BackendChoice, BackendOptions},
@@ -230,8 +230,8 @@ fn push_one_hot(n: u32, k: u32, out: &mut Vec<f32>) {
 
 /// Checks one observed transition against the dataset's spec ([`Spec::check_transition`]) and
 /// appends its action as the model sees it (one-hot, or the box values) to `action`.
-fn check_transition(t: &proto::Transition, spec: &Spec, indices: &mut Indices, action: &mut Vec<f32>) -> Result<()> {
-    spec.check_transition(t, indices)?;
+fn check_transition(t: &proto::Transition, spec: &Spec, seen: &mut Seen, action: &mut Vec<f32>) -> Result<()> {
+    spec.check_transition(t, seen)?;
     match spec.action_space {
         ActionSpace::Discrete(n) => push_one_hot(n, t.discrete_action, action),
         ActionSpace::Box { .. } => action.extend_from_slice(&t.action),
@@ -420,7 +420,7 @@ struct Reader<'a> {
     current: proto::Transition,
     header: MessageHeader,
     action: Vec<f32>,
-    indices: Indices,
+    seen: Seen,
     progress: ProgressBar,
     observed: u64,
     copied: u64,
@@ -514,7 +514,7 @@ impl Reader<'_> {
         full: &SyncSender<Result<Slot>>,
     ) -> Result<Option<Slot>> {
         self.action.clear();
-        check_transition(&self.current, &self.spec, &mut self.indices, &mut self.action)?;
+        check_transition(&self.current, &self.spec, &mut self.seen, &mut self.action)?;
         if let Some(frames) = self.frames.as_mut() {
             frames.assemble(&self.current)?;
         }
@@ -999,7 +999,7 @@ pub fn augment(dataset: &Dataset, model: &mut CounterfactualModel, options: &Aug
         current: proto::Transition::default(),
         header: NO_HEADER,
         action: Vec::new(),
-        indices: Indices::new(dataset.transitions),
+        seen: Seen::new(dataset.transitions),
         progress: progress.clone(),
         observed: 0,
         copied: 0,

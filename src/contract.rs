@@ -6,7 +6,7 @@
 //! to the keys only a dataset has) and is what the two halves must agree on;
 //! [`Spec::check_model`] names every disagreeing key with both values, and
 //! [`Spec::check_transition`] holds an observed transition to the dataset's shape (its `index`
-//! through [`Indices`]).
+//! and `noise` through [`Seen`]).
 //!
 //! ```
 //! use std::collections::BTreeMap;
@@ -29,28 +29,35 @@ use crate::{
     error::{Error, Result},
     proto::{Origin, Transition},
 };
+#[cfg(test)]
+use crate::proto::Outcome;
 
-/// The observed transitions' `index`es a pass over a dataset has met. §1.2 has them count the
-/// transitions from 0, densely; its "in time order" is read as MCAP's, by `log_time`, which a
-/// writer may lay out in any order in the file (§1: "any chunking"), as python_train's reader
-/// accepts. So each index must be below the dataset's count and met once, which makes them
-/// that count's `0..n` in whatever order the file holds them; a bit per transition. (Image
-/// states are also bound by §1.3: a frame comes before the transitions naming it, within
-/// `augment`'s frame cache.)
+/// What a pass over a dataset's observed transitions has met: their `index`es and how many
+/// values of `noise` they record.
+///
+/// §1.2 has the indices count the transitions from 0, densely; its "in time order" is read as
+/// MCAP's, by `log_time`, which a writer may lay out in any order in the file (§1: "any
+/// chunking"), as python_train's reader accepts. So each index must be below the dataset's
+/// count and met once, which makes them that count's `0..n` in whatever order the file holds
+/// them; a bit per transition. (Image states are also bound by §1.3: a frame comes before the
+/// transitions naming it, within `augment`'s frame cache.) The noise u_{t+1} is known to the
+/// collector or not (§1.2, field 13), so every transition records as many values as the first
+/// met, as python_train's reader requires.
 #[derive(Debug, Clone)]
-pub struct Indices {
+pub struct Seen {
     met: Vec<u64>,
     count: u64,
+    noise: Option<usize>,
 }
 
-impl Indices {
+impl Seen {
     /// For a dataset of `count` observed transitions (counted in the file, not declared).
-    pub fn new(count: u64) -> Indices {
-        Indices { met: vec![0; count.div_ceil(64) as usize], count }
+    pub fn new(count: u64) -> Seen {
+        Seen { met: vec![0; count.div_ceil(64) as usize], count, noise: None }
     }
 
     /// Marks `index` met; says why it cannot be one of the dataset's where it is not.
-    pub(crate) fn meet(&mut self, index: u64) -> std::result::Result<(), String> {
+    fn meet(&mut self, index: u64) -> std::result::Result<(), String> {
         if index >= self.count {
             return Err(format!(
                 "the file has {} observed transitions; `index` counts them from 0, densely (§1.2)",
@@ -63,6 +70,17 @@ impl Indices {
         }
         self.met[word] |= bit;
         Ok(())
+    }
+
+    /// Says why `noise` values cannot be a transition's where an earlier one recorded another count.
+    fn meet_noise(&mut self, noise: usize) -> std::result::Result<(), String> {
+        match *self.noise.get_or_insert(noise) {
+            first if first != noise => Err(format!(
+                "`noise` has {noise} values, an earlier transition's {first}; the noise is known for every \
+                 transition or for none (§1.2)"
+            )),
+            _ => Ok(()),
+        }
     }
 }
 
@@ -367,22 +385,17 @@ impl Spec {
         }
     }
 
-    /// Refuses an observed transition (§1.2) that does not have this dataset's shape: an
-    /// `index` new to `indices`, its `origin` OBSERVED, its state's floats (or frame ids),
-    /// finite, a finite reward, and its action one of the space's (discrete) or as many finite
-    /// values as the box has (a logged box action outside its bounds is data, not a damaged
-    /// file).
-    pub fn check_transition(&self, t: &Transition, indices: &mut Indices) -> Result<()> {
+    /// Refuses an observed transition (§1.2) that does not have this dataset's shape, as
+    /// python_train's reader refuses it: an `index` new to `seen`, its `origin` OBSERVED, its
+    /// state's floats (or frame ids), finite, a finite reward, its action one of the space's
+    /// (discrete) or as many finite values as the box has (a logged box action outside its
+    /// bounds is data, not a damaged file), finite noise of the count `seen` has met, and each
+    /// recorded outcome's action, frame and reward of the same shape.
+    pub fn check_transition(&self, t: &Transition, seen: &mut Seen) -> Result<()> {
         let bad = |why: String| Error::Data(format!("observed transition {}: {why}", t.index));
         // Counterfactuals name their source by it, and their draws are keyed by it.
-        indices.meet(t.index).map_err(bad)?;
-        if t.origin != Origin::Observed as i32 {
-            let origin = Origin::try_from(t.origin).map_or_else(|_| t.origin.to_string(), |o| o.as_str_name().to_string());
-            return Err(bad(format!(
-                "`origin` is {origin}, on the channel of observed experience (§1.2); generated experience is \
-                 on `{COUNTERFACTUALS_TOPIC}` (§1.4)"
-            )));
-        }
+        seen.meet(t.index).map_err(bad)?;
+        check_origin(TRANSITIONS_TOPIC, t).map_err(Error::Data)?;
         match self.state {
             StateShape::Image { .. } => {
                 if !t.state.is_empty() || !t.next_frame.is_empty() || t.state_frames.len() != self.stack_len {
@@ -405,25 +418,49 @@ impl Spec {
                         self.stack_len * d
                     )));
                 }
-                if t.next_frame.len() != d {
-                    return Err(bad(format!("`next_frame` has {} floats, state_dim is {d}", t.next_frame.len())));
-                }
             }
         }
-        for (field, values) in [("state", &t.state), ("next_frame", &t.next_frame)] {
+        seen.meet_noise(t.noise.len()).map_err(bad)?;
+        for (field, values) in [("state", &t.state), ("noise", &t.noise)] {
             if let Some(v) = values.iter().find(|v| !v.is_finite()) {
                 return Err(bad(format!("`{field}` holds the non-finite value {v}")));
             }
         }
-        if !t.reward.is_finite() {
-            return Err(bad(format!("`reward` is the non-finite value {}", t.reward)));
+        self.check_outcome(&t.next_frame, t.reward, t.discrete_action, &t.action).map_err(bad)?;
+        for (k, o) in t.counterfactuals.iter().enumerate() {
+            self.check_outcome(&o.next_frame, o.reward, o.discrete_action, &o.action)
+                .map_err(|why| bad(format!("its recorded counterfactual {k} (§1.2, field 14): {why}")))?;
+        }
+        Ok(())
+    }
+
+    /// Floats of one numeric frame (`state_dim`); none for image states, whose frames are ids.
+    fn frame_floats(&self) -> usize {
+        self.state.numeric_dim().unwrap_or(0)
+    }
+
+    /// Says why an outcome of an action (the observed one, or a recorded counterfactual) does
+    /// not have this dataset's shape: its new frame's floats, a finite reward, its action.
+    fn check_outcome(&self, next_frame: &[f32], reward: f32, discrete: u32, action: &[f32]) -> std::result::Result<(), String> {
+        let d = self.frame_floats();
+        if next_frame.len() != d {
+            return Err(match self.state {
+                StateShape::Numeric { .. } => format!("`next_frame` has {} floats, state_dim is {d}", next_frame.len()),
+                StateShape::Image { .. } => {
+                    format!("`next_frame` has {} floats; an image state's new frame is `next_frame_id`", next_frame.len())
+                }
+            });
+        }
+        if let Some(v) = next_frame.iter().find(|v| !v.is_finite()) {
+            return Err(format!("`next_frame` holds the non-finite value {v}"));
+        }
+        if !reward.is_finite() {
+            return Err(format!("`reward` is the non-finite value {reward}"));
         }
         match self.action_space {
-            ActionSpace::Discrete(n) if t.discrete_action >= n => {
-                Err(bad(format!("`discrete_action` {} is outside discrete:{n}", t.discrete_action)))
-            }
-            ActionSpace::Box { dim, .. } if t.action.len() != dim || t.action.iter().any(|v| !v.is_finite()) => {
-                Err(bad(format!("`action` is {:?}, the box has {dim} finite values", t.action)))
+            ActionSpace::Discrete(n) if discrete >= n => Err(format!("`discrete_action` {discrete} is outside discrete:{n}")),
+            ActionSpace::Box { dim, .. } if action.len() != dim || action.iter().any(|v| !v.is_finite()) => {
+                Err(format!("`action` is {action:?}, the box has {dim} finite values"))
             }
             _ => Ok(()),
         }
@@ -462,6 +499,27 @@ impl Spec {
     }
 }
 
+/// Refuses a transition whose `origin` is not its channel's: OBSERVED on `/ctdg/transitions`
+/// (§1.2), COUNTERFACTUAL on `/ctdg/counterfactuals` (§1.4), as python_train's reader does;
+/// `topic` is one of the two.
+pub fn check_origin(topic: &str, t: &Transition) -> std::result::Result<(), String> {
+    let observed = topic == TRANSITIONS_TOPIC;
+    let wanted = if observed { Origin::Observed } else { Origin::Counterfactual };
+    if t.origin == wanted as i32 {
+        return Ok(());
+    }
+    let origin = Origin::try_from(t.origin).map_or_else(|_| t.origin.to_string(), |o| o.as_str_name().to_string());
+    Err(if observed {
+        format!(
+            "observed transition {}: `origin` is {origin}, on the channel of observed experience (§1.2); generated \
+             experience is on `{COUNTERFACTUALS_TOPIC}` (§1.4)",
+            t.index
+        )
+    } else {
+        format!("counterfactual {}: `origin` is {origin}, on the channel of generated experience (§1.4)", t.index)
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -469,13 +527,53 @@ mod tests {
     #[test]
     fn indices_are_met_once_each_below_the_count_in_any_order() {
         // 130 crosses two words of the bitset.
-        let mut indices = Indices::new(130);
+        let mut seen = Seen::new(130);
         for i in (64..130).rev().chain(0..64) {
-            indices.meet(i).unwrap();
+            seen.meet(i).unwrap();
         }
-        assert!(indices.meet(129).unwrap_err().contains("a second transition has this index"));
-        assert!(indices.meet(130).unwrap_err().contains("the file has 130 observed transitions"));
-        assert!(Indices::new(0).meet(0).is_err());
+        assert!(seen.meet(129).unwrap_err().contains("a second transition has this index"));
+        assert!(seen.meet(130).unwrap_err().contains("the file has 130 observed transitions"));
+        assert!(Seen::new(0).meet(0).is_err());
+    }
+
+    #[test]
+    fn noise_and_recorded_outcomes_are_held_to_the_dataset_s_shape() {
+        let record = map(&[
+            ("format_version", "1"),
+            ("env", "Acrobot-v1"),
+            ("state_kind", "numeric"),
+            ("state_dim", "2"),
+            ("stack_len", "1"),
+            ("action_space", "discrete:3"),
+            ("noise", "process:normal:0:1"),
+            ("dt", "0.2"),
+        ]);
+        let spec = Spec::from_dataset_record(&record, "ctdg.dataset").unwrap();
+        let outcome = Outcome { discrete_action: 2, next_frame: vec![0.5, 0.5], reward: 1.0, ..Default::default() };
+        let t = |index: u64, noise: Vec<f32>, second: Outcome| Transition {
+            index,
+            state: vec![0.0; 2],
+            next_frame: vec![0.0; 2],
+            noise,
+            counterfactuals: vec![Outcome { discrete_action: 1, ..outcome.clone() }, second],
+            ..Default::default()
+        };
+        let mut seen = Seen::new(8);
+        spec.check_transition(&t(0, vec![0.1, 0.2], outcome.clone()), &mut seen).unwrap();
+        let refused = |t: Transition, seen: &mut Seen| spec.check_transition(&t, seen).unwrap_err().to_string();
+        let why = refused(t(1, vec![0.1], outcome.clone()), &mut seen);
+        assert!(why.contains("observed transition 1: `noise` has 1 values, an earlier transition's 2"), "{why}");
+        let why = refused(t(2, vec![f32::NAN, 0.0], outcome.clone()), &mut seen);
+        assert!(why.contains("`noise` holds the non-finite value NaN"), "{why}");
+        let cases = [
+            (Outcome { next_frame: vec![0.5], ..outcome.clone() }, "`next_frame` has 1 floats, state_dim is 2"),
+            (Outcome { reward: f32::INFINITY, ..outcome.clone() }, "`reward` is the non-finite value inf"),
+            (Outcome { discrete_action: 3, ..outcome.clone() }, "`discrete_action` 3 is outside discrete:3"),
+        ];
+        for (i, (o, needle)) in cases.into_iter().enumerate() {
+            let why = refused(t(3 + i as u64, vec![0.0, 0.0], o), &mut seen);
+            assert!(why.contains(&format!("its recorded counterfactual 1 (§1.2, field 14): {needle}")), "{why}");
+        }
     }
 
     fn map(pairs: &[(&str, &str)]) -> BTreeMap<String, String> {

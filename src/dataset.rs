@@ -6,7 +6,8 @@
 //! - [`Dataset::open`] checks a file end to end before anything else happens: MCAP magic at
 //!   both ends, every record and chunk readable, the `ctdg.dataset` record present and valid,
 //!   the `/ctdg/transitions` channel of the right schema, its data a self-contained
-//!   `FileDescriptorSet` that defines it (so are the other contract channels'), each frame's
+//!   `FileDescriptorSet` that defines it (so are the other contract channels'), every message
+//!   on either transition channel a `ctdg.Transition` of that channel's `origin`, each frame's
 //!   `format` `png`. It also gathers what `inspect` shows.
 //! - [`Records`] streams every record of the data section in file order, decompressing chunks
 //!   as it goes, so memory is bounded by the largest record, not the file; no length field
@@ -54,7 +55,7 @@ use prost::Message as _;
 use serde::Serialize;
 
 use crate::{
-    contract::{Spec, StateShape, COUNTERFACTUALS_TOPIC, DATASET_RECORD, TRANSITIONS_TOPIC, TRANSITION_SCHEMA},
+    contract::{check_origin, Spec, StateShape, COUNTERFACTUALS_TOPIC, DATASET_RECORD, TRANSITIONS_TOPIC, TRANSITION_SCHEMA},
     error::{Error, Result},
     frames::{self, COUNTERFACTUAL_FRAMES_TOPIC, FRAMES_TOPIC, FRAME_SCHEMA},
     proto,
@@ -128,39 +129,12 @@ pub struct FrameReach {
 /// Builds a [`FrameReach`] as the records stream by.
 #[derive(Default)]
 struct ReachScan {
-    /// A `/ctdg/frames` channel was seen: no frame can come before its channel, so a transition
-    /// before it names only frames not written yet.
-    started: bool,
     /// Each frame's place among the frames written, by id.
     place: std::collections::HashMap<u64, u64>,
     reach: FrameReach,
-    transition: FramesNamed,
     /// Why the first bad message on either frame channel is no frame of the contract's: it
     /// does not decode, or its `format` is not `png`.
     bad_frame: Option<String>,
-}
-
-/// A `foxglove.CompressedImage` read without copying its PNG: every field but the PNG
-/// decoded, as python_train's reader decodes them.
-#[derive(Clone, PartialEq, prost::Message)]
-struct FrameLabel {
-    #[prost(message, optional, tag = "1")]
-    timestamp: Option<frames::Timestamp>,
-    #[prost(string, tag = "3")]
-    format: String,
-    #[prost(string, tag = "4")]
-    frame_id: String,
-}
-
-/// The fields of a `ctdg.Transition` that name frames, read without the rest.
-#[derive(Clone, PartialEq, prost::Message)]
-struct FramesNamed {
-    #[prost(uint64, tag = "1")]
-    index: u64,
-    #[prost(uint64, repeated, tag = "6")]
-    state_frames: Vec<u64>,
-    #[prost(uint64, tag = "7")]
-    next_frame_id: u64,
 }
 
 impl ReachScan {
@@ -168,7 +142,7 @@ impl ReachScan {
     /// are placed.
     fn frame(&mut self, topic: &'static str, data: &[u8]) {
         let observed = topic == FRAMES_TOPIC;
-        let decoded = FrameLabel::decode(data);
+        let decoded = frames::CompressedImage::decode(data);
         if self.bad_frame.is_none() {
             self.bad_frame = match &decoded {
                 Err(e) => Some(format!("a message on `{topic}` is not a foxglove.CompressedImage ({e})")),
@@ -197,18 +171,8 @@ impl ReachScan {
         self.reach.frames += u64::from(observed);
     }
 
-    /// An observed transition. One that does not decode is left to the reader of transitions;
-    /// before any frames channel only the first is read, as it names frames not written yet
-    /// (or the states are numeric, and the reach is not wanted).
-    fn transition(&mut self, data: &[u8]) {
-        if !self.started && self.reach.unwritten.is_some() {
-            return;
-        }
-        self.transition.clear();
-        if self.transition.merge(data).is_err() {
-            return;
-        }
-        let t = &self.transition;
+    /// An observed transition: where the frames it names were written.
+    fn transition(&mut self, t: &proto::Transition) {
         for &id in t.state_frames.iter().chain(std::iter::once(&t.next_frame_id)) {
             match self.place.get(&id) {
                 Some(&place) if self.reach.frames - place > self.reach.reach => {
@@ -242,6 +206,10 @@ impl Dataset {
         let mut attachments = 0;
         let mut time_span: Option<(u64, u64)> = None;
         let mut scan = ReachScan::default();
+        // Why the first bad message on either transition channel is no transition of its
+        // channel's: it does not decode, or its `origin` is the other channel's.
+        let mut bad_transition = None;
+        let mut transition = proto::Transition::default();
         let mut records = Records::open(&source)?;
         for item in records.by_ref() {
             match item? {
@@ -282,7 +250,6 @@ impl Dataset {
                             channel.schema_id
                         )));
                     }
-                    scan.started |= channel.topic == FRAMES_TOPIC;
                     let schema = schemas.get(&channel.schema_id).map(|s| s.name.clone());
                     schema_of.entry(channel.id).or_insert(channel.schema_id);
                     channels.entry(channel.id).or_insert(ChannelSummary {
@@ -300,7 +267,21 @@ impl Dataset {
                         match c.topic.as_str() {
                             FRAMES_TOPIC => scan.frame(FRAMES_TOPIC, &data),
                             COUNTERFACTUAL_FRAMES_TOPIC => scan.frame(COUNTERFACTUAL_FRAMES_TOPIC, &data),
-                            TRANSITIONS_TOPIC => scan.transition(&data),
+                            topic @ (TRANSITIONS_TOPIC | COUNTERFACTUALS_TOPIC) if bad_transition.is_none() => {
+                                transition.clear();
+                                bad_transition = match transition.merge(data.as_slice()) {
+                                    Err(e) => Some(format!(
+                                        "message {} on `{topic}` (in file order, from 1) is not a ctdg.Transition \
+                                         ({e}) ({})",
+                                        c.messages,
+                                        if topic == TRANSITIONS_TOPIC { "§1.2" } else { "§1.4" }
+                                    )),
+                                    Ok(()) => check_origin(topic, &transition).err(),
+                                };
+                                if topic == TRANSITIONS_TOPIC && bad_transition.is_none() {
+                                    scan.transition(&transition);
+                                }
+                            }
                             _ => {}
                         }
                     }
@@ -373,6 +354,9 @@ impl Dataset {
                     channel.topic
                 )));
             }
+        }
+        if let Some(why) = &bad_transition {
+            return Err(Error::Contract(format!("{}: {why}", path.display())));
         }
         // Whatever the states, as python_train's reader refuses it too.
         if let Some(why) = &scan.bad_frame {

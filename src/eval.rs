@@ -25,7 +25,7 @@ use std::{path::Path, time::Instant};
 use serde::Serialize;
 
 use crate::{
-    contract::{Indices, Noise, NoiseKind, TRANSITIONS_TOPIC},
+    contract::{Noise, Seen, NoiseKind, TRANSITIONS_TOPIC},
     dataset::{decode_transition_into, Dataset, Record},
     envs::{self, Rng, VecEnv},
     error::{Error, Result},
@@ -245,7 +245,7 @@ pub fn offline(policy: &mut Policy, dataset: &Dataset, batch: usize, stop: &Stop
     let algo = policy.algo();
     let width = policy.spec().action_width();
     let mut transition = proto::Transition::default();
-    let mut indices = Indices::new(dataset.transitions);
+    let mut seen = Seen::new(dataset.transitions);
     let mut acc = Accumulator::new(width);
     let mut logged = Logged::default();
     let mut flush = |policy: &mut Policy, logged: &mut Logged| -> Result<()> {
@@ -275,7 +275,7 @@ pub fn offline(policy: &mut Policy, dataset: &Dataset, batch: usize, stop: &Stop
             }
             decode_transition_into(&data, &mut transition)?;
             // Its shape is the policy's too: the dataset's spec was checked against it.
-            dataset.spec.check_transition(&transition, &mut indices)?;
+            dataset.spec.check_transition(&transition, &mut seen)?;
             logged.push(&transition, algo);
             if logged.states.len() >= batch * policy.state_len() {
                 flush(policy, &mut logged)?;

@@ -593,8 +593,24 @@ fn a_dataset_breaking_the_contract_beyond_its_shape_is_refused_by_name() {
     };
     let unreadable = "the schema data of channel `/ctdg/transitions` is not a self-contained FileDescriptorSet \
                       defining `ctdg.Transition` (contract §1.2)";
+    // Transitions 0..20, then `data` as one more message on `topic`.
+    let one_more = |path: &Path, topic: &'static str, data: Vec<u8>| {
+        write_laid_out(path, 0..20, |w| {
+            let channel = transitions_channel(w);
+            let on = match topic {
+                "/ctdg/transitions" => channel,
+                _ => w.add_channel(1, topic, "protobuf", &BTreeMap::new()).unwrap(),
+            };
+            let header = mcap::records::MessageHeader { channel_id: on, sequence: 0, log_time: 0, publish_time: 0 };
+            w.write_to_known_channel(&header, &data).unwrap();
+            channel
+        })
+    };
+    let generated = proto::Transition { source_index: 0, ..contract_transition(&ACROBOT, 0, &|i| i as f32) };
+    // A recorded outcome (§1.2, field 14) of the given new frame.
+    let outcome = |next_frame: Vec<f32>| proto::Outcome { discrete_action: 2, next_frame, ..Default::default() };
     type Case<'a> = (&'a str, &'a dyn Fn(&Path), String);
-    let cases: [Case; 9] = [
+    let cases: [Case; 12] = [
         ("no-dt", &|p| write_recorded(p, 0..20, transitions_channel, |r| drop(r.remove("dt"))), "has no `dt` (contract §1.1)".into()),
         (
             "no-env-noise",
@@ -622,6 +638,23 @@ fn a_dataset_breaking_the_contract_beyond_its_shape_is_refused_by_name() {
             "observed transition 3: `origin` is COUNTERFACTUAL, on the channel of observed experience (§1.2)".into(),
         ),
         ("unknown-origin", &|p| write_edited(p, 20, |i, t| t.origin = if i == 4 { 7 } else { 0 }), "observed transition 4: `origin` is 7".into()),
+        // As python_train's reader refuses them (test_dataset.py): a message that does not
+        // decode, or whose `index` comes length-delimited; a counterfactual of the observed origin.
+        (
+            "garbage-transition",
+            &|p| one_more(p, "/ctdg/transitions", b"\xff\xff\xff".to_vec()),
+            "message 1 on `/ctdg/transitions` (in file order, from 1) is not a ctdg.Transition (".into(),
+        ),
+        (
+            "wire-type",
+            &|p| one_more(p, "/ctdg/transitions", b"\x0a\x01\x00".to_vec()),
+            "is not a ctdg.Transition (failed to decode Protobuf message: Transition.index: invalid wire type".into(),
+        ),
+        (
+            "observed-counterfactual",
+            &|p| one_more(p, "/ctdg/counterfactuals", generated.encode_to_vec()),
+            "counterfactual 0: `origin` is OBSERVED, on the channel of generated experience (§1.4)".into(),
+        ),
         ("empty-schema", &|p| schema_data(p, b""), format!("{unreadable}: it is empty")),
         ("garbage-schema", &|p| schema_data(p, b"\xff\xff\xff"), format!("{unreadable}: it does not decode as one")),
         (
@@ -630,13 +663,33 @@ fn a_dataset_breaking_the_contract_beyond_its_shape_is_refused_by_name() {
             format!("{unreadable}: none of its 2 file(s) defines `ctdg.Transition`"),
         ),
     ];
+    // Held to the spec by the pass over the transitions (the spec is the record's, which a file
+    // may hold last), so by the commands that read them, not by `inspect`'s check of the file.
+    let in_the_pass: [Case; 2] = [
+        (
+            "mixed-noise",
+            &|p| write_edited(p, 20, |i, t| t.noise = vec![0.1; if i == 6 { 2 } else { 4 }]),
+            "observed transition 6: `noise` has 2 values, an earlier transition's 4; the noise is known for every \
+             transition or for none (§1.2)"
+                .into(),
+        ),
+        (
+            "outcome-frame",
+            &|p| write_edited(p, 20, |i, t| t.counterfactuals = vec![outcome(vec![0.0; if i == 9 { 5 } else { 6 }])]),
+            "observed transition 9: its recorded counterfactual 0 (§1.2, field 14): `next_frame` has 5 floats, state_dim is 6"
+                .into(),
+        ),
+    ];
     let out = dir.path().join("out.mcap");
-    for (name, write, needle) in cases {
+    for ((name, write, needle), at_open) in cases.into_iter().map(|c| (c, true)).chain(in_the_pass.into_iter().map(|c| (c, false))) {
         let input = dir.path().join(format!("{name}.mcap"));
         write(&input);
         let input = input.to_str().unwrap();
         refused(&["augment", MODEL, input, "-o", out.to_str().unwrap(), "--backend", "tract"], &needle, dir.path());
         refused(&["eval", D3QN, input], &needle, dir.path());
+        if at_open {
+            refused(&["inspect", input], &needle, dir.path());
+        }
     }
 }
 
@@ -2337,6 +2390,8 @@ fn frames_that_break_the_contract_are_refused_before_the_work() {
     for (name, message, needle) in [
         ("webp", webp.encode_to_vec(), "frame `3` on `/ctdg/counterfactual_frames` has `format` `webp`"),
         ("garbage", b"\x0a\x02\xff\xff".to_vec(), "a message on `/ctdg/counterfactual_frames` is not a foxglove.CompressedImage"),
+        // Its PNG as a 64-bit value, which protobuf's Python parser would keep as an unknown field.
+        ("wire-type", [b"\x11".as_slice(), &[0; 8]].concat(), "CompressedImage.data: invalid wire type: SixtyFourBit"),
     ] {
         let numeric = dir.path().join(format!("numeric-{name}.mcap"));
         write_laid_out(&numeric, 0..10, |w| {

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 from google.protobuf import descriptor_pb2
 from google.protobuf.message import DecodeError
+from google.protobuf.unknown_fields import UnknownFieldSet
 from mcap.exceptions import InvalidMagic, UnsupportedCompressionError
 from mcap.records import Attachment, Channel, DataEnd, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
@@ -115,13 +116,53 @@ def new_frame(path, topic: str, message: Message, held) -> tuple[int, framing.Co
     return frame_id, image
 
 
+WIRE_TYPES = {0: "varint", 1: "64-bit", 2: "length-delimited", 3: "start-group", 4: "end-group", 5: "32-bit"}
+
+
+def misread_field(message) -> str | None:
+    """Why `message` holds a field, or holds a message with a field, whose wire type is not its
+    type's. Protobuf's parser keeps such a field among the unknown ones and reads on;
+    ctdg-infer's (prost) refuses the message, and so does this reader, so that both halves
+    accept the same messages."""
+    fields = message.DESCRIPTOR.fields_by_number
+    for unknown in UnknownFieldSet(message):
+        if unknown.field_number in fields:
+            wire = WIRE_TYPES.get(unknown.wire_type, str(unknown.wire_type))
+            return f"`{message.DESCRIPTOR.name}.{fields[unknown.field_number].name}` comes with wire type {wire}"
+    for field, value in message.ListFields():
+        if field.message_type is not None:
+            for inner in value if field.is_repeated else [value]:
+                if why := misread_field(inner):
+                    return why
+    return None
+
+
+def decode_message(cls, data: bytes, where: str, section: str):
+    """`data` as a `cls`, or a ValueError saying why the message `where` is none."""
+    try:
+        message = cls.FromString(data)
+    except DecodeError as e:
+        why = str(e)
+    else:
+        why = misread_field(message)
+        if why is None:
+            return message
+    raise ValueError(f"{where} is not a {cls.DESCRIPTOR.full_name} ({why}) ({section})")
+
+
+def decode_transition(path, topic: str, data: bytes, n: int) -> ctdg_pb2.Transition:
+    """Message `n` (in file order, from 1) on either transition channel, which must decode and
+    have that channel's `origin`, as ctdg-infer's check of a file requires (§1.2, §1.4)."""
+    section = "§1.2" if topic == TRANSITIONS_TOPIC else "§1.4"
+    m = decode_message(ctdg_pb2.Transition, data, f"{path}: message {n} on `{topic}` (in file order, from 1)", section)
+    check_origin(path, topic, m)
+    return m
+
+
 def decode_frame(path, topic: str, data: bytes) -> framing.CompressedImage:
     """A message on either frame channel, which must decode and be a PNG whatever the states,
     as ctdg-infer's check of a file requires (§1.3)."""
-    try:
-        image = framing.CompressedImage.FromString(data)
-    except DecodeError as e:
-        raise ValueError(f"{path}: a message on `{topic}` is not a foxglove.CompressedImage ({e}) (§1.3)") from None
+    image = decode_message(framing.CompressedImage, data, f"{path}: a message on `{topic}`", "§1.3")
     if image.format != "png":
         raise ValueError(f"{path}: frame {image.frame_id!r} on `{topic}` has `format` {image.format!r}; the "
                          f"contract's frames are `png` (§1.3)")
@@ -726,6 +767,11 @@ def read_dataset(path: str | os.PathLike, frames: bool = False) -> Dataset:
                 seen = schemas if isinstance(record, Schema) else channels
                 if summary and record.id in seen:
                     continue
+                if isinstance(record, Schema) and record.id == 0:
+                    raise ValueError(f"{path}: damaged MCAP: a schema record has id 0")
+                if isinstance(record, Channel) and record.schema_id and record.schema_id not in schemas:
+                    raise ValueError(f"{path}: damaged MCAP: channel {record.topic!r} names schema {record.schema_id} "
+                                     f"before any schema record of that id")
                 check_one_definition(path, seen.get(record.id), record)
                 seen[record.id] = record
             if isinstance(record, Metadata) and record.name == METADATA_NAME:
@@ -742,11 +788,13 @@ def read_dataset(path: str | os.PathLike, frames: bool = False) -> Dataset:
                 check_one_channel(path, topics, record)
                 check_schema_data(path, record.topic, schema)
                 topics[record.id] = record.topic
+            elif isinstance(record, Message) and record.channel_id not in channels:
+                raise ValueError(f"{path}: damaged MCAP: message {record.sequence} on channel {record.channel_id} that "
+                                 f"has no channel record before it")
             elif isinstance(record, Message) and record.channel_id in topics:
                 topic = topics[record.channel_id]
                 if topic in messages:
-                    m = ctdg_pb2.Transition.FromString(record.data)
-                    check_origin(path, topic, m)
+                    m = decode_transition(path, topic, record.data, len(messages[topic]) + 1)
                     if frames and unwritten is None:  # §1.3: a frame comes before the first transition naming it
                         named = [*m.state_frames, m.next_frame_id, *(o.next_frame_id for o in m.counterfactuals)]
                         unwritten = next(((m.index, i) for i in named if i not in pngs), None)

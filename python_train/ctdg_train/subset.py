@@ -34,7 +34,7 @@ from mcap.records import Attachment, Channel, Message, Metadata, Schema
 from . import FORMAT_VERSION, ctdg_pb2
 from .cli import arg
 from .dataset import (COUNTERFACTUALS_TOPIC, METADATA_NAME, TRANSITIONS_TOPIC, DatasetWriter, check_metadata,
-                      check_one_channel, mcap_records, new_frame, read_dataset)
+                      check_one_channel, decode_transition, mcap_records, new_frame, read_dataset)
 from .frames import COUNTERFACTUAL_FRAMES_TOPIC, FRAMES_TOPIC
 
 ORACLE = "ground-truth"  # the `generator` and model id of the oracle's transitions
@@ -92,14 +92,14 @@ def read_records(path) -> Source:
                 attachments.append(record)
             elif isinstance(record, Message):
                 if record.channel_id not in channels:
-                    raise ValueError(f"{path}: a message on channel {record.channel_id}, which the file does "
-                                     f"not declare")
+                    raise ValueError(f"{path}: damaged MCAP: message {record.sequence} on channel {record.channel_id} "
+                                     f"that has no channel record before it")
                 topic = channels[record.channel_id].topic
                 if topic in GENERATED_TOPICS:
                     raise ValueError(f"{path} has messages on {topic!r}: generated experience, whose sources a "
                                      f"subset may cut (subset first, then augment)")
                 if topic == TRANSITIONS_TOPIC:
-                    observed.append((record, ctdg_pb2.Transition.FromString(record.data)))
+                    observed.append((record, decode_transition(path, topic, record.data, len(observed) + 1)))
                 elif topic == FRAMES_TOPIC:
                     frame_id, image = new_frame(path, FRAMES_TOPIC, record, frames)
                     frames[frame_id] = (record.log_time, image.data)

@@ -231,6 +231,24 @@ def write_foreign(path, msgs, meta=None, schema=None, before=None, **options):
         w.finish()
 
 
+def write_unchunked(path, msgs, edit, after=False):
+    """`msgs` on the contract's channel, unchunked, and what `edit(writer, schema id, channel id)`
+    writes before them (or `after` them)."""
+    with open(path, "wb") as f:
+        w = Writer(f, use_chunking=False)
+        w.start()
+        w.add_metadata("ctdg.dataset", {"format_version": "1", **META})
+        schema = w.register_schema("ctdg.Transition", "protobuf", schema_data())
+        channel = w.register_channel("/ctdg/transitions", "protobuf", schema)
+        if not after:
+            edit(w, schema, channel)
+        for m in msgs:
+            w.add_message(channel, log_time=m.index, publish_time=m.index, data=m.SerializeToString())
+        if after:
+            edit(w, schema, channel)
+        w.finish()
+
+
 @pytest.mark.parametrize("key, value, message", [
     ("state_kind", "numerical", "`state_kind` = 'numerical' is neither `numeric` nor `image`"),
     ("state_dim", None, r"lacks \['state_dim'\]"),
@@ -365,16 +383,8 @@ def test_refuses_a_schema_or_channel_id_given_to_two_different_records(tmp_path)
     """tests/cli.rs: a_schema_or_channel_id_given_to_two_different_records_is_refused. The mcap
     writer gives each record an id of its own, so the second is written by its record builder."""
     def twice(path, second):
-        with open(path, "wb") as f:
-            w = Writer(f, use_chunking=False)
-            w.start()
-            w.add_metadata("ctdg.dataset", {"format_version": "1", **META})
-            schema = w.register_schema("ctdg.Transition", "protobuf", schema_data())
-            channel = w.register_channel("/ctdg/transitions", "protobuf", schema)
-            second(schema, channel).write(w._Writer__record_builder)
-            for m in transitions(3):
-                w.add_message(channel, log_time=m.index, publish_time=m.index, data=m.SerializeToString())
-            w.finish()
+        write_unchunked(path, transitions(3), lambda w, schema, channel: second(schema, channel).write(
+            w._Writer__record_builder))
 
     twice(tmp_path / "schema.mcap", lambda schema, _: Schema(id=schema, name="ctdg.Transition", encoding="jsonschema",
                                                                data=b"{}"))
@@ -413,6 +423,61 @@ def test_the_summary_s_copies_of_records_already_read_are_skipped_by_both_halves
     assert len(read_dataset(path)) == 3
     run = subprocess.run([ctdg_infer(), "inspect", path], capture_output=True, text=True)
     assert run.returncode == 0 and "observed transitions: 3" in run.stdout, run.stderr
+
+
+def test_both_halves_refuse_a_message_that_is_no_record_of_its_channel_s(tmp_path):
+    """Each file is refused by read_dataset and by `ctdg-infer inspect` for the same reason. A
+    message that does not decode, or whose field comes with a wire type other than its type's
+    (protobuf keeps that field as an unknown one, ctdg-infer's prost refuses it), whether in a
+    transition, in one of its outcomes or in a frame; a counterfactual of the observed origin;
+    a message before its channel (as when only the summary declares the channel), a channel
+    naming a schema not written, a schema of id 0."""
+    good = transitions(3)
+    outcome = ctdg_pb2.Outcome(discrete_action=1, next_frame=[0.0] * 3, reward=0.5).SerializeToString()
+    wrong_outcome = good[2].SerializeToString() + b"\x72" + bytes([len(outcome) + 2]) + outcome + b"\x28\x01"
+    frame = frames.CompressedImage(data=b"png", format="png", frame_id="1").SerializeToString()
+
+    def with_message(data, topic="/ctdg/transitions"):
+        def write(w, schema, channel):
+            if topic == "/ctdg/frames":
+                image = w.register_schema("foxglove.CompressedImage", "protobuf", frames.schema_data())
+                channel = w.register_channel(topic, "protobuf", image)
+            elif topic != "/ctdg/transitions":
+                channel = w.register_channel(topic, "protobuf", schema)
+            w.add_message(channel, log_time=9, publish_time=9, data=data)
+        return write
+
+    def late_channel(w, schema, channel):
+        w.add_message(channel + 1, log_time=9, publish_time=9, data=good[0].SerializeToString())
+        w.register_channel("/ctdg/counterfactuals", "protobuf", schema)
+
+    generated = ctdg_pb2.Transition(index=0, state=good[0].state, next_frame=good[0].next_frame, source_index=0)
+    cases = [
+        ("garbage", with_message(b"\xff\xff\xff"),
+         ["message 4 on `/ctdg/transitions` (in file order, from 1) is not a ctdg.Transition (", "(§1.2)"]),
+        ("wire-type", with_message(b"\x0a\x01\x00" + good[2].SerializeToString()),
+         ["message 4 on `/ctdg/transitions` (in file order, from 1) is not a ctdg.Transition (", "Transition.index"]),
+        ("outcome-wire-type", with_message(wrong_outcome), ["is not a ctdg.Transition (", "Outcome.reward"]),
+        ("frame-wire-type", with_message(frame + b"\x11" + bytes(8), "/ctdg/frames"),
+         ["a message on `/ctdg/frames` is not a foxglove.CompressedImage (", "CompressedImage.data", "(§1.3)"]),
+        ("observed-counterfactual", with_message(generated.SerializeToString(), "/ctdg/counterfactuals"),
+         ["counterfactual 0: `origin` is OBSERVED, on the channel of generated experience (§1.4)"]),
+        ("late-channel", late_channel, ["damaged MCAP: message 0 on channel 2 that has no channel record before it"]),
+        ("no-schema", lambda w, *_: w.register_channel("/other", "json", 7),
+         ["damaged MCAP: channel", "names schema 7 before any schema record of that id"]),
+        ("schema-0", lambda w, *_: Schema(id=0, name="other", encoding="json", data=b"{}").write(
+            w._Writer__record_builder), ["damaged MCAP: a schema record has id 0"]),
+    ]
+    for name, after, needles in cases:
+        path = tmp_path / f"{name}.mcap"
+        write_unchunked(path, good, after, after=True)
+        with pytest.raises(ValueError) as refused:
+            read_dataset(path)
+        run = subprocess.run([ctdg_infer(), "inspect", path], capture_output=True, text=True)
+        assert run.returncode == 1, f"{name}: {run.stdout}"
+        for needle in needles:
+            assert needle in str(refused.value), f"{name}: {refused.value}"
+            assert needle in run.stderr, f"{name}: {run.stderr}"
 
 
 def test_refuses_an_image_shape_that_is_not_a_png_s(tmp_path):
