@@ -387,10 +387,10 @@ impl Spec {
 
     /// Refuses an observed transition (§1.2) that does not have this dataset's shape, as
     /// python_train's reader refuses it: an `index` new to `seen`, its `origin` OBSERVED, its
-    /// state's floats (or frame ids), finite, a finite reward, its action one of the space's
-    /// (discrete) or as many finite values as the box has (a logged box action outside its
-    /// bounds is data, not a damaged file), finite noise of the count `seen` has met, and each
-    /// recorded outcome's action, frame and reward of the same shape.
+    /// state's floats (and no frame ids) or its frame ids, finite, a finite reward, its action
+    /// one of the space's (discrete) or as many finite values as the box has (a logged box
+    /// action outside its bounds is data, not a damaged file), finite noise of the count `seen`
+    /// has met, and each recorded outcome's action, frame and reward of the same shape.
     pub fn check_transition(&self, t: &Transition, seen: &mut Seen) -> Result<()> {
         let bad = |why: String| Error::Data(format!("observed transition {}: {why}", t.index));
         // Counterfactuals name their source by it, and their draws are keyed by it.
@@ -417,6 +417,9 @@ impl Spec {
                         self.stack_len,
                         self.stack_len * d
                     )));
+                }
+                if !t.state_frames.is_empty() {
+                    return Err(bad(format!("`state_frames` names {} frames; a numeric state has none", t.state_frames.len())));
                 }
             }
         }

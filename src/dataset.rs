@@ -115,8 +115,8 @@ pub struct FrameReach {
     pub reach: u64,
     /// The observed transition (index) and the frame of that reach.
     pub furthest: Option<(u64, u64)>,
-    /// The first observed transition (index) naming a frame not written before it, and that
-    /// frame: the file breaks §1.3.
+    /// The first observed transition (index) naming a frame not written before it (in its
+    /// stack, as its next frame or as a recorded outcome's), and that frame: the file breaks §1.3.
     pub unwritten: Option<(u64, u64)>,
     /// The first frame id written a second time: the file breaks §1.3, whose ids name one frame.
     pub duplicate: Option<u64>,
@@ -171,7 +171,9 @@ impl ReachScan {
         self.reach.frames += u64::from(observed);
     }
 
-    /// An observed transition: where the frames it names were written.
+    /// An observed transition: where the frames it names were written. Its stack and next
+    /// frame set the reach; its recorded outcomes' frames (read by python_train's trainers,
+    /// not by `augment`) must only have been written before it.
     fn transition(&mut self, t: &proto::Transition) {
         for &id in t.state_frames.iter().chain(std::iter::once(&t.next_frame_id)) {
             match self.place.get(&id) {
@@ -183,6 +185,10 @@ impl ReachScan {
                 None if self.reach.unwritten.is_none() => self.reach.unwritten = Some((t.index, id)),
                 None => {}
             }
+        }
+        if self.reach.unwritten.is_none() {
+            let unwritten = t.counterfactuals.iter().find(|o| !self.place.contains_key(&o.next_frame_id));
+            self.reach.unwritten = unwritten.map(|o| (t.index, o.next_frame_id));
         }
     }
 }

@@ -665,7 +665,12 @@ fn a_dataset_breaking_the_contract_beyond_its_shape_is_refused_by_name() {
     ];
     // Held to the spec by the pass over the transitions (the spec is the record's, which a file
     // may hold last), so by the commands that read them, not by `inspect`'s check of the file.
-    let in_the_pass: [Case; 2] = [
+    let in_the_pass: [Case; 3] = [
+        (
+            "frame-ids",
+            &|p| write_edited(p, 20, |i, t| t.state_frames = if i == 4 { vec![1, 2] } else { vec![] }),
+            "observed transition 4: `state_frames` names 2 frames; a numeric state has none".into(),
+        ),
         (
             "mixed-noise",
             &|p| write_edited(p, 20, |i, t| t.noise = vec![0.1; if i == 6 { 2 } else { 4 }]),
@@ -2220,7 +2225,9 @@ fn write_image_dataset(path: &Path, n: u64, layout: FrameLayout, frame: impl Fn(
         (_, None) => {}
     }
     for i in 0..n {
-        if let (FrameLayout::Interleaved | FrameLayout::Repeated(_) | FrameLayout::Formatted(..), Some(c)) = (layout, frames) {
+        if let (FrameLayout::Interleaved | FrameLayout::Repeated(_) | FrameLayout::Formatted(..) | FrameLayout::OutcomeAhead(_), Some(c)) =
+            (layout, frames)
+        {
             write_frame(&mut w, c, i + 1);
         }
         let t = proto::Transition {
@@ -2230,6 +2237,12 @@ fn write_image_dataset(path: &Path, n: u64, layout: FrameLayout, frame: impl Fn(
             next_frame_id: i + 1,
             discrete_action: (i % 3) as u32,
             reward: -1.0,
+            counterfactuals: match layout {
+                FrameLayout::OutcomeAhead(k) if k == i => {
+                    vec![proto::Outcome { discrete_action: ((i + 1) % 3) as u32, next_frame_id: i + 2, ..Default::default() }]
+                }
+                _ => vec![],
+            },
             ..Default::default()
         };
         let header = mcap::records::MessageHeader { channel_id: transitions, sequence: i as u32, log_time: i + 1, publish_time: i + 1 };
@@ -2259,6 +2272,8 @@ enum FrameLayout {
     Repeated(u64),
     /// Interleaved, this frame's `format` this one.
     Formatted(u64, &'static str),
+    /// Interleaved, and this transition records an outcome whose frame comes after it.
+    OutcomeAhead(u64),
 }
 
 #[test]
@@ -2361,13 +2376,16 @@ fn the_frame_cache_holds_by_default_what_the_transitions_reach_and_a_smaller_one
 
 #[test]
 fn frames_that_break_the_contract_are_refused_before_the_work() {
-    // A frame on a channel declared after the transitions naming it, and a frame id written
-    // twice: both seen by the check of the file, and refused before any output.
+    // A frame on a channel declared after the transitions naming it, a frame id written twice,
+    // an outcome's frame after its transition: seen by the check of the file, and refused
+    // before any output.
     let dir = tempfile::tempdir().unwrap();
     let output = dir.path().join("out.mcap");
     for (layout, needle, shown) in [
         (FrameLayout::ChannelLast, "observed transition 0 names frame 0, which is not written before it", "transition 0 names frame 0, not written before it"),
         (FrameLayout::Repeated(4), "frame 4 is written twice (a frame id names one frame, contract §1.3)", "frame 4 is written twice"),
+        // A recorded outcome's frame, which augment does not read but python_train's trainers do.
+        (FrameLayout::OutcomeAhead(3), "observed transition 3 names frame 5, which is not written before it", "transition 3 names frame 5, not written before it"),
     ] {
         let input = dir.path().join("bad.mcap");
         write_image_dataset(&input, 12, layout, |_, png| Some(png));
