@@ -274,8 +274,7 @@ impl Dataset {
                             FRAMES_TOPIC => scan.frame(FRAMES_TOPIC, &data),
                             COUNTERFACTUAL_FRAMES_TOPIC => scan.frame(COUNTERFACTUAL_FRAMES_TOPIC, &data),
                             topic @ (TRANSITIONS_TOPIC | COUNTERFACTUALS_TOPIC) if bad_transition.is_none() => {
-                                transition.clear();
-                                bad_transition = match transition.merge(data.as_slice()) {
+                                bad_transition = match merge_transition(&data, &mut transition) {
                                     Err(e) => Some(format!(
                                         "message {} on `{topic}` (in file order, from 1) is not a ctdg.Transition \
                                          ({e}) ({})",
@@ -542,12 +541,73 @@ pub fn decode_transition(data: &[u8]) -> Result<proto::Transition> {
     Ok(transition)
 }
 
-/// Decodes one `ctdg.Transition` message into `transition`, reusing its buffers.
+/// Decodes one `ctdg.Transition` message into `transition`, reusing its buffers, those of its
+/// recorded outcomes too.
 pub fn decode_transition_into(data: &[u8], transition: &mut proto::Transition) -> Result<()> {
-    transition.clear();
-    transition
-        .merge(data)
+    merge_transition(data, transition)
         .map_err(|e| Error::Data(format!("a `{TRANSITIONS_TOPIC}` message is not a ctdg.Transition: {e}")))
+}
+
+/// Decodes `data` into `transition` as prost's derived decoder does, but into the outcomes
+/// the previous message left (cleared first), so that a pass over a file allocates for its
+/// first transitions only.
+fn merge_transition(data: &[u8], transition: &mut proto::Transition) -> std::result::Result<(), prost::DecodeError> {
+    let outcomes = std::mem::take(&mut transition.counterfactuals);
+    transition.clear();
+    transition.counterfactuals = outcomes;
+    let mut reusing = Reusing { transition, outcomes: 0 };
+    let decoded = reusing.merge(data);
+    let outcomes = reusing.outcomes;
+    transition.counterfactuals.truncate(outcomes);
+    decoded
+}
+
+/// A transition being decoded by [`merge_transition`].
+#[derive(Debug)]
+struct Reusing<'a> {
+    transition: &'a mut proto::Transition,
+    /// Outcomes decoded so far; those after them are the previous message's.
+    outcomes: usize,
+}
+
+impl prost::Message for Reusing<'_> {
+    fn merge_field(
+        &mut self,
+        tag: u32,
+        wire_type: prost::encoding::WireType,
+        buf: &mut impl prost::bytes::Buf,
+        ctx: prost::encoding::DecodeContext,
+    ) -> std::result::Result<(), prost::DecodeError> {
+        // Field 14, `counterfactuals`, read as the derived `merge_repeated` reads it.
+        if tag != 14 {
+            return self.transition.merge_field(tag, wire_type, buf, ctx);
+        }
+        let outcomes = &mut self.transition.counterfactuals;
+        if self.outcomes == outcomes.len() {
+            outcomes.push(proto::Outcome::default());
+        }
+        let outcome = &mut outcomes[self.outcomes];
+        outcome.clear();
+        self.outcomes += 1;
+        prost::encoding::message::merge(wire_type, outcome, buf, ctx).map_err(|mut e| {
+            e.push("Transition", "counterfactuals");
+            e
+        })
+    }
+
+    // Only decoded: encoding is the transition's own.
+    fn encode_raw(&self, buf: &mut impl prost::bytes::BufMut) {
+        self.transition.encode_raw(buf);
+    }
+
+    fn encoded_len(&self) -> usize {
+        self.transition.encoded_len()
+    }
+
+    fn clear(&mut self) {
+        self.transition.clear();
+        self.outcomes = 0;
+    }
 }
 
 /// A data-section record, owned. Summary and index records are not yielded: a rewritten file
@@ -1415,6 +1475,28 @@ pub fn encode_into(message: &impl prost::Message, buffer: &mut Vec<u8>) {
 mod tests {
     use super::*;
     use std::io::{Seek, SeekFrom, Write};
+
+    #[test]
+    fn a_reused_transition_decodes_as_a_new_one() {
+        let outcome = |k: u32| proto::Outcome { discrete_action: k, next_frame: vec![k as f32; 1 + k as usize], reward: 0.5, ..Default::default() };
+        let messages = [
+            proto::Transition { index: 1, state: vec![1.0; 4], noise: vec![0.1], counterfactuals: vec![outcome(2), outcome(1)], ..Default::default() },
+            proto::Transition { index: 2, generator: "x".into(), counterfactuals: vec![outcome(3)], ..Default::default() },
+            proto::Transition { index: 3, counterfactuals: vec![outcome(0), outcome(4), outcome(1)], ..Default::default() },
+            proto::Transition { index: 4, ..Default::default() },
+        ];
+        let mut reused = proto::Transition::default();
+        for message in &messages {
+            decode_transition_into(&message.encode_to_vec(), &mut reused).unwrap();
+            assert_eq!(&reused, message);
+        }
+        // A damaged outcome is named as the derived decoder names it.
+        let mut bad = messages[0].encode_to_vec();
+        bad.extend([0x72, 0x02, 0x28, 0x01]); // an outcome whose `reward` comes as a varint
+        let fresh = proto::Transition::decode(bad.as_slice()).unwrap_err().to_string();
+        assert_eq!(merge_transition(&bad, &mut reused).unwrap_err().to_string(), fresh);
+        assert!(fresh.contains("Outcome.reward: Transition.counterfactuals: invalid wire type"), "{fresh}");
+    }
 
     #[test]
     fn schema_data_defines_its_message_and_holds_what_it_imports() {
