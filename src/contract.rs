@@ -29,8 +29,6 @@ use crate::{
     error::{Error, Result},
     proto::{Origin, Transition},
 };
-#[cfg(test)]
-use crate::proto::Outcome;
 
 /// What a pass over a dataset's observed transitions has met: their `index`es and how many
 /// values of `noise` they record.
@@ -167,6 +165,7 @@ pub enum NoiseKind {
 /// assert_eq!(noise, Noise::Normal { kind: NoiseKind::Observation, mean: 0.01, std: 1.0 });
 /// assert_eq!(noise.to_string(), "observation:normal:0.01:1");
 /// assert!("observation:normal:0:-1".parse::<Noise>().is_err()); // a negative std
+/// assert!("process:normal:0:1e39".parse::<Noise>().is_err()); // infinite as a 32-bit float
 /// let other: Noise = "process:laplace:0:0.5".parse().unwrap();
 /// assert_eq!(other.to_string(), "process:laplace:0:0.5");
 /// ```
@@ -395,6 +394,8 @@ impl Spec {
         let bad = |why: String| Error::Data(format!("observed transition {}: {why}", t.index));
         // Counterfactuals name their source by it, and their draws are keyed by it.
         seen.meet(t.index).map_err(bad)?;
+        // Opening a `Dataset` checks origins too; this holds them for a caller reading
+        // records itself (a controller's own loop over `Records`).
         check_origin(TRANSITIONS_TOPIC, t).map_err(Error::Data)?;
         match self.state {
             StateShape::Image { .. } => {
@@ -526,6 +527,7 @@ pub fn check_origin(topic: &str, t: &Transition) -> std::result::Result<(), Stri
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::proto::Outcome;
 
     #[test]
     fn indices_are_met_once_each_below_the_count_in_any_order() {
@@ -603,7 +605,10 @@ mod tests {
             "box:6:-1:1".parse(),
             Ok(ActionSpace::Box { dim: 6, low: -1.0, high: 1.0 })
         );
-        for bad in ["discrete:0", "discrete:x", "box:6:1:-1", "box:0:-1:1", "box:6:-1", "cont"] {
+        // Bounds are 32-bit floats (-1e39 is -inf, 1e-50 is 0), N a 32-bit count: python_train
+        // reads them so too.
+        for bad in ["discrete:0", "discrete:x", "box:6:1:-1", "box:0:-1:1", "box:6:-1", "cont", "box:3:-1e39:1",
+            "box:3:0:1e-50", "discrete:4294967296"] {
             assert!(bad.parse::<ActionSpace>().is_err(), "{bad} accepted");
         }
     }

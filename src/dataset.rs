@@ -549,17 +549,17 @@ pub fn decode_transition_into(data: &[u8], transition: &mut proto::Transition) -
 }
 
 /// Decodes `data` into `transition` as prost's derived decoder does, but into the outcomes
-/// the previous message left (cleared first), so that a pass over a file allocates for its
-/// first transitions only.
+/// the previous message left (each cleared first): a pass over a file allocates an outcome only
+/// where a message has more than the one before it (spares are dropped, not kept).
 fn merge_transition(data: &[u8], transition: &mut proto::Transition) -> std::result::Result<(), prost::DecodeError> {
     let outcomes = std::mem::take(&mut transition.counterfactuals);
     transition.clear();
     transition.counterfactuals = outcomes;
-    let mut reusing = Reusing { transition, outcomes: 0 };
-    let decoded = reusing.merge(data);
-    let outcomes = reusing.outcomes;
-    transition.counterfactuals.truncate(outcomes);
-    decoded
+    let mut reusing = Reusing { transition, decoded: 0 };
+    let merged = reusing.merge(data);
+    let decoded = reusing.decoded;
+    transition.counterfactuals.truncate(decoded);
+    merged
 }
 
 /// A transition being decoded by [`merge_transition`].
@@ -567,7 +567,7 @@ fn merge_transition(data: &[u8], transition: &mut proto::Transition) -> std::res
 struct Reusing<'a> {
     transition: &'a mut proto::Transition,
     /// Outcomes decoded so far; those after them are the previous message's.
-    outcomes: usize,
+    decoded: usize,
 }
 
 impl prost::Message for Reusing<'_> {
@@ -583,30 +583,30 @@ impl prost::Message for Reusing<'_> {
             return self.transition.merge_field(tag, wire_type, buf, ctx);
         }
         let outcomes = &mut self.transition.counterfactuals;
-        if self.outcomes == outcomes.len() {
+        if self.decoded == outcomes.len() {
             outcomes.push(proto::Outcome::default());
         }
-        let outcome = &mut outcomes[self.outcomes];
+        let outcome = &mut outcomes[self.decoded];
         outcome.clear();
-        self.outcomes += 1;
+        self.decoded += 1;
         prost::encoding::message::merge(wire_type, outcome, buf, ctx).map_err(|mut e| {
             e.push("Transition", "counterfactuals");
             e
         })
     }
 
-    // Only decoded: encoding is the transition's own.
-    fn encode_raw(&self, buf: &mut impl prost::bytes::BufMut) {
-        self.transition.encode_raw(buf);
+    // A decoder only (prost's trait has both halves): transitions are encoded as themselves.
+    fn encode_raw(&self, _: &mut impl prost::bytes::BufMut) {
+        unreachable!("Reusing only decodes")
     }
 
     fn encoded_len(&self) -> usize {
-        self.transition.encoded_len()
+        unreachable!("Reusing only decodes")
     }
 
     fn clear(&mut self) {
         self.transition.clear();
-        self.outcomes = 0;
+        self.decoded = 0;
     }
 }
 
@@ -978,7 +978,7 @@ impl Records {
                 records::Record::Message { header, data } => {
                     if !self.channels.contains(&header.channel_id) {
                         return Some(Err(self.damaged(format!(
-                            "damaged MCAP: message {} on channel {} that has no channel record before it",
+                            "damaged MCAP: a message (sequence {}) on channel {} that has no channel record before it",
                             header.sequence, header.channel_id
                         ))));
                     }

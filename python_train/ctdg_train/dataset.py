@@ -99,12 +99,22 @@ def _trim(text: str) -> str:
     return text.strip(_WHITESPACE)
 
 
-def _count(text: str) -> int | None:
-    return int(text) if _COUNT.fullmatch(text) else None
+def _count(text: str, below: int = 2 ** 64) -> int | None:
+    """A count of the contract's text: ASCII digits alone, below `below`, as ctdg-infer reads
+    them (64-bit counts and frame ids, a 32-bit number of discrete actions)."""
+    n = int(text) if _COUNT.fullmatch(text) else None
+    return n if n is not None and n < below else None
 
 
-def _real(text: str) -> float | None:
-    return float(text) if _REAL.fullmatch(text) else None
+def _real(text: str, single: bool = False) -> float | None:
+    """A number of the contract's text as ctdg-infer reads it: a 64-bit float, or with `single`
+    the 32-bit one that box bounds and noise are (where 1e39 is infinite and 1e-50 is 0)."""
+    if not _REAL.fullmatch(text):
+        return None
+    if not single:
+        return float(text)
+    with np.errstate(over="ignore"):
+        return float(np.float32(float(text)))
 
 
 def new_frame(path, topic: str, message: Message, held) -> tuple[int, framing.CompressedImage]:
@@ -129,12 +139,25 @@ def misread_field(message) -> str | None:
         if unknown.field_number in fields:
             wire = WIRE_TYPES.get(unknown.wire_type, str(unknown.wire_type))
             return f"`{message.DESCRIPTOR.name}.{fields[unknown.field_number].name}` comes with wire type {wire}"
-    for field, value in message.ListFields():
-        if field.message_type is not None:
-            for inner in value if field.is_repeated else [value]:
+    for name, repeated in message_fields(message.DESCRIPTOR):
+        if repeated or message.HasField(name):
+            for inner in getattr(message, name) if repeated else [getattr(message, name)]:
                 if why := misread_field(inner):
                     return why
     return None
+
+
+_MESSAGE_FIELDS: dict[str, list[tuple[str, bool]]] = {}
+
+
+def message_fields(descriptor) -> list[tuple[str, bool]]:
+    """The fields of `descriptor`'s type that hold messages, as (name, repeated): looked up once
+    per type, since a pass over a file asks for every transition (`ListFields` would build
+    each of its arrays)."""
+    if (fields := _MESSAGE_FIELDS.get(descriptor.full_name)) is None:
+        fields = _MESSAGE_FIELDS[descriptor.full_name] = [
+            (f.name, f.is_repeated) for f in descriptor.fields if f.message_type is not None]
+    return fields
 
 
 def decode_message(cls, data: bytes, where: str, section: str):
@@ -308,7 +331,7 @@ def parse_noise(spec: str) -> tuple[str, str, float, float] | None:
         return None
     parts = spec.split(":")
     if len(parts) == 4 and parts[0] in ("observation", "process") and parts[1]:
-        mean, std = _real(parts[2]), _real(parts[3])
+        mean, std = _real(parts[2], single=True), _real(parts[3], single=True)
         if mean is not None and std is not None and math.isfinite(mean) and math.isfinite(std) and std >= 0:
             return parts[0], parts[1], mean, std
     raise ValueError(f"noise {spec!r} is neither `none` nor `observation|process:LAW:MEAN:STD` (MEAN and STD "
@@ -325,10 +348,10 @@ def schema_data() -> bytes:
 def parse_action_space(spec: str) -> tuple[str, int]:
     """`discrete:3` -> ("discrete", 3); `box:6:-1:1` -> ("box", 6). The width of one action vector."""
     parts = _trim(spec).split(":")
-    if parts[0] == "discrete" and len(parts) == 2 and (n := _count(parts[1])):
+    if parts[0] == "discrete" and len(parts) == 2 and (n := _count(parts[1], 2 ** 32)):
         return "discrete", n
     if parts[0] == "box" and len(parts) == 4:
-        dim, low, high = _count(parts[1]), _real(parts[2]), _real(parts[3])
+        dim, low, high = _count(parts[1]), _real(parts[2], single=True), _real(parts[3], single=True)
         if dim and low is not None and high is not None and math.isfinite(low) and math.isfinite(high) and low < high:
             return "box", dim
     raise ValueError(f"action_space {spec!r} is neither `discrete:N` nor `box:DIM:LOW:HIGH` (N, DIM > 0, LOW < HIGH, "
@@ -789,8 +812,8 @@ def read_dataset(path: str | os.PathLike, frames: bool = False) -> Dataset:
                 check_schema_data(path, record.topic, schema)
                 topics[record.id] = record.topic
             elif isinstance(record, Message) and record.channel_id not in channels:
-                raise ValueError(f"{path}: damaged MCAP: message {record.sequence} on channel {record.channel_id} that "
-                                 f"has no channel record before it")
+                raise ValueError(f"{path}: damaged MCAP: a message (sequence {record.sequence}) on channel "
+                                 f"{record.channel_id} that has no channel record before it")
             elif isinstance(record, Message) and record.channel_id in topics:
                 topic = topics[record.channel_id]
                 if topic in messages:

@@ -92,8 +92,8 @@ def read_records(path) -> Source:
                 attachments.append(record)
             elif isinstance(record, Message):
                 if record.channel_id not in channels:
-                    raise ValueError(f"{path}: damaged MCAP: message {record.sequence} on channel {record.channel_id} "
-                                     f"that has no channel record before it")
+                    raise ValueError(f"{path}: damaged MCAP: a message (sequence {record.sequence}) on channel "
+                                     f"{record.channel_id} that has no channel record before it")
                 topic = channels[record.channel_id].topic
                 if topic in GENERATED_TOPICS:
                     raise ValueError(f"{path} has messages on {topic!r}: generated experience, whose sources a "

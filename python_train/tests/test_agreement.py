@@ -4,7 +4,8 @@ A seeded campaign writes small Acrobot datasets with the plain mcap writer, each
 edits drawn from what the contract rules on: the `ctdg.dataset` record, a transition's fields,
 its recorded outcomes, the frames and where they are written. python_train's reader and
 ctdg-infer then read each one: `eval` with the shipped CQL policy for numeric states, `augment`
-with the image S-CTDG for image states (the commands that hold every transition to the record).
+with the image S-CTDG for image states (both hold each observed transition, its recorded outcomes
+and its frames to the record; the campaign writes no generated experience).
 Both must accept it, or both refuse it.
 
 The binary comes from $CTDG_INFER (scripts/test.sh sets it) or the default cargo target.
@@ -32,7 +33,9 @@ RECORD = {"format_version": "1", "env": "Acrobot-v1", "stack_len": "2", "action_
 NUMERIC = {**RECORD, "state_kind": "numeric", "state_dim": "6", "noise": "process:normal:0:0.01"}
 IMAGE = {**RECORD, "state_kind": "image", "image_shape": "3,64,64", "noise": "none"}
 VALUES = ["", "0", "-1", "2", "6", "nan", "inf", "0.2", " 0.2", "+6", "06", "6.0", "\t6", "discrete:3", "discrete:4",
-          "box:3:-1:1", "none", "observation:normal:0:1", "process:uniform:0:1", "numeric", "image", "3,8,8", "x"]
+          "box:3:-1:1", "none", "observation:normal:0:1", "process:uniform:0:1", "numeric", "image", "3,8,8", "x",
+          # Out of range as ctdg-infer reads them: a 32-bit float's bound and noise, 32 bits of actions.
+          "box:3:-1e39:1", "box:3:0:1e-50", "process:normal:0:1e39", "discrete:4294967296"]
 NON_FINITE = [math.nan, math.inf, -math.inf]
 
 
@@ -145,7 +148,7 @@ def image_case(path, rng, n):
     for t in ts[::2]:
         t.counterfactuals.add(discrete_action=(t.discrete_action + 1) % 3, next_frame_id=t.next_frame_id, reward=-1.0)
     order = rng.choice(["frames first", "interleaved"])
-    for edit in [n % 14] + ([rng.randrange(14)] if rng.random() < 1 / 3 else []):
+    for edit in [n % 15] + ([rng.randrange(15)] if rng.random() < 1 / 3 else []):
         t, shot = rng.choice(ts), rng.choice(shots)
         if edit == 0:
             shot[1] = png(rng.choice(["narrow", "grey", "rgba", "palette", "16-bit", "cut", "garbage"]), rng)
@@ -173,6 +176,8 @@ def image_case(path, rng, n):
             t.reward = math.nan
         elif edit == 12:
             order = "transitions first"
+        elif edit == 13:  # a frame no transition names, written last (ids are 64-bit)
+            shots.append([k + 99, png("rgb", rng), "png", rng.choice([str(k + 99), str(2 ** 63), str(2 ** 64)])])
     frame_messages = [(FRAMES_TOPIC, 0, frames.CompressedImage(data=data, format=kind, frame_id=name).SerializeToString())
                       for _, data, kind, name in shots]
     messages = [(TRANSITIONS_TOPIC, (t.index + 1) * 200_000_000, t.SerializeToString()) for t in ts]

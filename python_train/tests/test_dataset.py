@@ -257,6 +257,11 @@ def write_unchunked(path, msgs, edit, after=False):
     ("action_space", "discrete:0", "action_space 'discrete:0' is neither"),
     ("action_space", "box:2:1:-1", "LOW < HIGH"),
     ("action_space", "box:6:-inf:inf", "both finite"),
+    # Bounds and noise are 32-bit floats to ctdg-infer, N a 32-bit count: -1e39 is -inf, 1e-50 is 0.
+    ("action_space", "box:3:-1e39:1", "both finite"),
+    ("action_space", "box:3:0:1e-50", "LOW < HIGH"),
+    ("action_space", "discrete:4294967296", "is neither"),
+    ("noise", "process:normal:0:1e39", "is neither `none` nor"),
     # The numbers as ctdg-infer reads them: ASCII digits for counts, no spaces or underscores.
     ("stack_len", "\u0662", "is not a positive integer"),
     ("stack_len", "+2", "is not a positive integer"),
@@ -462,7 +467,7 @@ def test_both_halves_refuse_a_message_that_is_no_record_of_its_channel_s(tmp_pat
          ["a message on `/ctdg/frames` is not a foxglove.CompressedImage (", "CompressedImage.data", "(§1.3)"]),
         ("observed-counterfactual", with_message(generated.SerializeToString(), "/ctdg/counterfactuals"),
          ["counterfactual 0: `origin` is OBSERVED, on the channel of generated experience (§1.4)"]),
-        ("late-channel", late_channel, ["damaged MCAP: message 0 on channel 2 that has no channel record before it"]),
+        ("late-channel", late_channel, ["damaged MCAP: a message (sequence 0) on channel 2 that has no channel record before it"]),
         ("no-schema", lambda w, *_: w.register_channel("/other", "json", 7),
          ["damaged MCAP: channel", "names schema 7 before any schema record of that id"]),
         ("schema-0", lambda w, *_: Schema(id=0, name="other", encoding="json", data=b"{}").write(
