@@ -30,8 +30,8 @@ use crate::{
     proto::{Origin, Transition},
 };
 
-/// What a pass over a dataset's observed transitions has met: their `index`es and how many
-/// values of `noise` they record.
+/// What a pass over a dataset's observed transitions (or its counterfactuals, §1.4) has met:
+/// their `index`es and how many values of `noise` they record.
 ///
 /// §1.2 has the indices count the transitions from 0, densely; its "in time order" is read as
 /// MCAP's, by `log_time`, which a writer may lay out in any order in the file (§1: "any
@@ -46,25 +46,31 @@ pub struct Seen {
     met: Vec<u64>,
     count: u64,
     noise: Option<usize>,
+    /// What the indices count (plural, singular), and the section saying so.
+    counted: (&'static str, &'static str, &'static str),
 }
 
 impl Seen {
     /// For a dataset of `count` observed transitions (counted in the file, not declared).
     pub fn new(count: u64) -> Seen {
-        Seen { met: vec![0; count.div_ceil(64) as usize], count, noise: None }
+        let counted = ("observed transitions", "transition", "§1.2");
+        Seen { met: vec![0; count.div_ceil(64) as usize], count, noise: None, counted }
+    }
+
+    /// For a dataset of `count` counterfactuals (§1.4: "`index` counts counterfactuals densely from 0").
+    pub fn generated(count: u64) -> Seen {
+        Seen { counted: ("counterfactuals", "counterfactual", "§1.4"), ..Seen::new(count) }
     }
 
     /// Marks `index` met; says why it cannot be one of the dataset's where it is not.
     fn meet(&mut self, index: u64) -> std::result::Result<(), String> {
+        let (what, one, section) = self.counted;
         if index >= self.count {
-            return Err(format!(
-                "the file has {} observed transitions; `index` counts them from 0, densely (§1.2)",
-                self.count
-            ));
+            return Err(format!("the file has {} {what}; `index` counts them from 0, densely ({section})", self.count));
         }
         let (word, bit) = ((index / 64) as usize, 1u64 << (index % 64));
         if self.met[word] & bit != 0 {
-            return Err("a second transition has this index; `index` counts the observed transitions from 0, densely, each once (§1.2)".into());
+            return Err(format!("a second {one} has this index; `index` counts the {what} from 0, densely, each once ({section})"));
         }
         self.met[word] |= bit;
         Ok(())
@@ -397,38 +403,10 @@ impl Spec {
         // Opening a `Dataset` checks origins too; this holds them for a caller reading
         // records itself (a controller's own loop over `Records`).
         check_origin(TRANSITIONS_TOPIC, t).map_err(Error::Data)?;
-        match self.state {
-            StateShape::Image { .. } => {
-                if !t.state.is_empty() || !t.next_frame.is_empty() || t.state_frames.len() != self.stack_len {
-                    return Err(bad(format!(
-                        "an image state names stack_len {} frames in `state_frames` and has no numeric `state` or \
-                         `next_frame`; it has {} frame ids and {} and {} floats",
-                        self.stack_len,
-                        t.state_frames.len(),
-                        t.state.len(),
-                        t.next_frame.len()
-                    )));
-                }
-            }
-            StateShape::Numeric { dim: d } => {
-                if t.state.len() != self.stack_len * d {
-                    return Err(bad(format!(
-                        "`state` has {} floats, the dataset declares stack_len {} x state_dim {d} = {}",
-                        t.state.len(),
-                        self.stack_len,
-                        self.stack_len * d
-                    )));
-                }
-                if !t.state_frames.is_empty() {
-                    return Err(bad(format!("`state_frames` names {} frames; a numeric state has none", t.state_frames.len())));
-                }
-            }
-        }
+        self.check_state(t).map_err(bad)?;
         seen.meet_noise(t.noise.len()).map_err(bad)?;
-        for (field, values) in [("state", &t.state), ("noise", &t.noise)] {
-            if let Some(v) = values.iter().find(|v| !v.is_finite()) {
-                return Err(bad(format!("`{field}` holds the non-finite value {v}")));
-            }
+        if let Some(v) = t.noise.iter().find(|v| !v.is_finite()) {
+            return Err(bad(format!("`noise` holds the non-finite value {v}")));
         }
         self.check_outcome(&t.next_frame, t.reward, t.discrete_action, &t.action).map_err(bad)?;
         for (k, o) in t.counterfactuals.iter().enumerate() {
@@ -436,6 +414,61 @@ impl Spec {
                 .map_err(|why| bad(format!("its recorded counterfactual {k} (§1.2, field 14): {why}")))?;
         }
         Ok(())
+    }
+
+    /// Refuses a counterfactual (§1.4) that python_train's reader refuses: an `index` new to
+    /// `seen` (made by [`Seen::generated`]), its `origin` COUNTERFACTUAL, a `source_index`
+    /// below the file's count of `observed` transitions, and a state, action, new frame and
+    /// reward of the shape [`Spec::check_transition`] holds an observed transition to. Its
+    /// `noise` and recorded outcomes are not read: they are its source's (§1.2).
+    pub fn check_generated(&self, t: &Transition, seen: &mut Seen, observed: u64) -> Result<()> {
+        let bad = |why: String| Error::Data(format!("counterfactual {}: {why}", t.index));
+        seen.meet(t.index).map_err(bad)?;
+        check_origin(COUNTERFACTUALS_TOPIC, t).map_err(Error::Data)?;
+        if t.source_index >= observed {
+            return Err(bad(format!(
+                "`source_index` {} names no observed transition; the file has {observed} (§1.4)",
+                t.source_index
+            )));
+        }
+        self.check_state(t).map_err(bad)?;
+        self.check_outcome(&t.next_frame, t.reward, t.discrete_action, &t.action).map_err(bad)
+    }
+
+    /// Says why a transition's state does not have this dataset's shape: `stack_len` x
+    /// `state_dim` finite floats and no frame ids, or `stack_len` frame ids and no floats.
+    fn check_state(&self, t: &Transition) -> std::result::Result<(), String> {
+        match self.state {
+            StateShape::Image { .. } => {
+                if !t.state.is_empty() || !t.next_frame.is_empty() || t.state_frames.len() != self.stack_len {
+                    return Err(format!(
+                        "an image state names stack_len {} frames in `state_frames` and has no numeric `state` or \
+                         `next_frame`; it has {} frame ids and {} and {} floats",
+                        self.stack_len,
+                        t.state_frames.len(),
+                        t.state.len(),
+                        t.next_frame.len()
+                    ));
+                }
+            }
+            StateShape::Numeric { dim: d } => {
+                if t.state.len() != self.stack_len * d {
+                    return Err(format!(
+                        "`state` has {} floats, the dataset declares stack_len {} x state_dim {d} = {}",
+                        t.state.len(),
+                        self.stack_len,
+                        self.stack_len * d
+                    ));
+                }
+                if !t.state_frames.is_empty() {
+                    return Err(format!("`state_frames` names {} frames; a numeric state has none", t.state_frames.len()));
+                }
+            }
+        }
+        match t.state.iter().find(|v| !v.is_finite()) {
+            Some(v) => Err(format!("`state` holds the non-finite value {v}")),
+            None => Ok(()),
+        }
     }
 
     /// Floats of one numeric frame (`state_dim`); none for image states, whose frames are ids.
@@ -543,17 +576,7 @@ mod tests {
 
     #[test]
     fn noise_and_recorded_outcomes_are_held_to_the_dataset_s_shape() {
-        let record = map(&[
-            ("format_version", "1"),
-            ("env", "Acrobot-v1"),
-            ("state_kind", "numeric"),
-            ("state_dim", "2"),
-            ("stack_len", "1"),
-            ("action_space", "discrete:3"),
-            ("noise", "process:normal:0:1"),
-            ("dt", "0.2"),
-        ]);
-        let spec = Spec::from_dataset_record(&record, "ctdg.dataset").unwrap();
+        let spec = two_floats_three_actions("process:normal:0:1");
         let outcome = Outcome { discrete_action: 2, next_frame: vec![0.5, 0.5], reward: 1.0, ..Default::default() };
         let t = |index: u64, noise: Vec<f32>, second: Outcome| Transition {
             index,
@@ -579,6 +602,53 @@ mod tests {
             let why = refused(t(3 + i as u64, vec![0.0, 0.0], o), &mut seen);
             assert!(why.contains(&format!("its recorded counterfactual 1 (§1.2, field 14): {needle}")), "{why}");
         }
+    }
+
+    #[test]
+    fn counterfactuals_are_held_to_the_dataset_s_shape_and_their_sources() {
+        let spec = two_floats_three_actions("none");
+        let good = Transition {
+            state: vec![0.0; 2],
+            next_frame: vec![0.5; 2],
+            discrete_action: 2,
+            origin: Origin::Counterfactual as i32,
+            source_index: 3,
+            ..Default::default()
+        };
+        // 4 observed transitions, 8 counterfactuals; noise and recorded outcomes are the source's.
+        let mut seen = Seen::generated(8);
+        let unread = Transition { noise: vec![f32::NAN], counterfactuals: vec![Outcome::default()], ..good.clone() };
+        spec.check_generated(&unread, &mut seen, 4).unwrap();
+        let cases = [
+            (Transition { index: 0, ..good.clone() }, "counterfactual 0: a second counterfactual has this index"),
+            (Transition { index: 8, ..good.clone() }, "the file has 8 counterfactuals; `index` counts them from 0, densely (§1.4)"),
+            (Transition { index: 1, origin: Origin::Observed as i32, ..good.clone() }, "counterfactual 1: `origin` is OBSERVED"),
+            (Transition { index: 2, source_index: 4, ..good.clone() }, "`source_index` 4 names no observed transition; the file has 4"),
+            (Transition { index: 3, state: vec![0.0], ..good.clone() }, "`state` has 1 floats"),
+            (Transition { index: 4, state: vec![f32::NAN, 0.0], ..good.clone() }, "`state` holds the non-finite value NaN"),
+            (Transition { index: 5, state_frames: vec![1], ..good.clone() }, "`state_frames` names 1 frames"),
+            (Transition { index: 6, reward: f32::INFINITY, ..good.clone() }, "`reward` is the non-finite value inf"),
+            (Transition { index: 7, discrete_action: 3, ..good.clone() }, "`discrete_action` 3 is outside discrete:3"),
+        ];
+        for (t, needle) in cases {
+            let why = spec.check_generated(&t, &mut seen, 4).unwrap_err().to_string();
+            assert!(why.contains(needle), "{why}");
+        }
+    }
+
+    /// The spec of an Acrobot-like dataset of one frame of 2 floats, 3 actions and `noise`.
+    fn two_floats_three_actions(noise: &str) -> Spec {
+        let record = map(&[
+            ("format_version", "1"),
+            ("env", "Acrobot-v1"),
+            ("state_kind", "numeric"),
+            ("state_dim", "2"),
+            ("stack_len", "1"),
+            ("action_space", "discrete:3"),
+            ("noise", noise),
+            ("dt", "0.2"),
+        ]);
+        Spec::from_dataset_record(&record, "ctdg.dataset").unwrap()
     }
 
     fn map(pairs: &[(&str, &str)]) -> BTreeMap<String, String> {

@@ -25,7 +25,7 @@ use std::{path::Path, time::Instant};
 use serde::Serialize;
 
 use crate::{
-    contract::{Noise, Seen, NoiseKind, TRANSITIONS_TOPIC},
+    contract::{Noise, NoiseKind, Seen, COUNTERFACTUALS_TOPIC, TRANSITIONS_TOPIC},
     dataset::{decode_transition_into, Dataset, Record},
     envs::{self, Rng, VecEnv},
     error::{Error, Result},
@@ -239,13 +239,17 @@ pub fn evaluate(policy: &mut Policy, data: Option<&Path>, online: &Online) -> Re
 const OFFLINE_BATCH: usize = crate::augment::DEFAULT_BATCH;
 
 /// Evaluates `policy` on every observed transition of `dataset`, in batches of `batch`;
-/// `stop` is checked before each.
+/// `stop` is checked before each. The counterfactuals of an augmented dataset are held to its
+/// record too (`Spec::check_generated`), as python_train's reader holds them, though not
+/// evaluated on.
 pub fn offline(policy: &mut Policy, dataset: &Dataset, batch: usize, stop: &Stop) -> Result<OfflineReport> {
     dataset.spec.check_model(policy.spec())?;
     let algo = policy.algo();
     let width = policy.spec().action_width();
     let mut transition = proto::Transition::default();
     let mut seen = Seen::new(dataset.transitions);
+    let generated = dataset.channels.iter().find(|c| c.topic == COUNTERFACTUALS_TOPIC);
+    let mut seen_generated = Seen::generated(generated.map_or(0, |c| c.messages));
     let mut acc = Accumulator::new(width);
     let mut logged = Logged::default();
     let mut flush = |policy: &mut Policy, logged: &mut Logged| -> Result<()> {
@@ -270,6 +274,11 @@ pub fn offline(policy: &mut Policy, dataset: &Dataset, batch: usize, stop: &Stop
     };
     for record in dataset.records()? {
         if let Record::Message { channel_id, data, .. } = record? {
+            if Some(channel_id) == generated.map(|c| c.id) {
+                decode_transition_into(&data, &mut transition)?;
+                dataset.spec.check_generated(&transition, &mut seen_generated, dataset.transitions)?;
+                continue;
+            }
             if channel_id != dataset.transitions_channel {
                 continue;
             }

@@ -1437,6 +1437,49 @@ fn eval_offline_refuses_a_transition_outside_the_dataset_spec() {
     );
 }
 
+/// Offline evaluation holds an augmented dataset's counterfactuals to its record too, as
+/// python_train's reader holds them, though it scores the observed transitions alone.
+#[test]
+fn eval_offline_holds_the_counterfactuals_to_the_dataset_spec() {
+    type Edit = dyn Fn(u64, &mut proto::Transition);
+    let dir = tempfile::tempdir().unwrap();
+    // 20 observed transitions, and counterfactuals of the first 10 (the next action), each
+    // changed by `edit` (its index, it).
+    let augmented = |name: &str, edit: &Edit| {
+        let path = dir.path().join(name);
+        write_laid_out(&path, 0..20, |w| {
+            let schema = transitions_schema(w);
+            let channel = w.add_channel(schema, "/ctdg/counterfactuals", "protobuf", &BTreeMap::new()).unwrap();
+            for i in 0..10 {
+                let mut t = contract_transition(&ACROBOT, i, &|i| (i as f32 * 0.1).sin());
+                t.discrete_action = (t.discrete_action + 1) % 3;
+                t.origin = proto::Origin::Counterfactual as i32;
+                t.source_index = i;
+                t.generator = "s-ctdg".into();
+                edit(i, &mut t);
+                write_transition(w, channel, &t);
+            }
+            transitions_channel(w)
+        });
+        path
+    };
+    let good = augmented("good.mcap", &|_, _| {});
+    let out = ctdg(&["eval", D3QN, good.to_str().unwrap(), "--json"]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(report["transitions"], 20);
+    let cases: [(&str, &Edit, &str); 5] = [
+        ("source.mcap", &|i, t| t.source_index += u64::from(i == 3) * 17, "counterfactual 3: `source_index` 20 names no observed transition; the file has 20"),
+        ("nan.mcap", &|i, t| if i == 4 { t.state[0] = f32::NAN }, "counterfactual 4: `state` holds the non-finite value NaN"),
+        ("action.mcap", &|i, t| if i == 5 { t.discrete_action = 3 }, "counterfactual 5: `discrete_action` 3 is outside discrete:3"),
+        ("index.mcap", &|i, t| if i == 6 { t.index = 5 }, "counterfactual 5: a second counterfactual has this index"),
+        ("frame.mcap", &|i, t| if i == 7 { t.next_frame.pop(); }, "counterfactual 7: `next_frame` has 5 floats, state_dim is 6"),
+    ];
+    for (name, edit, needle) in cases {
+        refused(&["eval", D3QN, augmented(name, edit).to_str().unwrap()], needle, dir.path());
+    }
+}
+
 /// Finite states far outside the data give the policy infinite or NaN Q-values: no action
 /// follows from them (an argmax over NaN would report the first action), so eval stops there.
 #[test]

@@ -1,12 +1,12 @@
 """Both halves accept and refuse the same datasets (CONTRACT.md §1).
 
 A seeded campaign writes small Acrobot datasets with the plain mcap writer, each with up to two
-edits drawn from what the contract rules on: the `ctdg.dataset` record, a transition's fields,
-its recorded outcomes, the frames and where they are written. python_train's reader and
-ctdg-infer then read each one: `eval` with the shipped CQL policy for numeric states, `augment`
-with the image S-CTDG for image states (both hold each observed transition, its recorded outcomes
-and its frames to the record; the campaign writes no generated experience).
-Both must accept it, or both refuse it.
+edits drawn from what the contract rules on: the `ctdg.dataset` record, a transition's fields
+(observed or generated), its recorded outcomes, the frames and where they are written.
+python_train's reader and ctdg-infer then read each one: `eval` with the shipped CQL policy for
+numeric states, `augment` with the image S-CTDG for image states (both hold each observed
+transition, its recorded outcomes and its frames to the record, and `eval` an augmented
+dataset's counterfactuals). Both must accept it, or both refuse it.
 
 The binary comes from $CTDG_INFER (scripts/test.sh sets it) or the default cargo target.
 """
@@ -23,7 +23,7 @@ from mcap.writer import CompressionType, Writer
 
 from conftest import ctdg_infer
 from ctdg_train import ctdg_pb2, frames
-from ctdg_train.dataset import TRANSITIONS_TOPIC, read_dataset, schema_data
+from ctdg_train.dataset import COUNTERFACTUALS_TOPIC, TRANSITIONS_TOPIC, read_dataset, schema_data
 from ctdg_train.frames import FRAMES_TOPIC
 
 REPO = pathlib.Path(__file__).resolve().parents[2]
@@ -46,6 +46,15 @@ def numeric_transitions(n):
         reward=-1.0, noise=[0.01] * 6,
         counterfactuals=[ctdg_pb2.Outcome(discrete_action=b, next_frame=[0.3] * 6, reward=-1.0)
                          for b in range(3) if b != i % 3]) for i in range(n)]
+
+
+def counterfactuals(ts):
+    """Generated experience made from `ts` (§1.4), one for each: its next action, a new frame;
+    it keeps its source's noise and recorded outcomes, which no reader takes from it."""
+    return [ctdg_pb2.Transition(
+        index=t.index, episode=t.episode, step=t.step, state=t.state, next_frame=[0.4] * 6,
+        discrete_action=(t.discrete_action + 1) % 3, reward=-1.0, noise=t.noise, counterfactuals=t.counterfactuals,
+        origin=ctdg_pb2.COUNTERFACTUAL, source_index=t.index, generator="s-ctdg") for t in ts]
 
 
 def transition_edits(t, rng):
@@ -90,6 +99,8 @@ def write(path, record, messages, rng):
         schema = w.register_schema("ctdg.Transition", "protobuf", schema_data())
         image = w.register_schema(frames.SCHEMA_NAME, "protobuf", frames.schema_data())
         channels = {TRANSITIONS_TOPIC: w.register_channel(TRANSITIONS_TOPIC, "protobuf", schema)}
+        if any(topic == COUNTERFACTUALS_TOPIC for topic, _, _ in messages):
+            channels[COUNTERFACTUALS_TOPIC] = w.register_channel(COUNTERFACTUALS_TOPIC, "protobuf", schema)
         if any(topic == FRAMES_TOPIC for topic, _, _ in messages):
             channels[FRAMES_TOPIC] = w.register_channel(FRAMES_TOPIC, "protobuf", image)
         if rng.random() < 0.3:
@@ -102,8 +113,10 @@ def write(path, record, messages, rng):
 
 
 def numeric_case(path, rng, n):
-    """Case `n`: edit `n` of those below, in turn, and another drawn at random one time in three."""
+    """Case `n`: edit `n` of those below, in turn, and another drawn at random one time in three;
+    one dataset in three is an augmented one, whose counterfactuals the edits reach too."""
     record, ts = dict(NUMERIC), numeric_transitions(rng.randrange(1, 14))
+    gs = counterfactuals(ts) if rng.random() < 1 / 3 else []
 
     def record_edit():
         key = rng.choice([*NUMERIC, "image_shape"])
@@ -113,12 +126,14 @@ def numeric_case(path, rng, n):
             record[key] = rng.choice(VALUES)
 
     def edits():
-        return [record_edit, lambda: rng.shuffle(ts), *transition_edits(rng.choice(ts), rng)]
+        return [record_edit, lambda: rng.shuffle(ts), *transition_edits(rng.choice(ts), rng),
+                *(transition_edits(rng.choice(gs), rng) if gs else [])]
     turn = edits()
     turn[n % len(turn)]()
     if rng.random() < 1 / 3:
         rng.choice(edits())()
-    write(path, record, [(TRANSITIONS_TOPIC, (t.index + 1) * 200_000_000, t.SerializeToString()) for t in ts], rng)
+    write(path, record, [(topic, (t.index + 1) * 200_000_000, t.SerializeToString())
+                         for topic, some in [(TRANSITIONS_TOPIC, ts), (COUNTERFACTUALS_TOPIC, gs)] for t in some], rng)
 
 
 def png(kind, rng):
