@@ -420,7 +420,8 @@ impl Spec {
     /// `seen` (made by [`Seen::generated`]), its `origin` COUNTERFACTUAL, a `source_index`
     /// below the file's count of `observed` transitions, and a state, action, new frame and
     /// reward of the shape [`Spec::check_transition`] holds an observed transition to. Its
-    /// `noise` and recorded outcomes are not read: they are its source's (§1.2).
+    /// `noise` and recorded outcomes are not read: §1.4 gives a counterfactual neither, and
+    /// python_train's reader skips them too.
     pub fn check_generated(&self, t: &Transition, seen: &mut Seen, observed: u64) -> Result<()> {
         let bad = |why: String| Error::Data(format!("counterfactual {}: {why}", t.index));
         seen.meet(t.index).map_err(bad)?;
@@ -615,7 +616,7 @@ mod tests {
             source_index: 3,
             ..Default::default()
         };
-        // 4 observed transitions, 8 counterfactuals; noise and recorded outcomes are the source's.
+        // 4 observed transitions, 8 counterfactuals, whose noise and recorded outcomes are not read.
         let mut seen = Seen::generated(8);
         let unread = Transition { noise: vec![f32::NAN], counterfactuals: vec![Outcome::default()], ..good.clone() };
         spec.check_generated(&unread, &mut seen, 4).unwrap();
