@@ -249,6 +249,7 @@ pub fn offline(policy: &mut Policy, dataset: &Dataset, batch: usize, stop: &Stop
     let mut transition = proto::Transition::default();
     let mut seen = Seen::new(dataset.transitions);
     let generated = dataset.channels.iter().find(|c| c.topic == COUNTERFACTUALS_TOPIC);
+    let generated_channel = generated.map(|c| c.id);
     let mut seen_generated = Seen::generated(generated.map_or(0, |c| c.messages));
     let mut acc = Accumulator::new(width);
     let mut logged = Logged::default();
@@ -274,15 +275,15 @@ pub fn offline(policy: &mut Policy, dataset: &Dataset, batch: usize, stop: &Stop
     };
     for record in dataset.records()? {
         if let Record::Message { channel_id, data, .. } = record? {
-            if Some(channel_id) == generated.map(|c| c.id) {
-                decode_transition_into(&data, &mut transition)?;
-                dataset.spec.check_generated(&transition, &mut seen_generated, dataset.transitions)?;
-                continue;
-            }
-            if channel_id != dataset.transitions_channel {
+            let observed = channel_id == dataset.transitions_channel;
+            if !observed && Some(channel_id) != generated_channel {
                 continue;
             }
             decode_transition_into(&data, &mut transition)?;
+            if !observed {
+                dataset.spec.check_generated(&transition, &mut seen_generated, dataset.transitions)?;
+                continue;
+            }
             // Its shape is the policy's too: the dataset's spec was checked against it.
             dataset.spec.check_transition(&transition, &mut seen)?;
             logged.push(&transition, algo);

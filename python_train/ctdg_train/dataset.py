@@ -74,6 +74,13 @@ def check_one_definition(path, first: Schema | Channel | None, record: Schema | 
                          f"{first.schema_id}; `{record.topic}`, schema {record.schema_id}): an id names one channel")
 
 
+def unchanneled(path, message: Message) -> ValueError:
+    """The refusal of a message before any channel record of its id, in ctdg-infer's words:
+    nothing says what its data is."""
+    return ValueError(f"{path}: damaged MCAP: a message (sequence {message.sequence}) on channel "
+                      f"{message.channel_id} that has no channel record before it")
+
+
 def check_one_channel(path, topics: dict[int, str], channel: Channel) -> None:
     """Refuses `channel` where another of the channels read so far (id -> topic) has its topic, as
     ctdg-infer does: a second channel's messages would be taken unchecked by tools that read
@@ -812,8 +819,7 @@ def read_dataset(path: str | os.PathLike, frames: bool = False) -> Dataset:
                 check_schema_data(path, record.topic, schema)
                 topics[record.id] = record.topic
             elif isinstance(record, Message) and record.channel_id not in channels:
-                raise ValueError(f"{path}: damaged MCAP: a message (sequence {record.sequence}) on channel "
-                                 f"{record.channel_id} that has no channel record before it")
+                raise unchanneled(path, record)
             elif isinstance(record, Message) and record.channel_id in topics:
                 topic = topics[record.channel_id]
                 if topic in messages:

@@ -34,7 +34,7 @@ from mcap.records import Attachment, Channel, Message, Metadata, Schema
 from . import FORMAT_VERSION, ctdg_pb2
 from .cli import arg
 from .dataset import (COUNTERFACTUALS_TOPIC, METADATA_NAME, TRANSITIONS_TOPIC, DatasetWriter, check_metadata,
-                      check_one_channel, decode_transition, mcap_records, new_frame, read_dataset)
+                      check_one_channel, decode_transition, mcap_records, new_frame, read_dataset, unchanneled)
 from .frames import COUNTERFACTUAL_FRAMES_TOPIC, FRAMES_TOPIC
 
 ORACLE = "ground-truth"  # the `generator` and model id of the oracle's transitions
@@ -92,8 +92,7 @@ def read_records(path) -> Source:
                 attachments.append(record)
             elif isinstance(record, Message):
                 if record.channel_id not in channels:
-                    raise ValueError(f"{path}: damaged MCAP: a message (sequence {record.sequence}) on channel "
-                                     f"{record.channel_id} that has no channel record before it")
+                    raise unchanneled(path, record)
                 topic = channels[record.channel_id].topic
                 if topic in GENERATED_TOPICS:
                     raise ValueError(f"{path} has messages on {topic!r}: generated experience, whose sources a "
