@@ -215,7 +215,10 @@ fn draw_actions(
                 push_one_hot(n, k, model_input);
             }
             ActionSpace::Box { dim, low, high } => {
-                model_input.extend((0..dim).map(|_| low + (high - low) * draws.uniform_f32()));
+                // In f64: `high - low` overflows f32 for bounds past ±1.7e38, and the draw, rounded
+                // once, stays within [low, high].
+                let (low, high) = (f64::from(low), f64::from(high));
+                model_input.extend((0..dim).map(|_| (low + (high - low) * f64::from(draws.uniform_f32())) as f32));
             }
         }
     }
@@ -1179,5 +1182,11 @@ mod tests {
         assert_ne!(a, c);
         assert_eq!(a.len(), 24);
         assert!(a.iter().all(|x| (-1.0..1.0).contains(x)));
+        // A box as wide as f32 allows: `high - low` is past f32's range, the draws are not.
+        let (low, high) = (-3e38f32, f32::MAX);
+        let (mut values, mut indices) = (Vec::new(), Vec::new());
+        draw_actions(ActionSpace::Box { dim: 4, low, high }, &mut Rng::keyed(3, 42), 0, 256, &mut values, &mut indices);
+        assert!(values.iter().all(|x| (low..=high).contains(x)), "{values:?}");
+        assert!(values.iter().any(|&x| x < -1e38) && values.iter().any(|&x| x > 1e38));
     }
 }

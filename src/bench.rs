@@ -101,7 +101,8 @@ impl Measurement {
 
     /// GFLOP/s in the fastest run, at least [`Measurement::gflops`].
     pub fn fastest_gflops(&self, flops_per_row: u64) -> f64 {
-        (self.batch as u64 * flops_per_row) as f64 * 1e-3 / self.fastest_us
+        // In f64: the product of a huge declared count and a batch would wrap in u64.
+        self.batch as f64 * flops_per_row as f64 * 1e-3 / self.fastest_us
     }
 
     /// Whether the rows ran on a GPU, whose rate is no share of the CPU's references.

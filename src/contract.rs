@@ -112,6 +112,34 @@ pub enum StateShape {
     Image { channels: usize, height: usize, width: usize },
 }
 
+/// The most floats one model row may hold (the state's frames, the next frame, both actions, the
+/// outputs): a row of 8 GiB is no experience a model runs on, and every size computed from a
+/// shape stays far from overflowing.
+pub const MAX_ROW_FLOATS: usize = 1 << 31;
+
+/// Refuses a shape of experience whose model row (N_S + 2 frames, two actions, reward and
+/// termination) would hold more than [`MAX_ROW_FLOATS`].
+fn check_row_floats(state: &StateShape, stack_len: usize, action_space: &ActionSpace) -> std::result::Result<(), String> {
+    let frame = match *state {
+        StateShape::Numeric { dim } => Some(dim),
+        StateShape::Image { channels, height, width } => channels.checked_mul(height).and_then(|n| n.checked_mul(width)),
+    };
+    let action = match *action_space {
+        ActionSpace::Discrete(n) => n as usize,
+        ActionSpace::Box { dim, .. } => dim,
+    };
+    let row = frame
+        .and_then(|f| f.checked_mul(stack_len.checked_add(2)?))
+        .and_then(|n| n.checked_add(action.checked_mul(2)?)?.checked_add(2));
+    match row {
+        Some(n) if n <= MAX_ROW_FLOATS => Ok(()),
+        _ => Err(format!(
+            "a model row of this experience ({stack_len} frames of state, the next frame, two actions of {action} \
+             values) holds more than {MAX_ROW_FLOATS} floats"
+        )),
+    }
+}
+
 impl StateShape {
     /// Floats in one frame: D, or C x H x W.
     pub fn frame_len(&self) -> usize {
@@ -338,9 +366,10 @@ impl Spec {
         };
         let stack_len = positive("stack_len")?;
         let action_text = require("action_space")?;
-        let action_space = action_text
+        let action_space: ActionSpace = action_text
             .parse()
             .map_err(|why: String| Error::Contract(format!("{source}: `{prefix}action_space` {why}")))?;
+        check_row_floats(&state, stack_len, &action_space).map_err(|why| Error::Contract(format!("{source}: {why}")))?;
         let noise = match get("noise") {
             None => Noise::None,
             Some(text) => text
@@ -787,5 +816,34 @@ mod tests {
         assert!(message.contains("version `2`"), "{message}");
         let message = Spec::from_map(&map(&[("format_version", "1")]), "", "x").unwrap_err().to_string();
         assert!(message.contains("no `state_kind`"), "{message}");
+    }
+
+    /// A shape whose sizes would overflow, or whose one row is past [`MAX_ROW_FLOATS`], is
+    /// refused by name where it is read, before any size is computed from it.
+    #[test]
+    fn a_shape_of_experience_too_large_for_a_row_is_refused() {
+        for (key, value) in [
+            ("state_dim", "1152921504606846974"),
+            ("state_dim", "715827882"),
+            ("stack_len", "18446744073709551615"),
+            ("action_space", "box:1073741824:-1:1"),
+            ("action_space", "discrete:4294967295"),
+        ] {
+            let mut m = acrobot("");
+            m.insert(key.into(), value.into());
+            let message = Spec::from_map(&m, "", "dataset").unwrap_err().to_string();
+            assert!(message.contains("holds more than 2147483648 floats"), "{key} {value}: {message}");
+        }
+        let mut image = acrobot("");
+        image.remove("state_dim");
+        image.insert("state_kind".into(), "image".into());
+        image.insert("image_shape".into(), "3,4294967296,4294967296".into());
+        let message = Spec::from_map(&image, "", "dataset").unwrap_err().to_string();
+        assert!(message.contains("holds more than"), "{message}");
+        // Near the largest row allowed: 4 frames of 536 870 910 floats and two one-hot pairs.
+        let mut m = acrobot("");
+        m.insert("state_dim".into(), "536870910".into());
+        m.insert("action_space".into(), "discrete:2".into());
+        Spec::from_map(&m, "", "dataset").unwrap();
     }
 }

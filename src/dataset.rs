@@ -645,16 +645,31 @@ impl Source {
         if meta.is_file() {
             return Ok(Source::new(path, file, meta.len()));
         }
-        let mut spool = tempfile::tempfile().map_err(|e| Error::Io {
+        // A failure to write the copy is the temporary folder's (full, say), not the input's.
+        let spooling = |e: std::io::Error| Error::Io {
             path: std::env::temp_dir(),
-            error: std::io::Error::new(e.kind(), format!("cannot make a temporary file to hold the streamed input: {e}")),
-        })?;
+            error: std::io::Error::new(e.kind(), format!("the temporary copy of the streamed input {}: {e}", path.display())),
+        };
+        let mut spool = tempfile::tempfile().map_err(spooling)?;
         // The magic first: a stream that is no MCAP (`/dev/zero`) is not copied on.
         let mut magic = [0u8; 8];
         let read = read_up_to(&mut file, &mut magic).map_err(Error::io(path))?;
-        std::io::Write::write_all(&mut spool, &magic[..read]).map_err(Error::io(std::env::temp_dir()))?;
-        let rest = if magic == mcap::MAGIC { std::io::copy(&mut file, &mut spool).map_err(Error::io(path))? } else { 0 };
-        Ok(Source::new(path, spool, read as u64 + rest))
+        std::io::Write::write_all(&mut spool, &magic[..read]).map_err(spooling)?;
+        let mut len = read as u64;
+        if magic == mcap::MAGIC {
+            let mut piece = vec![0u8; READ_PIECE];
+            loop {
+                let n = match file.read(&mut piece) {
+                    Ok(0) => break,
+                    Ok(n) => n,
+                    Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
+                    Err(e) => return Err(Error::Io { path: path.to_path_buf(), error: e }),
+                };
+                std::io::Write::write_all(&mut spool, &piece[..n]).map_err(spooling)?;
+                len += n as u64;
+            }
+        }
+        Ok(Source::new(path, spool, len))
     }
 
     fn new(path: &Path, file: File, len: u64) -> Source {
@@ -1097,9 +1112,11 @@ fn try_lock(file: &File) -> std::io::Result<bool> {
 /// long as it writes it, and the kernel drops the lock with the process, so a file whose lock
 /// can be taken is stale, whatever id or PID namespace wrote it. A process id would not tell:
 /// in a container the tool may be process 1 on every run, and in two containers sharing a
-/// folder both at once.
-fn remove_stale_partials(dir: &Path, name: &std::ffi::OsStr) {
+/// folder both at once. A file that is one of `inputs` is kept whatever its name: the run reads
+/// it, or has read it, and it is the user's.
+fn remove_stale_partials(dir: &Path, name: &std::ffi::OsStr, inputs: &[&Path]) {
     let Ok(entries) = fs::read_dir(dir) else { return };
+    let inputs: Vec<(u64, u64)> = inputs.iter().filter_map(|p| fs::metadata(p).ok()).map(|m| (m.dev(), m.ino())).collect();
     for entry in entries.flatten() {
         if !is_partial_of(&entry.file_name(), name) || !entry.file_type().is_ok_and(|t| t.is_file()) {
             continue;
@@ -1109,7 +1126,8 @@ fn remove_stale_partials(dir: &Path, name: &std::ffi::OsStr) {
         // file; read-only otherwise (a commit killed after giving the file a read-only mode).
         let Ok(file) = fs::OpenOptions::new().write(true).open(&path).or_else(|_| File::open(&path)) else { continue };
         // Where no lock can be taken (a file system without them), nothing is judged stale.
-        if try_lock(&file).unwrap_or(false) && same_file(&path, &file) {
+        let input = file.metadata().is_ok_and(|m| inputs.contains(&(m.dev(), m.ino())));
+        if !input && try_lock(&file).unwrap_or(false) && same_file(&path, &file) {
             let _ = fs::remove_file(&path);
         }
     }
@@ -1149,9 +1167,10 @@ struct Partial {
 /// exist.
 fn resolve(given: &Path, inputs: &[&Path]) -> Result<(PathBuf, Option<fs::Permissions>)> {
     let usage = |why: String| Error::Usage(format!("cannot write {}: {why}", given.display()));
-    // `file_name` would drop the slash, and the write would fail only at the end.
-    if given.as_os_str().as_encoded_bytes().ends_with(b"/") {
-        return Err(usage("a path ending in `/` names a directory; choose a file path".into()));
+    // `file_name` would drop the slash or the `.`, and the write would fail only at the end.
+    let bytes = given.as_os_str().as_encoded_bytes();
+    if bytes.ends_with(b"/") || bytes.ends_with(b"/.") || bytes == b"." {
+        return Err(usage("a path ending in `/` or `/.` names a directory; choose a file path".into()));
     }
     let (destination, replaces) = match fs::metadata(given) {
         Ok(meta) if !meta.is_file() => {
@@ -1203,7 +1222,7 @@ impl Partial {
         let name = destination.file_name().expect("resolve refuses a path without one");
         let io = |e| Error::Io { path: given.to_path_buf(), error: e };
         let mut registry = partials();
-        remove_stale_partials(&directory_of(&destination), name);
+        remove_stale_partials(&directory_of(&destination), name, inputs);
         for attempt in 0..MAX_PARTIAL_ATTEMPTS {
             let temporary = destination.with_file_name(partial_name(name, attempt));
             let file = match fs::OpenOptions::new().write(true).create_new(true).open(&temporary) {
@@ -1568,6 +1587,8 @@ mod tests {
         assert!(matches!(write_whole(&dir.path().join("no/report.json"), &[], b""), Err(Error::Usage(why)) if why.contains("does not exist")));
         let missing = dir.path().join("report.json/");
         assert!(matches!(check_destination(&missing, &[]), Err(Error::Usage(why)) if why.contains("ending in `/`")));
+        let dotted = dir.path().join("missing.json/.");
+        assert!(matches!(check_destination(&dotted, &[]), Err(Error::Usage(why)) if why.contains("or `/.`")));
         let input = dir.path().join("model.onnx");
         fs::write(&input, b"model").unwrap();
         assert!(matches!(write_whole(&input, &[&input], b"report"), Err(Error::Usage(why)) if why.contains("it is the input")));

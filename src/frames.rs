@@ -112,7 +112,19 @@ impl Frame {
     /// with 8 bits a channel.
     pub fn decode(id: u64, png: &[u8], shape: FrameShape) -> Result<Frame> {
         let bad = |why: String| Error::Data(format!("frame {id}: {why}"));
-        let (hwc, info) = decode_png(png).map_err(|e| bad(format!("not a decodable PNG ({e})")))?;
+        // A PNG of more than twice the shape's pixels is refused from its header, before its
+        // pixels are given memory (python_train's frames.decode_png has the same rule).
+        let most = 2 * shape.height as u64 * shape.width as u64;
+        let (hwc, info) = match decode_png(png, most) {
+            Ok(decoded) => decoded,
+            Err(PngError::Larger { width, height }) => {
+                return Err(bad(format!(
+                    "{width}x{height} pixels, more than twice the dataset's image_shape {},{},{}",
+                    shape.channels, shape.height, shape.width
+                )))
+            }
+            Err(PngError::Png(e)) => return Err(bad(format!("not a decodable PNG ({e})"))),
+        };
         let (w, h) = (info.width as usize, info.height as usize);
         let channels = match (info.color_type, info.bit_depth) {
             (ColorType::Grayscale, BitDepth::Eight) => 1,
@@ -140,14 +152,32 @@ impl Frame {
     }
 }
 
+/// Why a PNG gave no pixels.
+enum PngError {
+    Png(png::DecodingError),
+    /// Its header declares more than the pixels allowed.
+    Larger { width: u32, height: u32 },
+}
+
+impl From<png::DecodingError> for PngError {
+    fn from(e: png::DecodingError) -> PngError {
+        PngError::Png(e)
+    }
+}
+
 /// The pixels of a PNG, [H, W, C], with its size and colour, by the module's rule: palettes and
 /// grey levels of fewer than 8 bits expanded to 8 bits a channel, a palette's transparency
-/// chunk to an alpha channel, a grey or RGB PNG's dropped.
-fn decode_png(png: &[u8]) -> std::result::Result<(Vec<u8>, png::OutputInfo), png::DecodingError> {
+/// chunk to an alpha channel, a grey or RGB PNG's dropped. One of more than `most` pixels is
+/// refused from its header.
+fn decode_png(png: &[u8], most: u64) -> std::result::Result<(Vec<u8>, png::OutputInfo), PngError> {
     let mut decoder = png::Decoder::new(Cursor::new(png));
     decoder.set_transformations(png::Transformations::EXPAND);
     let mut reader = decoder.read_info()?;
     let keyed = matches!(reader.info().color_type, ColorType::Grayscale | ColorType::Rgb);
+    let (width, height) = (reader.info().width, reader.info().height);
+    if u64::from(width) * u64::from(height) > most {
+        return Err(PngError::Larger { width, height });
+    }
     let size = reader.output_buffer_size().ok_or(png::DecodingError::LimitsExceeded)?;
     let mut pixels = vec![0u8; size];
     let mut info = reader.next_frame(&mut pixels)?;
@@ -359,7 +389,7 @@ mod tests {
         // channel c of pixel (y, x) holds 100 c + 10 y + x
         let chw: Vec<f32> = (0..3).flat_map(|c| (0..4).flat_map(move |y| (0..5).map(move |x| (100 * c + 10 * y + x) as f32 / 255.0))).collect();
         let png = encode_png(&chw, SHAPE);
-        let (hwc, info) = decode_png(&png).unwrap();
+        let (hwc, info) = decode_png(&png, u64::MAX).ok().unwrap();
         assert_eq!((info.width, info.height, info.color_type, info.bit_depth), (5, 4, ColorType::Rgb, BitDepth::Eight));
         assert_eq!(hwc[(3 * 5 + 4) * 3..][..3], [34, 134, 234]);
     }
@@ -378,6 +408,31 @@ mod tests {
         }
         encoder.write_header().unwrap().write_image_data(data).unwrap();
         png
+    }
+
+    /// A PNG whose header declares more pixels than the dataset's frames hold is refused from the
+    /// header, before its pixels are given memory (100 000 x 100 000 RGB would be 30 GB).
+    #[test]
+    fn a_png_declaring_more_pixels_than_the_shape_holds_is_refused_from_its_header() {
+        let crc32 = |bytes: &[u8]| {
+            let mut c = !0u32;
+            for &b in bytes {
+                c ^= u32::from(b);
+                for _ in 0..8 {
+                    c = if c & 1 != 0 { (c >> 1) ^ 0xEDB8_8320 } else { c >> 1 };
+                }
+            }
+            !c
+        };
+        let mut png = png_of(ColorType::Rgb, BitDepth::Eight, &[1, 2, 3, 4, 5, 6], None, None);
+        // IHDR after the signature: its length, its type (12..16), width and height (16..24), the
+        // rest of its data, then the CRC of type and data (29..33).
+        png[16..20].copy_from_slice(&100_000u32.to_be_bytes());
+        png[20..24].copy_from_slice(&100_000u32.to_be_bytes());
+        let crc = crc32(&png[12..29]);
+        png[29..33].copy_from_slice(&crc.to_be_bytes());
+        let message = Frame::decode(5, &png, FrameShape { channels: 3, height: 64, width: 64 }).unwrap_err().to_string();
+        assert!(message.contains("frame 5: 100000x100000 pixels, more than twice the dataset's image_shape 3,64,64"), "{message}");
     }
 
     /// python_train's test_frames.py holds its reader to the same cases.

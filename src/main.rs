@@ -216,6 +216,9 @@ fn run(cli: Cli) -> Result<()> {
         Command::Augment { model, data, output, factor, seed, batch, frame_cache, backend: flags } => {
             let output = match output {
                 Some(output) => output,
+                None if std::fs::metadata(&data).is_ok_and(|m| m.is_dir()) => {
+                    anyhow::bail!("{} is a directory, not a dataset file", data.display())
+                }
                 None if std::fs::metadata(&data).is_ok_and(|m| !m.is_file()) => {
                     anyhow::bail!("{} is not a regular file (a pipe?): name the output with -o", data.display())
                 }
@@ -443,11 +446,18 @@ fn out_of_memory(size: usize) -> ! {
     }
 }
 
-/// On SIGINT, SIGTERM or SIGHUP, removes the temporary file of an output being written, then
-/// ends the process as the signal would have.
+/// On a signal that ends the process (SIGINT, SIGTERM, SIGHUP, SIGQUIT, SIGUSR1, SIGUSR2,
+/// SIGALRM), removes the temporary file of an output being written, then ends the process as
+/// the signal would have. SIGXFSZ is ignored: a write past the file-size limit (`ulimit -f`)
+/// then fails with EFBIG, which the writer reports and cleans up after as any failed write.
 fn clean_up_on_signals() {
-    use signal_hook::consts::{SIGHUP, SIGINT, SIGTERM};
-    let Ok(mut signals) = signal_hook::iterator::Signals::new([SIGINT, SIGTERM, SIGHUP]) else { return };
+    use signal_hook::consts::{SIGALRM, SIGHUP, SIGINT, SIGQUIT, SIGTERM, SIGUSR1, SIGUSR2, SIGXFSZ};
+    // SAFETY: setting a signal's disposition to ignored, before any other thread runs.
+    unsafe { libc::signal(SIGXFSZ, libc::SIG_IGN) };
+    let Ok(mut signals) = signal_hook::iterator::Signals::new([SIGINT, SIGTERM, SIGHUP, SIGQUIT, SIGUSR1, SIGUSR2, SIGALRM])
+    else {
+        return;
+    };
     std::thread::spawn(move || {
         if let Some(signal) = signals.forever().next() {
             // Held until the end, so that no output is committed after its removal.

@@ -200,6 +200,20 @@ impl CounterfactualModel {
                 )))
             }
         }
+        // §2.3: the generated experience names its generator (§1.4's `generator`) and the
+        // augmentation record its framework; a model without them would write neither.
+        match info.get("ctdg.framework") {
+            Some("wre-ctdg" | "s-ctdg" | "dynamics") => {}
+            other => {
+                return Err(info.error(format!(
+                    "`ctdg.framework` is {}, not one of `wre-ctdg`, `s-ctdg` and `dynamics`",
+                    other.map_or("absent".to_string(), |f| format!("`{}`", f.escape_debug()))
+                )))
+            }
+        }
+        if info.get("ctdg.model_id").is_none_or(|id| id.trim().is_empty()) {
+            return Err(info.error("`ctdg.model_id` is absent or empty: the counterfactuals would name no generator".into()));
+        }
         info.check_opset()?;
         let (frame, state, a) = (frame_dims(spec.state), state_dims(spec.state, spec.stack_len), spec.action_width());
         check_tensor(info, info.input("state"), "input", "state", &state)?;

@@ -220,6 +220,8 @@ pub struct ModelInfo {
     pub path: PathBuf,
     /// `metadata_props`, all of them.
     pub metadata: BTreeMap<String, String>,
+    /// The graph's inputs that a caller feeds: those with an initializer of their name (an
+    /// exporter's `keep_initializers_as_inputs`) are the model's constants, and left out.
     pub inputs: Vec<TensorInfo>,
     pub outputs: Vec<TensorInfo>,
     /// Version of the default (`ai.onnx`) opset.
@@ -255,15 +257,29 @@ fn random_node(graph: &pb::GraphProto) -> Option<String> {
     })
 }
 
-/// Multiply-adds times two per batch row in the products of a constant weight: `MatMul` and
-/// `Gemm` (weight [K, N]: 2 K N), `Conv` (weight [C_out, C_in / g, kH, kW]: 2 C_in/g kH kW per
-/// output value) and `ConvTranspose` (weight [C_in, C_out / g, kH, kW]: 2 C_out/g kH kW per input
-/// value), the values per row read from the shapes the graph declares (`value_info`). A
-/// convolution whose shape is not declared makes the count 0, "not counted": a partial count
-/// would understate every figure `bench` derives from it. So does a dimension that is negative
-/// or a count that overflows, which only a damaged file declares.
+/// Multiply-adds times two per batch row in the products of a constant weight that the graph's
+/// outputs need: `MatMul` and `Gemm` (weight [K, N]: 2 K N for each K values of a row of its
+/// input), `Conv` (weight [C_out, C_in / g, kH, kW]: 2 C_in/g kH kW per output value) and
+/// `ConvTranspose` (weight [C_in, C_out / g, kH, kW]: 2 C_out/g kH kW per input value), the
+/// values per row read from the shapes the graph declares (`value_info`; a product's input of no
+/// declared shape is one row of K). A product no output reads, or of two constants, is no work
+/// of a row. A convolution whose shape is not declared makes the count 0, "not counted": a
+/// partial count would understate every figure `bench` derives from it. So does a dimension
+/// that is negative or a count that overflows, which only a damaged file declares.
 fn flops_per_row(graph: &pb::GraphProto) -> u64 {
     let weights: BTreeMap<&str, &[i64]> = graph.initializer.iter().map(|t| (t.name.as_str(), t.dims.as_slice())).collect();
+    let constant = |name: &str| {
+        weights.contains_key(name) || graph.node.iter().any(|n| n.op_type == "Constant" && n.output.iter().any(|o| o == name))
+    };
+    // What the outputs read, back through the nodes (a graph's nodes are in topological order).
+    let mut needed: std::collections::HashSet<&str> = graph.output.iter().map(|o| o.name.as_str()).collect();
+    let mut live = vec![false; graph.node.len()];
+    for (at, n) in graph.node.iter().enumerate().rev() {
+        if n.output.iter().any(|o| needed.contains(o.as_str())) {
+            live[at] = true;
+            needed.extend(n.input.iter().map(String::as_str));
+        }
+    }
     // The product of dimensions, none negative (or absent) and no overflow.
     fn product(dims: impl IntoIterator<Item = Option<i64>>) -> Option<u64> {
         dims.into_iter().try_fold(1u64, |acc, d| acc.checked_mul(u64::try_from(d?).ok()?))
@@ -278,16 +294,25 @@ fn flops_per_row(graph: &pb::GraphProto) -> u64 {
         })
         .collect();
     let mut total = 0u64;
-    for n in &graph.node {
-        let weight = n.input.get(1).and_then(|w| weights.get(w.as_str()));
+    for (node, _) in graph.node.iter().zip(&live).filter(|(n, live)| **live && !n.input.first().is_some_and(|x| constant(x))) {
+        let weight = node.input.get(1).and_then(|w| weights.get(w.as_str()));
         let conv = |values: Option<&String>| -> Option<u64> {
             let [_, c, kh, kw] = **weight? else { return None };
             product([2, c, kh, kw].map(Some))?.checked_mul(*per_row.get(values?.as_str())?)
         };
-        let flops = match (n.op_type.as_str(), weight) {
-            ("MatMul" | "Gemm", Some(&&[k, n])) => product([2, k, n].map(Some)),
-            ("Conv", _) => conv(n.output.first()),
-            ("ConvTranspose", _) => conv(n.input.first()),
+        let flops = match (node.op_type.as_str(), weight) {
+            ("MatMul", Some(&&[k, n])) => {
+                // Each K values of a row of more axes ([T, K] rows: T products of a vector).
+                let values = node.input.first().and_then(|x| per_row.get(x.as_str()));
+                let vectors = match (values, u64::try_from(k)) {
+                    (Some(&values), Ok(k)) if k > 0 && values % k == 0 => (values / k).max(1),
+                    _ => 1,
+                };
+                product([2, k, n].map(Some)).and_then(|f| f.checked_mul(vectors))
+            }
+            ("Gemm", Some(&&[k, n])) => product([2, k, n].map(Some)),
+            ("Conv", _) => conv(node.output.first()),
+            ("ConvTranspose", _) => conv(node.input.first()),
             _ => Some(0),
         };
         match flops.and_then(|f| total.checked_add(f)) {
@@ -362,7 +387,10 @@ impl ModelInfo {
             flops_per_row,
             random_node,
             metadata,
-            inputs: tensors(graph.input),
+            inputs: {
+                let initialized: std::collections::HashSet<&str> = graph.initializer.iter().map(|t| t.name.as_str()).collect();
+                tensors(graph.input.iter().filter(|i| !initialized.contains(i.name.as_str())).cloned().collect())
+            },
             outputs: tensors(graph.output),
             opset: model
                 .opset_import
@@ -423,6 +451,8 @@ fn element_size(data_type: i32) -> Option<u64> {
 /// declared shape must be the data it carries. An engine allocates a constant by its shape
 /// before it reads the data, so a damaged dimension would otherwise ask for any amount of
 /// memory. Tensors that carry no data here (stored outside the file) are left to the engine.
+/// A float32 constant holding NaN is refused too: no trained weight is NaN, and the engines
+/// would not agree on what it makes (tract's Tanh and Sigmoid turn a NaN into finite values).
 fn check_constants(graph: &pb::GraphProto) -> std::result::Result<(), String> {
     let attributes = graph.node.iter().flat_map(|n| &n.attribute).filter_map(|a| a.t.as_ref());
     for t in graph.initializer.iter().chain(attributes) {
@@ -450,8 +480,23 @@ fn check_constants(graph: &pb::GraphProto) -> std::result::Result<(), String> {
             }
             _ => {}
         }
+        if let Some(at) = nan_at(t) {
+            return Err(format!("constant `{}` holds NaN (value {at} of {count})", t.name));
+        }
     }
     Ok(())
+}
+
+/// The first NaN of a float32 constant (the contract's type, §2), as a flat index.
+fn nan_at(t: &pb::TensorProto) -> Option<usize> {
+    const FLOAT: i32 = 1;
+    match t.data_type {
+        FLOAT if !t.raw_data.is_empty() => {
+            t.raw_data.chunks_exact(4).position(|b| f32::from_le_bytes(b.try_into().expect("4 bytes")).is_nan())
+        }
+        FLOAT => t.float_data.iter().position(|v| v.is_nan()),
+        _ => None,
+    }
 }
 
 #[cfg(test)]
@@ -480,7 +525,7 @@ mod tests {
             node: vec![node("Conv", "x", "k", "y"), node("ConvTranspose", "y", "t", "z"), node("MatMul", "f", "w", "o")],
             initializer: vec![weight("k", &[4, 3, 3, 3]), weight("t", &[4, 2, 2, 2]), weight("w", &[16, 5])],
             input: vec![value("x", &[3, 8, 8])],
-            output: vec![value("o", &[5])],
+            output: vec![value("o", &[5]), value("z", &[2, 9, 9])],
             value_info: vec![value("y", &[4, 8, 8])],
             ..Default::default()
         };
@@ -491,10 +536,33 @@ mod tests {
         graph.value_info.clear();
         assert_eq!(flops_per_row(&graph), 0);
         // Nor for a damaged file's negative dimension or a count past u64.
-        let product = |dims: &[i64]| pb::GraphProto { node: vec![node("MatMul", "f", "w", "o")], initializer: vec![weight("w", dims)], ..Default::default() };
+        let product = |dims: &[i64]| pb::GraphProto {
+            node: vec![node("MatMul", "f", "w", "o")],
+            initializer: vec![weight("w", dims)],
+            output: vec![value("o", &[5])],
+            ..Default::default()
+        };
         assert_eq!(flops_per_row(&product(&[16, 5])), 160);
         assert_eq!(flops_per_row(&product(&[-16, 5])), 0);
         assert_eq!(flops_per_row(&product(&[i64::MAX, 4])), 0);
+    }
+
+    /// Only the work of a row counts: a product no output reads, or of two constants, is none,
+    /// and a MatMul over rows of [T, K] values does T products of a vector.
+    #[test]
+    fn flops_count_only_the_products_a_row_needs() {
+        let graph = |nodes: Vec<pb::NodeProto>, inputs: Vec<pb::ValueInfoProto>| pb::GraphProto {
+            node: nodes,
+            initializer: vec![weight("w", &[16, 5]), weight("big", &[16, 16384]), weight("c", &[3, 16])],
+            input: inputs,
+            output: vec![value("o", &[5])],
+            ..Default::default()
+        };
+        let x = || vec![value("x", &[16])];
+        assert_eq!(flops_per_row(&graph(vec![node("MatMul", "x", "w", "o"), node("MatMul", "x", "big", "dead")], x())), 160);
+        let folded = vec![node("MatMul", "c", "w", "cw"), node("MatMul", "x", "w", "p"), node("Add", "p", "cw", "o")];
+        assert_eq!(flops_per_row(&graph(folded, x())), 160);
+        assert_eq!(flops_per_row(&graph(vec![node("MatMul", "x", "w", "o")], vec![value("x", &[7, 16])])), 7 * 160);
     }
 
     #[test]

@@ -919,6 +919,8 @@ fn refuses_bad_input_before_writing_anything() {
     let stack = model_with(d, "ctdg.stack_len", "4");
     let actions = model_with(d, "ctdg.action_space", "box:6:-1:1");
     let kind = model_with(d, "ctdg.kind", "policy");
+    let framework = model_with(d, "ctdg.framework", "banana");
+    let model_id = model_with(d, "ctdg.model_id", " ");
     let version = model_with(d, "ctdg.format_version", "2");
     let old_opset = model_of_opset(d, MODEL, 9);
     let twice = d.join("twice.onnx");
@@ -937,6 +939,8 @@ fn refuses_bad_input_before_writing_anything() {
         (vec![stack.to_str().unwrap(), DEMO], "stack_len: model `4`, dataset `2`"),
         (vec![actions.to_str().unwrap(), DEMO], "action_space: model `box:6:-1:1`, dataset `discrete:3`"),
         (vec![kind.to_str().unwrap(), DEMO], "not a counterfactual model"),
+        (vec![framework.to_str().unwrap(), DEMO], "`ctdg.framework` is `banana`, not one of `wre-ctdg`, `s-ctdg` and `dynamics`"),
+        (vec![model_id.to_str().unwrap(), DEMO], "`ctdg.model_id` is absent or empty"),
         (vec![version.to_str().unwrap(), DEMO], "contract version `2`"),
         (vec![twice.to_str().unwrap(), DEMO], "metadata key `ctdg.kind` appears twice (`counterfactual`, `policy`)"),
         (vec![old_opset.to_str().unwrap(), DEMO], "opset 9: the contract's models are opset 17 or later"),
@@ -979,14 +983,32 @@ fn refuses_an_already_augmented_file_and_the_input_as_output() {
 
 #[test]
 fn non_finite_outputs_are_counted_and_nothing_is_written() {
-    // tests/data/make_models.py: one NaN per predicted row, in the last state dimension.
+    // tests/data/make_models.py: finite weights, and one ±inf or NaN per predicted row, in the
+    // last state dimension, on both pure-Rust engines.
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("out.mcap");
-    refused(
-        &["augment", "tests/data/nan-model.onnx", DEMO, "-o", out.to_str().unwrap(), "--backend", "tract"],
-        "the model produced 6000 non-finite output values (first at observed transition 0)",
-        dir.path(),
-    );
+    for backend in ["tract", "dense"] {
+        refused(
+            &["augment", "tests/data/inf-model.onnx", DEMO, "-o", out.to_str().unwrap(), "--backend", backend],
+            "the model produced 6000 non-finite output values (first at observed transition 0)",
+            dir.path(),
+        );
+    }
+}
+
+/// A weight that is NaN is a damaged model, refused as it is read, by name, for every command:
+/// the engines would not agree on what it makes (tract's Tanh turns NaN finite).
+#[test]
+fn a_model_whose_weights_hold_nan_is_refused_as_it_is_read() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("out.mcap");
+    for args in [
+        vec!["augment", "tests/data/nan-model.onnx", DEMO, "-o", out.to_str().unwrap()],
+        vec!["inspect", "tests/data/nan-model.onnx"],
+        vec!["bench", "tests/data/nan-model.onnx", "--seconds", "0.01"],
+    ] {
+        refused(&args, "damaged ONNX model: constant `bias` holds NaN (value 5 of 6)", dir.path());
+    }
 }
 
 #[test]
@@ -1178,7 +1200,8 @@ fn bench_reports_throughput_against_the_peak_and_the_measured_ceiling() {
     for (destination, why) in [
         ("no/such/dir/bench.json", "does not exist"),
         ("taken", "it exists and is a directory"),
-        ("bench.json/", "a path ending in `/` names a directory"),
+        ("bench.json/", "a path ending in `/` or `/.` names a directory"),
+        ("missing.json/.", "a path ending in `/` or `/.` names a directory"),
         ("model.onnx", "it is the input"),
     ] {
         let path = dir.path().join(destination);
@@ -1522,40 +1545,42 @@ fn eval_refuses_what_it_cannot_run() {
 
 #[test]
 fn a_full_disk_is_reported_and_leaves_nothing() {
-    // A 200 KiB tmpfs: the demo's output (about 0.7 MB) cannot fit. Mounting needs root; where it
-    // is refused, a 200 KiB file-size limit fails the same writes instead (EFBIG in place of
-    // ENOSPC, through the same error path), so that the test never passes without a failed write.
+    // A 200 KiB tmpfs: the demo's output (about 0.7 MB) cannot fit. Mounting needs root, so a
+    // 200 KiB file-size limit fails the same writes too (EFBIG in place of ENOSPC, through the
+    // same error path, SIGXFSZ left at its default), so that the test never passes without a
+    // failed write.
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("out.mcap");
     let args = ["augment", MODEL, DEMO, "-o", out.to_str().unwrap(), "--backend", "tract"];
     let mount = Command::new("mount").args(["-t", "tmpfs", "-o", "size=200k", "tmpfs", dir.path().to_str().unwrap()]).output();
-    let (run, left, expected) = if mount.as_ref().is_ok_and(|m| m.status.success()) {
+    let mut runs = Vec::new();
+    if mount.as_ref().is_ok_and(|m| m.status.success()) {
         let run = ctdg(&args);
         let left = listing(dir.path());
         Command::new("umount").arg(dir.path()).status().unwrap();
-        (run, left, "No space left on device")
-    } else {
-        let run = ctdg_with_file_limit(&args, 200 << 10);
-        (run, listing(dir.path()), "File too large")
-    };
-    assert!(!run.status.success());
-    assert!(text(&run.stderr).contains(expected), "{}", text(&run.stderr));
-    assert!(left.is_empty(), "left behind: {left:?}");
+        runs.push((run, left, "No space left on device"));
+    }
+    let run = ctdg_with_file_limit(&args, 200 << 10);
+    runs.push((run, listing(dir.path()), "File too large"));
+    for (run, left, expected) in runs {
+        assert_eq!(run.status.code(), Some(1), "{}", text(&run.stderr));
+        assert!(text(&run.stderr).contains(expected), "{}", text(&run.stderr));
+        assert!(left.is_empty(), "left behind: {left:?}");
+    }
 }
 
 /// The binary as a `Command`, `resource` limited to `bytes` in it (`setrlimit` before exec).
-/// Under `RLIMIT_FSIZE`, SIGXFSZ is ignored, so that a write past the limit fails with EFBIG
-/// instead of killing the process.
+/// Under `RLIMIT_FSIZE`, SIGXFSZ is left at its default, which ends the process: the binary
+/// must ignore it itself, so that a write past the limit fails with EFBIG as a full disk does.
 fn binary_limited(resource: libc::__rlimit_resource_t, bytes: u64) -> Command {
     use std::os::unix::process::CommandExt;
     let limit = libc::rlimit { rlim_cur: bytes, rlim_max: bytes };
     let mut command = Command::new(env!("CARGO_BIN_EXE_ctdg-infer"));
-    // SAFETY: setrlimit and signal are async-signal-safe and touch nothing of the parent; an
-    // ignored signal stays ignored across exec.
+    // SAFETY: setrlimit and signal are async-signal-safe and touch nothing of the parent.
     unsafe {
         command.pre_exec(move || {
-            let ignored = resource != libc::RLIMIT_FSIZE || libc::signal(libc::SIGXFSZ, libc::SIG_IGN) != libc::SIG_ERR;
-            if libc::setrlimit(resource, &limit) == 0 && ignored {
+            let default = resource != libc::RLIMIT_FSIZE || libc::signal(libc::SIGXFSZ, libc::SIG_DFL) != libc::SIG_ERR;
+            if libc::setrlimit(resource, &limit) == 0 && default {
                 Ok(())
             } else {
                 Err(std::io::Error::last_os_error())
@@ -1824,10 +1849,10 @@ fn signals_remove_the_partial_output_and_a_later_run_removes_stale_ones() {
     use std::os::unix::process::ExitStatusExt;
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("out.mcap");
-    for signal in [libc::SIGINT, libc::SIGTERM] {
+    for signal in [libc::SIGINT, libc::SIGTERM, libc::SIGQUIT, libc::SIGUSR1] {
         // Long enough to be caught in the middle: 400 counterfactuals per observed transition,
-        // 24 MB written over a few hundred milliseconds.
-        let mut child = Command::new(env!("CARGO_BIN_EXE_ctdg-infer"))
+        // 24 MB written over a few hundred milliseconds. No core file for SIGQUIT's default.
+        let mut child = binary_limited(libc::RLIMIT_CORE, 0)
             .args(["augment", MODEL, DEMO, "-o", out.to_str().unwrap(), "--factor", "401", "--backend", "tract"])
             .stdout(std::process::Stdio::null())
             .stderr(std::process::Stdio::null())
@@ -1853,7 +1878,14 @@ fn signals_remove_the_partial_output_and_a_later_run_removes_stale_ones() {
     let other = dir.path().join(".other.mcap.1.partial");
     fs::write(&other, b"another destination's").unwrap();
     augment_ok(&[MODEL, DEMO, "-o", out.to_str().unwrap(), "--backend", "tract"]);
-    assert_eq!(listing(dir.path()), vec![other, out]);
+    assert_eq!(listing(dir.path()), vec![other, out.clone()]);
+    // Inputs named as stale temporary files of the output are the user's: the run keeps them.
+    let (data, model) = (dir.path().join(format!(".out.mcap.{}.partial", dead_pid())), dir.path().join(".out.mcap.1-1.partial"));
+    fs::copy(repo(DEMO), &data).unwrap();
+    fs::copy(repo(MODEL), &model).unwrap();
+    augment_ok(&[model.to_str().unwrap(), data.to_str().unwrap(), "-o", out.to_str().unwrap(), "--backend", "tract"]);
+    assert_eq!(fs::read(&data).unwrap(), fs::read(repo(DEMO)).unwrap());
+    assert_eq!(fs::read(&model).unwrap(), fs::read(repo(MODEL)).unwrap());
 }
 
 #[test]

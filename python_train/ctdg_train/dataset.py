@@ -34,12 +34,25 @@ METADATA_NAME = "ctdg.dataset"
 TRANSITIONS_TOPIC = "/ctdg/transitions"
 COUNTERFACTUALS_TOPIC = "/ctdg/counterfactuals"
 SCHEMA_NAME = "ctdg.Transition"
+# The most floats one model row may hold (ctdg-infer's `contract::MAX_ROW_FLOATS`): the state's
+# frames, the next frame, both actions, the reward and termination.
+MAX_ROW_FLOATS = 2 ** 31
 REQUIRED_KEYS = ("format_version", "env", "state_kind", "stack_len", "action_space", "noise", "dt")
+
+
+# The datasets this process has read, as (device, inode): the sweep of stale temporary files
+# (`remove_stale_partials`) keeps them whatever their name, as ctdg-infer keeps a run's inputs.
+_READ: set[tuple[int, int]] = set()
 
 
 def mcap_records(path, f):
     """The records of the MCAP file `f` (opened from `path`), every chunk's CRC checked; a
     truncated or damaged file is refused by name instead of surfacing as a parser's error."""
+    try:
+        st = os.fstat(f.fileno())
+        _READ.add((st.st_dev, st.st_ino))
+    except (AttributeError, OSError, ValueError):  # a stream of no file descriptor
+        pass
     records = StreamReader(f, validate_crcs=True).records
     while True:
         try:
@@ -308,10 +321,15 @@ def check_metadata(path, metadata: dict[str, str]) -> dict[str, str]:
             raise ValueError(f"{path}: `image_shape` = {metadata['image_shape']!r} is not `C,H,W` with 1 to 4 "
                              f"channels (a PNG's)")
     try:
-        parse_action_space(metadata["action_space"])
+        _, action = parse_action_space(metadata["action_space"])
         parse_noise(metadata["noise"])
     except ValueError as e:
         raise ValueError(f"{path}: {e}") from None
+    stack_len = int(metadata["stack_len"])
+    frame = int(metadata["state_dim"]) if kind == "numeric" else math.prod(dims)
+    if frame * (stack_len + 2) + 2 * action + 2 > MAX_ROW_FLOATS:
+        raise ValueError(f"{path}: a model row of this experience ({stack_len} frames of state, the next frame, two "
+                         f"actions of {action} values) holds more than {MAX_ROW_FLOATS} floats")
     return metadata
 
 
@@ -354,13 +372,59 @@ def schema_data() -> bytes:
 
 def parse_action_space(spec: str) -> tuple[str, int]:
     """`discrete:3` -> ("discrete", 3); `box:6:-1:1` -> ("box", 6). The width of one action vector."""
+    kind, width, *_ = action_space_value(spec)
+    return kind, width
+
+
+# The keys by which a tool refuses a model that disagrees with a dataset (§2.3).
+_SHAPE_KEYS = ("state_kind", "state_dim", "image_shape", "stack_len", "action_space")
+
+
+def check_model(model_meta: dict[str, str], data_meta: dict[str, str]) -> None:
+    """Contract §2.3: refuse a model of another contract version, or whose shape of experience
+    disagrees with the dataset's (a checked `ctdg.dataset` record), naming every key that differs
+    with both values, as ctdg-infer's `Spec::check_model` compares them: trimmed, counts as
+    numbers, the action space parsed (`box:6:-1.0:1.0` and `box:6:-1:1` are one space)."""
+    version = model_meta.get("ctdg.format_version")
+    if version is None or _trim(version) != FORMAT_VERSION:
+        raise ValueError(f"model ctdg.format_version is {version!r}, this tool reads version {FORMAT_VERSION!r}")
+    model, data = _shape_values(model_meta, "ctdg."), _shape_values(data_meta, "")
+    differences = [f"model ctdg.{key} is {model_meta.get(f'ctdg.{key}')!r} but the dataset's {key} is "
+                   f"{data_meta.get(key)!r}" for key in _SHAPE_KEYS if model[key] != data[key]]
+    if differences:
+        raise ValueError("; ".join(differences))
+
+
+def _shape_values(metadata: dict[str, str], prefix: str) -> dict[str, object]:
+    """`_SHAPE_KEYS` of a record or of a model's metadata (`prefix` "ctdg."), each read as a value;
+    one that does not parse stays its text, and an absent key is None."""
+    def value(key: str, text: str):
+        if key in ("state_dim", "stack_len"):
+            return _count(text)
+        if key == "image_shape":
+            dims = tuple(_count(_trim(d)) for d in text.split(","))
+            return dims if None not in dims else None
+        if key == "action_space":
+            try:
+                return action_space_value(text)
+            except ValueError:
+                return None
+        return text
+
+    texts = {key: metadata.get(prefix + key) for key in _SHAPE_KEYS}
+    return {key: None if text is None else value(key, _trim(text)) or _trim(text) for key, text in texts.items()}
+
+
+def action_space_value(spec: str) -> tuple:
+    """The action space as ctdg-infer compares two: `discrete:3` -> ("discrete", 3), `box:6:-1:1`
+    -> ("box", 6, -1.0, 1.0), its bounds 32-bit floats, so that `box:6:-1.0:1.0` is the same space."""
     parts = _trim(spec).split(":")
     if parts[0] == "discrete" and len(parts) == 2 and (n := _count(parts[1], 2 ** 32)):
         return "discrete", n
     if parts[0] == "box" and len(parts) == 4:
         dim, low, high = _count(parts[1]), _real(parts[2], single=True), _real(parts[3], single=True)
         if dim and low is not None and high is not None and math.isfinite(low) and math.isfinite(high) and low < high:
-            return "box", dim
+            return "box", dim, low, high
     raise ValueError(f"action_space {spec!r} is neither `discrete:N` nor `box:DIM:LOW:HIGH` (N, DIM > 0, LOW < HIGH, "
                      f"both finite)")
 
@@ -412,7 +476,8 @@ def _same_file(path: Path, f) -> bool:
 def remove_stale_partials(path: Path) -> None:
     """Removes the temporary files that dead writers left for `path`: a writer holds the lock
     on its file until the rename, and the kernel drops it with the writer, so a file whose lock
-    can be taken is stale, whichever process id or PID namespace wrote it (ctdg-infer's rule)."""
+    can be taken is stale, whichever process id or PID namespace wrote it (ctdg-infer's rule).
+    A dataset this process has read (`mcap_records`) is kept whatever its name."""
     names = _partial_names(path)
     try:
         entries = list(os.scandir(path.parent))
@@ -442,7 +507,8 @@ def remove_stale_partials(path: Path) -> None:
             except OSError:
                 continue
         with f:
-            if _locked(f) and _same_file(Path(entry.path), f):
+            st = os.fstat(f.fileno())
+            if (st.st_dev, st.st_ino) not in _READ and _locked(f) and _same_file(Path(entry.path), f):
                 try:
                     os.unlink(entry.path)  # still locked, so no writer takes the name meanwhile
                 except OSError:  # another user's file in a sticky folder, say: left, as in Rust

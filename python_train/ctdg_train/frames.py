@@ -81,10 +81,20 @@ def decode_png(data: bytes, frame_id: int, shape: tuple[int, int, int]) -> np.nd
     grey or RGB PNG (one colour keyed transparent) adds no channel."""
     from PIL import Image, UnidentifiedImageError
 
+    c, h, w = shape
+    undecodable = (UnidentifiedImageError, Image.DecompressionBombError, OSError, ValueError)
     try:
         image = Image.open(io.BytesIO(data))
+    except undecodable as e:
+        raise ValueError(f"frame {frame_id}: not a decodable PNG ({e})") from None
+    # More than twice the shape's pixels: refused from the header, before the pixels are given
+    # memory, as ctdg-infer's frames module refuses it.
+    if image.size[0] * image.size[1] > 2 * h * w:
+        raise ValueError(f"frame {frame_id}: {image.size[0]}x{image.size[1]} pixels, more than twice the dataset's "
+                         f"image_shape {c},{h},{w}")
+    try:
         image.load()
-    except (UnidentifiedImageError, OSError, ValueError) as e:
+    except undecodable as e:
         raise ValueError(f"frame {frame_id}: not a decodable PNG ({e})") from None
     if image.format != "PNG":
         raise ValueError(f"frame {frame_id}: format {image.format}, the contract's frames are PNG")
@@ -94,7 +104,6 @@ def decode_png(data: bytes, frame_id: int, shape: tuple[int, int, int]) -> np.nd
         image = image.convert("L")
     pixels = np.asarray(image)
     pixels = pixels[:, :, None] if pixels.ndim == 2 else pixels
-    c, h, w = shape
     if pixels.shape != (h, w, c) or pixels.dtype != np.uint8:
         raise ValueError(f"frame {frame_id}: {pixels.shape[1]}x{pixels.shape[0]} pixels of {pixels.shape[2]} "
                          f"channel(s), {pixels.dtype}; the dataset's image_shape is {c},{h},{w} (uint8)")

@@ -22,11 +22,9 @@ import onnxruntime as ort
 
 from .checkpoint import write_atomically
 from .cli import arg
-from .dataset import read_dataset
+from .dataset import check_model, read_dataset
 from .export import INPUTS
 from .s_ctdg import counterfactual_pairs
-
-CHECKED_KEYS = ("state_kind", "state_dim", "image_shape", "stack_len", "action_space")
 
 
 @dataclass
@@ -38,13 +36,16 @@ class Args:
 
 
 def check_compatible(model_meta: dict[str, str], data_meta: dict[str, str]) -> None:
-    """Contract §2.3: refuse a model whose shape-defining metadata disagrees with the dataset."""
+    """A counterfactual model (§2.3's `ctdg.kind`, one of its frameworks, a `ctdg.model_id`) that
+    `check_model` finds fit for the dataset, as ctdg-infer's `CounterfactualModel::check` holds it."""
     if model_meta.get("ctdg.kind") != "counterfactual":
         raise ValueError(f"model ctdg.kind is {model_meta.get('ctdg.kind')!r}, expected 'counterfactual'")
-    for key in CHECKED_KEYS:
-        m, d = model_meta.get(f"ctdg.{key}"), data_meta.get(key)
-        if m != d:
-            raise ValueError(f"model ctdg.{key} is {m!r} but the dataset's {key} is {d!r}")
+    if model_meta.get("ctdg.framework") not in ("wre-ctdg", "s-ctdg", "dynamics"):
+        raise ValueError(f"model ctdg.framework is {model_meta.get('ctdg.framework')!r}, not one of 'wre-ctdg', "
+                         f"'s-ctdg' and 'dynamics'")
+    if not model_meta.get("ctdg.model_id", "").strip():
+        raise ValueError("model ctdg.model_id is absent or empty: the counterfactuals would name no generator")
+    check_model(model_meta, data_meta)
 
 
 def score_images(session: ort.InferenceSession, ds, batch_size: int) -> dict[str, float]:

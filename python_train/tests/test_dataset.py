@@ -281,6 +281,10 @@ def write_unchunked(path, msgs, edit, after=False):
     ("dt", "nan", "is not a positive number of seconds"),
     ("dt", "0.05s", "is not a positive number of seconds"),
     ("image_shape", "3,8,8", "`image_shape` = '3,8,8' on numeric states, whose record has none"),
+    # One model row past 2^31 floats, as ctdg-infer's contract::MAX_ROW_FLOATS refuses it.
+    ("state_dim", "715827882", "a model row of this experience .* holds more than 2147483648 floats"),
+    ("action_space", "box:1073741824:-1:1", "holds more than 2147483648 floats"),
+    ("action_space", "discrete:4294967295", "holds more than 2147483648 floats"),
 ])
 def test_refuses_a_dataset_record_that_breaks_section_1_1(tmp_path, key, value, message):
     """As ctdg-infer's contract module refuses it, by the key, the value and the file."""
@@ -560,3 +564,17 @@ def test_refuses_a_file_that_is_not_mcap_by_name(tmp_path):
     (tmp_path / "notes.mcap").write_text("just some text, not MCAP\n")
     with pytest.raises(ValueError, match="notes.mcap: not an MCAP file"):
         read_dataset(tmp_path / "notes.mcap")
+
+
+def test_a_dataset_read_is_kept_by_the_sweep_of_stale_temporary_files(tmp_path):
+    """Named as a dead writer's temporary file of the output, a dataset the process has read is
+    the user's, as ctdg-infer keeps a run's inputs; an unread one of that name is swept."""
+    read, unread = tmp_path / ".out.mcap.1.partial", tmp_path / ".out.mcap.2.partial"
+    for path in (read, unread):
+        with DatasetWriter(tmp_path / "d.mcap", META):
+            pass
+        os.replace(tmp_path / "d.mcap", path)
+    read_dataset(read)
+    with DatasetWriter(tmp_path / "out.mcap", META):
+        pass
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".out.mcap.1.partial", "out.mcap"]

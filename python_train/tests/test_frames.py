@@ -121,6 +121,22 @@ def test_refusals_name_the_frame(tmp_path, frame_data, named, message):
         read_dataset(tmp_path / "bad.mcap", frames=True)
 
 
+@pytest.mark.parametrize("side, message", [
+    (8_000, "frame 5: 8000x8000 pixels, more than twice the dataset's image_shape 3,64,64"),
+    # Past Pillow's own bound on a decompression bomb, which it raises at the header.
+    (100_000, "frame 5: not a decodable PNG .*decompression bomb"),
+])
+def test_a_png_declaring_far_more_pixels_than_the_shape_is_refused_from_its_header(side, message):
+    """As ctdg-infer's frames module refuses it, before its pixels (8 000 x 8 000 RGB: 192 MB)."""
+    import struct
+    import zlib
+    data = bytearray(png(np.zeros((1, 2, 3))))
+    data[16:24] = struct.pack(">II", side, side)  # IHDR's width and height
+    data[29:33] = struct.pack(">I", zlib.crc32(bytes(data[12:29])))
+    with pytest.raises(ValueError, match=message):
+        frames.decode_png(bytes(data), 5, (3, 64, 64))
+
+
 def test_a_frame_in_another_format_or_a_schema_lacking_an_import_is_refused_as_ctdg_infer_refuses_it(tmp_path):
     # tests/cli.rs: frames_that_break_the_contract_are_refused_before_the_work
     data = {i: png(np.zeros((4, 4, 3))) for i in range(3)}

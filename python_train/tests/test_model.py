@@ -3,6 +3,7 @@
 import csv
 import dataclasses
 import json
+import re
 
 import numpy as np
 import onnx
@@ -14,7 +15,7 @@ from ctdg_train.__main__ import main as cli
 from ctdg_train.dataset import DatasetWriter, read_dataset
 from ctdg_train.export import model_id
 from ctdg_train.s_ctdg import SCTDG, Ensemble, Outcomes, counterfactual_pairs, load_checkpoint, median
-from ctdg_train.validate import score
+from ctdg_train.validate import check_compatible, score
 
 INPUTS = ["state", "next_state", "action", "cf_action"]
 
@@ -111,6 +112,44 @@ def test_validate_refuses_a_mismatched_dataset(exported, tmp_path):
         pass
     with pytest.raises(ValueError, match="ctdg.stack_len is '2' but the dataset's stack_len is '3'"):
         score(str(exported[0]), str(tmp_path / "n3.mcap"))
+
+
+BOX_DATASET = {"format_version": "1", "env": "HalfCheetah-v5", "state_kind": "numeric", "state_dim": "17",
+               "stack_len": "2", "action_space": "box:6:-1:1", "noise": "none", "dt": "0.05"}
+BOX_MODEL = {"ctdg.kind": "counterfactual", "ctdg.framework": "s-ctdg", "ctdg.model_id": "0123abcd",
+             "ctdg.format_version": "1", "ctdg.state_kind": "numeric",
+             "ctdg.state_dim": "17", "ctdg.stack_len": "2", "ctdg.action_space": "box:6:-1:1"}
+
+
+@pytest.mark.parametrize("key,value", [("ctdg.action_space", "box:6:-1.0:1.0"), ("ctdg.state_dim", " 17"),
+                                       ("ctdg.stack_len", "02"), ("ctdg.format_version", "1 ")])
+def test_validate_compares_the_models_metadata_as_values(key, value):
+    # As ctdg-infer's Spec::check_model: one space, one dimension, whatever the spelling.
+    check_compatible({**BOX_MODEL, key: value}, BOX_DATASET)
+
+
+@pytest.mark.parametrize("key,value,message", [
+    ("ctdg.format_version", "2", "model ctdg.format_version is '2', this tool reads version '1'"),
+    ("ctdg.format_version", None, "model ctdg.format_version is None"),
+    ("ctdg.action_space", "box:6:-1:2", "model ctdg.action_space is 'box:6:-1:2' but the dataset's action_space "
+                                        "is 'box:6:-1:1'"),
+    ("ctdg.action_space", "discrete:6", "model ctdg.action_space is 'discrete:6'"),
+    ("ctdg.state_dim", "seventeen", "model ctdg.state_dim is 'seventeen' but the dataset's state_dim is '17'"),
+    ("ctdg.image_shape", "3,64,64", "model ctdg.image_shape is '3,64,64' but the dataset's image_shape is None"),
+    ("ctdg.kind", "policy", "model ctdg.kind is 'policy', expected 'counterfactual'"),
+    ("ctdg.framework", "banana", "model ctdg.framework is 'banana', not one of"),
+    ("ctdg.model_id", None, "model ctdg.model_id is absent or empty"),
+])
+def test_validate_refuses_a_model_of_another_version_or_shape(key, value, message):
+    model = {k: v for k, v in {**BOX_MODEL, key: value}.items() if v is not None}
+    with pytest.raises(ValueError, match=re.escape(message)):
+        check_compatible(model, BOX_DATASET)
+
+
+def test_validate_names_every_key_that_differs():
+    model = {**BOX_MODEL, "ctdg.state_dim": "18", "ctdg.stack_len": "3"}
+    with pytest.raises(ValueError, match="ctdg.state_dim is '18' .*; model ctdg.stack_len is '3'"):
+        check_compatible(model, BOX_DATASET)
 
 
 @pytest.fixture(scope="module")

@@ -1467,4 +1467,38 @@ mod tests {
         let why = refusal(vec![node("Reshape", &["x", "shape"], "y", &[])], shape, &[2]);
         assert!(why.contains("`y` (Reshape): Reshape to [-1, 3, 6148914691236517206]"), "{why}");
     }
+
+    /// An initializer listed among the graph's inputs (an exporter's
+    /// `keep_initializers_as_inputs`) is a constant: no input for a caller (or `bench`) to feed.
+    #[test]
+    fn initializers_listed_among_the_inputs_are_constants() {
+        let dir = tempfile::tempdir().unwrap();
+        let initializer = vec![tensor("w", &[3, 4], &values(12, 1))];
+        let inputs = vec![value("x", &[3]), value("w", &[3, 4])];
+        let info = model(&dir, vec![node("Gemm", &["x", "w"], "y", &[])], initializer, inputs, vec![value("y", &[4])]);
+        assert_eq!(info.inputs.iter().map(|i| i.name.as_str()).collect::<Vec<_>>(), ["x"]);
+        BatchedEngine::lower(&info, &[], 1).unwrap();
+    }
+
+    /// A Gemm bias broadcasts to [M, N] (ONNX's unidirectional broadcast): one of dims [N, 1] is
+    /// a value per row of the batch, not per output, and both dense engines refuse it, where a
+    /// bias of dims [1, N] or [1] is the layer's.
+    #[test]
+    fn a_gemm_bias_of_one_value_per_batch_row_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let gemm = vec![node("Gemm", &["x", "w", "c"], "y", &[])];
+        for (c_dims, ok) in [(&[3i64, 1][..], false), (&[2, 3][..], false), (&[1, 3][..], true), (&[3][..], true), (&[1][..], true)] {
+            let count = c_dims.iter().product::<i64>() as usize;
+            let initializer = vec![tensor("w", &[4, 3], &values(12, 1)), tensor("c", c_dims, &values(count, 2))];
+            let info = model(&dir, gemm.clone(), initializer, vec![value("x", &[4])], vec![value("y", &[3])]);
+            let batched = BatchedEngine::lower(&info, &[], 1).map(drop);
+            let dense = crate::backend::dense::DenseEngine::lower(&info, "y").map(drop);
+            for got in [batched, dense] {
+                match got {
+                    Ok(()) => assert!(ok, "a bias of dims {c_dims:?} was taken"),
+                    Err(why) => assert!(!ok && why.contains(&format!("Gemm bias of dims {c_dims:?} for 3 outputs")), "{c_dims:?}: {why}"),
+                }
+            }
+        }
+    }
 }

@@ -510,8 +510,14 @@ impl Linear {
         let weight = (0..k * n).map(|at| alpha * if trans_b { w[(at % n) * k + at / n] } else { w[at] }).collect();
         let bias = match (op, node.input.get(2).filter(|c| !c.is_empty())) {
             ("Gemm", Some(c)) => {
-                let (_, c) = constants.floats(c).ok_or("Gemm with a bias that is not a float constant")?;
-                broadcast(&c, n).ok_or(format!("Gemm bias of {} values for {n} outputs", c.len()))?.into_iter().map(|v| beta * v).collect()
+                let (c_dims, c) = constants.floats(c).ok_or("Gemm with a bias that is not a float constant")?;
+                // Broadcast to the row alone: a bias of dims [M, 1] or [M, N] is one per row of
+                // the batch, no bias of the layer.
+                broadcast_to(&c_dims, &c, &[n])
+                    .ok_or(format!("Gemm bias of dims {c_dims:?} for {n} outputs: not one of the row's"))?
+                    .into_iter()
+                    .map(|v| beta * v)
+                    .collect()
             }
             _ => vec![0.0; n],
         };

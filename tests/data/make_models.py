@@ -1,8 +1,9 @@
 """Writes the fixture models of the Acrobot contract interface (§2.1) that no training makes:
 
-- nan-model.onnx: its weights hold a NaN, as a model damaged in training or in transit would.
-  Every row it predicts has exactly one non-finite value (the last state dimension), so a tool
-  can be checked to count them.
+- nan-model.onnx: its weights hold a NaN, as a model damaged in training or in transit would:
+  a tool refuses it as it loads it, naming the constant.
+- inf-model.onnx: its weights are finite, and every row it predicts has exactly one non-finite
+  value (the last state dimension, divided by 0), so a tool can be checked to count them.
 - noisy-model.onnx: it draws its noise inside the graph (`RandomNormalLike`), as an export
   sampling u from its prior instead of abducting it would. Two rows with the same inputs get
   different outcomes, so a tool must not compute such rows once and copy the result.
@@ -51,6 +52,14 @@ def main() -> None:
         helper.make_node("Add", ["next_state", "bias"], ["cf_next_state"]),
         helper.make_node("MatMul", ["cf_action", "reward_weights"], ["cf_reward"]),
     ], [numpy_helper.from_array(bias, "bias"), numpy_helper.from_array(np.zeros((3, 1), np.float32), "reward_weights")])
+    # inf-model: cf_next_state [B, 6] = next_state / [1, 1, 1, 1, 1, 0] (its last value ±inf,
+    # or NaN where it was 0); cf_reward [B, 1] = cf_action [B, 3] @ zeros [3, 1]
+    divisor = np.ones(6, np.float32)
+    divisor[5] = 0.0
+    save("inf-model", "s-ctdg", [
+        helper.make_node("Div", ["next_state", "divisor"], ["cf_next_state"]),
+        helper.make_node("MatMul", ["cf_action", "reward_weights"], ["cf_reward"]),
+    ], [numpy_helper.from_array(divisor, "divisor"), numpy_helper.from_array(np.zeros((3, 1), np.float32), "reward_weights")])
     # noisy-model: cf_next_state [B, 6] = next_state + u, u ~ N(0, 0.1) drawn per value;
     # cf_reward [B, 1] = cf_action [B, 3] @ [0, 1, 2]^T
     save("noisy-model", "wre-ctdg", [
