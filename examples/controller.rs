@@ -1,14 +1,16 @@
 //! A controller: a fixed-rate loop that reads a sensor frame, keeps the frame stack, asks the
-//! shipped Acrobot policy (a dueling Q-network trained by CQL) for an action and applies it. The native Acrobot stands in for the
-//! robot; the loop runs at 200 Hz for 2 000 ticks and prints the latency of each decision.
+//! shipped Acrobot policy (a dueling Q-network trained by CQL) for an action and applies it. The
+//! native Acrobot stands in for the robot; the loop runs at 200 Hz for 2 000 ticks and prints
+//! the episodes it ran and the percentiles of the decisions' latency.
 //!
 //! ```sh
-//! cargo run --release --example controller [-- POLICY.onnx]
+//! cargo run --release --example controller [-- ACROBOT_POLICY.onnx]
 //! ```
-//! Expected output (2-core AMD EPYC; latencies vary by machine: each decision starts on a thread
-//! woken from sleep, with cold caches, so it takes two to four times `cargo bench --bench policy`):
+//! Expected output (the episodes are the same on every machine; the latencies are not: each
+//! decision starts on a thread woken from sleep, with cold caches, so it takes several times
+//! `cargo bench --bench policy`):
 //! ```text
-//! 2000 ticks at 200 Hz, 5 episodes; act() latency p50 9.7 µs, p99 21.5 µs, max 46.2 µs; 0 deadlines missed
+//! 2000 ticks at 200 Hz, 23 episodes; act() latency p50 4.2 µs, p99 18.7 µs, max 34.4 µs; 0 deadlines missed
 //! ```
 use std::time::{Duration, Instant};
 
@@ -35,7 +37,7 @@ fn main() -> Result<(), ctdg_infer::Error> {
     let mut latencies = Vec::with_capacity(ticks);
     let mut deadline = Instant::now() + period;
     for _ in 0..ticks {
-        // Decide: one state in, one action out, timed.
+        // Decide: the state [N_S, D] in, one of the 3 discrete actions out, timed.
         let started = Instant::now();
         let action = match policy.act(frames.state())? {
             Action::Discrete(a) => a,

@@ -4,8 +4,9 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/setup.sh runtime
-# The workspace's binaries, without the tract engine (the demo runs on ONNX Runtime's CPU
-# provider, else the dense engine): tract's crates are more than half of a build from nothing.
+# The workspace's binaries, without the tract engine (the demo runs on the dense engine, which
+# `auto` picks for its batches, or on ONNX Runtime's CPU provider where the dense engine does
+# not outrun it): tract's crates are more than half of a build from nothing.
 # The other dependencies are built with the features scripts/test.sh and the Python module
 # build them with (docs/PYTHON.md), so a later test run builds only tract and this crate again.
 cargo build --release --locked --workspace --bins --no-default-features --features ctdg-infer/ort,ctdg-infer/cuda

@@ -1,11 +1,14 @@
-//! Policies inside controllers: a contract §2.2 policy model (offline D3QN or TD3 exported by
-//! `python_train`), loaded once and asked for an action at every control step.
+//! Policies inside controllers: a contract §2.2 policy model (offline D3QN, plain or with CQL's
+//! regulariser, or TD3 or TD3+BC, exported by `python_train`), loaded once and asked for an
+//! action at every control step.
 //!
 //! [`Policy::load`] runs one state at a time on the [dense engine](crate::backend::dense) when the
 //! graph is a chain of fully connected layers, as the thesis' policies are: its buffers are
-//! sized at load, so [`Policy::act`] makes no allocation. Other graphs, and every batch, run on
-//! tract (pure Rust, no shared library to ship with a controller); [`Policy::load_with`] picks
-//! tract, ONNX Runtime or the dense engine for both. [`Policy::act_batch`] serves vectorised evaluation.
+//! sized at load, so [`Policy::act`] makes no allocation. Other graphs of dense layers run on the
+//! batched dense engine (which allocates its buffers per call), the rest on tract, and every
+//! batch on tract (pure Rust all, no shared library to ship with a controller);
+//! [`Policy::load_with`] picks tract, ONNX Runtime or the dense engine for both; [`Policy::engine`]
+//! says which and why. [`Policy::act_batch`] serves vectorised evaluation.
 //! [`FrameStack`] keeps the last N_S frames the policy's state is made of: a controller pushes
 //! each raw frame into it.
 //!
@@ -35,7 +38,8 @@ use crate::{
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Action<'a> {
     Discrete(u32),
-    /// Within the action box.
+    /// As the graph computes it: within the action box for the policies `python_train` exports,
+    /// whose Tanh is scaled to it (a graph of another's is not clipped).
     Box(&'a [f32]),
 }
 
@@ -78,8 +82,8 @@ pub struct Policy {
 }
 
 impl Policy {
-    /// Loads a policy for a controller: single states on the dense engine if the graph is a
-    /// dense chain, on tract otherwise ([`Policy::engine`] says which and why); batches on tract
+    /// Loads a policy for a controller: single states on the dense engines if the graph is one of
+    /// dense layers, on tract otherwise ([`Policy::engine`] says which and why); batches on tract
     /// (on the dense engines in a build without the `tract` feature: [`backend::PORTABLE`]).
     pub fn load(path: &Path) -> Result<Policy> {
         Policy::build(path, backend::PORTABLE, &BackendOptions { threads: Some(1), ..Default::default() }, true)

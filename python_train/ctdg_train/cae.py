@@ -8,7 +8,10 @@ One CAE serves every dataset given, trained on their frames together (§5.4.2: "
 the combined dataset from all three environments"); its reconstruction error is reported per
 dataset, beside Table 5.1. The loss is Eq. 4.6's MSE with a weight mask: background pixels
 (those equal to the dataset's per-pixel median frame) weigh `background_weight`, the rest 1
-(§5.4.2 gives "less importance to the background pixels" without a figure).
+(§5.4.2 gives "less importance to the background pixels" without a figure). §4.3.1 calls the
+CAE "a Variational AutoEncoder ... made by two CNNs", but Eq. 4.6, its loss, is the
+reconstruction alone, with no KL term or sampled latent: the reading taken is a deterministic
+autoencoder, as the latent the SCM is learnt on is one point per frame.
 
 Validation frames are those of whole held-out episodes, chosen by `split_by_episode` with the
 run's seed and `val_fraction`, the split WRe-CTDG draws with the same flags: its validation

@@ -13,6 +13,9 @@ anaemia), eps ~ Normal(0, 0.2) (the HbA1c measurement). The state is
 Writing L1 as a threshold on u_L makes the SCM explicit: given (U0, u_L, eps) every
 counterfactual treatment sequence has exactly one outcome, which is what collect.py records.
 Averaged over U0, E[Y(a0, a1)] = 2.1 - 0.5 a0 - 0.75 a1 + 0.2 a0 a1 (thesis Eq. 4.5).
+Treating at both visits puts Y's mean at 0.45 for a subject with U0 = 1, so Y can be near 0 or
+below: under such a policy the reward 1/Y has no finite mean, and the study reads mean Y and
+the median return beside it (study.diabetes_figures).
 
 The Rust crate ports these equations; change them in both places or in neither.
 """

@@ -76,7 +76,8 @@ class Args:
                                "`td3bc` or `cql`; several S-CTDG runs on one dataset export as one graph, their "
                                "median (s_ctdg.Ensemble)")
     out: str = arg(help="ONNX file to write")
-    golden: str | None = arg(None, "also write a JSON golden file: 8 real rows and torch's outputs")
+    golden: str | None = arg(None, "also write a JSON golden file: real rows (8, or 2 of image states) and torch's "
+                                   "outputs")
     opset: int = arg(18, "ONNX opset (contract: 17 or later)")
 
 

@@ -45,6 +45,8 @@ class Args:
     betas: tuple[float, float] = arg((0.0, 0.9), "Adam betas (thesis §5.4.4: 0.0, 0.9)")
     tau: float = arg(0.005, "soft target update, target <- tau online + (1 - tau) target "
                             "(thesis §5.4.4's 'decay factor tau = 0.005'; offline there is no exploration)")
+    # §5.3.3 says "3 fully connected layers with 32, 64, 128 and 128 units" for actor and critic
+    # alike (and 4 layers of the same widths for D3QN): the four widths it names are taken.
     hidden: tuple[int, ...] = arg((32, 64, 128, 128), "hidden layer widths of actor and critics (thesis §5.3.3)")
     policy_noise: float = arg(0.2, "std of the target smoothing noise, in half-widths of the box (Fujimoto et al.)")
     noise_clip: float = arg(0.5, "clip of the target smoothing noise, in half-widths of the box (Fujimoto et al.)")

@@ -66,9 +66,8 @@ class Args:
     lambda_consistency: float = arg(100.0, "lambda_K, weight of the consistency term added to Eq. 4.8: "
                                            "abduction then prediction under the factual action must give "
                                            "back the observed frame (not in the thesis; 0 with --no-residual "
-                                           "gives its objective exactly). 100 was chosen among 1, 10 and 100 "
-                                           "by the MAE against the ground truth of Acrobot's validation "
-                                           "episodes (training seed), once, for every env")
+                                           "gives its objective exactly; python_train/README.md says how 100 "
+                                           "was chosen)")
     noise_dim: int | None = arg(None, "U, dimension of u_{t+1}; unset: the state dimension D (the "
                                       "collectors add one noise value per state component)")
     reward_activation: str = arg("identity", "E_u's reward output (§5.3.1: Tanh/Sigmoid/Identity). identity "

@@ -503,7 +503,8 @@ impl Policy {
 
     /// The action for one state, a C-contiguous float32 array [N_S, D] (the last N_S frames,
     /// oldest first; an episode starts with its first frame repeated): an int for discrete
-    /// actions (the argmax of the Q-values), a float32 array [A] within the box otherwise.
+    /// actions (the argmax of the Q-values), a float32 array [A] otherwise (within the box for
+    /// the policies python_train exports).
     fn act<'py>(&self, py: Python<'py>, state: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyAny>> {
         let state = input("state", state, &self.state, false)?;
         let mut acting = lock(&self.inner);
