@@ -5,7 +5,8 @@
 //! Two references, and a model's share of each is `rows/s × flops per row / reference`, its
 //! work per row being [`ModelInfo::flops_per_row`] (its matrix products):
 //! - [`peak`], the theoretical float32 peak computed from the CPU: cores × clock × FMA units ×
-//!   vector lanes × 2 FLOPs. The lanes come from the instruction set (cpuid: AVX-512F, AVX2
+//!   vector lanes × 2 FLOPs. The cores are the physical ones the run's threads can use
+//!   ([`cores_for`]: two hardware threads of one core share its units). The lanes come from the instruction set (cpuid: AVX-512F, AVX2
 //!   and FMA), the clock from cpuid leaf 0x16 or, where a hypervisor leaves it empty, the
 //!   kernel's `cpu MHz`, and the FMA units per core from a short probe of independent FMAs at
 //!   that width, rounded to a whole unit. No engine on the CPU can exceed it.
@@ -39,7 +40,10 @@
 //! println!("{:.0} rows/s, {of_peak:?} of the peak, {of_ceiling:?} of the best MatMul", row.rows_per_second);
 //! # Ok::<(), ctdg_infer::Error>(())
 //! ```
-use std::time::{Duration, Instant};
+use std::{
+    path::Path,
+    time::{Duration, Instant},
+};
 
 use prost::Message;
 use serde::Serialize;
@@ -140,6 +144,31 @@ pub struct Peak {
     /// multiply and an add count as one FMA unit).
     pub isa: &'static str,
     pub how: String,
+}
+
+/// The physical cores that `threads` threads of this process can run on: at most the distinct
+/// cores (package and core id, from sysfs) of the CPUs in its affinity, as two hardware
+/// threads of one core share its FMA units; the CPUs' count where the topology is not there.
+pub fn cores_for(threads: usize) -> usize {
+    let cpus: Vec<usize> = {
+        // SAFETY: a zeroed cpu_set_t is an empty set, filled by the call for this process.
+        let mut set: libc::cpu_set_t = unsafe { std::mem::zeroed() };
+        if unsafe { libc::sched_getaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &mut set) } == 0 {
+            (0..libc::CPU_SETSIZE as usize).filter(|&cpu| unsafe { libc::CPU_ISSET(cpu, &set) }).collect()
+        } else {
+            Vec::new()
+        }
+    };
+    threads.min(physical_cores(Path::new("/sys/devices/system/cpu"), &cpus).unwrap_or(cpus.len()).max(1))
+}
+
+/// The distinct (package, core) of `cpus` under a sysfs CPU folder, or `None` where one is
+/// not there to read.
+fn physical_cores(sysfs: &Path, cpus: &[usize]) -> Option<usize> {
+    let read = |cpu: usize, file: &str| std::fs::read_to_string(sysfs.join(format!("cpu{cpu}/topology/{file}"))).ok();
+    let cores: Option<std::collections::BTreeSet<(String, String)>> =
+        cpus.iter().map(|&cpu| Some((read(cpu, "physical_package_id")?, read(cpu, "core_id")?))).collect();
+    cores.map(|c| c.len()).filter(|&n| n > 0)
 }
 
 /// Computes the peak for `cores` cores (see the module documentation).
@@ -621,6 +650,25 @@ impl Trial {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Hardware threads of one core count as one core of the peak, and the topology's absence
+    /// is told: cpu0 and cpu1 are threads of core 0, cpu2 is core 1, cpu3 of another package.
+    #[test]
+    fn the_peak_counts_physical_cores_not_hardware_threads() {
+        let dir = tempfile::tempdir().unwrap();
+        for (cpu, package, core) in [(0, 0, 0), (1, 0, 0), (2, 0, 1), (3, 1, 0)] {
+            let topology = dir.path().join(format!("cpu{cpu}/topology"));
+            std::fs::create_dir_all(&topology).unwrap();
+            std::fs::write(topology.join("physical_package_id"), format!("{package}\n")).unwrap();
+            std::fs::write(topology.join("core_id"), format!("{core}\n")).unwrap();
+        }
+        assert_eq!(physical_cores(dir.path(), &[0, 1]), Some(1));
+        assert_eq!(physical_cores(dir.path(), &[0, 1, 2]), Some(2));
+        assert_eq!(physical_cores(dir.path(), &[0, 1, 2, 3]), Some(3));
+        assert_eq!(physical_cores(dir.path(), &[0, 4]), None);
+        assert!((1..=crate::backend::cores()).contains(&cores_for(64)));
+        assert_eq!(cores_for(1), 1);
+    }
 
     /// Shares are of this CPU's references: none for a GPU's rows, none of the peak where the
     /// clock is unknown, none for a model whose FLOPs are not counted.

@@ -1158,6 +1158,9 @@ struct Partial {
     /// The temporary file's lock (see [`remove_stale_partials`]), held by this descriptor of
     /// it until the file is renamed or removed: the writer's own may close first.
     _lock: File,
+    /// Renamed to its destination: the temporary name is free again, and another writer of this
+    /// process (a thread of the Python module) may hold it now.
+    committed: bool,
 }
 
 /// Where a file written to `given` goes and the permissions it keeps of the one it replaces.
@@ -1240,7 +1243,8 @@ impl Partial {
             }
             let lock = file.try_clone().map_err(io)?;
             registry.push(temporary.clone());
-            return Ok((Partial { destination, given: given.to_path_buf(), temporary, replaces, _lock: lock }, file));
+            let partial = Partial { destination, given: given.to_path_buf(), temporary, replaces, _lock: lock, committed: false };
+            return Ok((partial, file));
         }
         Err(io(std::io::Error::other(format!(
             "{MAX_PARTIAL_ATTEMPTS} other writers hold temporary files for it beside it"
@@ -1261,6 +1265,7 @@ impl Partial {
         }
         fs::rename(&self.temporary, &self.destination).map_err(Error::io(&self.given))?;
         registry.retain(|p| *p != self.temporary);
+        self.committed = true;
         drop(registry);
         // The rename itself is durable once the directory is.
         if let Ok(dir) = File::open(directory_of(&self.destination)) {
@@ -1272,6 +1277,9 @@ impl Partial {
 
 impl Drop for Partial {
     fn drop(&mut self) {
+        if self.committed {
+            return;
+        }
         // Not committed: take the temporary file away.
         let mut registry = partials();
         if let Some(at) = registry.iter().position(|p| *p == self.temporary) {
@@ -1664,5 +1672,29 @@ mod tests {
         drop(partial);
         assert!(!temporary.exists());
         assert!(try_lock(&other).unwrap());
+    }
+
+    /// Once committed, a temporary name is free for the next writer of the same destination in
+    /// this process (another thread of the Python module): the committed writer's end must leave
+    /// the next one's file and registration alone. Threads writing one destination at once each
+    /// succeed, and the destination holds one whole file after every commit.
+    #[test]
+    fn writers_of_one_destination_on_threads_each_commit_a_whole_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("out");
+        std::thread::scope(|scope| {
+            for thread in 0..4u8 {
+                let out = &out;
+                scope.spawn(move || {
+                    let bytes = vec![thread; 256 << 10];
+                    for round in 0..40 {
+                        write_whole(out, &[], &bytes).unwrap_or_else(|e| panic!("thread {thread}, round {round}: {e}"));
+                        let got = fs::read(out).unwrap();
+                        assert!(got.len() == bytes.len() && got.iter().all(|&b| b == got[0]), "a partial file at the destination");
+                    }
+                });
+            }
+        });
+        assert_eq!(fs::read_dir(dir.path()).unwrap().count(), 1, "temporary files left");
     }
 }

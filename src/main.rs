@@ -258,7 +258,7 @@ fn run(cli: Cli) -> Result<()> {
             };
             let engines = [BackendChoice::Dense, BackendChoice::OrtCpu, BackendChoice::Tract];
             let cpu: Vec<BackendChoice> = choices.iter().copied().filter(|c| engines.contains(c)).collect();
-            let peak = bench::peak(options.threads());
+            let peak = bench::peak(bench::cores_for(options.threads()));
             // With no CPU engine named (`auto`, `ort-cuda`), the product runs on every one that
             // opens, so that a share of it is of the best this CPU's engines do.
             let mut reference = bench::Reference::measure(if cpu.is_empty() { &engines } else { &cpu }, &options)?;

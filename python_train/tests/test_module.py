@@ -427,6 +427,28 @@ def test_augment_releases_the_gil(tmp_path):
     assert (tmp_path / "out-0.mcap").read_bytes() == (tmp_path / "out-1.mcap").read_bytes()
 
 
+def test_calls_past_a_batch_run_in_batches_in_order():
+    """generate and act_batch run B rows past augment's largest batch (65 536) a batch at a time,
+    so the engines' buffers stay those of one batch: each row's outcome is its own, in order, and
+    a non-finite state is named by its index in the call."""
+    rows = 65_536 + 3
+    model = ctdg_infer.Counterfactual(ACROBOT, backend="dense", threads=1)
+    inputs = random_inputs(model, rows, seed=3)
+    whole = model.generate(**inputs)
+    for part in (slice(0, 3), slice(rows - 3, rows)):
+        alone = model.generate(**{k: v[part] for k, v in inputs.items()})
+        np.testing.assert_allclose(whole.cf_next_state[part], alone.cf_next_state, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(whole.cf_reward[part], alone.cf_reward, rtol=1e-5, atol=1e-6)
+    policy = ctdg_infer.Policy(MODELS / "acrobot/cql.onnx", backend="dense")
+    states = np.random.default_rng(4).normal(size=(rows, *policy.state_shape)).astype(np.float32)
+    actions = policy.act_batch(states)
+    assert actions.shape == (rows,)
+    np.testing.assert_array_equal(actions[-3:], policy.act_batch(states[-3:]))
+    states[rows - 2, 0, 0] = np.nan
+    with pytest.raises(ctdg_infer.Error, match="in states from 65536 on: state 1 of the call holds the non-finite"):
+        policy.act_batch(states)
+
+
 @pytest.mark.parametrize("backend", [None, "tract", "dense", "ort-cpu"])
 @pytest.mark.parametrize("name", POLICIES)
 def test_policy_acts_as_onnxruntime(name, backend):

@@ -74,7 +74,8 @@ fn raise(e: ctdg_infer::Error) -> PyErr {
 /// Runs `work` on a thread of its own while this one waits without the GIL, taking it every
 /// 50 ms to check for a signal's exception (Ctrl-C: KeyboardInterrupt, which Python raises on
 /// its main thread only), which a run holding no GIL could not see: then `stop` is requested,
-/// `work` ends at its next batch with nothing written, and the exception is raised.
+/// `work` ends at its next batch with nothing written, and the exception is raised (unless the
+/// run was past its last batch and finished: then it returns).
 fn interruptible<T: Send>(py: Python<'_>, stop: &Stop, work: impl FnOnce() -> ctdg_infer::Result<T> + Send) -> PyResult<T> {
     std::thread::scope(|scope| {
         let (done, mut finished) = mpsc::channel();
@@ -98,9 +99,12 @@ fn interruptible<T: Send>(py: Python<'_>, stop: &Stop, work: impl FnOnce() -> ct
                 }
             }
         };
-        match interrupt {
-            Some(e) => Err(e),
-            None => result.map_err(raise),
+        // A run that finished (its output committed) before it saw the stop returns: a
+        // KeyboardInterrupt always means that nothing was written.
+        match (result, interrupt) {
+            (Ok(done), _) => Ok(done),
+            (Err(_), Some(e)) => Err(e),
+            (Err(e), None) => Err(raise(e)),
         }
     })
 }
@@ -109,6 +113,12 @@ fn interruptible<T: Send>(py: Python<'_>, stop: &Stop, work: impl FnOnce() -> ct
 fn report<'py>(py: Python<'py>, report: &impl serde::Serialize) -> PyResult<Bound<'py, PyAny>> {
     let text = serde_json::to_string(report).map_err(|e| Error::new_err(format!("the report does not serialise: {e}")))?;
     py.import("json")?.call_method1("loads", (text,))
+}
+
+/// A new zeroed float32 array of `shape`, or MemoryError where numpy cannot allocate it (the
+/// numpy crate's own constructors panic then).
+fn zeros<'py, D: numpy::ndarray::Dimension>(py: Python<'py>, shape: &[usize]) -> PyResult<Bound<'py, numpy::PyArray<f32, D>>> {
+    Ok(py.import("numpy")?.call_method1("zeros", (shape.to_vec(), "float32"))?.cast_into::<numpy::PyArray<f32, D>>()?)
 }
 
 fn lock<T>(mutex: &Mutex<T>) -> MutexGuard<'_, T> {
@@ -273,8 +283,9 @@ impl Counterfactual {
     /// copied): `state` [B, N_S, D] (images [B, N_S * C, H, W], pixels in [0, 1]),
     /// `next_state` [B, D] (images [B, C, H, W]), `action` and `cf_action` [B, A] (discrete
     /// actions one-hot). The GIL is released while the engine runs; do not write to the inputs
-    /// from another thread meanwhile. Returns a `Prediction` whose arrays are new, each filled
-    /// once from the engine's output. A non-finite input value is refused (ValueError), and so
+    /// from another thread meanwhile. Returns a `Prediction` whose arrays are new (MemoryError
+    /// where numpy cannot allocate them), filled from the engine's output a batch of augment's
+    /// size at a time, so that any B runs in one batch's memory. A non-finite input value is refused (ValueError), and so
     /// is a non-finite output (ctdg_infer.Error), naming the row.
     fn generate(
         &self,
@@ -300,9 +311,9 @@ impl Counterfactual {
                 )));
             }
         }
-        let cf_next_state = PyArrayDyn::<f32>::zeros(py, [&[rows][..], &self.frame].concat(), false);
-        let cf_reward = PyArray1::<f32>::zeros(py, rows, false);
-        let cf_terminated = self.has_terminated.then(|| PyArray1::<f32>::zeros(py, rows, false));
+        let cf_next_state = zeros(py, &[&[rows][..], &self.frame].concat())?;
+        let cf_reward = zeros(py, &[rows])?;
+        let cf_terminated = self.has_terminated.then(|| zeros(py, &[rows])).transpose()?;
         if rows > 0 {
             let slices = inputs.iter().map(|a| a.as_slice()).collect::<Result<Vec<_>, _>>()?;
             // As augment holds a dataset's transitions: engines differ on NaN, none is given one.
@@ -315,16 +326,27 @@ impl Counterfactual {
             let mut terminated_out = cf_terminated.as_ref().map(|t| t.readwrite());
             let (next_out, reward_out) = (next_out.as_slice_mut()?, reward_out.as_slice_mut()?);
             let terminated_out = terminated_out.as_mut().map(|t| t.as_slice_mut()).transpose()?;
+            // In batches of augment's size, so that the engine's buffers stay those of one batch
+            // whatever B is.
+            let widths: Vec<usize> = inputs.iter().map(|a| a.shape()[1..].iter().product()).collect();
+            let frame_len = widths[1];
+            let mut terminated_out = terminated_out;
             py.detach(|| {
                 let mut model = lock(&self.model);
-                let out = model.predict_rows(rows, slices[0], slices[1], slices[2], slices[3])?;
-                if let Some(row) = out.first_non_finite_row() {
-                    return Err(ctdg_infer::Error::Data(format!("the model's outputs for row {row} hold a non-finite value")));
-                }
-                next_out.copy_from_slice(out.cf_next_state);
-                reward_out.copy_from_slice(out.cf_reward);
-                if let (Some(to), Some(from)) = (terminated_out, out.cf_terminated) {
-                    to.copy_from_slice(from);
+                let part = AugmentOptions { batch: MAX_BATCH, ..AugmentOptions::new(PathBuf::new()) }.rows_per_batch(&model.spec);
+                for start in (0..rows).step_by(part) {
+                    let n = part.min(rows - start);
+                    let of = |i: usize| &slices[i][start * widths[i]..(start + n) * widths[i]];
+                    let out = model.predict_rows(n, of(0), of(1), of(2), of(3))?;
+                    if let Some(row) = out.first_non_finite_row() {
+                        let row = start + row;
+                        return Err(ctdg_infer::Error::Data(format!("the model's outputs for row {row} hold a non-finite value")));
+                    }
+                    next_out[start * frame_len..(start + n) * frame_len].copy_from_slice(out.cf_next_state);
+                    reward_out[start..start + n].copy_from_slice(out.cf_reward);
+                    if let (Some(to), Some(from)) = (terminated_out.as_deref_mut(), out.cf_terminated) {
+                        to[start..start + n].copy_from_slice(from);
+                    }
                 }
                 Ok(())
             })
@@ -515,25 +537,32 @@ impl Policy {
     }
 
     /// Actions for B states, a C-contiguous float32 array [B, N_S, D]: int64 [B] for discrete
-    /// actions, float32 [B, A] for a box. The GIL is released while the engine runs (its first
-    /// batch also builds the batched engine); do not write to `states` from another thread
-    /// meanwhile.
+    /// actions, float32 [B, A] for a box, the states run 65 536 at a time. The GIL is released
+    /// while the engine runs (its first batch also builds the batched engine); do not write to
+    /// `states` from another thread meanwhile.
     fn act_batch<'py>(&self, py: Python<'py>, states: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyAny>> {
         let states = input("states", states, &self.state, true)?;
         let rows = states.shape()[0];
         let states = states.as_slice()?;
+        let state_len = self.state.iter().product::<usize>();
         let (discrete, boxed) = py
             .detach(|| {
                 let mut acting = lock(&self.inner);
                 let Acting { policy, discrete, boxed } = &mut *acting;
-                if rows > 0 {
-                    policy.act_batch(states, discrete, boxed)?;
-                } else {
-                    discrete.clear();
-                    boxed.clear();
+                // In batches of at most MAX_BATCH states, so that the engine's buffers stay those
+                // of one batch whatever B is.
+                let (mut all_discrete, mut all_boxed) = (Vec::new(), Vec::new());
+                for (k, part) in states.chunks(MAX_BATCH * state_len).enumerate() {
+                    // A state's index in the call, where the library's counts from the batch's start.
+                    policy.act_batch(part, discrete, boxed).map_err(|e| match k {
+                        0 => e,
+                        _ => ctdg_infer::Error::Data(format!("in states from {} on: {e}", k * MAX_BATCH)),
+                    })?;
+                    all_discrete.extend(discrete.iter().map(|&a| i64::from(a)));
+                    all_boxed.extend_from_slice(boxed);
                 }
                 // Out of the lock before the GIL is taken back.
-                Ok::<_, ctdg_infer::Error>((discrete.iter().map(|&a| i64::from(a)).collect::<Vec<_>>(), boxed.clone()))
+                Ok::<_, ctdg_infer::Error>((all_discrete, all_boxed))
             })
             .map_err(raise)?;
         Ok(match self.box_width {
