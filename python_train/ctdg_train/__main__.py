@@ -2,6 +2,8 @@
 suite,study,strips,import-minari,export-minari} [flags]; flags come from each Args dataclass."""
 
 import argparse
+import signal
+import sys
 
 from . import (cae, collect, cql, d3qn, dynamics, evaluate, export, s_ctdg, s_ctdg_image, strips, study, subset, suite,
                td3, td3bc, validate, wre_ctdg)
@@ -47,5 +49,22 @@ def main(argv=None) -> None:
     module.main(parse_into(module.Args, ns))
 
 
+def run(argv=None) -> int:
+    """`main` as a command: a refusal of its input (ValueError) or a file that cannot be read or
+    written (OSError) is one line on standard error and exit status 1, not a traceback; SIGTERM
+    ends the run as Ctrl-C does, through the writers' clean-up, so no temporary file stays."""
+    signal.signal(signal.SIGTERM, _terminated)
+    try:
+        main(argv)
+    except (ValueError, OSError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _terminated(signum, frame):
+    raise SystemExit(128 + signum)
+
+
 if __name__ == "__main__":
-    main()
+    sys.exit(run())

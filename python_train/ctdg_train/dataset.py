@@ -568,6 +568,21 @@ def _new_partial(path: Path, make):
     raise FileExistsError(f"{path}: 64 other writers hold temporary files for it beside it")
 
 
+def check_output(out: str | os.PathLike, *inputs: str | os.PathLike) -> None:
+    """Refuses, before any work, an output path that is a directory, one of `inputs` (the same
+    file, through a link or another spelling), or inside an input that is a folder: the output
+    replaces its path only once written, so an input there would be lost. ctdg-infer's
+    `dataset::check_destination` refuses the same."""
+    out = Path(out)
+    if out.is_dir():
+        raise ValueError(f"cannot write {out}: it is a directory; choose a file path")
+    for given in map(Path, inputs):
+        if given.is_dir() and out.resolve().is_relative_to(given.resolve()):
+            raise ValueError(f"cannot write {out}: it is inside the input {given}; choose another path")
+        if out.exists() and given.exists() and os.path.samefile(out, given):
+            raise ValueError(f"cannot write {out}: it is the input {given}; choose another path")
+
+
 class DatasetWriter:
     """Writes observed transitions in time order (`log_time` derived from `index` and `dt`
     unless given) and, for augmented files, generated ones on `/ctdg/counterfactuals`.
@@ -578,18 +593,16 @@ class DatasetWriter:
 
     def __init__(self, path: str | os.PathLike, metadata: dict[str, str],
                  compression: CompressionType = CompressionType.ZSTD):
-        metadata = {"format_version": FORMAT_VERSION, **metadata}
-        missing = [k for k in REQUIRED_KEYS if k not in metadata]
-        if missing:
-            raise ValueError(f"dataset metadata lacks {missing}")
-        self._dt_ns = round(step_seconds(metadata, "dataset metadata: ") * 1e9)
+        metadata = {"format_version": FORMAT_VERSION, **{k: str(v) for k, v in metadata.items()}}
+        # Held to §1.1 as the readers hold it, so that no file is written that they refuse.
+        self._dt_ns = round(step_seconds(check_metadata(f"dataset metadata for {path}", metadata), "") * 1e9)
         self._next_index = 0
         self._path = Path(path)
         self._path.parent.mkdir(parents=True, exist_ok=True)
         self._tmp, self._file = open_partial(self._path)
         self._mcap = Writer(self._file, compression=compression)
         self._mcap.start(profile="", library="ctdg_train")
-        self._mcap.add_metadata(METADATA_NAME, {k: str(v) for k, v in metadata.items()})
+        self._mcap.add_metadata(METADATA_NAME, metadata)
         schema_id = self._mcap.register_schema(SCHEMA_NAME, "protobuf", schema_data())
         self._channel = self._mcap.register_channel(TRANSITIONS_TOPIC, "protobuf", schema_id)
         self._schema_id = schema_id

@@ -41,8 +41,8 @@ from mcap.records import Metadata
 
 from . import ctdg_pb2
 from .cli import arg
-from .dataset import (Dataset, DatasetWriter, mcap_records, open_partial, open_partial_folder, parse_action_space,
-                      read_dataset, sync_folder)
+from .dataset import (Dataset, DatasetWriter, check_output, mcap_records, open_partial, open_partial_folder,
+                      parse_action_space, read_dataset, sync_folder)
 
 IMPORT_RECORD = "ctdg.minari"  # an import's source: its id, its frame's bounds and its env spec, for the export
 D4RL_SUFFIXES = (".npz", ".hdf5", ".h5")
@@ -125,9 +125,11 @@ def import_minari(source: str, out: str | os.PathLike, stack: int = 1, dt: float
     if stack < 1 or (dt is not None and not (math.isfinite(dt) and dt > 0)):
         raise ValueError(f"--stack {stack}, --dt {dt}: a state holds at least one frame, and steps take some time")
     dataset = open_minari(source)
+    check_output(out, dataset.spec.data_path)
     space = dataset.observation_space
     d, actions = state_dim(space), action_space_spec(dataset.action_space)
     discrete = actions.startswith("discrete")
+    n_actions = int(actions.split(":")[1]) if discrete else 0
     env_spec = dataset.spec.env_spec
     metadata = {"env": env_spec.id if env_spec else dataset.spec.dataset_id, "state_kind": "numeric",
                 "state_dim": str(d), "stack_len": str(stack), "action_space": actions, "noise": "none",
@@ -135,13 +137,28 @@ def import_minari(source: str, out: str | os.PathLike, stack: int = 1, dt: float
     frame_space = gym.spaces.Box(space.low.astype(np.float32), space.high.astype(np.float32), dtype=np.float32)
     record = {"dataset_id": dataset.spec.dataset_id, "minari_version": dataset.spec.minari_version,
               "frame_space": serialize_space(frame_space), **({"env_spec": env_spec.to_json()} if env_spec else {})}
+    # export-minari's counterfactual episodes: imported, they would pass for observed experience.
+    generated = [i for i, m in zip(dataset.episode_indices, dataset.storage.get_episode_metadata(dataset.episode_indices))
+                 if m.get("ctdg_origin") == "counterfactual"]
+    if generated:
+        raise ValueError(f"{source}: {len(generated)} episodes (the first {generated[0]}) are generated experience "
+                         f"(ctdg_origin counterfactual, written by export-minari): import the observed dataset, and "
+                         f"augment it again")
     index = 0
     with DatasetWriter(out, metadata) as writer:
         writer.add_metadata(IMPORT_RECORD, record)
         for episode in dataset.iterate_episodes():
-            steps = len(episode)
-            obs = np.asarray(episode.observations, dtype=np.float32)  # [T + 1, D]
             act = np.asarray(episode.actions)  # [T] or [T, A]
+            steps = len(act)
+            lengths = {"rewards": len(episode.rewards), "terminations": len(episode.terminations),
+                       "truncations": len(episode.truncations)}
+            if any(n != steps for n in lengths.values()):
+                raise ValueError(f"{source}: episode {episode.id} has {steps} actions and "
+                                 f"{', '.join(f'{n} {k}' for k, n in lengths.items())}: one of each a step")
+            obs = np.asarray(episode.observations, dtype=np.float32)  # [T + 1, D]
+            if discrete and not (act.ndim == 1 and np.all((act >= 0) & (act < n_actions) & (act == np.floor(act)))):
+                raise ValueError(f"{source}: episode {episode.id} has actions outside {actions} (the contract's discrete "
+                                 f"actions are the whole numbers 0 to {n_actions - 1})")
             if obs.shape != (steps + 1, d):
                 raise ValueError(f"{source}: episode {episode.id} has observations of shape {obs.shape}, expected "
                                  f"({steps + 1}, {d}): one more than its {steps} steps")
@@ -350,6 +367,7 @@ def export_d4rl(data: str | os.PathLike, out: str | os.PathLike) -> Path:
     out = Path(out)
     if out.suffix not in D4RL_SUFFIXES:
         raise ValueError(f"--out {out}: a D4RL file ends in one of {', '.join(D4RL_SUFFIXES)}")
+    check_output(out, data)
     arrays = d4rl_arrays(numeric(read_dataset(data), data))
     tmp, held = open_partial(out)  # held open, and so locked, until renamed
     try:

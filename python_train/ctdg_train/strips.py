@@ -17,7 +17,7 @@ import numpy as np
 
 from .checkpoint import write_atomically
 from .cli import arg
-from .dataset import read_dataset
+from .dataset import check_output, read_dataset
 
 
 @dataclass
@@ -48,6 +48,7 @@ def triples(ds) -> list[tuple[int, int, int]]:
 def main(args: Args) -> None:
     from PIL import Image
 
+    check_output(args.out, args.data)
     ds = read_dataset(args.data, frames=True)
     if ds.metadata["state_kind"] != "image" or not len(ds.generated):
         raise ValueError(f"{args.data}: strips need an image dataset augmented by ctdg-infer")

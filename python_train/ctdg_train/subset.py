@@ -34,7 +34,8 @@ from mcap.records import Attachment, Channel, Message, Metadata, Schema
 from . import FORMAT_VERSION, ctdg_pb2
 from .cli import arg
 from .dataset import (COUNTERFACTUALS_TOPIC, METADATA_NAME, TRANSITIONS_TOPIC, DatasetWriter, check_metadata,
-                      check_one_channel, decode_transition, mcap_records, new_frame, read_dataset, unchanneled)
+                      check_one_channel, check_output, decode_transition, mcap_records, new_frame, read_dataset,
+                      unchanneled)
 from .frames import COUNTERFACTUAL_FRAMES_TOPIC, FRAMES_TOPIC
 
 ORACLE = "ground-truth"  # the `generator` and model id of the oracle's transitions
@@ -134,6 +135,7 @@ def oracle_transition(index: int, source: ctdg_pb2.Transition, outcome: ctdg_pb2
 
 
 def main(args: Args) -> None:
+    check_output(args.out, args.data)
     source = read_records(args.data)
     # Everything the contract asks of the source (§1), as training would read it: channels'
     # encodings, every transition's shapes and values, frames before the transitions naming them.

@@ -2,7 +2,10 @@
 
 import fcntl
 import os
+import signal
 import subprocess
+import sys
+import time
 
 import numpy as np
 import pytest
@@ -12,7 +15,7 @@ from mcap.records import Channel, Schema
 from mcap.writer import CompressionType, Writer
 
 from ctdg_train import ctdg_pb2, frames
-from ctdg_train.dataset import DatasetWriter, read_dataset, schema_data
+from ctdg_train.dataset import DatasetWriter, check_output, read_dataset, schema_data
 from conftest import ctdg_infer
 
 META = {"env": "Test-v0", "state_kind": "numeric", "state_dim": "3", "stack_len": "2",
@@ -102,10 +105,12 @@ def test_foreign_file_other_channels_unchunked_shuffled(tmp_path):
 
 
 def test_rejects_bad_files(tmp_path):
-    with DatasetWriter(tmp_path / "v2.mcap", {**META, "format_version": "2"}) as w:
-        w.write(transitions(1)[0])
+    # Another version of the contract: refused by the reader, and never written by the writer.
+    write_foreign(tmp_path / "v2.mcap", transitions(1), {**META, "format_version": "2"})
     with pytest.raises(ValueError, match="format_version '2'"):
         read_dataset(tmp_path / "v2.mcap")
+    with pytest.raises(ValueError, match="format_version '2'"):
+        DatasetWriter(tmp_path / "x.mcap", {**META, "format_version": "2"})
     with pytest.raises(ValueError, match="dense"):
         with DatasetWriter(tmp_path / "gap.mcap", META) as w:
             w.write(transitions(2)[1])
@@ -578,3 +583,54 @@ def test_a_dataset_read_is_kept_by_the_sweep_of_stale_temporary_files(tmp_path):
     with DatasetWriter(tmp_path / "out.mcap", META):
         pass
     assert sorted(p.name for p in tmp_path.iterdir()) == [".out.mcap.1.partial", "out.mcap"]
+
+
+def test_an_output_that_is_its_input_is_refused_before_any_work(dataset_path, tmp_path):
+    """As ctdg-infer refuses it: the same file by another name, a link to it, a file in an input
+    folder, or a directory; the command names it in one line, with no traceback, and exits 1."""
+    data = tmp_path / "data.mcap"
+    data.write_bytes(dataset_path.read_bytes())
+    os.symlink(data, tmp_path / "link.mcap")
+    os.link(data, tmp_path / "hard.mcap")
+    before = data.read_bytes()
+    for out, why in [(data, "it is the input"), (tmp_path / "link.mcap", "it is the input"),
+                     (tmp_path / "hard.mcap", "it is the input"), (tmp_path, "it is a directory")]:
+        with pytest.raises(ValueError, match=why):
+            check_output(out, data)
+        run = subprocess.run([sys.executable, "-m", "ctdg_train", "subset", "--data", str(data), "--transitions", "10",
+                              "--out", str(out)], capture_output=True, text=True)
+        assert run.returncode == 1 and run.stderr.startswith("error: cannot write") and "Traceback" not in run.stderr, \
+            run.stderr
+    with pytest.raises(ValueError, match="it is inside the input"):
+        check_output(tmp_path / "sub/x.mcap", tmp_path)
+    check_output(tmp_path / "new.mcap", data)
+    assert data.read_bytes() == before
+
+
+@pytest.mark.parametrize("key, value, message", [
+    ("noise", "observation:normal:0.01:nan", "is neither `none` nor"),
+    ("stack_len", "0", "`stack_len` = '0' is not a positive integer"),
+    ("action_space", "discrete:0", "is neither `discrete:N`"),
+    ("state_dim", None, r"lacks \['state_dim'\]"),
+])
+def test_the_writer_refuses_a_record_the_readers_would_refuse(tmp_path, key, value, message):
+    """The writer holds the `ctdg.dataset` record to §1.1 as read_dataset does, before any file."""
+    meta = {k: v for k, v in {**META, key: value}.items() if v is not None}
+    with pytest.raises(ValueError, match=f"dataset metadata for .*w.mcap: .*{message}"):
+        DatasetWriter(tmp_path / "w.mcap", meta)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_sigterm_ends_a_command_as_ctrl_c_does_and_leaves_no_temporary_file(tmp_path):
+    """The command line turns SIGTERM into the exit that runs the writers' clean-up."""
+    out = tmp_path / "big.mcap"
+    run = subprocess.Popen([sys.executable, "-m", "ctdg_train", "collect", "--transitions", "200000", "--out", str(out)],
+                           stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while not any(p.name.endswith(".partial") and p.stat().st_size > 0 for p in tmp_path.iterdir()):
+        assert run.poll() is None and time.monotonic() < deadline, "no temporary file was written"
+        time.sleep(0.05)
+    run.send_signal(signal.SIGTERM)
+    _, stderr = run.communicate(timeout=60)
+    assert run.returncode == 128 + signal.SIGTERM, stderr
+    assert list(tmp_path.iterdir()) == [] and "Traceback" not in stderr, stderr

@@ -216,6 +216,36 @@ def test_import_refuses_an_unsupported_space_or_a_missing_dataset(minari_root, t
     assert list(tmp_path.iterdir()) == []
 
 
+def test_import_refuses_what_no_reader_would_take_and_an_output_inside_the_input(minari_root, augmented, tmp_path,
+                                                                              monkeypatch):
+    """Generated experience exported to Minari comes back refused, not as observed transitions;
+    so do discrete actions outside the space, and an output in the dataset's own folder."""
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(minari_root))
+    _, done = augmented("cartpole", 1)
+    cli(["export-minari", str(done), "--out", str(tmp_path / "exported"), "--dataset-id", "ctdg/generated-v0"])
+    out = tmp_path / "data.mcap"
+    with pytest.raises(ValueError, match=r"episodes \(the first \d+\) are generated experience"):
+        cli(["import-minari", str(tmp_path / "exported/ctdg/generated-v0"), "--out", str(out)])
+    steps = 3
+    for name, actions in [("fraction", [0, 0.5, 1]), ("range", [0, 2, 1]), ("negative", [0, -1, 1])]:
+        buffer = minari.data_collector.EpisodeBuffer(
+            observations=np.zeros((steps + 1, 2), np.float32), actions=np.array(actions),
+            rewards=[0.0] * steps, terminations=[False] * steps, truncations=[False] * (steps - 1) + [True])
+        minari.create_dataset_from_buffers(f"test/{name}-v0", [buffer], observation_space=gym.spaces.Box(-1, 1, (2,)),
+                                           action_space=gym.spaces.Discrete(2), algorithm_name="none",
+                                           author="ctdg tests", author_email="none", code_permalink="none",
+                                           description="actions outside the space")
+        with pytest.raises(ValueError, match=r"episode 0 has actions outside discrete:2 \(the contract's discrete "
+                                             r"actions are the whole numbers 0 to 1\)"):
+            cli(["import-minari", f"test/{name}-v0", "--out", str(out)])
+    data = minari_root / "test/cartpole-v0/data"
+    before = {p.name: p.read_bytes() for p in data.iterdir() if p.is_file()}
+    with pytest.raises(ValueError, match="it is inside the input"):
+        cli(["import-minari", "test/cartpole-v0", "--out", str(data / "main_data.hdf5")])
+    assert {p.name: p.read_bytes() for p in data.iterdir() if p.is_file()} == before
+    assert not out.exists()
+
+
 def test_export_refuses_what_minari_cannot_hold_and_leaves_nothing(tmp_path):
     """A malformed id, an episode whose states do not chain, an existing dataset: each refused
     before anything is written."""
