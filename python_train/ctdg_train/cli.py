@@ -6,10 +6,23 @@ import types
 import typing
 
 
-def arg(default=dataclasses.MISSING, help: str = "", positional: bool = False, choices=None):
-    """A dataclass field that carries its own --help text."""
-    meta = {"help": help, "positional": positional, "choices": choices}
+def arg(default=dataclasses.MISSING, help: str = "", positional: bool = False, choices=None, minimum=None):
+    """A dataclass field that carries its own --help text, and for a number the least value its
+    flag takes (seeds take none below 0 without saying: numpy and torch refuse them)."""
+    meta = {"help": help, "positional": positional, "choices": choices, "minimum": minimum}
     return dataclasses.field(default=default, metadata=meta)
+
+
+def _at_least(kind, minimum):
+    """argparse's `type` for a `kind` of at least `minimum`: a flag below it is refused as the
+    command line is read, naming the flag, as a value that does not parse is."""
+    def parse(text):
+        value = kind(text)
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"{value} is below {minimum}")
+        return value
+    parse.__name__ = kind.__name__
+    return parse
 
 
 def add_dataclass_arguments(parser: argparse.ArgumentParser, cls) -> None:
@@ -30,7 +43,10 @@ def add_dataclass_arguments(parser: argparse.ArgumentParser, cls) -> None:
             kw.update(nargs="+" if inner[-1] is Ellipsis else len(inner), type=inner[0],
                       choices=f.metadata.get("choices"))
         else:
-            kw.update(type=kind, choices=f.metadata.get("choices"))
+            minimum = f.metadata.get("minimum")
+            if minimum is None and kind is int and (f.name == "seed" or f.name.endswith("_seed")):
+                minimum = 0
+            kw.update(type=kind if minimum is None else _at_least(kind, minimum), choices=f.metadata.get("choices"))
         if f.metadata.get("positional"):
             parser.add_argument(f.name, **kw)
         else:

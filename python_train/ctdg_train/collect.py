@@ -68,7 +68,7 @@ class Args:
     stack_len: int | None = arg(None, "N_S, frames in a state; unset: the thesis' value for the env "
                                       "(§5.4.1: acrobot 2, halfcheetah and ant 4, diabetes 1)")
     counterfactuals: int = arg(3, "K, counterfactual actions per transition for box action spaces, "
-                                  "drawn uniformly in the box (discrete spaces take every other action)")
+                                  "drawn uniformly in the box (discrete spaces take every other action)", minimum=0)
     noise_mean: float = arg(0.01, "mean of the Gaussian observation noise (thesis §4.2; not diabetes)")
     noise_std: float = arg(1.0, "std of the Gaussian observation noise (thesis §4.2; not diabetes)")
     behaviour: str = arg("uniform", "behaviour policy (not diabetes): uniform (the thesis, §5.4.1), or, on "

@@ -595,7 +595,10 @@ class DatasetWriter:
                  compression: CompressionType = CompressionType.ZSTD):
         metadata = {"format_version": FORMAT_VERSION, **{k: str(v) for k, v in metadata.items()}}
         # Held to §1.1 as the readers hold it, so that no file is written that they refuse.
-        self._dt_ns = round(step_seconds(check_metadata(f"dataset metadata for {path}", metadata), "") * 1e9)
+        dt = step_seconds(check_metadata(f"dataset metadata for {path}", metadata), "")
+        self._dt_ns = round(dt * 1e9)
+        if self._dt_ns < 1:  # the simulated clock below would stand still
+            raise ValueError(f"dataset metadata for {path}: `dt` = {dt} s is below the nanosecond that log_time counts")
         self._next_index = 0
         self._path = Path(path)
         self._path.parent.mkdir(parents=True, exist_ok=True)
@@ -672,6 +675,9 @@ class DatasetWriter:
         # environment steps over the whole recording: s_0 is at 0, and transition i ends at
         # (i + 1) * dt. This stays increasing across episode resets, as time order requires.
         t = (transition.index + 1) * self._dt_ns if log_time is None else log_time
+        if not 0 <= t < 2 ** 64:
+            raise ValueError(f"transition {transition.index}: log_time {t} ns is past MCAP's 64 bits (a `dt` of "
+                             f"{self._dt_ns} ns)")
         self._mcap.add_message(self._channel, log_time=t, publish_time=t,
                                data=transition.SerializeToString(), sequence=transition.index)
 

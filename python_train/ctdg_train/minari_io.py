@@ -117,6 +117,12 @@ def recorded_dt(dataset) -> float:
     return dt
 
 
+def seconds_text(seconds: float) -> str:
+    """`dt` as the record's text, every digit kept (Python's shortest repr): 0.05, 1, 1e-06."""
+    text = repr(float(seconds))
+    return text.removesuffix(".0")
+
+
 def import_minari(source: str, out: str | os.PathLike, stack: int = 1, dt: float | None = None) -> int:
     """Writes the Minari dataset `source` to the contract dataset `out`; returns its transition count."""
     require_minari()
@@ -133,7 +139,7 @@ def import_minari(source: str, out: str | os.PathLike, stack: int = 1, dt: float
     env_spec = dataset.spec.env_spec
     metadata = {"env": env_spec.id if env_spec else dataset.spec.dataset_id, "state_kind": "numeric",
                 "state_dim": str(d), "stack_len": str(stack), "action_space": actions, "noise": "none",
-                "dt": f"{recorded_dt(dataset) if dt is None else dt:g}"}
+                "dt": seconds_text(recorded_dt(dataset) if dt is None else dt)}
     frame_space = gym.spaces.Box(space.low.astype(np.float32), space.high.astype(np.float32), dtype=np.float32)
     record = {"dataset_id": dataset.spec.dataset_id, "minari_version": dataset.spec.minari_version,
               "frame_space": serialize_space(frame_space), **({"env_spec": env_spec.to_json()} if env_spec else {})}

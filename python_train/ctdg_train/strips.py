@@ -25,8 +25,8 @@ class Args:
     data: str = arg(help="an image dataset augmented by ctdg-infer, with ground-truth counterfactuals",
                     positional=True)
     out: str = arg(help="PNG to write")
-    rows: int = arg(4, "transitions shown, spread evenly over the file")
-    scale: int = arg(2, "each pixel drawn as scale x scale")
+    rows: int = arg(4, "transitions shown, spread evenly over the file", minimum=1)
+    scale: int = arg(2, "each pixel drawn as scale x scale", minimum=1)
 
 
 def triples(ds) -> list[tuple[int, int, int]]:

@@ -178,3 +178,20 @@ def test_behaviour_refuses_what_it_cannot_do(tmp_path, flags, message):
     with pytest.raises(ValueError, match=message):
         cli(["collect", "--transitions", "10", "--out", str(tmp_path / "x.mcap"), *flags])
     assert not (tmp_path / "x.mcap").exists()
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["collect", "--seed", "-1", "--out", "x.mcap"], "argument --seed: -1 is below 0"),
+    (["collect", "--counterfactuals", "-1", "--out", "x.mcap"], "argument --counterfactuals: -1 is below 0"),
+    (["subset", "--data", "x.mcap", "--transitions", "5", "--seed", "-2", "--out", "y.mcap"], "--seed: -2 is below 0"),
+    (["strips", "x.mcap", "--out", "x.png", "--rows", "0"], "argument --rows: 0 is below 1"),
+    (["strips", "x.mcap", "--out", "x.png", "--scale", "0"], "argument --scale: 0 is below 1"),
+    (["d3qn", "--data", "x.mcap", "--out", "run", "--eval-seed", "-1"], "argument --eval-seed: -1 is below 0"),
+])
+def test_numbers_below_a_flags_least_value_are_refused_as_the_command_line_is_read(argv, message, capsys):
+    """By argparse, naming the flag, before any file is opened: seeds are never negative."""
+    from ctdg_train.__main__ import main as cli
+
+    with pytest.raises(SystemExit) as exit:
+        cli(argv)
+    assert exit.value.code == 2 and message in capsys.readouterr().err

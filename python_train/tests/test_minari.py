@@ -287,3 +287,17 @@ def test_worked_example_goes_from_minari_through_wre_ctdg_to_d3rlpy(tmp_path):
                      "DiscreteCQL: 20 steps on 400 transitions, loss "):
         assert any(line.startswith(expected) for line in lines), (expected, run.stdout)
     assert np.isfinite(float(lines[-1].rsplit(" ", 1)[1]))
+
+
+def test_import_keeps_dt_whole_and_refuses_one_that_log_time_cannot_count(minari_root, tmp_path, monkeypatch):
+    """--dt goes into the record with every digit; one under a nanosecond, or so long that the
+    steps' log_time would pass 64 bits of nanoseconds, is refused with nothing written."""
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(minari_root))
+    out = tmp_path / "data.mcap"
+    cli(["import-minari", "test/cartpole-v0", "--out", str(out), "--dt", "0.1234567890123"])
+    assert read_dataset(out).metadata["dt"] == "0.1234567890123"
+    out.unlink()
+    for dt, message in [("1e-12", "is below the nanosecond that log_time counts"), ("1e12", "is past MCAP's 64 bits")]:
+        with pytest.raises(ValueError, match=message):
+            cli(["import-minari", "test/cartpole-v0", "--out", str(out), "--dt", dt])
+    assert list(tmp_path.iterdir()) == []
