@@ -1958,9 +1958,21 @@ fn a_piped_dataset_is_read_once_and_a_piped_model_is_refused() {
     let inspected = ctdg_limited(&["inspect", "/dev/stdin"], Some(cat(MODEL)), DATA_LIMIT_MB);
     inspected.refused("not a regular file: a model is read by path");
     assert!(!inspected.stderr.contains("neither"), "{}", inspected.stderr);
+    // A temporary copy that cannot be written (here past a 100 KiB file-size limit) is the
+    // temporary folder's failure, named as such, not the input's.
+    let spooled = binary_limited(libc::RLIMIT_FSIZE, 100 << 10)
+        .args(["augment", MODEL, "/dev/stdin", "-o", piped.to_str().unwrap()])
+        .stdin(cat(DEMO))
+        .output()
+        .unwrap();
+    let stderr = text(&spooled.stderr);
+    assert_eq!(spooled.status.code(), Some(1), "{stderr}");
+    assert!(stderr.contains("the temporary copy of the streamed input /dev/stdin: File too large"), "{stderr}");
     for mut cat in cats {
         cat.wait().unwrap();
     }
+    // A directory given as the dataset, with no -o to name the output, is called one.
+    refused(&["augment", MODEL, dir.path().to_str().unwrap()], "is a directory, not a dataset file", dir.path());
 }
 
 #[test]
