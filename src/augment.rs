@@ -142,8 +142,7 @@ impl AugmentOptions {
     /// The rows of a whole batch for experience of `spec`: `batch`, fewer where their model
     /// inputs and outputs would take more than `BATCH_BYTES` (image states).
     pub fn rows_per_batch(&self, spec: &Spec) -> usize {
-        // A row: N_S + 1 frames in, one out, the actions, the reward and termination.
-        let row_bytes = 4 * ((spec.stack_len + 2) * spec.state.frame_len() + 2 * spec.action_width() + 2);
+        let row_bytes = spec.row_floats().map_or(usize::MAX, |floats| floats.saturating_mul(4));
         self.batch.min((BATCH_BYTES / row_bytes).max(1))
     }
 }

@@ -6,10 +6,11 @@
 //! work per row being [`ModelInfo::flops_per_row`] (its matrix products):
 //! - [`peak`], the theoretical float32 peak computed from the CPU: cores × clock × FMA units ×
 //!   vector lanes × 2 FLOPs. The cores are the physical ones the run's threads can use
-//!   ([`cores_for`]: two hardware threads of one core share its units). The lanes come from the instruction set (cpuid: AVX-512F, AVX2
-//!   and FMA), the clock from cpuid leaf 0x16 or, where a hypervisor leaves it empty, the
-//!   kernel's `cpu MHz`, and the FMA units per core from a short probe of independent FMAs at
-//!   that width, rounded to a whole unit. No engine on the CPU can exceed it.
+//!   ([`cores_for`]: two hardware threads of one core share its units). The lanes come from
+//!   the instruction set (cpuid: AVX-512F, AVX2 and FMA), the clock from cpuid leaf 0x16 or,
+//!   where a hypervisor leaves it empty, the kernel's `cpu MHz`, and the FMA units per core
+//!   from a short probe of independent FMAs at that width, rounded to a whole unit. No engine
+//!   on the CPU can exceed it.
 //! - [`Reference::ceiling`], the best measured: an ONNX graph of matrix products, `y = x · W_1 ··· W_8`
 //!   with x [4096, 512] and each W [512, 512] (17.2 GFLOP a run), is written to a temporary
 //!   file and run on every CPU backend available for [`CEILING_SECONDS`], then once in every
@@ -148,7 +149,8 @@ pub struct Peak {
 
 /// The physical cores that `threads` threads of this process can run on: at most the distinct
 /// cores (package and core id, from sysfs) of the CPUs in its affinity, as two hardware
-/// threads of one core share its FMA units; the CPUs' count where the topology is not there.
+/// threads of one core share its FMA units; the CPUs available ([`backend::cores`]) where the
+/// affinity or the topology cannot be read.
 pub fn cores_for(threads: usize) -> usize {
     let cpus: Vec<usize> = {
         // SAFETY: a zeroed cpu_set_t is an empty set, filled by the call for this process.
@@ -159,7 +161,7 @@ pub fn cores_for(threads: usize) -> usize {
             Vec::new()
         }
     };
-    threads.min(physical_cores(Path::new("/sys/devices/system/cpu"), &cpus).unwrap_or(cpus.len()).max(1))
+    threads.min(physical_cores(Path::new("/sys/devices/system/cpu"), &cpus).unwrap_or_else(backend::cores)).max(1)
 }
 
 /// The distinct (package, core) of `cpus` under a sysfs CPU folder, or `None` where one is

@@ -112,33 +112,9 @@ pub enum StateShape {
     Image { channels: usize, height: usize, width: usize },
 }
 
-/// The most floats one model row may hold (the state's frames, the next frame, both actions, the
-/// outputs): a row of 8 GiB is no experience a model runs on, and every size computed from a
-/// shape stays far from overflowing.
+/// The most floats one model row may hold ([`Spec::row_floats`]): a row of 8 GiB is no
+/// experience a model runs on, and every size computed from a shape stays far from overflowing.
 pub const MAX_ROW_FLOATS: usize = 1 << 31;
-
-/// Refuses a shape of experience whose model row (N_S + 2 frames, two actions, reward and
-/// termination) would hold more than [`MAX_ROW_FLOATS`].
-fn check_row_floats(state: &StateShape, stack_len: usize, action_space: &ActionSpace) -> std::result::Result<(), String> {
-    let frame = match *state {
-        StateShape::Numeric { dim } => Some(dim),
-        StateShape::Image { channels, height, width } => channels.checked_mul(height).and_then(|n| n.checked_mul(width)),
-    };
-    let action = match *action_space {
-        ActionSpace::Discrete(n) => n as usize,
-        ActionSpace::Box { dim, .. } => dim,
-    };
-    let row = frame
-        .and_then(|f| f.checked_mul(stack_len.checked_add(2)?))
-        .and_then(|n| n.checked_add(action.checked_mul(2)?)?.checked_add(2));
-    match row {
-        Some(n) if n <= MAX_ROW_FLOATS => Ok(()),
-        _ => Err(format!(
-            "a model row of this experience ({stack_len} frames of state, the next frame, two actions of {action} \
-             values) holds more than {MAX_ROW_FLOATS} floats"
-        )),
-    }
-}
 
 impl StateShape {
     /// Floats in one frame: D, or C x H x W.
@@ -366,17 +342,24 @@ impl Spec {
         };
         let stack_len = positive("stack_len")?;
         let action_text = require("action_space")?;
-        let action_space: ActionSpace = action_text
+        let action_space = action_text
             .parse()
             .map_err(|why: String| Error::Contract(format!("{source}: `{prefix}action_space` {why}")))?;
-        check_row_floats(&state, stack_len, &action_space).map_err(|why| Error::Contract(format!("{source}: {why}")))?;
         let noise = match get("noise") {
             None => Noise::None,
             Some(text) => text
                 .parse()
                 .map_err(|why: String| Error::Contract(format!("{source}: `{prefix}noise` {why}")))?,
         };
-        Ok(Spec { env: get("env").unwrap_or("").to_string(), state, stack_len, action_space, noise })
+        let spec = Spec { env: get("env").unwrap_or("").to_string(), state, stack_len, action_space, noise };
+        if spec.row_floats().is_none_or(|n| n > MAX_ROW_FLOATS) {
+            return Err(Error::Contract(format!(
+                "{source}: a model row of this experience ({stack_len} frames of state, the next frame, two actions of \
+                 {} values) holds more than {MAX_ROW_FLOATS} floats",
+                spec.action_width()
+            )));
+        }
+        Ok(spec)
     }
 
     /// Parses a dataset's `ctdg.dataset` record (§1.1) as [`Spec::from_map`] does, holding it
@@ -409,6 +392,17 @@ impl Spec {
             )));
         }
         Ok(spec)
+    }
+
+    /// Floats of one model row: N_S + 2 frames (the state, the next frame, the counterfactual
+    /// one), both actions, the reward and the termination; `None` where that overflows. A spec
+    /// that [`Spec::from_map`] read has at most [`MAX_ROW_FLOATS`].
+    pub fn row_floats(&self) -> Option<usize> {
+        let frame = match self.state {
+            StateShape::Numeric { dim } => dim,
+            StateShape::Image { channels, height, width } => channels.checked_mul(height)?.checked_mul(width)?,
+        };
+        frame.checked_mul(self.stack_len.checked_add(2)?)?.checked_add(self.action_width().checked_mul(2)?)?.checked_add(2)
     }
 
     /// Width of one action as a model input: one-hot for discrete actions (§2).

@@ -216,10 +216,8 @@ fn run(cli: Cli) -> Result<()> {
         Command::Augment { model, data, output, factor, seed, batch, frame_cache, backend: flags } => {
             let output = match output {
                 Some(output) => output,
-                None if std::fs::metadata(&data).is_ok_and(|m| m.is_dir()) => {
-                    anyhow::bail!("{} is a directory, not a dataset file", data.display())
-                }
-                None if std::fs::metadata(&data).is_ok_and(|m| !m.is_file()) => {
+                // A directory is refused by name as the dataset is opened.
+                None if std::fs::metadata(&data).is_ok_and(|m| !m.is_file() && !m.is_dir()) => {
                     anyhow::bail!("{} is not a regular file (a pipe?): name the output with -o", data.display())
                 }
                 None => default_output(&data),

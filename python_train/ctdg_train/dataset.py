@@ -316,7 +316,7 @@ def check_metadata(path, metadata: dict[str, str]) -> dict[str, str]:
     if kind == "numeric":
         positive("state_dim", metadata["state_dim"])
     else:
-        dims = [_count(_trim(d)) for d in metadata["image_shape"].split(",")]
+        dims = _image_dims(metadata["image_shape"])
         if len(dims) != 3 or not all(dims) or not 1 <= dims[0] <= 4:
             raise ValueError(f"{path}: `image_shape` = {metadata['image_shape']!r} is not `C,H,W` with 1 to 4 "
                              f"channels (a PNG's)")
@@ -398,21 +398,30 @@ def check_model(model_meta: dict[str, str], data_meta: dict[str, str]) -> None:
 def _shape_values(metadata: dict[str, str], prefix: str) -> dict[str, object]:
     """`_SHAPE_KEYS` of a record or of a model's metadata (`prefix` "ctdg."), each read as a value;
     one that does not parse stays its text, and an absent key is None."""
-    def value(key: str, text: str):
+    def value(key: str, text: str | None):
+        if text is None:
+            return None
+        text = _trim(text)
         if key in ("state_dim", "stack_len"):
-            return _count(text)
-        if key == "image_shape":
-            dims = tuple(_count(_trim(d)) for d in text.split(","))
-            return dims if None not in dims else None
-        if key == "action_space":
+            parsed = _count(text)
+        elif key == "image_shape":
+            dims = _image_dims(text)
+            parsed = None if None in dims else tuple(dims)
+        elif key == "action_space":
             try:
-                return action_space_value(text)
+                parsed = action_space_value(text)
             except ValueError:
-                return None
-        return text
+                parsed = None
+        else:
+            parsed = text
+        return text if parsed is None else parsed
 
-    texts = {key: metadata.get(prefix + key) for key in _SHAPE_KEYS}
-    return {key: None if text is None else value(key, _trim(text)) or _trim(text) for key, text in texts.items()}
+    return {key: value(key, metadata.get(prefix + key)) for key in _SHAPE_KEYS}
+
+
+def _image_dims(text: str) -> list[int | None]:
+    """The counts of an `image_shape`'s comma-separated fields, None for one that is no count."""
+    return [_count(_trim(d)) for d in text.split(",")]
 
 
 def action_space_value(spec: str) -> tuple:

@@ -285,8 +285,8 @@ impl Counterfactual {
     /// actions one-hot). The GIL is released while the engine runs; do not write to the inputs
     /// from another thread meanwhile. Returns a `Prediction` whose arrays are new (MemoryError
     /// where numpy cannot allocate them), filled from the engine's output a batch of augment's
-    /// size at a time, so that any B runs in one batch's memory. A non-finite input value is refused (ValueError), and so
-    /// is a non-finite output (ctdg_infer.Error), naming the row.
+    /// size at a time, so that any B runs in one batch's memory. A non-finite input value is
+    /// refused (ValueError), and so is a non-finite output (ctdg_infer.Error), naming the row.
     fn generate(
         &self,
         py: Python<'_>,
@@ -325,12 +325,11 @@ impl Counterfactual {
             let (mut next_out, mut reward_out) = (cf_next_state.readwrite(), cf_reward.readwrite());
             let mut terminated_out = cf_terminated.as_ref().map(|t| t.readwrite());
             let (next_out, reward_out) = (next_out.as_slice_mut()?, reward_out.as_slice_mut()?);
-            let terminated_out = terminated_out.as_mut().map(|t| t.as_slice_mut()).transpose()?;
+            let mut terminated_out = terminated_out.as_mut().map(|t| t.as_slice_mut()).transpose()?;
             // In batches of augment's size, so that the engine's buffers stay those of one batch
             // whatever B is.
             let widths: Vec<usize> = inputs.iter().map(|a| a.shape()[1..].iter().product()).collect();
             let frame_len = widths[1];
-            let mut terminated_out = terminated_out;
             py.detach(|| {
                 let mut model = lock(&self.model);
                 let part = AugmentOptions { batch: MAX_BATCH, ..AugmentOptions::new(PathBuf::new()) }.rows_per_batch(&model.spec);
