@@ -6,11 +6,11 @@
 //! ```sh
 //! cargo run --release --example controller [-- ACROBOT_POLICY.onnx]
 //! ```
-//! Expected output (the episodes are the same on every machine; the latencies are not: each
-//! decision starts on a thread woken from sleep, with cold caches, so it takes several times
-//! `cargo bench --bench policy`):
+//! Expected output: 23 episodes on every machine; the latencies and missed deadlines are the
+//! machine's (each decision starts on a thread woken from sleep, with cold caches, so it takes
+//! several times `cargo bench --bench policy`; benches/RESULTS.md, "Policies"):
 //! ```text
-//! 2000 ticks at 200 Hz, 23 episodes; act() latency p50 4.2 µs, p99 18.7 µs, max 34.4 µs; 0 deadlines missed
+//! 2000 ticks at 200 Hz, 23 episodes; act() latency p50 P µs, p99 Q µs, max M µs; N deadlines missed
 //! ```
 use std::time::{Duration, Instant};
 

@@ -87,7 +87,8 @@ impl Job {
         let dataset = dataset?;
         dataset.spec.check_model(&spec)?;
         // The reader and writer share the cores between runs.
-        let backend = BackendOptions { rows: Some(options.rows(&dataset)), yield_between_runs: true, ..backend.clone() };
+        let rows = options.rows(&dataset, shares_rows(spec.action_space, &info));
+        let backend = BackendOptions { rows: Some(rows), yield_between_runs: true, ..backend.clone() };
         let (model, reason) = CounterfactualModel::open(info, spec, choice, &backend)?;
         Ok(Job { dataset, model, reason })
     }
@@ -129,9 +130,22 @@ impl AugmentOptions {
     }
 
     /// The rows of this job's largest model run on `dataset`: a batch ([`AugmentOptions::rows_per_batch`]),
-    /// or every counterfactual where they are fewer ([`BackendOptions::rows`](crate::backend::BackendOptions::rows)).
-    pub fn rows(&self, dataset: &Dataset) -> usize {
-        self.rows_per_batch(&dataset.spec).min(usize::try_from(self.counterfactuals(dataset)).unwrap_or(usize::MAX))
+    /// or every row of the job where they are fewer ([`BackendOptions::rows`](crate::backend::BackendOptions::rows)):
+    /// a row per counterfactual, or, where counterfactuals that drew the same action share one
+    /// (`shared`, [`shares_rows`]), the expected count of distinct actions among a transition's
+    /// `factor - 1` draws from the n - 1 others, (n - 1)(1 - (1 - 1/(n - 1))^(factor - 1)).
+    pub fn rows(&self, dataset: &Dataset, shared: bool) -> usize {
+        let draws = f64::from(self.factor.saturating_sub(1));
+        let per_transition = match dataset.spec.action_space {
+            ActionSpace::Discrete(n) if shared && n > 1 => {
+                let others = f64::from(n - 1);
+                others * (1.0 - (1.0 - 1.0 / others).powf(draws))
+            }
+            _ => draws,
+        };
+        // A float past usize::MAX converts to usize::MAX.
+        let rows = (dataset.transitions as f64 * per_transition).ceil() as usize;
+        self.rows_per_batch(&dataset.spec).min(rows)
     }
 
     /// The counterfactuals this job generates on `dataset`: `factor - 1` per observed transition.
@@ -357,6 +371,12 @@ const SHARED_PER_ROW: usize = 8;
 /// Discrete spaces of up to this many actions share rows, through a table of a row per action;
 /// in larger ones a repeated draw is rare at any factor that fits a disk.
 const MAX_SHARED_ACTIONS: u32 = 1 << 16;
+
+/// Whether counterfactuals of one transition that drew the same action share a model row: only
+/// where equal inputs give equal outcomes (the module documentation).
+pub fn shares_rows(space: ActionSpace, model: &ModelInfo) -> bool {
+    matches!(space, ActionSpace::Discrete(n) if n <= MAX_SHARED_ACTIONS) && model.random_node.is_none()
+}
 
 /// How many model rows the slot being filled is handed on at. At each end of the pipeline one
 /// stage works alone, the reader filling the first slot before the model starts and the
@@ -818,7 +838,7 @@ fn check_room(dataset: &Dataset, frame_len: usize, options: &AugmentOptions) -> 
     let floats = if dataset.spec.state.numeric_dim().is_some() { frame_len as u64 } else { 14 } + 1;
     let too_many = || {
         Error::Usage(format!(
-            "--factor {} asks for {} x {per} counterfactuals, more than a 64-bit count holds",
+            "factor {} asks for {} x {per} counterfactuals, more than a 64-bit count holds",
             options.factor, dataset.transitions
         ))
     };
@@ -827,7 +847,7 @@ fn check_room(dataset: &Dataset, frame_len: usize, options: &AugmentOptions) -> 
     if let Some(free) = free_bytes(&crate::dataset::output_directory(&options.output)) {
         if bytes > free {
             return Err(Error::Usage(format!(
-                "--factor {} asks for {count} counterfactuals, at least {:.1} GB of output, and the filesystem of {} has {:.1} GB free; choose a smaller factor",
+                "factor {} asks for {count} counterfactuals, at least {:.1} GB of output, and the filesystem of {} has {:.1} GB free; choose a smaller factor",
                 options.factor,
                 bytes as f64 * 1e-9,
                 options.output.display(),
@@ -887,7 +907,7 @@ fn cache_capacity(dataset: &Dataset, asked: Option<usize>) -> Result<usize> {
             "among the {MAX_FRAME_CACHE} a cache holds at most; write each frame nearer the transitions that name it"
         ))),
         Some(frames) if frames < needed => Err(too_far(format!(
-            "the last {frames}: --frame-cache {needed} or more reaches it, as --frame-cache left unset does"
+            "the last {frames}: a frame cache of {needed} or more reaches it, as one left unset does"
         ))),
         Some(frames) => Ok(frames),
         None => Ok(needed),
@@ -899,10 +919,10 @@ fn cache_capacity(dataset: &Dataset, asked: Option<usize>) -> Result<usize> {
 pub fn augment(dataset: &Dataset, model: &mut CounterfactualModel, options: &AugmentOptions) -> Result<AugmentReport> {
     let started = Instant::now();
     if options.factor < 1 {
-        return Err(Error::Usage(format!("--factor {} is below 1; 1 copies the dataset, 4 quadruples it", options.factor)));
+        return Err(Error::Usage(format!("factor {} is below 1; 1 copies the dataset, 4 quadruples it", options.factor)));
     }
     if !(1..=MAX_BATCH).contains(&options.batch) {
-        return Err(Error::Usage(format!("--batch {}: a batch has 1 to {MAX_BATCH} rows", options.batch)));
+        return Err(Error::Usage(format!("batch {}: a batch has 1 to {MAX_BATCH} rows", options.batch)));
     }
     dataset.spec.check_model(&model.spec)?;
     if let ActionSpace::Discrete(1) = dataset.spec.action_space {
@@ -923,7 +943,7 @@ pub fn augment(dataset: &Dataset, model: &mut CounterfactualModel, options: &Aug
     }
     if let Some(frames) = options.frame_cache.filter(|n| !(1..=MAX_FRAME_CACHE).contains(n)) {
         return Err(Error::Usage(format!(
-            "--frame-cache {frames}: a stack is assembled from 1 to {MAX_FRAME_CACHE} cached frames"
+            "frame cache {frames}: a stack is assembled from 1 to {MAX_FRAME_CACHE} cached frames"
         )));
     }
     let model_id = model.info.get("ctdg.model_id").unwrap_or("").to_string();
@@ -985,8 +1005,7 @@ pub fn augment(dataset: &Dataset, model: &mut CounterfactualModel, options: &Aug
     } else {
         ProgressBar::hidden()
     };
-    // Rows are shared only where equal inputs give equal outcomes (the module documentation).
-    let share = matches!(spec.action_space, ActionSpace::Discrete(n) if n <= MAX_SHARED_ACTIONS) && model.info.random_node.is_none();
+    let share = shares_rows(spec.action_space, &model.info);
     let mut reader = Reader {
         dataset,
         spec: spec.clone(),

@@ -42,6 +42,7 @@
 //! # Ok::<(), ctdg_infer::Error>(())
 //! ```
 use std::{
+    io::Write as _,
     path::Path,
     time::{Duration, Instant},
 };
@@ -52,6 +53,7 @@ use serde::Serialize;
 use crate::{
     backend::{self, BackendChoice, BackendOptions, Input, Output},
     error::{Error, Result},
+    model::CounterfactualModel,
     onnx::{Dim, ModelInfo},
 };
 
@@ -422,16 +424,12 @@ impl Reference {
     /// Opens the product on each of `backends` that can open it (at least one must) and runs
     /// each for [`CEILING_SECONDS`].
     pub fn measure(backends: &[BackendChoice], options: &BackendOptions) -> Result<Reference> {
-        /// The graph's file, removed however opening ends: the engines hold the graph once open.
-        struct Scratch(std::path::PathBuf);
-        impl Drop for Scratch {
-            fn drop(&mut self) {
-                let _ = std::fs::remove_file(&self.0);
-            }
-        }
-        let scratch = Scratch(std::env::temp_dir().join(format!("ctdg-gemm-ceiling-{}.onnx", std::process::id())));
-        std::fs::write(&scratch.0, matmul_model()).map_err(Error::io(&scratch.0))?;
-        let info = ModelInfo::read(&scratch.0)?;
+        // The graph's file, of a name no other process has, removed however opening ends: the
+        // engines hold the graph once open.
+        let dir = std::env::temp_dir();
+        let mut scratch = tempfile::Builder::new().prefix("ctdg-gemm-ceiling-").suffix(".onnx").tempfile_in(&dir).map_err(Error::io(&dir))?;
+        scratch.write_all(&matmul_model()).map_err(Error::io(scratch.path()))?;
+        let info = ModelInfo::read(scratch.path())?;
         let (mut trials, mut refusals) = (Vec::new(), Vec::new());
         for &choice in backends {
             match Trial::open(&info, choice, options, CEILING_M) {
@@ -562,8 +560,16 @@ struct Trial {
 impl Trial {
     /// Opens the engine, makes the inputs and warms it up.
     fn open(info: &ModelInfo, choice: BackendChoice, options: &BackendOptions, batch: usize) -> Result<Trial> {
+        // A counterfactual model computes what `augment` asks of it (a model `augment` refuses:
+        // all of its outputs).
+        let wanted: Vec<String> = match info.spec() {
+            Ok(spec) if options.outputs.is_empty() && info.get("ctdg.kind") == Some("counterfactual") => {
+                CounterfactualModel::check(info, &spec).map_or_else(|_| Vec::new(), |names| names.into_iter().map(String::from).collect())
+            }
+            _ => options.outputs.clone(),
+        };
         // Batch 1 is served the way a controller is: a plan built for exactly one row.
-        let options = BackendOptions { fixed_batch: (batch == 1).then_some(1), rows: Some(batch), ..options.clone() };
+        let options = BackendOptions { fixed_batch: (batch == 1).then_some(1), rows: Some(batch), outputs: wanted.clone(), ..options.clone() };
         let engine = backend::open(choice, info, &options)?.engine;
         let shapes: Vec<Vec<usize>> = info
             .inputs
@@ -584,8 +590,11 @@ impl Trial {
             .map(|shape| (0..shape.iter().product::<usize>()).map(|i| ((i * 7919 % 2000) as f32 / 1000.0) - 1.0).collect())
             .collect();
         let names = info.inputs.iter().map(|t| t.name.clone()).collect();
-        // Every float output (a D3QN's int64 `action` is its `q_values`' argmax: nothing more to time).
-        let outputs = info.outputs.iter().filter(|t| t.dtype == "float").map(|t| Output::named(&t.name)).collect();
+        // Else every float output (a D3QN's int64 `action` is its `q_values`' argmax: nothing more to time).
+        let outputs = match wanted.as_slice() {
+            [] => info.outputs.iter().filter(|t| t.dtype == "float").map(|t| Output::named(&t.name)).collect(),
+            wanted => wanted.iter().map(|name| Output::named(name)).collect(),
+        };
         let mut trial = Trial { engine, names, shapes, data, outputs, batch, times: Vec::new() };
         // Warm-up: the first runs pay for allocation, and CUDA's for kernel selection.
         for _ in 0..3 {

@@ -846,13 +846,15 @@ impl Records {
 /// Checks that every length prefix inside a record's body stays inside the body, before the
 /// mcap crate parses it: its parsers reserve a string's claimed length before reading it, and
 /// slice an attachment by its claimed length. Only the records [`Records`] parses are checked.
+/// A map with a key twice is named here too: the crate refuses it without saying where, and
+/// a copy could keep only one of its values.
 fn check_layout(opcode: u8, body: &[u8]) -> std::result::Result<(), String> {
     struct Fields<'a> {
         body: &'a [u8],
         at: usize,
     }
-    impl Fields<'_> {
-        fn take(&mut self, n: u64, what: &str) -> std::result::Result<&[u8], String> {
+    impl<'a> Fields<'a> {
+        fn take(&mut self, n: u64, what: &str) -> std::result::Result<&'a [u8], String> {
             let left = self.body.len() - self.at;
             if n > left as u64 {
                 return Err(format!("its {what} claims {n} bytes where {left} remain"));
@@ -864,17 +866,21 @@ fn check_layout(opcode: u8, body: &[u8]) -> std::result::Result<(), String> {
         fn fixed(&mut self, n: u64) -> std::result::Result<(), String> {
             self.take(n, "header").map(drop)
         }
-        fn prefixed<const N: usize>(&mut self, what: &str) -> std::result::Result<&[u8], String> {
+        fn prefixed<const N: usize>(&mut self, what: &str) -> std::result::Result<&'a [u8], String> {
             let mut len = [0u8; 8];
             len[..N].copy_from_slice(self.take(N as u64, what)?);
             self.take(u64::from_le_bytes(len), what)
         }
-        /// A map of strings: a u32 byte length, then key and value strings.
-        fn map(&mut self) -> std::result::Result<(), String> {
+        /// A map of strings, `of` a record's: a u32 byte length, then key and value strings.
+        fn map(&mut self, of: &str) -> std::result::Result<(), String> {
             let mut inner = Fields { body: self.prefixed::<4>("map")?, at: 0 };
+            let mut keys = HashSet::new();
             while inner.at < inner.body.len() {
-                inner.prefixed::<4>("map key")?;
+                let key = inner.prefixed::<4>("map key")?;
                 inner.prefixed::<4>("map value")?;
+                if !keys.insert(key) {
+                    return Err(format!("{of} has the key `{}` twice", String::from_utf8_lossy(key).escape_debug()));
+                }
             }
             Ok(())
         }
@@ -893,9 +899,9 @@ fn check_layout(opcode: u8, body: &[u8]) -> std::result::Result<(), String> {
         }
         op::CHANNEL => {
             f.fixed(4)?;
-            f.prefixed::<4>("topic")?;
+            let topic = String::from_utf8_lossy(f.prefixed::<4>("topic")?).escape_debug().to_string();
             f.prefixed::<4>("message encoding")?;
-            f.map()?;
+            f.map(&format!("the metadata of channel `{topic}`"))?;
         }
         op::MESSAGE => f.fixed(22)?,
         op::ATTACHMENT => {
@@ -906,8 +912,8 @@ fn check_layout(opcode: u8, body: &[u8]) -> std::result::Result<(), String> {
             f.fixed(4)?;
         }
         op::METADATA => {
-            f.prefixed::<4>("name")?;
-            f.map()?;
+            let name = String::from_utf8_lossy(f.prefixed::<4>("name")?).escape_debug().to_string();
+            f.map(&format!("metadata record `{name}`"))?;
         }
         op::DATA_END => f.fixed(4)?,
         _ => {}
@@ -1336,7 +1342,9 @@ impl OutputFile {
         self.writer.as_mut().expect("writer exists until commit")
     }
 
-    /// Copies a record through unchanged: same ids, times, sequence numbers and bytes.
+    /// Copies a record through: same ids, times, sequence numbers and data bytes; the maps of a
+    /// channel or metadata record keep their keys and values, in sorted order (the mcap crate
+    /// holds them as a `BTreeMap`).
     pub fn copy(&mut self, record: &Record) -> Result<()> {
         let w = self.writer();
         let result = match record {
@@ -1502,6 +1510,22 @@ pub fn encode_into(message: &impl prost::Message, buffer: &mut Vec<u8>) {
 mod tests {
     use super::*;
     use std::io::{Seek, SeekFrom, Write};
+
+    /// A map with a key twice is refused naming its record and the key.
+    #[test]
+    fn a_map_with_a_key_twice_names_its_record() {
+        let string = |s: &str| [&(s.len() as u32).to_le_bytes()[..], s.as_bytes()].concat();
+        let map = |pairs: &[(&str, &str)]| {
+            let body: Vec<u8> = pairs.iter().flat_map(|(k, v)| [string(k), string(v)].concat()).collect();
+            [&(body.len() as u32).to_le_bytes()[..], &body].concat()
+        };
+        let metadata = [string("robot.info"), map(&[("z", "1"), ("a", "2"), ("z", "3")])].concat();
+        assert_eq!(check_layout(op::METADATA, &metadata).unwrap_err(), "metadata record `robot.info` has the key `z` twice");
+        let channel = [&[1, 0, 2, 0][..], &string("/robot"), &string("json"), &map(&[("k", "1"), ("k", "1")])].concat();
+        assert_eq!(check_layout(op::CHANNEL, &channel).unwrap_err(), "the metadata of channel `/robot` has the key `k` twice");
+        let fine = [string("robot.info"), map(&[("z", "1"), ("a", "2")])].concat();
+        assert!(check_layout(op::METADATA, &fine).is_ok());
+    }
 
     #[test]
     fn a_reused_transition_decodes_as_a_new_one() {

@@ -6,7 +6,9 @@
 //! command line takes from the policy's metadata unless told otherwise, as its training data
 //! had), asks the policy for all live slots in one batch, steps them, and resets
 //! finished slots with the next episode until the requested number is done. Episode k's
-//! initial state and noise depend only on (seed, k), so results do not depend on `parallel`.
+//! initial state and noise depend only on (seed, k), and
+//! [`Policy::act_batch`](crate::policy::Policy::act_batch) answers a state alike in a batch of
+//! any size, so results do not depend on `parallel`.
 //! [`offline`] compares a policy with the actions logged in a dataset.
 //!
 //! ```no_run
@@ -61,12 +63,26 @@ pub struct RolloutReport {
     pub parallel: usize,
     pub mean: f64,
     pub std: f64,
+    /// The middle return (the mean of the middle two for an even count): Diabetes' 1/Y has no
+    /// finite mean, so its mean is a few subjects' and the median the figure to compare.
+    pub median: f64,
     pub min: f64,
     pub max: f64,
     pub env_steps: u64,
     pub seconds: f64,
     pub steps_per_second: f64,
     pub noise: Noise,
+}
+
+/// The mean, population std and median of `returns` (at least one), which it leaves sorted.
+fn summary(returns: &mut [f64]) -> (f64, f64, f64) {
+    let n = returns.len() as f64;
+    let mean = returns.iter().sum::<f64>() / n;
+    let variance = returns.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / n;
+    returns.sort_unstable_by(f64::total_cmp);
+    let half = returns.len() / 2;
+    let median = if returns.len() % 2 == 1 { returns[half] } else { (returns[half - 1] + returns[half]) / 2.0 };
+    (mean, variance.sqrt(), median)
 }
 
 /// Noise draws are keyed like the episode's own, with this salt, so they are a separate stream.
@@ -99,7 +115,7 @@ pub fn rollouts(policy: &mut Policy, env: &mut dyn VecEnv, options: &RolloutOpti
         )));
     }
     if options.episodes == 0 {
-        return Err(Error::Usage("--episodes 0: nothing to evaluate".into()));
+        return Err(Error::Usage("0 episodes: nothing to evaluate".into()));
     }
     if !matches!(options.noise, Noise::None | Noise::Normal { kind: NoiseKind::Observation, .. }) {
         // Process noise acts inside the simulator: adding values to observations would not
@@ -154,17 +170,16 @@ pub fn rollouts(policy: &mut Policy, env: &mut dyn VecEnv, options: &RolloutOpti
         }
     }
     let seconds = started.elapsed().as_secs_f64();
-    let n = returns.len() as f64;
-    let mean = returns.iter().sum::<f64>() / n;
-    let variance = returns.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / n;
+    let (mean, std, median) = summary(&mut returns);
     Ok(RolloutReport {
         env: env.id(),
         episodes: returns.len() as u64,
         parallel,
         mean,
-        std: variance.sqrt(),
-        min: returns.iter().copied().fold(f64::INFINITY, f64::min),
-        max: returns.iter().copied().fold(f64::NEG_INFINITY, f64::max),
+        std,
+        median,
+        min: returns[0],
+        max: returns[returns.len() - 1],
         env_steps,
         seconds,
         steps_per_second: env_steps as f64 / seconds.max(1e-9),
@@ -403,6 +418,15 @@ impl Accumulator {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_summary_has_the_middle_return_as_median() {
+        let mut odd = [3.0, -1.0, 2.0];
+        assert_eq!(summary(&mut odd), (4.0 / 3.0, (26.0f64 / 9.0).sqrt(), 2.0));
+        assert_eq!(odd, [-1.0, 2.0, 3.0]);
+        assert_eq!(summary(&mut [4.0, 1.0, 100.0, 2.0]).2, 3.0);
+        assert_eq!(summary(&mut [7.0]), (7.0, 0.0, 7.0));
+    }
 
     #[test]
     fn normal_noise_has_its_mean_and_std() {

@@ -52,7 +52,7 @@ struct BackendFlags {
     /// auto (the fastest that opens: ort-cuda, then dense where it keeps up with ort-cpu for
     /// this graph, batch and CPU (the rule is in the README), ort-cpu, dense, tract), ort,
     /// ort-cuda, ort-cpu, tract, or dense (pure Rust, for graphs of dense layers, as the
-    /// shipped models are).
+    /// shipped numeric-state models are).
     #[arg(long, default_value = "auto")]
     backend: BackendChoice,
     #[command(flatten)]
@@ -101,7 +101,7 @@ enum Command {
     Augment {
         model: PathBuf,
         data: PathBuf,
-        /// Output file [default: DATA with `.augmented.mcap` in place of `.mcap`].
+        /// Output file [default: DATA with `.augmented.mcap` in place of its extension].
         #[arg(short, long)]
         output: Option<PathBuf>,
         /// The dataset grows by this factor: FACTOR - 1 counterfactuals per transition.
@@ -359,13 +359,14 @@ fn run(cli: Cli) -> Result<()> {
                     eval::Evaluation::Online(report) => {
                         writeln!(
                             out,
-                            "{}: {} episodes ({} in parallel), return mean {:.3} std {:.3} min {:.3} max {:.3}; \
+                            "{}: {} episodes ({} in parallel), return mean {:.3} std {:.3} median {:.3} min {:.3} max {:.3}; \
                              {} environment steps in {:.2} s ({:.0} steps/s), noise {}",
                             report.env,
                             report.episodes,
                             report.parallel,
                             report.mean,
                             report.std,
+                            report.median,
                             report.min,
                             report.max,
                             report.env_steps,

@@ -22,37 +22,8 @@ use crate::{
     backend::{self, BackendChoice, BackendOptions, Engine, Input, Output},
     contract::{Spec, StateShape},
     error::{Error, Result},
-    onnx::{Dim, ModelInfo, TensorInfo},
+    onnx::ModelInfo,
 };
-
-/// Checks that a declared tensor is float32 of the expected dims: the first a symbolic batch,
-/// the others equal to `dims` where the file fixes them.
-pub(crate) fn check_tensor(info: &ModelInfo, tensor: Option<&TensorInfo>, role: &str, name: &str, dims: &[usize]) -> Result<()> {
-    let tensor = tensor.ok_or_else(|| {
-        info.error(format!("has no {role} `{name}`; the contract's counterfactual interface (§2.1) needs it"))
-    })?;
-    let expected = format!(
-        "[batch, {}]",
-        dims.iter().map(|d| d.to_string()).collect::<Vec<_>>().join(", ")
-    );
-    if tensor.dtype != "float" {
-        return Err(info.error(format!("{role} `{name}` is {}, the contract wants float32", tensor.dtype)));
-    }
-    let Some(shape) = &tensor.shape else { return Ok(()) };
-    let fits = shape.len() == dims.len() + 1
-        && matches!(shape[0], Dim::Symbol(_))
-        && shape[1..].iter().zip(dims).all(|(d, want)| match d {
-            Dim::Fixed(n) => *n == *want as i64,
-            Dim::Symbol(_) => true,
-        });
-    if !fits {
-        return Err(info.error(format!(
-            "{role} `{name}` has shape {}, where its `ctdg.*` metadata says {expected} (batch symbolic)",
-            tensor.shape_text()
-        )));
-    }
-    Ok(())
-}
 
 /// One batch of rows for a counterfactual model, laid out as its inputs (§2.1). A frame is D
 /// floats for numeric states, C × H × W pixels in [0, 1] for images.
@@ -173,11 +144,14 @@ impl CounterfactualModel {
     }
 
     /// The checks of [`CounterfactualModel::new`], then `choice` opened on the graph with
-    /// `options` (after them: an engine trusts the declared shapes). Returns the model and why
+    /// `options` (after them: an engine trusts the declared shapes), for the outputs the
+    /// interface reads: another output the graph has (§2.1's optional `noise`, a third party's
+    /// own) is neither computed nor asked of the engine's lowering. Returns the model and why
     /// that engine runs it.
     pub fn open(info: ModelInfo, spec: Spec, choice: BackendChoice, options: &BackendOptions) -> Result<(CounterfactualModel, String)> {
         let names = CounterfactualModel::check(&info, &spec)?;
-        let selection = backend::open(choice, &info, options)?;
+        let options = BackendOptions { outputs: names.iter().map(|n| n.to_string()).collect(), ..options.clone() };
+        let selection = backend::open(choice, &info, &options)?;
         Ok((CounterfactualModel::bound(info, spec, selection.engine, names), selection.reason))
     }
 
@@ -216,15 +190,22 @@ impl CounterfactualModel {
         }
         info.check_opset()?;
         let (frame, state, a) = (frame_dims(spec.state), state_dims(spec.state, spec.stack_len), spec.action_width());
-        check_tensor(info, info.input("state"), "input", "state", &state)?;
-        check_tensor(info, info.input("next_state"), "input", "next_state", &frame)?;
-        check_tensor(info, info.input("action"), "input", "action", &[a])?;
-        check_tensor(info, info.input("cf_action"), "input", "cf_action", &[a])?;
-        check_tensor(info, info.output("cf_next_state"), "output", "cf_next_state", &frame)?;
-        check_tensor(info, info.output("cf_reward"), "output", "cf_reward", &[1])?;
+        info.check_tensor("input", "state", &state)?;
+        info.check_tensor("input", "next_state", &frame)?;
+        info.check_tensor("input", "action", &[a])?;
+        info.check_tensor("input", "cf_action", &[a])?;
+        // An engine needs a value for every input, and §2.1's four are all a tool has.
+        if let Some(other) = info.inputs.iter().find(|t| !["state", "next_state", "action", "cf_action"].contains(&t.name.as_str())) {
+            return Err(info.error(format!(
+                "input `{}` is not one of §2.1's (state, next_state, action, cf_action), and a tool gives no other",
+                other.name.escape_debug()
+            )));
+        }
+        info.check_tensor("output", "cf_next_state", &frame)?;
+        info.check_tensor("output", "cf_reward", &[1])?;
         let mut names = vec!["cf_next_state", "cf_reward"];
         if info.output("cf_terminated").is_some() {
-            check_tensor(info, info.output("cf_terminated"), "output", "cf_terminated", &[1])?;
+            info.check_tensor("output", "cf_terminated", &[1])?;
             names.push("cf_terminated");
         }
         Ok(names)
@@ -309,7 +290,10 @@ impl CounterfactualModel {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::backend::{self, BackendChoice, BackendOptions};
+    use crate::{
+        backend::{self, BackendChoice, BackendOptions},
+        onnx::{Dim, TensorInfo},
+    };
 
     /// Rows borrowed from elsewhere give what the same rows in a [`Batch`] give, and lengths
     /// that disagree with the row count are refused before the engine sees them.
@@ -328,5 +312,24 @@ mod tests {
         assert_eq!(model.predict_rows(2, &state, &next, &action, &cf).unwrap().cf_next_state, from_batch.as_slice());
         let short = model.predict_rows(2, &state, &next[..6], &action, &cf).unwrap_err().to_string();
         assert!(short.contains("a batch of 2 rows needs") && short.contains("[24, 12, 6, 6]") && short.contains("[24, 6, 6, 6]"), "{short}");
+    }
+
+    /// An input beyond §2.1's four, or a symbol after the batch, is refused before any engine
+    /// sees the graph: the engines would otherwise differ (ONNX Runtime runs a graph whose extra
+    /// input no node reads, tract cannot plan a symbolic frame).
+    #[test]
+    fn an_interface_beyond_the_contract_is_refused_before_an_engine() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/acrobot/s-ctdg.onnx");
+        let info = ModelInfo::read(&path).unwrap();
+        let spec = info.spec().unwrap();
+        assert_eq!(CounterfactualModel::check(&info, &spec).unwrap(), ["cf_next_state", "cf_reward"]);
+        let mut extra = info.clone();
+        extra.inputs.push(TensorInfo { name: "temp".into(), dtype: "float", shape: Some(vec![Dim::Symbol("batch".into()), Dim::Fixed(1)]) });
+        let why = CounterfactualModel::check(&extra, &spec).unwrap_err().to_string();
+        assert!(why.contains("input `temp` is not one of §2.1's"), "{why}");
+        let mut symbolic = info.clone();
+        symbolic.inputs.iter_mut().find(|t| t.name == "state").unwrap().shape.as_mut().unwrap()[2] = Dim::Symbol("d".into());
+        let why = CounterfactualModel::check(&symbolic, &spec).unwrap_err().to_string();
+        assert!(why.contains("input `state` has shape [batch, 2, d], where its `ctdg.*` metadata says [batch, 2, 6]"), "{why}");
     }
 }

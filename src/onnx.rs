@@ -109,7 +109,11 @@ pub(crate) mod pb {
         pub i: Option<i64>,
         #[prost(message, optional, tag = "5")]
         pub t: Option<TensorProto>,
-        /// `AttributeType`: 1 float, 2 int, 4 tensor.
+        #[prost(float, repeated, tag = "7")]
+        pub floats: Vec<f32>,
+        #[prost(int64, repeated, tag = "8")]
+        pub ints: Vec<i64>,
+        /// `AttributeType`: 1 float, 2 int, 4 tensor, 6 floats, 7 ints.
         #[prost(int32, optional, tag = "20")]
         pub r#type: Option<i32>,
     }
@@ -401,6 +405,35 @@ impl ModelInfo {
         })
     }
 
+    /// Checks that a declared tensor is float32 of the expected dims: the first a symbolic batch,
+    /// the others equal to `dims`. A symbol after the batch is refused: §2.1 fixes those dims by
+    /// the metadata, and an engine that plans shapes ahead (tract) cannot solve a symbol for them.
+    pub(crate) fn check_tensor(&self, role: &str, name: &str, dims: &[usize]) -> Result<()> {
+        let tensor = if role == "input" { self.input(name) } else { self.output(name) };
+        // A policy's one input and output are looked for before (§2.2).
+        let tensor = tensor.ok_or_else(|| {
+            self.error(format!("has no {role} `{name}`; the contract's counterfactual interface (§2.1) needs it"))
+        })?;
+        let expected = format!(
+            "[batch, {}]",
+            dims.iter().map(|d| d.to_string()).collect::<Vec<_>>().join(", ")
+        );
+        if tensor.dtype != "float" {
+            return Err(self.error(format!("{role} `{name}` is {}, the contract wants float32", tensor.dtype)));
+        }
+        let Some(shape) = &tensor.shape else { return Ok(()) };
+        let fits = shape.len() == dims.len() + 1
+            && matches!(shape[0], Dim::Symbol(_))
+            && shape[1..].iter().zip(dims).all(|(d, want)| matches!(d, Dim::Fixed(n) if *n == *want as i64));
+        if !fits {
+            return Err(self.error(format!(
+                "{role} `{name}` has shape {}, where its `ctdg.*` metadata says {expected} (batch symbolic, the rest fixed)",
+                tensor.shape_text()
+            )));
+        }
+        Ok(())
+    }
+
     pub(crate) fn error(&self, why: String) -> Error {
         Error::Model { path: self.path.clone(), why }
     }
@@ -482,6 +515,12 @@ fn check_constants(graph: &pb::GraphProto) -> std::result::Result<(), String> {
         }
         if let Some(at) = nan_at(t) {
             return Err(format!("constant `{}` holds NaN (value {at} of {count})", t.name));
+        }
+    }
+    // A float attribute (a Constant's `value_float`, Gemm's `alpha`) is a constant too.
+    for node in &graph.node {
+        if let Some(a) = node.attribute.iter().find(|a| a.f.is_some_and(f32::is_nan) || a.floats.iter().any(|f| f.is_nan())) {
+            return Err(format!("attribute `{}` of node `{}` ({}) holds NaN", a.name, node.output_name(), node.op_type));
         }
     }
     Ok(())

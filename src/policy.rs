@@ -5,7 +5,7 @@
 //! [`Policy::load`] runs one state at a time on the [dense engine](crate::backend::dense) when the
 //! graph is a chain of fully connected layers, as the thesis' policies are: its buffers are
 //! sized at load, so [`Policy::act`] makes no allocation. Other graphs of dense layers run on the
-//! batched dense engine (which allocates its buffers per call), the rest on tract, and every
+//! batched dense engine (its buffers sized at the first call and reused), the rest on tract, and every
 //! batch on tract (pure Rust all, no shared library to ship with a controller);
 //! [`Policy::load_with`] picks tract, ONNX Runtime or the dense engine for both; [`Policy::engine`]
 //! says which and why. [`Policy::act_batch`] serves vectorised evaluation.
@@ -30,7 +30,6 @@ use crate::{
     backend::{self, BackendChoice, BackendOptions, Engine, Input, Output},
     contract::{first_non_finite, ActionSpace, Spec},
     error::{Error, Result},
-    model::check_tensor,
     onnx::ModelInfo,
 };
 
@@ -122,9 +121,12 @@ impl Policy {
         if info.input("state").is_none() || info.output(output).is_none() {
             return Err(bad(format!("a {algo} needs input `state` and output `{output}` (contract §2.2)")));
         }
+        if let Some(other) = info.inputs.iter().find(|t| t.name != "state") {
+            return Err(bad(format!("input `{}` besides `state`: a policy is given its state only (contract §2.2)", other.name.escape_debug())));
+        }
         // Before an engine trusts the declared shapes.
-        check_tensor(&info, info.input("state"), "input", "state", &[spec.stack_len, dim])?;
-        check_tensor(&info, info.output(output), "output", output, &[spec.action_width()])?;
+        info.check_tensor("input", "state", &[spec.stack_len, dim])?;
+        info.check_tensor("output", output, &[spec.action_width()])?;
         // Both engines compute the one output the policy reads (D3QN's argmax is taken here).
         let outputs = vec![output.to_string()];
         let one = BackendOptions { fixed_batch: Some(1), outputs: outputs.clone(), ..options.clone() };
@@ -167,7 +169,11 @@ impl Policy {
         self.shape[1] * self.shape[2]
     }
 
-    fn run(&mut self, states: &[f32]) -> Result<()> {
+    /// Runs `states` on the engine for one state (`single`, [`Policy::act`]'s) or for batches:
+    /// a batch of one row stays on the batch engine, so that what a state gets in a batch does
+    /// not depend on how many others share it (the two plans may round apart by an ulp, and a
+    /// near-tie of Q-values then flips the action).
+    fn run(&mut self, states: &[f32], single: bool) -> Result<()> {
         let n = self.state_len();
         if n == 0 || states.is_empty() || !states.len().is_multiple_of(n) {
             return Err(Error::Data(format!(
@@ -182,7 +188,7 @@ impl Policy {
             return Err(Error::Data(format!("state {row} of the call holds the non-finite value {value}")));
         }
         self.shape[0] = states.len() / n;
-        let engine = if self.shape[0] == 1 {
+        let engine = if single && self.shape[0] == 1 {
             &mut self.single
         } else {
             match &mut self.batched {
@@ -210,7 +216,11 @@ impl Policy {
 
     /// The action for one state (`state_len` floats, oldest frame first).
     pub fn act(&mut self, state: &[f32]) -> Result<Action<'_>> {
-        self.run(state)?;
+        let n = self.state_len();
+        if n > 0 && state.len() > n && state.len().is_multiple_of(n) {
+            return Err(Error::Data(format!("act takes one state; got {} states (act_batch takes several)", state.len() / n)));
+        }
+        self.run(state, true)?;
         let out = &self.outputs[0].data;
         Ok(match self.algo {
             Algo::D3qn => Action::Discrete(argmax(out)),
@@ -221,7 +231,7 @@ impl Policy {
     /// Actions for a batch of states laid end to end. Discrete actions go to `discrete`, box
     /// actions (A floats each) to `boxed`; both are cleared first.
     pub fn act_batch(&mut self, states: &[f32], discrete: &mut Vec<u32>, boxed: &mut Vec<f32>) -> Result<()> {
-        self.run(states)?;
+        self.run(states, false)?;
         discrete.clear();
         boxed.clear();
         let out = &self.outputs[0].data;
@@ -300,8 +310,9 @@ mod tests {
         assert_eq!(stack.state(), &[3.0, 4.0, 5.0, 6.0, 7.0, 8.0]);
     }
 
-    /// A Q-network whose file leaves the output's width symbolic is held to its action space
-    /// when it runs: this one computes its three Q-values twice over.
+    /// A Q-network whose file leaves the output's width symbolic is refused as it loads, and one
+    /// that declares no shape for it is held to its action space when it runs: this one computes
+    /// its three Q-values twice over.
     #[test]
     fn an_output_wider_than_the_action_space_is_an_error() {
         use crate::onnx::pb;
@@ -319,12 +330,17 @@ mod tests {
             ..Default::default()
         });
         let declared = graph.output.iter_mut().find(|o| o.name == "q_values").unwrap();
-        let shape = declared.r#type.as_mut().unwrap().tensor_type.as_mut().unwrap().shape.as_mut().unwrap();
-        shape.dim[1] = pb::Dimension { dim_value: None, dim_param: Some("n".into()) };
+        let tensor = declared.r#type.as_mut().unwrap().tensor_type.as_mut().unwrap();
+        tensor.shape.as_mut().unwrap().dim[1] = pb::Dimension { dim_value: None, dim_param: Some("n".into()) };
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("wide.onnx");
         std::fs::write(&path, model.encode_to_vec()).unwrap();
+        let err = Policy::load(&path).err().unwrap().to_string();
+        assert!(err.contains("output `q_values` has shape [batch, n], where its `ctdg.*` metadata says [batch, 3]"), "{err}");
 
+        let declared = model.graph.as_mut().unwrap().output.iter_mut().find(|o| o.name == "q_values").unwrap();
+        declared.r#type.as_mut().unwrap().tensor_type.as_mut().unwrap().shape = None;
+        std::fs::write(&path, model.encode_to_vec()).unwrap();
         let mut policy = Policy::load(&path).unwrap();
         let state = vec![0.5; policy.state_len()];
         let err = policy.act(&state).expect_err("six values for three actions").to_string();
@@ -332,6 +348,33 @@ mod tests {
         let (mut discrete, mut boxed) = (Vec::new(), Vec::new());
         let err = policy.act_batch(&[state.clone(), state].concat(), &mut discrete, &mut boxed).err().unwrap().to_string();
         assert!(err.contains("for 2 state(s)"), "{err}");
+    }
+
+    /// `act` takes one state: two laid end to end are refused, not answered with the argmax over
+    /// both rows' Q-values.
+    #[test]
+    fn act_refuses_more_than_one_state() {
+        let mut policy = Policy::load("models/acrobot/cql.onnx".as_ref()).unwrap();
+        let err = policy.act(&vec![0.5; 2 * policy.state_len()]).err().unwrap().to_string();
+        assert!(err.contains("act takes one state; got 2 states"), "{err}");
+        assert!(policy.act(&vec![0.5; policy.state_len()]).is_ok());
+    }
+
+    /// A policy is given its state only (§2.2): an input beyond it is refused as the file loads.
+    #[test]
+    fn an_input_besides_the_state_is_refused() {
+        use crate::onnx::pb;
+        use prost::Message;
+        let mut model = pb::ModelProto::decode(&*std::fs::read("models/acrobot/cql.onnx").unwrap()).unwrap();
+        let graph = model.graph.as_mut().unwrap();
+        let mut extra = graph.input[0].clone();
+        extra.name = "goal".into();
+        graph.input.push(extra);
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("goal.onnx");
+        std::fs::write(&path, model.encode_to_vec()).unwrap();
+        let err = Policy::load(&path).err().unwrap().to_string();
+        assert!(err.contains("input `goal` besides `state`"), "{err}");
     }
 
     #[test]

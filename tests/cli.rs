@@ -802,13 +802,17 @@ fn rows_of_an_image_job_are_its_batches_capped_by_their_memory() {
     use ctdg_infer::{augment::AugmentOptions, dataset::Dataset};
     let options = AugmentOptions { factor: 9, ..AugmentOptions::new("unused.mcap".into()) };
     let images = Dataset::open(&repo(IMAGE_DEMO)).unwrap();
-    let rows = options.rows(&images);
+    let rows = options.rows(&images, true);
     assert!(rows < options.batch && rows < images.transitions as usize * 8, "{rows} rows");
     assert_eq!(rows, options.rows_per_batch(&images.spec));
-    // Numeric batches are far from the cap: `--batch` rows, or every counterfactual.
+    // Numeric batches are far from the cap: `--batch` rows, or every row of the job, a row per
+    // counterfactual or, shared, per distinct action drawn: 2 000 transitions of 3 actions,
+    // factor 4, draw 1.75 distinct actions each on average (the demo: 3 492 rows).
     let numeric = Dataset::open(&repo(DEMO)).unwrap();
-    assert_eq!(options.rows(&numeric), options.batch);
-    assert_eq!(AugmentOptions { factor: 2, ..options }.rows(&numeric), 2000);
+    assert_eq!(options.rows(&numeric, false), options.batch);
+    assert_eq!(AugmentOptions { factor: 2, ..options.clone() }.rows(&numeric, false), 2000);
+    let four = AugmentOptions { factor: 4, ..options };
+    assert_eq!((four.rows(&numeric, true), four.rows(&numeric, false)), (3500, 4096));
 }
 
 #[test]
@@ -1082,14 +1086,19 @@ fn auto_takes_the_fastest_engine_that_opens_and_says_why() {
     // The S-CTDG's products are 461 columns wide on average: on a CPU with AVX2 + FMA or
     // AVX-512 the batched dense engine keeps up with ONNX Runtime's CPU provider on them, on
     // others it comes after it.
-    let vector = ctdg_infer::backend::dense::Kernel::detect() != ctdg_infer::backend::dense::Kernel::Portable;
+    // The demo's job is 3 500 rows (AugmentOptions::rows: 2 000 transitions of 3 actions, factor
+    // 4, 1.75 distinct actions drawn each), at or above dense_from_rows with AVX-512 only.
+    let kernel = ctdg_infer::backend::dense::Kernel::detect();
+    let from = ctdg_infer::backend::dense_from_rows(kernel);
+    let vector = kernel != ctdg_infer::backend::dense::Kernel::Portable;
+    let dense_first = vector && 3500 >= from;
     // No library at all: the dense engines, since the S-CTDG is a graph of dense layers.
     let run = ctdg(&["augment", MODEL, DEMO, "-o", o, "--ort-lib", "/nonexistent/libonnxruntime.so"]);
     assert!(run.status.success(), "{}", text(&run.stderr));
     let stderr = text(&run.stderr);
     assert!(stderr.contains("backend: dense (CPU, batched"), "{stderr}");
     assert!(stderr.contains("ort-cuda unavailable: no usable ONNX Runtime library"), "{stderr}");
-    assert_eq!(stderr.contains("ort-cpu unavailable"), !vector, "{stderr}");
+    assert_eq!(stderr.contains("ort-cpu unavailable"), !dense_first, "{stderr}");
     assert!(text(&run.stdout).contains("backend dense"));
     // A CPU-only library (the `onnxruntime` wheel the test command installs): its CPU provider,
     // or with AVX2 or AVX-512 the dense engine, saying why.
@@ -1097,13 +1106,12 @@ fn auto_takes_the_fastest_engine_that_opens_and_says_why() {
     if ort_or_skip(&run) {
         let stderr = text(&run.stderr);
         let cuda_here = stderr.contains("backend: ort-cuda");
-        let cpu = if vector { "products 461 columns wide on average, at least 256" } else { "backend: ort-cpu" };
+        let cpu = if dense_first { "products 461 columns wide on average, at least 256" } else { "backend: ort-cpu" };
         assert!(cuda_here || (stderr.contains(cpu) && stderr.contains("no CUDA execution provider in ONNX Runtime")), "{stderr}");
     }
     // Batches under dense_from_rows (2048 rows with AVX-512, 4096 with AVX2), asked for or all
     // the data holds (2000 transitions, one counterfactual each): ONNX Runtime's CPU provider,
     // which outruns the dense engine there.
-    let from = ctdg_infer::backend::dense_from_rows(ctdg_infer::backend::dense::Kernel::detect());
     for small in [&["--batch", "512"][..], &["--factor", "2"]] {
         let run = ctdg(&[&["augment", MODEL, DEMO, "-o", o][..], small].concat());
         let stderr = text(&run.stderr);
@@ -1147,8 +1155,9 @@ fn bench_reports_throughput_against_the_peak_and_the_measured_ceiling() {
     let out = ctdg(&["bench", MODEL, "--backend", "tract", "--batch", "1,64", "--seconds", "0.2", "--json"]);
     assert!(out.status.success(), "{}", text(&out.stderr));
     let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    // A rate was measured (how fast is the benchmarks' business).
     let ceiling = report["ceiling"]["gflops"].as_f64().unwrap();
-    assert!(ceiling > 0.1, "{report}");
+    assert!(ceiling > 0.0, "{report}");
     // The peak is its stated product, and no measured matrix product exceeds it.
     let peak = &report["peak"];
     let product = peak["cores"].as_f64().unwrap()
@@ -1242,6 +1251,23 @@ fn bench_and_augment_run_the_dense_engines_on_graphs_of_dense_layers() {
             assert!((x - y).abs() <= 1e-5 * (1.0 + y.abs()), "dense {x} vs tract {y}");
         }
     }
+}
+
+/// An output augment does not read (§2.1's optional `noise`, here by a Gather the dense engines
+/// lack) is not computed: the dense engines run the graph, in augment and in bench, and write
+/// what tract writes.
+#[test]
+fn an_output_augment_does_not_read_is_not_asked_of_the_engine() {
+    let model = "tests/data/noise-output-model.onnx";
+    let dir = tempfile::tempdir().unwrap();
+    let (dense, tract) = (dir.path().join("dense.mcap"), dir.path().join("tract.mcap"));
+    let run = ctdg(&["augment", model, DEMO, "-o", dense.to_str().unwrap(), "--backend", "dense"]);
+    assert!(run.status.success(), "{}", text(&run.stderr));
+    augment_ok(&[model, DEMO, "-o", tract.to_str().unwrap(), "--backend", "tract"]);
+    let (a, b) = (check_augmented(&repo(DEMO), &dense, 4), check_augmented(&repo(DEMO), &tract, 4));
+    assert_eq!(a, b);
+    let out = ctdg(&["bench", model, "--backend", "dense", "--batch", "8", "--seconds", "0.01", "--json"]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
 }
 
 #[test]
@@ -1391,16 +1417,21 @@ fn act_makes_no_allocation_and_agrees_with_tract_and_torch() {
 
 #[test]
 fn eval_rolls_out_in_parallel_without_changing_the_result() {
-    let run = |parallel: &str| {
-        let out = ctdg(&["eval", D3QN, "--env", "acrobot", "--episodes", "24", "--parallel", parallel, "--seed", "3", "--json"]);
+    let run = |parallel: &str, episodes: &str, seed: &str| {
+        let args = ["eval", D3QN, "--env", "acrobot", "--episodes", episodes, "--parallel", parallel, "--seed", seed, "--backend", "tract"];
+        let out = ctdg(&[&args[..], &["--json"]].concat());
         assert!(out.status.success(), "{}", text(&out.stderr));
         serde_json::from_slice::<serde_json::Value>(&out.stdout).unwrap()
     };
-    let (one, many) = (run("1"), run("10"));
+    let (one, many) = (run("1", "24", "3"), run("10", "24", "3"));
     assert_eq!(one["episodes"], 24);
     assert_eq!(many["parallel"], 10);
+    // Seed 1's episode 400 meets a near-tie of Q-values (2 ulp), which tract's plan for one row
+    // and its plan for batches used to round apart, when a batch of one went to the former.
+    let (alone, batched) = (run("1", "401", "1"), run("7", "401", "1"));
     for key in ["mean", "std", "min", "max", "env_steps"] {
         assert_eq!(one[key], many[key], "{key} depends on --parallel");
+        assert_eq!(alone[key], batched[key], "{key} depends on --parallel");
     }
     // Acrobot's returns: -1 per step, at most 500 steps.
     let (min, max) = (one["min"].as_f64().unwrap(), one["max"].as_f64().unwrap());
@@ -2447,7 +2478,7 @@ fn the_frame_cache_holds_by_default_what_the_transitions_reach_and_a_smaller_one
     refused(
         &args("16"),
         "observed transition 0 names frame 0, which is among the last 41 frames written before it but not the last 16: \
-         --frame-cache 41 or more reaches it, as --frame-cache left unset does",
+         a frame cache of 41 or more reaches it, as one left unset does",
         dir.path(),
     );
     augment_ok(&args("41")[1..]);

@@ -5,12 +5,9 @@ ctdg_infer does the work, one core per worker, each worker opening the model onc
     python examples/python/ray_augment.py MODEL.onnx IN_DIR OUT_DIR [--factor 4] [--seed 0] [--workers 2] [--backend auto]
     python examples/python/ray_augment.py ... --address auto   # on a running Ray cluster
 
-File i of the sorted folder is augmented with seed SEED + i, so its output does not depend on
-which worker takes it, and is byte for byte what `ctdg-infer augment MODEL FILE --seed SEED+i
---backend B` writes with the engine B the workers opened. A worker opens its engine once, before
-it sees a file, so `auto` chooses it without a file's size, and for a file of fewer
-counterfactuals than a batch the command line's `auto` may choose another engine
-(backend::dense_from_rows): name the engine for the same bytes.
+File i of the sorted folder is augmented with seed SEED + i, whichever worker takes it: byte for
+byte `ctdg-infer augment MODEL FILE --seed SEED+i --backend B` with the engine B the workers
+opened (name it: a worker's `auto` chooses before it sees a file's size, the command line's after).
 Prints one line per file, then the total, e.g. for two files of the shipped demo's shape:
     a.mcap -> OUT_DIR/a.augmented.mcap: 2000 observed + 6000 counterfactual transitions, seed 0
     b.mcap -> OUT_DIR/b.augmented.mcap: 2000 observed + 6000 counterfactual transitions, seed 1

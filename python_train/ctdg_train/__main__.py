@@ -7,7 +7,7 @@ import sys
 
 from . import (cae, collect, cql, d3qn, dynamics, evaluate, export, s_ctdg, s_ctdg_image, strips, study, subset, suite,
                td3, td3bc, validate, wre_ctdg)
-from .cli import add_dataclass_arguments, parse_into
+from .cli import Failed, add_dataclass_arguments, parse_into
 from .minari_io import EXPORT_COMMAND, IMPORT_COMMAND
 
 COMMANDS = {
@@ -50,13 +50,14 @@ def main(argv=None) -> None:
 
 
 def run(argv=None) -> int:
-    """`main` as a command: a refusal of its input (ValueError) or a file that cannot be read or
-    written (OSError) is one line on standard error and exit status 1, not a traceback; SIGTERM
-    ends the run as Ctrl-C does, through the writers' clean-up, so no temporary file stays."""
+    """`main` as a command: a refusal of its input (ValueError), a file that cannot be read or
+    written (OSError) or a run that cannot finish (cli.Failed) is its message on standard error
+    and exit status 1, not a traceback; SIGTERM ends the run as Ctrl-C does, through the
+    writers' clean-up, so no temporary file stays."""
     signal.signal(signal.SIGTERM, _terminated)
     try:
         main(argv)
-    except (ValueError, OSError) as e:
+    except (ValueError, OSError, Failed) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
     return 0

@@ -47,19 +47,19 @@ CHECKPOINT = "cae.pt"
 class Args:
     data: tuple[str, ...] = arg(help="MCAP datasets of image states (collect --render), one frame size for all")
     out: str = arg(help="run directory: checkpoint and CSV log")
-    iterations: int = arg(10_000, "optimiser steps (thesis §5.4.2: 10 000)")
-    batch_size: int = arg(128, "frames per step (thesis §5.4.2: 128)")
+    iterations: int = arg(10_000, "optimiser steps (thesis §5.4.2: 10 000)", minimum=1)
+    batch_size: int = arg(128, "frames per step (thesis §5.4.2: 128)", minimum=1)
     lr: float = arg(1e-4, "Adam learning rate (thesis §5.4.2: 1e-4)")
     betas: tuple[float, float] = arg((0.5, 0.9), "Adam betas (thesis §5.4.2: 0.5, 0.9)")
-    base: int = arg(8, "filters of the first block, doubled at each of the 5 levels (thesis §5.3.1: 8)")
+    base: int = arg(8, "filters of the first block, doubled at each of the 5 levels (thesis §5.3.1: 8)", minimum=1)
     bottleneck: int = arg(1, "channels of the latent, bn (thesis §5.3.1: 1, which at 128x128 gives a 4x4 latent "
-                             "of 16 values; at 64x64, 4 keeps those 16 values on a 2x2 grid)")
+                             "of 16 values; at 64x64, 4 keeps those 16 values on a 2x2 grid)", minimum=1)
     background_weight: float = arg(0.1, "weight of a background pixel in the reconstruction MSE, foreground 1 "
                                         "(thesis §5.4.2: less, unstated)")
     val_fraction: float = arg(0.1, "share of each dataset's transitions whose episodes' frames are held back")
-    eval_every: int = arg(500, "iterations between validation passes")
+    eval_every: int = arg(500, "iterations between validation passes", minimum=1)
     seed: int = arg(0, "seeds the split, the initialisation and the batches")
-    threads: int = arg(1, "torch CPU threads")
+    threads: int = arg(1, "torch CPU threads", minimum=1)
 
 
 class ConvAutoencoder(nn.Module):

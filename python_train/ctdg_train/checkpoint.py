@@ -13,10 +13,12 @@ import dataclasses
 import io
 import math
 import os
+import pickle
 from pathlib import Path
 
 import torch
 
+from .cli import Failed
 from .dataset import open_partial, sync_folder
 
 
@@ -72,13 +74,21 @@ def improves(error: float, best: dict | None, key: str) -> bool:
 def chosen(best: dict | None) -> dict:
     """The best validation pass, refusing a run that had none with a finite error."""
     if best is None:
-        raise RuntimeError("no validation pass had a finite error: training diverged (try a lower learning rate); "
+        raise Failed("no validation pass had a finite error: training diverged (try a lower learning rate); "
                            "no checkpoint was written")
     return best
 
 
 def load(path: str | os.PathLike) -> dict:
-    return torch.load(path, weights_only=True, map_location="cpu")
+    """A checkpoint's contents, or a ValueError naming the file that is not one."""
+    try:
+        ckpt = torch.load(path, weights_only=True, map_location="cpu")
+    except (pickle.UnpicklingError, RuntimeError, EOFError) as e:
+        # torch.load's UnpicklingError is a file of another kind, its RuntimeError a damaged archive.
+        raise ValueError(f"{path}: not a torch checkpoint ({type(e).__name__})") from e
+    if not isinstance(ckpt, dict) or not {"model", "config"} <= ckpt.keys():
+        raise ValueError(f"{path}: a torch file, but not a checkpoint of ctdg_train (no model and config)")
+    return ckpt
 
 
 def build(cls: type[torch.nn.Module], part: dict) -> torch.nn.Module:

@@ -2,8 +2,27 @@
 
 import argparse
 import dataclasses
+import importlib
 import types
 import typing
+
+
+class Failed(RuntimeError):
+    """A command that cannot finish, for a reason its message states (a stage that failed, a
+    training run that diverged, an export that torch and onnxruntime disagree on):
+    `__main__.run` prints it without a traceback, as it prints a refusal of the input."""
+
+
+class Missing(Failed, ImportError):
+    """An optional part a command needs is not installed; the message says how to install it."""
+
+
+def require(module: str, install: str):
+    """`import module`, or Missing naming how to install it."""
+    try:
+        return importlib.import_module(module)
+    except ImportError as e:
+        raise Missing(f"{module} is not installed: {install}") from e
 
 
 def arg(default=dataclasses.MISSING, help: str = "", positional: bool = False, choices=None, minimum=None):

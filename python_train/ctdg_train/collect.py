@@ -39,7 +39,7 @@ from tqdm import tqdm
 
 from . import ctdg_pb2, diabetes
 from .cli import arg
-from .dataset import DatasetWriter
+from .dataset import DatasetWriter, check_output
 from .frames import encode_png, render
 
 
@@ -165,6 +165,7 @@ class Snapshot:
 
 
 def main(args: Args) -> None:
+    check_output(args.out)
     setting = ENVS[args.env]
     transitions = setting.transitions if args.transitions is None else args.transitions
     stack_len = setting.stack_len if args.stack_len is None else args.stack_len

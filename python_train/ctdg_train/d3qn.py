@@ -39,8 +39,8 @@ class Args:
                                      "(ctdg-infer augment) add their generated transitions")
     out: str = arg(help="run directory: checkpoint, CSV log and plot")
     steps: int | None = arg(None, "gradient steps; unset: the thesis' count for the env "
-                                  "(§5.4.4: Acrobot 1 000, Diabetes 8 000)")
-    batch_size: int = arg(256, "transitions per step (thesis §5.4.4: 256)")
+                                  "(§5.4.4: Acrobot 1 000, Diabetes 8 000)", minimum=1)
+    batch_size: int = arg(256, "transitions per step (thesis §5.4.4: 256)", minimum=1)
     gamma: float = arg(0.99, "discount factor (thesis §5.4.4: 0.99)")
     lr: float = arg(1e-4, "Adam learning rate (thesis §5.4.4: 1e-4)")
     betas: tuple[float, float] = arg((0.0, 0.9), "Adam betas (thesis §5.4.4: 0.0, 0.9)")
@@ -48,11 +48,11 @@ class Args:
                             "(thesis §5.4.4's 'decay factor tau = 0.005'; offline there is no exploration)")
     hidden: tuple[int, ...] = arg((32, 64, 128, 128), "hidden layer widths (thesis §5.3.3)")
     max_grad_norm: float = arg(10.0, "gradient norm clip (Wang et al., 2016, §4.2)")
-    eval_every: int | None = arg(None, "steps between evaluations; unset: a tenth of the steps")
-    eval_episodes: int | None = arg(None, "episodes per evaluation; unset: 10, Diabetes 1 000 (offline.py)")
+    eval_every: int | None = arg(None, "steps between evaluations; unset: a tenth of the steps", minimum=1)
+    eval_episodes: int | None = arg(None, "episodes per evaluation; unset: 10, Diabetes 1 000 (offline.py)", minimum=1)
     eval_seed: int = arg(10_000, "seeds the evaluation episodes (the same ones at every evaluation)")
     seed: int = arg(0, "seeds the initialisation and the minibatches")
-    threads: int = arg(1, "torch CPU threads")
+    threads: int = arg(1, "torch CPU threads", minimum=1)
 
 
 class QNetwork(StateStandardiser):

@@ -2,7 +2,7 @@
 
 The writer makes exactly the layout of §1.1-§1.3. The reader accepts any file made by that
 page: it walks every record in one pass (so it needs neither a summary section nor indexes,
-and any chunking or compression that the mcap library decodes, i.e. none, zstd, lz4), keeps
+and any chunking; compression none, zstd or lz4, of one frame or several), keeps
 the `ctdg.dataset` metadata, the `/ctdg/transitions` messages and the generated ones of
 `/ctdg/counterfactuals` (§1.4, written by `ctdg-infer augment`), on request the image frames
 of `/ctdg/frames` and `/ctdg/counterfactual_frames` (§1.3, frames.py), and ignores everything else.
@@ -15,15 +15,18 @@ import math
 import os
 import re
 import shutil
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
+import lz4.frame
 import numpy as np
+import zstandard
 from google.protobuf import descriptor_pb2
 from google.protobuf.message import DecodeError
 from google.protobuf.unknown_fields import UnknownFieldSet
 from mcap.exceptions import InvalidMagic, UnsupportedCompressionError
-from mcap.records import Attachment, Channel, DataEnd, Message, Metadata, Schema
+from mcap.opcode import Opcode
+from mcap.records import Attachment, Channel, Chunk, DataEnd, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
@@ -45,15 +48,74 @@ REQUIRED_KEYS = ("format_version", "env", "state_kind", "stack_len", "action_spa
 _READ: set[tuple[int, int]] = set()
 
 
+# The metadata records python_train reads (minari_io reads `ctdg.minari`): a key twice in one is
+# refused, as ctdg-infer refuses it, where either value would read a record the file does not state.
+READ_METADATA = (METADATA_NAME, "ctdg.minari")
+
+
+@dataclass
+class _Metadata(Metadata):
+    """A metadata record with its map's entries as the file holds them, a repeated key included."""
+
+    entries: list[tuple[str, str]]
+
+
+class _Reader(StreamReader):
+    """The mcap library's stream reader, but for what it reads otherwise than ctdg-infer: a chunk
+    of a compression it does not know, which it takes as uncompressed; a zstd or lz4 chunk of
+    several frames (RFC 8878 and the LZ4 frame format allow them), which it cuts to its first;
+    a metadata record's repeated key, whose first value it drops."""
+
+    def __init__(self, f):
+        super().__init__(f, validate_crcs=True)
+        self._zstd = zstandard.ZstdDecompressor()
+
+    def _read_record(self, opcode: int, length: int):
+        if opcode == Opcode.METADATA:
+            stream = self._stream
+            name = stream.read_prefixed_string()
+            size = stream.read4()
+            end = stream.count + size
+            entries = []
+            while stream.count < end:
+                entries.append((stream.read_prefixed_string(), stream.read_prefixed_string()))
+            return _Metadata(name=name, metadata=dict(entries), entries=entries)
+        record = super()._read_record(opcode, length)
+        if isinstance(record, Chunk) and record.compression:
+            # Decoded here; the library then checks the CRC of the records and splits them.
+            return replace(record, compression="", data=self._decompress(record))
+        return record
+
+    def _decompress(self, chunk: Chunk) -> bytes:
+        if chunk.compression == "zstd":
+            with self._zstd.stream_reader(chunk.data, read_across_frames=True) as frames:
+                data = frames.read()
+        elif chunk.compression == "lz4":
+            parts, at, compressed = [], 0, memoryview(chunk.data)
+            while at < len(compressed):
+                part, used = lz4.frame.decompress(compressed[at:], return_bytes_read=True)
+                parts.append(part)
+                at += used
+            data = b"".join(parts)
+        else:
+            raise UnsupportedCompressionError(f"`{chunk.compression}`")
+        if len(data) != chunk.uncompressed_size:
+            raise ValueError(f"a {chunk.compression} chunk holds {len(data)} bytes, where its header says "
+                             f"{chunk.uncompressed_size}")
+        return data
+
+
 def mcap_records(path, f):
     """The records of the MCAP file `f` (opened from `path`), every chunk's CRC checked; a
-    truncated or damaged file is refused by name instead of surfacing as a parser's error."""
+    truncated or damaged file is refused by name instead of surfacing as a parser's error, and so
+    is a chunk of a compression other than MCAP's none (an empty name), zstd and lz4 (§1), and a
+    key twice in a record of `READ_METADATA`."""
     try:
         st = os.fstat(f.fileno())
         _READ.add((st.st_dev, st.st_ino))
     except (AttributeError, OSError, ValueError):  # a stream of no file descriptor
         pass
-    records = StreamReader(f, validate_crcs=True).records
+    records = _Reader(f).records
     while True:
         try:
             record = next(records)
@@ -64,9 +126,17 @@ def mcap_records(path, f):
         except InvalidMagic:
             raise ValueError(f"{path}: not an MCAP file (it does not start with the MCAP magic bytes)") from None
         except UnsupportedCompressionError as e:
-            raise ValueError(f"{path}: {e}: this reader cannot decode its chunks") from None
+            raise ValueError(f"{path}: a chunk of {e}; the contract's chunks are uncompressed (compression ``, the "
+                             f"empty string), zstd or lz4 (§1)") from None
         except Exception as e:  # the mcap library's, struct's and the decompressors' errors all mean damage here
             raise ValueError(f"{path}: truncated or damaged MCAP ({str(e) or 'it ends before its footer'})") from e
+        if isinstance(record, _Metadata) and record.name in READ_METADATA:
+            first: dict[str, str] = {}
+            for key, value in record.entries:
+                if key in first:
+                    raise ValueError(f"{path}: metadata record `{record.name}` has the key `{key}` twice "
+                                     f"(`{first[key]}`, `{value}`)")
+                first[key] = value
         yield record
 
 

@@ -43,17 +43,17 @@ class Args:
     data: str = arg(help="MCAP dataset; training reads its observed transitions only (ground-truth "
                          "counterfactuals, where present, only score the validation episodes)")
     out: str = arg(help="run directory: checkpoint and CSV log")
-    iterations: int = arg(100_000, "optimiser steps (S-CTDG's, thesis §5.4.3: 100 000)")
-    batch_size: int = arg(32, "transitions per step (thesis §5.4.3: 32)")
+    iterations: int = arg(100_000, "optimiser steps (S-CTDG's, thesis §5.4.3: 100 000)", minimum=1)
+    batch_size: int = arg(32, "transitions per step (thesis §5.4.3: 32)", minimum=1)
     lr: float = arg(1e-4, "Adam learning rate (thesis §5.4.3: 1e-4)")
     betas: tuple[float, float] = arg((0.5, 0.9), "Adam betas (thesis §5.4.3: 0.5, 0.9)")
     hidden: tuple[int, ...] = arg((512, 512, 512, 256), "hidden layer widths (S-CTDG's, thesis §5.3.2)")
     loss: str = arg("mse", "error of the frame and reward: mse or l1, as S-CTDG's --loss (the termination "
                     "head always takes the binary cross-entropy)", choices=("mse", "l1"))
     val_fraction: float = arg(0.1, "share of transitions held back for validation, whole episodes")
-    eval_every: int = arg(1_000, "iterations between validation passes")
+    eval_every: int = arg(1_000, "iterations between validation passes", minimum=1)
     seed: int = arg(0, "seeds the split, the initialisation and the batches")
-    threads: int = arg(1, "torch CPU threads")
+    threads: int = arg(1, "torch CPU threads", minimum=1)
 
 
 class Dynamics(nn.Module):

@@ -14,10 +14,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import ctdg_infer
 import numpy as np
 
-from .cli import arg
+from .cli import arg, require
 from .collect import make_env
 from .offline import episode_returns, eval_episodes_for
 
@@ -25,12 +24,13 @@ from .offline import episode_returns, eval_episodes_for
 @dataclass
 class Args:
     model: str = arg(help="ONNX policy (contract §2.2)", positional=True)
-    episodes: int | None = arg(None, "evaluation episodes; unset: 10, Diabetes 1 000 (as in training)")
+    episodes: int | None = arg(None, "evaluation episodes; unset: 10, Diabetes 1 000 (as in training)", minimum=1)
     seed: int = arg(10_000, "seeds the episodes (training's --eval-seed)")
     random: bool = arg(False, "act uniformly at random in the action space instead of using the policy")
 
 
 def returns(model: str, episodes: int | None = None, seed: int = 10_000, random: bool = False) -> np.ndarray:
+    ctdg_infer = require("ctdg_infer", "scripts/setup.sh full builds it (docs/PYTHON.md)")
     policy = ctdg_infer.Policy(model)  # refuses a file that is not a policy, with the library's reason
     # The model's `ctdg.*` metadata under the dataset's key names (contract §1.1, §2.3).
     meta = {k.removeprefix("ctdg."): v for k, v in policy.metadata.items()}

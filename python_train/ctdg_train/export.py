@@ -27,8 +27,8 @@ from torch import nn
 
 from . import FORMAT_VERSION, cql, d3qn, dynamics, s_ctdg, s_ctdg_image, td3, td3bc, wre_ctdg
 from .checkpoint import write_atomically
-from .cli import arg
-from .dataset import parse_action_space
+from .cli import Failed, arg
+from .dataset import action_space_value
 
 INPUTS = ("state", "next_state", "action", "cf_action")  # counterfactual models', contract §2.1
 OUTPUTS = ("cf_next_state", "cf_reward")
@@ -191,11 +191,10 @@ def shape_props(meta: dict[str, str]) -> dict[str, str]:
 
 def random_actions(action_space: str, batch: int, rng: np.random.Generator) -> np.ndarray:
     """One-hot rows for `discrete:N`, uniform draws in the box for `box:DIM:LOW:HIGH`."""
-    kind, width = parse_action_space(action_space)
+    kind, width, *box = action_space_value(action_space)
     if kind == "discrete":
         return np.eye(width, dtype=np.float32)[rng.integers(width, size=batch)]
-    low, high = (float(v) for v in action_space.split(":")[2:])
-    return rng.uniform(low, high, (batch, width)).astype(np.float32)
+    return rng.uniform(*box, (batch, width)).astype(np.float32)
 
 
 def random_inputs(model: nn.Module, action_space: str, batch: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
@@ -294,17 +293,17 @@ def check_parity(graph: Graph, proto: onnx.ModelProto) -> float:
             got = dict(zip(graph.outputs, session.run(list(graph.outputs), inputs)))
             for k in graph.outputs:
                 if got[k].shape != expected[k].shape or got[k].dtype != expected[k].dtype:
-                    raise RuntimeError(f"{k}: onnxruntime {got[k].dtype} {got[k].shape}, "
+                    raise Failed(f"{k}: onnxruntime {got[k].dtype} {got[k].shape}, "
                                        f"torch {expected[k].dtype} {expected[k].shape}")
                 # A NaN would pass any tolerance (every comparison with it is false): a
                 # non-finite output is a broken checkpoint or graph, never a rounding difference.
                 broken = [who for who, v in (("onnxruntime", got[k]), ("torch", expected[k])) if not np.isfinite(v).all()]
                 if broken:
-                    raise RuntimeError(f"{k}: non-finite values from {' and '.join(broken)} at batch {batch}: "
+                    raise Failed(f"{k}: non-finite values from {' and '.join(broken)} at batch {batch}: "
                                        f"not writing the model")
                 if np.issubdtype(expected[k].dtype, np.integer):
                     if not np.array_equal(got[k], expected[k]):
-                        raise RuntimeError(f"{k}: onnxruntime and torch disagree: not writing the model")
+                        raise Failed(f"{k}: onnxruntime and torch disagree: not writing the model")
                 else:
                     worst[k] = max(worst[k], relative_error(got[k], expected[k]))
                     if k in exact:
@@ -313,7 +312,7 @@ def check_parity(graph: Graph, proto: onnx.ModelProto) -> float:
         allowed = max(graph.output_atol.get(k, graph.atol), ROUNDING_MARGIN * rounding[k])
         if w > allowed:
             own = f"; torch's own float32 rounding {rounding[k]:.3g}" if graph.exact is not None else ""
-            raise RuntimeError(f"{k}: onnxruntime differs from torch by {w:.3g} > {allowed:.3g} (relative to 1 + |torch|"
+            raise Failed(f"{k}: onnxruntime differs from torch by {w:.3g} > {allowed:.3g} (relative to 1 + |torch|"
                                f"{own}): not writing the model")
     return max(worst.values())
 

@@ -40,9 +40,9 @@ import numpy as np
 from mcap.records import Metadata
 
 from . import ctdg_pb2
-from .cli import arg
+from .cli import arg, require
 from .dataset import (Dataset, DatasetWriter, check_output, mcap_records, open_partial, open_partial_folder,
-                      parse_action_space, read_dataset, sync_folder)
+                      action_space_value, parse_action_space, read_dataset, sync_folder)
 
 IMPORT_RECORD = "ctdg.minari"  # an import's source: its id, its frame's bounds and its env spec, for the export
 D4RL_SUFFIXES = (".npz", ".hdf5", ".h5")
@@ -51,12 +51,8 @@ D4RL_SUFFIXES = (".npz", ".hdf5", ".h5")
 # Import: Minari episodes -> contract transitions.
 
 def require_minari():
-    """The minari package (python_train's `ecosystem` extra), or an ImportError saying so."""
-    try:
-        import minari
-    except ImportError as e:
-        raise ImportError("Minari is not installed: pip install -e 'python_train[ecosystem]' (docs/ECOSYSTEM.md)") from e
-    return minari
+    """The minari package (python_train's `ecosystem` extra), or cli.Missing saying so."""
+    return require("minari", "pip install -e 'python_train[ecosystem]' (docs/ECOSYSTEM.md)")
 
 
 def open_minari(source: str):
@@ -279,9 +275,9 @@ def spaces(ds: Dataset, path):
     else:
         low, high = np.full(n_s * d, -np.inf, np.float32), np.full(n_s * d, np.inf, np.float32)
     observation_space = gym.spaces.Box(low, high, dtype=np.float32)
-    spec = ds.metadata["action_space"].split(":")
-    action_space = (gym.spaces.Discrete(int(spec[1])) if spec[0] == "discrete" else
-                    gym.spaces.Box(float(spec[2]), float(spec[3]), (int(spec[1]),), dtype=np.float32))
+    kind, width, *box = action_space_value(ds.metadata["action_space"])
+    action_space = (gym.spaces.Discrete(width) if kind == "discrete" else
+                    gym.spaces.Box(*box, (width,), dtype=np.float32))
     env_spec = (gym.envs.registration.EnvSpec.from_json(record["env_spec"]) if "env_spec" in record
                 else gym.envs.registry.get(ds.metadata["env"]))
     return observation_space, action_space, env_spec
@@ -405,7 +401,8 @@ class ImportArgs:
     source: str = arg(help="a Minari dataset id among the local datasets (MINARI_DATASETS_PATH), or its folder",
                       positional=True)
     out: str = arg(help="MCAP dataset to write (contract §1)")
-    stack: int = arg(1, "N_S, frames in a state: the last N observations, the first repeated at an episode's start")
+    stack: int = arg(1, "N_S, frames in a state: the last N observations, the first repeated at an episode's start",
+                     minimum=1)
     dt: float | None = arg(None, "seconds between steps, which Minari does not record; unset: the recorded "
                                  "environment's `dt` where it builds here and has one, else 1")
 

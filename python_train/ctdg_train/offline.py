@@ -147,8 +147,10 @@ def episode_returns(act: Callable[[np.ndarray], np.ndarray], metadata: dict[str,
     """Undiscounted returns of `act` over `episodes` episodes of the dataset's env, observed as
     the dataset was: frame = observation + noise, the stack padded at the start by repeating
     the first frame. The episodes run side by side: `act` maps the states of those still
-    running, [B, N_S, D] float32, to B actions. Episode i is seeded by (seed, i), so every
-    evaluation of a run, and every policy, faces the same episodes."""
+    running, [B, N_S, D] float32, to B actions. Episode i's env is reset with
+    `seed=seed + i` (its initial state; Diabetes' exogenous terms too) and its observation noise
+    drawn from `np.random.default_rng([seed, i])`, so every evaluation of a run, and every
+    policy, faces the same episodes."""
     mean, std = observation_noise(metadata["noise"])
     stack_len = int(metadata["stack_len"])
     envs = [make_env(metadata["env"]) for _ in range(episodes)]

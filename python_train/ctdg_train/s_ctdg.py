@@ -36,8 +36,8 @@ CHECKPOINT = "s_ctdg.pt"
 class Args:
     data: str = arg(help="MCAP dataset with ground-truth counterfactuals (python -m ctdg_train collect)")
     out: str = arg(help="run directory: checkpoint and CSV log")
-    iterations: int = arg(100_000, "optimiser steps (thesis §5.4.3: 100 000 for S-CTDG)")
-    batch_size: int = arg(32, "pairs per step (thesis §5.4.3: 32)")
+    iterations: int = arg(100_000, "optimiser steps (thesis §5.4.3: 100 000 for S-CTDG)", minimum=1)
+    batch_size: int = arg(32, "pairs per step (thesis §5.4.3: 32)", minimum=1)
     lr: float = arg(1e-4, "Adam learning rate (thesis §5.4.3: 1e-4)")
     betas: tuple[float, float] = arg((0.5, 0.9), "Adam betas (thesis §5.4.3: 0.5, 0.9)")
     lr_schedule: str = arg("constant", "constant (the thesis) or cosine, annealed to 0 over --iterations: the "
@@ -56,10 +56,10 @@ class Args:
                                 "`terminated` (binary cross-entropy added to the loss), exported as the contract's "
                                 "optional `cf_terminated` output, so a generated transition can end its episode")
     val_fraction: float = arg(0.1, "share of transitions held back for validation, whole episodes")
-    eval_every: int = arg(1_000, "iterations between validation passes")
-    patience: int = arg(0, "stop after this many validation passes without a better state MAE (0: never)")
+    eval_every: int = arg(1_000, "iterations between validation passes", minimum=1)
+    patience: int = arg(0, "stop after this many validation passes without a better state MAE (0: never)", minimum=0)
     seed: int = arg(0, "seeds the split, the initialisation and the batches")
-    threads: int = arg(1, "torch CPU threads")
+    threads: int = arg(1, "torch CPU threads", minimum=1)
 
 
 class SCTDG(nn.Module):
@@ -171,8 +171,8 @@ class SCTDG(nn.Module):
 class Ensemble(nn.Module):
     """Several S-CTDG generators trained alike from different seeds, one graph that takes the
     elementwise median of their outputs. A seed picks a member's initialisation, its batches and
-    its validation episodes (split_by_episode), so the members err differently and together train
-    on every episode.
+    its validation episodes (split_by_episode, drawn for each seed on its own, so two members may
+    hold back the same episode), so the members err differently.
 
     Why: on Ant the fit is bounded by variance, not capacity (python_train/README.md, Design
     notes). The median, not the mean: each member trained on absolute errors estimates a

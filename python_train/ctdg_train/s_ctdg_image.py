@@ -38,16 +38,16 @@ CHECKPOINT = "s_ctdg_image.pt"
 class Args:
     data: str = arg(help="MCAP dataset of image states with ground-truth counterfactuals (collect --render)")
     out: str = arg(help="run directory: checkpoint and CSV log")
-    iterations: int = arg(100_000, "optimiser steps (thesis §5.4.3: 100 000 for S-CTDG)")
-    batch_size: int = arg(32, "pairs per step (thesis §5.4.3: 32)")
+    iterations: int = arg(100_000, "optimiser steps (thesis §5.4.3: 100 000 for S-CTDG)", minimum=1)
+    batch_size: int = arg(32, "pairs per step (thesis §5.4.3: 32)", minimum=1)
     lr: float = arg(1e-4, "Adam learning rate (thesis §5.4.3: 1e-4)")
     betas: tuple[float, float] = arg((0.5, 0.9), "Adam betas (thesis §5.4.3: 0.5, 0.9)")
     base: int = arg(8, "filters of the first block, doubled at each of the 5 levels (thesis §5.3.2: 64; "
-                       "8 trains on a CPU)")
+                       "8 trains on a CPU)", minimum=1)
     val_fraction: float = arg(0.1, "share of transitions held back for validation, whole episodes")
-    eval_every: int = arg(500, "iterations between validation passes")
+    eval_every: int = arg(500, "iterations between validation passes", minimum=1)
     seed: int = arg(0, "seeds the split, the initialisation and the batches")
-    threads: int = arg(1, "torch CPU threads")
+    threads: int = arg(1, "torch CPU threads", minimum=1)
 
 
 LEVELS = 5  # down blocks, each followed by a 2x2 max-pool (thesis §5.3.2)

@@ -42,8 +42,9 @@ from pathlib import Path
 
 import gymnasium as gym
 
+from . import dynamics, s_ctdg, wre_ctdg
 from .checkpoint import write_atomically
-from .cli import arg
+from .cli import Failed, arg
 from .collect import ENVS, make_env
 from .dataset import read_dataset
 from .offline import TRAINING_STEPS
@@ -82,8 +83,8 @@ ROWS = {
     # the same comparison at a tenth of the thesis' observation noise
     "acrobot-mixed-std0.1": Row("acrobot", "mixed:0.3", noise_std=0.1, ablation=True),
 }
-GENERATORS = {"wre-ctdg": ("wre-ctdg", "wre_ctdg.pt"), "s-ctdg": ("train", "s_ctdg.pt"),
-              "dynamics": ("dynamics", "dynamics.pt")}  # arm: (subcommand, checkpoint)
+GENERATORS = {"wre-ctdg": ("wre-ctdg", wre_ctdg.CHECKPOINT), "s-ctdg": ("train", s_ctdg.CHECKPOINT),
+              "dynamics": ("dynamics", dynamics.CHECKPOINT)}  # arm: (subcommand, checkpoint)
 THESIS_ITERATIONS = {"s-ctdg": 100_000, "wre-ctdg": 10_000}  # §5.4.3; the dynamics model takes S-CTDG's
 LEARNERS = {"discrete": ("d3qn", "cql"), "box": ("td3", "td3bc")}
 SUBSET, FACTOR = {"diabetes": 20}, {"diabetes": 8}  # thesis §5.4.3; other envs 10 000 and 4
@@ -106,24 +107,28 @@ class Args:
     budgets: tuple[int, ...] = arg((1, 10), "learner budgets, in multiples of the thesis' steps (§5.4.4)")
     ablation_budgets: tuple[int, ...] | None = arg(None, "the same for the ablation rows; unset: --budgets")
     max_steps: int | None = arg(None, "skip (and report as cut) a learner run of more steps than this: the "
-                                      "compute cut that keeps every arm of a table")
-    transitions: int | None = arg(None, "collected transitions per row; unset: the thesis' (§5.4.1)")
-    subset: int | None = arg(None, "observed transitions every arm starts from; unset: 10 000, Diabetes 20 (§5.4.3)")
-    factor: int | None = arg(None, "augmentation factor; unset: 4, Diabetes 8 (§5.4.3)")
-    s_ctdg_iterations: int = arg(THESIS_ITERATIONS["s-ctdg"], "S-CTDG steps (thesis §5.4.3)")
-    wre_iterations: int = arg(THESIS_ITERATIONS["wre-ctdg"], "WRe-CTDG generator-encoder steps (thesis §5.4.3)")
-    dynamics_iterations: int | None = arg(None, "dynamics-model steps; unset: S-CTDG's")
-    generator_eval_every: int | None = arg(None, "generator steps between validation passes; unset: each one's default")
+                                      "compute cut that keeps every arm of a table", minimum=1)
+    transitions: int | None = arg(None, "collected transitions per row; unset: the thesis' (§5.4.1)", minimum=1)
+    subset: int | None = arg(None, "observed transitions every arm starts from; unset: 10 000, Diabetes 20 (§5.4.3)",
+                             minimum=1)
+    factor: int | None = arg(None, "augmentation factor; unset: 4, Diabetes 8 (§5.4.3)", minimum=1)
+    s_ctdg_iterations: int = arg(THESIS_ITERATIONS["s-ctdg"], "S-CTDG steps (thesis §5.4.3)", minimum=1)
+    wre_iterations: int = arg(THESIS_ITERATIONS["wre-ctdg"], "WRe-CTDG generator-encoder steps (thesis §5.4.3)",
+                              minimum=1)
+    dynamics_iterations: int | None = arg(None, "dynamics-model steps; unset: S-CTDG's", minimum=1)
+    generator_eval_every: int | None = arg(None, "generator steps between validation passes; unset: each one's default",
+                                           minimum=1)
     terminated_head: bool = arg(True, "S-CTDG learns cf_terminated from its ground truth")
-    learner_steps: int | None = arg(None, "a learner's steps at budget 1; unset: the thesis' for the env")
-    eval_every: int | None = arg(None, "learner steps between evaluations; unset: a tenth of the steps")
-    eval_episodes: int | None = arg(None, "episodes per evaluation; unset: the learners' (10, Diabetes 1 000)")
+    learner_steps: int | None = arg(None, "a learner's steps at budget 1; unset: the thesis' for the env", minimum=1)
+    eval_every: int | None = arg(None, "learner steps between evaluations; unset: a tenth of the steps", minimum=1)
+    eval_episodes: int | None = arg(None, "episodes per evaluation; unset: the learners' (10, Diabetes 1 000)",
+                                    minimum=1)
     quick: bool = arg(False, "tiny sizes, one seed, two arms (see QUICK; a flag set to other than its default "
                              "still counts): the whole pipeline in minutes")
     seed: int = arg(0, "seed of the collected data, the generators and the augmentation")
     ctdg_infer: str | None = arg(None, "the ctdg-infer binary; unset: $CTDG_INFER, else ctdg-infer on PATH")
-    jobs: int = arg(2, "stages run side by side")
-    threads: int = arg(1, "torch CPU threads per stage")
+    jobs: int = arg(2, "stages run side by side", minimum=1)
+    threads: int = arg(1, "torch CPU threads per stage", minimum=1)
     report: str | None = arg(None, "write the report (Markdown) here, its figures and record (.json) beside it; "
                                    "the tables of an earlier report there that this run does not make are kept")
 
@@ -370,7 +375,7 @@ def diabetes_figures(run: Path, learner: str) -> dict[str, float]:
 
     returns = episode_returns(greedy, ckpt["dataset_metadata"], ckpt["eval"]["episodes"], ckpt["args"]["eval_seed"])
     if not np.isclose(returns.mean(), ckpt["eval"]["mean"], rtol=1e-9, atol=0):
-        raise RuntimeError(f"{run}: its final policy returns {returns.mean()} where its log has {ckpt['eval']['mean']}")
+        raise Failed(f"{run}: its final policy returns {returns.mean()} where its log has {ckpt['eval']['mean']}")
     # a Diabetes episode's return is its one reward, 1 / Y
     return {"mean_y": float((1 / returns).mean()), "median_return": float(np.median(returns)),
             "treats": float(np.concatenate(actions).mean())}

@@ -47,7 +47,8 @@ CONTRACT_TOPICS = (TRANSITIONS_TOPIC, FRAMES_TOPIC, *GENERATED_TOPICS)  # all ot
 class Args:
     data: str = arg(help="MCAP dataset of observed transitions (python -m ctdg_train collect)")
     out: str = arg(help="MCAP file to write")
-    transitions: int = arg(help="N: the first N observed transitions are kept (thesis §5.4.3: 10 000, Diabetes 20)")
+    transitions: int = arg(help="N: the first N observed transitions are kept (thesis §5.4.3: 10 000, Diabetes 20)",
+                           minimum=1)
     oracle: bool = arg(False, "also write the kept transitions' recorded ground-truth counterfactuals on "
                               "/ctdg/counterfactuals (the oracle arm)")
     ground_truth_share: float = arg(1.0, "keep the recorded ground-truth counterfactuals of this share of the kept "

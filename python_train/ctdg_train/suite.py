@@ -12,8 +12,9 @@ program) once it succeeds; re-running the suite skips every stage whose outputs 
 stamp has the same command and whose inputs (and program) have the digests stamped, so an
 interrupted suite resumes at the stage it was in (that stage starts over), and changing a flag
 or an input's content redoes exactly the stages it reaches, while a file rewritten with the same
-bytes redoes nothing. Each output is written under a temporary name and renamed, so a killed
-stage never leaves a file that looks finished.
+bytes redoes nothing. A stage's stamp is removed before it runs and written only once it
+succeeds, so a killed stage, whatever files it left (a trainer's log and checkpoints are
+written as it goes), runs again.
 
     python -m ctdg_train suite --out runs/suite --models models --report docs
 """
@@ -32,13 +33,13 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from . import checkpoint
+from . import checkpoint, s_ctdg, wre_ctdg
 from .checkpoint import write_atomically
-from .cli import arg
+from .cli import Failed, arg
 from .collect import ENVS
 
 FRAMEWORKS = ("s-ctdg", "wre-ctdg")
-CHECKPOINTS = {"s-ctdg": "s_ctdg.pt", "wre-ctdg": "wre_ctdg.pt"}
+CHECKPOINTS = {"s-ctdg": s_ctdg.CHECKPOINT, "wre-ctdg": wre_ctdg.CHECKPOINT}
 TRAIN_COMMANDS = {"s-ctdg": "train", "wre-ctdg": "wre-ctdg"}
 # Thesis Table 5.2, MAE of the counterfactual state and reward on validation sets. Its robotic
 # S-CTDG rows compare images and its WRe-CTDG rows autoencoder codes, ours compare numeric states;
@@ -81,20 +82,20 @@ class Args:
     out: str = arg("runs/suite", "work directory: datasets, runs, logs and stamps")
     envs: tuple[str, ...] = arg(tuple(ENVS), "environments", choices=sorted(ENVS))
     frameworks: tuple[str, ...] = arg(FRAMEWORKS, "frameworks", choices=FRAMEWORKS)
-    transitions: int | None = arg(None, "training transitions per env; unset: the thesis' (§5.4.1)")
-    test_transitions: int = arg(10_000, "transitions of each held-back test dataset")
+    transitions: int | None = arg(None, "training transitions per env; unset: the thesis' (§5.4.1)", minimum=1)
+    test_transitions: int = arg(10_000, "transitions of each held-back test dataset", minimum=1)
     seed: int = arg(0, "seed of the training datasets and of training")
     test_seed: int = arg(1, "seed of the test datasets")
-    s_ctdg_iterations: int = arg(100_000, "S-CTDG optimiser steps (thesis §5.4.3: 100 000)")
+    s_ctdg_iterations: int = arg(100_000, "S-CTDG optimiser steps (thesis §5.4.3: 100 000)", minimum=1)
     s_ctdg_patience: int = arg(0, "S-CTDG early stop after this many validation passes without "
-                                  "improvement (0: never)")
-    s_ctdg_eval_every: int = arg(1_000, "S-CTDG steps between validation passes")
+                                  "improvement (0: never)", minimum=0)
+    s_ctdg_eval_every: int = arg(1_000, "S-CTDG steps between validation passes", minimum=1)
     env_flags: bool = arg(True, "add each environment's settings of COLLECT_ENV_FLAGS and S_CTDG_ENV_FLAGS "
                                 "(Ant); --no-env-flags collects and trains every environment with the thesis' settings")
-    wre_iterations: int = arg(10_000, "WRe-CTDG generator-encoder steps (thesis §5.4.3: 10 000)")
-    wre_eval_every: int = arg(500, "WRe-CTDG steps between validation passes")
-    jobs: int = arg(2, "stages run side by side (each uses --threads torch threads)")
-    threads: int = arg(1, "torch CPU threads per stage")
+    wre_iterations: int = arg(10_000, "WRe-CTDG generator-encoder steps (thesis §5.4.3: 10 000)", minimum=1)
+    wre_eval_every: int = arg(500, "WRe-CTDG steps between validation passes", minimum=1)
+    jobs: int = arg(2, "stages run side by side (each uses --threads torch threads)", minimum=1)
+    threads: int = arg(1, "torch CPU threads per stage", minimum=1)
     models: str | None = arg(None, "copy each exported model and golden file to MODELS/<env>/")
     report: str | None = arg(None, "write RESULTS.md and the training curves (PNG) to this directory")
 
@@ -189,7 +190,7 @@ class Runner:
             # stage stale next time.
             digests = self.digests(stage)
         except FileNotFoundError as e:
-            raise RuntimeError(f"stage {stage.name} cannot start: {e}") from e
+            raise Failed(f"stage {stage.name} cannot start: {e}") from e
         self.stamp(stage).unlink(missing_ok=True)
         log = self.out / "logs" / f"{stage.name}.log"
         self.say(f"{stage.name}: running, log {log}")
@@ -199,7 +200,7 @@ class Runner:
             done = subprocess.run(stage.command(), stdout=f, stderr=subprocess.STDOUT, env=env)
         if done.returncode != 0:
             tail = log.read_text().strip().splitlines()[-5:]
-            raise RuntimeError(f"stage {stage.name} failed (exit {done.returncode}), log {log}:\n"
+            raise Failed(f"stage {stage.name} failed (exit {done.returncode}), log {log}:\n"
                                + "\n".join(tail))
         seconds = time.time() - start
         write_atomically(self.stamp(stage), json.dumps({"argv": stage.argv, "seconds": round(seconds, 1),
@@ -276,11 +277,6 @@ def score_stages(args: Args, env: str, framework: str, out: Path) -> list[Stage]
         Stage(f"{env}-{framework}-validate", ["validate", str(onnx), str(test), "--json", str(run / "test.json")],
               inputs=[onnx, test], outputs=[run / "test.json"]),
     ]
-
-
-def model_stages(args: Args, env: str, framework: str, out: Path) -> list[Stage]:
-    """Train, export and score one framework on one environment."""
-    return train_stages(args, env, framework, out) + score_stages(args, env, framework, out)
 
 
 def main(args: Args) -> None:

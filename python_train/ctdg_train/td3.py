@@ -26,6 +26,7 @@ from tqdm import tqdm
 
 from . import checkpoint
 from .cli import arg
+from .dataset import action_space_value
 from .nets import StateStandardiser, mlp
 from .offline import EvalLog, budget, evaluate, load_experience, state_sample
 
@@ -38,8 +39,8 @@ class Args:
                                      "(ctdg-infer augment) add their generated transitions")
     out: str = arg(help="run directory: checkpoint, CSV log and plot")
     steps: int | None = arg(None, "critic gradient steps; unset: the thesis' count for the env "
-                                  "(§5.4.4: Half Cheetah 2 000, Ant 3 000)")
-    batch_size: int = arg(256, "transitions per step (thesis §5.4.4: 256)")
+                                  "(§5.4.4: Half Cheetah 2 000, Ant 3 000)", minimum=1)
+    batch_size: int = arg(256, "transitions per step (thesis §5.4.4: 256)", minimum=1)
     gamma: float = arg(0.99, "discount factor (thesis §5.4.4: 0.99)")
     lr: float = arg(1e-4, "Adam learning rate of actor and critics (thesis §5.4.4: 1e-4)")
     betas: tuple[float, float] = arg((0.0, 0.9), "Adam betas (thesis §5.4.4: 0.0, 0.9)")
@@ -50,20 +51,20 @@ class Args:
     hidden: tuple[int, ...] = arg((32, 64, 128, 128), "hidden layer widths of actor and critics (thesis §5.3.3)")
     policy_noise: float = arg(0.2, "std of the target smoothing noise, in half-widths of the box (Fujimoto et al.)")
     noise_clip: float = arg(0.5, "clip of the target smoothing noise, in half-widths of the box (Fujimoto et al.)")
-    policy_delay: int = arg(2, "critic steps per actor and target update (Fujimoto et al.)")
-    eval_every: int | None = arg(None, "steps between evaluations; unset: a tenth of the steps")
-    eval_episodes: int | None = arg(None, "episodes per evaluation; unset: 10")
+    policy_delay: int = arg(2, "critic steps per actor and target update (Fujimoto et al.)", minimum=1)
+    eval_every: int | None = arg(None, "steps between evaluations; unset: a tenth of the steps", minimum=1)
+    eval_episodes: int | None = arg(None, "episodes per evaluation; unset: 10", minimum=1)
     eval_seed: int = arg(10_000, "seeds the evaluation episodes (the same ones at every evaluation)")
     seed: int = arg(0, "seeds the initialisation, the minibatches and the smoothing noise")
-    threads: int = arg(1, "torch CPU threads")
+    threads: int = arg(1, "torch CPU threads", minimum=1)
 
 
 def parse_box(spec: str) -> tuple[int, float, float]:
     """`box:6:-1:1` -> (6, -1.0, 1.0) (contract §1.1)."""
-    parts = spec.split(":")
-    if parts[0] != "box" or len(parts) != 4:
+    kind, *box = action_space_value(spec)
+    if kind != "box":
         raise ValueError(f"TD3 needs a box action space, the data has {spec}; use d3qn")
-    return int(parts[1]), float(parts[2]), float(parts[3])
+    return tuple(box)
 
 
 class Scaled(StateStandardiser):

@@ -43,10 +43,10 @@ class Args:
     out: str = arg(help="run directory: checkpoint, CSV log and plot")
     steps: int | None = arg(None, "critic gradient steps; unset: the thesis' count for the env (§5.4.4: "
                                   "Half Cheetah 2 000, Ant 3 000), so every learner has the same budget "
-                                  "(the paper trains 1 000 000)")
+                                  "(the paper trains 1 000 000)", minimum=1)
     alpha: float = arg(2.5, "alpha of lambda = alpha / mean|Q|, the weight of Q against behaviour cloning "
                             "(Fujimoto & Gu: 2.5)")
-    batch_size: int = arg(256, "transitions per step (Fujimoto & Gu: 256)")
+    batch_size: int = arg(256, "transitions per step (Fujimoto & Gu: 256)", minimum=1)
     gamma: float = arg(0.99, "discount factor (Fujimoto & Gu: 0.99)")
     lr: float = arg(3e-4, "Adam learning rate of actor and critics (Fujimoto & Gu: 3e-4)")
     betas: tuple[float, float] = arg((0.9, 0.999), "Adam betas (Fujimoto & Gu: PyTorch's defaults)")
@@ -54,13 +54,13 @@ class Args:
     hidden: tuple[int, ...] = arg((256, 256), "hidden layer widths of actor and critics (Fujimoto & Gu: 256, 256)")
     policy_noise: float = arg(0.2, "std of the target smoothing noise, in half-widths of the box (Fujimoto & Gu: 0.2)")
     noise_clip: float = arg(0.5, "clip of the target smoothing noise, in half-widths of the box (Fujimoto & Gu: 0.5)")
-    policy_delay: int = arg(2, "critic steps per actor and target update (Fujimoto & Gu: 2)")
+    policy_delay: int = arg(2, "critic steps per actor and target update (Fujimoto & Gu: 2)", minimum=1)
     state_eps: float = arg(1e-3, "added to the std of each state column before dividing (Fujimoto & Gu: 1e-3)")
-    eval_every: int | None = arg(None, "steps between evaluations; unset: a tenth of the steps")
-    eval_episodes: int | None = arg(None, "episodes per evaluation; unset: 10")
+    eval_every: int | None = arg(None, "steps between evaluations; unset: a tenth of the steps", minimum=1)
+    eval_episodes: int | None = arg(None, "episodes per evaluation; unset: 10", minimum=1)
     eval_seed: int = arg(10_000, "seeds the evaluation episodes (the same ones at every evaluation)")
     seed: int = arg(0, "seeds the initialisation, the minibatches and the smoothing noise")
-    threads: int = arg(1, "torch CPU threads")
+    threads: int = arg(1, "torch CPU threads", minimum=1)
 
 
 def actor_loss(q: torch.Tensor, policy_action: torch.Tensor, data_action: torch.Tensor, alpha: float) -> torch.Tensor:

@@ -55,9 +55,9 @@ class Args:
     data: str = arg(help="MCAP dataset (python -m ctdg_train collect); training reads the observed "
                          "transitions only, the ground-truth counterfactuals score the validation episodes")
     out: str = arg(help="run directory: checkpoint and CSV log")
-    iterations: int = arg(10_000, "generator-encoder steps (thesis §5.4.3: 10 000 for WRe-CTDG)")
-    critic_steps: int = arg(5, "critic steps per generator-encoder step (thesis silent: WGAN-GP's 5)")
-    batch_size: int = arg(32, "transitions per step (thesis §5.4.3: 32)")
+    iterations: int = arg(10_000, "generator-encoder steps (thesis §5.4.3: 10 000 for WRe-CTDG)", minimum=1)
+    critic_steps: int = arg(5, "critic steps per generator-encoder step (thesis silent: WGAN-GP's 5)", minimum=1)
+    batch_size: int = arg(32, "transitions per step (thesis §5.4.3: 32)", minimum=1)
     lr: float = arg(1e-4, "Adam learning rate, all three networks (thesis §5.4.3: 1e-4)")
     betas: tuple[float, float] = arg((0.5, 0.9), "Adam betas (thesis §5.4.3: 0.5, 0.9)")
     lambda_gp: float = arg(10.0, "lambda_G, gradient-penalty weight, Eq. 4.9 (thesis silent: WGAN-GP's 10)")
@@ -69,7 +69,7 @@ class Args:
                                            "gives its objective exactly; python_train/README.md says how 100 "
                                            "was chosen)")
     noise_dim: int | None = arg(None, "U, dimension of u_{t+1}; unset: the state dimension D (the "
-                                      "collectors add one noise value per state component)")
+                                      "collectors add one noise value per state component)", minimum=1)
     reward_activation: str = arg("identity", "E_u's reward output (§5.3.1: Tanh/Sigmoid/Identity). identity "
                                              "on standardised rewards suits every env here: HalfCheetah, Ant "
                                              "and Diabetes rewards are unbounded; tanh and sigmoid give raw "
@@ -84,9 +84,9 @@ class Args:
                                 "(python -m ctdg_train cae), whose frozen encoder gives the latents "
                                 "WRe-CTDG learns on (thesis Fig. 4.8)")
     val_fraction: float = arg(0.1, "share of transitions held back for validation, whole episodes")
-    eval_every: int = arg(500, "generator-encoder steps between validation passes")
+    eval_every: int = arg(500, "generator-encoder steps between validation passes", minimum=1)
     seed: int = arg(0, "seeds the split, the initialisation, the batches and the noise draws")
-    threads: int = arg(1, "torch CPU threads")
+    threads: int = arg(1, "torch CPU threads", minimum=1)
 
 
 def mlp(width: int, hidden: tuple[int, ...], out: int) -> nn.Sequential:
@@ -369,9 +369,9 @@ def main(args: Args) -> None:
     print(f"{len(train_rows)} training transitions, {len(val['state'])} validation pairs "
           f"({len(val_rows)} transitions)")
 
-    model = WReCTDG(ds.stack_len, ds.state_dim, ds.action.shape[1], args.noise_dim or ds.state_dim,
-                    args.reward_activation, args.encoder_hidden, args.generator_hidden, args.critic_hidden,
-                    args.residual)
+    noise_dim = ds.state_dim if args.noise_dim is None else args.noise_dim
+    model = WReCTDG(ds.stack_len, ds.state_dim, ds.action.shape[1], noise_dim, args.reward_activation,
+                    args.encoder_hidden, args.generator_hidden, args.critic_hidden, args.residual)
     model.fit_normalisation(train["state"], train["next_state"], train["reward"])
     critic_opt = torch.optim.Adam(model.critic.parameters(), lr=args.lr, betas=args.betas)
     # G_s and E_u, with their skips where those are learnt (U != D)

@@ -187,6 +187,13 @@ def test_behaviour_refuses_what_it_cannot_do(tmp_path, flags, message):
     (["strips", "x.mcap", "--out", "x.png", "--rows", "0"], "argument --rows: 0 is below 1"),
     (["strips", "x.mcap", "--out", "x.png", "--scale", "0"], "argument --scale: 0 is below 1"),
     (["d3qn", "--data", "x.mcap", "--out", "run", "--eval-seed", "-1"], "argument --eval-seed: -1 is below 0"),
+    # counts of work: 0 used to reach a loop and end in a ZeroDivisionError or an unbound name
+    (["d3qn", "--data", "x.mcap", "--out", "run", "--eval-every", "0"], "argument --eval-every: 0 is below 1"),
+    (["wre-ctdg", "--data", "x.mcap", "--out", "run", "--iterations", "0"], "argument --iterations: 0 is below 1"),
+    (["wre-ctdg", "--data", "x.mcap", "--out", "run", "--noise-dim", "0"], "argument --noise-dim: 0 is below 1"),
+    (["train", "--data", "x.mcap", "--out", "run", "--batch-size", "0"], "argument --batch-size: 0 is below 1"),
+    (["validate", "m.onnx", "x.mcap", "--batch-size", "0"], "argument --batch-size: 0 is below 1"),
+    (["suite", "--out", "runs", "--test-transitions", "0"], "argument --test-transitions: 0 is below 1"),
 ])
 def test_numbers_below_a_flags_least_value_are_refused_as_the_command_line_is_read(argv, message, capsys):
     """By argparse, naming the flag, before any file is opened: seeds are never negative."""

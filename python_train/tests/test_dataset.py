@@ -6,16 +6,22 @@ import signal
 import subprocess
 import sys
 import time
+import zlib
 
+import lz4.frame
 import numpy as np
 import pytest
+import zstandard
 from google.protobuf import descriptor_pb2
+from mcap.data_stream import RecordBuilder
+from mcap.opcode import Opcode
 from mcap.reader import make_reader
-from mcap.records import Channel, Schema
+from mcap.records import Channel, Chunk, DataEnd, Footer, Header, Message, Schema
 from mcap.writer import CompressionType, Writer
 
 from ctdg_train import ctdg_pb2, frames
 from ctdg_train.dataset import DatasetWriter, check_output, read_dataset, schema_data
+from ctdg_train.subset import read_records
 from conftest import ctdg_infer
 
 META = {"env": "Test-v0", "state_kind": "numeric", "state_dim": "3", "stack_len": "2",
@@ -537,6 +543,99 @@ def test_refuses_a_truncated_or_damaged_file_by_name(tmp_path):
         read_dataset(tmp_path / "flip.mcap")
 
 
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+def write_chunked(path, compression="", compress=bytes, entries=None):
+    """`transitions(7)` as a bare MCAP file of one chunk, written record by record as a third
+    party might: the chunk's records `compress`ed and labelled `compression`, and the
+    `ctdg.dataset` record's map `entries` as given (default META's), a repeated key kept. No
+    summary; the data section's CRC 0 (not computed)."""
+    inner = RecordBuilder()
+    Schema(id=1, name="ctdg.Transition", encoding="protobuf", data=schema_data()).write(inner)
+    Channel(id=1, schema_id=1, topic="/ctdg/transitions", message_encoding="protobuf", metadata={}).write(inner)
+    for m in transitions(7):
+        Message(channel_id=1, sequence=m.index, log_time=m.index, publish_time=m.index,
+                data=m.SerializeToString()).write(inner)
+    records = inner.end()
+    out = RecordBuilder()
+    Header(profile="", library="test").write(out)
+    out.start_record(Opcode.METADATA)
+    out.write_prefixed_string("ctdg.dataset")
+    body = RecordBuilder()
+    for text in (t for entry in (entries or [("format_version", "1"), *META.items()]) for t in entry):
+        body.write_prefixed_string(text)
+    body = body.end()
+    out.write4(len(body))
+    out.write(body)
+    out.finish_record()
+    Chunk(compression=compression, data=compress(records), message_start_time=0, message_end_time=6,
+          uncompressed_crc=zlib.crc32(records), uncompressed_size=len(records)).write(out)
+    DataEnd(data_section_crc=0).write(out)
+    Footer(summary_start=0, summary_offset_start=0, summary_crc=0).write(out)
+    path.write_bytes(MCAP_MAGIC + out.end() + MCAP_MAGIC)
+
+
+def frames_of(compress, *cuts):
+    """`compress` applied to each piece of the records between `cuts` (byte offsets), the frames
+    concatenated."""
+    return lambda data: b"".join(compress(data[a:b]) for a, b in zip((0, *cuts), (*cuts, len(data))))
+
+
+def test_chunks_of_several_zstd_or_lz4_frames_are_read_whole_by_both_halves(tmp_path):
+    """RFC 8878 and the LZ4 frame format let a stream be several frames, and ctdg-infer reads them
+    all; the mcap library decodes the first alone (and then calls the chunk's CRC wrong)."""
+    unsized = zstandard.ZstdCompressor(write_content_size=False).compress
+    cases = [("zstd", frames_of(zstandard.ZstdCompressor().compress, 100, 1000)),
+             ("zstd", frames_of(unsized, 500)), ("lz4", frames_of(lz4.frame.compress, 100, 1000))]
+    for i, (compression, compress) in enumerate(cases):
+        path = tmp_path / f"frames-{i}.mcap"
+        write_chunked(path, compression, compress)
+        check_matches(read_dataset(path), transitions(7))
+        run = subprocess.run([ctdg_infer(), "inspect", path], capture_output=True, text=True)
+        assert run.returncode == 0 and "observed transitions: 7" in run.stdout, run.stderr
+    # Frames that hold fewer bytes than the chunk's header says, or other bytes than its CRC's.
+    zstd = zstandard.ZstdCompressor().compress
+    write_chunked(tmp_path / "short.mcap", "zstd", lambda data: zstd(data[:-10]))
+    with pytest.raises(ValueError, match="short.mcap: truncated or damaged MCAP .*a zstd chunk holds .* bytes, "
+                                         "where its header says"):
+        read_dataset(tmp_path / "short.mcap")
+    write_chunked(tmp_path / "crc.mcap", "lz4", lambda data: lz4.frame.compress(data[:-1] + bytes([data[-1] ^ 1])))
+    with pytest.raises(ValueError, match="crc.mcap: truncated or damaged MCAP .*crc"):
+        read_dataset(tmp_path / "crc.mcap")
+
+
+@pytest.mark.parametrize("compression", ["none", "bz2", "ZSTD"])
+def test_refuses_a_chunk_of_a_compression_the_contract_does_not_name(tmp_path, compression):
+    """MCAP names no compression by the empty string, and the contract allows none, zstd and lz4
+    (§1): the mcap library reads any other name's chunk as uncompressed, ctdg-infer refuses it."""
+    path = tmp_path / "c.mcap"
+    write_chunked(path, compression)
+    with pytest.raises(ValueError, match=f"c.mcap: a chunk of unsupported compression type `{compression}`; the "
+                                         f"contract's chunks are uncompressed"):
+        read_dataset(path)
+    run = subprocess.run([ctdg_infer(), "inspect", path], capture_output=True, text=True)
+    assert run.returncode == 1 and f"`{compression}`" in run.stderr, run.stderr
+
+
+def test_refuses_a_key_twice_in_the_dataset_record(tmp_path):
+    """Either value would read a record the file does not state; the mcap library keeps the
+    last, ctdg-infer refuses the file. So do the readers of python_train and its commands."""
+    path = tmp_path / "twice.mcap"
+    write_chunked(path, entries=[("format_version", "1"), *META.items(), ("stack_len", "3")])
+    message = "twice.mcap: metadata record `ctdg.dataset` has the key `stack_len` twice (`2`, `3`)"
+    for read in (read_dataset, read_records):
+        with pytest.raises(ValueError) as refused:
+            read(path)
+        assert message in str(refused.value)
+    run = subprocess.run([sys.executable, "-m", "ctdg_train", "subset", "--data", str(path), "--transitions", "2",
+                          "--out", str(tmp_path / "out.mcap")], capture_output=True, text=True)
+    assert run.returncode == 1 and run.stderr == f"error: {path.parent}/{message}\n", run.stderr
+    assert not (tmp_path / "out.mcap").exists()
+    run = subprocess.run([ctdg_infer(), "inspect", path], capture_output=True, text=True)
+    assert run.returncode == 1, run.stdout
+
+
 def test_reads_an_empty_dataset(tmp_path):
     write_foreign(tmp_path / "e.mcap", [])
     ds = read_dataset(tmp_path / "e.mcap")
@@ -597,10 +696,13 @@ def test_an_output_that_is_its_input_is_refused_before_any_work(dataset_path, tm
                      (tmp_path / "hard.mcap", "it is the input"), (tmp_path, "it is a directory")]:
         with pytest.raises(ValueError, match=why):
             check_output(out, data)
-        run = subprocess.run([sys.executable, "-m", "ctdg_train", "subset", "--data", str(data), "--transitions", "10",
-                              "--out", str(out)], capture_output=True, text=True)
-        assert run.returncode == 1 and run.stderr.startswith("error: cannot write") and "Traceback" not in run.stderr, \
-            run.stderr
+        # collect reads no dataset: only the directory is refused it, before its collection
+        commands = [["subset", "--data", str(data), "--transitions", "10"]] + [["collect", "--transitions", "10"]] * out.is_dir()
+        for argv in commands:
+            run = subprocess.run([sys.executable, "-m", "ctdg_train", *argv, "--out", str(out)], capture_output=True,
+                                 text=True)
+            assert run.returncode == 1 and run.stderr.startswith("error: cannot write") and "Traceback" not in run.stderr, \
+                run.stderr
     with pytest.raises(ValueError, match="it is inside the input"):
         check_output(tmp_path / "sub/x.mcap", tmp_path)
     check_output(tmp_path / "new.mcap", data)

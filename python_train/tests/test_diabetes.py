@@ -5,11 +5,13 @@ yields Y(A0, 0) and Y(A0, 1), one factual and one counterfactual, and A0 is rand
 average over the subjects with A0 = a0 estimates E[Y(a0, a1)] without confounding.
 """
 
+import json
+
 import numpy as np
 import pytest
 
 from ctdg_train.diabetes import DiabetesEnv, anaemia, hba1c
-from conftest import DIABETES_SUBJECTS
+from conftest import DIABETES_SUBJECTS, REPO
 
 
 def expected_y(a0, a1):
@@ -61,6 +63,27 @@ def test_equations_step_by_step():
     # with A0 = 1 the threshold is 0.25 + 0.3 - 0.2 - 0.05 = 0.3, above u_L = 0.07
     assert anaemia(1, 1.0, 0.07) == 1.0 and anaemia(0, 1.0, 0.07) == 0.0
     assert hba1c(1, 1, 0.0, 0.0) == pytest.approx(1.45)
+
+
+def test_the_rust_simulators_cases_replay_through_the_python_env():
+    """tests/data/diabetes_cases.json, the Rust simulator's fixture (from the NumPy reference of
+    tests/data/make_env_fixtures.py), replayed through DiabetesEnv: each subject's recorded
+    exogenous terms and actions give its states, rewards and flags. The env keeps the terms as
+    float32, so Y and 1/Y agree to a relative 1e-6; L1 is a threshold, and the fixture's cases
+    next to it are far enough from it (1e-4) for float32 to keep the same side."""
+    cases = json.loads((REPO / "tests/data/diabetes_cases.json").read_text())
+    assert len(cases) == 32 and {tuple(c["actions"]) for c in cases} == {(0, 0), (0, 1), (1, 0), (1, 1)}
+    assert {c["states"][1][2] for c in cases} == {0.0, 1.0}
+    env = DiabetesEnv()
+    for i, case in enumerate(cases):
+        obs, _ = env.reset(seed=i)
+        env.exogenous = np.array([case["u0"], case["u_l"], case["eps"]], dtype=np.float32)
+        np.testing.assert_array_equal(obs, case["states"][0])
+        for k, action in enumerate(case["actions"]):
+            obs, reward, terminated, truncated, _ = env.step(action)
+            np.testing.assert_allclose(obs, case["states"][k + 1], rtol=1e-6, err_msg=f"case {i}, step {k}")
+            assert reward == pytest.approx(case["rewards"][k], rel=1e-6), (i, k)
+            assert (terminated, truncated) == (case["terminated"][k], False), (i, k)
 
 
 def test_ground_truth_is_exact(read, diabetes_path):

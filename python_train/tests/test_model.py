@@ -4,18 +4,22 @@ import csv
 import dataclasses
 import json
 import re
+import subprocess
 
 import numpy as np
 import onnx
 import onnxruntime as ort
 import pytest
 import torch
+from onnx import helper, numpy_helper
 
-from ctdg_train.__main__ import main as cli
+from ctdg_train import ctdg_pb2
+from ctdg_train.__main__ import main as cli, run
 from ctdg_train.dataset import DatasetWriter, read_dataset
 from ctdg_train.export import model_id
 from ctdg_train.s_ctdg import SCTDG, Ensemble, Outcomes, counterfactual_pairs, load_checkpoint, median
-from ctdg_train.validate import check_compatible, score
+from ctdg_train.validate import check_compatible, check_interface, score
+from conftest import ctdg_infer
 
 INPUTS = ["state", "next_state", "action", "cf_action"]
 
@@ -150,6 +154,127 @@ def test_validate_names_every_key_that_differs():
     model = {**BOX_MODEL, "ctdg.state_dim": "18", "ctdg.stack_len": "3"}
     with pytest.raises(ValueError, match="ctdg.state_dim is '18' .*; model ctdg.stack_len is '3'"):
         check_compatible(model, BOX_DATASET)
+
+
+FLOAT, DOUBLE, INT64 = onnx.TensorProto.FLOAT, onnx.TensorProto.DOUBLE, onnx.TensorProto.INT64
+ACROBOT = {"format_version": "1", "env": "Acrobot-v1", "state_kind": "numeric", "state_dim": "6", "stack_len": "2",
+           "action_space": "discrete:3", "noise": "none", "dt": "0.2"}
+IMAGES = {**{k: v for k, v in ACROBOT.items() if k != "state_dim"}, "state_kind": "image", "image_shape": "3,8,8"}
+ACROBOT_TENSORS = {"state": (FLOAT, ["batch", 2, 6]), "next_state": (FLOAT, ["batch", 6]), "action": (FLOAT, ["batch", 3]),
+                   "cf_action": (FLOAT, ["batch", 3]), "cf_next_state": (FLOAT, ["batch", 6]),
+                   "cf_reward": (FLOAT, ["batch", 1])}
+IMAGE_TENSORS = {**ACROBOT_TENSORS, "state": (FLOAT, ["batch", 6, 8, 8]), "next_state": (FLOAT, ["batch", 3, 8, 8]),
+                 "cf_next_state": (FLOAT, ["batch", 3, 8, 8])}
+
+
+def interface_model(path, tensors=None, opset=17, dataset=ACROBOT, base=ACROBOT_TENSORS):
+    """A counterfactual model of `dataset`'s metadata (cf_next_state = next_state, cf_reward =
+    cf_action @ 1) that declares `base`'s tensors changed by `tensors`: a name to (element type,
+    shape; None for no shape), or to None to leave it out. §2.1's output names are outputs, any
+    other name an input."""
+    declared = {name: t for name, t in {**base, **(tensors or {})}.items() if t is not None}
+    values = [helper.make_tensor_value_info(name, *t) for name, t in declared.items()]
+    outputs = [v for v in values if v.name in ("cf_next_state", "cf_reward", "cf_terminated", "noise")]
+    graph = helper.make_graph([helper.make_node("Identity", ["next_state"], ["cf_next_state"]),
+                               helper.make_node("MatMul", ["cf_action", "w"], ["cf_reward"])],
+                              "interface", [v for v in values if v not in outputs], outputs,
+                              [numpy_helper.from_array(np.ones((3, 1), np.float32), "w")])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", opset)])
+    model.ir_version = 8
+    helper.set_model_props(model, {"ctdg.format_version": "1", "ctdg.kind": "counterfactual",
+                                   "ctdg.framework": "s-ctdg", "ctdg.model_id": "interface-fixture",
+                                   **{f"ctdg.{k}": v for k, v in dataset.items()
+                                      if k in ("state_kind", "state_dim", "image_shape", "stack_len", "action_space")}})
+    onnx.save(model, path)
+    return path
+
+
+@pytest.mark.parametrize("tensors, opset, message", [
+    ({}, 16, "opset 16: the contract's models are opset 17 or later (§2)"),
+    ({"state": (DOUBLE, ["batch", 2, 6])}, 17, "input `state` is double, the contract wants float32"),
+    ({"cf_terminated": (INT64, ["batch", 1])}, 17, "output `cf_terminated` is int64, the contract wants float32"),
+    ({"state": (FLOAT, [1, 2, 6])}, 17, "input `state` has shape [1, 2, 6], where its `ctdg.*` metadata says "
+                                        "[batch, 2, 6] (batch symbolic"),
+    ({"state": (FLOAT, ["batch", 2, "d"])}, 17, "input `state` has shape [batch, 2, d], where"),
+    ({"next_state": (FLOAT, ["batch", 6, 1])}, 17, "input `next_state` has shape [batch, 6, 1], where its `ctdg.*` "
+                                                   "metadata says [batch, 6]"),
+    ({"action": (FLOAT, ["batch", 4])}, 17, "input `action` has shape [batch, 4], where its `ctdg.*` metadata says "
+                                            "[batch, 3]"),
+    ({"cf_reward": (FLOAT, ["batch"])}, 17, "output `cf_reward` has shape [batch], where its `ctdg.*` metadata says "
+                                            "[batch, 1]"),
+    ({"cf_terminated": (FLOAT, ["batch"])}, 17, "output `cf_terminated` has shape [batch], where"),
+    ({"cf_action": None}, 17, "has no input `cf_action`; the contract's counterfactual interface (§2.1) needs it"),
+    ({"cf_next_state": None}, 17, "has no output `cf_next_state`; the contract's counterfactual interface"),
+    ({"seed": (FLOAT, ["batch", 1])}, 17, "input `seed` is not one of §2.1's (state, next_state, action, cf_action)"),
+])
+def test_validate_refuses_a_model_whose_interface_is_not_the_contract_s(tmp_path, tensors, opset, message):
+    """As ctdg-infer's CounterfactualModel::check refuses it, in its words, before any row is scored."""
+    path = interface_model(tmp_path / "m.onnx", tensors, opset)
+    with pytest.raises(ValueError) as refused:
+        check_interface(str(path), ACROBOT)
+    assert str(refused.value).startswith(f"{path}: {message}"), refused.value
+
+
+@pytest.mark.parametrize("dataset, base, tensors", [
+    (ACROBOT, ACROBOT_TENSORS, {}),
+    # No shape declared, or a batch dimension of no name: nothing disagrees with the contract.
+    (ACROBOT, ACROBOT_TENSORS, {"state": (FLOAT, None), "next_state": (FLOAT, [None, 6])}),
+    # §2.1's optional outputs; `noise` is computed by no tool, whatever its width.
+    (ACROBOT, ACROBOT_TENSORS, {"cf_terminated": (FLOAT, ["batch", 1]), "noise": (FLOAT, ["batch", 4])}),
+    (IMAGES, IMAGE_TENSORS, {}),
+])
+def test_validate_takes_a_model_of_the_contract_s_interface(tmp_path, dataset, base, tensors):
+    check_interface(str(interface_model(tmp_path / "m.onnx", tensors, dataset=dataset, base=base)), dataset)
+
+
+def test_an_image_model_is_held_to_the_image_shapes(tmp_path):
+    path = interface_model(tmp_path / "m.onnx", {"state": (FLOAT, ["batch", 2, 3, 8, 8])}, dataset=IMAGES,
+                           base=IMAGE_TENSORS)
+    with pytest.raises(ValueError, match=re.escape("input `state` has shape [batch, 2, 3, 8, 8], where its `ctdg.*` "
+                                                   "metadata says [batch, 6, 8, 8]")):
+        check_interface(str(path), IMAGES)
+
+
+@pytest.mark.parametrize("tensors, opset, message", [
+    ({}, 16, "opset 16: the contract's models are opset 17 or later (§2)"),
+    ({"cf_reward": (FLOAT, ["batch"])}, 17, "output `cf_reward` has shape [batch], where"),
+    ({"state": (FLOAT, [4, 2, 6])}, 17, "input `state` has shape [4, 2, 6], where"),
+])
+def test_the_validate_command_refuses_such_a_model_in_one_line(tmp_path, capsys, tensors, opset, message):
+    """onnxruntime scores each of these models (a batch of 4 rows fits `state`'s fixed 4) where
+    ctdg-infer refuses it; `validate` refuses it before it scores, in ctdg-infer's words."""
+    rng = np.random.default_rng(0)
+    with DatasetWriter(tmp_path / "d.mcap", ACROBOT) as w:
+        for i in range(4):
+            w.write(ctdg_pb2.Transition(index=i, state=rng.normal(size=12), next_frame=rng.normal(size=6),
+                                        counterfactuals=[ctdg_pb2.Outcome(discrete_action=1, next_frame=[0.0] * 6)]))
+    path = interface_model(tmp_path / "m.onnx", tensors, opset)
+    assert run(["validate", str(path), str(tmp_path / "d.mcap")]) == 1
+    out = capsys.readouterr()
+    assert out.out == "" and out.err.startswith(f"error: {path}: {message}") and out.err.count("\n") == 1, out
+    rust = subprocess.run([ctdg_infer(), "augment", path, tmp_path / "d.mcap", "-o", tmp_path / "out.mcap"],
+                          capture_output=True, text=True)
+    assert rust.returncode == 1 and f"{path}: {message}" in rust.stderr, rust.stderr
+
+
+def test_a_file_that_is_not_a_checkpoint_or_a_model_is_named_in_one_line(tmp_path, dataset_path, capsys):
+    """export of a run whose checkpoint is another file, validate of a model that is none: the
+    command names the file in one line, no traceback of torch's or onnxruntime's."""
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    for content, message in [(b"\x00junk" * 10, "not a torch checkpoint (UnpicklingError)"),
+                             (None, "a torch file, but not a checkpoint of ctdg_train")]:
+        if content is None:
+            torch.save({"weights": torch.zeros(2)}, run_dir / "d3qn.pt")
+        else:
+            (run_dir / "d3qn.pt").write_bytes(content)
+        assert run(["export", "--run", str(run_dir), "--out", str(tmp_path / "m.onnx")]) == 1
+        err = capsys.readouterr().err
+        assert err.startswith(f"error: {run_dir / 'd3qn.pt'}: {message}") and "Traceback" not in err, err
+    assert not (tmp_path / "m.onnx").exists()
+    assert run(["validate", str(dataset_path), str(dataset_path)]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: {dataset_path}: onnxruntime cannot load it as a model") and "Traceback" not in err, err
 
 
 @pytest.fixture(scope="module")

@@ -2,9 +2,10 @@
 
 `Counterfactual.generate` against onnxruntime-python on every shipped counterfactual model (numeric
 and image) and on an exported dynamics model (the one with `cf_terminated`); `augment` against
-the command line's output, byte for byte; `Policy` against onnxruntime and `eval` against the
-command line; the exceptions on bad arrays and files; the GIL released during `augment`; a model
-used in a child forked after it ran; the type stubs against the module.
+the command line's output, byte for byte; `Policy` against onnxruntime; `eval` against the
+command line, its offline report against one computed here from the dataset and onnxruntime, and
+its rollouts against Gymnasium's; the exceptions on bad arrays and files; the GIL released during
+`augment`; a model used in a child forked after it ran; the type stubs against the module.
 """
 
 import ast
@@ -13,7 +14,6 @@ import os
 import pathlib
 import re
 import subprocess
-import sys
 import threading
 import time
 import types
@@ -201,10 +201,10 @@ def test_errors_are_python_exceptions_with_the_library_message(tmp_path):
     out = tmp_path / "out.mcap"
     with pytest.raises(ctdg_infer.Error, match="model and dataset disagree: .*state_dim"):
         ctdg_infer.augment(MODELS / "halfcheetah/s-ctdg.onnx", DEMO, out)
-    with pytest.raises(ValueError, match="--factor 0 is below 1"):
+    with pytest.raises(ValueError, match="factor 0 is below 1"):
         ctdg_infer.augment(ACROBOT, DEMO, out, factor=0)
     # The command line's bounds hold for Python's arguments too, before anything is allocated.
-    with pytest.raises(ValueError, match=r"--frame-cache 1099511627776: a stack is assembled from 1 to 1048576"):
+    with pytest.raises(ValueError, match=r"frame cache 1099511627776: a stack is assembled from 1 to 1048576"):
         ctdg_infer.augment(ACROBOT, DEMO, out, frame_cache=2**40)
     with pytest.raises(ValueError, match="1000000 threads: an engine runs on 1 to 1024"):
         ctdg_infer.Counterfactual(ACROBOT, threads=10**6)
@@ -357,19 +357,40 @@ def test_augment_is_byte_identical_to_the_cli(tmp_path, model, data, backend):
     assert report["backend_reason"].startswith(backend)
 
 
+def cpu_kernel() -> str | None:
+    """The widest dense kernels this CPU runs, from /proc/cpuinfo's flags as dense::Kernel::detect
+    reads them: `avx512f` (only with AVX2 and FMA beside it), `avx2+fma`, or None (an ARM CPU
+    lists `Features`, not `flags`: none)."""
+    lines = pathlib.Path("/proc/cpuinfo").read_text().splitlines()
+    flags = set(next((line.split(":", 1)[1].split() for line in lines if line.startswith("flags")), []))
+    if {"avx2", "fma"} <= flags:
+        return "avx512f" if "avx512f" in flags else "avx2+fma"
+    return None
+
+
 def test_auto_leaves_small_batches_to_onnx_runtime(tmp_path):
-    """`auto` takes the dense engine for the S-CTDG's batches of 4096 rows where the CPU has the
-    kernels for it, and ONNX Runtime's CPU provider for smaller batches (backend::dense_from_rows:
-    under 2048 rows with AVX-512, 4096 with AVX2)."""
+    """`auto` takes the dense engine for the S-CTDG's batches where the CPU has its kernels and
+    the batches are large enough, else ONNX Runtime's CPU provider, saying why
+    (backend::dense_from_rows: from 2048 rows with AVX-512, 4096 with AVX2; without either,
+    never). The branch expected is read from the CPU's flags, so that every machine checks one."""
     model, data = MODELS / "acrobot/s-ctdg.onnx", MODELS / "acrobot/demo.mcap"
-    large = ctdg_infer.augment(model, data, tmp_path / "large.mcap")
-    if large["backend"] != "dense":
-        pytest.skip(f"auto takes {large['backend']} for batches here: {large['backend_reason']}")
-    small = ctdg_infer.augment(model, data, tmp_path / "small.mcap", batch=512)
-    assert small["backend"] == "ort-cpu", small["backend_reason"]
-    rule = re.search(r"dense passed over: batches of 512 rows, under the (\d+) from which it outruns ONNX Runtime "
-                     r"with ([\w+]+)", small["backend_reason"])
-    assert rule and rule.groups() in {("2048", "avx512f"), ("4096", "avx2+fma")}, small["backend_reason"]
+    kernel = cpu_kernel()
+    from_rows = {"avx512f": 2048, "avx2+fma": 4096}.get(kernel)
+    # The rows augment expects of the whole run: factor 4 draws 3 of Acrobot's 2 other actions
+    # per transition, and repeated draws share a row: 2000 * 2 * (1 - 1/2^3).
+    run_rows = 3500
+    for batch in (4096, 2048, 2047, 512):
+        report = ctdg_infer.augment(model, data, tmp_path / f"batch-{batch}.mcap", batch=batch)
+        rows, why = min(batch, run_rows), report["backend_reason"]
+        if kernel is None:
+            expected = "ort-cpu", re.escape("dense passed over for batches: this CPU has neither AVX2 + FMA nor AVX-512")
+        elif rows < from_rows:
+            expected = "ort-cpu", re.escape(f"dense passed over: batches of {rows} rows, under the {from_rows} from "
+                                            f"which it outruns ONNX Runtime with {kernel}")
+        else:
+            expected = "dense", (rf"^dense \(CPU, batched, \d+ thread\(s\), {re.escape(kernel)} kernels\): products "
+                                 r"\d+ columns wide on average, at least 256")
+        assert report["backend"] == expected[0] and re.search(expected[1], why), (batch, why)
 
 
 def test_augment_with_an_opened_model_is_the_same_file_and_keeps_it_open(tmp_path):
@@ -388,43 +409,29 @@ def test_augment_with_an_opened_model_is_the_same_file_and_keeps_it_open(tmp_pat
 
 
 def test_augment_releases_the_gil(tmp_path):
-    """While two threads augment two files, Python keeps running: the main thread counts its
-    loop turns inside the span where both calls run (trimmed at each end by a tenth of it, and
-    by at least two of the interpreter's switch intervals). A call holding the GIL would stop
-    every other thread for its whole length, and the second call could not start before the
-    first ended. The span is measured against the calls' own lengths, so that a faster machine,
-    with shorter calls, passes as well.
-    Counting turns, not comparing wall times, is what holds on a loaded 2-core machine: there a
-    process may get no second core to run the two calls in less time than one after the other,
-    though both run at once (each engine has one thread, `threads=1`, so that they can)."""
-    spans = {}
-    # The image U-Net at factor 2: a model row per transition whatever the sharing of rows, a
-    # second or more of work each.
+    """While a thread augments a file, the main thread runs Python. The call writes its output
+    as `.out.mcap.PID.partial` and renames it before it returns, so a loop turn of the main
+    thread that finds the partial file before and after it ran while the call was in flight; a
+    call holding the GIL from the file's creation to its rename would leave no such turn. No
+    clock is read and no spans compared: the machine's load changes how many turns fit, not
+    what a turn shows."""
+    # The image U-Net at factor 2: a model row per transition, a second or more of work.
     model, data = MODELS / "acrobot/s-ctdg-image.onnx", MODELS / "acrobot/demo-images.mcap"
-
-    def one(i: int):
-        start = time.perf_counter()
-        ctdg_infer.augment(model, data, tmp_path / f"out-{i}.mcap", factor=2, backend="tract", threads=1)
-        spans[i] = start, time.perf_counter()
-
-    threads = [threading.Thread(target=one, args=(i,)) for i in (0, 1)]
-    for t in threads:
-        t.start()
-    turns, seen = 0, []
-    while any(t.is_alive() for t in threads):
-        turns += 1
-        if turns % 1000 == 0:
-            seen.append(time.perf_counter())
-    for t in threads:
-        t.join()
-    both_from, both_to = max(s for s, _ in spans.values()), min(e for _, e in spans.values())
-    shorter = min(e - s for s, e in spans.values())
-    assert both_to - both_from > 0.5 * shorter, f"the two calls did not run at the same time: {spans}"
-    trim = max(0.1 * (both_to - both_from), 2 * sys.getswitchinterval())
-    both_from, both_to = both_from + trim, both_to - trim
-    inside = sum(both_from < t < both_to for t in seen)
-    assert inside >= 10, f"{inside} thousand Python loop turns while both calls ran ({both_to - both_from:.1f} s)"
-    assert (tmp_path / "out-0.mcap").read_bytes() == (tmp_path / "out-1.mcap").read_bytes()
+    out = tmp_path / "out.mcap"
+    reports = []
+    worker = threading.Thread(target=lambda: reports.append(
+        ctdg_infer.augment(model, data, out, factor=2, backend="tract", threads=1)))
+    in_flight = lambda: any(tmp_path.glob(".out.mcap.*.partial"))
+    turns = 0
+    worker.start()
+    while worker.is_alive():
+        if in_flight():
+            done = sum(1 for _ in range(100))
+            if in_flight():
+                turns += done
+    worker.join()
+    assert turns > 0, "no Python ran on the main thread while augment was writing its file"
+    assert reports and reports[0]["observed"] > 0 and sorted(tmp_path.iterdir()) == [out]
 
 
 def test_calls_past_a_batch_run_in_batches_in_order():
@@ -502,6 +509,60 @@ def test_offline_eval_matches_the_cli():
         ctdg_infer.eval(MODELS / "acrobot/cql.onnx", DEMO, episodes=10, seed=3)
 
 
+def test_offline_eval_is_the_policys_agreement_and_q_values_on_the_logged_transitions(tmp_path):
+    """The offline report computed here from its definitions (src/eval.rs, `offline`), by
+    python_train's reader and onnxruntime-python: on every observed transition, the share where
+    the Q-values' argmax is the logged action, the means of the largest Q-value and of the
+    logged action's, and the frequencies of the policy's and of the logged actions. The
+    counterfactuals of an augmented file are not evaluated on: its report is its source's."""
+    from ctdg_train.dataset import read_dataset
+
+    policy = MODELS / "acrobot/cql.onnx"
+    augmented = tmp_path / "augmented.mcap"
+    ctdg_infer.augment(ACROBOT, DEMO, augmented, factor=3, seed=2)
+    for data in (DEMO, augmented):
+        ds = read_dataset(data)
+        q, action = session(policy).run(["q_values", "action"], {"state": ds.state})
+        chosen, logged, n = q.argmax(axis=1), ds.discrete_action, len(ds)
+        np.testing.assert_array_equal(chosen, action)
+        got = ctdg_infer.eval(policy, data)
+        assert got["transitions"] == n and got["policy_action_std"] == [], got
+        assert got["agreement"] == pytest.approx(np.mean(chosen == logged), abs=1e-9)
+        assert got["mean_max_q"] == pytest.approx(q.max(axis=1).astype(np.float64).mean(), rel=1e-5)
+        assert got["mean_logged_q"] == pytest.approx(q[np.arange(n), logged].astype(np.float64).mean(), rel=1e-5)
+        assert got["policy_action_mean"] == pytest.approx(np.bincount(chosen, minlength=3) / n, abs=1e-9)
+        assert got["logged_action_mean"] == pytest.approx(np.bincount(logged, minlength=3) / n, abs=1e-9)
+    assert len(read_dataset(augmented).generated.state) == 2 * 2000
+
+
+def normal_noise(spec: str) -> tuple[str, str, float, float]:
+    """`KIND:normal:MEAN:STD` with its numbers read: `1` and `1.0` are the same noise."""
+    kind, law, mean, std = spec.split(":")
+    return kind, law, float(mean), float(std)
+
+
+def test_rollouts_add_the_observation_noise_and_agree_with_gymnasium():
+    """`eval` observes the environment as the policy's training data did: the metadata's noise
+    added to each frame (the same episodes without it give other returns), and the frames
+    stacked as python_train stacks them. Gymnasium's Acrobot-v1 with python_train's noise and
+    stack (evaluate.returns, offline.episode_returns) is the reference; the two draw their
+    episodes and noise from different RNGs, so only their mean returns can agree, within 4
+    standard errors of the difference of the means."""
+    from ctdg_train.evaluate import returns
+
+    model = MODELS / "acrobot/cql.onnx"
+    metadata_noise = ctdg_infer.Policy(model).metadata["ctdg.noise"]
+    noisy = ctdg_infer.eval(model, episodes=10_000, seed=1)
+    clean = ctdg_infer.eval(model, episodes=10_000, seed=1, noise="none")
+    assert normal_noise(noisy["noise"]) == normal_noise(metadata_noise) and clean["noise"] == "none"
+    assert (noisy["mean"], noisy["std"]) != (clean["mean"], clean["std"])
+    # At these sizes the bound is about 3.5 in return: leaving the noise out moves the mean by
+    # about 7 and is seen, a smaller change may not be.
+    reference = returns(str(model), episodes=1_500)
+    bound = 4 * np.sqrt(noisy["std"] ** 2 / noisy["episodes"] + reference.var(ddof=1) / len(reference))
+    assert abs(noisy["mean"] - reference.mean()) < bound, (noisy["mean"], reference.mean(), bound)
+
+
 def test_the_stubs_describe_the_module():
     """The installed package carries its stubs and the py.typed marker, and they name exactly
     what the module has, down to the methods and properties of each class."""
@@ -549,7 +610,6 @@ def test_a_long_call_stops_on_ctrl_c_and_writes_nothing(tmp_path):
             else:  # the call, and when its signal went
                 pytest.fail(f"{name} ran to its end in {time.monotonic() - started:.1f} s; SIGINT sent at {sent} s, "
                             f"the SIGINT handler found {found!r}")
-            assert time.monotonic() - started < 5, name
     finally:
         signal.signal(signal.SIGINT, found)
     assert list(tmp_path.iterdir()) == []

@@ -65,11 +65,19 @@ def test_second_run_is_a_no_op_and_a_flag_redoes_only_what_it_reaches(suite, cap
     assert {r["framework"]: r["iterations"] for r in results} == {"s-ctdg": 40, "wre-ctdg": 30}
 
 
-def test_a_failed_stage_names_itself_and_leaves_no_stamp(tmp_path):
-    with pytest.raises(RuntimeError, match=r"(?s)stage acrobot-collect-train failed .*--transitions is -1"):
-        cli(["suite", "--out", str(tmp_path), "--envs", "acrobot", "--transitions", "-1"])
+def test_a_failed_stage_names_itself_and_leaves_no_stamp(tmp_path, capsys):
+    """The stage's own error closes the message, which the command prints without a traceback."""
+    from ctdg_train.__main__ import run
+
+    (tmp_path / "acrobot" / "train.mcap").mkdir(parents=True)  # collect refuses to write a directory
+    argv = ["suite", "--out", str(tmp_path), "--envs", "acrobot", "--transitions", "10", "--test-transitions", "10"]
+    with pytest.raises(RuntimeError, match=r"(?s)stage acrobot-collect-train failed .*it is a directory"):
+        cli(argv)
     assert not (tmp_path / "stamps" / "acrobot-collect-train.json").exists()
-    assert not (tmp_path / "acrobot" / "train.mcap").exists()
+    capsys.readouterr()
+    assert run(argv) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("error: stage acrobot-collect-train failed") and "Traceback" not in err, err
 
 
 def test_ant_gets_its_own_settings_unless_told_otherwise(tmp_path):
@@ -77,7 +85,7 @@ def test_ant_gets_its_own_settings_unless_told_otherwise(tmp_path):
 
     def commands(**flags):
         args = suite.Args(out=str(tmp_path), **flags)
-        return suite.dataset_stages(args, "ant", tmp_path)[0].argv, suite.model_stages(args, "ant", "s-ctdg", tmp_path)[0].argv
+        return suite.dataset_stages(args, "ant", tmp_path)[0].argv, suite.train_stages(args, "ant", "s-ctdg", tmp_path)[0].argv
 
     collect, train = commands()
     assert collect[-2:] == ["--counterfactuals", "10"]
@@ -91,14 +99,15 @@ def test_ant_gets_its_own_settings_unless_told_otherwise(tmp_path):
     assert train[train.index("--iterations") + 1] == "100000"
     # Other environments keep the thesis' settings.
     args = suite.Args(out=str(tmp_path))
-    assert "--loss" not in suite.model_stages(args, "halfcheetah", "s-ctdg", tmp_path)[0].argv
+    assert "--loss" not in suite.train_stages(args, "halfcheetah", "s-ctdg", tmp_path)[0].argv
 
 
 def test_ant_s_ctdg_is_an_ensemble_of_seeds_side_by_side(tmp_path):
     from ctdg_train import suite
 
     def stages(env, **flags):
-        return suite.model_stages(suite.Args(out=str(tmp_path), seed=5, **flags), env, "s-ctdg", tmp_path)
+        args = suite.Args(out=str(tmp_path), seed=5, **flags)
+        return suite.train_stages(args, env, "s-ctdg", tmp_path) + suite.score_stages(args, env, "s-ctdg", tmp_path)
 
     ant = stages("ant")
     trains, (export, validate) = ant[:-2], ant[-2:]

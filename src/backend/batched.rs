@@ -162,8 +162,8 @@ pub struct BatchedEngine {
     macs_per_row: usize,
     scratch: Vec<Scratch>,
     /// The threads that work beside the caller's, kept between runs (a thread started for each
-    /// run costs its start, and after another engine's threads had run, new ones were seen to
-    /// share the caller's core for a while: benches/RESULTS.md), started at the first run that
+    /// run costs its start, and may share the caller's core for a while after another engine's
+    /// threads ran: benches/RESULTS.md), started at the first run that
     /// splits its batch, with the process they belong to: a child forked from it (Python's
     /// `multiprocessing` forks) has none of them, and starts its own.
     workers: Option<(u32, rayon_core::ThreadPool)>,
@@ -333,7 +333,8 @@ impl Lowering<'_> {
         };
         match op {
             "Identity" => Ok(first()?.clone()),
-            "Flatten" if attr("axis").and_then(|a| a.i).unwrap_or(1) == 1 => {
+            // Axis 1 (or its negative count from the rank) keeps the batch and flattens the row.
+            "Flatten" if computed.first().is_some_and(|x| [1, -(x.dims.len() as i64)].contains(&attr("axis").and_then(|a| a.i).unwrap_or(1))) => {
                 let x = first()?;
                 Ok(Value { id: x.id, dims: vec![x.width()] })
             }
@@ -392,8 +393,13 @@ impl Lowering<'_> {
                 let x = first()?;
                 let get = |i: usize| constant(i).and_then(|n| c.ints(n));
                 let (starts, ends) = (get(1).ok_or("non-constant starts")?, get(2).ok_or("non-constant ends")?);
-                let axes = get(3).unwrap_or_else(|| (0..starts.len() as i64).collect());
-                if get(4).is_some_and(|s| s.iter().any(|s| *s != 1)) {
+                // `axes` and `steps` are optional: absent or named "", else a constant.
+                let optional = |i: usize, what: &str| match node.input.get(i).filter(|n| !n.is_empty()) {
+                    None => Ok(None),
+                    Some(_) => get(i).map(Some).ok_or(format!("non-constant {what}")),
+                };
+                let axes = optional(3, "axes")?.unwrap_or_else(|| (0..starts.len() as i64).collect());
+                if optional(4, "steps")?.is_some_and(|s| s.iter().any(|s| *s != 1)) {
                     return Err("a Slice with a step other than 1".into());
                 }
                 // Per axis of the row, the kept range.
@@ -1218,6 +1224,7 @@ impl Engine for BatchedEngine {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use prost::Message as _;
     use crate::backend::dense::tests::{ints, model, node, tensor, value, values};
     #[cfg(feature = "tract")]
     use crate::backend::{tract::TractEngine, BackendOptions};
@@ -1466,6 +1473,66 @@ mod tests {
         let shape = vec![ints("shape", &[-1, 3, 6_148_914_691_236_517_206])];
         let why = refusal(vec![node("Reshape", &["x", "shape"], "y", &[])], shape, &[2]);
         assert!(why.contains("`y` (Reshape): Reshape to [-1, 3, 6148914691236517206]"), "{why}");
+    }
+
+    /// Flatten's axis counted from the end (-1 on a row of one axis is axis 1) keeps the batch,
+    /// on both dense engines; an axis inside the row is refused.
+    #[test]
+    fn a_flatten_of_a_negative_axis_is_axis_1() {
+        let dir = tempfile::tempdir().unwrap();
+        let nodes = |axis: f32| vec![node("Gemm", &["x", "w", "b"], "h", &[]), node("Flatten", &["h"], "y", &[("axis", axis)])];
+        let initializer = || vec![tensor("w", &[3, 4], &values(12, 1)), tensor("b", &[4], &values(4, 2))];
+        let info = model(&dir, nodes(-1.0), initializer(), vec![value("x", &[3])], vec![value("y", &[4])]);
+        assert!(BatchedEngine::lower(&info, &[], 1).is_ok());
+        assert!(crate::backend::dense::DenseEngine::lower(&info, "y").is_ok());
+        let info = model(&dir, nodes(2.0), initializer(), vec![value("x", &[3])], vec![value("y", &[4])]);
+        assert!(BatchedEngine::lower(&info, &[], 1).is_err());
+    }
+
+    /// A `Constant` node of a float scalar or list (`value_float`, `value_floats`) is a constant
+    /// as a `value` tensor is, and one holding NaN is refused as the model is read.
+    #[test]
+    fn constants_of_float_attributes_lower_and_nan_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let constant = |name: &str, a: pb::AttributeProto| pb::NodeProto {
+            output: vec![name.into()],
+            op_type: "Constant".into(),
+            attribute: vec![a],
+            ..Default::default()
+        };
+        let float = |f: f32| pb::AttributeProto { name: "value_float".into(), f: Some(f), r#type: Some(1), ..Default::default() };
+        let floats = pb::AttributeProto { name: "value_floats".into(), floats: vec![1.0, -1.0, 0.5], r#type: Some(6), ..Default::default() };
+        let nodes = |two: f32| {
+            vec![
+                constant("two", float(two)),
+                constant("shift", floats.clone()),
+                node("Mul", &["x", "two"], "h", &[]),
+                node("Add", &["h", "shift"], "y", &[]),
+            ]
+        };
+        let info = model(&dir, nodes(2.0), vec![], vec![value("x", &[3])], vec![value("y", &[3])]);
+        let mut engine = BatchedEngine::lower(&info, &[], 1).unwrap();
+        let mut got = [Output::named("y")];
+        engine.run(&[Input { name: "x", shape: &[2, 3], data: &[1.0, 2.0, 3.0, 0.0, 0.5, -1.0] }], &mut got).unwrap();
+        assert_eq!(got[0].data, [3.0, 3.0, 6.5, 1.0, 0.0, -1.5]);
+        let path = dir.path().join("nan.onnx");
+        let mut proto = pb::ModelProto::decode(&*std::fs::read(&info.path).unwrap()).unwrap();
+        proto.graph.as_mut().unwrap().node = nodes(f32::NAN);
+        std::fs::write(&path, proto.encode_to_vec()).unwrap();
+        let why = ModelInfo::read(&path).err().unwrap().to_string();
+        assert!(why.contains("attribute `value_float` of node `two` (Constant) holds NaN"), "{why}");
+    }
+
+    /// A Slice's `steps` (or `axes`) given by the caller is refused, not taken for the default:
+    /// a step of 2 would keep every other column.
+    #[test]
+    fn a_slice_of_computed_steps_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let slice = vec![ints("s", &[0]), ints("e", &[4]), ints("a", &[1])];
+        let nodes = vec![node("Slice", &["x", "s", "e", "a", "steps"], "y", &[])];
+        let info = model(&dir, nodes, slice, vec![value("x", &[4]), value("steps", &[1])], vec![value("y", &[2])]);
+        let why = BatchedEngine::lower(&info, &[], 1).err().expect("refused");
+        assert!(why.contains("`y` (Slice): non-constant steps"), "{why}");
     }
 
     /// An initializer listed among the graph's inputs (an exporter's

@@ -21,7 +21,7 @@
 //! assert_eq!(q[0].shape, [1, 3]); // one Q-value per torque
 //! # Ok::<(), ctdg_infer::Error>(())
 //! ```
-use std::collections::HashMap;
+use std::{borrow::Cow, collections::HashMap};
 
 use prost::Message;
 
@@ -58,13 +58,14 @@ pub struct DenseEngine {
 }
 
 /// The graph's constants by name: initializers and `Constant` nodes, as declared.
-pub(super) struct Constants<'a>(HashMap<&'a str, &'a pb::TensorProto>);
+pub(super) struct Constants<'a>(HashMap<&'a str, Cow<'a, pb::TensorProto>>);
 
 impl<'a> Constants<'a> {
     pub(super) fn of(graph: &'a pb::GraphProto) -> Constants<'a> {
-        let mut constants: HashMap<&str, &pb::TensorProto> = graph.initializer.iter().map(|t| (t.name.as_str(), t)).collect();
+        let mut constants: HashMap<&str, Cow<pb::TensorProto>> =
+            graph.initializer.iter().map(|t| (t.name.as_str(), Cow::Borrowed(t))).collect();
         for node in graph.node.iter().filter(|n| n.op_type == "Constant" && n.is_onnx()) {
-            if let (Some(out), Some(t)) = (node.output.first(), attribute(node, "value").and_then(|a| a.t.as_ref())) {
+            if let (Some(out), Some(t)) = (node.output.first(), constant_of(node)) {
                 constants.insert(out, t);
             }
         }
@@ -99,6 +100,22 @@ impl<'a> Constants<'a> {
             _ => None,
         }
     }
+}
+
+/// The value of a `Constant` node: its `value` tensor, or a float32 or int64 scalar or list
+/// (`value_float`, `value_floats`, `value_int`, `value_ints`); not the string and sparse kinds.
+fn constant_of(node: &pb::NodeProto) -> Option<Cow<'_, pb::TensorProto>> {
+    let a = node.attribute.first().filter(|_| node.attribute.len() == 1)?;
+    let list = |n: usize| vec![n as i64];
+    let tensor = match a.name.as_str() {
+        "value" => return a.t.as_ref().map(Cow::Borrowed),
+        "value_float" => pb::TensorProto { data_type: 1, float_data: vec![a.f?], ..Default::default() },
+        "value_floats" => pb::TensorProto { dims: list(a.floats.len()), data_type: 1, float_data: a.floats.clone(), ..Default::default() },
+        "value_int" => pb::TensorProto { data_type: 7, int64_data: vec![a.i?], ..Default::default() },
+        "value_ints" => pb::TensorProto { dims: list(a.ints.len()), data_type: 7, int64_data: a.ints.clone(), ..Default::default() },
+        _ => return None,
+    };
+    Some(Cow::Owned(tensor))
 }
 
 fn attribute<'a>(node: &'a pb::NodeProto, name: &str) -> Option<&'a pb::AttributeProto> {
@@ -181,7 +198,10 @@ impl DenseEngine {
                 "Relu" => steps.push(Step::Relu),
                 "Tanh" => steps.push(Step::Tanh),
                 "Sigmoid" => steps.push(Step::Sigmoid),
-                "Flatten" if attribute(node, "axis").and_then(|a| a.i).unwrap_or(1) == 1 => dims = vec![width],
+                // Axis 1 (or its negative count from the rank) keeps the batch and flattens the row.
+                "Flatten" if [1, -(dims.len() as i64)].contains(&attribute(node, "axis").and_then(|a| a.i).unwrap_or(1)) => {
+                    dims = vec![width]
+                }
                 "Reshape" => {
                     let shape = constant(1).and_then(|n| constants.ints(n)).ok_or("a Reshape without a constant shape")?;
                     // The batch stays -1 (or 0, "copy", unless allowzero), the row becomes one axis.

@@ -134,8 +134,8 @@ pub struct BackendOptions {
     /// Build for this batch size only (every run then has exactly that many rows); `None`
     /// keeps the batch symbolic.
     pub fixed_batch: Option<usize>,
-    /// The rows most runs will have (`augment`: its `--batch`, or the counterfactuals the file
-    /// needs where they are fewer, [`AugmentOptions::rows`](crate::augment::AugmentOptions::rows));
+    /// The rows most runs will have (`augment`: its `--batch`, or the rows the job needs where
+    /// they are fewer, [`AugmentOptions::rows`](crate::augment::AugmentOptions::rows));
     /// `None`: not known. `auto` reads it: the batched dense engine outruns ONNX Runtime's CPU
     /// provider on large batches only ([`dense_from_rows`]).
     pub rows: Option<usize>,
@@ -307,16 +307,14 @@ fn auto(model: &ModelInfo, options: &BackendOptions) -> Result<Selection> {
 
 /// The mean output width of a graph's matrix products (weighted by their multiply-adds) from
 /// which the batched dense engine keeps up with ONNX Runtime's CPU provider at `augment`'s batch
-/// of 4096 rows: the counterfactual models' trunks are well above it and ran ahead on every CPU
-/// class measured; the policies' 128-wide layers are below it, where the lead changed from run
-/// to run (benches/RESULTS.md, 2026-12-16, later).
+/// of 4096 rows: the counterfactual models' trunks are well above it, the policies' 128-wide
+/// layers below it, where neither engine keeps the lead (benches/RESULTS.md).
 pub const WIDE_PRODUCTS: f64 = 256.0;
 
 /// The rows a run needs from which the batched dense engine keeps up with ONNX Runtime's CPU
 /// provider, by the kernels the CPU runs. Below them the provider led or was level on the
 /// shipped counterfactual models: its kernels reach their speed on fewer rows. With AVX2's
-/// half-width registers the dense engine needed twice the rows to catch up (benches/RESULTS.md:
-/// 2026-12-21 for AVX2, 2026-12-20, later, for AVX-512).
+/// half-width registers the dense engine needs twice the rows to catch up (benches/RESULTS.md).
 pub fn dense_from_rows(kernel: dense::Kernel) -> usize {
     match kernel {
         dense::Kernel::Avx512 => 2048,

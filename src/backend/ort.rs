@@ -3,9 +3,10 @@
 //!
 //! The library is looked for in this order: `--ort-lib`, `ORT_DYLIB_PATH`, the `onnxruntime`
 //! or `onnxruntime-gpu` wheel of the active Python (`$VIRTUAL_ENV`, then `python3` on `PATH`),
-//! then the system's `libonnxruntime.so`. One library per process: the first attempt to load
-//! one decides, and a failure stays the answer for the process, as a library cannot be
-//! unloaded and another loaded in its place. CUDA is registered with `error_on_failure`, so a
+//! then the system's `libonnxruntime.so`. One library per process, as a library cannot be
+//! unloaded and another loaded in its place: the first that loads and starts is the process's,
+//! one that loaded and failed to start stays the answer, and where none loaded another may be
+//! named. CUDA is registered with `error_on_failure`, so a
 //! session exists on CUDA or not at all: ONNX Runtime's silent fallback to its CPU provider is
 //! never taken for CUDA.
 //!
@@ -122,17 +123,20 @@ fn wheel_libraries() -> Vec<(PathBuf, String)> {
 }
 
 /// The library in a wheel's `onnxruntime/capi` folder: the wheel ships
-/// `libonnxruntime.so.<version>`; take the highest version present. Public for the Python
-/// module, which looks in the wheel of the interpreter it runs in.
+/// `libonnxruntime.so.<version>`; take the highest version present, compared as numbers
+/// (1.32.0 above 1.9.0). Public for the Python module, which looks in the wheel of the
+/// interpreter it runs in.
 pub fn newest_library(capi: &Path) -> Option<PathBuf> {
-    let mut libraries: Vec<PathBuf> = std::fs::read_dir(capi)
+    let version = |p: &PathBuf| -> Vec<u64> {
+        let name = p.file_name().and_then(|n| n.to_str()).unwrap_or_default();
+        name.trim_start_matches("libonnxruntime.so").split('.').filter_map(|n| n.parse().ok()).collect()
+    };
+    std::fs::read_dir(capi)
         .ok()?
         .flatten()
         .map(|e| e.path())
         .filter(|p| p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with("libonnxruntime.so")))
-        .collect();
-    libraries.sort();
-    libraries.pop()
+        .max_by_key(version)
 }
 
 fn runtime(options: &BackendOptions) -> Result<&'static Runtime> {
@@ -288,6 +292,15 @@ impl Engine for OrtEngine {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_newest_library_of_a_wheel_is_the_highest_version_as_numbers() {
+        let dir = tempfile::tempdir().unwrap();
+        for name in ["libonnxruntime.so.1.9.0", "libonnxruntime.so.1.32.0", "libonnxruntime.so.1.4.10", "libonnxruntime_providers_shared.so"] {
+            std::fs::write(dir.path().join(name), b"").unwrap();
+        }
+        assert_eq!(newest_library(dir.path()), Some(dir.path().join("libonnxruntime.so.1.32.0")));
+    }
 
     /// A library that fails to load leaves another to be named and loaded. Once one is
     /// loaded, a library named otherwise is refused rather than silently not loaded.

@@ -172,8 +172,10 @@ impl Engine for TractEngine {
             })
             .collect::<Result<TVec<_>>>()?; // inline for up to 4 inputs: no allocation
         let rows = ordered.first().map_or(0, |i| i.shape[0]);
-        let threads = self.states.len().min(rows / MIN_ROWS_PER_THREAD).max(1);
-        let per = rows.div_ceil(threads);
+        let per = rows.div_ceil(self.states.len().min(rows / MIN_ROWS_PER_THREAD).max(1));
+        // Parts of `per` rows: rounding `per` up can leave fewer parts than states (100 states
+        // over 6 401 rows are 98 parts of 66), and none may start past the end.
+        let threads = rows.div_ceil(per.max(1)).max(1);
         if threads == 1 {
             let values = run_rows(&mut self.states[0], &ordered, 0..rows)?;
             return self.collect(std::slice::from_ref(&values), outputs);
@@ -196,3 +198,25 @@ impl Engine for TractEngine {
     }
 }
 
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Rows split over many states: each part starts within the batch and together they cover
+    /// it once, the outputs those of one state (up to the rounding of another row count).
+    #[test]
+    fn rows_split_over_more_states_than_whole_parts_run_as_on_one() {
+        let info = ModelInfo::read(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/acrobot/cql.onnx")).unwrap();
+        let rows = 6401;
+        let data: Vec<f32> = (0..rows * 12).map(|i| ((i * 7919) % 2000) as f32 / 1000.0 - 1.0).collect();
+        let inputs = [Input { name: "state", shape: &[rows, 2, 6], data: &data }];
+        let mut want = vec![Output::named("q_values")];
+        TractEngine::load(&info, 1, &BackendOptions::default()).unwrap().run(&inputs, &mut want).unwrap();
+        let mut got = vec![Output::named("q_values")];
+        TractEngine::load(&info, 100, &BackendOptions::default()).unwrap().run(&inputs, &mut got).unwrap();
+        assert_eq!(got[0].shape, [rows, 3]);
+        let worst = got[0].data.iter().zip(&want[0].data).map(|(a, b)| (a - b).abs() / (1.0 + b.abs())).fold(0.0f32, f32::max);
+        assert!(worst <= 1e-5, "relative error {worst}");
+    }
+}

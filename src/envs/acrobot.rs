@@ -3,6 +3,9 @@
 //! dt = 0.2 s with the same operations in the same order, in f64 as Gymnasium computes it, so
 //! trajectories agree with Gymnasium's to the last bit wherever the platform's `sin` and `cos`
 //! agree with NumPy's (the tests replay episodes recorded with Gymnasium 1.4 and allow 1e-6).
+//! One exception: Gymnasium draws the initial state in float32 and takes its first observation's
+//! `cos` and `sin` in float32, this port in f64 then rounded, which differs by one float32 ulp
+//! in about one reset in a thousand.
 //! Source: `gymnasium/envs/classic_control/acrobot.py`, with the 500-step `TimeLimit` of the
 //! `Acrobot-v1` registration.
 //!
