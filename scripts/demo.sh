@@ -8,7 +8,8 @@ source scripts/setup.sh runtime
 # `auto` picks for its batches, or on ONNX Runtime's CPU provider where the dense engine does
 # not outrun it): tract's crates are more than half of a build from nothing.
 # The other dependencies are built with the features scripts/test.sh and the Python module
-# build them with (docs/PYTHON.md), so a later test run builds only tract and this crate again.
+# build them with (docs/PYTHON.md), so a later test run builds tract, this crate and a few small
+# crates whose features the test targets add (serde's, prost's) again.
 cargo build --release --locked --workspace --bins --no-default-features --features ctdg-infer/ort,ctdg-infer/cuda
 bin="${CARGO_TARGET_DIR:-target}/release/ctdg-infer"
 "$bin" augment models/acrobot/s-ctdg.onnx models/acrobot/demo.mcap -o demo.augmented.mcap "$@"

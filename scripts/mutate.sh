@@ -11,5 +11,6 @@ export CTDG_MUTANTS="${1:-5000}"
 # The whole output in a log (a build error would otherwise show nothing), its summary here.
 log="$(mktemp -t ctdg-mutate.XXXXXX.log)"
 echo "full output: $log" >&2
-cargo test --release --locked --test cli mutants_ -- --nocapture --test-threads 1 2>&1 | tee "$log" |
+# The workspace, as test.sh builds it: the root package alone resolves other features, another build.
+cargo test --release --locked --workspace --test cli mutants_ -- --nocapture --test-threads 1 2>&1 | tee "$log" |
     grep -oE "(datasets|models|binary): .* failures|test result.*|panicked.*|FAILED.*|^error.*"

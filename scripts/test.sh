@@ -19,13 +19,16 @@ if "$bin" augment models/acrobot/s-ctdg.onnx models/acrobot/demo.mcap -o "$demo/
 fi
 grep -q 'built without the `tract` feature' "$demo/err"
 # The workspace: its dependencies are compiled once, with the features the module needs too, and
-# the module's build below compiles the binding crate alone (whose tests are Python's).
+# the module's build below compiles the binding crate and pyo3's crates only (its tests are Python's).
 cargo test --release --locked --workspace
+# The benches compile (they have criterion's harness, which `cargo test` does not build).
+cargo build --release --locked --workspace --benches
 # The demo's output is the full build's, byte for byte.
-"$bin" augment models/acrobot/s-ctdg.onnx models/acrobot/demo.mcap -o "$demo/full.mcap" > /dev/null 2>&1
+"$bin" augment models/acrobot/s-ctdg.onnx models/acrobot/demo.mcap -o "$demo/full.mcap" > /dev/null
 cmp demo.augmented.mcap "$demo/full.mcap"
 install_ctdg_infer
 # The GPU machine's carry plan: its split and reassembly, on synthetic parts (no network).
 scripts/test-gpu-carry.sh
-export CTDG_INFER="$(cd "${CARGO_TARGET_DIR:-target}" && pwd)/release/ctdg-infer"
+CTDG_INFER="$(cd "${CARGO_TARGET_DIR:-target}" && pwd)/release/ctdg-infer"
+export CTDG_INFER
 python -m pytest -q python_train/tests
