@@ -671,7 +671,7 @@ class DatasetWriter:
     no dataset that looks complete but is not, and never replaces a previous one."""
 
     def __init__(self, path: str | os.PathLike, metadata: dict[str, str],
-                 compression: CompressionType = CompressionType.ZSTD):
+                 compression: CompressionType = CompressionType.ZSTD, profile: str = ""):
         metadata = {"format_version": FORMAT_VERSION, **{k: str(v) for k, v in metadata.items()}}
         # Held to §1.1 as the readers hold it, so that no file is written that they refuse.
         dt = step_seconds(check_metadata(f"dataset metadata for {path}", metadata), "")
@@ -683,7 +683,7 @@ class DatasetWriter:
         self._path.parent.mkdir(parents=True, exist_ok=True)
         self._tmp, self._file = open_partial(self._path)
         self._mcap = Writer(self._file, compression=compression)
-        self._mcap.start(profile="", library="ctdg_train")
+        self._mcap.start(profile=profile, library="ctdg_train")
         self._mcap.add_metadata(METADATA_NAME, metadata)
         schema_id = self._mcap.register_schema(SCHEMA_NAME, "protobuf", schema_data())
         self._channel = self._mcap.register_channel(TRANSITIONS_TOPIC, "protobuf", schema_id)

@@ -29,7 +29,7 @@ import importlib.metadata
 from dataclasses import dataclass
 
 import numpy as np
-from mcap.records import Attachment, Channel, Message, Metadata, Schema
+from mcap.records import Attachment, Channel, Header, Message, Metadata, Schema
 
 from . import FORMAT_VERSION, ctdg_pb2
 from .cli import arg
@@ -68,6 +68,7 @@ class Source:
     channels: list[Channel]  # to copy: those outside the contract, in file order
     messages: list[Message]  # theirs, by log_time (file order among equal times)
     attachments: list[Attachment]
+    profile: str  # the header's, which names the file's conventions to a reader (ctdg-infer keeps it too)
 
 
 def read_records(path) -> Source:
@@ -77,12 +78,14 @@ def read_records(path) -> Source:
     Refused: files holding generated experience (/ctdg/counterfactuals,
     /ctdg/counterfactual_frames), which a subset could not carry over faithfully: their sources
     may be cut."""
-    metadata, observed, frames, messages, attachments = [], [], {}, [], []
+    metadata, observed, frames, messages, attachments, profile = [], [], {}, [], [], ""
     schemas: dict[int, Schema] = {}
     channels: dict[int, Channel] = {}
     with open(path, "rb") as f:
         for record in mcap_records(path, f):
-            if isinstance(record, Metadata):
+            if isinstance(record, Header):
+                profile = record.profile
+            elif isinstance(record, Metadata):
                 metadata.append((record.name, dict(record.metadata)))
             elif isinstance(record, Schema):
                 schemas.setdefault(record.id, record)  # the summary section (and chunks) may repeat them
@@ -121,7 +124,7 @@ def read_records(path) -> Source:
     replaced = {c.schema_id for c in channels.values() if c.topic in CONTRACT_TOPICS} - {c.schema_id for c in others}
     messages.sort(key=lambda m: m.log_time)  # stable: file order among equal times
     return Source(metadata, dataset, observed, frames, [s for i, s in schemas.items() if i not in replaced], others,
-                  messages, attachments)
+                  messages, attachments, profile)
 
 
 def oracle_transition(index: int, source: ctdg_pb2.Transition, outcome: ctdg_pb2.Outcome) -> ctdg_pb2.Transition:
@@ -156,7 +159,7 @@ def main(args: Args) -> None:
     dataset = {k: v for k, v in source.dataset.items() if k != "format_version"}
     image = dataset["state_kind"] == "image"
     generated, copied, written_frames = 0, 0, set()
-    with DatasetWriter(args.out, dataset) as writer:
+    with DatasetWriter(args.out, dataset, profile=source.profile) as writer:
         for name, record in source.metadata:
             if name != METADATA_NAME:
                 writer.add_metadata(name, record)

@@ -151,14 +151,15 @@ def test_a_ground_truth_share_keeps_it_for_that_share_of_transitions(read, datas
 
 def test_subset_copies_what_lies_outside_the_contract_through(dataset_path, tmp_path):
     """Contract §1: a file by a third party's plain MCAP writer, with a channel of its own schema,
-    one with no schema, a schema no channel uses and an attachment; the subset holds them all as
-    they were, its channels' messages among the kept transitions in time order."""
+    one with no schema, a schema no channel uses and an attachment, under a profile of its own;
+    the subset holds them all as they were, its channels' messages among the kept transitions in
+    time order."""
     transitions = [m for topic, m in raw_messages(dataset_path) if topic == "/ctdg/transitions"][:20]
     assert [m.log_time for m in transitions] == [(i + 1) * 200_000_000 for i in range(20)]
     source, out = tmp_path / "third-party.mcap", tmp_path / "subset.mcap"
     with open(source, "wb") as f:
         w = Writer(f)
-        w.start(profile="", library="a third party")
+        w.start(profile="robot-x", library="a third party")
         w.add_metadata("ctdg.dataset", metadata(dataset_path)["ctdg.dataset"])
         pose = w.register_schema("example.Pose", "jsonschema", b'{"type": "object"}')
         w.register_schema("example.Unused", "jsonschema", b'{"type": "array"}')
@@ -190,6 +191,7 @@ def test_subset_copies_what_lies_outside_the_contract_through(dataset_path, tmp_
     assert [m.data for topic, m in written if topic == "/ctdg/transitions"] == [m.data for m in transitions[:10]]
     with open(out, "rb") as f:
         reader = make_reader(f)
+        assert reader.get_header().profile == "robot-x"
         summary = reader.get_summary()
         attachments = [(a.name, a.media_type, a.create_time, a.log_time, a.data) for a in reader.iter_attachments()]
     channels = {c.topic: c for c in summary.channels.values()}
