@@ -23,3 +23,4 @@ Subcommands (``python -m ctdg_train <subcommand> --help``):
 """
 
 FORMAT_VERSION = "1"
+MIN_OPSET = 17  # §2: the earliest default-domain opset of a contract model (ctdg-infer's `onnx::MIN_OPSET`)

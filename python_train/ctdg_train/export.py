@@ -25,7 +25,7 @@ import onnxruntime as ort
 import torch
 from torch import nn
 
-from . import FORMAT_VERSION, cql, d3qn, dynamics, s_ctdg, s_ctdg_image, td3, td3bc, wre_ctdg
+from . import FORMAT_VERSION, MIN_OPSET, cql, d3qn, dynamics, s_ctdg, s_ctdg_image, td3, td3bc, wre_ctdg
 from .checkpoint import write_atomically
 from .cli import Failed, arg
 from .dataset import action_space_value
@@ -336,8 +336,8 @@ def to_onnx(graph: Graph, opset: int) -> onnx.ModelProto:
 
 
 def main(args: Args) -> None:
-    if args.opset < 17:
-        raise ValueError(f"the contract requires opset 17 or later, got {args.opset}")
+    if args.opset < MIN_OPSET:
+        raise ValueError(f"the contract requires opset {MIN_OPSET} or later, got {args.opset}")
     kinds = []
     for run in args.run:
         found = [kind for kind, name in CHECKPOINTS.items() if (Path(run) / name).exists()]

@@ -130,8 +130,8 @@ def import_minari(source: str, out: str | os.PathLike, stack: int = 1, dt: float
     check_output(out, dataset.spec.data_path)
     space = dataset.observation_space
     d, actions = state_dim(space), action_space_spec(dataset.action_space)
-    discrete = actions.startswith("discrete")
-    n_actions = int(actions.split(":")[1]) if discrete else 0
+    kind, n_actions = parse_action_space(actions)
+    discrete = kind == "discrete"
     env_spec = dataset.spec.env_spec
     metadata = {"env": env_spec.id if env_spec else dataset.spec.dataset_id, "state_kind": "numeric",
                 "state_dim": str(d), "stack_len": str(stack), "action_space": actions, "noise": "none",

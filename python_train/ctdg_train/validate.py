@@ -21,6 +21,7 @@ import numpy as np
 import onnx
 import onnxruntime as ort
 
+from . import MIN_OPSET
 from .checkpoint import write_atomically
 from .cli import arg
 from .dataset import check_model, parse_action_space, read_dataset
@@ -49,7 +50,6 @@ def check_compatible(model_meta: dict[str, str], data_meta: dict[str, str]) -> N
     check_model(model_meta, data_meta)
 
 
-MIN_OPSET = 17  # §2; ctdg-infer's `onnx::MIN_OPSET`
 _DTYPES = {number: name.lower() for name, number in onnx.TensorProto.DataType.items()}
 
 

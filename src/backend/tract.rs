@@ -198,7 +198,6 @@ impl Engine for TractEngine {
     }
 }
 
-
 #[cfg(test)]
 mod tests {
     use super::*;
