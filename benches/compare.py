@@ -411,7 +411,8 @@ def ctdg_infer_bench(args, rows: int, commands: list[str]) -> list[tuple[str, fl
     measured = [(f"ctdg-infer bench --backend {r['measurement']['backend']}", r["measurement"]["rows_per_second"], shares(r))
                 for r in report["results"]]
     # A reason may name the ONNX Runtime library by its path: the repository's, as relative.
-    return measured + [(name, None, f"skipped {why.replace(f'{ROOT}/', '')}") for why in report["skipped"]]
+    return measured + [(name, None, f"skipped {s['backend']} from batch {s['from_batch']}: {s['why'].replace(f'{ROOT}/', '')}")
+                       for s in report["skipped"]]
 
 
 # --- Report ---------------------------------------------------------------------------------

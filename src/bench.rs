@@ -24,9 +24,10 @@
 //!   its products in cache, as it does in a model, where one product alone streams its input
 //!   and output through memory, and a model could outrun it.
 //!
-//! [`measure`] times one backend; [`compare`] times several at one batch size in turns, which
-//! the command uses, so that the figures it prints side by side were taken alike; [`shares`]
-//! puts a figure against both references.
+//! [`measure`] times one backend; [`compare`] times several at one batch size in turns, so that
+//! figures printed side by side were taken alike; [`shares`] puts a figure against both
+//! references; [`run`] is the command: every backend asked for at every batch size, in turns,
+//! as a [`Report`] that prints as the command's table or serialises to its JSON.
 //!
 //! ```
 //! use ctdg_infer::{backend::{BackendChoice, BackendOptions}, bench, onnx::ModelInfo};
@@ -42,8 +43,10 @@
 //! # Ok::<(), ctdg_infer::Error>(())
 //! ```
 use std::{
+    fmt,
     io::Write as _,
     path::Path,
+    str::FromStr,
     time::{Duration, Instant},
 };
 
@@ -53,6 +56,7 @@ use serde::Serialize;
 use crate::{
     backend::{self, BackendChoice, BackendOptions, Input, Output},
     error::{Error, Result},
+    contract::StateShape,
     model::CounterfactualModel,
     onnx::{Dim, ModelInfo},
 };
@@ -523,9 +527,19 @@ pub fn compare(
     options: &BackendOptions,
     batch: usize,
     seconds: f64,
+    reference: Option<&mut Reference>,
+) -> Result<Vec<Result<Measurement>>> {
+    let trials = choices.iter().map(|&c| Trial::open(info, c, options, batch)).collect();
+    compare_trials(info, trials, seconds, reference)
+}
+
+/// [`compare`] of trials already open (or their errors).
+fn compare_trials(
+    info: &ModelInfo,
+    mut trials: Vec<Result<Trial>>,
+    seconds: f64,
     mut reference: Option<&mut Reference>,
 ) -> Result<Vec<Result<Measurement>>> {
-    let mut trials: Vec<Result<Trial>> = choices.iter().map(|&c| Trial::open(info, c, options, batch)).collect();
     for _ in 0..TURNS {
         if let Some(reference) = reference.as_deref_mut() {
             reference.sample()?;
@@ -544,6 +558,210 @@ pub fn compare(
         measured.iter().flatten().for_each(|m| reference.saw(m, info.flops_per_row));
     }
     Ok(measured)
+}
+
+/// Which backends [`run`] measures.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Backends {
+    /// Every backend; one that cannot run the model, at its first batch size or a later one,
+    /// is left out from there ([`Skipped`]).
+    All,
+    /// These, in this order, each at every batch size: one that cannot is the error, as a
+    /// comparison without a backend it was asked for would pass for a whole one.
+    Named(Vec<BackendChoice>),
+}
+
+impl FromStr for Backends {
+    type Err = String;
+
+    /// `all`, or a comma-separated list of [`BackendChoice`]s.
+    fn from_str(s: &str) -> std::result::Result<Backends, String> {
+        if s == "all" {
+            return Ok(Backends::All);
+        }
+        s.split(',').map(str::parse).collect::<std::result::Result<_, _>>().map(Backends::Named)
+    }
+}
+
+/// A backend [`run`] left out of `all` from a batch size on (its rows before it are kept), and why.
+#[derive(Debug, Clone, Serialize)]
+pub struct Skipped {
+    pub backend: String,
+    pub from_batch: usize,
+    pub why: String,
+}
+
+/// One row of a [`Report`]: a measurement, its GFLOP/s and its [`shares`].
+#[derive(Debug, Clone, Serialize)]
+pub struct Row {
+    pub measurement: Measurement,
+    pub gflops: f64,
+    pub share_of_peak: Option<f64>,
+    pub share_of_ceiling: Option<f64>,
+}
+
+/// What [`run`] measured: rows in the order the backends were asked for, each by batch size.
+/// It prints as the command's table.
+#[derive(Debug, Clone, Serialize)]
+pub struct Report {
+    pub model: String,
+    pub flops_per_row: u64,
+    /// Image states: a row is one generated frame (said where the FLOPs are not counted).
+    #[serde(skip)]
+    frames: bool,
+    pub peak: Peak,
+    pub ceiling: Ceiling,
+    pub results: Vec<Row>,
+    pub skipped: Vec<Skipped>,
+}
+
+/// Measures `info`'s model on `backends` at each of `batches` for `seconds` each, in turns
+/// ([`compare`]), against this CPU's [`peak`] and the [`Reference`]'s ceiling. Every batch size
+/// is checked against the inputs the graph declares, and every backend opened at the first,
+/// before the reference's seconds of runs, so that a request that cannot work ends at once.
+pub fn run(info: &ModelInfo, backends: &Backends, options: &BackendOptions, batches: &[usize], seconds: f64) -> Result<Report> {
+    let Some(&first) = batches.first() else { return Err(Error::Usage("no batch size to measure".into())) };
+    for &batch in batches {
+        input_shapes(info, batch)?;
+    }
+    let (mut open, all) = match backends {
+        Backends::All => (vec![BackendChoice::Tract, BackendChoice::Dense, BackendChoice::OrtCpu, BackendChoice::OrtCuda], true),
+        Backends::Named(choices) => (choices.clone(), false),
+    };
+    let asked = open.clone();
+    let mut skipped = Vec::new();
+    let mut trials = Vec::new();
+    for choice in asked.iter().copied() {
+        match Trial::open(info, choice, options, first) {
+            Ok(trial) => trials.push(Ok(trial)),
+            Err(e) => {
+                leave_out(info, all, &mut skipped, choice, first, e)?;
+                open.retain(|c| *c != choice);
+            }
+        }
+    }
+    if open.is_empty() {
+        let reasons: Vec<String> = skipped.iter().map(|s| format!("{}: {}", s.backend, s.why)).collect();
+        return Err(Error::Usage(format!("no backend could run {} ({})", info.path.display(), reasons.join("; "))));
+    }
+    // The product runs on the CPU engines asked for or, with none (`auto`, `ort-cuda`), on every
+    // one that opens, so that a share of it is of the best this CPU's engines do.
+    let engines = [BackendChoice::Dense, BackendChoice::OrtCpu, BackendChoice::Tract];
+    let cpu: Vec<BackendChoice> = asked.iter().copied().filter(|c| engines.contains(c)).collect();
+    let peak = peak(cores_for(options.threads()));
+    let mut reference = Reference::measure(if cpu.is_empty() { &engines } else { &cpu }, options)?;
+    let mut placed = Vec::new();
+    let mut first_trials = Some(trials);
+    for &batch in batches {
+        let trials = first_trials.take().unwrap_or_else(|| open.iter().map(|&c| Trial::open(info, c, options, batch)).collect());
+        let measured = compare_trials(info, trials, seconds, Some(&mut reference))?;
+        for (choice, result) in open.clone().into_iter().zip(measured) {
+            match result {
+                Ok(m) => placed.push((choice, m)),
+                Err(e) => {
+                    leave_out(info, all, &mut skipped, choice, batch, e)?;
+                    open.retain(|c| *c != choice);
+                }
+            }
+        }
+    }
+    placed.sort_by_key(|(choice, m)| (asked.iter().position(|c| c == choice), m.batch));
+    let ceiling = reference.ceiling();
+    let results = placed
+        .into_iter()
+        .map(|(_, m)| {
+            let (share_of_peak, share_of_ceiling) = shares(&m, info.flops_per_row, &peak, &ceiling);
+            Row { gflops: m.gflops(info.flops_per_row), measurement: m, share_of_peak, share_of_ceiling }
+        })
+        .collect();
+    Ok(Report {
+        model: info.path.display().to_string(),
+        flops_per_row: info.flops_per_row,
+        frames: info.spec().is_ok_and(|spec| matches!(spec.state, StateShape::Image { .. })),
+        peak,
+        ceiling,
+        results,
+        skipped,
+    })
+}
+
+/// A backend that cannot run the model at `batch`: left out of `all` with the reason, the error
+/// of a backend asked for by name.
+fn leave_out(info: &ModelInfo, all: bool, skipped: &mut Vec<Skipped>, choice: BackendChoice, batch: usize, e: Error) -> Result<()> {
+    // ONNX Runtime's messages span lines; the backend is named once, by the name it was asked by.
+    let why = match e {
+        Error::Backend { why, .. } => why,
+        other => other.to_string(),
+    };
+    let why = why.lines().map(str::trim).filter(|l| !l.is_empty()).collect::<Vec<_>>().join(" ");
+    if !all {
+        return Err(Error::Usage(format!("{choice} cannot run {} at batch {batch}: {why}", info.path.display())));
+    }
+    skipped.push(Skipped { backend: choice.to_string(), from_batch: batch, why });
+    Ok(())
+}
+
+impl fmt::Display for Report {
+    /// The command's table: the references, then a line per row, then what was left out.
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let peak = &self.peak;
+        if peak.gflops > 0.0 {
+            writeln!(f, "peak: {:.1} GFLOP/s ({})", peak.gflops, peak.how)?;
+        } else {
+            writeln!(f, "peak: unknown, the clock being unknown ({})", peak.how)?;
+        }
+        writeln!(f, "best MatMul: {:.1} GFLOP/s, {} ({})", self.ceiling.gflops, self.ceiling.best, self.ceiling.how)?;
+        if self.flops_per_row > 0 {
+            writeln!(f, "model: {} ({:.3} MFLOP per row)", self.model, self.flops_per_row as f64 * 1e-6)?;
+        } else {
+            // Convolutions' work depends on shapes inside the graph, which are not inferred here.
+            write!(f, "model: {} (FLOPs not counted: no MatMul, Gemm or convolution of a constant weight, or a convolution of undeclared shape", self.model)?;
+            writeln!(f, "{})", if self.frames { "; a row is one generated frame" } else { "" })?;
+        }
+        write!(f, "{:9} {:>6} {:>12} {:>12} {:>12} {:>9} {:>7} {:>7}", "backend", "batch", "median", "p99", "rows/s", "GFLOP/s", "%peak", "%MatMul")?;
+        let percent = |share: Option<f64>| share.map_or(format!("{:>7}", "-"), |s| format!("{:>6.1}%", 100.0 * s));
+        for row in &self.results {
+            let m = &row.measurement;
+            let gflops = if self.flops_per_row > 0 { format!("{:>9.2}", row.gflops) } else { format!("{:>9}", "-") };
+            write!(
+                f,
+                "\n{:9} {:>6} {:>9.1} µs {:>9.1} µs {:>12.0} {gflops} {} {}",
+                m.backend,
+                m.batch,
+                m.median_us,
+                m.p99_us,
+                m.rows_per_second,
+                percent(row.share_of_peak),
+                percent(row.share_of_ceiling),
+            )?;
+        }
+        for s in &self.skipped {
+            write!(f, "\nskipped {} from batch {}: {}", s.backend, s.from_batch, s.why)?;
+        }
+        Ok(())
+    }
+}
+
+/// The shapes of `info`'s inputs in a run of `batch` rows: the batch, then the fixed
+/// dimensions the graph declares after it. A graph that declares its batch fixed runs that
+/// many rows only, and an engine given more would time a graph the file does not describe.
+fn input_shapes(info: &ModelInfo, batch: usize) -> Result<Vec<Vec<usize>>> {
+    info.inputs
+        .iter()
+        .map(|input| {
+            let dims = input.shape.as_deref().unwrap_or_default();
+            let name = input.name.escape_debug();
+            if let Some(Dim::Fixed(n)) = dims.first().filter(|d| **d != Dim::Fixed(batch as i64)) {
+                return Err(Error::Usage(format!("input `{name}` declares a fixed batch of {n}: a run of {batch} rows does not fit it")));
+            }
+            std::iter::once(Ok(batch))
+                .chain(dims.iter().skip(1).map(|d| match d {
+                    Dim::Fixed(n) => usize::try_from(*n).map_err(|_| Error::Usage(format!("input `{name}` declares a dimension of {n}"))),
+                    Dim::Symbol(s) => Err(Error::Usage(format!("input `{name}` has a symbolic dimension `{s}` besides the batch"))),
+                }))
+                .collect()
+        })
+        .collect()
 }
 
 /// One backend at one batch size: its engine, inputs and the times of its runs so far.
@@ -570,21 +788,8 @@ impl Trial {
         };
         // Batch 1 is served the way a controller is: a plan built for exactly one row.
         let options = BackendOptions { fixed_batch: (batch == 1).then_some(1), rows: Some(batch), outputs: wanted.clone(), ..options.clone() };
+        let shapes = input_shapes(info, batch)?;
         let engine = backend::open(choice, info, &options)?.engine;
-        let shapes: Vec<Vec<usize>> = info
-            .inputs
-            .iter()
-            .map(|input| {
-                let dims = input.shape.as_deref().unwrap_or_default();
-                std::iter::once(Ok(batch))
-                    .chain(dims.iter().skip(1).map(|d| match d {
-                        Dim::Fixed(n) => usize::try_from(*n)
-                            .map_err(|_| Error::Usage(format!("input `{}` declares a dimension of {n}", input.name))),
-                        Dim::Symbol(s) => Err(Error::Usage(format!("input `{}` has a symbolic dimension `{s}` besides the batch", input.name))),
-                    }))
-                    .collect()
-            })
-            .collect::<Result<_>>()?;
         let data = shapes
             .iter()
             .map(|shape| (0..shape.iter().product::<usize>()).map(|i| ((i * 7919 % 2000) as f32 / 1000.0) - 1.0).collect())

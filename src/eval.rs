@@ -212,6 +212,8 @@ pub struct OfflineReport {
 
 /// Rollouts of an evaluation by default, and environments stepped together.
 pub const DEFAULT_EPISODES: u64 = 1000;
+/// The most rollouts one evaluation runs: their returns are kept, 8 bytes each.
+pub const MAX_EPISODES: u64 = 10_000_000;
 pub const DEFAULT_PARALLEL: usize = 256;
 
 /// `ctdg-infer eval`'s rollouts as the command line asks for them: the environment and the

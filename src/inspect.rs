@@ -1,8 +1,8 @@
 //! `ctdg-infer inspect`: what a model or a dataset declares, for people and for scripts.
 //!
 //! [`inspect`] tells the two apart by their first bytes (MCAP magic or not; a piped dataset is
-//! read once), then builds a
-//! [`Report`] that prints as text or serialises to JSON.
+//! read once), then builds a [`Report`] that prints as text or serialises to JSON. A model's
+//! report ends with its [`ContractCheck`]: whether the tool for its `ctdg.kind` takes it.
 //!
 //! ```no_run
 //! let report = ctdg_infer::inspect::inspect("models/acrobot/demo.mcap".as_ref())?;
@@ -16,8 +16,52 @@ use serde::Serialize;
 use crate::{
     dataset::{ChannelSummary, Dataset, FrameReach, Source},
     error::{Error, Result},
-    onnx::{ModelInfo, TensorInfo},
+    model::CounterfactualModel,
+    onnx::{ModelInfo, TensorInfo, NOT_ONNX},
+    policy::Policy,
 };
+
+/// Whether the tool for a model's `ctdg.kind` takes it, by the checks that tool makes before it
+/// builds an engine: [`CounterfactualModel::check`] for `augment`, [`Policy::check`] for `eval`
+/// and controllers. A counterfactual model's agreement with a dataset is `augment`'s to check.
+#[derive(Debug, Serialize)]
+pub struct ContractCheck {
+    /// `augment` or `eval`; none where `ctdg.kind` is neither `counterfactual` nor `policy`.
+    pub tool: Option<&'static str>,
+    pub accepted: bool,
+    /// Why it is refused.
+    pub why: Option<String>,
+}
+
+impl ContractCheck {
+    fn of(info: &ModelInfo) -> ContractCheck {
+        let (tool, checked) = match info.get("ctdg.kind") {
+            Some("counterfactual") => (Some("augment"), info.spec().and_then(|spec| CounterfactualModel::check(info, &spec)).map(drop)),
+            Some("policy") => (Some("eval"), Policy::check(info).map(drop)),
+            kind => {
+                let kind = kind.map_or("absent".to_string(), |k| format!("`{}`", k.escape_debug()));
+                (None, Err(info.error(format!("`ctdg.kind` is {kind}: augment takes `counterfactual`, eval `policy`"))))
+            }
+        };
+        let why = checked.err().map(|e| match e {
+            // The report names the file already.
+            Error::Model { why, .. } => why,
+            other => other.to_string(),
+        });
+        ContractCheck { tool, accepted: why.is_none(), why }
+    }
+}
+
+impl fmt::Display for ContractCheck {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match (self.tool, &self.why) {
+            (Some("augment"), None) => write!(f, "augment takes it (its agreement with a dataset is checked as it augments)"),
+            (Some(tool), None) => write!(f, "{tool} takes it"),
+            (Some(tool), Some(why)) => write!(f, "{tool} refuses it: {why}"),
+            (None, why) => write!(f, "neither augment nor eval takes it: {}", why.as_deref().unwrap_or_default()),
+        }
+    }
+}
 
 #[derive(Debug, Serialize)]
 #[serde(tag = "kind", rename_all = "lowercase")]
@@ -35,6 +79,7 @@ pub enum Report {
         /// The first node whose outputs are not a function of the inputs alone
         /// ([`ModelInfo::random_node`]).
         random_node: Option<String>,
+        contract_check: ContractCheck,
     },
     Dataset {
         path: String,
@@ -77,11 +122,12 @@ pub fn inspect(path: &Path) -> Result<Report> {
     // not that it is neither.
     let regular = std::fs::metadata(path).is_ok_and(|m| m.is_file());
     let info = ModelInfo::read(path).map_err(|e| match e {
-        Error::Model { path, why } if regular => {
+        Error::Model { path, why } if regular && why.starts_with(NOT_ONNX) => {
             Error::Model { path, why: format!("neither an MCAP dataset nor an ONNX model: {why}") }
         }
         other => other,
     })?;
+    let contract_check = ContractCheck::of(&info);
     let (contract, other_metadata) = info.metadata.into_iter().partition(|(k, _)| k.starts_with("ctdg."));
     Ok(Report::Model {
         path: path.display().to_string(),
@@ -92,6 +138,7 @@ pub fn inspect(path: &Path) -> Result<Report> {
         inputs: info.inputs,
         outputs: info.outputs,
         random_node: info.random_node,
+        contract_check,
     })
 }
 
@@ -105,10 +152,10 @@ impl fmt::Display for Report {
             ts.iter().try_for_each(|t| writeln!(f, "  {:14} {:7} {}", t.name, t.dtype, t.shape_text()))
         };
         match self {
-            Report::Model { path, opset, producer, contract, other_metadata, inputs, outputs, random_node } => {
+            Report::Model { path, opset, producer, contract, other_metadata, inputs, outputs, random_node, contract_check } => {
                 writeln!(f, "model {path}")?;
                 writeln!(f, "opset {}, producer {producer}", opset.map_or("?".into(), |o| o.to_string()))?;
-                writeln!(f, "contract metadata:")?;
+                writeln!(f, "contract metadata:{}", if contract.is_empty() { " (none)" } else { "" })?;
                 map(f, contract)?;
                 if !other_metadata.is_empty() {
                     writeln!(f, "other metadata:")?;
@@ -118,10 +165,10 @@ impl fmt::Display for Report {
                 tensors(f, inputs)?;
                 writeln!(f, "outputs:")?;
                 tensors(f, outputs)?;
-                match random_node {
-                    Some(why) => writeln!(f, "not a function of its inputs alone: {why}; augment gives each counterfactual a row of its own"),
-                    None => Ok(()),
+                if let Some(why) = random_node {
+                    writeln!(f, "not a function of its inputs alone: {why}; augment gives each counterfactual a row of its own")?;
                 }
+                write!(f, "contract: {contract_check}")
             }
             Report::Dataset { path, profile, dataset, transitions, frame_reach, channels, start_ns, end_ns, metadata, attachments } => {
                 writeln!(f, "dataset {path} (profile `{profile}`)")?;

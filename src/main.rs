@@ -73,25 +73,7 @@ struct EngineFlags {
 
 impl EngineFlags {
     fn options(self) -> BackendOptions {
-        BackendOptions { ort_lib: self.ort_lib, threads: self.threads, ..BackendOptions::default() }
-    }
-}
-
-/// `bench --backend`: every backend that opens here, or the ones named.
-#[derive(Clone)]
-enum Backends {
-    All,
-    Named(Vec<BackendChoice>),
-}
-
-impl FromStr for Backends {
-    type Err = String;
-
-    fn from_str(s: &str) -> Result<Backends, String> {
-        if s == "all" {
-            return Ok(Backends::All);
-        }
-        s.split(',').map(str::parse).collect::<Result<_, _>>().map(Backends::Named)
+        BackendOptions { ort_lib: self.ort_lib, ort_lib_origin: Some("--ort-lib"), threads: self.threads, ..BackendOptions::default() }
     }
 }
 
@@ -127,9 +109,10 @@ enum Command {
         /// Batch sizes, comma-separated.
         #[arg(long, value_delimiter = ',', default_value = "1,8,64,512,4096", value_parser = within(1, MAX_BATCH))]
         batch: Vec<usize>,
-        /// `all` (every backend that opens here) or a comma-separated list.
+        /// `all` (every backend that runs the model here; the others are listed as skipped) or a
+        /// comma-separated list (auto, ort, ort-cuda, ort-cpu, tract, dense), each of which must run it.
         #[arg(long, default_value = "all")]
-        backend: Backends,
+        backend: bench::Backends,
         /// Seconds of timed runs per backend and batch size, after a warm-up, in turns taken by the backends in rotation.
         #[arg(long, default_value_t = 5.0, value_parser = within(0.001, 3600.0))]
         seconds: f64,
@@ -152,7 +135,7 @@ enum Command {
         /// Native environment: acrobot or diabetes [default: the policy's `ctdg.env`].
         #[arg(long, conflicts_with = "data")]
         env: Option<String>,
-        #[arg(long, default_value_t = eval::DEFAULT_EPISODES, value_parser = within(1u64, 10_000_000), conflicts_with = "data")]
+        #[arg(long, default_value_t = eval::DEFAULT_EPISODES, value_parser = within(1u64, eval::MAX_EPISODES), conflicts_with = "data")]
         episodes: u64,
         /// Environments stepped together, the policy batched across them.
         #[arg(long, default_value_t = eval::DEFAULT_PARALLEL, value_parser = within(1, MAX_BATCH), conflicts_with = "data")]
@@ -244,93 +227,22 @@ fn run(cli: Cli) -> Result<()> {
             )?;
         }
         Command::Bench { model, batch, backend, seconds, json, export_json, engine } => {
-            let options = engine.options();
             let info = ModelInfo::read(&model)?;
             if let Some(path) = &export_json {
                 dataset::check_destination(path, &[&model])?;
             }
-            let all = matches!(backend, Backends::All);
-            let choices = match backend {
-                Backends::All => vec![BackendChoice::Tract, BackendChoice::Dense, BackendChoice::OrtCpu, BackendChoice::OrtCuda],
-                Backends::Named(choices) => choices,
-            };
-            let engines = [BackendChoice::Dense, BackendChoice::OrtCpu, BackendChoice::Tract];
-            let cpu: Vec<BackendChoice> = choices.iter().copied().filter(|c| engines.contains(c)).collect();
-            let peak = bench::peak(bench::cores_for(options.threads()));
-            // With no CPU engine named (`auto`, `ort-cuda`), the product runs on every one that
-            // opens, so that a share of it is of the best this CPU's engines do.
-            let mut reference = bench::Reference::measure(if cpu.is_empty() { &engines } else { &cpu }, &options)?;
-            let mut skipped = Vec::new();
-            // Backends side by side at each batch size, in turns (bench::compare); the table
-            // lists them in the order asked for.
-            let mut open = choices.clone();
-            let mut placed = Vec::new();
-            for &b in &batch {
-                let measured = bench::compare(&info, &open, &options, b, seconds, Some(&mut reference))?;
-                for (choice, result) in open.clone().into_iter().zip(measured) {
-                    match result {
-                        Ok(m) => placed.push((choice, m)),
-                        // With `all`, a backend that cannot open here is reported, not fatal.
-                        Err(e) if all => {
-                            skipped.push(format!("{choice}: {e}"));
-                            open.retain(|c| *c != choice);
-                        }
-                        Err(e) => return Err(e.into()),
-                    }
-                }
-            }
-            placed.sort_by_key(|(choice, m)| (choices.iter().position(|c| c == choice), m.batch));
-            let rows: Vec<bench::Measurement> = placed.into_iter().map(|(_, m)| m).collect();
-            let ceiling = reference.ceiling();
-            let shares: Vec<(Option<f64>, Option<f64>)> =
-                rows.iter().map(|m| bench::shares(m, info.flops_per_row, &peak, &ceiling)).collect();
+            let report = bench::run(&info, &backend, &engine.options(), &batch, seconds)?;
             if json || export_json.is_some() {
-                let report = serde_json::json!({
-                    "model": model, "flops_per_row": info.flops_per_row, "peak": peak, "ceiling": ceiling,
-                    "results": rows.iter().zip(&shares).map(|(m, (of_peak, of_ceiling))| serde_json::json!({
-                        "measurement": m, "gflops": m.gflops(info.flops_per_row),
-                        "share_of_peak": of_peak, "share_of_ceiling": of_ceiling,
-                    })).collect::<Vec<_>>(),
-                    "skipped": skipped,
-                });
-                let report = serde_json::to_string_pretty(&report)?;
+                let text = serde_json::to_string_pretty(&report)?;
                 if let Some(path) = &export_json {
-                    dataset::write_whole(path, &[&model], format!("{report}\n").as_bytes())?;
+                    dataset::write_whole(path, &[&model], format!("{text}\n").as_bytes())?;
                 }
                 if json {
-                    writeln!(out, "{report}")?;
+                    writeln!(out, "{text}")?;
                 }
             }
             if !json {
-                if peak.gflops > 0.0 {
-                    writeln!(out, "peak: {:.1} GFLOP/s ({})", peak.gflops, peak.how)?;
-                } else {
-                    writeln!(out, "peak: unknown, the clock being unknown ({})", peak.how)?;
-                }
-                writeln!(out, "best MatMul: {:.1} GFLOP/s, {} ({})", ceiling.gflops, ceiling.best, ceiling.how)?;
-                if info.flops_per_row > 0 {
-                    writeln!(out, "model: {} ({:.3} MFLOP per row)", model.display(), info.flops_per_row as f64 * 1e-6)?;
-                } else {
-                    // Convolutions' work depends on shapes inside the graph, which are not inferred here.
-                    writeln!(out, "model: {} (FLOPs not counted: no MatMul, Gemm or convolution of a constant weight, or a convolution of undeclared shape; a row of an image model is one generated frame)", model.display())?;
-                }
-                writeln!(
-                    out,
-                    "{:9} {:>6} {:>12} {:>12} {:>12} {:>9} {:>7} {:>7}",
-                    "backend", "batch", "median", "p99", "rows/s", "GFLOP/s", "%peak", "%MatMul"
-                )?;
-                let percent = |share: Option<f64>| share.map_or(format!("{:>7}", "-"), |s| format!("{:>6.1}%", 100.0 * s));
-                for (m, &(of_peak, of_ceiling)) in rows.iter().zip(&shares) {
-                    let gflops = if info.flops_per_row > 0 { format!("{:>9.2}", m.gflops(info.flops_per_row)) } else { format!("{:>9}", "-") };
-                    writeln!(
-                        out,
-                        "{:9} {:>6} {:>9.1} µs {:>9.1} µs {:>12.0} {gflops} {} {}",
-                        m.backend, m.batch, m.median_us, m.p99_us, m.rows_per_second, percent(of_peak), percent(of_ceiling),
-                    )?;
-                }
-                for s in skipped {
-                    writeln!(out, "skipped {s}")?;
-                }
+                writeln!(out, "{report}")?;
             }
         }
         Command::Eval { policy, data, env, episodes, parallel, seed, noise, json, backend, engine } => {

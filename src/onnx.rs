@@ -166,6 +166,10 @@ pub(crate) mod pb {
     }
 }
 
+/// How [`ModelInfo::read`]'s refusal of bytes that are no ONNX model at all begins (`inspect`
+/// tells such a file from a model it can read but not accept by it).
+pub(crate) const NOT_ONNX: &str = "not an ONNX model";
+
 /// One dimension of a declared tensor shape.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize)]
 #[serde(untagged)]
@@ -340,11 +344,11 @@ impl ModelInfo {
         }
         let bytes = std::fs::read(path).map_err(Error::io(path))?;
         let model = pb::ModelProto::decode(bytes.as_slice())
-            .map_err(|e| bad(format!("not an ONNX model (protobuf decoding failed: {e})")))?;
+            .map_err(|e| bad(format!("{NOT_ONNX} (protobuf decoding failed: {e})")))?;
         let graph = model
             .graph
             .filter(|g| !g.output.is_empty())
-            .ok_or_else(|| bad("not an ONNX model (no graph with outputs)".into()))?;
+            .ok_or_else(|| bad(format!("{NOT_ONNX} (no graph with outputs)")))?;
         check_constants(&graph).map_err(|why| bad(format!("damaged ONNX model: {why}")))?;
         let tensors = |values: Vec<pb::ValueInfoProto>| -> Vec<TensorInfo> {
             values

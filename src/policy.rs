@@ -93,9 +93,11 @@ impl Policy {
         Policy::build(path, choice, options, false)
     }
 
-    fn build(path: &Path, choice: BackendChoice, options: &BackendOptions, dense: bool) -> Result<Policy> {
-        let info = ModelInfo::read(path)?;
-        let bad = |why: String| Error::Model { path: path.to_path_buf(), why };
+    /// The checks of [`Policy::load`] before an engine is built, which trusts the declared
+    /// shapes: the contract's policy interface (§2.2). Returns the spec, the algorithm and the
+    /// output it reads.
+    pub fn check(info: &ModelInfo) -> Result<(Spec, Algo, &'static str)> {
+        let bad = |why: String| info.error(why);
         if info.get("ctdg.kind") != Some("policy") {
             return Err(bad(format!(
                 "`ctdg.kind` is {}, not `policy`",
@@ -124,21 +126,28 @@ impl Policy {
         if let Some(other) = info.inputs.iter().find(|t| t.name != "state") {
             return Err(bad(format!("input `{}` besides `state`: a policy is given its state only (contract §2.2)", other.name.escape_debug())));
         }
-        // Before an engine trusts the declared shapes.
         info.check_tensor("input", "state", &[spec.stack_len, dim])?;
         info.check_tensor("output", output, &[spec.action_width()])?;
+        Ok((spec, algo, output))
+    }
+
+    fn build(path: &Path, choice: BackendChoice, options: &BackendOptions, dense: bool) -> Result<Policy> {
+        let info = ModelInfo::read(path)?;
+        let (spec, algo, output) = Policy::check(&info)?;
+        let dim = spec.state.numeric_dim().expect("checked: numeric states");
         // Both engines compute the one output the policy reads (D3QN's argmax is taken here).
         let outputs = vec![output.to_string()];
         let one = BackendOptions { fixed_batch: Some(1), outputs: outputs.clone(), ..options.clone() };
         let (single, reason) = match dense.then(|| backend::open(BackendChoice::Dense, &info, &one)) {
             Some(Ok(selection)) => (selection.engine, selection.reason),
             refused => {
-                let engine = backend::open(choice, &info, &one)?.engine;
+                let selection = backend::open(choice, &info, &one)?;
                 let why = match refused {
-                    Some(Err(refusal)) => format!("{}: {refusal}", engine.name()),
-                    _ => format!("{}: asked for", engine.name()),
+                    Some(Err(refusal)) => format!("{}: {refusal}", selection.engine.name()),
+                    // The selection's own reason: `auto`'s rule, or why `ort` went without CUDA.
+                    _ => selection.reason,
                 };
-                (engine, why)
+                (selection.engine, why)
             }
         };
         let shape = [1, spec.stack_len, dim];
@@ -375,6 +384,20 @@ mod tests {
         std::fs::write(&path, model.encode_to_vec()).unwrap();
         let err = Policy::load(&path).err().unwrap().to_string();
         assert!(err.contains("input `goal` besides `state`"), "{err}");
+    }
+
+    /// A policy loaded on a backend keeps the selection's reason: `auto`'s rule, not a bare
+    /// "asked for", and where the dense engines refused a controller's graph, why.
+    #[test]
+    fn a_policy_says_why_its_engine_was_chosen() {
+        let path = std::path::Path::new("models/acrobot/cql.onnx");
+        let options = BackendOptions { threads: Some(1), ..Default::default() };
+        let policy = Policy::load_with(path, BackendChoice::Auto, &options).unwrap();
+        let (engine, reason) = policy.engine();
+        let chosen = backend::open(BackendChoice::Auto, &policy.info, &BackendOptions { fixed_batch: Some(1), outputs: vec!["q_values".into()], ..options })
+            .unwrap();
+        assert_eq!((engine, reason), (chosen.engine.name(), chosen.reason.as_str()));
+        assert!(!reason.contains("asked for"), "{reason}");
     }
 
     #[test]

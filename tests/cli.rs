@@ -1076,6 +1076,48 @@ fn inspect_reports_models_and_datasets() {
     let junk = dir.path().join("junk.bin");
     fs::write(&junk, [0xffu8; 64]).unwrap();
     refused(&["inspect", junk.to_str().unwrap()], "neither an MCAP dataset nor an ONNX model", dir.path());
+    // A model it can read but not accept is called a damaged model, not neither kind of file.
+    let damaged = text(&ctdg(&["inspect", "tests/data/nan-model.onnx"]).stderr);
+    assert!(damaged.contains("damaged ONNX model") && !damaged.contains("neither"), "{damaged}");
+}
+
+/// A model's report ends by saying whether the tool of its `ctdg.kind` takes it, in the words
+/// that tool refuses it with.
+#[test]
+fn inspect_says_whether_augment_or_eval_takes_a_model() {
+    let dir = tempfile::tempdir().unwrap();
+    let last_line = |model: &str| {
+        let out = ctdg(&["inspect", model]);
+        assert!(out.status.success(), "{}", text(&out.stderr));
+        let stdout = text(&out.stdout);
+        assert!(!stdout.ends_with("\n\n"), "a blank line ends the report:\n{stdout}");
+        stdout.trim_end().lines().last().unwrap().to_string()
+    };
+    let check = |model: &str| -> serde_json::Value {
+        let out = ctdg(&["inspect", model, "--json"]);
+        serde_json::from_slice::<serde_json::Value>(&out.stdout).unwrap()["contract_check"].clone()
+    };
+    assert!(last_line(MODEL).starts_with("contract: augment takes it"));
+    assert_eq!(check(MODEL), serde_json::json!({"tool": "augment", "accepted": true, "why": null}));
+    assert_eq!(last_line(D3QN), "contract: eval takes it");
+    let o = dir.path().join("out.mcap");
+    let no_id = model_with(dir.path(), "ctdg.model_id", "");
+    let as_policy = model_with(dir.path(), "ctdg.kind", "policy");
+    for (model, tool, command) in [
+        (&no_id, "augment", vec!["augment", no_id.to_str().unwrap(), DEMO, "-o", o.to_str().unwrap()]),
+        (&as_policy, "eval", vec!["eval", as_policy.to_str().unwrap(), "--episodes", "1"]),
+    ] {
+        let m = model.to_str().unwrap();
+        let reported = check(m);
+        assert_eq!((reported["tool"].as_str(), reported["accepted"].as_bool()), (Some(tool), Some(false)), "{reported}");
+        let why = reported["why"].as_str().unwrap();
+        assert_eq!(last_line(m), format!("contract: {tool} refuses it: {why}"));
+        let out = ctdg(&command);
+        assert!(!out.status.success() && text(&out.stderr).contains(&format!("{m}: {why}")), "{}", text(&out.stderr));
+    }
+    let neither = model_with(dir.path(), "ctdg.kind", "banana");
+    let line = last_line(neither.to_str().unwrap());
+    assert_eq!(line, "contract: neither augment nor eval takes it: `ctdg.kind` is `banana`: augment takes `counterfactual`, eval `policy`");
 }
 
 #[test]
@@ -1218,6 +1260,56 @@ fn bench_reports_throughput_against_the_peak_and_the_measured_ceiling() {
         refused(&args, why, dir.path());
     }
     assert_eq!(std::fs::read(&model).unwrap(), std::fs::read(repo(MODEL)).unwrap());
+}
+
+/// `bench --backend A,B` measures each backend named or ends at once, before any timing
+/// (`--seconds 30` would take a minute), naming the one that cannot; `all` leaves such a
+/// backend out, and refuses a model that none runs; a graph's declared batch is the only one it
+/// is timed at; the report names a model by any path.
+#[test]
+fn bench_runs_what_it_is_asked_for_or_says_why_not() {
+    let dir = tempfile::tempdir().unwrap();
+    // The dense engines refuse the image S-CTDG on every CPU (its `Expand`).
+    let args = ["bench", IMAGE_MODEL, "--backend", "tract,dense", "--batch", "1", "--seconds", "30"];
+    refused(&args, &format!("dense cannot run {IMAGE_MODEL} at batch 1: "), dir.path());
+    // The D3QN with an operator no engine has, in place of its `Relu`s.
+    let bytes = fs::read(repo(D3QN)).unwrap();
+    let relus: Vec<usize> = bytes.windows(4).enumerate().filter(|(_, w)| w == b"Relu").map(|(at, _)| at).collect();
+    assert!(!relus.is_empty(), "the D3QN has Relu nodes");
+    let mut unknown = bytes.clone();
+    relus.into_iter().for_each(|at| unknown[at + 3] = b'x');
+    let relx = dir.path().join("relx.onnx");
+    fs::write(&relx, unknown).unwrap();
+    let exported = dir.path().join("bench.json");
+    let args = ["bench", relx.to_str().unwrap(), "--batch", "8", "--seconds", "30", "--export-json", exported.to_str().unwrap()];
+    refused(&args, &format!("no backend could run {} (tract: ", relx.display()), dir.path());
+    refused(&args, "; dense: not a dense graph: ", dir.path());
+    // A graph that declares its batch fixed at 1 (the first `batch` dim, the input's, made
+    // dim_value 1 and a 3-byte denotation: the same length, so no enclosing length changes).
+    let dim = [&[0x0a, 0x07, 0x12, 0x05][..], b"batch"].concat();
+    let at = bytes.windows(dim.len()).position(|w| w == dim).expect("a symbolic batch dim");
+    let mut fixed = bytes.clone();
+    fixed.splice(at..at + dim.len(), [&[0x0a, 0x07, 0x08, 0x01, 0x1a, 0x03][..], b"row"].concat());
+    let fixed_path = dir.path().join("fixed.onnx");
+    fs::write(&fixed_path, fixed).unwrap();
+    let f = fixed_path.to_str().unwrap();
+    refused(&["bench", f, "--backend", "tract", "--batch", "1,8", "--seconds", "30"], "input `state` declares a fixed batch of 1: a run of 8 rows", dir.path());
+    let out = ctdg(&["bench", f, "--backend", "tract", "--batch", "1", "--seconds", "0.01", "--json"]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    // A path that is not UTF-8 is reported as the file system's bytes shown lossily.
+    use std::os::unix::ffi::OsStrExt as _;
+    let odd = dir.path().join(std::ffi::OsStr::from_bytes(b"\xff.onnx"));
+    fs::copy(repo(D3QN), &odd).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_ctdg-infer"))
+        .arg("bench")
+        .arg(&odd)
+        .args(["--backend", "dense", "--batch", "8", "--seconds", "0.01", "--json"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert!(report["model"].as_str().unwrap().ends_with("/\u{fffd}.onnx"), "{}", report["model"]);
+    assert!(report["skipped"].as_array().unwrap().is_empty());
 }
 
 #[test]

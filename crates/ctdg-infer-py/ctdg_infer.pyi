@@ -5,7 +5,8 @@ abduction and prediction on batches), `augment` (a dataset multiplied with count
 transitions, as `ctdg-infer augment`), `Policy` (actions for states) and `eval` (rollouts in the
 native environments, as `ctdg-infer eval`). See docs/PYTHON.md.
 
-Errors: `OSError` (its errno's subclass) for files, `ValueError` for arguments that cannot work,
+Errors: `OSError` (its errno's subclass, with `errno`, `strerror` and `filename`) for files,
+`ValueError` for arguments that cannot work (ints outside the command line's bounds among them),
 `ctdg_infer.Error` for everything else the library refuses; arrays of the wrong type or dtype
 raise `TypeError`, of the wrong shape or layout `ValueError`, naming the expected and given values.
 """
@@ -46,7 +47,8 @@ class Counterfactual:
     Opens the ONNX file, checks its declared interface against its contract metadata and builds
     the engine: `backend` as the command line's `--backend` (auto, ort, ort-cuda, ort-cpu, dense,
     tract), `threads` its `--threads` (default one per core), `ort_lib` its `--ort-lib` (default:
-    the onnxruntime wheel of this interpreter).
+    `ORT_DYLIB_PATH`, else the onnxruntime wheel of this interpreter, then where the command line
+    looks).
     """
 
     def __init__(self, path: _Path, backend: str = "auto", threads: int | None = None,
@@ -60,22 +62,25 @@ class Counterfactual:
         in place (not copied): `state` [B, N_S, D] (images [B, N_S * C, H, W], pixels in [0, 1]),
         `next_state` [B, D] (images [B, C, H, W]), `action` and `cf_action` [B, A] (discrete
         actions one-hot). The GIL is released while the engine runs; do not write to the inputs
-        from another thread meanwhile. Returns a `Prediction` whose arrays are new, each filled
-        once from the engine's output. A non-finite input value is refused (ValueError), and so
-        is a non-finite output (ctdg_infer.Error), naming the row.
+        from another thread meanwhile. Returns a `Prediction` whose arrays are new (MemoryError
+        where numpy cannot allocate them), filled from the engine's output a batch of augment's
+        size at a time, so that any B runs in one batch's memory. A non-finite input value is
+        refused (ValueError), and so is a non-finite output (ctdg_infer.Error), naming the row.
         """
     @property
     def metadata(self) -> dict[str, str]:
         """The model's `metadata_props`, all of them (the contract's `ctdg.*` keys among them)."""
     @property
     def input_shapes(self) -> dict[str, list[int]]:
-        """The shapes `generate` takes after the batch: `state`, `next_state`, `action`, `cf_action`."""
+        """The shapes `generate` takes after the batch: `state`, `next_state`, `action` and
+        `cf_action`, as lists."""
     @property
     def backend(self) -> str:
         """The engine running the graph: `ort-cuda`, `ort-cpu`, `dense` or `tract`."""
     @property
     def backend_reason(self) -> str:
-        """Which engine runs the graph and why, naming every engine `auto` passed over."""
+        """Which engine runs the graph and why, naming every engine `auto` passed over (the line
+        the command line prints as `backend: ...`)."""
 
 def augment(model: _Path | Counterfactual, src: _Path, dst: _Path, factor: int = 4, seed: int = 0, *, batch: int = 4096,
             frame_cache: int | None = None, backend: str = "auto", threads: int | None = None,
@@ -103,7 +108,7 @@ class Policy:
 
     Without `backend`, as in a controller: a single state runs on the dense engine when the graph
     is a chain of dense layers (no allocation per call), on tract otherwise, and batches on
-    tract, one thread. With `backend` (as `ctdg-infer eval --backend`), both run on that engine,
+    tract (on the dense engine in a build without tract), one thread. With `backend` (as `ctdg-infer eval --backend`), both run on that engine,
     with `threads` (default one) and `ort_lib` as the command line's flags.
     """
 
@@ -112,12 +117,14 @@ class Policy:
     def act(self, state: _Floats) -> int | _Floats:
         """The action for one state, a C-contiguous float32 array [N_S, D] (the last N_S frames,
         oldest first; an episode starts with its first frame repeated): an int for discrete
-        actions (the argmax of the Q-values), a float32 array [A] within the box otherwise."""
+        actions (the argmax of the Q-values), otherwise a float32 array [A] as the graph computes
+        it, not clipped (within the box for the policies python_train exports, whose tanh is
+        scaled to it). Another thread's call on this policy is waited for without the GIL."""
     def act_batch(self, states: _Floats) -> npt.NDArray[np.int64] | _Floats:
         """Actions for B states, a C-contiguous float32 array [B, N_S, D]: int64 [B] for
-        discrete actions, float32 [B, A] for a box. The GIL is released while the engine runs
-        (its first batch also builds the batched engine); do not write to `states` from another
-        thread meanwhile."""
+        discrete actions, float32 [B, A] for a box (as `act`'s), the states run 65 536 at a time.
+        The GIL is released while the engine runs (its first batch also builds the batched
+        engine); do not write to `states` from another thread meanwhile."""
     @property
     def metadata(self) -> dict[str, str]:
         """The model's `metadata_props`, all of them (the contract's `ctdg.*` keys among them)."""
@@ -135,9 +142,9 @@ def eval(policy: _Path, data: _Path | None = None, *, env: str | None = None, ep
          parallel: int | None = None, seed: int | None = None, noise: str | None = None, backend: str | None = None,
          threads: int | None = None, ort_lib: _Path | None = None) -> dict[str, Any]:
     """Evaluates the policy at `policy`, as `ctdg-infer eval` with the same options. Online (no
-    `data`): `episodes` rollouts (default 1000) in the native environment `env` (acrobot or
-    diabetes; default the policy's `ctdg.env`), `parallel` at once (default 256) with the policy
-    batched across them, under observation `noise` (`none` or `observation:normal:MEAN:STD`;
+    `data`): `episodes` rollouts (default 1000, at most 10 000 000) in the native environment
+    `env` (acrobot or diabetes; default the policy's `ctdg.env`), `parallel` at once (default
+    256) with the policy batched across them, under observation `noise` (`none` or `observation:normal:MEAN:STD`;
     default the policy's `ctdg.noise`); episode k depends only on `seed` (default 0) and k.
     Offline (`data`, an MCAP dataset): agreement with the logged actions, mean Q, action
     statistics; the rollouts' options are refused beside it (ValueError), as the command line

@@ -9,11 +9,14 @@ its rollouts against Gymnasium's; the exceptions on bad arrays and files; the GI
 """
 
 import ast
+import errno
+import inspect
 import json
 import os
 import pathlib
 import re
 import subprocess
+import sys
 import threading
 import time
 import types
@@ -184,8 +187,12 @@ def test_generate_refuses_wrong_dtypes_shapes_and_layouts_naming_both():
 
 
 def test_errors_are_python_exceptions_with_the_library_message(tmp_path):
-    with pytest.raises(FileNotFoundError, match="absent.onnx: No such file"):
+    # As Python's own: OSError(errno, strerror, filename), the errno's text once.
+    with pytest.raises(FileNotFoundError) as raised:
         ctdg_infer.Counterfactual(tmp_path / "absent.onnx")
+    e = raised.value
+    assert (e.errno, e.strerror, e.filename) == (errno.ENOENT, os.strerror(errno.ENOENT), str(tmp_path / "absent.onnx"))
+    assert str(e) == f"[Errno {errno.ENOENT}] {os.strerror(errno.ENOENT)}: '{tmp_path / 'absent.onnx'}'"
     (tmp_path / "garbage.onnx").write_bytes(b"\x08\x07 this is not protobuf" * 10)
     with pytest.raises(ctdg_infer.Error, match="not an ONNX model"):
         ctdg_infer.Counterfactual(tmp_path / "garbage.onnx")
@@ -201,13 +208,33 @@ def test_errors_are_python_exceptions_with_the_library_message(tmp_path):
     out = tmp_path / "out.mcap"
     with pytest.raises(ctdg_infer.Error, match="model and dataset disagree: .*state_dim"):
         ctdg_infer.augment(MODELS / "halfcheetah/s-ctdg.onnx", DEMO, out)
-    with pytest.raises(ValueError, match="factor 0 is below 1"):
-        ctdg_infer.augment(ACROBOT, DEMO, out, factor=0)
-    # The command line's bounds hold for Python's arguments too, before anything is allocated.
-    with pytest.raises(ValueError, match=r"frame cache 1099511627776: a stack is assembled from 1 to 1048576"):
-        ctdg_infer.augment(ACROBOT, DEMO, out, frame_cache=2**40)
-    with pytest.raises(ValueError, match="1000000 threads: an engine runs on 1 to 1024"):
-        ctdg_infer.Counterfactual(ACROBOT, threads=10**6)
+    # The command line's bounds hold for Python's ints too, in its words, before anything is
+    # opened: negative ones and ones past 64 bits alike (not OverflowError). The files and the
+    # environment named would be refused next.
+    absent, cql = tmp_path / "absent.onnx", MODELS / "acrobot/cql.onnx"
+    nowhere = tmp_path / "absent.mcap"
+    int_cases = [
+        (lambda v: ctdg_infer.augment(ACROBOT, nowhere, out, factor=v), "factor", "1..=4294967295", [0, -1, 2**32]),
+        (lambda v: ctdg_infer.augment(ACROBOT, nowhere, out, seed=v), "seed", "0..=18446744073709551615", [-1, 2**64]),
+        (lambda v: ctdg_infer.augment(ACROBOT, nowhere, out, batch=v), "batch", "1..=65536", [0, -1, 65_537]),
+        (lambda v: ctdg_infer.augment(ACROBOT, nowhere, out, frame_cache=v), "frame_cache", "1..=1048576", [0, 2**40]),
+        (lambda v: ctdg_infer.augment(ACROBOT, nowhere, out, threads=v), "threads", "1..=1024", [0, -1]),
+        (lambda v: ctdg_infer.Counterfactual(absent, threads=v), "threads", "1..=1024", [0, -1, 10**6, 2**100]),
+        (lambda v: ctdg_infer.Policy(absent, backend="tract", threads=v), "threads", "1..=1024", [-1]),
+        (lambda v: ctdg_infer.eval(cql, env="pendulum", episodes=v), "episodes", "1..=10000000", [0, -1, 10_000_001]),
+        (lambda v: ctdg_infer.eval(cql, env="pendulum", parallel=v), "parallel", "1..=65536", [0, 65_537]),
+        (lambda v: ctdg_infer.eval(cql, env="pendulum", seed=v), "seed", "0..=18446744073709551615", [-1]),
+        (lambda v: ctdg_infer.eval(cql, env="pendulum", threads=v), "threads", "1..=1024", [-1]),
+    ]
+    for call, name, bounds, values in int_cases:
+        for value in values:
+            # pytest matches the notes too, where pyo3 adds "while processing 'NAME'".
+            with pytest.raises(ValueError, match=f"^{name}={value} is outside {re.escape(bounds)}(\n|$)"):
+                call(value)
+    with pytest.raises(TypeError, match="cannot be interpreted as an integer"):
+        ctdg_infer.augment(ACROBOT, nowhere, out, factor=2.0)
+    with pytest.raises(TypeError, match="^model: expected a path or a ctdg_infer.Counterfactual, got int$"):
+        ctdg_infer.augment(3, DEMO, out)
     with pytest.raises(FileNotFoundError, match="absent.mcap"):
         ctdg_infer.augment(ACROBOT, tmp_path / "absent.mcap", out)
     truncated = tmp_path / "truncated.mcap"
@@ -451,9 +478,92 @@ def test_calls_past_a_batch_run_in_batches_in_order():
     actions = policy.act_batch(states)
     assert actions.shape == (rows,)
     np.testing.assert_array_equal(actions[-3:], policy.act_batch(states[-3:]))
+    # Indices in the call, not in its batch of 65 536: of an input, and of an output.
+    huge = states.copy()
+    huge[rows - 2] = 3e38  # finite, past float32 once scaled
+    with pytest.raises(ctdg_infer.Error, match=f"the policy's output `q_values` for state {rows - 2} of the call is"):
+        policy.act_batch(huge)
     states[rows - 2, 0, 0] = np.nan
-    with pytest.raises(ctdg_infer.Error, match="in states from 65536 on: state 1 of the call holds the non-finite"):
+    with pytest.raises(ctdg_infer.Error, match=f"^state {rows - 2} of the call holds the non-finite value NaN$"):
         policy.act_batch(states)
+
+
+def test_act_waits_for_another_threads_batch_without_the_gil():
+    """`act` called while another thread's `act_batch` runs the policy (without the GIL) waits
+    for it without the GIL, so that Python's other threads run meanwhile. With the GIL's forced
+    switches turned off (a switch interval of 1000 s), a thread gives the GIL away only where it
+    blocks: the main thread finds `inside` set only if an `act` let the GIL go inside (one holding
+    the GIL while it waits leaves no such turn, whatever the machine's speed). No clock is read;
+    the sleeps only yield the GIL."""
+    policy = ctdg_infer.Policy(MODELS / "acrobot/cql.onnx", backend="dense")
+    states = np.random.default_rng(5).normal(size=(16_384, *policy.state_shape)).astype(np.float32)
+    expected = policy.act(states[0])
+    done, inside, seen, actions = threading.Event(), [False], [], []
+
+    def batches():
+        while not done.is_set():
+            policy.act_batch(states)
+
+    def acts():
+        try:
+            for _ in range(100):
+                inside[0] = True
+                actions.append(policy.act(states[0]))
+                inside[0] = False
+                if seen:
+                    break
+                time.sleep(0.001)
+        finally:
+            done.set()
+
+    interval = sys.getswitchinterval()
+    sys.setswitchinterval(1000)
+    try:
+        workers = [threading.Thread(target=batches), threading.Thread(target=acts)]
+        for worker in workers:
+            worker.start()
+        while not done.is_set():
+            if inside[0]:
+                seen.append(True)
+            done.wait(0.001)
+        for worker in workers:
+            worker.join()
+    finally:
+        sys.setswitchinterval(interval)
+    assert seen, "no Python ran while an act waited for the policy"
+    assert actions and set(actions) == {expected}
+
+
+def test_the_wheel_of_this_interpreter_is_tried_first_and_the_search_after_it(tmp_path):
+    """Without ORT_DYLIB_PATH, ONNX Runtime comes from the onnxruntime wheel this interpreter
+    would import, tried first: should its library not load, the command line's search follows
+    ($VIRTUAL_ENV's wheel, here the real one), and an error cites each library by where it came
+    from. Each in a fresh process, as a process loads one library. `ort_lib=` is cited as such."""
+    fake = tmp_path / "site/onnxruntime"
+    (fake / "capi").mkdir(parents=True)
+    (fake / "__init__.py").write_text("")
+    (fake / "capi/libonnxruntime.so.9.9.9").write_bytes(b"not a library")
+    probe = ("import ctdg_infer, sys\n"
+             "try:\n    print(ctdg_infer.Counterfactual(sys.argv[1], backend='ort-cpu').backend_reason)\n"
+             "except ctdg_infer.Error as e:\n    print('refused:', e)")
+    env = {k: v for k, v in os.environ.items() if k != "ORT_DYLIB_PATH"} | {"PYTHONPATH": str(fake.parent)}
+
+    def opened(**changes) -> str:
+        run = subprocess.run([sys.executable, "-c", probe, str(ACROBOT)], env=env | changes, capture_output=True, text=True)
+        assert run.returncode == 0, run.stderr
+        return run.stdout
+
+    wheel = pathlib.Path(ort.__file__).parent / "capi"
+    reason = opened(VIRTUAL_ENV=sys.prefix)
+    assert reason.startswith("ort-cpu: ONNX Runtime") and str(wheel) in reason, reason
+    # No other wheel to be found (no venv, no python3 on PATH): the error names both tried.
+    refused = opened(VIRTUAL_ENV=str(tmp_path), PATH=str(tmp_path))
+    if not refused.startswith("refused:"):
+        pytest.skip(f"this machine has a system ONNX Runtime: {refused}")
+    assert f"{fake}/capi/libonnxruntime.so.9.9.9 (the onnxruntime wheel of this interpreter)" in refused, refused
+    assert "libonnxruntime.so (the system library path)" in refused, refused
+    with pytest.raises(ctdg_infer.Error, match=re.escape("/nonexistent/libonnxruntime.so (ort_lib=)")):
+        ctdg_infer.Counterfactual(ACROBOT, backend="ort-cpu", ort_lib="/nonexistent/libonnxruntime.so")
 
 
 @pytest.mark.parametrize("backend", [None, "tract", "dense", "ort-cpu"])
@@ -563,21 +673,60 @@ def test_rollouts_add_the_observation_noise_and_agree_with_gymnasium():
     assert abs(noisy["mean"] - reference.mean()) < bound, (noisy["mean"], reference.mean(), bound)
 
 
+def stub_parameters(node: ast.FunctionDef) -> list[tuple]:
+    """(name, kind, default) of each parameter a stub declares, `self` left out."""
+    a, empty, P = node.args, inspect.Parameter.empty, inspect.Parameter
+    positional = [(p, P.POSITIONAL_ONLY) for p in a.posonlyargs] + [(p, P.POSITIONAL_OR_KEYWORD) for p in a.args]
+    defaults = [empty] * (len(positional) - len(a.defaults)) + [ast.literal_eval(d) for d in a.defaults]
+    params = [(p.arg, kind, d) for (p, kind), d in zip(positional, defaults)]
+    params += [(a.vararg.arg, P.VAR_POSITIONAL, empty)] if a.vararg else []
+    params += [(p.arg, P.KEYWORD_ONLY, empty if d is None else ast.literal_eval(d)) for p, d in zip(a.kwonlyargs, a.kw_defaults)]
+    params += [(a.kwarg.arg, P.VAR_KEYWORD, empty)] if a.kwarg else []
+    return [p for p in params if p[0] != "self"]
+
+
+def module_parameters(obj) -> list[tuple]:
+    """The same of a callable of the module, from the signature pyo3 gives it."""
+    return [(p.name, p.kind, p.default) for p in inspect.signature(obj).parameters.values() if p.name != "self"]
+
+
+def words(text: str | None) -> str:
+    """A docstring's words: the stubs' lines are wrapped at other places than the Rust's."""
+    return " ".join((text or "").split())
+
+
 def test_the_stubs_describe_the_module():
     """The installed package carries its stubs and the py.typed marker, and they name exactly
-    what the module has, down to the methods and properties of each class."""
+    what the module has, down to the methods and properties of each class, with its parameters
+    (names, kinds, defaults) and its docstrings, word for word: help() shows the stubs' text."""
     package = pathlib.Path(ctdg_infer.__file__).parent
     assert (package / "py.typed").exists()
     stub = ast.parse((package / "__init__.pyi").read_text())
+    assert words(ctdg_infer.__doc__) == words(ast.get_docstring(stub))
     public = lambda names: {n for n in names if not n.startswith("_")}
     declared = {node.name: node for node in stub.body if isinstance(node, (ast.ClassDef, ast.FunctionDef))}
     # The extension module itself is an attribute of the package maturin makes around it.
     assert set(declared) == public(n for n in dir(ctdg_infer) if not isinstance(getattr(ctdg_infer, n), types.ModuleType))
+    checked = 0
     for name, node in declared.items():
-        if isinstance(node, ast.ClassDef) and name != "Error":
-            members = {m.name for m in node.body if isinstance(m, ast.FunctionDef)}
-            assert public(members) == public(dir(getattr(ctdg_infer, name))), name
-        assert getattr(ctdg_infer, name).__doc__, f"{name} has no docstring"
+        item = getattr(ctdg_infer, name)
+        assert item.__doc__, f"{name} has no docstring"
+        assert words(item.__doc__) == words(ast.get_docstring(node)), name
+        if isinstance(node, ast.FunctionDef):
+            assert module_parameters(item) == stub_parameters(node), name
+            checked += 1
+        elif name != "Error":
+            members = {m.name: m for m in node.body if isinstance(m, ast.FunctionDef)}
+            assert public(members) == public(dir(item)), name
+            for member, m in members.items():
+                if member == "__init__":
+                    assert module_parameters(item) == stub_parameters(m), name
+                elif not member.startswith("_"):
+                    assert words(getattr(item, member).__doc__) == words(ast.get_docstring(m)), f"{name}.{member}"
+                    if not any(isinstance(d, ast.Name) and d.id == "property" for d in m.decorator_list):
+                        assert module_parameters(getattr(item, member)) == stub_parameters(m), f"{name}.{member}"
+                checked += 1
+    assert checked > len(declared)  # the walk reached the classes' members
 
 
 def test_a_long_call_stops_on_ctrl_c_and_writes_nothing(tmp_path):

@@ -125,8 +125,16 @@ impl fmt::Display for BackendChoice {
 /// How to build an engine.
 #[derive(Debug, Clone, Default)]
 pub struct BackendOptions {
-    /// ONNX Runtime shared library; otherwise `ORT_DYLIB_PATH`, the Python wheel, the system.
+    /// ONNX Runtime shared library named outright, the only one tried; otherwise
+    /// `ORT_DYLIB_PATH`, else the search: [`BackendOptions::preferred_ort_lib`], the Python
+    /// wheel, the system.
     pub ort_lib: Option<PathBuf>,
+    /// Who named [`BackendOptions::ort_lib`], as messages cite it (the command line's
+    /// `--ort-lib`, the Python module's `ort_lib=`); `None`: "the library given".
+    pub ort_lib_origin: Option<&'static str>,
+    /// A library the search tries first, and where it came from (the Python module's: the
+    /// wheel of its interpreter), its other candidates remaining should that one not load.
+    pub preferred_ort_lib: Option<(PathBuf, &'static str)>,
     /// Threads for inference: tract's workers, ONNX Runtime's intra-op pool, the batched dense
     /// engine's threads (the caller's and its workers; the one-row chain runs on the caller's
     /// alone). `None`: one per core for each.

@@ -1,14 +1,15 @@
 //! The ONNX Runtime engine, through `ort` with the library loaded at run time
 //! (`load-dynamic`: nothing is downloaded or linked at build time).
 //!
-//! The library is looked for in this order: `--ort-lib`, `ORT_DYLIB_PATH`, the `onnxruntime`
-//! or `onnxruntime-gpu` wheel of the active Python (`$VIRTUAL_ENV`, then `python3` on `PATH`),
-//! then the system's `libonnxruntime.so`. One library per process, as a library cannot be
-//! unloaded and another loaded in its place: the first that loads and starts is the process's,
-//! one that loaded and failed to start stays the answer, and where none loaded another may be
-//! named. CUDA is registered with `error_on_failure`, so a
-//! session exists on CUDA or not at all: ONNX Runtime's silent fallback to its CPU provider is
-//! never taken for CUDA.
+//! The library is looked for in this order: [`BackendOptions::ort_lib`] (`--ort-lib`, `ort_lib=`),
+//! `ORT_DYLIB_PATH`, each alone where given; else a preferred library (the Python module's: the
+//! wheel of its interpreter), the `onnxruntime` or `onnxruntime-gpu` wheel of the active Python
+//! (`$VIRTUAL_ENV`, then `python3` on `PATH`), then the system's `libonnxruntime.so`, the first
+//! that loads. One library per process, as a library cannot be unloaded and another loaded in
+//! its place: the first that loads and starts is the process's, one that loaded and failed to
+//! start stays the answer, and where none loaded another may be named. CUDA is registered with
+//! `error_on_failure`, so a session exists on CUDA or not at all: ONNX Runtime's silent
+//! fallback to its CPU provider is never taken for CUDA.
 //!
 //! ```no_run
 //! use ctdg_infer::{backend::{ort::{Device, OrtEngine}, BackendOptions, Engine, Input, Output}, onnx::ModelInfo};
@@ -63,6 +64,8 @@ static FAILED: Mutex<Option<Failed>> = Mutex::new(None);
 struct Failed {
     /// The library named outright; `None`: the search. Another may be named after it.
     asked: Option<PathBuf>,
+    /// The search's preferred library: a search preferring another may still find one.
+    preferred: Option<PathBuf>,
     why: String,
     /// A library loaded but did not start: it stays loaded, so no other can be.
     for_good: bool,
@@ -72,24 +75,30 @@ fn failed(why: impl std::fmt::Display) -> Error {
     Error::Backend { backend: "ort", why: why.to_string() }
 }
 
-/// The library named outright, by `--ort-lib` or else `ORT_DYLIB_PATH`, with which named it.
+/// The library named outright, by [`BackendOptions::ort_lib`] or else `ORT_DYLIB_PATH`, with
+/// which named it.
 fn named(options: &BackendOptions) -> Option<(PathBuf, String)> {
     if let Some(path) = &options.ort_lib {
-        return Some((path.clone(), "--ort-lib".into()));
+        return Some((path.clone(), options.ort_lib_origin.unwrap_or("the library given").into()));
     }
     std::env::var_os("ORT_DYLIB_PATH").filter(|p| !p.is_empty()).map(|p| (PathBuf::from(p), "ORT_DYLIB_PATH".into()))
 }
 
 /// Candidate library paths, most specific first, each with where it came from: the library
-/// named outright ([`named`]) alone, where one is.
-fn candidates(named: Option<(PathBuf, String)>) -> Vec<(PathBuf, String)> {
-    if let Some(named) = named {
-        return vec![named];
-    }
-    // `onnxruntime` and `onnxruntime-gpu` both install the package folder `onnxruntime`.
-    let mut found = wheel_libraries();
-    found.push((PathBuf::from("libonnxruntime.so"), "the system library path".into()));
-    found
+/// named outright ([`named`]) alone, where one is; else the preferred one, then the search's,
+/// looked for (which can start Python) only once the preferred one has failed.
+fn candidates(named: Option<(PathBuf, String)>, options: &BackendOptions) -> impl Iterator<Item = (PathBuf, String)> + '_ {
+    let preferred = options.preferred_ort_lib.as_ref();
+    let search = named.is_none().then(|| {
+        // `onnxruntime` and `onnxruntime-gpu` both install the package folder `onnxruntime`.
+        let searched = std::iter::once_with(wheel_libraries)
+            .flatten()
+            .chain(std::iter::once((PathBuf::from("libonnxruntime.so"), "the system library path".into())))
+            // The preferred library is often the active Python's wheel: tried once.
+            .filter(move |(path, _)| !preferred.is_some_and(|(first, _)| same_file(path, first)));
+        preferred.map(|(path, source)| (path.clone(), source.to_string())).into_iter().chain(searched)
+    });
+    named.into_iter().chain(search.into_iter().flatten())
 }
 
 /// Libraries in the `onnxruntime` wheels of the active Python: the virtual environment's,
@@ -156,11 +165,12 @@ fn runtime(options: &BackendOptions) -> Result<&'static Runtime> {
         }
     }
     let asked = named.as_ref().map(|(path, _)| path.clone());
-    if let Some(before) = failed_before.as_ref().filter(|f| f.for_good || f.asked == asked) {
+    let preferred = options.preferred_ort_lib.as_ref().map(|(path, _)| path.clone());
+    if let Some(before) = failed_before.as_ref().filter(|f| f.for_good || (f.asked == asked && f.preferred == preferred)) {
         return Err(failed(&before.why));
     }
     let mut tried = Vec::new();
-    for (path, source) in candidates(named) {
+    for (path, source) in candidates(named, options) {
         match ort::init_from(&path) {
             Ok(builder) => {
                 let version = library_version(&path);
@@ -168,7 +178,7 @@ fn runtime(options: &BackendOptions) -> Result<&'static Runtime> {
                     Ok(environment) => Ok(RUNTIME.get_or_init(|| Runtime { library: path, version, environment })),
                     Err(e) => {
                         let why = format!("ONNX Runtime from {} failed to start: {e}", path.display());
-                        *failed_before = Some(Failed { asked, why: why.clone(), for_good: true });
+                        *failed_before = Some(Failed { asked, preferred, why: why.clone(), for_good: true });
                         Err(failed(why))
                     }
                 };
@@ -178,7 +188,7 @@ fn runtime(options: &BackendOptions) -> Result<&'static Runtime> {
         }
     }
     let why = format!("no usable ONNX Runtime library: {}", tried.join("; "));
-    *failed_before = Some(Failed { asked, why: why.clone(), for_good: false });
+    *failed_before = Some(Failed { asked, preferred, why: why.clone(), for_good: false });
     Err(failed(why))
 }
 
@@ -300,6 +310,27 @@ mod tests {
             std::fs::write(dir.path().join(name), b"").unwrap();
         }
         assert_eq!(newest_library(dir.path()), Some(dir.path().join("libonnxruntime.so.1.32.0")));
+    }
+
+    /// A preferred library comes first and the search's candidates after it, the same file
+    /// once; a library named outright is the only candidate, cited as its namer named it.
+    #[test]
+    fn a_preferred_library_is_tried_first_and_the_search_after_it() {
+        let preferred = PathBuf::from("/nonexistent/libonnxruntime.so.9.9.9");
+        let options = BackendOptions { preferred_ort_lib: Some((preferred.clone(), "the wheel of this interpreter")), ..Default::default() };
+        let all: Vec<_> = candidates(None, &options).collect();
+        assert_eq!(all[0], (preferred, "the wheel of this interpreter".to_string()));
+        assert_eq!(all.last().unwrap(), &(PathBuf::from("libonnxruntime.so"), "the system library path".to_string()));
+        assert_eq!(all.len(), candidates(None, &BackendOptions::default()).count() + 1);
+        if let Some((wheel, _)) = wheel_libraries().into_iter().next() {
+            let options = BackendOptions { preferred_ort_lib: Some((wheel.clone(), "the wheel")), ..Default::default() };
+            assert_eq!(candidates(None, &options).filter(|(path, _)| *path == wheel).count(), 1);
+        }
+        let given = BackendOptions { ort_lib: Some("/x/libonnxruntime.so".into()), ort_lib_origin: Some("ort_lib="), ..options.clone() };
+        let alone: Vec<_> = candidates(named(&given), &given).collect();
+        assert_eq!(alone, [(PathBuf::from("/x/libonnxruntime.so"), "ort_lib=".to_string())]);
+        let unnamed = BackendOptions { ort_lib_origin: None, ..given };
+        assert_eq!(named(&unnamed).unwrap().1, "the library given");
     }
 
     /// A library that fails to load leaves another to be named and loaded. Once one is

@@ -7,27 +7,32 @@
 //! The library's errors become Python exceptions carrying its message: `OSError` (its errno's
 //! subclass, such as `FileNotFoundError`) for files, `ValueError` for arguments that cannot work,
 //! `ctdg_infer.Error` for the rest. An array of the wrong type or dtype is a `TypeError`, of the
-//! wrong shape or layout a `ValueError`, naming the argument, what it needs and what it got.
+//! wrong shape or layout a `ValueError`, naming the argument, what it needs and what it got; an
+//! int outside its bounds a `ValueError`, in the command line's words.
 //!
 //! Locks: a model or policy sits behind a mutex (its engine runs `&mut`), and no thread holding
 //! one ever waits for the GIL. [`Counterfactual`] and [`Policy::act_batch`] take it with the GIL
 //! released and let it go before taking the GIL back; [`Policy::act`], one state for a
-//! controller, takes it with the GIL held and runs under both.
+//! controller, takes it with the GIL held where it is free and runs under both, and where another
+//! thread holds it, waits and runs without the GIL, as `act_batch` does.
 //!
-//! The module's documentation, with an example, is `docs/PYTHON.md`.
+//! The doc comments of the items Python sees are their docstrings, the same text as the stubs'
+//! (`ctdg_infer.pyi`; the tests compare them). The module's documentation, with an example, is
+//! `docs/PYTHON.md`.
 use std::{
     collections::BTreeMap,
+    fmt::Display,
     path::PathBuf,
     sync::{
         mpsc::{self, RecvTimeoutError},
-        Mutex, MutexGuard, PoisonError,
+        Mutex, MutexGuard, PoisonError, TryLockError,
     },
     time::Duration,
 };
 
 use ctdg_infer::{
-    augment::{AugmentOptions, Job, DEFAULT_BATCH, MAX_BATCH},
-    backend::{self, BackendChoice, BackendOptions},
+    augment::{AugmentOptions, Job, DEFAULT_BATCH, MAX_BATCH, MAX_FRAME_CACHE},
+    backend::{self, BackendChoice, BackendOptions, MAX_THREADS},
     contract::{first_non_finite, ActionSpace, Noise},
     dataset::Dataset,
     eval,
@@ -42,7 +47,7 @@ use numpy::{
 };
 use pyo3::{
     create_exception,
-    exceptions::{PyException, PyOSError, PyTypeError, PyValueError},
+    exceptions::{PyException, PyOSError, PyOverflowError, PyTypeError, PyValueError},
     prelude::*,
     sync::PyOnceLock,
     types::PyType,
@@ -61,9 +66,15 @@ create_exception!(
 fn raise(e: ctdg_infer::Error) -> PyErr {
     let message = e.to_string();
     match e {
-        // OSError(errno, message) becomes the errno's subclass: FileNotFoundError, PermissionError...
-        ctdg_infer::Error::Io { error, .. } => match error.raw_os_error() {
-            Some(code) => PyOSError::new_err((code, message)),
+        // OSError(errno, strerror, filename), as Python's own file errors, becomes the errno's
+        // subclass (FileNotFoundError, PermissionError...) with its fields set. Rust's text of an
+        // errno is libc's strerror, and its " (os error N)" would repeat Python's "[Errno N]".
+        ctdg_infer::Error::Io { path, error } => match error.raw_os_error() {
+            Some(code) => {
+                let text = error.to_string();
+                let strerror = text.strip_suffix(&format!(" (os error {code})")).unwrap_or(&text).to_string();
+                PyOSError::new_err((code, strerror, path.into_os_string()))
+            }
             None => PyOSError::new_err(message),
         },
         ctdg_infer::Error::Usage(_) => PyValueError::new_err(message),
@@ -127,14 +138,19 @@ fn lock<T>(mutex: &Mutex<T>) -> MutexGuard<'_, T> {
     mutex.lock().unwrap_or_else(PoisonError::into_inner)
 }
 
+/// A policy's action as `Policy.act` returns it.
+fn action_object<'py>(py: Python<'py>, action: Action<'_>) -> PyResult<Bound<'py, PyAny>> {
+    Ok(match action {
+        Action::Discrete(a) => a.into_pyobject(py)?.into_any(),
+        Action::Box(values) => PyArray1::from_slice(py, values).into_any(),
+    })
+}
+
 /// The library of the `onnxruntime` (or `onnxruntime-gpu`) wheel of the running interpreter,
-/// unless `ORT_DYLIB_PATH` names one. The library itself looks in `$VIRTUAL_ENV`, else asks
+/// which the library's search tries first. The search itself looks in `$VIRTUAL_ENV`, else asks
 /// `python3` on `PATH`: neither need be this interpreter (a venv's Python run without
 /// activating the venv). `find_spec` locates the package without importing it.
 fn running_onnxruntime(py: Python<'_>) -> PyResult<Option<PathBuf>> {
-    if std::env::var_os("ORT_DYLIB_PATH").is_some_and(|p| !p.is_empty()) {
-        return Ok(None);
-    }
     let spec = py.import("importlib.util")?.call_method1("find_spec", ("onnxruntime",))?;
     if spec.is_none() {
         return Ok(None);
@@ -147,7 +163,8 @@ fn running_onnxruntime(py: Python<'_>) -> PyResult<Option<PathBuf>> {
     Ok(backend::ort::newest_library(&package.join("capi")))
 }
 
-/// The command line's `--backend`, `--ort-lib` and `--threads`.
+/// The command line's `--backend`, `--ort-lib` and `--threads` (`threads` in its bounds
+/// already, [`threads_arg`]).
 fn backend_flags(
     py: Python<'_>,
     backend: &str,
@@ -155,14 +172,70 @@ fn backend_flags(
     threads: Option<usize>,
 ) -> PyResult<(BackendChoice, BackendOptions)> {
     let choice = backend.parse::<BackendChoice>().map_err(PyValueError::new_err)?;
-    if threads == Some(0) {
-        return Err(PyValueError::new_err("threads=0: an engine runs on at least one thread"));
-    }
-    let ort_lib = match ort_lib {
-        Some(path) => Some(path),
-        None => running_onnxruntime(py)?,
+    let preferred_ort_lib = match ort_lib {
+        Some(_) => None,
+        None => running_onnxruntime(py)?.map(|path| (path, "the onnxruntime wheel of this interpreter")),
     };
-    Ok((choice, BackendOptions { ort_lib, threads, ..BackendOptions::default() }))
+    Ok((choice, BackendOptions { ort_lib, ort_lib_origin: Some("ort_lib="), preferred_ort_lib, threads, ..BackendOptions::default() }))
+}
+
+/// An int argument in `lo..=hi`, else a ValueError naming it in the command line's words for a
+/// flag out of its bounds (`factor=-1 is outside 1..=4294967295`), ints of any size and sign
+/// alike: extracted straight to `T`, those it cannot hold would raise OverflowError.
+fn int_arg<'py, T>(value: &Bound<'py, PyAny>, name: &str, lo: T, hi: T) -> PyResult<T>
+where
+    T: for<'a> FromPyObject<'a, 'py, Error = PyErr> + PartialOrd + Display,
+{
+    let outside = || PyValueError::new_err(format!("{name}={value} is outside {lo}..={hi}"));
+    match value.extract::<T>() {
+        Ok(v) if lo <= v && v <= hi => Ok(v),
+        Ok(_) => Err(outside()),
+        Err(e) if e.is_instance_of::<PyOverflowError>(value.py()) => Err(outside()),
+        Err(e) => Err(e),
+    }
+}
+
+/// [`int_arg`] for an argument whose None stands for its default.
+fn optional_int_arg<'py, T>(value: &Bound<'py, PyAny>, name: &str, lo: T, hi: T) -> PyResult<Option<T>>
+where
+    T: for<'a> FromPyObject<'a, 'py, Error = PyErr> + PartialOrd + Display,
+{
+    if value.is_none() {
+        return Ok(None);
+    }
+    int_arg(value, name, lo, hi).map(Some)
+}
+
+// The int arguments, each in the bounds of the command line's flag (`#[pyo3(from_py_with)]`
+// takes a function's path).
+fn factor_arg(v: &Bound<'_, PyAny>) -> PyResult<u32> {
+    int_arg(v, "factor", 1, u32::MAX)
+}
+fn seed_arg(v: &Bound<'_, PyAny>) -> PyResult<u64> {
+    int_arg(v, "seed", 0, u64::MAX)
+}
+fn optional_seed_arg(v: &Bound<'_, PyAny>) -> PyResult<Option<u64>> {
+    optional_int_arg(v, "seed", 0, u64::MAX)
+}
+fn batch_arg(v: &Bound<'_, PyAny>) -> PyResult<usize> {
+    int_arg(v, "batch", 1, MAX_BATCH)
+}
+fn frame_cache_arg(v: &Bound<'_, PyAny>) -> PyResult<Option<usize>> {
+    optional_int_arg(v, "frame_cache", 1, MAX_FRAME_CACHE)
+}
+fn threads_arg(v: &Bound<'_, PyAny>) -> PyResult<Option<usize>> {
+    optional_int_arg(v, "threads", 1, MAX_THREADS)
+}
+fn episodes_arg(v: &Bound<'_, PyAny>) -> PyResult<Option<u64>> {
+    optional_int_arg(v, "episodes", 1, eval::MAX_EPISODES)
+}
+fn parallel_arg(v: &Bound<'_, PyAny>) -> PyResult<Option<usize>> {
+    optional_int_arg(v, "parallel", 1, MAX_BATCH)
+}
+
+/// The name of an argument's type, as a TypeError names what it got.
+fn type_name(value: &Bound<'_, PyAny>) -> String {
+    value.get_type().name().map_or_else(|_| "?".to_string(), |n| n.to_string())
 }
 
 /// A shape as the messages print it: `[B, 2, 6]` (batched), `[5, 12]`.
@@ -177,8 +250,7 @@ fn dims_text(batched: bool, dims: &[usize]) -> String {
 fn input<'py>(name: &str, array: &Bound<'py, PyAny>, dims: &[usize], batched: bool) -> PyResult<PyReadonlyArrayDyn<'py, f32>> {
     let want = dims_text(batched, dims);
     let untyped = array.cast::<PyUntypedArray>().map_err(|_| {
-        let given = array.get_type().name().map_or_else(|_| "?".to_string(), |n| n.to_string());
-        PyTypeError::new_err(format!("{name}: expected a numpy float32 array of shape {want}, got {given}"))
+        PyTypeError::new_err(format!("{name}: expected a numpy float32 array of shape {want}, got {}", type_name(array)))
     })?;
     static MASKED: PyOnceLock<Py<PyType>> = PyOnceLock::new();
     if array.is_instance(MASKED.import(array.py(), "numpy.ma", "MaskedArray")?)? {
@@ -215,11 +287,11 @@ fn input<'py>(name: &str, array: &Bound<'py, PyAny>, dims: &[usize], batched: bo
 
 /// A counterfactual model (contract §2.1: S-CTDG, WRe-CTDG or a dynamics model) on an engine.
 ///
-/// `Counterfactual(path, backend="auto", threads=None, ort_lib=None)` opens the ONNX file,
-/// checks its declared interface against its contract metadata and builds the engine: `backend`
-/// as the command line's `--backend` (auto, ort, ort-cuda, ort-cpu, dense, tract), `threads` its
-/// `--threads` (default one per core), `ort_lib` its `--ort-lib` (default: the onnxruntime wheel
-/// of this interpreter).
+/// Opens the ONNX file, checks its declared interface against its contract metadata and builds
+/// the engine: `backend` as the command line's `--backend` (auto, ort, ort-cuda, ort-cpu, dense,
+/// tract), `threads` its `--threads` (default one per core), `ort_lib` its `--ort-lib` (default:
+/// `ORT_DYLIB_PATH`, else the onnxruntime wheel of this interpreter, then where the command line
+/// looks).
 #[pyclass(module = "ctdg_infer", frozen)]
 struct Counterfactual {
     model: Mutex<CounterfactualModel>,
@@ -235,7 +307,7 @@ struct Counterfactual {
     reason: String,
 }
 
-/// What [`Counterfactual::generate`] computed for a batch of B rows.
+/// What `Counterfactual.generate` computed for a batch of B rows.
 #[pyclass(module = "ctdg_infer", frozen, get_all)]
 struct Prediction {
     /// The counterfactual next frame s'_{t+1}: float32 [B, D], or [B, C, H, W] for images.
@@ -251,8 +323,17 @@ struct Prediction {
 impl Counterfactual {
     #[new]
     #[pyo3(signature = (path, backend = "auto", threads = None, ort_lib = None))]
-    fn new(py: Python<'_>, path: PathBuf, backend: &str, threads: Option<usize>, ort_lib: Option<PathBuf>) -> PyResult<Self> {
+    fn new(
+        py: Python<'_>,
+        path: PathBuf,
+        backend: &str,
+        #[pyo3(from_py_with = threads_arg)] threads: Option<usize>,
+        ort_lib: Option<PathBuf>,
+    ) -> PyResult<Self> {
         let (choice, options) = backend_flags(py, backend, ort_lib, threads)?;
+        // As augment's Job::open: its reader and writer, or the caller's Python, need the cores
+        // between the engine's runs, which are batches too long to feel the workers' wake-up.
+        let options = BackendOptions { yield_between_runs: true, ..options };
         py.detach(|| {
             let info = ModelInfo::read(&path)?;
             let spec = info.spec()?;
@@ -279,8 +360,8 @@ impl Counterfactual {
     /// the outcome had `cf_action` been taken in `state` instead of `action`, which led to
     /// `next_state`.
     ///
-    /// All four are C-contiguous float32 numpy arrays with the same B, read in place (not
-    /// copied): `state` [B, N_S, D] (images [B, N_S * C, H, W], pixels in [0, 1]),
+    /// All four are C-contiguous float32 numpy arrays (not masked ones) with the same B, read in
+    /// place (not copied): `state` [B, N_S, D] (images [B, N_S * C, H, W], pixels in [0, 1]),
     /// `next_state` [B, D] (images [B, C, H, W]), `action` and `cf_action` [B, A] (discrete
     /// actions one-hot). The GIL is released while the engine runs; do not write to the inputs
     /// from another thread meanwhile. Returns a `Prediction` whose arrays are new (MemoryError
@@ -316,12 +397,6 @@ impl Counterfactual {
         let cf_terminated = self.has_terminated.then(|| zeros(py, &[rows])).transpose()?;
         if rows > 0 {
             let slices = inputs.iter().map(|a| a.as_slice()).collect::<Result<Vec<_>, _>>()?;
-            // As augment holds a dataset's transitions: engines differ on NaN, none is given one.
-            for (name, (values, array)) in ["state", "next_state", "action", "cf_action"].into_iter().zip(slices.iter().zip(&inputs)) {
-                if let Some((row, value)) = first_non_finite(values, array.shape()[1..].iter().product()) {
-                    return Err(PyValueError::new_err(format!("{name}: row {row} holds the non-finite value {value}")));
-                }
-            }
             let (mut next_out, mut reward_out) = (cf_next_state.readwrite(), cf_reward.readwrite());
             let mut terminated_out = cf_terminated.as_ref().map(|t| t.readwrite());
             let (next_out, reward_out) = (next_out.as_slice_mut()?, reward_out.as_slice_mut()?);
@@ -331,6 +406,12 @@ impl Counterfactual {
             let widths: Vec<usize> = inputs.iter().map(|a| a.shape()[1..].iter().product()).collect();
             let frame_len = widths[1];
             py.detach(|| {
+                // As augment holds a dataset's transitions: engines differ on NaN, none is given one.
+                for (name, (values, &width)) in ["state", "next_state", "action", "cf_action"].into_iter().zip(slices.iter().zip(&widths)) {
+                    if let Some((row, value)) = first_non_finite(values, width) {
+                        return Err(ctdg_infer::Error::Usage(format!("{name}: row {row} holds the non-finite value {value}")));
+                    }
+                }
                 let mut model = lock(&self.model);
                 let part = AugmentOptions { batch: MAX_BATCH, ..AugmentOptions::new(PathBuf::new()) }.rows_per_batch(&model.spec);
                 for start in (0..rows).step_by(part) {
@@ -418,12 +499,12 @@ fn augment<'py>(
     model: &Bound<'py, PyAny>,
     src: PathBuf,
     dst: PathBuf,
-    factor: u32,
-    seed: u64,
-    batch: usize,
-    frame_cache: Option<usize>,
+    #[pyo3(from_py_with = factor_arg)] factor: u32,
+    #[pyo3(from_py_with = seed_arg)] seed: u64,
+    #[pyo3(from_py_with = batch_arg)] batch: usize,
+    #[pyo3(from_py_with = frame_cache_arg)] frame_cache: Option<usize>,
     backend: &str,
-    threads: Option<usize>,
+    #[pyo3(from_py_with = threads_arg)] threads: Option<usize>,
     ort_lib: Option<PathBuf>,
     progress: bool,
 ) -> PyResult<Bound<'py, PyAny>> {
@@ -445,7 +526,12 @@ fn augment<'py>(
         done.set_item("backend_reason", &opened.reason)?;
         return Ok(done);
     }
-    let model: PathBuf = model.extract()?;
+    let model: PathBuf = model.extract().map_err(|e: PyErr| {
+        if !e.is_instance_of::<PyTypeError>(py) {
+            return e;
+        }
+        PyTypeError::new_err(format!("model: expected a path or a ctdg_infer.Counterfactual, got {}", type_name(model)))
+    })?;
     let (choice, backend_options) = backend_flags(py, backend, ort_lib, threads)?;
     let (done, reason) = interruptible(py, &options.stop, || {
         let mut job = Job::open(&model, &src, choice, &backend_options, &options)?;
@@ -458,12 +544,11 @@ fn augment<'py>(
 
 /// An exported policy (contract §2.2: D3QN or CQL for discrete actions, TD3 or TD3+BC for a box).
 ///
-/// `Policy(path, backend=None, threads=None, ort_lib=None)`. Without `backend`, as in a
-/// controller: a single state runs on the dense engine when the graph is a chain of dense
-/// layers (no allocation per call), on tract otherwise, and batches on tract (on the dense
-/// engine in a build without tract), one thread. With
-/// `backend` (as `ctdg-infer eval --backend`), both run on that engine, with `threads` (default
-/// one) and `ort_lib` as the command line's flags.
+/// Without `backend`, as in a controller: a single state runs on the dense engine when the graph
+/// is a chain of dense layers (no allocation per call), on tract otherwise, and batches on
+/// tract (on the dense engine in a build without tract), one thread. With `backend` (as
+/// `ctdg-infer eval --backend`), both run on that engine, with `threads` (default one) and
+/// `ort_lib` as the command line's flags.
 #[pyclass(module = "ctdg_infer", frozen)]
 struct Policy {
     inner: Mutex<Acting>,
@@ -488,7 +573,13 @@ struct Acting {
 impl Policy {
     #[new]
     #[pyo3(signature = (path, backend = None, threads = None, ort_lib = None))]
-    fn new(py: Python<'_>, path: PathBuf, backend: Option<&str>, threads: Option<usize>, ort_lib: Option<PathBuf>) -> PyResult<Self> {
+    fn new(
+        py: Python<'_>,
+        path: PathBuf,
+        backend: Option<&str>,
+        #[pyo3(from_py_with = threads_arg)] threads: Option<usize>,
+        ort_lib: Option<PathBuf>,
+    ) -> PyResult<Self> {
         let flags = match backend {
             Some(backend) => Some(backend_flags(py, backend, ort_lib, threads.or(Some(1)))?),
             None if threads.is_some() || ort_lib.is_some() => {
@@ -524,21 +615,37 @@ impl Policy {
 
     /// The action for one state, a C-contiguous float32 array [N_S, D] (the last N_S frames,
     /// oldest first; an episode starts with its first frame repeated): an int for discrete
-    /// actions (the argmax of the Q-values), a float32 array [A] otherwise (within the box for
-    /// the policies python_train exports).
+    /// actions (the argmax of the Q-values), otherwise a float32 array [A] as the graph computes
+    /// it, not clipped (within the box for the policies python_train exports, whose tanh is
+    /// scaled to it). Another thread's call on this policy is waited for without the GIL.
     fn act<'py>(&self, py: Python<'py>, state: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyAny>> {
         let state = input("state", state, &self.state, false)?;
-        let mut acting = lock(&self.inner);
-        Ok(match acting.policy.act(state.as_slice()?).map_err(raise)? {
-            Action::Discrete(a) => a.into_pyobject(py)?.into_any(),
-            Action::Box(values) => PyArray1::from_slice(py, values).into_any(),
-        })
+        let state = state.as_slice()?;
+        let mut acting = match self.inner.try_lock() {
+            Ok(acting) => acting,
+            Err(TryLockError::Poisoned(poisoned)) => poisoned.into_inner(),
+            // Another thread runs the policy (act_batch, without the GIL): waiting for it with
+            // the GIL would stall every Python thread. This call then runs without the GIL too,
+            // its action copied out so that the lock is let go before the GIL is taken back.
+            Err(TryLockError::WouldBlock) => {
+                let (discrete, boxed) = py
+                    .detach(|| {
+                        Ok::<_, ctdg_infer::Error>(match lock(&self.inner).policy.act(state)? {
+                            Action::Discrete(a) => (Some(a), Vec::new()),
+                            Action::Box(values) => (None, values.to_vec()),
+                        })
+                    })
+                    .map_err(raise)?;
+                return action_object(py, discrete.map_or(Action::Box(&boxed), Action::Discrete));
+            }
+        };
+        action_object(py, acting.policy.act(state).map_err(raise)?)
     }
 
     /// Actions for B states, a C-contiguous float32 array [B, N_S, D]: int64 [B] for discrete
-    /// actions, float32 [B, A] for a box, the states run 65 536 at a time. The GIL is released
-    /// while the engine runs (its first batch also builds the batched engine); do not write to
-    /// `states` from another thread meanwhile.
+    /// actions, float32 [B, A] for a box (as `act`'s), the states run 65 536 at a time. The GIL
+    /// is released while the engine runs (its first batch also builds the batched engine); do
+    /// not write to `states` from another thread meanwhile.
     fn act_batch<'py>(&self, py: Python<'py>, states: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyAny>> {
         let states = input("states", states, &self.state, true)?;
         let rows = states.shape()[0];
@@ -546,16 +653,22 @@ impl Policy {
         let state_len = self.state.iter().product::<usize>();
         let (discrete, boxed) = py
             .detach(|| {
+                // Here, not per batch, where the library would count the states from the
+                // batch's start: a state's index is the call's.
+                if let Some((row, value)) = first_non_finite(states, state_len) {
+                    return Err(ctdg_infer::Error::Data(format!("state {row} of the call holds the non-finite value {value}")));
+                }
                 let mut acting = lock(&self.inner);
                 let Acting { policy, discrete, boxed } = &mut *acting;
                 // In batches of at most MAX_BATCH states, so that the engine's buffers stay those
                 // of one batch whatever B is.
                 let (mut all_discrete, mut all_boxed) = (Vec::new(), Vec::new());
                 for (k, part) in states.chunks(MAX_BATCH * state_len).enumerate() {
-                    // A state's index in the call, where the library's counts from the batch's start.
-                    policy.act_batch(part, discrete, boxed).map_err(|e| match k {
-                        0 => e,
-                        _ => ctdg_infer::Error::Data(format!("in states from {} on: {e}", k * MAX_BATCH)),
+                    policy.act_batch(part, discrete, boxed).map_err(|e| match e {
+                        ctdg_infer::Error::NonFiniteAction { output, row, value } => {
+                            ctdg_infer::Error::NonFiniteAction { output, row: k * MAX_BATCH + row, value }
+                        }
+                        e => e,
                     })?;
                     all_discrete.extend(discrete.iter().map(|&a| i64::from(a)));
                     all_boxed.extend_from_slice(boxed);
@@ -600,14 +713,14 @@ impl Policy {
 }
 
 /// Evaluates the policy at `policy`, as `ctdg-infer eval` with the same options. Online (no
-/// `data`): `episodes` rollouts (default 1000) in the native environment `env` (acrobot or
-/// diabetes; default the policy's `ctdg.env`), `parallel` at once (default 256) with the policy
-/// batched across them, under observation `noise` (`none` or `observation:normal:MEAN:STD`;
-/// default the policy's `ctdg.noise`); episode k depends only on `seed` (default 0) and k.
-/// Offline (`data`, an MCAP dataset): agreement with the logged actions, mean Q, action
-/// statistics; the rollouts' options are refused beside it, as the command line refuses its
-/// flags. The GIL is released for the whole run; Ctrl-C (KeyboardInterrupt, on the main thread)
-/// stops it at its next batch.
+/// `data`): `episodes` rollouts (default 1000, at most 10 000 000) in the native environment
+/// `env` (acrobot or diabetes; default the policy's `ctdg.env`), `parallel` at once (default
+/// 256) with the policy batched across them, under observation `noise` (`none` or
+/// `observation:normal:MEAN:STD`; default the policy's `ctdg.noise`); episode k depends only on
+/// `seed` (default 0) and k. Offline (`data`, an MCAP dataset): agreement with the logged
+/// actions, mean Q, action statistics; the rollouts' options are refused beside it
+/// (ValueError), as the command line refuses its flags. The GIL is released for the whole run;
+/// Ctrl-C (KeyboardInterrupt, on the main thread) stops it at its next batch.
 ///
 /// Returns the dict the command line's `--json` prints.
 #[pyfunction]
@@ -619,12 +732,12 @@ fn evaluate<'py>(
     policy: PathBuf,
     data: Option<PathBuf>,
     env: Option<String>,
-    episodes: Option<u64>,
-    parallel: Option<usize>,
-    seed: Option<u64>,
+    #[pyo3(from_py_with = episodes_arg)] episodes: Option<u64>,
+    #[pyo3(from_py_with = parallel_arg)] parallel: Option<usize>,
+    #[pyo3(from_py_with = optional_seed_arg)] seed: Option<u64>,
     noise: Option<&str>,
     backend: Option<&str>,
-    threads: Option<usize>,
+    #[pyo3(from_py_with = threads_arg)] threads: Option<usize>,
     ort_lib: Option<PathBuf>,
 ) -> PyResult<Bound<'py, PyAny>> {
     if let Some(data) = &data {
@@ -650,13 +763,9 @@ fn evaluate<'py>(
     let backend = backend.map_or_else(|| backend::PORTABLE.to_string(), str::to_string);
     let (choice, options) = backend_flags(py, &backend, ort_lib, threads.or(Some(1)))?;
     let noise = noise.map(str::parse::<Noise>).transpose().map_err(|e| PyValueError::new_err(format!("noise: {e}")))?;
-    let parallel = parallel.unwrap_or(eval::DEFAULT_PARALLEL);
-    if parallel > MAX_BATCH {
-        return Err(PyValueError::new_err(format!("parallel={parallel}: at most {MAX_BATCH} environments at once")));
-    }
     let online = eval::Online {
         env,
-        parallel,
+        parallel: parallel.unwrap_or(eval::DEFAULT_PARALLEL),
         episodes: episodes.unwrap_or(eval::DEFAULT_EPISODES),
         seed: seed.unwrap_or(0),
         noise,
@@ -669,11 +778,18 @@ fn evaluate<'py>(
     report(py, &done)
 }
 
-/// ctdg_infer: counterfactual data generation for offline RL, from Python. The Rust library
-/// of ctdg-infer on numpy arrays and MCAP files: `Counterfactual` (a model's abduction and
-/// prediction on batches), `augment` (a dataset multiplied with counterfactual transitions,
-/// as `ctdg-infer augment`), `Policy` (actions for states) and `eval` (rollouts in the native
-/// environments, as `ctdg-infer eval`). See docs/PYTHON.md.
+/// ctdg_infer: counterfactual data generation for offline RL, from Python.
+///
+/// The Rust library of ctdg-infer on numpy arrays and MCAP files: `Counterfactual` (a model's
+/// abduction and prediction on batches), `augment` (a dataset multiplied with counterfactual
+/// transitions, as `ctdg-infer augment`), `Policy` (actions for states) and `eval` (rollouts in
+/// the native environments, as `ctdg-infer eval`). See docs/PYTHON.md.
+///
+/// Errors: `OSError` (its errno's subclass, with `errno`, `strerror` and `filename`) for files,
+/// `ValueError` for arguments that cannot work (ints outside the command line's bounds among
+/// them), `ctdg_infer.Error` for everything else the library refuses; arrays of the wrong type or
+/// dtype raise `TypeError`, of the wrong shape or layout `ValueError`, naming the expected and
+/// given values.
 #[pymodule]
 #[pyo3(name = "ctdg_infer")]
 fn ctdg_infer_module(m: &Bound<'_, PyModule>) -> PyResult<()> {
