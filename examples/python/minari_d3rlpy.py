@@ -21,7 +21,6 @@ import ctdg_infer
 import d3rlpy
 import gymnasium as gym
 import minari
-import numpy as np
 import structlog
 
 from ctdg_train import minari_io
@@ -30,10 +29,8 @@ from ctdg_train.__main__ import main as ctdg_train
 parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
 # Absolute: Minari's DataCollector joins a relative MINARI_DATASETS_PATH onto itself.
 parser.add_argument("workdir", type=lambda p: Path(p).resolve())
-parser.add_argument("--episodes", type=int, default=4)
-parser.add_argument("--max-steps", type=int, default=100)
-parser.add_argument("--wre-iterations", type=int, default=200)
-parser.add_argument("--cql-steps", type=int, default=200)
+for flag, default in (("--episodes", 4), ("--max-steps", 100), ("--wre-iterations", 200), ("--cql-steps", 200)):
+    parser.add_argument(flag, type=int, default=default)
 args = parser.parse_args()
 os.environ["MINARI_DATASETS_PATH"] = str(args.workdir / "minari")  # Minari's datasets root, read at each call
 structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.WARNING))  # d3rlpy's info lines
@@ -72,18 +69,8 @@ minari_io.export_minari(args.workdir / "augmented.mcap", args.workdir / "minari"
 augmented = minari.load_dataset("example/acrobot-augmented-v0")
 print(f"exported {augmented.total_episodes} episodes, {augmented.total_steps} steps, to example/acrobot-augmented-v0")
 
-# 6. d3rlpy's MDPDataset rows: a terminated episode is its T steps; any other keeps its last observation
-#    as one more row, marked timeout, so that its last step has its next state.
-names, columns = ("observations", "actions", "rewards", "terminals", "timeouts"), ([], [], [], [], [])
-for e in augmented.iterate_episodes():
-    ended = e.terminations[-1]
-    rows = len(e) + (not ended)  # T or T + 1
-    last = np.arange(rows) == rows - 1
-    for column, value in zip(columns, (e.observations[:rows], np.append(e.actions, 0)[:rows],
-                                       np.append(e.rewards, 0)[:rows], last & ended, last & ~ended)):
-        column.append(value)
-mdp = d3rlpy.dataset.MDPDataset(**dict(zip(names, map(np.concatenate, columns))),
-                                action_space=d3rlpy.ActionSpace.DISCRETE)
+# 6. d3rlpy's MDPDataset: observations [R, 12], a row a step, plus a timeout row ending each episode not terminated.
+mdp = d3rlpy.dataset.MDPDataset(**minari_io.mdp_columns(augmented), action_space=d3rlpy.ActionSpace.DISCRETE)
 
 # 7. Train DiscreteCQL on it: observations [12] (2 frames of 6), 3 actions.
 cql = d3rlpy.algos.DiscreteCQLConfig(batch_size=32).create(device="cpu:0")

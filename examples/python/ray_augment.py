@@ -5,8 +5,8 @@ ctdg_infer does the work, one core per worker, each worker opening the model onc
     python examples/python/ray_augment.py MODEL.onnx IN_DIR OUT_DIR [--factor 4] [--seed 0] [--workers 2] [--backend auto]
     python examples/python/ray_augment.py ... --address auto   # on a running Ray cluster
 
-File i of the sorted folder is augmented with seed SEED + i, whichever worker takes it: byte for
-byte `ctdg-infer augment MODEL FILE --seed SEED+i --backend B` with the engine B the workers
+File i of the sorted folder is augmented with seed SEED + i, whichever worker takes it: byte for byte
+`ctdg-infer augment MODEL FILE --factor F --seed SEED+i --backend B` with the engine B the workers
 opened (name it: a worker's `auto` chooses before it sees a file's size, the command line's after).
 Prints one line per file, then the total, e.g. for two files of the shipped demo's shape:
     a.mcap -> OUT_DIR/a.augmented.mcap: 2000 observed + 6000 counterfactual transitions, seed 0
@@ -61,10 +61,9 @@ def main() -> None:
         rows = [{"path": str(p.resolve()), "seed": args.seed + i} for i, p in enumerate(paths)]
         files = ray.data.from_items(rows, override_num_blocks=len(rows))
         # 3. Map the files over a pool of --workers Augmenters, one CPU each, each its model loaded once.
-        done = files.map(Augmenter, fn_constructor_kwargs={"model": str(Path(args.model).resolve()),
-                                                           "out_dir": str(args.out_dir.resolve()),
-                                                           "factor": args.factor, "backend": args.backend},
-                         concurrency=args.workers, num_cpus=1).take_all()
+        worker = {"model": str(Path(args.model).resolve()), "out_dir": str(args.out_dir.resolve()),
+                  "factor": args.factor, "backend": args.backend}
+        done = files.map(Augmenter, fn_constructor_kwargs=worker, concurrency=args.workers, num_cpus=1).take_all()
     finally:
         ray.shutdown()
 

@@ -1,6 +1,6 @@
 """Minari and D4RL interchange: the mapping between offline-RL episodes and the contract's transitions.
 
-This module owns three conversions and nothing else:
+This module owns four conversions and nothing else:
 - `import-minari`: a Minari dataset (an id among the local datasets under MINARI_DATASETS_PATH, or a
   folder; any storage backend Minari reads, HDF5 or Arrow) into a contract dataset (CONTRACT.md §1):
   every episode's steps in order with their terminations and truncations, `noise none` and no
@@ -14,6 +14,8 @@ This module owns three conversions and nothing else:
   `d4rl.qlearning_dataset` returns, which SynthER and CORL train from (`observations`, `actions`,
   `rewards`, `next_observations`, `terminals`), with `timeouts`, `origin` (0 observed,
   1 counterfactual) and `source_index` beside them.
+- `mdp_columns`: a Minari dataset's episodes as the rows of d3rlpy's `MDPDataset`
+  (examples/python/minari_d3rlpy.py trains DiscreteCQL on them).
 
 States: a Minari observation is one frame. With `--stack N` the contract's state is the last N
 frames, the first repeated at an episode's start (§1.2); an exported observation is the whole
@@ -344,6 +346,25 @@ def sync_tree(folder: Path) -> None:
             finally:
                 os.close(fd)
         sync_folder(Path(root))
+
+
+def mdp_columns(dataset) -> dict[str, np.ndarray]:
+    """A Minari dataset's episodes as the columns of d3rlpy's `MDPDataset(**columns, action_space=...)`:
+    `observations`, `actions`, `rewards`, `terminals`, `timeouts`, one row a step. A terminated
+    episode gives its T steps; any other keeps its last observation as one more row (action and
+    reward 0), marked timeout, so that its last step has its next state."""
+    columns = {key: [] for key in ("observations", "actions", "rewards", "terminals", "timeouts")}
+    for e in dataset.iterate_episodes():
+        ended = bool(e.terminations[-1])
+        rows = len(e) + (not ended)  # T or T + 1
+        last = np.arange(rows) == rows - 1
+        # [T, ...] actions and rewards -> [rows, ...]: a zero row beside a kept last observation
+        actions, rewards = (np.concatenate([a, np.zeros_like(a[:1])])[:rows]
+                            for a in map(np.asarray, (e.actions, e.rewards)))
+        values = (np.asarray(e.observations)[:rows], actions, rewards, last & ended, last & (not ended))
+        for column, value in zip(columns.values(), values):
+            column.append(value)
+    return {key: np.concatenate(values) for key, values in columns.items()}
 
 
 def d4rl_arrays(ds: Dataset) -> dict[str, np.ndarray]:

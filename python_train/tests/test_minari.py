@@ -12,7 +12,7 @@ import h5py
 import numpy as np
 import pytest
 
-from ctdg_train import ctdg_pb2
+from ctdg_train import ctdg_pb2, minari_io
 from ctdg_train.__main__ import main as cli
 from ctdg_train.dataset import DatasetWriter, read_dataset
 from conftest import REPO, ctdg_infer
@@ -268,6 +268,26 @@ def test_export_refuses_what_minari_cannot_hold_and_leaves_nothing(tmp_path):
     with pytest.raises(ValueError, match="ends in one of .npz"):
         cli(["export-minari", str(data), "--format", "d4rl", "--out", str(tmp_path / "flat.txt")])
     assert sorted(p.name for p in tmp_path.iterdir()) == ["broken.mcap", "out"]
+
+
+@pytest.mark.parametrize("name", DATASETS)
+def test_mdp_columns_give_each_step_a_row_and_an_unterminated_episode_its_last_observation(minari_root, name):
+    """d3rlpy's MDPDataset rows: CartPole's episodes terminate and give their T steps; Pendulum's
+    are cut and keep their last observation as a timeout row, its action (a [1] box) and reward 0."""
+    dataset = minari.MinariDataset(minari_root / f"test/{name}-v0/data")
+    columns = minari_io.mdp_columns(dataset)
+    episodes = list(dataset.iterate_episodes())
+    rows = dataset.total_steps + (0 if name == "cartpole" else EPISODES)
+    assert {key: value.shape[0] for key, value in columns.items()} == dict.fromkeys(columns, rows)
+    assert columns["terminals"].dtype == columns["timeouts"].dtype == bool
+    ends = np.cumsum([len(e) + (name == "pendulum") for e in episodes]) - 1  # each episode's last row
+    assert np.flatnonzero(columns["terminals"] | columns["timeouts"]).tolist() == ends.tolist()
+    assert columns["terminals"].sum() == (EPISODES if name == "cartpole" else 0)
+    np.testing.assert_array_equal(columns["observations"][ends], [e.observations[-1 - (name == "cartpole")]
+                                                                  for e in episodes])
+    if name == "pendulum":
+        assert columns["actions"].shape == (rows, 1) and not columns["actions"][ends].any()
+        assert not columns["rewards"][ends].any()
 
 
 def test_worked_example_goes_from_minari_through_wre_ctdg_to_d3rlpy(tmp_path):
