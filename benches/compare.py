@@ -42,7 +42,7 @@ import onnx
 import onnxruntime
 import torch
 from mcap.reader import make_reader
-from mcap.writer import Writer
+from mcap.writer import CompressionType, Writer
 from onnx import numpy_helper
 
 from ctdg_train import ctdg_pb2
@@ -177,7 +177,8 @@ def python_augment(model_class, model_path: Path, data: Path, out: Path, factor:
     with open(data, "rb") as source, open(out, "wb") as sink:
         reader = make_reader(source)
         summary = reader.get_summary()
-        writer = Writer(sink)
+        # LZ4 chunks, as ctdg-infer writes them (the library's default is zstd, which costs more).
+        writer = Writer(sink, compression=CompressionType.LZ4)
         writer.start(profile=reader.get_header().profile, library="benches/compare.py")
         # Copy the schemas, channels and metadata, then add the counterfactual channel.
         schema_ids = {sid: writer.register_schema(s.name, s.encoding, s.data) for sid, s in summary.schemas.items()}
@@ -306,7 +307,8 @@ def check_output(out: Path, observed: int, expected: int, factor: int) -> None:
 
 
 def time_inference(model, batch_inputs, repeats: int) -> float:
-    """Rows per second of one model call on a full batch: median over calls after a warm-up."""
+    """Rows per second of a model call on a full batch after a warm-up: rows over the calls'
+    total time, as `ctdg-infer bench` counts them."""
     rows = len(batch_inputs[0])
     for _ in range(2):
         model(*batch_inputs)
@@ -319,7 +321,7 @@ def time_inference(model, batch_inputs, repeats: int) -> float:
             model(*batch_inputs)
             calls.append(time.perf_counter() - t)
             count += 1
-    return rows / statistics.median(calls)
+    return rows * len(calls) / sum(calls)
 
 
 def inference_batch(data: Path, rows: int, factor: int, seed: int):
@@ -383,6 +385,18 @@ def cpu_model() -> str:
     return next((line.split(":", 1)[1].strip() for line in lscpu.splitlines() if line.startswith("Model name")), "unknown")
 
 
+def pure_rate(args, backend: str, rows: int) -> float | None:
+    """Rows per second of `ctdg-infer bench --backend BACKEND` at `rows` rows, taken beside each
+    round's `augment` runs so that an augment's own time is set against inference of the same
+    minutes (a VM's host drifts); None where the backend does not run here."""
+    command = [str(args.ctdg_infer), "bench", str(args.model), "--batch", str(rows), "--backend", backend,
+               "--threads", str(CORES), "--seconds", str(0.2 if args.smoke else 1.0), "--json"]
+    result = subprocess.run(command, capture_output=True, text=True, env=child_env())
+    if result.returncode != 0:
+        return None
+    return json.loads(result.stdout)["results"][0]["measurement"]["rows_per_second"]
+
+
 def ctdg_infer_bench(args, rows: int, commands: list[str]) -> list[tuple[str, float | None, str]]:
     """`ctdg-infer bench` at the same batch size, every backend that opens here; or why not."""
     name = "ctdg-infer bench"
@@ -419,7 +433,8 @@ def ctdg_infer_bench(args, rows: int, commands: list[str]) -> list[tuple[str, fl
 
 def report(args, data: Path, observed: int, rows: list[Row], unavailable: dict[str, str],
            inference: list[tuple[str, float | None, str]], batch_rows: int, load: list[tuple[float, float, float]],
-           commands: list[str], reported: dict[str, list[int]], model_rows: dict[str, int]) -> str:
+           commands: list[str], reported: dict[str, list[int]], model_rows: dict[str, int],
+           pure: dict[str, list[float | None]]) -> str:
     lines = [
         "## Side-by-side comparison",
         "",
@@ -457,6 +472,21 @@ def report(args, data: Path, observed: int, rows: list[Row], unavailable: dict[s
             ratio = ours.rate / python_rows[name].rate
             verdict = "met" if ratio >= target else "**not met**"
             lines.append(f"| ctdg-infer ({backend}) / Python + {name} | {ratio:.1f}x | >= {target:.0f}x | {verdict} |")
+    # The Python pipelines compute a row per counterfactual; ctdg-infer one per distinct action
+    # drawn. Their time with ctdg-infer's rows: less the rows saved, at their pure-inference rate.
+    shared = max(model_rows.values(), default=None)
+    python_rates = {name.split(" (")[0]: rate for name, rate, _ in inference if rate is not None}
+    if shared is not None and shared < observed * (args.factor - 1):
+        saved = observed * (args.factor - 1) - shared
+        best = max((r for r in rows if r.pipeline.startswith("ctdg-infer")), key=lambda r: r.rate)
+        fairer = []
+        for name, row in python_rows.items():
+            seconds = row.median - saved / python_rates[name]
+            fairer.append(f"Python + {name} about {seconds:.2f} s, {best.rate / (row.transitions / seconds):.1f}x "
+                          f"for {best.pipeline.removeprefix('ctdg-infer augment ')}")
+        lines += ["", f"The Python pipelines compute {observed * (args.factor - 1):,} model rows, a row per counterfactual; "
+                  f"ctdg-infer {shared:,}, counterfactuals that drew the same action sharing one. With ctdg-infer's rows "
+                  f"(the {saved:,} saved at each one's pure-inference rate below): {'; '.join(fairer)}."]
     lines += ["", f"### Pure inference, batch {batch_rows} rows", "", "| engine | rows/s | note |", "|---|---:|---|"]
     for name, rate, note in inference:
         lines.append(f"| {name} | {'' if rate is None else f'{rate:,.0f}'} | {note} |")
@@ -467,18 +497,26 @@ def report(args, data: Path, observed: int, rows: list[Row], unavailable: dict[s
     lines += ["", f"Inference floor: the {observed * (args.factor - 1):,} model rows of one augment take {floor:.2f} s "
               f"at the fastest rate above ({fastest:,.0f} rows/s). A Python pipeline spending no time outside the model "
               f"would reach at most {bounds}."]
-    # ctdg-infer computes fewer rows where counterfactuals share them: its own floor.
-    rates = {name.removeprefix("ctdg-infer bench --backend "): rate for name, rate, _ in inference if rate is not None}
+    # ctdg-infer computes fewer rows where counterfactuals share them: its own floor, against
+    # inference measured in each round beside its runs, at batch_rows rows (augment's first and
+    # last batches are smaller, and slower per row: the floor is a little low, the overheads a
+    # little high).
+    lines += ["", f"Against pure inference of the rows it computed, at `ctdg-infer bench`'s rate for {batch_rows} rows "
+              "taken in the same round (median of the rounds, their range in brackets):", ""]
     for row in rows:
         backend = row.pipeline.removeprefix("ctdg-infer augment --backend ")
-        if backend not in model_rows or backend not in rates:
+        if backend not in model_rows:
             continue
-        own = row.transitions / statistics.median(reported[backend])
-        pure = model_rows[backend] / rates[backend]
-        lines.append(f"- `{backend}`: {model_rows[backend]:,} model rows (counterfactuals sharing a row where they drew "
-                     f"the same action), {pure:.3f} s of pure inference at its bench rate; its own time "
-                     f"{own:.3f} s ({100 * (own / pure - 1):+.0f} %), the whole process {row.median:.3f} s "
-                     f"({100 * (row.median / pure - 1):+.0f} %)")
+        rounds = [(row.transitions / own, model_rows[backend] / rate, whole)
+                  for own, rate, whole in zip(reported[backend], pure[backend], row.seconds) if rate]
+        if not rounds:
+            continue
+        def over(values):
+            values = [100 * (v - 1) for v in values]
+            return f"{statistics.median(values):+.0f} % [{min(values):+.0f}, {max(values):+.0f}]"
+        lines.append(f"- `{backend}`: {model_rows[backend]:,} model rows, {statistics.median(p for _, p, _ in rounds):.3f} s "
+                     f"of pure inference; its own time {over([own / p for own, p, _ in rounds])}, "
+                     f"the whole process {over([whole / p for _, p, whole in rounds])}")
     lines += ["", "### Commands", "", "OUT: a file in a temporary directory, removed after each run.", "", "```sh"]
     lines += commands
     lines += ["```", ""]
@@ -545,6 +583,7 @@ def main() -> None:
     seconds: dict[str, list[float]] = {}
     written: dict[str, int] = {}
     reported: dict[str, list[int]] = {backend: [] for backend in backends}
+    pure: dict[str, list[float | None]] = {backend: [] for backend in backends}
     model_rows: dict[str, int] = {}
     unavailable = {}
     with tempfile.TemporaryDirectory(prefix="ctdg-compare-") as work:
@@ -572,6 +611,7 @@ def main() -> None:
                 took, written[name], rate, model_rows[backend] = result
                 seconds.setdefault(name, []).append(took)
                 reported[backend].append(rate)
+                pure[backend].append(pure_rate(args, backend, batch_rows))
     rows = []
     for name in seconds:
         backend = name.removeprefix("ctdg-infer augment --backend ")
@@ -580,7 +620,7 @@ def main() -> None:
         rows.append(Row(name, seconds[name], written[name], note))
 
     load.append(os.getloadavg())
-    section = report(args, data, observed, rows, unavailable, inference, batch_rows, load, commands, reported, model_rows)
+    section = report(args, data, observed, rows, unavailable, inference, batch_rows, load, commands, reported, model_rows, pure)
     print(section)
     if args.write:
         write_results(args.write, section)

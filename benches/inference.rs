@@ -1,6 +1,6 @@
 //! Pure inference: one `CounterfactualModel::predict` call on the shipped S-CTDG model
-//! (`models/acrobot/s-ctdg.onnx`, or `$CTDG_BENCH_MODEL`), per backend (tract always, ort-cpu
-//! when ONNX Runtime loads) and batch size (1, 64, 4096 rows). Throughput is in rows.
+//! (`models/acrobot/s-ctdg.onnx`, or `$CTDG_BENCH_MODEL`), per backend (tract and dense always,
+//! ort-cpu when ONNX Runtime loads) and batch size (1, 64, 4096 rows). Throughput is in rows.
 //!
 //! ```sh
 //! VIRTUAL_ENV=$PWD/.venv cargo bench --bench inference   # VIRTUAL_ENV: where ONNX Runtime is found

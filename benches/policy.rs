@@ -1,7 +1,9 @@
-//! One-observation latency of the shipped policies inside a controller: `Policy::act` on one
-//! stacked state (the golden file's dataset states in turn), for the CQL-trained D3QN network (Acrobot) and the TD3
-//! actor (HalfCheetah), as `Policy::load` runs it (the dense engine) and on tract's plan
-//! (`Policy::load_with`). The target
+//! One-observation latency of the shipped policies as a controller calls them: `Policy::act` on
+//! one stacked state (the golden file's dataset states in turn), for the CQL-trained D3QN network
+//! (Acrobot) and the TD3 actor (HalfCheetah), as `Policy::load` runs it (the dense engine) and on
+//! tract's plan (`Policy::load_with`), call after call with warm caches (a controller that does
+//! other work between calls meets colder ones: examples/controller.rs measures `act` at 200 Hz,
+//! its environment stepped and the thread asleep between ticks). The target
 //! (issue "Policies"): p99 at most 20 µs, and at least 10x faster than onnxruntime-python's
 //! per-call latency (`benches/eval_compare.py` measures that one). After criterion's mean, each
 //! policy prints the percentiles of 200 000 timed calls, and those of a control: a loop of pure

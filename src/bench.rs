@@ -10,7 +10,10 @@
 //!   the instruction set (cpuid: AVX-512F, AVX2 and FMA), the clock from cpuid leaf 0x16 or,
 //!   where a hypervisor leaves it empty, the kernel's `cpu MHz`, and the FMA units per core
 //!   from a short probe of independent FMAs at that width, rounded to a whole unit. No engine
-//!   on the CPU can exceed it.
+//!   on the CPU can exceed it. In a comparison the probe runs again in every turn and its
+//!   fastest round is kept ([`Reference::peak`]); where a model's fastest run needs a faster
+//!   clock than any round saw (a round in a moment the host slowed), the clock rises to it, so
+//!   that no share of the peak exceeds 100 % either.
 //! - [`Reference::ceiling`], the best measured: an ONNX graph of matrix products, `y = x · W_1 ··· W_8`
 //!   with x [4096, 512] and each W [512, 512] (17.2 GFLOP a run), is written to a temporary
 //!   file and run on every CPU backend available for [`CEILING_SECONDS`], then once in every
@@ -181,27 +184,71 @@ fn physical_cores(sysfs: &Path, cpus: &[usize]) -> Option<usize> {
 
 /// Computes the peak for `cores` cores (see the module documentation).
 pub fn peak(cores: usize) -> Peak {
-    let (isa, lanes, probe) = fma_probe();
-    let (mhz, clock_from) = clock_mhz();
-    let ghz = mhz * 1e-3;
-    // One or two units (no x86 core has more vector FMA pipes), told apart at 1.5 FMAs per
-    // reported cycle, which a turbo above the reported clock cannot reach with one unit; the
-    // clock then rises to what the probe saw if that is higher, so the peak is never below
-    // what an FMA loop reaches.
-    let (fma_units, ghz) = match probe {
-        Some(rate) if ghz > 0.0 => {
-            let units = if rate / (ghz * 1e9) > 1.5 { 2.0 } else { 1.0 };
-            (units as u32, ghz.max(rate / units * 1e-9))
+    PeakProbe::new(cores).peak(None)
+}
+
+/// What a peak is computed from, refined while a comparison runs: the clock the CPU reports,
+/// and the fastest of the FMA probe's rounds so far, one more in every turn ([`Reference`]), so
+/// that the probe sees the machine in the moments the models do (a VM's host can slow it by
+/// half for seconds, and a peak from one slow moment would put a model above it).
+#[derive(Debug, Clone)]
+struct PeakProbe {
+    cores: usize,
+    isa: &'static str,
+    lanes: u32,
+    mhz: f64,
+    clock_from: &'static str,
+    /// FMAs per second on one core in the fastest round.
+    rate: Option<f64>,
+}
+
+impl PeakProbe {
+    /// The probe's first rounds: the best of three of 0.1 s each (the others may have shared the core).
+    fn new(cores: usize) -> PeakProbe {
+        let (isa, lanes) = widest_fma();
+        let (mhz, clock_from) = clock_mhz();
+        let rate = (0..3).filter_map(|_| fma_rate(0.1)).reduce(f64::max);
+        PeakProbe { cores, isa, lanes, mhz, clock_from, rate }
+    }
+
+    /// One more round, shorter: a round can only understate the rate, so the fastest is kept.
+    fn sample(&mut self) {
+        if let Some(rate) = fma_rate(0.02) {
+            self.rate = Some(self.rate.map_or(rate, |best| best.max(rate)));
         }
-        Some(rate) => (1, rate * 1e-9),
-        None => (1, ghz),
-    };
-    let gflops = cores as f64 * ghz * f64::from(fma_units) * f64::from(lanes) * 2.0;
-    let probe_text = probe.map_or("no probe at this width".to_string(), |r| format!("{:.2} G {isa} FMAs/s on one core", r * 1e-9));
-    let how = format!(
-        "{cores} core(s) x {ghz:.2} GHz x {fma_units} FMA unit(s) x {lanes} lanes ({isa}) x 2; clock from {clock_from}, FMA units from a probe ({probe_text})"
-    );
-    Peak { gflops, cores, ghz, fma_units, lanes, isa, how }
+    }
+
+    /// The peak, at least the rate of `model_run`, the fastest model run on this CPU: the clock
+    /// rises to what it needs, as it does to the probe's.
+    fn peak(&self, model_run: Option<&ModelRun>) -> Peak {
+        let (cores, isa, lanes, ghz) = (self.cores, self.isa, self.lanes, self.mhz * 1e-3);
+        // One or two units (no x86 core has more vector FMA pipes), told apart at 1.5 FMAs per
+        // reported cycle, which a turbo above the reported clock cannot reach with one unit; the
+        // clock then rises to what the probe saw if that is higher, so the peak is never below
+        // what an FMA loop reaches.
+        let (fma_units, mut ghz) = match self.rate {
+            Some(rate) if ghz > 0.0 => {
+                let units = if rate / (ghz * 1e9) > 1.5 { 2.0 } else { 1.0 };
+                (units as u32, ghz.max(rate / units * 1e-9))
+            }
+            Some(rate) => (1, rate * 1e-9),
+            None => (1, ghz),
+        };
+        let flops_per_cycle = cores as f64 * f64::from(fma_units) * f64::from(lanes) * 2.0;
+        let probe_text = self.rate.map_or("no probe at this width".to_string(), |r| format!("{:.2} G {isa} FMAs/s on one core", r * 1e-9));
+        let mut how = format!(
+            "{cores} core(s) x {ghz:.2} GHz x {fma_units} FMA unit(s) x {lanes} lanes ({isa}) x 2; clock from {}, FMA units from a probe ({probe_text})",
+            self.clock_from
+        );
+        if let Some(run) = model_run.filter(|run| run.gflops > flops_per_cycle * ghz) {
+            ghz = run.gflops / flops_per_cycle;
+            how = format!(
+                "{cores} core(s) x {ghz:.2} GHz x {fma_units} FMA unit(s) x {lanes} lanes ({isa}) x 2; clock from {}, raised to what the model's fastest run ({}, batch {}) needs, FMA units from a probe ({probe_text})",
+                self.clock_from, run.backend, run.batch
+            );
+        }
+        Peak { gflops: flops_per_cycle * ghz, cores, ghz, fma_units, lanes, isa, how }
+    }
 }
 
 /// The clock in MHz and where it was read: cpuid leaf 0x16's maximum, else the highest
@@ -231,42 +278,50 @@ fn clock_mhz() -> (f64, &'static str) {
     (mhz, from)
 }
 
-/// The widest float32 FMA this CPU has, its lanes, and how many of those FMAs one core
-/// retires per second, in more independent chains than any x86 core's FMA latency
-/// times its units (4 cycles x 2 on Intel, 5 x 2 on AMD's 256-bit) and fewer than its
-/// registers: 24 of the 32 AVX-512 registers, 12 of the 16 AVX2 ones.
-fn fma_probe() -> (&'static str, u32, Option<f64>) {
+/// The widest float32 FMA this CPU has and its lanes.
+fn widest_fma() -> (&'static str, u32) {
     #[cfg(target_arch = "x86_64")]
     {
-        // The best of three 0.1 s rounds: the others may have shared the core.
-        let rate = |chains: u64, run: &dyn Fn(u64)| {
-            run(1000); // warm up to the frequency this width runs at
-            let mut iters = 1_000_000u64;
-            let mut best = 0.0f64;
-            for _ in 0..3 {
-                loop {
-                    let t = Instant::now();
-                    run(iters);
-                    let seconds = t.elapsed().as_secs_f64();
-                    if seconds > 0.1 {
-                        best = best.max((iters * chains) as f64 / seconds);
-                        break;
-                    }
-                    iters *= 2;
-                }
-            }
-            best
-        };
         if std::arch::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the CPU has AVX-512F, as just checked.
-            return ("avx512f", 16, Some(rate(24, &|n| unsafe { probe::avx512(n) })));
+            return ("avx512f", 16);
         }
         if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-            // SAFETY: the CPU has AVX2 and FMA, as just checked.
-            return ("avx2+fma", 8, Some(rate(12, &|n| unsafe { probe::avx2(n) })));
+            return ("avx2+fma", 8);
         }
     }
-    ("sse2", 4, None)
+    ("sse2", 4)
+}
+
+/// How many of [`widest_fma`]'s FMAs one core retires per second in a round of at least
+/// `seconds`, in more independent chains than any x86 core's FMA latency times its units
+/// (4 cycles x 2 on Intel, 5 x 2 on AMD's 256-bit) and fewer than its registers: 24 of the 32
+/// AVX-512 registers, 12 of the 16 AVX2 ones. None without FMA.
+#[cfg_attr(not(target_arch = "x86_64"), allow(unused_variables))]
+fn fma_rate(seconds: f64) -> Option<f64> {
+    #[cfg(target_arch = "x86_64")]
+    {
+        let rate = |chains: u64, run: &dyn Fn(u64)| {
+            run(1000); // warm up to the frequency this width runs at
+            let mut iters = 100_000u64;
+            loop {
+                let t = Instant::now();
+                run(iters);
+                let took = t.elapsed().as_secs_f64();
+                if took > seconds {
+                    return (iters * chains) as f64 / took;
+                }
+                iters *= 2;
+            }
+        };
+        match widest_fma().0 {
+            // SAFETY: the CPU has AVX-512F, as widest_fma checked.
+            "avx512f" => return Some(rate(24, &|n| unsafe { probe::avx512(n) })),
+            // SAFETY: the CPU has AVX2 and FMA, as widest_fma checked.
+            "avx2+fma" => return Some(rate(12, &|n| unsafe { probe::avx2(n) })),
+            _ => {}
+        }
+    }
+    None
 }
 
 /// FMA loops in assembly, so that what is counted is exactly the instructions issued: the
@@ -414,7 +469,8 @@ fn matmul_model() -> Vec<u8> {
 
 /// The ceiling's product, open on each CPU backend that can run it, with the times of its runs
 /// so far: measured for [`CEILING_SECONDS`] first, then once more in every turn of
-/// [`compare`], so that it also sees the machine in the moments the models do.
+/// [`compare`], so that it also sees the machine in the moments the models do; and the peak's
+/// FMA probe, sampled likewise.
 pub struct Reference {
     /// The product's FLOPs per row of x.
     flops_per_row: u64,
@@ -422,12 +478,15 @@ pub struct Reference {
     threads: usize,
     /// The fastest model run [`compare`] has seen on a CPU backend.
     model_run: Option<ModelRun>,
+    probe: PeakProbe,
 }
 
 impl Reference {
     /// Opens the product on each of `backends` that can open it (at least one must) and runs
-    /// each for [`CEILING_SECONDS`].
+    /// each for [`CEILING_SECONDS`], after the peak's first probe of the cores `options`' threads
+    /// run on ([`cores_for`]).
     pub fn measure(backends: &[BackendChoice], options: &BackendOptions) -> Result<Reference> {
+        let probe = PeakProbe::new(cores_for(options.threads()));
         // The graph's file, of a name no other process has, removed however opening ends: the
         // engines hold the graph once open.
         let dir = std::env::temp_dir();
@@ -451,12 +510,20 @@ impl Reference {
         for trial in &mut trials {
             trial.run_for(CEILING_SECONDS)?;
         }
-        Ok(Reference { flops_per_row: info.flops_per_row, trials, threads: options.threads(), model_run: None })
+        Ok(Reference { flops_per_row: info.flops_per_row, trials, threads: options.threads(), model_run: None, probe })
     }
 
-    /// One more timed run on every backend.
+    /// One more timed run on every backend, and one more round of the probe.
     fn sample(&mut self) -> Result<()> {
+        self.probe.sample();
         self.trials.iter_mut().try_for_each(Trial::record)
+    }
+
+    /// The peak from the probe's fastest round, or from the model's fastest run where that
+    /// needs a faster clock: a model's rate is never above its fastest run, so no share of the
+    /// peak exceeds 1 either.
+    pub fn peak(&self) -> Peak {
+        self.probe.peak(self.model_run.as_ref())
     }
 
     /// Keeps `m`'s fastest run if it is the fastest model run on a CPU backend so far.
@@ -648,7 +715,6 @@ pub fn run(info: &ModelInfo, backends: &Backends, options: &BackendOptions, batc
     // one that opens, so that a share of it is of the best this CPU's engines do.
     let engines = [BackendChoice::Dense, BackendChoice::OrtCpu, BackendChoice::Tract];
     let cpu: Vec<BackendChoice> = asked.iter().copied().filter(|c| engines.contains(c)).collect();
-    let peak = peak(cores_for(options.threads()));
     let mut reference = Reference::measure(if cpu.is_empty() { &engines } else { &cpu }, options)?;
     let mut placed = Vec::new();
     let mut first_trials = Some(trials);
@@ -666,7 +732,7 @@ pub fn run(info: &ModelInfo, backends: &Backends, options: &BackendOptions, batc
         }
     }
     placed.sort_by_key(|(choice, m)| (asked.iter().position(|c| c == choice), m.batch));
-    let ceiling = reference.ceiling();
+    let (peak, ceiling) = (reference.peak(), reference.ceiling());
     let results = placed
         .into_iter()
         .map(|(_, m)| {
@@ -901,6 +967,28 @@ mod tests {
         assert!(of_peak.is_none() && near(of_ceiling, 0.25));
         assert_eq!(shares(&row("ort-cuda"), 100_000, &peak(200.0), &ceiling), (None, None));
         assert_eq!(shares(&row("dense"), 0, &peak(200.0), &ceiling), (None, None));
+    }
+
+    /// The peak is never below a model's fastest run: where the probe only saw a slower moment,
+    /// the clock rises to what the run needs, and says so; a further round of the probe can
+    /// only raise the rate it keeps.
+    #[test]
+    fn the_peak_is_never_below_a_model_run_or_a_round_of_the_probe() {
+        // Two units at 2 GHz: 2 cores x 2 GHz x 2 x 8 lanes x 2 = 128 GFLOP/s.
+        let probe = PeakProbe { cores: 2, isa: "avx2+fma", lanes: 8, mhz: 2000.0, clock_from: "a test", rate: Some(4e9) };
+        let near = |a: f64, b: f64| (a - b).abs() < 1e-9 * b;
+        let peak = probe.peak(None);
+        assert!(near(peak.gflops, 128.0) && peak.fma_units == 2, "{peak:?}");
+        let run = |gflops| ModelRun { backend: "dense", batch: 4096, gflops };
+        let below = probe.peak(Some(&run(100.0)));
+        assert!(near(below.gflops, 128.0) && !below.how.contains("raised"), "{below:?}");
+        let above = probe.peak(Some(&run(160.0)));
+        assert!(near(above.gflops, 160.0) && near(above.ghz, 2.5), "{above:?}");
+        assert!(above.how.contains("2.50 GHz") && above.how.contains("raised to what the model's fastest run (dense, batch 4096) needs"), "{}", above.how);
+        let mut probe = PeakProbe::new(1);
+        let first = probe.rate;
+        probe.sample();
+        assert!(probe.rate >= first, "{:?} after {first:?}", probe.rate);
     }
 
     /// The ceiling's product runs once at the start of every turn of a comparison, and the
