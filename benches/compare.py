@@ -12,7 +12,9 @@ Every pipeline is timed from start to finished file (model loading included, Pyt
 and process start-up excluded for Python; the whole process for `ctdg-infer`), `--repeats`
 times in rounds of one run of each pipeline, median taken. Throughput is (observed + counterfactual) transitions written per second,
 the definition of the `augment` summary line. torch, onnxruntime and ctdg-infer all get as many
-threads as there are cores.
+threads as there are cores. Each output is checked (its messages per topic; in the first round,
+ctdg-infer's first 1 024 counterfactuals against onnxruntime's outcomes of the transitions they
+name), and ctdg-infer's own time is set against pure inference measured in the same round.
 
     .venv/bin/python benches/compare.py                       # 20 000 transitions, 3 repeats
     .venv/bin/python benches/compare.py --write benches/RESULTS.md
@@ -282,9 +284,10 @@ def ctdg_infer_command(backend: str, args, data: Path, work: Path) -> list[str]:
             "--backend", backend, "--threads", str(CORES)]
 
 
-def run_ctdg_infer(command: list[str], args, expected: int) -> tuple[float, int, int, int] | str:
+def run_ctdg_infer(command: list[str], args, expected: int, verify=None) -> tuple[float, int, int, int] | str:
     """One `ctdg-infer augment` run: its seconds, the transitions it wrote, the rate of its
-    summary line and the model rows it computed; or the reason it cannot run here."""
+    summary line and the model rows it computed; or the reason it cannot run here. With a
+    `verify` model, its counterfactuals are checked against that model's (`check_values`)."""
     started = time.perf_counter()
     result = subprocess.run(command, capture_output=True, text=True, env=child_env())
     seconds = time.perf_counter() - started
@@ -294,8 +297,35 @@ def run_ctdg_infer(command: list[str], args, expected: int) -> tuple[float, int,
     observed, generated = int(match[1]), int(match[2])
     out = Path(command[command.index("-o") + 1])
     check_output(out, observed, expected, args.factor)
+    if verify is not None:
+        check_values(out, verify)
     out.unlink()
     return seconds, observed + generated, int(match[4]), int(match[3])
+
+
+def check_values(out: Path, model, sample: int = 1024) -> None:
+    """Recomputes an output's first `sample` counterfactuals with `model` from the observed
+    transitions they name, so that a pipeline timed is also one that computes the model."""
+    observed, generated = {}, []
+    with open(out, "rb") as f:
+        reader = make_reader(f)
+        spec = next(m.metadata for m in reader.iter_metadata() if m.name == "ctdg.dataset")
+        for _, channel, message in reader.iter_messages(topics=[TRANSITIONS_TOPIC, COUNTERFACTUALS_TOPIC]):
+            t = ctdg_pb2.Transition.FromString(message.data)
+            if channel.topic == TRANSITIONS_TOPIC:
+                observed[t.index] = t
+            elif len(generated) < sample:
+                generated.append(t)
+    sources = [observed[g.source_index] for g in generated]
+    one_hot = np.eye(int(spec["action_space"].split(":")[1]), dtype=np.float32)
+    inputs = (np.array([t.state for t in sources], dtype=np.float32).reshape(len(sources), int(spec["stack_len"]), -1),
+              np.array([t.next_frame for t in sources], dtype=np.float32),
+              one_hot[[t.discrete_action for t in sources]], one_hot[[g.discrete_action for g in generated]])
+    cf_next, cf_reward = model(*inputs)
+    written = np.array([g.next_frame for g in generated], dtype=np.float32), np.array([[g.reward] for g in generated], dtype=np.float32)
+    for name, want, got in (("next_frame", cf_next, written[0]), ("reward", cf_reward, written[1])):
+        if not np.allclose(got, want, rtol=1e-4, atol=1e-5):
+            raise SystemExit(f"{out}: a counterfactual's {name} differs from the model's by {np.abs(got - want).max():.2e}")
 
 
 def check_output(out: Path, observed: int, expected: int, factor: int) -> None:
@@ -601,7 +631,7 @@ def main() -> None:
                 name = f"ctdg-infer augment --backend {backend}"
                 if name in unavailable:
                     continue
-                result = run_ctdg_infer(commands_of[backend], args, observed)
+                result = run_ctdg_infer(commands_of[backend], args, observed, ort_model if round == 0 else None)
                 if isinstance(result, str):
                     if backend == "tract":
                         raise SystemExit(f"ctdg-infer --backend tract failed: {result}")
