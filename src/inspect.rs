@@ -101,6 +101,9 @@ pub enum Report {
 }
 
 pub fn inspect(path: &Path) -> Result<Report> {
+    if path.is_dir() {
+        return Err(Error::Usage(format!("{} is a directory, not a dataset or model file", path.display())));
+    }
     // Opened once: a pipe's bytes, read to tell the kinds apart, are kept for the dataset.
     let source = Source::open(path)?;
     if source.is_mcap()? {

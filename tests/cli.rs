@@ -1076,6 +1076,7 @@ fn inspect_reports_models_and_datasets() {
     let junk = dir.path().join("junk.bin");
     fs::write(&junk, [0xffu8; 64]).unwrap();
     refused(&["inspect", junk.to_str().unwrap()], "neither an MCAP dataset nor an ONNX model", dir.path());
+    refused(&["inspect", dir.path().to_str().unwrap()], "is a directory, not a dataset or model file", dir.path());
     // A model it can read but not accept is called a damaged model, not neither kind of file.
     let damaged = text(&ctdg(&["inspect", "tests/data/nan-model.onnx"]).stderr);
     assert!(damaged.contains("damaged ONNX model") && !damaged.contains("neither"), "{damaged}");
