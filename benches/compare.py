@@ -155,15 +155,20 @@ class TorchModel:
 
 # --- The Python augment pipeline ------------------------------------------------------------
 
+def observed_arrays(transitions, spec: dict[str, str]):
+    """Observed transitions as the model reads them: state [N, N_S, D], next_frame [N, D], the
+    discrete action [N], and the one-hot rows of the action space [A, A]."""
+    one_hot = np.eye(int(spec["action_space"].split(":")[1]), dtype=np.float32)
+    state = np.array([t.state for t in transitions], dtype=np.float32).reshape(len(transitions), int(spec["stack_len"]), -1)
+    next_frame = np.array([t.next_frame for t in transitions], dtype=np.float32)
+    return state, next_frame, np.array([t.discrete_action for t in transitions]), one_hot
+
+
 def model_inputs(transitions, spec: dict[str, str], rng, per: int):
     """The model's inputs for `transitions`, each repeated once per counterfactual action drawn
     uniformly among the other discrete actions; returns (inputs, drawn actions [N, per])."""
-    n_actions = int(spec["action_space"].split(":")[1])
-    one_hot = np.eye(n_actions, dtype=np.float32)
-    state = np.array([t.state for t in transitions], dtype=np.float32).reshape(len(transitions), int(spec["stack_len"]), -1)
-    next_frame = np.array([t.next_frame for t in transitions], dtype=np.float32)
-    observed = np.array([t.discrete_action for t in transitions])
-    draws = rng.integers(0, n_actions - 1, size=(len(transitions), per))
+    state, next_frame, observed, one_hot = observed_arrays(transitions, spec)
+    draws = rng.integers(0, len(one_hot) - 1, size=(len(transitions), per))
     cf = draws + (draws >= observed[:, None])
     inputs = (np.repeat(state, per, axis=0), np.repeat(next_frame, per, axis=0),
               one_hot[np.repeat(observed, per)], one_hot[cf.ravel()])
@@ -316,12 +321,8 @@ def check_values(out: Path, model, sample: int = 1024) -> None:
                 observed[t.index] = t
             elif len(generated) < sample:
                 generated.append(t)
-    sources = [observed[g.source_index] for g in generated]
-    one_hot = np.eye(int(spec["action_space"].split(":")[1]), dtype=np.float32)
-    inputs = (np.array([t.state for t in sources], dtype=np.float32).reshape(len(sources), int(spec["stack_len"]), -1),
-              np.array([t.next_frame for t in sources], dtype=np.float32),
-              one_hot[[t.discrete_action for t in sources]], one_hot[[g.discrete_action for g in generated]])
-    cf_next, cf_reward = model(*inputs)
+    state, next_frame, action, one_hot = observed_arrays([observed[g.source_index] for g in generated], spec)
+    cf_next, cf_reward = model(state, next_frame, one_hot[action], one_hot[[g.discrete_action for g in generated]])
     written = np.array([g.next_frame for g in generated], dtype=np.float32), np.array([[g.reward] for g in generated], dtype=np.float32)
     for name, want, got in (("next_frame", cf_next, written[0]), ("reward", cf_reward, written[1])):
         if not np.allclose(got, want, rtol=1e-4, atol=1e-5):

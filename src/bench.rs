@@ -200,21 +200,34 @@ struct PeakProbe {
     clock_from: &'static str,
     /// FMAs per second on one core in the fastest round.
     rate: Option<f64>,
+    /// The iterations of a round in a turn: a fifth of the first rounds', about 20 ms.
+    turn_iters: u64,
 }
 
 impl PeakProbe {
-    /// The probe's first rounds: the best of three of 0.1 s each (the others may have shared the core).
+    /// The probe's first rounds: the best of three of at least 0.1 s each (the others may
+    /// have shared the core), their iterations doubled from a short round until one lasts that long.
     fn new(cores: usize) -> PeakProbe {
         let (isa, lanes) = widest_fma();
         let (mhz, clock_from) = clock_mhz();
-        let rate = (0..3).filter_map(|_| fma_rate(0.1)).reduce(f64::max);
-        PeakProbe { cores, isa, lanes, mhz, clock_from, rate }
+        let (mut iters, mut rate, mut rounds) = (100_000u64, None, 0);
+        while rounds < 3 {
+            match fma_round(iters) {
+                None => break,
+                Some((_, seconds)) if seconds < 0.1 => iters *= 2,
+                Some((fmas, _)) => {
+                    rate = Some(rate.map_or(fmas, |best: f64| best.max(fmas)));
+                    rounds += 1;
+                }
+            }
+        }
+        PeakProbe { cores, isa, lanes, mhz, clock_from, rate, turn_iters: (iters / 5).max(1) }
     }
 
     /// One more round, shorter: a round can only understate the rate, so the fastest is kept.
     fn sample(&mut self) {
-        if let Some(rate) = fma_rate(0.02) {
-            self.rate = Some(self.rate.map_or(rate, |best| best.max(rate)));
+        if let Some((fmas, _)) = fma_round(self.turn_iters) {
+            self.rate = Some(self.rate.map_or(fmas, |best| best.max(fmas)));
         }
     }
 
@@ -240,7 +253,8 @@ impl PeakProbe {
             "{cores} core(s) x {ghz:.2} GHz x {fma_units} FMA unit(s) x {lanes} lanes ({isa}) x 2; clock from {}, FMA units from a probe ({probe_text})",
             self.clock_from
         );
-        if let Some(run) = model_run.filter(|run| run.gflops > flops_per_cycle * ghz) {
+        // Where the clock is known: with none, the peak stays unknown (0), not a model's rate.
+        if let Some(run) = model_run.filter(|run| ghz > 0.0 && run.gflops > flops_per_cycle * ghz) {
             ghz = run.gflops / flops_per_cycle;
             how = format!(
                 "{cores} core(s) x {ghz:.2} GHz x {fma_units} FMA unit(s) x {lanes} lanes ({isa}) x 2; clock from {}, raised to what the model's fastest run ({}, batch {}) needs, FMA units from a probe ({probe_text})",
@@ -292,32 +306,26 @@ fn widest_fma() -> (&'static str, u32) {
     ("sse2", 4)
 }
 
-/// How many of [`widest_fma`]'s FMAs one core retires per second in a round of at least
-/// `seconds`, in more independent chains than any x86 core's FMA latency times its units
-/// (4 cycles x 2 on Intel, 5 x 2 on AMD's 256-bit) and fewer than its registers: 24 of the 32
-/// AVX-512 registers, 12 of the 16 AVX2 ones. None without FMA.
+/// How many of [`widest_fma`]'s FMAs one core retires per second in a round of `iters`
+/// iterations, and the round's seconds: in more independent chains than any x86 core's FMA
+/// latency times its units (4 cycles x 2 on Intel, 5 x 2 on AMD's 256-bit) and fewer than its
+/// registers, 24 of the 32 AVX-512 registers, 12 of the 16 AVX2 ones. None without FMA.
 #[cfg_attr(not(target_arch = "x86_64"), allow(unused_variables))]
-fn fma_rate(seconds: f64) -> Option<f64> {
+fn fma_round(iters: u64) -> Option<(f64, f64)> {
     #[cfg(target_arch = "x86_64")]
     {
-        let rate = |chains: u64, run: &dyn Fn(u64)| {
+        let round = |chains: u64, run: &dyn Fn(u64)| {
             run(1000); // warm up to the frequency this width runs at
-            let mut iters = 100_000u64;
-            loop {
-                let t = Instant::now();
-                run(iters);
-                let took = t.elapsed().as_secs_f64();
-                if took > seconds {
-                    return (iters * chains) as f64 / took;
-                }
-                iters *= 2;
-            }
+            let t = Instant::now();
+            run(iters);
+            let seconds = t.elapsed().as_secs_f64();
+            ((iters * chains) as f64 / seconds, seconds)
         };
         match widest_fma().0 {
             // SAFETY: the CPU has AVX-512F, as widest_fma checked.
-            "avx512f" => return Some(rate(24, &|n| unsafe { probe::avx512(n) })),
+            "avx512f" => return Some(round(24, &|n| unsafe { probe::avx512(n) })),
             // SAFETY: the CPU has AVX2 and FMA, as widest_fma checked.
-            "avx2+fma" => return Some(rate(12, &|n| unsafe { probe::avx2(n) })),
+            "avx2+fma" => return Some(round(12, &|n| unsafe { probe::avx2(n) })),
             _ => {}
         }
     }
@@ -975,7 +983,7 @@ mod tests {
     #[test]
     fn the_peak_is_never_below_a_model_run_or_a_round_of_the_probe() {
         // Two units at 2 GHz: 2 cores x 2 GHz x 2 x 8 lanes x 2 = 128 GFLOP/s.
-        let probe = PeakProbe { cores: 2, isa: "avx2+fma", lanes: 8, mhz: 2000.0, clock_from: "a test", rate: Some(4e9) };
+        let probe = PeakProbe { cores: 2, isa: "avx2+fma", lanes: 8, mhz: 2000.0, clock_from: "a test", rate: Some(4e9), turn_iters: 1 };
         let near = |a: f64, b: f64| (a - b).abs() < 1e-9 * b;
         let peak = probe.peak(None);
         assert!(near(peak.gflops, 128.0) && peak.fma_units == 2, "{peak:?}");
@@ -985,6 +993,9 @@ mod tests {
         let above = probe.peak(Some(&run(160.0)));
         assert!(near(above.gflops, 160.0) && near(above.ghz, 2.5), "{above:?}");
         assert!(above.how.contains("2.50 GHz") && above.how.contains("raised to what the model's fastest run (dense, batch 4096) needs"), "{}", above.how);
+        // With neither a clock nor a probe, the peak stays unknown, whatever a model ran at.
+        let unknown = PeakProbe { mhz: 0.0, rate: None, ..probe.clone() }.peak(Some(&run(160.0)));
+        assert_eq!(unknown.gflops, 0.0, "{unknown:?}");
         let mut probe = PeakProbe::new(1);
         let first = probe.rate;
         probe.sample();

@@ -49,6 +49,11 @@ pub enum Error {
     #[error("the model produced {count} non-finite output values (first at observed transition {first_index}); no output was written")]
     NonFinite { count: u64, first_index: u64 },
 
+    /// A state given to a policy holds NaN or an infinity: engines differ on them (tract's
+    /// tanh returns a finite value), so none is given one.
+    #[error("state {row} of the call holds the non-finite value {value}")]
+    NonFiniteState { row: usize, value: f32 },
+
     /// A policy's output for one of the states it was given is NaN or infinite: no action
     /// can be taken from it (an argmax over NaN would pick the first action).
     #[error("the policy's output `{output}` for state {row} of the call is the non-finite value {value}")]

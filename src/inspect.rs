@@ -44,7 +44,7 @@ impl ContractCheck {
             }
         };
         let why = checked.err().map(|e| match e {
-            // The report names the file already.
+            // A refusal of the file's own, without the path the report names already.
             Error::Model { why, .. } => why,
             other => other.to_string(),
         });

@@ -194,7 +194,7 @@ impl Policy {
         }
         // Engines differ on NaN (tract's tanh returns a finite value): none is given one.
         if let Some((row, value)) = first_non_finite(states, n) {
-            return Err(Error::Data(format!("state {row} of the call holds the non-finite value {value}")));
+            return Err(Error::NonFiniteState { row, value });
         }
         self.shape[0] = states.len() / n;
         let engine = if single && self.shape[0] == 1 {

@@ -1264,15 +1264,17 @@ fn bench_reports_throughput_against_the_peak_and_the_measured_ceiling() {
 }
 
 /// `bench --backend A,B` measures each backend named or ends at once, before any timing
-/// (`--seconds 30` would take a minute), naming the one that cannot; `all` leaves such a
+/// (`--seconds 120` would take minutes), naming the one that cannot; `all` leaves such a
 /// backend out, and refuses a model that none runs; a graph's declared batch is the only one it
 /// is timed at; the report names a model by any path.
 #[test]
 fn bench_runs_what_it_is_asked_for_or_says_why_not() {
     let dir = tempfile::tempdir().unwrap();
     // The dense engines refuse the image S-CTDG on every CPU (its `Expand`).
-    let args = ["bench", IMAGE_MODEL, "--backend", "tract,dense", "--batch", "1", "--seconds", "30"];
+    let args = ["bench", IMAGE_MODEL, "--backend", "tract,dense", "--batch", "1", "--seconds", "120"];
+    let started = std::time::Instant::now();
     refused(&args, &format!("dense cannot run {IMAGE_MODEL} at batch 1: "), dir.path());
+    assert!(started.elapsed().as_secs() < 60, "refused after {:?}, past tract's timing", started.elapsed());
     // The D3QN with an operator no engine has, in place of its `Relu`s.
     let bytes = fs::read(repo(D3QN)).unwrap();
     let relus: Vec<usize> = bytes.windows(4).enumerate().filter(|(_, w)| w == b"Relu").map(|(at, _)| at).collect();

@@ -119,7 +119,8 @@ class Policy:
         oldest first; an episode starts with its first frame repeated): an int for discrete
         actions (the argmax of the Q-values), otherwise a float32 array [A] as the graph computes
         it, not clipped (within the box for the policies python_train exports, whose tanh is
-        scaled to it). Another thread's call on this policy is waited for without the GIL."""
+        scaled to it). Another thread's call on this policy is waited for without the GIL (do
+        not write to `state` from another thread meanwhile)."""
     def act_batch(self, states: _Floats) -> npt.NDArray[np.int64] | _Floats:
         """Actions for B states, a C-contiguous float32 array [B, N_S, D]: int64 [B] for
         discrete actions, float32 [B, A] for a box (as `act`'s), the states run 65 536 at a time.

@@ -484,7 +484,7 @@ def test_calls_past_a_batch_run_in_batches_in_order():
     with pytest.raises(ctdg_infer.Error, match=f"the policy's output `q_values` for state {rows - 2} of the call is"):
         policy.act_batch(huge)
     states[rows - 2, 0, 0] = np.nan
-    with pytest.raises(ctdg_infer.Error, match=f"^state {rows - 2} of the call holds the non-finite value NaN$"):
+    with pytest.raises(ValueError, match=f"^state {rows - 2} of the call holds the non-finite value NaN$"):
         policy.act_batch(states)
 
 
@@ -591,9 +591,10 @@ def test_policy_acts_as_onnxruntime(name, backend):
         policy.act(states[:1])
     # tract's tanh returns a finite value for NaN: no engine is given one.
     states[3, 0, 0] = np.nan
-    with pytest.raises(ctdg_infer.Error, match="state 3 of the call holds the non-finite value NaN"):
+    # A bad argument, as a model's non-finite input is.
+    with pytest.raises(ValueError, match="state 3 of the call holds the non-finite value NaN"):
         policy.act_batch(states)
-    with pytest.raises(ctdg_infer.Error, match="state 0 of the call holds the non-finite value NaN"):
+    with pytest.raises(ValueError, match="state 0 of the call holds the non-finite value NaN"):
         policy.act(states[3])
 
 

@@ -77,7 +77,8 @@ fn raise(e: ctdg_infer::Error) -> PyErr {
             }
             None => PyOSError::new_err(message),
         },
-        ctdg_infer::Error::Usage(_) => PyValueError::new_err(message),
+        // A state a policy cannot be given is a bad argument, as a model's non-finite input is.
+        ctdg_infer::Error::Usage(_) | ctdg_infer::Error::NonFiniteState { .. } => PyValueError::new_err(message),
         _ => Error::new_err(message),
     }
 }
@@ -617,7 +618,8 @@ impl Policy {
     /// oldest first; an episode starts with its first frame repeated): an int for discrete
     /// actions (the argmax of the Q-values), otherwise a float32 array [A] as the graph computes
     /// it, not clipped (within the box for the policies python_train exports, whose tanh is
-    /// scaled to it). Another thread's call on this policy is waited for without the GIL.
+    /// scaled to it). Another thread's call on this policy is waited for without the GIL (do
+    /// not write to `state` from another thread meanwhile).
     fn act<'py>(&self, py: Python<'py>, state: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyAny>> {
         let state = input("state", state, &self.state, false)?;
         let state = state.as_slice()?;
@@ -653,18 +655,15 @@ impl Policy {
         let state_len = self.state.iter().product::<usize>();
         let (discrete, boxed) = py
             .detach(|| {
-                // Here, not per batch, where the library would count the states from the
-                // batch's start: a state's index is the call's.
-                if let Some((row, value)) = first_non_finite(states, state_len) {
-                    return Err(ctdg_infer::Error::Data(format!("state {row} of the call holds the non-finite value {value}")));
-                }
                 let mut acting = lock(&self.inner);
                 let Acting { policy, discrete, boxed } = &mut *acting;
                 // In batches of at most MAX_BATCH states, so that the engine's buffers stay those
                 // of one batch whatever B is.
                 let (mut all_discrete, mut all_boxed) = (Vec::new(), Vec::new());
                 for (k, part) in states.chunks(MAX_BATCH * state_len).enumerate() {
+                    // The library counts a batch's states from its start; a state's index is the call's.
                     policy.act_batch(part, discrete, boxed).map_err(|e| match e {
+                        ctdg_infer::Error::NonFiniteState { row, value } => ctdg_infer::Error::NonFiniteState { row: k * MAX_BATCH + row, value },
                         ctdg_infer::Error::NonFiniteAction { output, row, value } => {
                             ctdg_infer::Error::NonFiniteAction { output, row: k * MAX_BATCH + row, value }
                         }
