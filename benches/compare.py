@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import hashlib
 import json
 import math
 import os
@@ -377,15 +378,18 @@ def child_env() -> dict[str, str]:
 
 
 def dataset(args, commands: list[str]) -> Path:
-    """`--data`, or a collected Acrobot dataset cached in the temporary directory."""
+    """`--data`, or a collected Acrobot dataset cached in the temporary directory under a digest
+    of ctdg_train's sources, so that a collector changed since is run again."""
     if args.data:
         return args.data
     cache = Path(tempfile.gettempdir()) / "ctdg-compare"
     cache.mkdir(exist_ok=True)
-    path = cache / f"acrobot-{args.transitions}-seed3.mcap"
+    sources = sorted((ROOT / "python_train/ctdg_train").rglob("*.py"))
+    digest = hashlib.sha256(b"".join(p.read_bytes() for p in sources)).hexdigest()[:12]
+    path = cache / f"acrobot-{args.transitions}-seed3-{digest}.mcap"
     command = [sys.executable, "-m", "ctdg_train", "collect", "--env", "acrobot",
                "--transitions", str(args.transitions), "--seed", "3", "--out", str(path)]
-    commands.append(shown(command, {str(path): "DATA"}) + "   # once, then cached")
+    commands.append(shown(command, {str(path): "DATA"}) + "   # once per version of ctdg_train, then cached")
     if not path.exists():
         partial = path.with_suffix(".partial")
         print(f"collecting {args.transitions} transitions into {path}", file=sys.stderr)
