@@ -420,16 +420,23 @@ def cpu_model() -> str:
     return next((line.split(":", 1)[1].strip() for line in lscpu.splitlines() if line.startswith("Model name")), "unknown")
 
 
+def bench_command(args, backend: str, rows: int, seconds: float) -> list[str]:
+    return [str(args.ctdg_infer), "bench", str(args.model), "--batch", str(rows), "--backend", backend,
+            "--threads", str(CORES), "--seconds", str(seconds), "--json"]
+
+
+def run_bench(command: list[str]) -> dict | str:
+    """`ctdg-infer bench`'s JSON report, or its error."""
+    result = subprocess.run(command, capture_output=True, text=True, env=child_env())
+    return json.loads(result.stdout) if result.returncode == 0 else result.stderr.strip()
+
+
 def pure_rate(args, backend: str, rows: int) -> float | None:
     """Rows per second of `ctdg-infer bench --backend BACKEND` at `rows` rows, taken beside each
     round's `augment` runs so that an augment's own time is set against inference of the same
     minutes (a VM's host drifts); None where the backend does not run here."""
-    command = [str(args.ctdg_infer), "bench", str(args.model), "--batch", str(rows), "--backend", backend,
-               "--threads", str(CORES), "--seconds", str(0.2 if args.smoke else 1.0), "--json"]
-    result = subprocess.run(command, capture_output=True, text=True, env=child_env())
-    if result.returncode != 0:
-        return None
-    return json.loads(result.stdout)["results"][0]["measurement"]["rows_per_second"]
+    report = run_bench(bench_command(args, backend, rows, 0.2 if args.smoke else 1.0))
+    return None if isinstance(report, str) else report["results"][0]["measurement"]["rows_per_second"]
 
 
 def ctdg_infer_bench(args, rows: int, commands: list[str]) -> list[tuple[str, float | None, str]]:
@@ -437,13 +444,11 @@ def ctdg_infer_bench(args, rows: int, commands: list[str]) -> list[tuple[str, fl
     name = "ctdg-infer bench"
     if subprocess.run([str(args.ctdg_infer), "bench", "--help"], capture_output=True).returncode != 0:
         return [(name, None, f"not measured: `{args.ctdg_infer.name} bench --help` fails (this build has no `bench` command)")]
-    command = [str(args.ctdg_infer), "bench", str(args.model), "--batch", str(rows), "--backend", "all",
-               "--threads", str(CORES), "--seconds", str(1.0 if args.smoke else 3.0), "--json"]
+    command = bench_command(args, "all", rows, 1.0 if args.smoke else 3.0)
     commands.append(shown(command, {}))
-    result = subprocess.run(command, capture_output=True, text=True, env=child_env())
-    if result.returncode != 0:
-        return [(name, None, f"failed: {result.stderr.strip()}")]
-    report = json.loads(result.stdout)
+    report = run_bench(command)
+    if isinstance(report, str):
+        return [(name, None, f"failed: {report}")]
 
     def shares(r: dict) -> str:
         # `bench` gives no share where it has none: a GPU's rows, a model whose FLOPs are not
@@ -538,6 +543,11 @@ def report(args, data: Path, observed: int, rows: list[Row], unavailable: dict[s
     # little high).
     lines += ["", f"Against pure inference of the rows it computed, at `ctdg-infer bench`'s rate for {batch_rows} rows "
               "taken in the same round (median of the rounds, their range in brackets):", ""]
+
+    def over(ratios):
+        percents = [100 * (r - 1) for r in ratios]
+        return f"{statistics.median(percents):+.0f} % [{min(percents):+.0f}, {max(percents):+.0f}]"
+
     for row in rows:
         backend = row.pipeline.removeprefix("ctdg-infer augment --backend ")
         if backend not in model_rows:
@@ -546,9 +556,6 @@ def report(args, data: Path, observed: int, rows: list[Row], unavailable: dict[s
                   for own, rate, whole in zip(reported[backend], pure[backend], row.seconds) if rate]
         if not rounds:
             continue
-        def over(values):
-            values = [100 * (v - 1) for v in values]
-            return f"{statistics.median(values):+.0f} % [{min(values):+.0f}, {max(values):+.0f}]"
         lines.append(f"- `{backend}`: {model_rows[backend]:,} model rows, {statistics.median(p for _, p, _ in rounds):.3f} s "
                      f"of pure inference; its own time {over([own / p for own, p, _ in rounds])}, "
                      f"the whole process {over([whole / p for _, p, whole in rounds])}")

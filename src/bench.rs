@@ -216,7 +216,7 @@ impl PeakProbe {
                 None => break,
                 Some((_, seconds)) if seconds < 0.1 => iters *= 2,
                 Some((fmas, _)) => {
-                    rate = Some(rate.map_or(fmas, |best: f64| best.max(fmas)));
+                    rate = Some(fmas.max(rate.unwrap_or(0.0)));
                     rounds += 1;
                 }
             }
@@ -227,7 +227,7 @@ impl PeakProbe {
     /// One more round, shorter: a round can only understate the rate, so the fastest is kept.
     fn sample(&mut self) {
         if let Some((fmas, _)) = fma_round(self.turn_iters) {
-            self.rate = Some(self.rate.map_or(fmas, |best| best.max(fmas)));
+            self.rate = Some(fmas.max(self.rate.unwrap_or(0.0)));
         }
     }
 
@@ -248,19 +248,16 @@ impl PeakProbe {
             None => (1, ghz),
         };
         let flops_per_cycle = cores as f64 * f64::from(fma_units) * f64::from(lanes) * 2.0;
+        // Where the clock is known: with none, the peak stays unknown (0), not a model's rate.
+        let raised = model_run.filter(|run| ghz > 0.0 && run.gflops > flops_per_cycle * ghz).map_or(String::new(), |run| {
+            ghz = run.gflops / flops_per_cycle;
+            format!(", raised to what the model's fastest run ({}, batch {}) needs", run.backend, run.batch)
+        });
         let probe_text = self.rate.map_or("no probe at this width".to_string(), |r| format!("{:.2} G {isa} FMAs/s on one core", r * 1e-9));
-        let mut how = format!(
-            "{cores} core(s) x {ghz:.2} GHz x {fma_units} FMA unit(s) x {lanes} lanes ({isa}) x 2; clock from {}, FMA units from a probe ({probe_text})",
+        let how = format!(
+            "{cores} core(s) x {ghz:.2} GHz x {fma_units} FMA unit(s) x {lanes} lanes ({isa}) x 2; clock from {}{raised}, FMA units from a probe ({probe_text})",
             self.clock_from
         );
-        // Where the clock is known: with none, the peak stays unknown (0), not a model's rate.
-        if let Some(run) = model_run.filter(|run| ghz > 0.0 && run.gflops > flops_per_cycle * ghz) {
-            ghz = run.gflops / flops_per_cycle;
-            how = format!(
-                "{cores} core(s) x {ghz:.2} GHz x {fma_units} FMA unit(s) x {lanes} lanes ({isa}) x 2; clock from {}, raised to what the model's fastest run ({}, batch {}) needs, FMA units from a probe ({probe_text})",
-                self.clock_from, run.backend, run.batch
-            );
-        }
         Peak { gflops: flops_per_cycle * ghz, cores, ghz, fma_units, lanes, isa, how }
     }
 }
